@@ -151,7 +151,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_table3(args: argparse.Namespace) -> int:
-    from .experiments import format_table3, run_table3
+    from .experiments import format_error_split, format_table3, run_table3
 
     if args.boundary_layer is not None and args.mode != "safe":
         raise ArgError("argument --boundary-layer: acts in safe mode only (add --mode safe)")
@@ -163,6 +163,9 @@ def _cmd_table3(args: argparse.Namespace) -> int:
         boundary_layer=args.boundary_layer,
     )
     print(format_table3(recs))
+    if args.split:
+        print()
+        print(format_error_split(recs))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(recs, fh, indent=1, default=_json_default)
@@ -241,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    plants = ("arx", "twin")
+    plants = ("arx", "twin", "twin-itv")
     p = sub.add_parser("simulate", help="one closed-loop run to a trace CSV")
     _add_common_run_args(p, plants)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0, help="deg [0, 90]")
@@ -269,6 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="boundary layer Phi, deg (safe mode only), added to Table II's gains",
     )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument(
+        "--split",
+        action="store_true",
+        help="also print each cell's error split: tracking part / the rest, equivalent lag",
+    )
     p.add_argument("--json", default=None, help="write flat records to this JSON file")
     p.add_argument("--csv", default=None, help="write flat records to this CSV file")
     p.set_defaults(func=_cmd_table3)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .controllers import TABLE2_GAINS, ControllerConfig, SlidingModeController
-from .metrics import steady_state_start_s
+from .metrics import error_split, steady_state_start_s, window_mask
 from .model import PAPER_MODEL
 from .plants.base import Plant
 from .references import Reference
@@ -27,8 +27,10 @@ __all__ = [
     "PAPER_TABLE3",
     "TABLE3_CELLS",
     "default_duration_s",
+    "format_error_split",
     "format_table3",
     "make_plant",
+    "paper_lag_fit",
     "run_table3",
     "sweep",
 ]
@@ -62,15 +64,18 @@ for (_sig, _f), (_a0, _s0, _a5, _s5) in zip(
     PAPER_TABLE3[(_sig, _f, 5.0, "asmc")] = _a5
     PAPER_TABLE3[(_sig, _f, 5.0, "smc")] = _s5
 
-PLANTS = ("arx", "twin")
+PLANTS = ("arx", "twin", "twin-itv")
 
 
 def make_plant(name: str, load_kg: float = 0.0, seed: int | None = None, **kwargs: Any) -> Plant:
-    """A simulated plant by name: ``arx`` (Table I) or ``twin`` (the physics rig).
+    """A simulated plant by name: ``arx`` (Table I), ``twin`` (the physics rig) or ``twin-itv``.
+
+    ``twin-itv`` is the twin with the ITV2030 datasheet's valve response
+    (:data:`pam_control.plants.twin.ITV2030_PARAMS`: 20 ms dead time, 25-58 ms pressure lag).
 
     Parameters
     ----------
-    name : {"arx", "twin"}
+    name : {"arx", "twin", "twin-itv"}
         Which plant.
     load_kg : float
         Load present from the start (kg).
@@ -93,6 +98,12 @@ def make_plant(name: str, load_kg: float = 0.0, seed: int | None = None, **kwarg
 
         plant: Plant = TwinPlant(load_kg=load_kg, seed=seed, **kwargs)
         return plant
+    if name == "twin-itv":
+        from .plants.twin import ITV2030_PARAMS, TwinPlant
+
+        kwargs.setdefault("params", ITV2030_PARAMS)
+        itv: Plant = TwinPlant(load_kg=load_kg, seed=seed, name="twin-itv", **kwargs)
+        return itv
     raise ValueError(f"plant must be one of {', '.join(PLANTS)} (got {name!r})")
 
 
@@ -114,7 +125,7 @@ def run_table3(
 
     Parameters
     ----------
-    plant : {"arx", "twin"}
+    plant : {"arx", "twin", "twin-itv"}
         The simulated rig.
     mode : {"paper", "safe"}
         Controller mode for both controllers (Table II gains).
@@ -134,7 +145,10 @@ def run_table3(
     list of dict
         Flat records ``signal, freq_hz, load_kg, controller, mode, plant, rmse_deg,
         max_abs_e_deg, paper_rmse_deg, iae_deg_s, effort_v, chattering_v, saturated_fraction,
-        window_start_s, duration_s, diverged``.
+        window_start_s, duration_s, diverged``, and the error split of
+        :func:`pam_control.metrics.error_split` at the reference's frequencies: ``offset_deg``,
+        ``tracking_rms_deg``, ``residual_rms_deg`` and ``lag_ms`` (the pure delay that would give
+        that tracking part: ``tracking_rms / rms(dr/dt)``); None for a diverged run.
     """
     records: list[dict[str, Any]] = []
     for signal, f in TABLE3_CELLS:
@@ -161,6 +175,7 @@ def run_table3(
                 diverged = not math.isfinite(m["rmse_deg"]) or bool(
                     np.any(np.abs(tr.theta) > 180.0)
                 )
+                split = _split(tr.columns, start, ref, diverged)
                 records.append(
                     {
                         "signal": signal,
@@ -171,12 +186,94 @@ def run_table3(
                         "boundary_layer": boundary_layer,
                         "plant": p.name,
                         **m,
+                        **split,
                         "paper_rmse_deg": PAPER_TABLE3[(signal, f, load, kind)],
                         "duration_s": dur,
                         "diverged": diverged,
                     }
                 )
     return records
+
+
+def _split(
+    columns: dict[str, Any], start_s: float, ref: Reference, diverged: bool
+) -> dict[str, float | None]:
+    keys = ("offset_deg", "tracking_rms_deg", "residual_rms_deg", "lag_ms")
+    if diverged:
+        return dict.fromkeys(keys)
+    m = window_mask(columns["t"], start_s)
+    t = np.asarray(columns["t"], dtype=float)[m]
+    freqs = [ref.freq_hz, ref.freq_hz / 2.0] if ref.kind == "mixed_sine" else [ref.freq_hz]
+    sp = error_split(np.asarray(columns["e"], dtype=float)[m], t, freqs)
+    r = np.asarray(columns["ref"], dtype=float)[m]
+    rdot_rms = float(np.sqrt(np.mean(np.diff(r) ** 2))) / float(t[1] - t[0])
+    return {
+        "offset_deg": sp.offset_deg,
+        "tracking_rms_deg": sp.tracking_rms_deg,
+        "residual_rms_deg": sp.residual_rms_deg,
+        "lag_ms": 1000.0 * sp.tracking_rms_deg / rdot_rms,
+    }
+
+
+def paper_lag_fit(controller: str = "smc", load_kg: float = 0.0) -> tuple[float, float]:
+    """Fit the paper's pure-sine RMSE by a floor plus a pure lag: ``e**2 = c**2 + (T rdot)**2``.
+
+    For a reference ``A sin(2 pi f t)`` the RMS rate is ``rdot = 2 pi f A / sqrt(2)`` (deg/s);
+    the three rows (0.1, 0.5, 0.8 Hz) of Table III are fitted by linear least squares in
+    ``(c**2, T**2)``. For SMC without load: c = 1.70 deg, T = 66 ms — the paper's error grows as
+    if the rig followed the reference 66 ms late on top of a 1.7 deg floor.
+
+    Parameters
+    ----------
+    controller : {"smc", "asmc"}
+        Which column.
+    load_kg : {0.0, 5.0}
+        Which load.
+
+    Returns
+    -------
+    (c_deg, T_s) : tuple of float
+        The floor (deg) and the lag (s).
+    """
+    rows = [(f, PAPER_TABLE3[("pure_sine", f, load_kg, controller)]) for f in (0.1, 0.5, 0.8)]
+    x = np.array([(2.0 * math.pi * f * 20.0) ** 2 / 2.0 for f, _ in rows])
+    y = np.array([e * e for _, e in rows])
+    (c2, t2), *_ = np.linalg.lstsq(np.column_stack([np.ones_like(x), x]), y, rcond=None)
+    return math.sqrt(max(float(c2), 0.0)), math.sqrt(max(float(t2), 0.0))
+
+
+def format_error_split(records: Sequence[dict[str, Any]]) -> str:
+    """Per cell: the tracking part / the rest (deg) and the equivalent lag (ms), and the paper's.
+
+    The tracking part is the error at the reference's frequencies (what a gain or phase error, or
+    a lag, gives); the rest is chattering and noise. Beside them, the paper's SMC and ASMC rows fit
+    as a floor plus a lag (:func:`paper_lag_fit`).
+    """
+    by = {(r["signal"], r["freq_hz"], r["load_kg"], r["controller"]): r for r in records}
+    cols = ["ASMC 0kg", "SMC 0kg", "ASMC 5kg", "SMC 5kg"]
+    lines = [
+        "Error split: tracking part (at the reference's frequencies) / the rest, RMS deg; "
+        "[equivalent lag ms]",
+        f"{'signal':<11}{'f Hz':>6}  " + "".join(f"{c:>22}" for c in cols),
+    ]
+    for signal, f in TABLE3_CELLS:
+        cells = []
+        for load in (0.0, 5.0):
+            for kind in ("asmc", "smc"):
+                r = by.get((signal, f, load, kind))
+                if r is None or r.get("tracking_rms_deg") is None:
+                    cells.append(f"{'-':>22}")
+                    continue
+                txt = f"{r['tracking_rms_deg']:.2f}/{r['residual_rms_deg']:.2f} [{r['lag_ms']:.1f}]"
+                cells.append(f"{txt:>22}")
+        lines.append(f"{signal:<11}{f:>6.2f}  " + "".join(cells))
+    fits = []
+    for kind in ("asmc", "smc"):
+        for load in (0.0, 5.0):
+            c, T = paper_lag_fit(kind, load)
+            fits.append(f"{kind.upper()} {load:g} kg floor {c:.2f} deg + lag {1000 * T:.0f} ms")
+    lines.append("Paper, pure sine, fitted as floor + lag: " + "; ".join(fits))
+    return "\n".join(lines)
 
 
 def format_table3(records: Sequence[dict[str, Any]]) -> str:

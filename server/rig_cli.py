@@ -31,7 +31,9 @@ def register_rig(sub: Any) -> None:
     p.add_argument(
         "--port", type=bounded_int(0, 65535), default=9870, help="UDP port [0, 65535]; 0: any"
     )
-    p.add_argument("--plant", choices=("twin", "arx"), default="twin", help="simulated rig")
+    p.add_argument(
+        "--plant", choices=("twin", "twin-itv", "arx"), default="twin", help="simulated rig"
+    )
     p.add_argument(
         "--drop",
         type=bounded_float(0.0, 1.0, hi_open=True),

@@ -60,7 +60,9 @@ class Settings(BaseSettings):
     )
 
     # -- plant and control ---------------------------------------------------------------------
-    plant: Literal["twin", "arx", "udp"] = Field(default="twin", description="which plant to drive")
+    plant: Literal["twin", "twin-itv", "arx", "udp"] = Field(
+        default="twin", description="which plant to drive"
+    )
     rig: str | None = Field(default=None, description="HOST:PORT of the rig for plant=udp")
     rig_watchdog_ticks: int = Field(
         default=3, ge=1, le=1000, description="plant=udp: ticks without a fresh measurement allowed"

@@ -19,6 +19,7 @@ from pam_control.controllers import (
 from pam_control.metrics import (
     chattering_index,
     control_effort,
+    error_split,
     iae,
     max_abs,
     rmse,
@@ -397,3 +398,39 @@ def test_metrics_on_known_arrays() -> None:
     assert list(window_mask([0.0, 0.5, 1.0, 1.5], 0.5, 1.5)) == [False, True, True, False]
     with pytest.raises(ValueError, match="empty window"):
         rmse([])
+
+
+def test_error_split_recovers_offset_sinusoids_and_noise() -> None:
+    # e = offset + a lag-like part at f and f/2 + white noise, over whole periods
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 40.0, 0.005)
+    f = 0.25
+    e = (
+        0.3
+        + 1.2 * np.sin(2 * np.pi * f * t + 0.7)
+        + 0.5 * np.cos(np.pi * f * t - 0.2)
+        + 0.4 * rng.standard_normal(t.size)
+    )
+    sp = error_split(e, t, [f, f / 2])
+    assert sp.offset_deg == pytest.approx(0.3, abs=0.01)
+    # RMS of the two sinusoids: sqrt(1.2**2/2 + 0.5**2/2)
+    assert sp.tracking_rms_deg == pytest.approx(math.sqrt((1.2**2 + 0.5**2) / 2), abs=0.01)
+    assert sp.residual_rms_deg == pytest.approx(0.4, abs=0.01)
+    total = sp.offset_deg**2 + sp.tracking_rms_deg**2 + sp.residual_rms_deg**2
+    assert total == pytest.approx(rmse(e) ** 2, rel=1e-9)
+    # a pure sine at another frequency is not tracking part: it stays in the residual
+    sp2 = error_split(np.sin(2 * np.pi * 3.0 * t), t, [f])
+    assert sp2.tracking_rms_deg < 0.01
+    assert sp2.residual_rms_deg == pytest.approx(math.sqrt(0.5), abs=0.01)
+
+
+@pytest.mark.parametrize(
+    ("freqs", "n", "match"),
+    [([0.0], 100, "freqs_hz"), ([], 100, "freqs_hz"), ([1.0], 3, "at least 4 samples")],
+)
+def test_error_split_rejects_bad_input(freqs: list[float], n: int, match: str) -> None:
+    t = np.arange(n) * 0.005
+    with pytest.raises(ValueError, match=match):
+        error_split(np.zeros(n), t, freqs)
+    with pytest.raises(ValueError, match="same length"):
+        error_split(np.zeros(10), np.zeros(9), [1.0])

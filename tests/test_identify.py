@@ -14,6 +14,7 @@ import pytest
 
 from pam_control import cli
 from pam_control.controllers import TABLE2_GAINS, SlidingModeController
+from pam_control.experiments import make_plant
 from pam_control.identify import (
     design_excitation,
     fit_arx,
@@ -194,6 +195,22 @@ def test_twin_identifies_as_table_i(excitation: str, seed: int) -> None:
     assert fit.fit_percent > 80.0
     assert len(trace) == 12000
     assert np.max(np.abs(trace["u"])) <= 0.3 + 1e-12
+
+
+@pytest.mark.parametrize(("excitation", "seed"), [("prbs", 3), ("multisine", 5)])
+def test_twin_with_datasheet_valves_identifies_as_table_i_but_b1_is_negative(
+    excitation: str, seed: int
+) -> None:
+    # twin-itv: 20 ms dead time and a 25-58 ms pressure lag, re-calibrated on identification.
+    # (K, wn, zeta) still within 10 % of Table I's, a2 > 0; the fit is poorer (an ARX(2, 2) has no
+    # room for the delay) and the delay shows as b1 < 0 < b2, unlike Table I.
+    fit, _ = identify_plant(make_plant("twin-itv", seed=seed), excitation, seed=seed)
+    assert fit.a[1] > 0.0
+    assert fit.K == pytest.approx(27.8, rel=0.10)
+    assert fit.wn == pytest.approx(6.06, rel=0.10)
+    assert fit.zeta == pytest.approx(0.714, rel=0.10)
+    assert fit.fit_percent > 80.0
+    assert fit.b[0] < 0.0 < fit.b[1]
 
 
 @pytest.mark.parametrize("seed", [3, 4])

@@ -523,6 +523,18 @@ def test_root_serves_index_or_says_not_built(app_client_factory: Any, tmp_path: 
     assert ac.client.get("/openapi.json").json()["info"]["title"] == "pam-control"
 
 
+def test_the_datasheet_valve_twin_is_a_live_plant(app_client_factory: Any) -> None:
+    # serve --plant twin-itv: the twin with the ITV2030 datasheet's valve response, live
+    ac = app_client_factory(plant="twin-itv")
+    st = ac.client.get("/api/status").json()
+    assert st["plant"] == "twin-itv" and st["simulated"] is True
+    assert ac.client.post("/api/start").status_code == 200
+    ac.step(40)
+    last = ac.client.get("/api/samples?last=40").json()
+    assert last["k"] == list(range(last["k"][0], last["k"][0] + 40))
+    assert ac.service.plant.params.dead_time_s == 0.02
+
+
 def test_settings_come_from_pam_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PAM_THETA_LIMIT_DEG", "45")
     monkeypatch.setenv("PAM_PLANT", "arx")

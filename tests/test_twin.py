@@ -19,6 +19,7 @@ from pam_control.model import PAPER_MODEL
 from pam_control.plants.base import Plant
 from pam_control.plants.twin import (
     DEFAULT_PARAMS,
+    ITV2030_PARAMS,
     TwinParams,
     TwinPlant,
     joint_stiffness_nm_per_rad,
@@ -449,6 +450,57 @@ def test_end_stops_hold_the_joint() -> None:
     r = _run(plant, -2.0, 1000)
     assert r["theta"].min() >= -P.theta_stop_deg - 1e-9
     assert r["theta"][-1] == pytest.approx(-P.theta_stop_deg)
+
+
+def test_datasheet_valves_dead_time_then_first_order_and_slower_exhaust() -> None:
+    # twin-itv (ITV2030_PARAMS): a +2 V step from rest. Each pressure stays at P0 for the 20 ms
+    # dead time, then follows the regulator equation (recomputed here by RK4 with the preset's
+    # own rate and band, from the end of the dead time); the filling one reaches 90 % of its
+    # step within the datasheet's 0.1 s response time, the exhausting one is slower.
+    ip = ITV2030_PARAMS
+    plant = make_plant("twin-itv", seed=0, noise_std_deg=0.0, quantise=False, n_sub=40)
+    assert plant.name == "twin-itv"
+    n, Ts = 60, plant.Ts
+    r = _run(plant, 2.0, n)  # type: ignore[arg-type]
+    n_dead = round(ip.dead_time_s / Ts)
+    ps = ip.supply_mpa + P_ATM
+
+    def rate(p: float, filling: bool) -> float:
+        pa = p + P_ATM
+        if filling:
+            return ip.fill_rate_mpa_s * _psi(pa / ps, ip.flow_critical_ratio)
+        return (
+            ip.fill_rate_mpa_s
+            * ip.exhaust_conductance_ratio
+            * pa
+            / ps
+            * _psi(P_ATM / pa, ip.flow_critical_ratio)
+        )
+
+    t90 = []
+    for p, target in zip(
+        (r["p1"], r["p2"]), (0.4 - ip.dead_band_mpa, 0.005 + ip.dead_band_mpa), strict=True
+    ):
+        assert np.all(p[: n_dead + 1] == P0_MPA)
+
+        def f(x: float, target: float = target) -> float:
+            e = target - x
+            return (
+                math.copysign(rate(x, e > 0) * min(abs(e) / ip.prop_band_mpa, 1.0), e) if e else 0.0
+            )
+
+        expect = [P0_MPA]
+        for _ in range(n - n_dead - 1):
+            expect.append(_rk4(f, expect[-1], Ts, 1e-5)[0])
+        np.testing.assert_allclose(p[n_dead:], expect, atol=5e-5)
+        frac = (p - P0_MPA) / (target - P0_MPA)
+        t90.append(Ts * int(np.argmax(frac >= 0.9)))
+    assert t90[0] <= 0.1  # filling: the datasheet's response time
+    assert t90[1] > 2 * t90[0]  # exhausting to near the atmosphere is much slower
+    # within the band the response is first order, time constant band / rate: 25 ms filling,
+    # about 58 ms exhausting at P0
+    assert ip.prop_band_mpa / rate(P0_MPA, True) == pytest.approx(0.025)
+    assert ip.prop_band_mpa / rate(P0_MPA, False) == pytest.approx(0.058, abs=0.001)
 
 
 def test_dead_time_delays_the_response_by_whole_ticks() -> None:

@@ -72,6 +72,7 @@ from .base import PlantBase
 
 __all__ = [
     "DEFAULT_PARAMS",
+    "ITV2030_PARAMS",
     "P_ATM_MPA",
     "TwinParams",
     "TwinPlant",
@@ -330,6 +331,24 @@ def valve_step(
 
 DEFAULT_PARAMS = TwinParams()
 
+#: The twin with the valves of the ITV2030-212S datasheet instead of delay-free ones: 20 ms dead
+#: time (pilot valves and the regulator's control circuit), a first-order pressure lag of 25 ms
+#: filling (``prop_band / fill_rate`` = 0.25 MPa / 10 MPa/s) and about 58 ms exhausting at P0,
+#: fully open only beyond 0.25 MPa of error, so a 0.2 MPa step reaches 90 % in about 80 ms (the
+#: datasheet: "response time 0.1 s or less"). Pulley radius, inertia and damping re-calibrated
+#: with :func:`calibrate` (defaults) so that identification still gives Table I's K, wn, zeta;
+#: the b split then is not Table I's (b1 < 0: the dead time). The plant ``twin-itv``;
+#: ``docs/twin.md`` section 6 shows what the Table II gains do on it.
+ITV2030_PARAMS = replace(
+    DEFAULT_PARAMS,
+    dead_time_s=0.02,
+    fill_rate_mpa_s=10.0,
+    prop_band_mpa=0.25,
+    pulley_radius_m=0.02631,
+    inertia_kgm2=0.09184,
+    viscous_nms=0.9790,
+)
+
 
 class TwinPlant(PlantBase):
     """The physics twin behind the plant interface (``read`` / ``write`` once per Ts = 5 ms).
@@ -350,6 +369,8 @@ class TwinPlant(PlantBase):
         Quantise the reading to the ADC's resolution.
     theta0_deg : float
         Initial angle (deg).
+    name : str
+        The plant's name in traces and the status ("twin"; "twin-itv" for :data:`ITV2030_PARAMS`).
     """
 
     name = "twin"
@@ -365,8 +386,10 @@ class TwinPlant(PlantBase):
         noise_std_deg: float | None = None,
         quantise: bool = True,
         theta0_deg: float = 0.0,
+        name: str = "twin",
     ) -> None:
         super().__init__()
+        self.name = name
         if not (isinstance(n_sub, int) and 5 <= n_sub <= 1000):
             raise ValueError(f"n_sub must be an integer in [5, 1000] (got {n_sub!r})")
         if noise_std_deg is not None and not (math.isfinite(noise_std_deg) and noise_std_deg >= 0):
