@@ -1,8 +1,8 @@
 """The ``pam-control`` command.
 
-Offline commands live here (``simulate``, ``table3``, ``sweep``, ``identify``). Commands that
-need the server (``serve``, ``rig``, ``runs``) are registered by other packages through the
-``pam_control.commands`` entry-point group -- each entry point is a function
+Offline commands live here (``simulate``, ``table3``, ``trend``, ``sweep``, ``identify``).
+Commands that need the server (``serve``, ``rig``, ``runs``) are registered by other packages
+through the ``pam_control.commands`` entry-point group -- each entry point is a function
 ``register(subparsers) -> None`` that adds a sub-parser with ``set_defaults(func=handler)``,
 ``handler(args) -> int`` -- so this package never imports the server.
 
@@ -179,6 +179,17 @@ def _cmd_table3(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_trend(args: argparse.Namespace) -> int:
+    from .experiments import format_trend_study, trend_study
+
+    recs = trend_study(duration_s=args.duration, seed=args.seed, mode=args.mode)
+    print(format_trend_study(recs))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(recs, fh, indent=1, default=_json_default)
+    return 0
+
+
 def _json_default(o: Any) -> Any:
     if hasattr(o, "item"):
         return o.item()
@@ -280,6 +291,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write flat records to this JSON file")
     p.add_argument("--csv", default=None, help="write flat records to this CSV file")
     p.set_defaults(func=_cmd_table3)
+
+    p = sub.add_parser(
+        "trend",
+        help="does the SMC error rise with frequency and load? Table III's pure-sine rows on "
+        "variants of the twin, each identified",
+    )
+    p.add_argument("--mode", choices=("paper", "safe"), default="safe")
+    p.add_argument(
+        "--duration",
+        type=bounded_float(0.0, 3600.0, lo_open=True),
+        default=None,
+        help="s per cell (default: 3 periods, at least 20 s)",
+    )
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument("--json", default=None, help="write the records to this JSON file")
+    p.set_defaults(func=_cmd_trend)
 
     p = sub.add_parser("sweep", help="a vectorised gain grid, best first")
     _add_common_run_args(p, plants)

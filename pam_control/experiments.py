@@ -26,13 +26,16 @@ from .simulate import simulate, simulate_batch
 __all__ = [
     "PAPER_TABLE3",
     "TABLE3_CELLS",
+    "TREND_VARIANTS",
     "default_duration_s",
     "format_error_split",
     "format_table3",
+    "format_trend_study",
     "make_plant",
     "paper_lag_fit",
     "run_table3",
     "sweep",
+    "trend_study",
 ]
 
 #: (signal, freq_hz) rows of Table III.
@@ -378,3 +381,169 @@ def sweep(
         )
     out.sort(key=lambda r: (r["diverged"], r["rmse_deg"] if r["rmse_deg"] is not None else 1e300))
     return out
+
+
+#: Variants of the rig for :func:`trend_study`: ``(label, plant, twin parameter changes, boundary
+#: layer)``. One factor at a time from the calibrated twin (not re-calibrated: the identified
+#: (K, wn, zeta) of each variant is reported beside it), and the two presets.
+TREND_VARIANTS: tuple[tuple[str, str, dict[str, float], float | None], ...] = (
+    ("Table I (ARX plant)", "arx", {}, None),
+    ("twin", "twin", {}, None),
+    ("twin, hysteresis x3", "twin", {"hyst_weights": (0.18, 0.18, 0.18)}, None),  # type: ignore[dict-item]
+    ("twin, Coulomb 0.3 N m", "twin", {"coulomb_nm": 0.3}, None),
+    ("twin, valve dead time 5 ms", "twin", {"dead_time_s": 0.005}, None),
+    ("twin, valve flow / 30", "twin", {"fill_rate_mpa_s": 5.0}, None),
+    ("twin-itv (datasheet valves)", "twin-itv", {}, None),
+    ("twin-itv, boundary layer 5 deg", "twin-itv", {}, 5.0),
+    ("twin, boundary layer 1 deg", "twin", {}, 1.0),
+    ("twin, damping x2", "twin", {"viscous_nms": 2.4}, None),
+    ("twin, damping x4", "twin", {"viscous_nms": 4.8}, None),
+)
+
+
+def trend_study(
+    variants: Sequence[tuple[str, str, dict[str, Any], float | None]] = TREND_VARIANTS,
+    duration_s: float | None = None,
+    seed: int | None = 0,
+    mode: str = "safe",
+) -> list[dict[str, Any]]:
+    """Does the SMC error rise with frequency and with load, as in Table III? Per variant.
+
+    For each variant: the pure-sine rows of Table III (0.1, 0.5, 0.8 Hz; 0 and 5 kg; SMC and
+    ASMC, Table II gains, ``mode``), and the variant identified as the paper's Table I was
+    (:func:`pam_control.identify.identify_plant`, PRBS, ``seed``), so that each trend is shown
+    beside how far that plant is from Table I.
+
+    Parameters
+    ----------
+    variants : sequence of (label, plant, twin parameter changes, boundary layer)
+        ``plant`` is a :func:`make_plant` name; the changes are :class:`TwinParams` fields
+        replaced on the plant's own parameters (twin plants only); the boundary layer (deg) acts
+        in safe mode.
+    duration_s : float or None
+        Run length per cell (s); None: :func:`default_duration_s`.
+    seed : int or None
+        Noise and excitation seed.
+    mode : {"safe", "paper"}
+        Controller mode.
+
+    Returns
+    -------
+    list of dict
+        Per variant: ``label, plant, K, wn, zeta, fit_percent, table1_within_10pct``,
+        ``smc_0kg, smc_5kg, asmc_0kg, asmc_5kg`` (RMSE in deg at 0.1, 0.5, 0.8 Hz),
+        ``smc_rises_with_frequency`` (strictly, both loads), ``smc_rises_with_load`` (5 kg above
+        0 kg at every frequency).
+    """
+    from .identify import identify_plant
+
+    freqs = (0.1, 0.5, 0.8)
+    out: list[dict[str, Any]] = []
+    for label, name, changes, bl in variants:
+
+        def factory(
+            load: float, name: str = name, changes: dict[str, Any] = changes, label: str = label
+        ) -> Plant:
+            plant = make_plant(name, load_kg=load, seed=seed)
+            if changes:
+                from .plants.twin import TwinPlant
+
+                if not isinstance(plant, TwinPlant):
+                    raise ValueError(f"{label}: parameter changes need a twin plant")
+                plant = TwinPlant(
+                    load_kg=load,
+                    seed=seed,
+                    params=dataclasses.replace(plant.params, **changes),
+                    name=plant.name,
+                )
+            return plant
+
+        fit, _ = identify_plant(factory(0.0), "prbs", seed=seed)
+        rmse: dict[str, list[float]] = {}
+        for f in freqs:
+            ref = Reference("pure_sine", 20.0, f)
+            dur = duration_s if duration_s is not None else default_duration_s(ref)
+            start = steady_state_start_s(dur, ref.period_s)
+            for load in (0.0, 5.0):
+                for kind in ("smc", "asmc"):
+                    cfg = dataclasses.replace(
+                        TABLE2_GAINS[kind],
+                        mode=mode,  # type: ignore[arg-type]
+                        boundary_layer=bl if mode == "safe" else None,
+                    )
+                    tr = simulate(factory(load), SlidingModeController(cfg), ref, dur)
+                    with np.errstate(all="ignore"):
+                        m = tr.metrics(start, cfg.u_max)
+                    rmse.setdefault(f"{kind}_{load:g}kg", []).append(m["rmse_deg"])
+        within = (
+            fit.K is not None
+            and fit.wn is not None
+            and fit.zeta is not None
+            and abs(fit.K / 27.8 - 1) <= 0.1
+            and abs(fit.wn / 6.06 - 1) <= 0.1
+            and abs(fit.zeta / 0.714 - 1) <= 0.1
+            and fit.a[1] > 0.0
+        )
+        s0, s5 = rmse["smc_0kg"], rmse["smc_5kg"]
+        out.append(
+            {
+                "label": label,
+                "plant": name,
+                "changes": dict(changes),
+                "boundary_layer": bl,
+                "K": fit.K,
+                "wn": fit.wn,
+                "zeta": fit.zeta,
+                "fit_percent": fit.fit_percent,
+                "table1_within_10pct": bool(within),
+                **rmse,
+                "smc_rises_with_frequency": all(
+                    r[0] < r[1] < r[2] for r in (s0, s5) if all(map(math.isfinite, r))
+                )
+                and all(math.isfinite(v) for v in s0 + s5),
+                "smc_rises_with_load": all(b > a for a, b in zip(s0, s5, strict=True)),
+            }
+        )
+    return out
+
+
+def format_trend_study(records: Sequence[dict[str, Any]]) -> str:
+    """One line per variant: identified (K, wn, zeta), SMC RMSE per frequency and load, ratios.
+
+    The ratios are RMSE(0.8 Hz) / RMSE(0.1 Hz) per load (how much the error grows with
+    frequency) and the mean over the three frequencies of RMSE(5 kg) / RMSE(0 kg); the paper's
+    are on the last line.
+    """
+
+    def row(v: Sequence[float]) -> str:
+        return "/".join(f"{x:.2f}" for x in v)
+
+    def ratios(s0: Sequence[float], s5: Sequence[float]) -> str:
+        f0, f5 = s0[2] / s0[0], s5[2] / s5[0]
+        ld = sum(b / a for a, b in zip(s0, s5, strict=True)) / len(s0)
+        return f"{f0:5.2f} {f5:5.2f} {ld:6.2f}"
+
+    lines = [
+        "SMC RMSE (deg) at 0.1/0.5/0.8 Hz pure sine, Table II gains; each variant identified as "
+        "Table I was",
+        f"{'variant':<32}{'K':>6}{'wn':>6}{'zeta':>6}{'fit%':>6}  {'SMC 0 kg':>15}"
+        f"{'SMC 5 kg':>16}   0.8/0.1 Hz  5/0 kg",
+    ]
+    for r in records:
+        k = f"{r['K']:.1f}" if r["K"] is not None else "-"
+        wn = f"{r['wn']:.2f}" if r["wn"] is not None else "-"
+        z = f"{r['zeta']:.2f}" if r["zeta"] is not None else "-"
+        mark = "" if r["table1_within_10pct"] else " *"
+        lines.append(
+            f"{r['label']:<32}{k:>6}{wn:>6}{z:>6}{r['fit_percent']:>6.1f}  "
+            f"{row(r['smc_0kg']):>15}{row(r['smc_5kg']):>16}   "
+            f"{ratios(r['smc_0kg'], r['smc_5kg'])}{mark}"
+        )
+    p0 = [PAPER_TABLE3[("pure_sine", f, 0.0, "smc")] for f in (0.1, 0.5, 0.8)]
+    p5 = [PAPER_TABLE3[("pure_sine", f, 5.0, "smc")] for f in (0.1, 0.5, 0.8)]
+    lines.append(
+        f"{'paper (Table III, Table I)':<32}{'27.8':>6}{'6.06':>6}{'0.71':>6}{'':>6}  "
+        f"{row(p0):>15}{row(p5):>16}   {ratios(p0, p5)}"
+    )
+    lines.append("* identified (K, wn, zeta) more than 10 % from Table I's (27.8, 6.06, 0.714)")
+    return "\n".join(lines)

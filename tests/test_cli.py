@@ -134,3 +134,10 @@ def test_sweep_best_first(tmp_path: Path) -> None:
     rm = [r["rmse_deg"] for r in recs if not r["diverged"]]
     assert rm == sorted(rm)
     assert set(recs[0]) == {"k_sw", "alpha", "phi", "rmse_deg", "max_abs_e_deg", "diverged"}
+
+
+def test_trend_refuses_a_bad_duration_in_one_line() -> None:
+    proc = run_cli("trend", "--duration", "0")
+    assert proc.returncode == 2
+    err = proc.stderr.strip()
+    assert "--duration" in err and "\n" not in err and "Traceback" not in err

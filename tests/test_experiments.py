@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -64,3 +65,56 @@ def test_table3_records_carry_the_split_and_it_adds_up() -> None:
     text = format_error_split(recs)
     assert "SMC 0 kg floor 1.79 deg + lag 66 ms" in text
     assert len(text.splitlines()) == 2 + 6 + 1
+
+
+def test_trend_study_cells_are_the_runs_and_fits_they_claim() -> None:
+    from pam_control.controllers import TABLE2_GAINS, SlidingModeController
+    from pam_control.experiments import make_plant, trend_study
+    from pam_control.identify import identify_plant
+    from pam_control.metrics import steady_state_start_s
+    from pam_control.plants.twin import DEFAULT_PARAMS, TwinPlant
+    from pam_control.simulate import simulate
+
+    variants = [
+        ("Table I", "arx", {}, None),
+        ("twin, damping x4", "twin", {"viscous_nms": 4 * DEFAULT_PARAMS.viscous_nms}, None),
+    ]
+    recs = trend_study(variants, duration_s=20.0)
+    assert [r["label"] for r in recs] == ["Table I", "twin, damping x4"]
+    # one cell recomputed independently: SMC, 0.8 Hz, 5 kg on the damped twin
+    p = TwinPlant(
+        load_kg=5.0,
+        seed=0,
+        params=dataclasses.replace(DEFAULT_PARAMS, viscous_nms=4 * DEFAULT_PARAMS.viscous_nms),
+    )
+    cfg = dataclasses.replace(TABLE2_GAINS["smc"], mode="safe")
+    ref = Reference("pure_sine", 20.0, 0.8)
+    tr = simulate(p, SlidingModeController(cfg), ref, 20.0)
+    rm = tr.metrics(steady_state_start_s(20.0, ref.period_s))["rmse_deg"]
+    assert recs[1]["smc_5kg"][2] == pytest.approx(rm, rel=1e-12)
+    fit, _ = identify_plant(make_plant("arx", seed=0), "prbs", seed=0)
+    assert recs[0]["K"] == pytest.approx(fit.K, rel=1e-12)
+    assert recs[0]["table1_within_10pct"] is True
+    # the verdicts are what the numbers say
+    for r in recs:
+        s0, s5 = r["smc_0kg"], r["smc_5kg"]
+        assert r["smc_rises_with_frequency"] == (s0[0] < s0[1] < s0[2] and s5[0] < s5[1] < s5[2])
+        assert r["smc_rises_with_load"] == all(b > a for a, b in zip(s0, s5, strict=True))
+    # four times the damping: identified zeta ~ 4 x the twin's 0.69 (zeta ~ c), so not Table I
+    damped = recs[1]
+    assert damped["zeta"] == pytest.approx(4 * 0.689, rel=0.05)
+    assert damped["table1_within_10pct"] is False
+    # and the valves run out of torque at 0.8 Hz, not at 0.1 Hz: the damping torque c w A against
+    # what +/-2 V gives, 2 R dF/dP / k0 per volt (torque balance, independent of the twin's code)
+    avail = 2.0 * 2 * DEFAULT_PARAMS.pulley_radius_m * DEFAULT_PARAMS.df_dp_rest_n_per_mpa / 10.0
+    c = 4 * DEFAULT_PARAMS.viscous_nms
+    need = [c * 2 * math.pi * f * math.radians(20.0) for f in (0.1, 0.8)]
+    assert need[0] < avail < need[1]
+    assert damped["smc_0kg"][2] > 3 * damped["smc_0kg"][0]
+
+
+def test_trend_study_refuses_twin_changes_on_another_plant() -> None:
+    from pam_control.experiments import trend_study
+
+    with pytest.raises(ValueError, match="bad: parameter changes need a twin plant"):
+        trend_study([("bad", "arx", {"viscous_nms": 1.0}, None)], duration_s=1.0)
