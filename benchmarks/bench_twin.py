@@ -15,7 +15,7 @@ import time
 import timeit
 
 from pam_control.controllers import SlidingModeController
-from pam_control.experiments import run_table3
+from pam_control.experiments import make_plant, run_table3
 from pam_control.loop import tick
 from pam_control.plants.arx import ArxPlant
 from pam_control.plants.base import Plant
@@ -63,6 +63,8 @@ def main() -> None:
         f"({twin / arx:.1f}x ARX; goal <= 200 us: {200e-6 / twin:.0f}x margin)"
     )
     print(f"plant tick, twin at 4 kHz (n_sub=20):    {twin_fine * 1e6:8.2f} us")
+    itv = _plant_tick_s(make_plant("twin-itv", seed=0), args.n)  # type: ignore[arg-type]
+    print(f"plant tick, twin-itv (datasheet valves): {itv * 1e6:8.2f} us  ({itv / arx:.1f}x ARX)")
     la = _loop_tick_s(ArxPlant(noise_std_deg=0.05, seed=0), args.n)
     lt = _loop_tick_s(TwinPlant(seed=0), args.n)
     print(f"closed-loop tick (loop.tick), ARX:       {la * 1e6:8.2f} us")
