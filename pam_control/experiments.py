@@ -18,7 +18,7 @@ import numpy as np
 
 from .controllers import TABLE2_GAINS, ControllerConfig, SlidingModeController
 from .metrics import error_split, steady_state_start_s, window_mask
-from .model import PAPER_MODEL
+from .model import PAPER_MODEL, TABLE1_K_WN_ZETA
 from .plants.base import Plant
 from .references import Reference
 from .simulate import simulate, simulate_batch
@@ -123,8 +123,9 @@ def run_table3(
     plant_factory: Callable[[float], Plant] | None = None,
     noise_std_deg: float | None = None,
     boundary_layer: float | None = None,
+    cells: Sequence[tuple[str, float]] = TABLE3_CELLS,
 ) -> list[dict[str, Any]]:
-    """Run the 24 cells of Table III.
+    """Run the 24 cells of Table III (or the rows in ``cells``).
 
     Parameters
     ----------
@@ -142,6 +143,8 @@ def run_table3(
         Potentiometer noise for the ARX plant (deg); None: 0.05 deg, the twin's level.
     boundary_layer : float or None
         Boundary-layer width (deg) added to Table II's gains; acts in safe mode only.
+    cells : sequence of (signal, freq_hz)
+        The rows to run, each with and without load, ASMC and SMC; all of Table III by default.
 
     Returns
     -------
@@ -154,7 +157,7 @@ def run_table3(
         that tracking part: ``tracking_rms / rms(dr/dt)``); None for a diverged run.
     """
     records: list[dict[str, Any]] = []
-    for signal, f in TABLE3_CELLS:
+    for signal, f in cells:
         ref = Reference(signal, 20.0, f)
         dur = duration_s if duration_s is not None else default_duration_s(ref)
         start = steady_state_start_s(dur, ref.period_s)
@@ -437,52 +440,40 @@ def trend_study(
     """
     from .identify import identify_plant
 
-    freqs = (0.1, 0.5, 0.8)
+    rows = [cell for cell in TABLE3_CELLS if cell[0] == "pure_sine"]
     out: list[dict[str, Any]] = []
     for label, name, changes, bl in variants:
+        kwargs: dict[str, Any] = {}
+        if changes:
+            base = make_plant(name, seed=seed)
+            params = getattr(base, "params", None)
+            if params is None:
+                raise ValueError(f"{label}: parameter changes need a twin plant")
+            kwargs["params"] = dataclasses.replace(params, **changes)
 
-        def factory(
-            load: float, name: str = name, changes: dict[str, Any] = changes, label: str = label
-        ) -> Plant:
-            plant = make_plant(name, load_kg=load, seed=seed)
-            if changes:
-                from .plants.twin import TwinPlant
-
-                if not isinstance(plant, TwinPlant):
-                    raise ValueError(f"{label}: parameter changes need a twin plant")
-                plant = TwinPlant(
-                    load_kg=load,
-                    seed=seed,
-                    params=dataclasses.replace(plant.params, **changes),
-                    name=plant.name,
-                )
-            return plant
+        def factory(load: float, name: str = name, kwargs: dict[str, Any] = kwargs) -> Plant:
+            return make_plant(name, load_kg=load, seed=seed, **kwargs)
 
         fit, _ = identify_plant(factory(0.0), "prbs", seed=seed)
+        recs = run_table3(
+            mode=mode,
+            duration_s=duration_s,
+            plant_factory=factory,
+            boundary_layer=bl if mode == "safe" else None,
+            cells=rows,
+        )
         rmse: dict[str, list[float]] = {}
-        for f in freqs:
-            ref = Reference("pure_sine", 20.0, f)
-            dur = duration_s if duration_s is not None else default_duration_s(ref)
-            start = steady_state_start_s(dur, ref.period_s)
-            for load in (0.0, 5.0):
-                for kind in ("smc", "asmc"):
-                    cfg = dataclasses.replace(
-                        TABLE2_GAINS[kind],
-                        mode=mode,  # type: ignore[arg-type]
-                        boundary_layer=bl if mode == "safe" else None,
-                    )
-                    tr = simulate(factory(load), SlidingModeController(cfg), ref, dur)
-                    with np.errstate(all="ignore"):
-                        m = tr.metrics(start, cfg.u_max)
-                    rmse.setdefault(f"{kind}_{load:g}kg", []).append(m["rmse_deg"])
+        for r in recs:  # in row order: 0.1, 0.5, 0.8 Hz
+            rmse.setdefault(f"{r['controller']}_{r['load_kg']:g}kg", []).append(r["rmse_deg"])
         within = (
             fit.K is not None
             and fit.wn is not None
             and fit.zeta is not None
-            and abs(fit.K / 27.8 - 1) <= 0.1
-            and abs(fit.wn / 6.06 - 1) <= 0.1
-            and abs(fit.zeta / 0.714 - 1) <= 0.1
             and fit.a[1] > 0.0
+            and all(
+                abs(v / t - 1.0) <= 0.1
+                for v, t in zip((fit.K, fit.wn, fit.zeta), TABLE1_K_WN_ZETA, strict=True)
+            )
         )
         s0, s5 = rmse["smc_0kg"], rmse["smc_5kg"]
         out.append(
@@ -497,10 +488,8 @@ def trend_study(
                 "fit_percent": fit.fit_percent,
                 "table1_within_10pct": bool(within),
                 **rmse,
-                "smc_rises_with_frequency": all(
-                    r[0] < r[1] < r[2] for r in (s0, s5) if all(map(math.isfinite, r))
-                )
-                and all(math.isfinite(v) for v in s0 + s5),
+                # NaN (a diverged run) compares False: no rise claimed
+                "smc_rises_with_frequency": all(r[0] < r[1] < r[2] for r in (s0, s5)),
                 "smc_rises_with_load": all(b > a for a, b in zip(s0, s5, strict=True)),
             }
         )
@@ -541,9 +530,12 @@ def format_trend_study(records: Sequence[dict[str, Any]]) -> str:
         )
     p0 = [PAPER_TABLE3[("pure_sine", f, 0.0, "smc")] for f in (0.1, 0.5, 0.8)]
     p5 = [PAPER_TABLE3[("pure_sine", f, 5.0, "smc")] for f in (0.1, 0.5, 0.8)]
+    K1, wn1, z1 = TABLE1_K_WN_ZETA
     lines.append(
-        f"{'paper (Table III, Table I)':<32}{'27.8':>6}{'6.06':>6}{'0.71':>6}{'':>6}  "
+        f"{'paper (Table III, Table I)':<32}{K1:>6.1f}{wn1:>6.2f}{z1:>6.2f}{'':>6}  "
         f"{row(p0):>15}{row(p5):>16}   {ratios(p0, p5)}"
     )
-    lines.append("* identified (K, wn, zeta) more than 10 % from Table I's (27.8, 6.06, 0.714)")
+    lines.append(
+        f"* identified (K, wn, zeta) more than 10 % from Table I's ({K1:g}, {wn1:g}, {z1:g})"
+    )
     return "\n".join(lines)

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .model import ArxModel, continuous
+from .model import TABLE1_K_WN_ZETA, ArxModel, continuous
 from .plants.base import Plant
 from .simulate import Trace
 from .valves import U_MAX_V, valve_voltages
@@ -837,9 +837,10 @@ def cli_main(args: argparse.Namespace) -> int:
     print(f"identify: {source}")
     print(fit.format())
     if fit.K is not None and fit.wn is not None and fit.zeta is not None:
+        K1, wn1, z1 = TABLE1_K_WN_ZETA
         print(
-            "  Table I (a2 = +0.9576): K = 27.8 deg/V, wn = 6.06 rad/s, zeta = 0.714; "
-            f"ours / Table I: {fit.K / 27.8:.3f}, {fit.wn / 6.06:.3f}, {fit.zeta / 0.714:.3f}"
+            f"  Table I (a2 = +0.9576): K = {K1:g} deg/V, wn = {wn1:g} rad/s, zeta = {z1:g}; "
+            f"ours / Table I: {fit.K / K1:.3f}, {fit.wn / wn1:.3f}, {fit.zeta / z1:.3f}"
         )
     if args.json:
         with open(args.json, "w") as fh:

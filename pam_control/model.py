@@ -14,6 +14,7 @@ from dataclasses import dataclass
 __all__ = [
     "PAPER_MODEL",
     "PAPER_MODEL_STD",
+    "TABLE1_K_WN_ZETA",
     "ArxModel",
     "continuous",
     "zoh",
@@ -118,6 +119,9 @@ class ArxModel:
 #: K wn^2/(s^2 + 2 zeta wn s + wn^2) with K = 27.8 deg/V, wn = 6.06 rad/s, zeta = 0.714: a
 #: lightly damped joint, which is what an antagonistic PAM pair is. The sign is a typo.
 PAPER_MODEL = ArxModel(a=(-1.9567, 0.9576), b=(0.0126, 0.0124), Ts=0.005)
+
+#: The continuous plant behind Table I: (K deg/V, wn rad/s, zeta).
+TABLE1_K_WN_ZETA: tuple[float, float, float] = (27.8, 6.06, 0.714)
 
 #: Table I's printed +/- (one standard error) for (a1, a2) and (b1, b2).
 PAPER_MODEL_STD = ArxModel(a=(0.0092, 0.0128), b=(0.0013, 0.0049), Ts=0.005)

@@ -65,7 +65,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..model import PAPER_MODEL
+from ..model import PAPER_MODEL, TABLE1_K_WN_ZETA
 from ..valves import K0_V_PER_MPA, P0_MPA, U0_V, VALVE_MAX_MPA, VALVE_MAX_V, VALVE_MIN_MPA
 from .arx import DF_DP_N_PER_MPA, G_M_S2
 from .base import PlantBase
@@ -676,7 +676,7 @@ def joint_stiffness_nm_per_rad(params: TwinParams) -> float:
 
 def calibrate(
     base: TwinParams = DEFAULT_PARAMS,
-    target: tuple[float, float, float] = (27.8, 6.06, 0.714),
+    target: tuple[float, float, float] = TABLE1_K_WN_ZETA,
     seeds: tuple[int, ...] = (0, 1),
     iterations: int = 10,
     verbose: bool = False,
