@@ -167,14 +167,15 @@ def _psi(r: float, b: float) -> float:
     return math.sqrt(1.0 - ((r - b) / (1.0 - b)) ** 2)
 
 
-def _open_rate(p: float, filling: bool) -> float:
+def _open_rate(p: float, filling: bool, params: TwinParams = P) -> float:
     """|dP/dt| (MPa/s) of a fully open regulator: sonic flow, rate ~ upstream absolute pressure."""
-    ps = P.supply_mpa + P_ATM
+    ps = params.supply_mpa + P_ATM
     pa = p + P_ATM
-    b = P.flow_critical_ratio
+    b = params.flow_critical_ratio
+    scale = params.fill_rate_mpa_s
     if filling:
-        return P.fill_rate_mpa_s * _psi(pa / ps, b)
-    return P.fill_rate_mpa_s * P.exhaust_conductance_ratio * (pa / ps) * _psi(P_ATM / pa, b)
+        return scale * _psi(pa / ps, b)
+    return scale * params.exhaust_conductance_ratio * (pa / ps) * _psi(P_ATM / pa, b)
 
 
 def _rk4(f: Callable[[float], float], p: float, t_end: float, dt: float) -> tuple[float, float]:
@@ -192,13 +193,15 @@ def _rk4(f: Callable[[float], float], p: float, t_end: float, dt: float) -> tupl
     return p, area / (n * dt)
 
 
-def _regulator(target: float, rate: float | None = None) -> Callable[[float], float]:
+def _regulator(
+    target: float, rate: float | None = None, params: TwinParams = P
+) -> Callable[[float], float]:
     """dP/dt of the regulator: opening ~ error, full beyond the proportional band."""
 
     def f(p: float) -> float:
         e = target - p
-        r = rate if rate is not None else _open_rate(p, e > 0.0)
-        return math.copysign(r * min(abs(e) / P.prop_band_mpa, 1.0), e) if e else 0.0
+        r = rate if rate is not None else _open_rate(p, e > 0.0, params)
+        return math.copysign(r * min(abs(e) / params.prop_band_mpa, 1.0), e) if e else 0.0
 
     return f
 
@@ -463,32 +466,12 @@ def test_datasheet_valves_dead_time_then_first_order_and_slower_exhaust() -> Non
     n, Ts = 60, plant.Ts
     r = _run(plant, 2.0, n)  # type: ignore[arg-type]
     n_dead = round(ip.dead_time_s / Ts)
-    ps = ip.supply_mpa + P_ATM
-
-    def rate(p: float, filling: bool) -> float:
-        pa = p + P_ATM
-        if filling:
-            return ip.fill_rate_mpa_s * _psi(pa / ps, ip.flow_critical_ratio)
-        return (
-            ip.fill_rate_mpa_s
-            * ip.exhaust_conductance_ratio
-            * pa
-            / ps
-            * _psi(P_ATM / pa, ip.flow_critical_ratio)
-        )
-
     t90 = []
     for p, target in zip(
         (r["p1"], r["p2"]), (0.4 - ip.dead_band_mpa, 0.005 + ip.dead_band_mpa), strict=True
     ):
         assert np.all(p[: n_dead + 1] == P0_MPA)
-
-        def f(x: float, target: float = target) -> float:
-            e = target - x
-            return (
-                math.copysign(rate(x, e > 0) * min(abs(e) / ip.prop_band_mpa, 1.0), e) if e else 0.0
-            )
-
+        f = _regulator(target, params=ip)
         expect = [P0_MPA]
         for _ in range(n - n_dead - 1):
             expect.append(_rk4(f, expect[-1], Ts, 1e-5)[0])
@@ -499,8 +482,8 @@ def test_datasheet_valves_dead_time_then_first_order_and_slower_exhaust() -> Non
     assert t90[1] > 2 * t90[0]  # exhausting to near the atmosphere is much slower
     # within the band the response is first order, time constant band / rate: 25 ms filling,
     # about 58 ms exhausting at P0
-    assert ip.prop_band_mpa / rate(P0_MPA, True) == pytest.approx(0.025)
-    assert ip.prop_band_mpa / rate(P0_MPA, False) == pytest.approx(0.058, abs=0.001)
+    assert ip.prop_band_mpa / _open_rate(P0_MPA, True, ip) == pytest.approx(0.025)
+    assert ip.prop_band_mpa / _open_rate(P0_MPA, False, ip) == pytest.approx(0.058, abs=0.001)
 
 
 def test_dead_time_delays_the_response_by_whole_ticks() -> None:
