@@ -389,10 +389,10 @@ def sweep(
 #: Variants of the rig for :func:`trend_study`: ``(label, plant, twin parameter changes, boundary
 #: layer)``. One factor at a time from the calibrated twin (not re-calibrated: the identified
 #: (K, wn, zeta) of each variant is reported beside it), and the two presets.
-TREND_VARIANTS: tuple[tuple[str, str, dict[str, float], float | None], ...] = (
+TREND_VARIANTS: tuple[tuple[str, str, dict[str, Any], float | None], ...] = (
     ("Table I (ARX plant)", "arx", {}, None),
     ("twin", "twin", {}, None),
-    ("twin, hysteresis x3", "twin", {"hyst_weights": (0.18, 0.18, 0.18)}, None),  # type: ignore[dict-item]
+    ("twin, hysteresis x3", "twin", {"hyst_weights": (0.18, 0.18, 0.18)}, None),
     ("twin, Coulomb 0.3 N m", "twin", {"coulomb_nm": 0.3}, None),
     ("twin, valve dead time 5 ms", "twin", {"dead_time_s": 0.005}, None),
     ("twin, valve flow / 30", "twin", {"fill_rate_mpa_s": 5.0}, None),
