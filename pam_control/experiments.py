@@ -11,12 +11,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from .controllers import TABLE2_GAINS, ControllerConfig, SlidingModeController
+from .controllers import (
+    TABLE2_GAINS,
+    ConfigBase,
+    ControllerConfig,
+    make_controller,
+    patch_config,
+    spec,
+)
 from .metrics import error_split, steady_state_start_s, window_mask
 from .model import PAPER_MODEL, TABLE1_K_WN_ZETA
 from .plants.base import Plant
@@ -29,10 +36,13 @@ __all__ = [
     "TREND_VARIANTS",
     "default_duration_s",
     "format_error_split",
+    "format_preset_table3",
+    "format_robustness",
     "format_table3",
     "format_trend_study",
     "make_plant",
     "paper_lag_fit",
+    "robustness_study",
     "run_table3",
     "sweep",
     "trend_study",
@@ -124,8 +134,10 @@ def run_table3(
     noise_std_deg: float | None = None,
     boundary_layer: float | None = None,
     cells: Sequence[tuple[str, float]] = TABLE3_CELLS,
+    controller: ConfigBase | None = None,
+    preset: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Run the 24 cells of Table III (or the rows in ``cells``).
+    """Run the 24 cells of Table III (or the rows in ``cells``), or 12 with one ``controller``.
 
     Parameters
     ----------
@@ -145,29 +157,46 @@ def run_table3(
         Boundary-layer width (deg) added to Table II's gains; acts in safe mode only.
     cells : sequence of (signal, freq_hz)
         The rows to run, each with and without load, ASMC and SMC; all of Table III by default.
+    controller : ConfigBase, optional
+        Run this controller (any kind) instead of Table II's ASMC and SMC: 12 signal x load
+        cells; ``mode`` and ``boundary_layer`` must then be left at their defaults. Each record's
+        ``paper_rmse_deg`` is the paper's ASMC value for the cell.
+    preset : str, optional
+        The preset name ``controller`` came from, recorded as ``preset``.
 
     Returns
     -------
     list of dict
         Flat records ``signal, freq_hz, load_kg, controller, mode, plant, rmse_deg,
-        max_abs_e_deg, paper_rmse_deg, iae_deg_s, effort_v, chattering_v, saturated_fraction,
-        window_start_s, duration_s, diverged``, and the error split of
+        max_abs_e_deg, paper_rmse_deg, iae_deg_s, effort_v, chattering_v, du_sign_flips_per_s,
+        saturated_fraction, window_start_s, duration_s, diverged``, ``settings`` (the controller's
+        body) and ``preset``, and the error split of
         :func:`pam_control.metrics.error_split` at the reference's frequencies: ``offset_deg``,
         ``tracking_rms_deg``, ``residual_rms_deg`` and ``lag_ms`` (the pure delay that would give
         that tracking part: ``tracking_rms / rms(dr/dt)``); None for a diverged run.
     """
+    if controller is not None and (mode != "paper" or boundary_layer is not None):
+        raise ValueError("mode and boundary_layer apply to Table II's gains, not to a controller")
     records: list[dict[str, Any]] = []
     for signal, f in cells:
         ref = Reference(signal, 20.0, f)
         dur = duration_s if duration_s is not None else default_duration_s(ref)
         start = steady_state_start_s(dur, ref.period_s)
         for load in (0.0, 5.0):
-            for kind in ("asmc", "smc"):
-                cfg = dataclasses.replace(
-                    TABLE2_GAINS[kind],
-                    mode=mode,  # type: ignore[arg-type]
-                    boundary_layer=boundary_layer,
-                )
+            configs: list[ConfigBase] = (
+                [controller]
+                if controller is not None
+                else [
+                    dataclasses.replace(
+                        TABLE2_GAINS[kind],
+                        mode=mode,  # type: ignore[arg-type]
+                        boundary_layer=boundary_layer,
+                    )
+                    for kind in ("asmc", "smc")
+                ]
+            )
+            for cfg in configs:
+                kind = cfg.kind
                 if plant_factory is not None:
                     p = plant_factory(load)
                 elif plant == "arx":
@@ -175,9 +204,10 @@ def run_table3(
                     p = make_plant("arx", load_kg=load, seed=seed, noise_std_deg=nz)
                 else:
                     p = make_plant(plant, load_kg=load, seed=seed)
-                tr = simulate(p, SlidingModeController(cfg), ref, dur)
+                tr = simulate(p, make_controller(cfg), ref, dur)
+                u_max = float(cfg.u_max)  # type: ignore[attr-defined]
                 with np.errstate(all="ignore"):
-                    m = tr.metrics(start, cfg.u_max)
+                    m = tr.metrics(start, u_max)
                 diverged = not math.isfinite(m["rmse_deg"]) or bool(
                     np.any(np.abs(tr.theta) > 180.0)
                 )
@@ -188,12 +218,16 @@ def run_table3(
                         "freq_hz": f,
                         "load_kg": load,
                         "controller": kind,
-                        "mode": mode,
+                        "mode": getattr(cfg, "mode", None),
                         "boundary_layer": boundary_layer,
+                        "preset": preset,
                         "plant": p.name,
                         **m,
                         **split,
-                        "paper_rmse_deg": PAPER_TABLE3[(signal, f, load, kind)],
+                        "paper_rmse_deg": PAPER_TABLE3[
+                            (signal, f, load, kind if kind in ("asmc", "smc") else "asmc")
+                        ],
+                        "settings": cfg.to_dict(),
                         "duration_s": dur,
                         "diverged": diverged,
                     }
@@ -282,6 +316,41 @@ def format_error_split(records: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def format_preset_table3(records: Sequence[dict[str, Any]]) -> str:
+    """One controller's 12 cells: RMSE beside the paper's ASMC, the ratio, and what the valves see.
+
+    Per cell: ours / paper's ASMC RMSE (deg), their ratio, the saturated fraction (%), the mean
+    |du| per tick (V) and the sign reversals of du per second.
+    """
+    if not records:
+        return "(no records)"
+    r0 = records[0]
+    name = r0.get("preset") or r0["controller"]
+    lines = [
+        f"Table III cells, plant={r0['plant']}, controller={name} ({r0['controller']}): "
+        "RMSE ours vs the paper's ASMC (deg), ratio; saturated %, mean |du| V/tick, du "
+        "reversals /s",
+        f"{'signal':<11}{'f Hz':>6}{'kg':>4}  {'ours':>7} {'paper':>6} {'ratio':>6}  "
+        f"{'sat %':>6} {'|du| V':>7} {'rev/s':>6}",
+    ]
+    worst = 0.0
+    for r in records:
+        rm = r["rmse_deg"]
+        ratio = rm / r["paper_rmse_deg"] if rm is not None and math.isfinite(rm) else math.inf
+        worst = max(worst, ratio)
+        lines.append(
+            f"{r['signal']:<11}{r['freq_hz']:>6.2f}{r['load_kg']:>4.0f}  {rm:>7.3f} "
+            f"{r['paper_rmse_deg']:>6.1f} {ratio:>6.3f}  {100 * r['saturated_fraction']:>6.2f} "
+            f"{r['chattering_v']:>7.4f} {r['du_sign_flips_per_s']:>6.1f}"
+        )
+    sat = max(r["saturated_fraction"] for r in records)
+    du = max(r["chattering_v"] for r in records)
+    lines.append(
+        f"worst: ratio {worst:.3f}, saturated {100 * sat:.2f} %, mean |du| {du:.4f} V/tick"
+    )
+    return "\n".join(lines)
+
+
 def format_table3(records: Sequence[dict[str, Any]]) -> str:
     """Table III layout: per row, ours (RMSE / max |e|) beside the paper's RMSE, in degrees."""
     by = {(r["signal"], r["freq_hz"], r["load_kg"], r["controller"]): r for r in records}
@@ -312,10 +381,10 @@ def format_table3(records: Sequence[dict[str, Any]]) -> str:
 def sweep(
     kind: str,
     reference: Reference,
-    k_sw: Sequence[float],
-    alpha: Sequence[float],
-    phi: Sequence[float],
-    duration_s: float,
+    k_sw: Sequence[float] = (),
+    alpha: Sequence[float] = (),
+    phi: Sequence[float] = (),
+    duration_s: float = 20.0,
     mode: str = "paper",
     plant: str = "arx",
     load_kg: float = 0.0,
@@ -323,31 +392,57 @@ def sweep(
     noise_std_deg: float = 0.0,
     seed: int | None = 0,
     window_start_s: float | None = None,
+    base: ConfigBase | None = None,
+    grid: Mapping[str, Sequence[float]] | None = None,
 ) -> list[dict[str, Any]]:
-    """A gain grid, every combination of ``k_sw x alpha x phi``; records best first.
+    """A gain grid over any controller kind; records best first.
 
-    For the ARX plant the runs advance together in :func:`~pam_control.simulate.simulate_batch`;
-    other plants run one by one. SMC ignores ``phi`` (pass one value).
+    The grid is every combination of ``k_sw x alpha x phi`` (the paper's kinds), or of the fields
+    in ``grid`` (any kind's fields), applied to ``base`` (a preset's settings; Table II's gains in
+    ``mode`` by default). Kinds the batch runner vectorises (``asmc``, ``smc``) advance together
+    in :func:`~pam_control.simulate.simulate_batch` on the ARX plant; every other kind or plant
+    runs one by one through the tick function. Each record says which (``batched``).
 
     Returns
     -------
     list of dict
-        ``k_sw, alpha, phi, rmse_deg, max_abs_e_deg, diverged``, sorted by (diverged, rmse).
+        The settings' fields (``type``, ``k_sw``, ``alpha``, ``phi`` ... with ``phi`` None for
+        SMC), ``rmse_deg, max_abs_e_deg, saturated_fraction, chattering_v, diverged, batched``,
+        sorted by (diverged, rmse). ``saturated_fraction`` and ``chattering_v`` are None when
+        batched (the batch runner keeps only the error metrics).
+
+    Raises
+    ------
+    GainError
+        For a field that is not the kind's, or a value out of bounds.
     """
-    configs = [
-        ControllerConfig(kind=kind, k_sw=ks, alpha=al, phi=ph, mode=mode)  # type: ignore[arg-type]
-        for ks in k_sw
-        for al in alpha
-        for ph in phi
-    ]
+    if base is None:
+        base = patch_config(TABLE2_GAINS["asmc"], {"type": kind})
+        if isinstance(base, ControllerConfig):
+            base = base.with_changes(mode=mode)
+    elif base.kind != kind:
+        base = patch_config(base, {"type": kind})
+    axes: dict[str, Sequence[float]] = dict(grid or {})
+    if not axes:
+        axes = {"k_sw": k_sw, "alpha": alpha}
+        if kind == "asmc":
+            axes["phi"] = phi
+    axes = {name: list(vals) for name, vals in axes.items() if len(vals) > 0}
+    combos: list[dict[str, float]] = [{}]
+    for name, vals in axes.items():
+        combos = [{**c, name: v} for c in combos for v in vals]
+    configs = [patch_config(base, c) for c in combos]
     start = (
         window_start_s
         if window_start_s is not None
         else steady_state_start_s(duration_s, reference.period_s)
     )
-    if plant == "arx":
+    batched = plant == "arx" and spec(kind).batched
+    sat: list[float | None]
+    chat: list[float | None]
+    if batched:
         res = simulate_batch(
-            configs,
+            configs,  # type: ignore[arg-type]
             reference,
             duration_s,
             plant_models=PAPER_MODEL,
@@ -358,30 +453,41 @@ def sweep(
             window_start_s=start,
         )
         rm, mx, dv = res.rmse_deg, res.max_abs_e_deg, res.diverged
+        sat = [None] * len(configs)
+        chat = [None] * len(configs)
     else:
         rm_l, mx_l, dv_l = [], [], []
+        sat, chat = [], []
         events = [] if load_at_s is None else [(load_at_s, load_kg)]
         for c in configs:
-            p = make_plant(plant, load_kg=load_kg if load_at_s is None else 0.0, seed=seed)
-            tr = simulate(p, SlidingModeController(c), reference, duration_s, events)
+            kw: dict[str, Any] = {"noise_std_deg": noise_std_deg} if plant == "arx" else {}
+            p = make_plant(plant, load_kg=load_kg if load_at_s is None else 0.0, seed=seed, **kw)
+            tr = simulate(p, make_controller(c), reference, duration_s, events)
             with np.errstate(all="ignore"):
-                m = tr.metrics(start, c.u_max)
+                m = tr.metrics(start, float(c.u_max))  # type: ignore[attr-defined]
             rm_l.append(m["rmse_deg"])
             mx_l.append(m["max_abs_e_deg"])
+            sat.append(m["saturated_fraction"])
+            chat.append(m["chattering_v"])
             dv_l.append(not math.isfinite(m["rmse_deg"]) or bool(np.any(np.abs(tr.theta) > 180)))
         rm, mx, dv = np.array(rm_l), np.array(mx_l), np.array(dv_l)
     out = []
     for i, c in enumerate(configs):
-        out.append(
+        rec: dict[str, Any] = dict(c.to_dict())
+        if c.kind == "smc":
+            rec["phi"] = None
+        ch_i = chat[i]
+        rec.update(
             {
-                "k_sw": c.k_sw,
-                "alpha": c.alpha,
-                "phi": c.phi if kind == "asmc" else None,
                 "rmse_deg": float(rm[i]) if math.isfinite(rm[i]) else None,
                 "max_abs_e_deg": float(mx[i]) if math.isfinite(mx[i]) else None,
+                "saturated_fraction": sat[i],
+                "chattering_v": ch_i if ch_i is None or math.isfinite(ch_i) else None,
                 "diverged": bool(dv[i]),
+                "batched": batched,
             }
         )
+        out.append(rec)
     out.sort(key=lambda r: (r["diverged"], r["rmse_deg"] if r["rmse_deg"] is not None else 1e300))
     return out
 
@@ -538,4 +644,115 @@ def format_trend_study(records: Sequence[dict[str, Any]]) -> str:
     lines.append(
         f"* identified (K, wn, zeta) more than 10 % from Table I's ({K1:g}, {wn1:g}, {z1:g})"
     )
+    return "\n".join(lines)
+
+
+#: The cells of a robustness study: Table III's pure-sine rows and the fastest mixed sine.
+ROBUST_CELLS: tuple[tuple[str, float], ...] = (
+    ("pure_sine", 0.1),
+    ("pure_sine", 0.5),
+    ("pure_sine", 0.8),
+    ("mixed_sine", 0.4),
+)
+
+#: One factor at a time from the twin, then corners: ``(label, twin changes, input gain, kg)``.
+ROBUST_VARIANTS: tuple[tuple[str, dict[str, Any], float, float], ...] = (
+    ("twin as designed", {}, 1.0, 0.0),
+    ("noise 0.005 deg", {"noise_std_deg": 0.005}, 1.0, 0.0),
+    ("noise 0.02 deg", {"noise_std_deg": 0.02}, 1.0, 0.0),
+    ("noise 0.1 deg", {"noise_std_deg": 0.1}, 1.0, 0.0),
+    ("dead time 5 ms", {"dead_time_s": 0.005}, 1.0, 0.0),
+    ("dead time 10 ms", {"dead_time_s": 0.010}, 1.0, 0.0),
+    ("dead time 20 ms", {"dead_time_s": 0.020}, 1.0, 0.0),
+    ("dead time 25 ms", {"dead_time_s": 0.025}, 1.0, 0.0),
+    ("input gain -30 %", {}, 0.7, 0.0),
+    ("input gain +30 %", {}, 1.3, 0.0),
+    ("load 5 kg", {}, 1.0, 5.0),
+    ("load 10 kg", {}, 1.0, 10.0),
+    ("25 ms, +30 %, 10 kg, 0.1 deg", {"dead_time_s": 0.025, "noise_std_deg": 0.1}, 1.3, 10.0),
+    ("25 ms, -30 %, 10 kg, 0.1 deg", {"dead_time_s": 0.025, "noise_std_deg": 0.1}, 0.7, 10.0),
+    ("0 ms, +30 %, 0 kg, 0.1 deg", {"noise_std_deg": 0.1}, 1.3, 0.0),
+)
+
+
+def robustness_study(
+    controller: ConfigBase,
+    variants: Sequence[tuple[str, dict[str, Any], float, float]] = ROBUST_VARIANTS,
+    cells: Sequence[tuple[str, float]] = ROBUST_CELLS,
+    duration_s: float | None = None,
+    seed: int | None = 0,
+) -> list[dict[str, Any]]:
+    """One controller, its design model unchanged, on twins it was not designed on.
+
+    Each variant changes the twin's parameters (noise, valve dead time), its actuator gain
+    (:class:`~pam_control.plants.wrappers.InputGain`) and the load; each runs ``cells`` (20 deg
+    references, Table III's protocol). The design model stays Table I.
+
+    Returns
+    -------
+    list of dict
+        Per variant: ``variant, worst_rmse_deg, worst_ratio`` (RMSE over the paper's ASMC value
+        for the cell, worst cell), ``max_saturated_fraction, max_chattering_v, mean_flips_per_s,
+        diverged`` and per-cell ``rmse_deg`` as ``cells``.
+    """
+    from .plants.twin import DEFAULT_PARAMS, TwinPlant
+    from .plants.wrappers import InputGain
+
+    out: list[dict[str, Any]] = []
+    for label, changes, gain, load in variants:
+        params = dataclasses.replace(DEFAULT_PARAMS, **changes)
+
+        def factory(
+            _load: float, params: Any = params, gain: float = gain, load: float = load
+        ) -> Plant:
+            p: Plant = TwinPlant(load_kg=load, seed=seed, params=params)
+            return InputGain(p, gain) if gain != 1.0 else p
+
+        recs = [
+            r
+            for r in run_table3(
+                plant_factory=factory,
+                controller=controller,
+                cells=cells,
+                duration_s=duration_s,
+                seed=seed,
+            )
+            if r["load_kg"] == 0.0  # the factory sets the variant's load itself
+        ]
+        ratios = [
+            r["rmse_deg"] / r["paper_rmse_deg"] if not r["diverged"] else math.inf for r in recs
+        ]
+        out.append(
+            {
+                "variant": label,
+                "load_kg": load,
+                "input_gain": gain,
+                **changes,
+                "worst_rmse_deg": max(r["rmse_deg"] for r in recs),
+                "worst_ratio": max(ratios),
+                "max_saturated_fraction": max(r["saturated_fraction"] for r in recs),
+                "max_chattering_v": max(r["chattering_v"] for r in recs),
+                "mean_flips_per_s": float(np.mean([r["du_sign_flips_per_s"] for r in recs])),
+                "diverged": any(r["diverged"] for r in recs),
+                "cells": {f"{r['signal']} {r['freq_hz']:g} Hz": r["rmse_deg"] for r in recs},
+            }
+        )
+    return out
+
+
+def format_robustness(records: Sequence[dict[str, Any]]) -> str:
+    """The robustness table: one row per variant."""
+    if not records:
+        return "(no records)"
+    names = list(records[0]["cells"])
+    head = f"{'variant':<30}" + "".join(f"{n:>16}" for n in names)
+    head += f"{'worst/paper':>12}{'sat %':>7}{'|du| V':>8}{'rev/s':>7}"
+    lines = ["RMSE (deg) per cell; worst ratio to the paper's ASMC; what the valves see", head]
+    for r in records:
+        row = f"{r['variant']:<30}" + "".join(f"{r['cells'][n]:>16.3f}" for n in names)
+        row += (
+            f"{r['worst_ratio']:>12.3f}{100 * r['max_saturated_fraction']:>7.2f}"
+            f"{r['max_chattering_v']:>8.4f}{r['mean_flips_per_s']:>7.1f}"
+        )
+        lines.append(row)
     return "\n".join(lines)

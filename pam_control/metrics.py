@@ -10,14 +10,17 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "CommandHealth",
     "ErrorSplit",
     "chattering_index",
     "control_effort",
+    "du_sign_flips_per_s",
     "error_split",
     "iae",
     "max_abs",
@@ -77,6 +80,48 @@ def chattering_index(u: ArrayLike) -> float:
     return float(np.mean(np.abs(np.diff(a))))
 
 
+#: The regulator's sensitivity: a command change smaller than this moves no valve (V). The
+#: ITV2030's is 0.2 % of its 5 V full scale.
+VALVE_SENSITIVITY_V = 0.01
+
+
+def du_sign_flips_per_s(u: ArrayLike, Ts: float, deadband_v: float = VALVE_SENSITIVITY_V) -> float:
+    """Reversals of the command's direction per second (1/s), as the valve sees them.
+
+    The command passes through a play (backlash) of half-width ``deadband_v`` -- what a
+    regulator with that sensitivity follows -- and every reversal of the played command's
+    direction counts. A relay at the Nyquist rate reverses every tick (200/s at 5 ms); dither
+    smaller than the regulator's sensitivity, none. With ``deadband_v = 0`` this is the sign
+    reversals of du (ticks with du = 0 neither count nor break a run).
+    """
+    a = _arr(u)
+    if a.size < 3:
+        return 0.0
+    n = _play_reversals(a.tolist(), deadband_v)
+    return n / ((a.size - 1) * Ts)
+
+
+def _play_reversals(u: Sequence[float], h: float) -> int:
+    out = u[0]
+    direction = 0.0
+    flips = 0
+    for x in u[1:]:
+        if x > out + h:
+            nxt = x - h
+        elif x < out - h:
+            nxt = x + h
+        else:
+            continue
+        if nxt == out:
+            continue
+        d = 1.0 if nxt > out else -1.0
+        if direction != 0.0 and d != direction:
+            flips += 1
+        direction = d
+        out = nxt
+    return flips
+
+
 def saturated_fraction(u_raw: ArrayLike, u_max: float) -> float:
     """Fraction of ticks whose unclipped command exceeded ``u_max`` (V) in magnitude."""
     a = _arr(u_raw)
@@ -91,8 +136,8 @@ def summary(
     Returns
     -------
     dict
-        ``rmse_deg, max_abs_e_deg, iae_deg_s, effort_v, chattering_v, saturated_fraction,
-        window_start_s``.
+        ``rmse_deg, max_abs_e_deg, iae_deg_s, effort_v, chattering_v`` (mean |du| per tick, V),
+        ``du_sign_flips_per_s, saturated_fraction, window_start_s``.
     """
     m = window_mask(columns["t"], start_s)
     e = np.asarray(columns["e"], dtype=float)[m]
@@ -104,6 +149,7 @@ def summary(
         "iae_deg_s": iae(e, Ts),
         "effort_v": control_effort(u),
         "chattering_v": chattering_index(u),
+        "du_sign_flips_per_s": du_sign_flips_per_s(u, Ts),
         "saturated_fraction": saturated_fraction(ur, u_max),
         "window_start_s": float(start_s),
     }
@@ -174,3 +220,133 @@ def error_split(e: ArrayLike, t: ArrayLike, freqs_hz: Sequence[float]) -> ErrorS
         tracking_rms_deg=math.sqrt(var),
         residual_rms_deg=float(np.sqrt(np.mean(resid * resid))),
     )
+
+
+class CommandHealth:
+    """What the valves see, over a sliding window of ticks: O(1) per tick, Python floats.
+
+    Per tick :meth:`push` the applied command u (V) and whether it was saturated (the law asked
+    for more than u_max). :meth:`snapshot` gives, over the last ``window`` ticks, the saturated
+    fraction, the mean |du| per tick (V) and the command's reversals per second as a valve of
+    sensitivity ``deadband_v`` sees them -- the definitions of :func:`saturated_fraction`,
+    :func:`chattering_index` and :func:`du_sign_flips_per_s` over that window (the play's state
+    carries over from before the window) -- and a ``level``: ``ok``, ``amber`` or ``red``
+    against the thresholds below.
+
+    Parameters
+    ----------
+    Ts : float
+        Sample time (s).
+    window : int
+        Window length (ticks, >= 2).
+    deadband_v : float
+        The regulator's sensitivity (V) for counting reversals.
+
+    Notes
+    -----
+    Amber from 5 % saturated, 0.1 V mean |du| per tick or 20 reversals per second; red from 25 %,
+    0.5 V or 60/s. A proportional regulator such as the ITV2030 follows a few volts per second
+    comfortably; a 100 Hz relay (every reversal, 1-2 V per tick) wears it out.
+    """
+
+    AMBER: ClassVar[dict[str, float]] = {
+        "saturated_fraction": 0.05,
+        "mean_abs_du_v": 0.1,
+        "du_flips_per_s": 20.0,
+    }
+    RED: ClassVar[dict[str, float]] = {
+        "saturated_fraction": 0.25,
+        "mean_abs_du_v": 0.5,
+        "du_flips_per_s": 60.0,
+    }
+
+    __slots__ = (
+        "Ts",
+        "_du",
+        "_flip",
+        "_h",
+        "_i",
+        "_last_du_sign",
+        "_n",
+        "_play",
+        "_sat",
+        "_sum_du",
+        "_sum_flip",
+        "_sum_sat",
+        "_u_prev",
+        "window",
+    )
+
+    def __init__(
+        self, Ts: float = 0.005, window: int = 400, deadband_v: float = VALVE_SENSITIVITY_V
+    ) -> None:
+        if window < 2:
+            raise ValueError(f"window must be >= 2 ticks (got {window})")
+        self._h = float(deadband_v)
+        self.Ts = float(Ts)
+        self.window = int(window)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (a new run)."""
+        n = self.window
+        self._du = [0.0] * n
+        self._sat = [0] * n
+        self._flip = [0] * n
+        self._i = 0
+        self._n = 0
+        self._sum_du = 0.0
+        self._sum_sat = 0
+        self._sum_flip = 0
+        self._u_prev: float | None = None
+        self._play: float | None = None
+        self._last_du_sign = 0.0
+
+    def push(self, u: float, saturated: bool) -> None:
+        """Record one tick's applied command ``u`` (V)."""
+        if not math.isfinite(u):
+            u = 0.0
+        up = self._u_prev
+        du = 0.0 if up is None else u - up
+        self._u_prev = u
+        flip = 0
+        out = self._play
+        if out is None:
+            self._play = u
+        else:
+            h = self._h
+            nxt = u - h if u > out + h else (u + h if u < out - h else out)
+            if nxt != out:
+                sg = 1.0 if nxt > out else -1.0
+                if self._last_du_sign != 0.0 and sg != self._last_du_sign:
+                    flip = 1
+                self._last_du_sign = sg
+                self._play = nxt
+        adu = abs(du)
+        i = self._i
+        self._sum_du += adu - self._du[i]
+        self._sum_sat += int(saturated) - self._sat[i]
+        self._sum_flip += flip - self._flip[i]
+        self._du[i] = adu
+        self._sat[i] = int(saturated)
+        self._flip[i] = flip
+        self._i = (i + 1) % self.window
+        if self._n < self.window:
+            self._n += 1
+
+    def snapshot(self) -> dict[str, object]:
+        """``window_s, saturated_fraction, mean_abs_du_v, du_flips_per_s, level``."""
+        n = self._n
+        if n == 0:
+            sat = du = fl = 0.0
+        else:
+            sat = self._sum_sat / n
+            du = max(0.0, self._sum_du) / n
+            fl = self._sum_flip / (n * self.Ts)
+        vals = {"saturated_fraction": sat, "mean_abs_du_v": du, "du_flips_per_s": fl}
+        level = "ok"
+        if any(vals[k] >= v for k, v in self.RED.items()):
+            level = "red"
+        elif any(vals[k] >= v for k, v in self.AMBER.items()):
+            level = "amber"
+        return {"window_s": n * self.Ts, **vals, "level": level}

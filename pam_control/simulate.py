@@ -18,13 +18,13 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .controllers import ControllerConfig, SlidingModeController, default_p_max
+from .controllers import Controller, ControllerConfig, GainError, default_p_max, spec
 from .loop import TRACE_COLUMNS, Sample, tick
 from .metrics import summary
 from .model import PAPER_MODEL, ArxModel
 from .plants.arx import _NOISE_BLOCK, LOAD_V_PER_KG
 from .plants.base import Plant
-from .references import Reference
+from .references import Reference, Trajectory
 
 __all__ = [
     "BatchResult",
@@ -166,9 +166,9 @@ class Simulator:
     ----------
     plant : Plant
         The rig (simulated).
-    controller : SlidingModeController
-        The law.
-    reference : Reference
+    controller : Controller
+        The law (any kind).
+    reference : Trajectory
         The trajectory.
     load_events : sequence of (float, float)
         ``(t_s, mass_kg)`` load steps, applied at the first tick with ``k Ts >= t_s``.
@@ -177,8 +177,8 @@ class Simulator:
     def __init__(
         self,
         plant: Plant,
-        controller: SlidingModeController,
-        reference: Reference,
+        controller: Controller,
+        reference: Trajectory,
         load_events: Sequence[tuple[float, float]] = (),
     ) -> None:
         self.plant = plant
@@ -207,8 +207,8 @@ class Simulator:
 
 def simulate(
     plant: Plant,
-    controller: SlidingModeController,
-    reference: Reference,
+    controller: Controller,
+    reference: Trajectory,
     duration_s: float,
     load_events: Sequence[tuple[float, float]] = (),
 ) -> Trace:
@@ -226,7 +226,7 @@ def simulate(
     trace.params = {
         "plant": plant.name,
         "controller": controller.config.to_dict(),
-        "reference": reference.to_dict(),
+        "reference": reference.to_dict() if isinstance(reference, Reference) else None,
         "load_events": list(load_events),
         "duration_s": duration_s,
     }
@@ -273,6 +273,8 @@ def simulate_batch(
 
     Each run ``i`` equals ``simulate(ArxPlant(plant_models[i], noise_std_deg=..., seed=seeds[i]),
     SlidingModeController(configs[i], design_model), reference, duration_s)`` tick for tick.
+    It vectorises the paper's law (kinds ``asmc`` and ``smc``, paper and safe mode); the other
+    kinds (``KindSpec.batched`` False) run one by one through :func:`simulate`.
 
     Parameters
     ----------
@@ -305,6 +307,9 @@ def simulate_batch(
     n = len(configs)
     if n == 0:
         raise ValueError("no runs")
+    for c in configs:
+        if not spec(c.kind).batched or not isinstance(c, ControllerConfig):
+            raise GainError("type", c.kind, "a kind the batch runner vectorises ('asmc', 'smc')")
     if not (math.isfinite(duration_s) and duration_s > 0.0):
         raise ValueError(f"duration_s must be > 0 s (got {duration_s})")
     Ts = design_model.Ts

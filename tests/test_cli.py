@@ -38,7 +38,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
         (["sweep", "--k-sw", "1:2", "--alpha", "0.1", "--duration", "1"], "argument --k-sw"),
         (
             ["sweep", "--k-sw", "0:1:3", "--alpha", "0.1", "--duration", "1"],
-            "argument --k-sw: k_sw must be > 0",
+            "argument --k-sw: k_sw must be in (0, 90] deg",
         ),
         (["nonsense"], "invalid choice"),
     ],
@@ -133,7 +133,8 @@ def test_sweep_best_first(tmp_path: Path) -> None:
     assert len(recs) == 12
     rm = [r["rmse_deg"] for r in recs if not r["diverged"]]
     assert rm == sorted(rm)
-    assert set(recs[0]) == {"k_sw", "alpha", "phi", "rmse_deg", "max_abs_e_deg", "diverged"}
+    assert {"k_sw", "alpha", "phi", "rmse_deg", "max_abs_e_deg", "diverged"} <= set(recs[0])
+    assert recs[0]["type"] == "asmc" and recs[0]["batched"] is True
 
 
 def test_trend_refuses_a_bad_duration_in_one_line() -> None:

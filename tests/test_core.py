@@ -106,18 +106,19 @@ def test_valves_eq_2() -> None:
 @pytest.mark.parametrize(
     ("changes", "match"),
     [
-        ({"k_sw": 0.0}, r"k_sw must be > 0 \(got 0.0\)"),
-        ({"k_sw": -1.0}, r"k_sw must be > 0"),
+        ({"k_sw": 0.0}, r"k_sw must be in \(0, 90\] deg \(got 0.0\)"),
+        ({"k_sw": -1.0}, r"k_sw must be in \(0, 90\] deg"),
+        ({"k_sw": 91.0}, r"k_sw must be in \(0, 90\] deg"),
         ({"alpha": 1.0}, r"alpha must be in \(0, 1\)"),
         ({"alpha": 0.0}, r"alpha must be in \(0, 1\)"),
-        ({"phi": 0.0}, r"phi must be > 0"),
+        ({"phi": 0.0}, r"phi must be in \(0, 10\]"),
         ({"phi": math.nan}, r"phi must be finite"),
         ({"k_sw": math.inf}, r"k_sw must be finite"),
         ({"alpha": "0.1"}, r"alpha must be a number"),
         ({"kind": "pid"}, r"type must be one of 'asmc', 'smc'"),
         ({"mode": "fast"}, r"mode must be one of 'paper', 'safe'"),
-        ({"boundary_layer": -0.1}, r"boundary_layer must be > 0 or null"),
-        ({"u_max": 3.0}, r"u_max must be in \(0, 2.0\] V"),
+        ({"boundary_layer": -0.1}, r"boundary_layer must be in \(0, 90\] deg or null"),
+        ({"u_max": 3.0}, r"u_max must be in \(0, 2\] V"),
     ],
 )
 def test_gain_validation_names_field_and_bound(changes: dict[str, object], match: str) -> None:
@@ -133,7 +134,7 @@ def test_configure_rejects_and_keeps_config() -> None:
     with pytest.raises(GainError, match="alpha"):
         c.configure(alpha=2.0)
     assert c.config == before
-    with pytest.raises(GainError, match="known controller field"):
+    with pytest.raises(GainError, match="a field of type 'asmc'"):
         c.configure(gain=1.0)
 
 

@@ -1,6 +1,6 @@
 """The sliding-mode controllers of the paper: SMC (eq. 10) and ASMC (eq. 11, 12).
 
-One law serves both. In causal form at tick k, after reading y_k (DESIGN.md section 3)::
+One law serves both. In causal form at tick k, after reading y_k::
 
     e_k     = r_k - y_k                                        (4)
     s_k     = e_k + alpha e_{k-1}                              (5)
@@ -17,49 +17,113 @@ sign(s) by sat(s / Phi). Angles in degrees, commands in volts.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, replace
-from typing import Literal
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import ClassVar, Literal
 
-from .model import PAPER_MODEL, ArxModel
-from .valves import U_MAX_V
+from ..model import PAPER_MODEL, ArxModel
+from ..valves import U_MAX_V
+from .base import ConfigBase, GainError, Param, RefWindow
 
 __all__ = [
+    "SMC_PARAMS",
     "TABLE2_GAINS",
     "ControllerConfig",
-    "GainError",
     "SlidingModeController",
+    "check_design_model",
     "default_p_max",
 ]
 
 Kind = Literal["asmc", "smc"]
 Mode = Literal["paper", "safe"]
 
+#: Sanity bounds (the law only needs > 0): a switching gain beyond the joint's whole range, or an
+#: adaptation rate above 10 per tick, is a typo, not an experiment.
+K_SW_MAX_DEG = 90.0
+PHI_MAX = 10.0
+BOUNDARY_LAYER_MAX_DEG = 90.0
+P_MAX_MAX_DEG = 1000.0
 
-class GainError(ValueError):
-    """A controller setting is out of bounds. ``field`` names it, ``bound`` states the bound."""
-
-    def __init__(self, field: str, value: object, bound: str) -> None:
-        self.field = field
-        self.value = value
-        self.bound = bound
-        super().__init__(f"{field} must be {bound} (got {value!r})")
+#: The fields of the paper's law (both kinds), in the contract's order.
+SMC_PARAMS: tuple[Param, ...] = (
+    Param(
+        "k_sw",
+        0.5,
+        "switching gain K_sw",
+        "deg",
+        lo=0.0,
+        hi=K_SW_MAX_DEG,
+        lo_open=True,
+        required=True,
+    ),
+    Param(
+        "alpha",
+        0.1,
+        "sliding-surface coefficient alpha",
+        "",
+        lo=0.0,
+        hi=1.0,
+        lo_open=True,
+        hi_open=True,
+        required=True,
+    ),
+    Param(
+        "phi",
+        0.04,
+        "adaptation rate phi (ASMC)",
+        "",
+        lo=0.0,
+        hi=PHI_MAX,
+        lo_open=True,
+        required=True,
+    ),
+    Param(
+        "mode",
+        "paper",
+        "exact paper law, or with anti-windup and projection",
+        "",
+        type="choice",
+        choices=("paper", "safe"),
+        required=True,
+    ),
+    Param(
+        "boundary_layer",
+        None,
+        "boundary layer Phi (safe mode); null: sign(s)",
+        "deg",
+        lo=0.0,
+        hi=BOUNDARY_LAYER_MAX_DEG,
+        lo_open=True,
+        nullable=True,
+    ),
+    Param(
+        "p_max",
+        None,
+        "projection bound on p_hat (safe mode); null: from the model",
+        "deg",
+        lo=0.0,
+        hi=P_MAX_MAX_DEG,
+        lo_open=True,
+        nullable=True,
+    ),
+    Param("u_max", U_MAX_V, "command limit", "V", lo=0.0, hi=U_MAX_V, lo_open=True),
+)
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
-    """Validated controller settings.
+class ControllerConfig(ConfigBase):
+    """Validated settings of the paper's law (kinds ``asmc`` and ``smc``).
 
     Parameters
     ----------
     kind : {"asmc", "smc"}
         ASMC (with the adaptive disturbance estimate) or the conventional SMC.
     k_sw : float
-        Switching gain K_sw in degrees, > 0.
+        Switching gain K_sw in degrees, in (0, 90].
     alpha : float
         Sliding-surface coefficient, 0 < alpha < 1.
     phi : float
-        Adaptation rate, > 0 (used by ASMC only, still validated).
+        Adaptation rate, in (0, 10] (used by ASMC only, still validated).
     mode : {"paper", "safe"}
         Exact paper law, or the law with anti-windup, projection and optional boundary layer.
     boundary_layer : float or None
@@ -70,6 +134,9 @@ class ControllerConfig:
         Command limit in volts, 0 < u_max <= 2.0 (the valves' range around u0).
     """
 
+    KINDS: ClassVar[tuple[str, ...]] = ("asmc", "smc")
+    PARAMS: ClassVar[tuple[Param, ...]] = SMC_PARAMS
+
     kind: Kind = "asmc"
     k_sw: float = 0.5
     alpha: float = 0.1
@@ -79,58 +146,26 @@ class ControllerConfig:
     p_max: float | None = None
     u_max: float = U_MAX_V
 
-    def __post_init__(self) -> None:
-        if self.kind not in ("asmc", "smc"):
-            raise GainError("type", self.kind, "one of 'asmc', 'smc'")
-        if self.mode not in ("paper", "safe"):
-            raise GainError("mode", self.mode, "one of 'paper', 'safe'")
-        _check_real("k_sw", self.k_sw)
-        if not self.k_sw > 0.0:
-            raise GainError("k_sw", self.k_sw, "> 0")
-        _check_real("alpha", self.alpha)
-        if not 0.0 < self.alpha < 1.0:
-            raise GainError("alpha", self.alpha, "in (0, 1)")
-        _check_real("phi", self.phi)
-        if not self.phi > 0.0:
-            raise GainError("phi", self.phi, "> 0")
-        if self.boundary_layer is not None:
-            _check_real("boundary_layer", self.boundary_layer)
-            if not self.boundary_layer > 0.0:
-                raise GainError("boundary_layer", self.boundary_layer, "> 0 or null")
-        if self.p_max is not None:
-            _check_real("p_max", self.p_max)
-            if not self.p_max > 0.0:
-                raise GainError("p_max", self.p_max, "> 0 or null")
-        _check_real("u_max", self.u_max)
-        if not 0.0 < self.u_max <= U_MAX_V:
-            raise GainError("u_max", self.u_max, f"in (0, {U_MAX_V}] V")
-
-    def to_dict(self) -> dict[str, object]:
-        """The contract's JSON form (``type`` for the kind)."""
-        return {
-            "type": self.kind,
-            "k_sw": self.k_sw,
-            "alpha": self.alpha,
-            "phi": self.phi,
-            "mode": self.mode,
-            "boundary_layer": self.boundary_layer,
-            "p_max": self.p_max,
-            "u_max": self.u_max,
-        }
-
-
-def _check_real(field: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise GainError(field, value, "a number")
-    if not math.isfinite(value):
-        raise GainError(field, value, "finite")
-
 
 #: Table II of the paper.
 TABLE2_GAINS: dict[str, ControllerConfig] = {
     "asmc": ControllerConfig(kind="asmc", k_sw=0.5, alpha=0.1, phi=0.04),
     "smc": ControllerConfig(kind="smc", k_sw=0.75, alpha=0.1),
 }
+
+
+def check_design_model(model: ArxModel) -> None:
+    """The design-model rule every law shares: ARX(2, 2) with b1 away from zero.
+
+    Raises
+    ------
+    ValueError
+        If the model is not ARX(2, 2) or |b1| < 1e-6.
+    """
+    if model.na != 2 or model.nb != 2:
+        raise ValueError(f"the law needs an ARX(2, 2) model, got na={model.na}, nb={model.nb}")
+    if abs(model.b[0]) < 1e-6:
+        raise ValueError(f"b1 must be away from zero (|b1| >= 1e-6), got {model.b[0]}")
 
 
 def default_p_max(model: ArxModel, u_max: float = U_MAX_V) -> float:
@@ -223,13 +258,9 @@ class SlidingModeController:
         GainError
             If a value is out of bounds; the configuration is then unchanged.
         """
-        if "type" in changes:
-            changes["kind"] = changes.pop("type")
-        unknown = set(changes) - set(ControllerConfig.__dataclass_fields__)
-        if unknown:
-            name = sorted(unknown)[0]
-            raise GainError(name, changes[name], "a known controller field")
-        new = config if config is not None else replace(self._config, **changes)  # type: ignore[arg-type]
+        if config is not None and not isinstance(config, ControllerConfig):
+            raise GainError("type", config.kind, "'asmc' or 'smc' for this law")
+        new = config if config is not None else self._config.with_changes(**changes)
         self._config = new
         was_adaptive = self._adaptive
         self._apply()
@@ -244,10 +275,7 @@ class SlidingModeController:
         ValueError
             If the model is not ARX(2, 2) or b1 is (near) zero.
         """
-        if model.na != 2 or model.nb != 2:
-            raise ValueError(f"the law needs an ARX(2, 2) model, got na={model.na}, nb={model.nb}")
-        if abs(model.b[0]) < 1e-6:
-            raise ValueError(f"b1 must be away from zero (|b1| >= 1e-6), got {model.b[0]}")
+        check_design_model(model)
         self._model = model
         self._apply()
 
@@ -266,8 +294,12 @@ class SlidingModeController:
         self._p_max = float(c.p_max) if c.p_max is not None else default_p_max(m, c.u_max)
 
     # -- state -------------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Forget the history: e_{-1} = 0, p_hat_{-1} = 0, u_{-1} = 0, y_{-1} = y_0."""
+    def reset(self, u_prev: float = 0.0) -> None:
+        """Forget the history: e_{-1} = 0, p_hat_{-1} = 0, u_{-1} = 0, y_{-1} = y_0.
+
+        ``u_prev`` is accepted for the :class:`~pam_control.controllers.base.Controller` protocol
+        and ignored: the paper's law starts from u_{-1} = 0.
+        """
         self.e = 0.0
         self.s = 0.0
         self.p_hat = 0.0
@@ -281,6 +313,14 @@ class SlidingModeController:
         return (self.e, self.p_hat, self.u, self._y_prev, self._initialised)
 
     # -- the law -----------------------------------------------------------------------------
+    def update(self, y_k: float, ref: RefWindow) -> float:
+        """The protocol's tick: :meth:`step` with r_k and r_{k+1} from the preview."""
+        return self.step(ref.at(0.0), ref.at(1.0), y_k)
+
+    def signals(self) -> Mapping[str, float]:
+        """e, s, p_hat, u_raw, u of the last tick."""
+        return {"e": self.e, "s": self.s, "p_hat": self.p_hat, "u_raw": self.u_raw, "u": self.u}
+
     def step(self, r_k: float, r_next: float, y_k: float) -> float:
         """One tick of the law; returns the applied (clipped) command u_k in volts.
 

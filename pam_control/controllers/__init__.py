@@ -1,0 +1,62 @@
+"""Control laws: a :class:`Controller` protocol, a registry of kinds, and the built-in presets.
+
+Kinds (``type``): ``asmc`` and ``smc`` (the paper's law, eq. 10-12, paper and safe mode),
+``asmc_hw`` (the ASMC for hardware) and ``pid2dof`` (the 2-DOF baseline). Presets: ``hardware``,
+``baseline``, ``paper``, ``paper_smc``, ``safe``.
+"""
+
+from .base import ConfigBase, Controller, GainError, Param, RefWindow
+from .baseline import PidConfig, TwoDofPID
+from .hardware import HardwareASMC, HardwareConfig
+from .registry import (
+    KINDS,
+    PRESETS,
+    KindSpec,
+    Preset,
+    all_params,
+    config_from_dict,
+    describe_kinds,
+    kind_names,
+    make_controller,
+    patch_config,
+    preset,
+    spec,
+    switch_controller,
+)
+from .smc import (
+    TABLE2_GAINS,
+    ControllerConfig,
+    SlidingModeController,
+    check_design_model,
+    default_p_max,
+)
+
+__all__ = [
+    "KINDS",
+    "PRESETS",
+    "TABLE2_GAINS",
+    "ConfigBase",
+    "Controller",
+    "ControllerConfig",
+    "GainError",
+    "HardwareASMC",
+    "HardwareConfig",
+    "KindSpec",
+    "Param",
+    "PidConfig",
+    "Preset",
+    "RefWindow",
+    "SlidingModeController",
+    "TwoDofPID",
+    "all_params",
+    "check_design_model",
+    "config_from_dict",
+    "default_p_max",
+    "describe_kinds",
+    "kind_names",
+    "make_controller",
+    "patch_config",
+    "preset",
+    "spec",
+    "switch_controller",
+]
