@@ -1,24 +1,49 @@
-"""The one tick: ``plant.read -> controller.step -> plant.write``.
+"""The one tick: ``plant.read -> controller.update -> plant.write``, and the safe state.
 
-The simulator and the live server both call :func:`tick`, so what is tested offline is what runs
-live. Time arrives as the tick index k; the reference is evaluated at ``(k - k_ref) Ts`` so that a
-reference set at tick ``k_ref`` starts at its own t = 0.
+The simulator and the live server both call :func:`tick` (or :func:`guarded_tick`, its version
+with the live loop's trip checks), so what is tested offline is what runs live. Time arrives as
+the tick index k; the reference is evaluated at ``(k - k_ref) Ts`` so that a reference set at tick
+``k_ref`` starts at its own t = 0. Any :class:`~pam_control.controllers.Controller` kind runs here.
+
+**Safe state.** While no law drives the valves (stopped, after an e-stop or a trip) each tick is a
+:func:`hold_tick` with the command of a :class:`SafeState`:
+
+- ``hold``: keep the valves at the last applied command, so a hanging load stays where it is;
+- ``ramp``: move the command linearly to u = 0 (both muscles at P0) over ``ramp_s``;
+- ``vent``: u = 0 at once (both muscles at P0: a hanging load swings the joint down).
+
+:class:`SafePolicy` picks the mode per cause: an e-stop, a stop, a plant fault or a bad
+measurement hold by default (nothing says the command is wrong, and dropping the load is the
+hazard); a trip because theta ran beyond its limit, a diverging command or a loop error ramp to
+P0 (the command in force is what drove the joint there, so it must not be held).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
-from .controllers import SlidingModeController
+from .controllers.base import Controller, RefWindow
 from .plants.base import Plant
-from .references import Reference
+from .references import Trajectory
 from .valves import valve_voltages
 
-__all__ = ["TRACE_COLUMNS", "Guard", "Sample", "guarded_tick", "hold_tick", "tick"]
+__all__ = [
+    "SAFE_MODES",
+    "TRACE_COLUMNS",
+    "TRIP_CAUSES",
+    "Guard",
+    "SafePolicy",
+    "SafeState",
+    "Sample",
+    "Trip",
+    "guarded_tick",
+    "hold_tick",
+    "tick",
+]
 
-#: The trace CSV columns, in order (DESIGN.md section 5).
+#: The trace CSV columns, in order (the public contract).
 TRACE_COLUMNS: tuple[str, ...] = (
     "k",
     "t",
@@ -33,6 +58,20 @@ TRACE_COLUMNS: tuple[str, ...] = (
     "u2",
     "load_kg",
     "p_true",
+)
+
+SafeMode = Literal["hold", "ramp", "vent"]
+#: The safe-state modes.
+SAFE_MODES: tuple[str, ...] = ("hold", "ramp", "vent")
+#: Why the loop left control: the causes :class:`SafePolicy` maps to a mode.
+TRIP_CAUSES: tuple[str, ...] = (
+    "estop",
+    "stop",
+    "fault",
+    "measurement",
+    "theta_limit",
+    "diverging",
+    "loop_error",
 )
 
 
@@ -54,11 +93,125 @@ class Sample(NamedTuple):
     p_true: float
 
 
+class SafeState:
+    """The command of the safe state, tick by tick.
+
+    Parameters
+    ----------
+    mode : {"hold", "ramp", "vent"}
+        See the module docstring.
+    u_start : float
+        The command applied when the safe state began (V).
+    k_start : int
+        Its first tick.
+    ramp_ticks : int
+        Ticks to reach u = 0 in ``ramp`` mode (>= 1).
+    cause : str
+        Why (one of :data:`TRIP_CAUSES`, or "reset").
+    """
+
+    __slots__ = ("cause", "k_start", "mode", "ramp_ticks", "u_start")
+
+    def __init__(
+        self,
+        mode: SafeMode = "vent",
+        u_start: float = 0.0,
+        k_start: int = 0,
+        ramp_ticks: int = 400,
+        cause: str = "stop",
+    ) -> None:
+        if mode not in SAFE_MODES:
+            raise ValueError(f"safe mode must be one of {', '.join(SAFE_MODES)} (got {mode!r})")
+        self.mode = mode
+        self.u_start = float(u_start) if math.isfinite(u_start) else 0.0
+        self.k_start = int(k_start)
+        self.ramp_ticks = max(1, int(ramp_ticks))
+        self.cause = cause
+
+    def command(self, k: int) -> float:
+        """The command (V) at tick k."""
+        if self.mode == "hold":
+            return self.u_start
+        if self.mode == "vent":
+            return 0.0
+        left = 1.0 - (k - self.k_start + 1) / self.ramp_ticks
+        return self.u_start * left if left > 0.0 else 0.0
+
+    def to_dict(self) -> dict[str, object]:
+        """Mode, cause, start command (V) and tick."""
+        return {
+            "mode": self.mode,
+            "cause": self.cause,
+            "u_start": self.u_start,
+            "k_start": self.k_start,
+            "ramp_ticks": self.ramp_ticks,
+        }
+
+
+@dataclass(frozen=True)
+class SafePolicy:
+    """Which safe-state mode each cause gets.
+
+    Parameters
+    ----------
+    estop : {"hold", "ramp", "vent"}
+        For an e-stop (the operator's choice; ``hold`` by default).
+    ramp_s : float
+        Duration of a ``ramp`` to P0 (s), > 0.
+    Ts : float
+        Sample time (s).
+    """
+
+    estop: SafeMode = "hold"
+    ramp_s: float = 2.0
+    Ts: float = 0.005
+
+    def __post_init__(self) -> None:
+        if self.estop not in SAFE_MODES:
+            raise ValueError(f"estop must be one of {', '.join(SAFE_MODES)} (got {self.estop!r})")
+        if not (math.isfinite(self.ramp_s) and 0.0 < self.ramp_s <= 60.0):
+            raise ValueError(f"ramp_s must be in (0, 60] s (got {self.ramp_s!r})")
+
+    def mode_for(self, cause: str) -> SafeMode:
+        """The mode for ``cause`` (see the module docstring)."""
+        if cause == "estop":
+            return self.estop
+        if cause in ("stop", "fault", "measurement"):
+            return "hold"
+        if cause == "reset":
+            return "vent"
+        return "ramp"  # theta_limit, diverging, loop_error and anything unforeseen
+
+    def enter(self, cause: str, u_last: float, k: int) -> SafeState:
+        """The safe state for ``cause`` beginning at tick ``k`` from command ``u_last`` (V)."""
+        return SafeState(self.mode_for(cause), u_last, k, round(self.ramp_s / self.Ts), cause=cause)
+
+
+class Trip(str):
+    """A trip reason (the message, as a str) with its ``cause`` and the safe state entered."""
+
+    cause: str
+    safe: SafeState
+
+    def __new__(cls, message: str, cause: str, safe: SafeState) -> Trip:
+        obj = super().__new__(cls, message)
+        obj.cause = cause
+        obj.safe = safe
+        return obj
+
+
+def _write(plant: Plant, u: float) -> None:
+    if u == 0.0:
+        plant.hold()
+    else:
+        plant.write(u)
+
+
 def tick(
     k: int,
     plant: Plant,
-    controller: SlidingModeController,
-    reference: Reference,
+    controller: Controller,
+    reference: Trajectory,
     k_ref: int = 0,
 ) -> Sample:
     """Run tick k: read theta_k, compute u_k, write it.
@@ -69,9 +222,9 @@ def tick(
         Tick index; t = k Ts.
     plant : Plant
         The rig.
-    controller : SlidingModeController
+    controller : Controller
         The law (its state advances).
-    reference : Reference
+    reference : Trajectory
         The trajectory.
     k_ref : int
         Tick at which the reference started (its t = 0).
@@ -84,29 +237,33 @@ def tick(
     Ts = plant.Ts
     y = plant.read()
     p_true = plant.p_true
-    tr = (k - k_ref) * Ts
-    r = reference.value(tr)
-    r_next = reference.value((k + 1 - k_ref) * Ts)
-    u = controller.step(r, r_next, y)
+    kr = k - k_ref
+    win = RefWindow(reference, kr, Ts)
+    r = reference.value(kr * Ts)
+    u = controller.update(y, win)
     plant.write(u)
     u1, u2 = valve_voltages(u)
     c = controller
     return Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, u, u1, u2, plant.load_kg, p_true)
 
 
-def hold_tick(k: int, plant: Plant, reference: Reference, k_ref: int = 0) -> Sample:
-    """A tick in the safe state: read theta_k, hold both muscles at P0 (u = 0), no control.
+def hold_tick(
+    k: int, plant: Plant, reference: Trajectory, k_ref: int = 0, u: float = 0.0
+) -> Sample:
+    """A tick in the safe state: read theta_k, apply the safe command ``u`` (V), no control.
 
-    The controller is not stepped; e is still reported so the operator sees where the joint is.
+    ``u = 0`` is both muscles at P0 (:meth:`Plant.hold`); otherwise the valves keep ``u``
+    (a :class:`SafeState`'s command). The controller is not stepped; e is still reported so the
+    operator sees where the joint is.
     """
     Ts = plant.Ts
     y = plant.read()
     p_true = plant.p_true
     r = reference.value((k - k_ref) * Ts)
-    plant.hold()
-    u1, u2 = valve_voltages(0.0)
+    _write(plant, u)
+    u1, u2 = valve_voltages(u)
     nan = float("nan")
-    return Sample(k, k * Ts, r, y, r - y, nan, nan, 0.0, 0.0, u1, u2, plant.load_kg, p_true)
+    return Sample(k, k * Ts, r, y, r - y, nan, nan, u, u, u1, u2, plant.load_kg, p_true)
 
 
 @dataclass(frozen=True)
@@ -128,52 +285,75 @@ class Guard:
 def guarded_tick(
     k: int,
     plant: Plant,
-    controller: SlidingModeController,
-    reference: Reference,
+    controller: Controller,
+    reference: Trajectory,
     k_ref: int = 0,
     guard: Guard = Guard(),
-) -> tuple[Sample, str | None]:
-    """:func:`tick` with the live loop's safety checks; returns ``(sample, trip_reason)``.
+    policy: SafePolicy = SafePolicy(),
+) -> tuple[Sample, Trip | None]:
+    """:func:`tick` with the live loop's safety checks; returns ``(sample, trip)``.
 
     Before the law runs: a plant fault (``plant.fault`` not None, e.g. a stale link), a non-finite
-    measurement or |theta| beyond the limit puts this very tick in the safe state (hold, u = 0).
-    After the law: a non-finite or diverging ``u_raw`` is reported (the clipped command has been
-    applied; the caller holds from the next tick on). ``trip_reason`` is None when all is well.
+    measurement or |theta| beyond the limit puts this very tick in the safe state ``policy`` gives
+    that cause, starting from the last applied command. After the law: a non-finite or diverging
+    ``u_raw`` is not written; the tick applies the safe state (``diverging``: a ramp to P0 from
+    the previous command). ``trip`` is None when all is well; else its text is the reason,
+    ``trip.cause`` the cause and ``trip.safe`` the :class:`SafeState` to keep from the next tick.
     """
+    u_last = controller.u
     fault = getattr(plant, "fault", None)
     if fault is not None:
-        return hold_tick(k, plant, reference, k_ref), str(fault)
+        trip = Trip(str(fault), "fault", policy.enter("fault", u_last, k))
+        return hold_tick(k, plant, reference, k_ref, trip.safe.command(k)), trip
     Ts = plant.Ts
     y = plant.read()
     if not math.isfinite(y):
-        return _hold_after_read(k, plant, reference, k_ref, y), f"non-finite measurement {y}"
+        return _trip_after_read(k, plant, reference, k_ref, y, policy, u_last, "measurement",
+                                f"non-finite measurement {y}")  # fmt: skip
     if abs(y) > guard.theta_limit_deg:
         reason = f"theta {y:.2f} deg beyond the limit {guard.theta_limit_deg:g} deg"
-        return _hold_after_read(k, plant, reference, k_ref, y), reason
+        return _trip_after_read(k, plant, reference, k_ref, y, policy, u_last, "theta_limit",
+                                reason)  # fmt: skip
     fault = getattr(plant, "fault", None)
     if fault is not None:
-        return _hold_after_read(k, plant, reference, k_ref, y), str(fault)
+        return _trip_after_read(k, plant, reference, k_ref, y, policy, u_last, "fault",
+                                str(fault))  # fmt: skip
     p_true = plant.p_true
-    tr = (k - k_ref) * Ts
-    r = reference.value(tr)
-    r_next = reference.value((k + 1 - k_ref) * Ts)
+    kr = k - k_ref
+    win = RefWindow(reference, kr, Ts)
+    r = reference.value(kr * Ts)
     c = controller
-    u = c.step(r, r_next, y)
+    u = c.update(y, win)
     if not math.isfinite(c.u_raw) or abs(c.u_raw) > guard.u_raw_limit_v:
-        plant.hold()
-        u1, u2 = valve_voltages(0.0)
-        s = Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, 0.0, u1, u2, plant.load_kg, p_true)
-        return s, f"diverging command u_raw={c.u_raw:.4g} V"
+        st = policy.enter("diverging", u_last, k)
+        us = st.command(k)
+        _write(plant, us)
+        u1, u2 = valve_voltages(us)
+        s = Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, us, u1, u2, plant.load_kg, p_true)
+        return s, Trip(f"diverging command u_raw={c.u_raw:.4g} V", "diverging", st)
     plant.write(u)
     u1, u2 = valve_voltages(u)
     s = Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, u, u1, u2, plant.load_kg, p_true)
     return s, None
 
 
-def _hold_after_read(k: int, plant: Plant, reference: Reference, k_ref: int, y: float) -> Sample:
+def _trip_after_read(
+    k: int,
+    plant: Plant,
+    reference: Trajectory,
+    k_ref: int,
+    y: float,
+    policy: SafePolicy,
+    u_last: float,
+    cause: str,
+    reason: str,
+) -> tuple[Sample, Trip]:
     Ts = plant.Ts
+    st = policy.enter(cause, u_last, k)
+    u = st.command(k)
     r = reference.value((k - k_ref) * Ts)
-    plant.hold()
-    u1, u2 = valve_voltages(0.0)
+    _write(plant, u)
+    u1, u2 = valve_voltages(u)
     nan = float("nan")
-    return Sample(k, k * Ts, r, y, r - y, nan, nan, 0.0, 0.0, u1, u2, plant.load_kg, plant.p_true)
+    s = Sample(k, k * Ts, r, y, r - y, nan, nan, u, u, u1, u2, plant.load_kg, plant.p_true)
+    return s, Trip(reason, cause, st)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,8 +31,10 @@ __all__ = [
     "FREQ_MAX_HZ",
     "FREQ_MIN_HZ",
     "KINDS",
+    "RampIn",
     "Reference",
     "ReferenceError",
+    "Trajectory",
 ]
 
 RefKind = Literal["pure_sine", "mixed_sine", "step", "square", "triangle", "chirp", "constant"]
@@ -199,3 +201,53 @@ class Reference:
             "freq_end_hz": self.freq_end_hz,
             "chirp_duration_s": self.chirp_duration_s,
         }
+
+
+class Trajectory(Protocol):
+    """Anything the tick can follow: r(t) in degrees at time t (s)."""
+
+    def value(self, t: float) -> float:
+        """r(t) (deg)."""
+        ...
+
+
+class RampIn:
+    """A reference that ramps in from where the joint is: no step at a start.
+
+    ``r(t) = start + (base(t) - start) w(t / ramp_s)`` with the quintic blend
+    ``w(x) = 10 x^3 - 15 x^4 + 6 x^5`` (w, w' and w'' continuous, 0 at x = 0 and 1 - 0 - 0 at
+    x = 1), then ``base(t)`` from ``ramp_s`` on. So r starts at ``start_deg`` with zero rate and
+    acceleration, and a feedforward computed from r'' has no kick.
+
+    Parameters
+    ----------
+    base : Trajectory
+        The reference to ramp into.
+    start_deg : float
+        The angle at the start (deg), normally the measured one.
+    ramp_s : float
+        Ramp duration (s), >= 0 (0: no ramp).
+    """
+
+    __slots__ = ("base", "ramp_s", "start_deg")
+
+    def __init__(self, base: Trajectory, start_deg: float, ramp_s: float) -> None:
+        if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
+            raise ReferenceError("ramp_s", ramp_s, ">= 0 s")
+        if not math.isfinite(start_deg):
+            raise ReferenceError("start_deg", start_deg, "finite")
+        self.base = base
+        self.start_deg = float(start_deg)
+        self.ramp_s = float(ramp_s)
+
+    def value(self, t: float) -> float:
+        """r(t) (deg)."""
+        r = self.base.value(t)
+        T = self.ramp_s
+        if t >= T:
+            return r
+        if t <= 0.0:
+            return self.start_deg
+        x = t / T
+        w = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+        return self.start_deg + (r - self.start_deg) * w

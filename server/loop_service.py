@@ -31,8 +31,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Literal, NamedTuple, Protocol, cast
 
-from pam_control.controllers import ControllerConfig, SlidingModeController
-from pam_control.loop import Guard, Sample, guarded_tick, hold_tick
+from pam_control.controllers import ControllerConfig, RefWindow, SlidingModeController
+from pam_control.loop import Guard, SafePolicy, SafeState, Sample, guarded_tick, hold_tick
 from pam_control.model import ArxModel
 from pam_control.plants.base import Plant
 from pam_control.references import Reference
@@ -133,6 +133,9 @@ class _OpenLoopDriver:
         self.e = self.s = self.p_hat = nan
         self.u_raw = self.u = 0.0
 
+    def update(self, y_k: float, ref: RefWindow) -> float:
+        return self.step(ref.at(0.0), ref.at(1.0), y_k)
+
     def step(self, r_k: float, r_next: float, y_k: float) -> float:
         u = self.seq[self.i]
         self.i += 1
@@ -226,6 +229,9 @@ class LoopService:
         self._alarm_seq = 0
         self._last_fault: str | None = None
         self._open: _OpenLoopDriver | None = None
+        self.safe_policy = SafePolicy(Ts=self.Ts)
+        #: The command while no law drives the valves (stopped, e-stopped, tripped).
+        self._safe = SafeState("vent", 0.0, 0, cause="reset")
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
         self._outbox_max = max(16, round(outbox_s / self.Ts))
         self._outbox: deque[Sample | Event] = deque(maxlen=self._outbox_max)
@@ -521,14 +527,20 @@ class LoopService:
     def _do_stop(self, action: str, reason: str) -> dict[str, Any]:
         if self._state != "running":
             return {"changed": False}
+        self._enter_safe("stop")
         self._end_run(action, reason)
         self._state = "stopped"
         return {"changed": True}
 
     def _do_estop(self) -> dict[str, Any]:
+        self._enter_safe("estop")
         self._end_run("estop", "e-stop")
         self._state = "safe"
-        self.plant.hold()  # valves to P0 now; the next tick holds again
+        u = self._safe.command(self._k)
+        if u == 0.0:  # valves to the safe state now; the next tick applies it again
+            self.plant.hold()
+        else:
+            self.plant.write(u)
         self._raise_alarm("estop", "e-stop pressed")
         return {"changed": True}
 
@@ -537,6 +549,7 @@ class LoopService:
         prev_load = self.plant.load_kg
         self.plant.reset()
         self.controller.reset()
+        self._safe = SafeState("vent", 0.0, self._k, cause="reset")
         self._k_ref = self._k
         self._clear_alarms("reset")
         self._state = "stopped"
@@ -546,8 +559,20 @@ class LoopService:
             self.emit("load", mass_kg=self.plant.load_kg, previous_kg=prev_load, reason="reset")
         return {"changed": True}
 
+    def _enter_safe(self, cause: str) -> None:
+        """Enter the safe state ``safe_policy`` gives ``cause``, from the command now applied."""
+        u_now = self._safe.command(self._k) if self._state != "running" else self.controller.u
+        if self._open is not None or not math.isfinite(u_now):
+            u_now = 0.0
+        self._safe = self.safe_policy.enter(cause, u_now, self._k)
+
     def _do_trip(self, reason: str) -> None:
         """A trip detected during tick k (loop side): safe state from the next tick on."""
+        safe = getattr(reason, "safe", None)
+        if isinstance(safe, SafeState):
+            self._safe = safe
+        else:
+            self._safe = self.safe_policy.enter("loop_error", self.controller.u, self._k)
         self._end_run("trip", reason)
         self._state = "safe"
         self._last_fault = getattr(self.plant, "fault", None)  # one alarm, not a second "fault"
@@ -609,7 +634,9 @@ class LoopService:
         if self._state == "running":
             drv = self._open
             ctrl = cast(SlidingModeController, drv) if drv is not None else self.controller
-            sample, reason = guarded_tick(k, plant, ctrl, self.reference, self._k_ref, self.guard)
+            sample, reason = guarded_tick(
+                k, plant, ctrl, self.reference, self._k_ref, self.guard, self.safe_policy
+            )
             self._push(sample)
             if reason is not None:
                 self._do_trip(reason)
@@ -618,12 +645,13 @@ class LoopService:
                 self._open = None
                 _settle(drv.handle.done, k + 1)
                 self.emit("open_loop", action="end", n=len(drv.seq))
+                self._safe = SafeState("vent", 0.0, k + 1, cause="stop")
                 self._end_run("stop", "open loop done")
                 self._state = "stopped"
                 return
         else:
             fault = getattr(plant, "fault", None)
-            sample = hold_tick(k, plant, self.reference, self._k_ref)
+            sample = hold_tick(k, plant, self.reference, self._k_ref, self._safe.command(k))
             self._push(sample)
             if fault is not None and fault != self._last_fault:
                 self._state = "safe"

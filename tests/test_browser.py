@@ -257,12 +257,14 @@ def test_estop_puts_server_in_safe_state(dash: Page, server: LiveServer) -> None
     assert st["safe_state"] is True and st["running"] is False
     assert any(a.get("source") == "estop" for a in st["alarms"])
     dash.wait("() => document.getElementById('alarms').classList.contains('active')")
-    # The safe state holds the valves at P0: u = 0, both at u0 = 2 V.
-    dash.wait("() => { const v = __pam.ring.views(5); return v.u.every(x => x === 0); }")
-    u12 = dash.js(
-        "() => { const v = __pam.ring.views(5); return [Array.from(v.u1), Array.from(v.u2)]; }"
+    # The default e-stop safe state holds the last command: u constant, u1 = 2 + u, u2 = 2 - u.
+    dash.wait("() => { const v = __pam.ring.views(5); return v.u.every(x => x === v.u[0]); }")
+    u, u1, u2 = dash.js(
+        "() => { const v = __pam.ring.views(5);"
+        " return [Array.from(v.u), Array.from(v.u1), Array.from(v.u2)]; }"
     )
-    assert all(x == pytest.approx(2.0) for x in u12[0] + u12[1])
+    assert all(a + b == pytest.approx(4.0) for a, b in zip(u1, u2, strict=True))
+    assert all(a - b == pytest.approx(2.0 * x) for a, b, x in zip(u1, u2, u, strict=True))
     dash.shot("dashboard-estop.png")
     page.get_by_role("button", name="Start", exact=True).click()
     dash.wait("() => document.getElementById('run-state').textContent === 'RUNNING'")

@@ -105,10 +105,11 @@ def test_start_stop_reset_and_run_events(app_client: AppClient) -> None:
     assert ticks == list(range(16))  # every tick, in order, to the listener
 
 
-def test_estop_holds_at_p0_and_only_start_resumes(app_client: AppClient) -> None:
+def test_estop_holds_the_last_command_and_only_start_resumes(app_client: AppClient) -> None:
     ac = app_client
     ac.client.post("/api/start")
     ac.step(50)
+    u_last = samples(ac, 1)["u"][0]
     r = ac.client.post("/api/estop").json()
     k_e = r["k"]
     assert r["state"] == "safe"
@@ -117,8 +118,11 @@ def test_estop_holds_at_p0_and_only_start_resumes(app_client: AppClient) -> None
     assert st["safe_state"] and st["alarms"][0]["source"] == "estop"
     d = samples(ac, 20)
     assert d["k"][0] == k_e
-    assert all(u == 0.0 for u in d["u"]) and all(
-        u1 == u2 == 2.0 for u1, u2 in zip(d["u1"], d["u2"], strict=True)
+    # the default e-stop safe state is "hold": the valves keep the last applied command
+    assert u_last != 0.0 and all(u == u_last for u in d["u"])
+    assert all(
+        u1 == pytest.approx(2.0 + u_last) and u2 == pytest.approx(2.0 - u_last)
+        for u1, u2 in zip(d["u1"], d["u2"], strict=True)
     )
     assert all(s is None for s in d["s"])  # no law in the safe state: NaN -> null
     kinds = [(e["kind"], e.get("action")) for e in d["events"]]
@@ -153,6 +157,7 @@ def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: 
     ac = app_client_factory(plant=plant)
     ac.client.post("/api/start")
     ac.step(10)
+    u_last = samples(ac, 1)["u"][0]
     plant.fault = "no fresh measurement for 4 ticks"
     ac.step(5)
     st = ac.client.get("/api/status").json()
@@ -161,7 +166,7 @@ def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: 
     assert st["alarms"][0]["reason"] == plant.fault and st["alarms"][0]["k"] == 10
     assert st["link"] == {"sent": 12, "lost": 1, "rtt_p99_ms": 0.25}
     d = samples(ac, 5)
-    assert d["u"] == [0.0] * 5
+    assert u_last != 0.0 and d["u"] == [u_last] * 5  # a fault holds the last command
     trip = [e for e in d["events"] if e["kind"] == "run"]
     assert trip == [] or trip[0]["action"] == "trip"
     r = ac.client.post("/api/start")
@@ -187,14 +192,16 @@ def test_non_finite_measurement_trips_to_hold(app_client_factory: Any) -> None:
     ac.service.add_listener(Rec())
     ac.client.post("/api/start")
     plant.nan_from = 25
-    ac.step(30)
+    ac.step(25)
+    u_last = samples(ac, 1)["u"][0]
+    ac.step(5)
     st = ac.client.get("/api/status").json()
     assert st["state"] == "safe"
     ends = [e for e in events if e["kind"] == "run" and e.get("ends_run")]
     assert len(ends) == 1 and ends[0]["action"] == "trip" and ends[0]["k"] == 25
     assert "non-finite" in ends[0]["reason"]
     d = samples(ac, 5)
-    assert d["theta"] == [None] * 5 and d["u"] == [0.0] * 5
+    assert d["theta"] == [None] * 5 and d["u"] == [u_last] * 5 and u_last != 0.0
 
 
 def test_theta_beyond_the_limit_trips(app_client_factory: Any) -> None:

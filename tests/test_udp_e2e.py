@@ -407,7 +407,9 @@ def test_2_pause_trips_to_the_safe_state_and_only_an_explicit_start_resumes(
             f"state {rs['state']}, its own hold {rs['safe']}"
         )
         assert trip_ms <= 50.0
-        assert held.size > 0 and np.all(held == 0.0)  # hold at P0 (u = 0) from then on
+        # A link fault holds the last applied command (the load stays) from then on.
+        u_last = w["u"][w["k"] < alarm["k"]][-1]
+        assert held.size > 0 and np.all(held == u_last)
         assert not st["running"]
         assert any("rig link stale" in a["reason"] for a in st["alarms"])
         assert st["link"]["outages"] == outages0 + 1
@@ -423,9 +425,9 @@ def test_2_pause_trips_to_the_safe_state_and_only_an_explicit_start_resumes(
         st = rigged.status()
         assert not st["running"] and st["state"] == "safe"
         after = ws.window(k_healed, k_healed + 60)
-        assert len(after["u"]) == 60 and np.all(after["u"] == 0.0)
+        assert len(after["u"]) == 60 and np.all(after["u"] == u_last)
         rs = rigged.rig_status()
-        assert rs["state"] == "running" and not rs["safe"]  # following the server's HOLDs
+        assert rs["state"] == "running" and not rs["safe"]  # following the server's held command
         # The explicit start works.
         r = rigged.http.post("/api/start")
         assert r.status_code == 200 and r.json()["state"] == "running", r.text

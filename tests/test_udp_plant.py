@@ -311,7 +311,8 @@ def test_guarded_tick_holds_on_a_stale_link(rig: Rig) -> None:
     assert reasons[3] == "rig link stale: no fresh measurement for more than 3 ticks (15 ms)"
     cmds = rig.commands()
     assert not any(c.hold for c in cmds[:3])
-    assert cmds[3].hold  # the tripping tick already sends the safe state
+    # The tripping tick already applies the safe state: a stale link holds the last command.
+    assert not cmds[3].hold and (cmds[3].u1_v, cmds[3].u2_v) == (cmds[2].u1_v, cmds[2].u2_v)
 
 
 def test_guarded_tick_trips_on_non_finite_and_out_of_range_theta(rig: Rig) -> None:
