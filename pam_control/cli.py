@@ -1,6 +1,7 @@
 """The ``pam-control`` command.
 
-Offline commands live here (``simulate``, ``table3``, ``trend``, ``sweep``, ``identify``).
+Offline commands live here (``simulate``, ``table3``, ``trend``, ``sweep``, ``robustness``,
+``ablation``, ``identify``).
 Commands that need the server (``serve``, ``rig``, ``runs``) are registered by other packages
 through the ``pam_control.commands`` entry-point group -- each entry point is a function
 ``register(subparsers) -> None`` that adds a sub-parser with ``set_defaults(func=handler)``,
@@ -98,12 +99,109 @@ _FREQ = bounded_float(0.01, 5.0)
 _REF_KINDS = ("pure-sine", "mixed-sine", "step", "square", "triangle", "chirp", "constant")
 
 
+def _kinds() -> tuple[str, ...]:
+    from .controllers import kind_names
+
+    return kind_names()
+
+
+def _presets() -> tuple[str, ...]:
+    from .controllers import PRESETS
+
+    return tuple(PRESETS)
+
+
+class _Null:
+    """``none`` on the command line: set a nullable field to null (off / derived)."""
+
+    def __repr__(self) -> str:
+        return "none"
+
+
+NULL = _Null()
+
+
+def _field_value(text: str) -> float | _Null:
+    """A controller field's value on the command line: a number, or ``none``/``null``."""
+    if text.lower() in ("none", "null"):
+        return NULL
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number (or none)") from None
+
+
+def _add_controller_args(p: argparse.ArgumentParser, grids: bool = False) -> None:
+    """``--controller``, ``--preset`` and one option per controller field, from the registry.
+
+    The options are generated from the kinds' :class:`~pam_control.controllers.Param` records
+    (``--k-sw``, ``--lam``, ``--slew-v-per-s`` ...); a field that is not the chosen kind's is
+    refused with a message, and bounds are checked by the settings themselves.
+    """
+    from .controllers import all_params
+
+    p.add_argument(
+        "--controller",
+        choices=_kinds(),
+        default=None,
+        help="controller kind (default asmc, or the preset's)",
+    )
+    p.add_argument(
+        "--preset",
+        choices=_presets(),
+        default=None,
+        help="a named controller (hardware, baseline, paper, paper_smc, safe)",
+    )
+    for prm in all_params().values():
+        opt = "--" + prm.name.replace("_", "-")
+        unit = f" ({prm.unit})" if prm.unit else ""
+        if prm.type == "choice":
+            p.add_argument(opt, choices=prm.choices, default=None, help=prm.doc)
+        elif grids:
+            p.add_argument(
+                opt, type=grid, default=None, help=f"{prm.doc}{unit}: LO:HI:N or one value"
+            )
+        else:
+            p.add_argument(opt, type=_field_value, default=None, help=f"{prm.doc}{unit}")
+
+
+def controller_from_args(args: argparse.Namespace) -> Any:
+    """The controller settings the options ask for (``--preset``, ``--controller``, fields).
+
+    Raises
+    ------
+    ArgError
+        Naming the option and its bounds, for a value out of bounds, a field the kind does not
+        have, or ``--controller`` contradicting ``--preset``.
+    """
+    from .controllers import GainError, all_params, patch_config, preset, spec
+
+    try:
+        if args.preset is not None:
+            base = preset(args.preset).config
+            if args.controller is not None and args.controller != base.kind:
+                raise ArgError(
+                    f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
+                )
+        else:
+            kind = args.controller or "asmc"
+            base = spec(kind).default_config()
+        changes: dict[str, Any] = {}
+        for name in all_params():
+            v = getattr(args, name, None)
+            if v is not None:
+                changes[name] = None if v is NULL else v
+        if base.kind in ("asmc", "smc") and "mode" not in changes and args.preset is None:
+            changes["mode"] = "paper"
+        return patch_config(base, changes)
+    except GainError as exc:
+        raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
+
+
 def _add_common_run_args(p: argparse.ArgumentParser, plants: Sequence[str]) -> None:
     p.add_argument("--plant", choices=plants, default="arx", help="simulated rig (default arx)")
-    p.add_argument("--controller", choices=("asmc", "smc"), default="asmc")
     p.add_argument("--reference", choices=_REF_KINDS, default="pure-sine")
     p.add_argument("--freq", type=_FREQ, default=0.1, help="reference frequency, Hz [0.01, 5]")
-    p.add_argument("--mode", choices=("paper", "safe"), default="paper")
     p.add_argument(
         "--load-kg", type=bounded_float(0.0, 20.0), default=0.0, help="load mass, kg [0, 20]"
     )
@@ -117,52 +215,62 @@ def _add_common_run_args(p: argparse.ArgumentParser, plants: Sequence[str]) -> N
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .controllers import TABLE2_GAINS, ControllerConfig, GainError, SlidingModeController
+    from .controllers import make_controller
     from .experiments import make_plant
     from .references import Reference, ReferenceError
     from .simulate import simulate
 
-    base = TABLE2_GAINS[args.controller]
+    cfg = controller_from_args(args)
     try:
-        cfg = ControllerConfig(
-            kind=args.controller,
-            k_sw=base.k_sw if args.k_sw is None else args.k_sw,
-            alpha=base.alpha if args.alpha is None else args.alpha,
-            phi=base.phi if args.phi is None else args.phi,
-            mode=args.mode,
-            boundary_layer=args.boundary_layer,
-        )
         ref = Reference(args.reference, args.amplitude, args.freq)
-    except (GainError, ReferenceError) as exc:
+    except ReferenceError as exc:
         raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
     if ref.peak_deg > 90.0:
         raise ArgError(f"argument --amplitude: peak {ref.peak_deg:g} deg exceeds 90 deg")
     at_start = args.load_at is None
     plant = make_plant(args.plant, load_kg=args.load_kg if at_start else 0.0, seed=args.seed)
     events = [] if at_start else [(args.load_at, args.load_kg)]
-    tr = simulate(plant, SlidingModeController(cfg), ref, args.duration, events)
+    tr = simulate(plant, make_controller(cfg), ref, args.duration, events)
     tr.to_csv(args.out)
-    with_nan = {k: v for k, v in tr.metrics(min(ref.period_s, args.duration / 2)).items()}
+    m = tr.metrics(min(ref.period_s, args.duration / 2), float(cfg.u_max))
     print(
-        f"wrote {len(tr)} ticks to {args.out}; steady-state RMSE {with_nan['rmse_deg']:.3f} deg, "
-        f"max|e| {with_nan['max_abs_e_deg']:.3f} deg (t >= {with_nan['window_start_s']:g} s)"
+        f"wrote {len(tr)} ticks to {args.out}; {cfg.kind}"
+        f"{' (' + args.preset + ')' if args.preset else ''}: steady-state RMSE "
+        f"{m['rmse_deg']:.3f} deg, max|e| {m['max_abs_e_deg']:.3f} deg (t >= "
+        f"{m['window_start_s']:g} s); saturated {100 * m['saturated_fraction']:.1f} %, mean |du| "
+        f"{m['chattering_v']:.4f} V/tick, {m['du_sign_flips_per_s']:.1f} reversals/s"
     )
     return 0
 
 
 def _cmd_table3(args: argparse.Namespace) -> int:
-    from .experiments import format_error_split, format_table3, run_table3
+    from .experiments import format_error_split, format_preset_table3, format_table3, run_table3
 
-    if args.boundary_layer is not None and args.mode != "safe":
-        raise ArgError("argument --boundary-layer: acts in safe mode only (add --mode safe)")
-    recs = run_table3(
-        plant=args.plant,
-        mode=args.mode,
-        duration_s=args.duration,
-        seed=args.seed,
-        boundary_layer=args.boundary_layer,
-    )
-    print(format_table3(recs))
+    if args.preset is not None:
+        if args.mode is not None or args.boundary_layer is not None:
+            raise ArgError("argument --preset: give either a preset or --mode/--boundary-layer")
+        from .controllers import preset
+
+        recs = run_table3(
+            plant=args.plant,
+            duration_s=args.duration,
+            seed=args.seed,
+            controller=preset(args.preset).config,
+            preset=args.preset,
+        )
+        print(format_preset_table3(recs))
+    else:
+        mode = args.mode or "paper"
+        if args.boundary_layer is not None and mode != "safe":
+            raise ArgError("argument --boundary-layer: acts in safe mode only (add --mode safe)")
+        recs = run_table3(
+            plant=args.plant,
+            mode=mode,
+            duration_s=args.duration,
+            seed=args.seed,
+            boundary_layer=args.boundary_layer,
+        )
+        print(format_table3(recs))
     if args.split:
         print()
         print(format_error_split(recs))
@@ -197,46 +305,100 @@ def _json_default(o: Any) -> Any:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .controllers import ControllerConfig, GainError
+    from .controllers import GainError, all_params, patch_config, preset, spec
     from .experiments import sweep
     from .references import Reference, ReferenceError
 
-    phi = args.phi if args.phi is not None else [0.04]
-    if args.controller == "smc":
-        phi = phi[:1]
     try:
         ref = Reference(args.reference, args.amplitude, args.freq)
-        for ks in args.k_sw:
-            ControllerConfig(k_sw=ks)
-        for al in args.alpha:
-            ControllerConfig(alpha=al)
-        for ph in phi:
-            ControllerConfig(phi=ph)
-    except (GainError, ReferenceError) as exc:
+    except ReferenceError as exc:
         raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
+    if args.preset is not None:
+        base = preset(args.preset).config
+        if args.controller is not None and args.controller != base.kind:
+            raise ArgError(
+                f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
+            )
+    else:
+        base = spec(args.controller or "asmc").default_config()
+    axes: dict[str, list[float]] = {}
+    fixed: dict[str, Any] = {}
+    for name in all_params():
+        v = getattr(args, name, None)
+        if v is None:
+            continue
+        if isinstance(v, list) and len(v) > 1:
+            axes[name] = v
+        elif isinstance(v, list):
+            fixed[name] = v[0]
+        else:
+            fixed[name] = v
+    if base.kind in ("asmc", "smc") and args.preset is None and "mode" not in fixed:
+        fixed["mode"] = "paper"
+    if base.kind == "smc":
+        axes.pop("phi", None)
+    try:
+        base = patch_config(base, fixed)
+        for name, vals in axes.items():  # every grid value in bounds before anything runs
+            for v in vals:
+                patch_config(base, {name: v})
+    except GainError as exc:
+        raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
+    if not axes:
+        raise ArgError("give at least one field as a grid LO:HI:N (e.g. --k-sw 0.1:1:10)")
     recs = sweep(
-        args.controller,
+        base.kind,
         ref,
-        args.k_sw,
-        args.alpha,
-        phi,
-        args.duration,
-        mode=args.mode,
+        duration_s=args.duration,
         plant=args.plant,
         load_kg=args.load_kg,
         load_at_s=args.load_at,
         seed=args.seed,
+        base=base,
+        grid=axes,
     )
-    print(f"{'k_sw':>8} {'alpha':>7} {'phi':>8} {'rmse_deg':>9} {'max|e|':>8}  diverged")
+    names = list(axes)
+    print(
+        "".join(f"{n:>10}" for n in names)
+        + f" {'rmse_deg':>9} {'max|e|':>8} {'sat %':>6} {'|du| V':>7}  diverged"
+    )
     for r in recs[: args.top]:
-        phi_s = "-" if r["phi"] is None else f"{r['phi']:.4g}"
+        vals = "".join(f"{r[n]:>10.4g}" for n in names)
         rm = "nan" if r["rmse_deg"] is None else f"{r['rmse_deg']:.3f}"
         mx = "nan" if r["max_abs_e_deg"] is None else f"{r['max_abs_e_deg']:.3f}"
-        print(f"{r['k_sw']:>8.4g} {r['alpha']:>7.4g} {phi_s:>8} {rm:>9} {mx:>8}  {r['diverged']}")
-    print(f"{len(recs)} runs, best first")
+        sat = "-" if r["saturated_fraction"] is None else f"{100 * r['saturated_fraction']:.1f}"
+        du = "-" if r["chattering_v"] is None else f"{r['chattering_v']:.4f}"
+        print(f"{vals} {rm:>9} {mx:>8} {sat:>6} {du:>7}  {r['diverged']}")
+    how = "vectorised" if recs and recs[0]["batched"] else "one by one (not batched)"
+    print(f"{len(recs)} runs of {base.kind} on {args.plant}, {how}, best first")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(recs, fh, indent=1)
+    return 0
+
+
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from .experiments import format_robustness, robustness_study
+
+    cfg = controller_from_args(args)
+    recs = robustness_study(cfg, duration_s=args.duration, seed=args.seed)
+    print(f"controller {cfg.kind}{' (' + args.preset + ')' if args.preset else ''}, design "
+          "model Table I, on variants of the twin")  # fmt: skip
+    print(format_robustness(recs))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(recs, fh, indent=1, default=_json_default)
+    return 0
+
+
+def _cmd_ablation(args: argparse.Namespace) -> int:
+    from .experiments import ablation_study, format_ablation
+
+    recs = ablation_study(seed=args.seed)
+    print(format_ablation(recs))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(recs, fh, indent=1, default=_json_default)
     return 0
 
 
@@ -260,16 +422,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common_run_args(p, plants)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0, help="deg [0, 90]")
     p.add_argument("--duration", type=bounded_float(0.0, 3600.0, lo_open=True), default=30.0)
-    p.add_argument("--k-sw", type=bounded_float(0.0, lo_open=True), default=None)
-    p.add_argument("--alpha", type=bounded_float(0.0, 1.0, True, True), default=None)
-    p.add_argument("--phi", type=bounded_float(0.0, lo_open=True), default=None)
-    p.add_argument("--boundary-layer", type=bounded_float(0.0, lo_open=True), default=None)
+    _add_controller_args(p)
     p.add_argument("--out", required=True, help="trace CSV path")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("table3", help="the paper's Table III grid beside the paper's numbers")
     p.add_argument("--plant", choices=plants, default="arx")
-    p.add_argument("--mode", choices=("paper", "safe"), default="paper")
+    p.add_argument(
+        "--mode", choices=("paper", "safe"), default=None, help="Table II's gains in this mode"
+    )
+    p.add_argument(
+        "--preset",
+        choices=_presets(),
+        default=None,
+        help="run this named controller on the 12 signal x load cells instead",
+    )
     p.add_argument(
         "--duration",
         type=bounded_float(0.0, 3600.0, lo_open=True),
@@ -308,16 +475,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.set_defaults(func=_cmd_trend)
 
-    p = sub.add_parser("sweep", help="a vectorised gain grid, best first")
+    p = sub.add_parser("sweep", help="a gain grid over any controller's fields, best first")
     _add_common_run_args(p, plants)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0)
-    p.add_argument("--k-sw", type=grid, required=True, help="LO:HI:N")
-    p.add_argument("--alpha", type=grid, required=True, help="LO:HI:N")
-    p.add_argument("--phi", type=grid, default=None, help="LO:HI:N (ASMC)")
+    _add_controller_args(p, grids=True)
     p.add_argument("--duration", type=bounded_float(0.0, 3600.0, lo_open=True), required=True)
     p.add_argument("--top", type=bounded_int(1, 1_000_000), default=10, help="rows to print")
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser(
+        "robustness",
+        help="one controller, design model unchanged, on twins with noise, dead time, gain, load",
+    )
+    _add_controller_args(p)
+    p.add_argument(
+        "--duration", type=bounded_float(0.0, 3600.0, lo_open=True), default=None, help="s/cell"
+    )
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=_cmd_robustness)
+
+    p = sub.add_parser("ablation", help="the hardware ASMC with one part removed at a time")
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=_cmd_ablation)
 
     p = sub.add_parser("identify", help="least-squares ARX model from a plant or a trace CSV")
     src = p.add_mutually_exclusive_group(required=True)

@@ -41,6 +41,21 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
             "argument --k-sw: k_sw must be in (0, 90] deg",
         ),
         (["nonsense"], "invalid choice"),
+        (
+            ["simulate", "--lam", "3", "--out", "x.csv"],
+            "argument --lam: lam must be a field of type 'asmc'",
+        ),
+        (
+            ["simulate", "--preset", "hardware", "--lam", "300", "--out", "x.csv"],
+            "argument --lam: lam must be in (0, 200] rad/s",
+        ),
+        (
+            ["simulate", "--preset", "hardware", "--controller", "smc", "--out", "x.csv"],
+            "argument --controller: preset 'hardware' is a 'asmc_hw' controller",
+        ),
+        (["table3", "--preset", "hardware", "--mode", "safe"], "argument --preset"),
+        (["table3", "--preset", "nope"], "argument --preset: invalid choice"),
+        (["sweep", "--preset", "hardware", "--duration", "1"], "at least one field as a grid"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args: list[str], needle: str, tmp_path: Path) -> None:
@@ -142,3 +157,39 @@ def test_trend_refuses_a_bad_duration_in_one_line() -> None:
     assert proc.returncode == 2
     err = proc.stderr.strip()
     assert "--duration" in err and "\n" not in err and "Traceback" not in err
+
+
+def test_table3_preset_runs_the_12_cells_beside_the_papers_asmc(tmp_path: Path) -> None:
+    js = tmp_path / "t3.json"
+    proc = run_cli(
+        "table3", "--plant", "arx", "--preset", "hardware", "--duration", "6", "--json", str(js)
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "controller=hardware (asmc_hw)" in proc.stdout and "worst: ratio" in proc.stdout
+    recs = json.loads(js.read_text())
+    assert len(recs) == 12
+    from pam_control.experiments import PAPER_TABLE3
+
+    for r in recs:
+        assert r["controller"] == "asmc_hw" and r["preset"] == "hardware"
+        assert (
+            r["paper_rmse_deg"] == PAPER_TABLE3[(r["signal"], r["freq_hz"], r["load_kg"], "asmc")]
+        )
+        assert r["settings"]["type"] == "asmc_hw"
+        assert r["saturated_fraction"] <= 0.01 and r["chattering_v"] <= 0.05
+
+
+def test_simulate_preset_and_sweep_over_a_new_kinds_field(tmp_path: Path) -> None:
+    out = tmp_path / "t.csv"
+    proc = run_cli("simulate", "--preset", "baseline", "--duration", "2", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "pid2dof (baseline)" in proc.stdout and "reversals/s" in proc.stdout
+    js = tmp_path / "s.json"
+    proc = run_cli(
+        "sweep", "--preset", "hardware", "--lam", "8:12:2", "--duration", "3", "--json", str(js)
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "not batched" in proc.stdout
+    recs = json.loads(js.read_text())
+    assert sorted(r["lam"] for r in recs) == [8.0, 12.0]
+    assert all(r["type"] == "asmc_hw" and r["batched"] is False for r in recs)

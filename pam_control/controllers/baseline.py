@@ -3,8 +3,8 @@
 What a control engineer would try first, so users can compare any law against it::
 
     u_ff = (r'' + 2 zeta wn r' + wn^2 r) / (K wn^2)           the design model's lumped inverse
-    u_pid = kp e + ki sum(e) Ts - kd y_f'                     e = r - y; derivative on the
-                                                              measurement, filtered (tau_d)
+    u_pid = kp e + ki sum(e) Ts + kd e_f'                     e = r - y; the derivative of e
+                                                              through a first-order filter (tau_d)
     u = clip(slew(u_ff + u_pid))
 
 The feedforward is read ``delay_ticks`` ahead and half a tick into the hold interval, like the
@@ -31,7 +31,7 @@ __all__ = ["PID_PARAMS", "PidConfig", "TwoDofPID"]
 PID_PARAMS: tuple[Param, ...] = (
     Param("kp", 0.1, "proportional gain", "V/deg", lo=0.0, hi=10.0),
     Param("ki", 0.5, "integral gain", "V/(deg s)", lo=0.0, hi=100.0),
-    Param("kd", 0.005, "derivative gain (on the measurement)", "V s/deg", lo=0.0, hi=1.0),
+    Param("kd", 0.002, "derivative gain (on the error, filtered)", "V s/deg", lo=0.0, hi=1.0),
     Param("tau_d", 0.02, "derivative filter time constant", "s", lo=0.0, hi=1.0, lo_open=True),
     Param(
         "delay_ticks",
@@ -66,7 +66,7 @@ class PidConfig(ConfigBase):
     kind: Literal["pid2dof"] = "pid2dof"
     kp: float = 0.1
     ki: float = 0.5
-    kd: float = 0.005
+    kd: float = 0.002
     tau_d: float = 0.02
     delay_ticks: int = 4
     slew_v_per_s: float | None = 20.0
@@ -88,8 +88,8 @@ class TwoDofPID:
         "_c",
         "_cfg",
         "_model",
+        "_e_prev",
         "_started",
-        "_y_prev",
         "e",
         "p_hat",
         "s",
@@ -155,7 +155,7 @@ class TwoDofPID:
         starts at the measured angle (bumpless start).
         """
         self._started = False
-        self._y_prev = 0.0
+        self._e_prev = 0.0
         self.e = self.p_hat = 0.0
         self.s = math.nan
         self.u_ff = self.u_d = 0.0
@@ -180,7 +180,7 @@ class TwoDofPID:
         at = ref.at
         if not self._started:
             self._started = True
-            self._y_prev = y_k
+            self._e_prev = at(0.0) - y_k
             # Bumpless: the integrator holds what the feedforward does not explain of u_prev.
             self.u_i = self.u - (wn2 * y_k) * inv_kw2
         inv2 = 0.5 / Ts
@@ -193,8 +193,8 @@ class TwoDofPID:
         elif u_ff < -u_max:
             u_ff = -u_max
         e = at(0.0) - y_k
-        # Filtered derivative of the measurement: u_d tracks -kd dy/dt through a first-order lag.
-        u_d = a_d * self.u_d - (1.0 - a_d) * kd * (y_k - self._y_prev) / Ts
+        # Filtered derivative of the error: u_d tracks kd de/dt through a first-order lag.
+        u_d = a_d * self.u_d + (1.0 - a_d) * kd * (e - self._e_prev) / Ts
         u_i = self.u_i
         u_raw = u_ff + kp * e + u_i + u_d
         u_prev = self.u
@@ -211,7 +211,7 @@ class TwoDofPID:
         di = ki_ts * e
         if not ((u != u_raw) and ((di > 0.0) == (u_raw > u))):
             u_i += di
-        self._y_prev = y_k
+        self._e_prev = e
         self.u_i = u_i
         self.u_d = u_d
         self.u_ff = u_ff

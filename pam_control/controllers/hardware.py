@@ -268,6 +268,16 @@ class HardwareASMC:
         "u_raw",
     )
 
+    #: Ablation switches (class attributes, so a study subclasses instead of a setting nobody
+    #: should turn off on a rig): feedforward weight and its shift into the hold interval
+    #: (ticks), weight of d_hat in the law, the observer replaced by the raw reading and a
+    #: backward difference (``_RAW``), and the observer fed the unlimited u_raw (``_AW`` False).
+    _FF_GAIN: ClassVar[float] = 1.0
+    _FF_SHIFT: ClassVar[float] = 0.5
+    _DIST_GAIN: ClassVar[float] = 1.0
+    _RAW: ClassVar[bool] = False
+    _AW: ClassVar[bool] = True
+
     def __init__(self, config: HardwareConfig | None = None, model: ArxModel = PAPER_MODEL) -> None:
         self._buf: list[float] = []
         self._cfg = config if config is not None else HardwareConfig()
@@ -336,6 +346,7 @@ class HardwareASMC:
             float(c.lam), float(c.k_s), float(c.eta), 1.0 / float(c.boundary_layer),
             (float(c.slew_v_per_s) * self._model.Ts) if c.slew_v_per_s is not None else math.inf,
             float(c.u_max), self._model.Ts, d.K,
+            self._FF_GAIN, self._FF_SHIFT, self._DIST_GAIN,
         )  # fmt: skip
 
     @staticmethod
@@ -377,21 +388,26 @@ class HardwareASMC:
     def update(self, y_k: float, ref: RefWindow) -> float:
         """One tick; returns the applied command u_k (V)."""
         (p00, p01, p10, p11, g0, g1, l0, l1, l2, inv_kw2, c1, wn2,
-         lam, k_s, eta, inv_bl, slew, u_max, Ts, K) = self._a  # fmt: skip
+         lam, k_s, eta, inv_bl, slew, u_max, Ts, K, ff_w, ff_h, d_w) = self._a  # fmt: skip
         buf = self._buf
         u_prev = self.u
         if not self._started:
             self._started = True
-            th, om, d = y_k, 0.0, y_k / K - u_prev
+            th, om, d = y_k, 0.0, (0.0 if self._RAW else y_k / K - u_prev)
+        elif self._RAW:
+            th, om, d = self.theta_hat, self.omega_hat, self.d_hat
+            om = (y_k - th) / Ts
+            th = y_k
         else:
             # Time update with the command that acted over the last tick: u_{k-1-delay}.
             th, om, d = self.theta_hat, self.omega_hat, self.d_hat
             v = buf[0] + d
             th, om = p00 * th + p01 * om + g0 * v, p10 * th + p11 * om + g1 * v
-        inn = y_k - th
-        th += l0 * inn
-        om += l1 * inn
-        d += l2 * inn
+        if not self._RAW:
+            inn = y_k - th
+            th += l0 * inn
+            om += l1 * inn
+            d += l2 * inn
         self.theta_hat, self.omega_hat, self.d_hat = th, om, d
         # Predict to the tick the new command will act on, with the commands in flight.
         n = len(buf)
@@ -404,12 +420,12 @@ class HardwareASMC:
         r0 = at(D)
         rd = (at(D + 1.0) - at(D - 1.0)) * inv2
         # Feedforward at the middle of the hold interval.
-        rc = at(D + 0.5)
-        rcp = at(D + 1.5)
-        rcm = at(D - 0.5)
+        rc = at(D + ff_h)
+        rcp = at(D + ff_h + 1.0)
+        rcm = at(D + ff_h - 1.0)
         rcd = (rcp - rcm) * inv2
         rcdd = (rcp - 2.0 * rc + rcm) / (Ts * Ts)
-        u_ff = (rcdd + c1 * rcd + wn2 * rc) * inv_kw2
+        u_ff = ff_w * (rcdd + c1 * rcd + wn2 * rc) * inv_kw2
         if u_ff > u_max:
             u_ff = u_max
         elif u_ff < -u_max:
@@ -420,7 +436,7 @@ class HardwareASMC:
         sw = sigma * inv_bl
         sw = 1.0 if sw > 1.0 else (-1.0 if sw < -1.0 else sw)
         u_fb = (-wn2 * e + (lam - c1) * de + k_s * sigma + eta * sw) * inv_kw2
-        u_raw = u_ff + u_fb - d
+        u_raw = u_ff + u_fb - d_w * d
         u = u_raw
         if u - u_prev > slew:
             u = u_prev + slew
@@ -430,7 +446,7 @@ class HardwareASMC:
             u = u_max
         elif u < -u_max:
             u = -u_max
-        buf.append(u)
+        buf.append(u if self._AW else u_raw)
         del buf[0]
         self.e = ref.at(0.0) - y_k
         self.s = sigma
