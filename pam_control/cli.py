@@ -363,12 +363,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         + f" {'rmse_deg':>9} {'max|e|':>8} {'sat %':>6} {'|du| V':>7}  diverged"
     )
     for r in recs[: args.top]:
-        vals = "".join(f"{r[n]:>10.4g}" for n in names)
+        row = "".join(f"{r[n]:>10.4g}" for n in names)
         rm = "nan" if r["rmse_deg"] is None else f"{r['rmse_deg']:.3f}"
         mx = "nan" if r["max_abs_e_deg"] is None else f"{r['max_abs_e_deg']:.3f}"
         sat = "-" if r["saturated_fraction"] is None else f"{100 * r['saturated_fraction']:.1f}"
         du = "-" if r["chattering_v"] is None else f"{r['chattering_v']:.4f}"
-        print(f"{vals} {rm:>9} {mx:>8} {sat:>6} {du:>7}  {r['diverged']}")
+        print(f"{row} {rm:>9} {mx:>8} {sat:>6} {du:>7}  {r['diverged']}")
     how = "vectorised" if recs and recs[0]["batched"] else "one by one (not batched)"
     print(f"{len(recs)} runs of {base.kind} on {args.plant}, {how}, best first")
     if args.json:

@@ -87,8 +87,8 @@ class TwoDofPID:
     __slots__ = (
         "_c",
         "_cfg",
-        "_model",
         "_e_prev",
+        "_model",
         "_started",
         "e",
         "p_hat",
