@@ -2,6 +2,10 @@
 
 Usage: ``uv run python benchmarks/bench_core.py [--grid 10] [--duration 40]``
 
+Every controller kind of the registry is timed: its ``update`` (the protocol's tick, with the
+reference preview; goal 5 us) and the whole tick on the ARX plant. Kinds the batch runner does
+not vectorise are timed running one by one, as ``sweep`` runs them.
+
 Prints figures; asserts nothing about time. The baseline for the sweep is the plain per-tick
 Python path (``simulate`` with ``ArxPlant`` and ``SlidingModeController``, floats, one run after
 the other) over exactly the same runs, measured in the same process; the two results are
@@ -17,7 +21,13 @@ import timeit
 
 import numpy as np
 
-from pam_control.controllers import ControllerConfig, SlidingModeController
+from pam_control.controllers import (
+    KINDS,
+    ControllerConfig,
+    RefWindow,
+    SlidingModeController,
+    make_controller,
+)
 from pam_control.loop import tick
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
@@ -42,6 +52,39 @@ def bench_step(n: int = 1_000_000) -> None:
     n2 = n // 5
     t = min(timeit.repeat(one, number=n2, repeat=3)) / n2
     print(f"tick (read -> step -> write, ARX plant, Sample record): {t * 1e9:8.0f} ns")
+
+
+def bench_kinds(n: int = 200_000) -> None:
+    """``update`` and the whole tick of every kind (its default settings; asmc/smc safe mode)."""
+    ref = Reference("pure_sine", 20.0, 0.5)
+    print("per kind (goal: update <= 5 us):")
+    for kind, spec in KINDS.items():
+        cfg = spec.default_config()
+        if kind in ("asmc", "smc"):
+            cfg = cfg.with_changes(mode="safe", boundary_layer=0.5)
+        c = make_controller(cfg)
+        kk = [0]
+
+        def upd(c: object = c, kk: list[int] = kk) -> None:
+            k = kk[0]
+            c.update(0.01 * (k % 100), RefWindow(ref, k, 0.005))  # type: ignore[attr-defined]
+            kk[0] = k + 1
+
+        t_u = min(timeit.repeat(upd, number=n, repeat=3)) / n
+        plant = ArxPlant(noise_std_deg=0.05, seed=0)
+        c2 = make_controller(cfg)
+        k2 = [0]
+
+        def one(c2: object = c2, k2: list[int] = k2, plant: ArxPlant = plant) -> None:
+            tick(k2[0], plant, c2, ref)  # type: ignore[arg-type]
+            k2[0] += 1
+
+        t_t = min(timeit.repeat(one, number=n // 2, repeat=3)) / (n // 2)
+        how = "batched (vectorised)" if spec.batched else "not batched: one by one"
+        print(
+            f"  {kind:<8} update {t_u * 1e6:6.2f} us   tick {t_t * 1e6:6.2f} us   "
+            f"({1 / t_t / 1e3:6.1f} k ticks/s one run; sweep: {how})"
+        )
 
 
 def bench_sweep(grid: int, duration: float) -> None:
@@ -83,6 +126,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}")
     bench_step()
+    bench_kinds()
     bench_sweep(args.grid, args.duration)
 
 
