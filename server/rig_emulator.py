@@ -15,8 +15,10 @@ without hardware. It behaves as ``docs/rig-protocol.md`` asks hardware to behave
   controller is talking to it, commands from any other address are refused.
 * Fault injection: ``drop`` (probability per datagram, each direction), ``delay_ms`` (one-way
   latency, each direction), ``garbage`` (probability per tick of an extra malformed datagram),
-  and pause / resume (the link goes silent both ways, like a pulled cable; the plant keeps
-  running and the command timeout fires).
+  pause / resume (the link goes silent both ways, like a pulled cable; the plant keeps
+  running and the command timeout fires), :meth:`RigEmulator.inject_status` (status bits such as
+  SENSOR_FAULT on the next N measurements, as a rig holds a fault bit) and
+  :meth:`RigEmulator.send_stray` (one extra measurement with a corrupt sequence number).
 
 Emulator-only control datagrams (``PAMX`` + a JSON object, accepted from loopback only) pause,
 resume, query status and change the fault settings at run time; real hardware need not know them.
@@ -49,7 +51,9 @@ from pam_control.rigproto import (
     STATUS_CMD_TIMEOUT,
     STATUS_EMULATED,
     STATUS_HOLDING,
+    STATUS_HW_ESTOP,
     STATUS_OVERRUN,
+    STATUS_SENSOR_FAULT,
     VERSION,
     Command,
     PacketError,
@@ -63,6 +67,8 @@ __all__ = ["CONTROL_MAGIC", "RigEmulator", "control_request"]
 
 #: Magic of the emulator-only control datagram (``PAMX`` + UTF-8 JSON object).
 CONTROL_MAGIC = b"PAMX"
+#: Status bits :meth:`RigEmulator.inject_status` may set, by name.
+INJECTABLE_STATUS = {"sensor_fault": STATUS_SENSOR_FAULT, "hw_estop": STATUS_HW_ESTOP}
 
 _Addr = tuple[Any, ...]
 
@@ -146,6 +152,9 @@ class RigEmulator:
         self._safe = True  # no command yet: holding at P0
         self._paused = False
         self._overrun_flag = False
+        self._inject_bits = 0  # status bits OR-ed into the next _inject_left measurements
+        self._inject_left = 0
+        self._strays: list[int] = []  # seq offsets of extra measurements for the next tick
         self._u = 0.0
         self._theta = math.nan  # not read here: a read may draw sensor noise, shifting its sequence
         self.stats: dict[str, int] = dict.fromkeys(
@@ -165,6 +174,7 @@ class RigEmulator:
                 "meas_sent",
                 "meas_dropped",
                 "garbage_sent",
+                "strays_sent",
                 "send_errors",
                 "safe_entries",
                 "control_rx",
@@ -212,6 +222,50 @@ class RigEmulator:
             if self._paused:
                 self._paused = False
                 self._log("resumed")
+
+    def inject_status(self, bits: int, packets: int) -> None:
+        """Set status ``bits`` in the next ``packets`` measurements (a rig's fault, held).
+
+        Parameters
+        ----------
+        bits : int
+            Any of SENSOR_FAULT (0x04) and HW_ESTOP (0x08).
+        packets : int
+            How many measurements carry them, in [1, 10000] (the protocol asks a rig to hold a
+            fault bit for at least 3).
+
+        Raises
+        ------
+        ValueError
+            Naming the argument and its allowed values.
+        """
+        allowed = STATUS_SENSOR_FAULT | STATUS_HW_ESTOP
+        if isinstance(bits, bool) or not isinstance(bits, int) or not bits or bits & ~allowed:
+            raise ValueError(f"bits must be sensor_fault and/or hw_estop (got {bits!r})")
+        if isinstance(packets, bool) or not isinstance(packets, int) or not 1 <= packets <= 10000:
+            raise ValueError(f"packets must be an integer in [1, 10000] (got {packets!r})")
+        with self._lock:
+            self._inject_bits = bits
+            self._inject_left = packets
+
+    def send_stray(self, offset: int) -> None:
+        """At the next tick, send one extra measurement whose seq is the genuine one + ``offset``.
+
+        It carries the genuine packet's theta and status and goes out right after it: a
+        datagram with a corrupt sequence number, which must not derail the server's sequence.
+        The emulator's own sequence is not changed.
+
+        Raises
+        ------
+        ValueError
+            If ``offset`` is not a non-zero integer with ``|offset| < 2**31``.
+        """
+        ok = isinstance(offset, int) and not isinstance(offset, bool)
+        if not ok or offset == 0 or abs(offset) >= 2**31:
+            msg = f"offset must be a non-zero integer, |offset| < 2**31 (got {offset!r})"
+            raise ValueError(msg)
+        with self._lock:
+            self._strays.append(offset)
 
     def status(self) -> dict[str, Any]:
         """State, counters and fault settings (JSON-ready)."""
@@ -290,6 +344,9 @@ class RigEmulator:
             if self._overrun_flag:
                 status |= STATUS_OVERRUN
                 self._overrun_flag = False
+            if self._inject_left > 0:
+                status |= self._inject_bits
+                self._inject_left -= 1
             self._meas_seq = (self._meas_seq + 1) % SEQ_MOD
             if cmd is None:
                 echo, age = 0, ECHO_AGE_NONE
@@ -306,6 +363,11 @@ class RigEmulator:
                 self.stats["meas_dropped"] += 1
             else:
                 out.append((pkt, peer))
+            for off in self._strays:
+                seq = (self._meas_seq + off) % SEQ_MOD
+                out.append((encode_measurement(seq, echo, age, t_us, theta, status), peer))
+                self.stats["strays_sent"] += 1
+            self._strays.clear()
             delay_ns = round(self.delay_ms * 1e6)
             if delay_ns > 0:
                 for p, a in out:
@@ -404,9 +466,22 @@ class RigEmulator:
             elif op == "reset":
                 with self._lock:
                     self.plant.reset()  # back to rest: for repeatable experiments
+            elif op == "fault":
+                names = req.get("bits")
+                if not isinstance(names, list) or not all(
+                    isinstance(n, str) and n in INJECTABLE_STATUS for n in names
+                ):
+                    raise ValueError(f"bits must be a list of {sorted(INJECTABLE_STATUS)}")
+                bits = 0
+                for n in names:
+                    bits |= INJECTABLE_STATUS[n]
+                self.inject_status(bits, req.get("packets", 3))
+            elif op == "stray":
+                self.send_stray(req.get("offset"))  # type: ignore[arg-type]
             elif op != "status":
                 raise ValueError(
-                    f"op must be pause, resume, set, load, reset or status (got {op!r})"
+                    "op must be pause, resume, set, load, reset, fault, stray or status "
+                    f"(got {op!r})"
                 )
             reply = {"ok": True, "status": self.status()}
         except (ValueError, TypeError, UnicodeDecodeError) as exc:
@@ -538,9 +613,11 @@ def control_request(
     ----------
     address : (host, port)
         The emulator.
-    op : {"pause", "resume", "status", "set", "load", "reset"}
+    op : {"pause", "resume", "status", "set", "load", "reset", "fault", "stray"}
         What to do; ``set`` takes ``drop``, ``delay_ms``, ``garbage``, ``timeout_ms``; ``load``
-        takes ``kg``; ``reset`` puts the simulated plant back at rest (its initial state).
+        takes ``kg``; ``reset`` puts the simulated plant back at rest (its initial state);
+        ``fault`` takes ``bits`` (a list of ``"sensor_fault"``, ``"hw_estop"``) and ``packets``
+        (default 3); ``stray`` takes ``offset`` (see :meth:`RigEmulator.send_stray`).
     timeout_s : float
         How long to wait for the reply (s).
 

@@ -9,11 +9,24 @@ Per tick the live loop calls ``read()`` then ``write(u)`` (or ``hold()``):
 * ``read()`` drains the non-blocking socket and returns the freshest valid theta. Duplicate,
   out-of-order, stale (implausibly far behind or ahead) and malformed datagrams are dropped and
   counted; several fresh ones in one drain keep the newest (the older ones were late for their
-  tick). With nothing fresh it returns the previous theta and the measurement ages by one tick.
+  tick), but the fault bits of every one of them count. With nothing fresh it returns the
+  previous theta and the measurement ages by one tick.
+* Sequence rule: a measurement up to :data:`JUMP_WINDOW` (50) ahead of the newest is fresh at
+  once. One further ahead, or further behind than the 64-packet out-of-order window, is
+  *implausible*: it is dropped (``stale``) and the old sequence goes on being accepted, unless
+  :data:`JUMP_CONFIRM` (3) implausible packets in a row, each up to 50 ahead of the one before,
+  agree on a new sequence; the third of them is then accepted and becomes the new baseline
+  (``resyncs``). One stray datagram with a corrupt seq therefore costs nothing, and a rig whose
+  counter really jumped (or restarted) is followed after two ticks. After more than
+  ``watchdog_ticks`` ticks of silence the next valid measurement is a new baseline at once.
 * ``write(u)`` sends a command with the valve voltages of eq. (2); ``hold()`` sends the safe state.
 * ``fault`` is None while healthy and a reason once no fresh measurement has arrived for more than
   ``watchdog_ticks`` ticks, or the rig reports a fault bit; the server's guarded tick holds and
   raises an alarm on it, and a start is possible again once ``fault`` is None.
+* ``arm(running)``: the watchdog (and the rig's CMD_TIMEOUT bit) counts as a fault only while
+  armed, i.e. while a run is in progress, so an idle server that stalls (start-up, a collection)
+  does not trip itself. Armed from construction: a caller that never disarms gets a watchdog that
+  is always on.
 
 Nothing here blocks or raises into the loop: socket errors are counted, never propagated.
 """
@@ -31,6 +44,7 @@ from pam_control.plants.base import check_load
 from pam_control.rigproto import (
     CMD_HOLD,
     ECHO_AGE_NONE,
+    STATUS_CMD_TIMEOUT,
     STATUS_FAULT_MASK,
     PacketError,
     decode_measurement,
@@ -43,6 +57,8 @@ from pam_control.valves import U0_V, valve_voltages
 
 __all__ = [
     "DEFAULT_WATCHDOG_TICKS",
+    "JUMP_CONFIRM",
+    "JUMP_WINDOW",
     "PHASE_TARGET_MS",
     "UdpPlant",
     "parse_rig_address",
@@ -58,8 +74,12 @@ _MAX_DRAIN = 256
 # Out-of-order window (sequence numbers) over which duplicates are told from late arrivals.
 _WINDOW = 64
 _WINDOW_MASK = (1 << _WINDOW) - 1
-# A forward jump larger than this (5 s of ticks) without an outage is not believed.
-_MAX_JUMP = 1000
+#: A measurement at most this far ahead of the newest one is fresh at once (up to 49 lost).
+JUMP_WINDOW = 50
+#: Implausible measurements in a row that must agree before their sequence is taken as the new one.
+JUMP_CONFIRM = 3
+# What _classify says of a measurement's sequence number.
+_FRESH, _FILLED, _DROPPED = 0, 1, 2
 # Command send times kept for round-trip matching (a power of two).
 _SENT_RING = 256
 # Round-trip samples kept for the percentiles (about 5 s at 200 Hz).
@@ -158,11 +178,16 @@ class UdpPlant:
 
         # Link state.
         self._theta = math.nan
-        self._status = 0
+        self._status = 0  # status byte of the newest measurement
+        self._fault_bits = 0  # fault bits of every measurement of the last drain with a new one
         self._last_seq: int | None = None
         self._seen = 0  # bit i: sequence number last_seq - i has arrived
         self._age_ticks = 0
-        self._down = False  # the watchdog has fired and no fresh measurement came since
+        self._armed = True  # the watchdog counts (a run is in progress)
+        self._down = False  # the watchdog has fired while armed; no fresh measurement came since
+        self._cand_seq: int | None = None  # the newest of a run of implausible measurements
+        self._cand_n = 0  # how many in a row agree with it
+        self._rebase_next = False  # the next valid measurement is a new baseline
         self._rig_t_us = 0
         self._last_rx_ns = 0
         # Command state.
@@ -186,6 +211,7 @@ class UdpPlant:
         self.send_errors = 0
         self.stale_reads = 0
         self.outages = 0
+        self.resyncs = 0
 
     # -- Plant protocol ------------------------------------------------------------------------
 
@@ -213,6 +239,9 @@ class UdpPlant:
         """
         fresh = None
         fresh_t = 0
+        bits = 0  # fault bits of every measurement taken in this drain, superseded ones too
+        # After silence past the watchdog the first valid measurement is a new baseline.
+        self._rebase_next = self._down or self._age_ticks > self.watchdog_ticks
         sock = self._sock
         for _ in range(_MAX_DRAIN):
             try:
@@ -240,8 +269,12 @@ class UdpPlant:
                 self.malformed += 1
                 continue
             self.received += 1
-            if not self._accept(m.seq):
+            verdict = self._classify(m.seq)
+            if verdict == _DROPPED:
                 continue
+            bits |= m.status & STATUS_FAULT_MASK
+            if verdict == _FILLED:
+                continue  # a late one of the current sequence: its fault bits count, not theta
             if fresh is not None:
                 self.late += 1  # superseded unread: it missed the tick it was meant for
             fresh = m
@@ -259,16 +292,19 @@ class UdpPlant:
             self._age_n += 1
             self._theta = fresh.theta_deg
             self._status = fresh.status
+            self._fault_bits = bits
             self._rig_t_us = fresh.t_us
             self._last_rx_ns = fresh_t
             self._age_ticks = 0
             self._down = False
         else:
+            self._fault_bits |= bits
             self._age_ticks += 1
             if self._last_seq is not None:
                 self.stale_reads += 1
             if (
-                self._age_ticks > self.watchdog_ticks
+                self._armed
+                and self._age_ticks > self.watchdog_ticks
                 and not self._down
                 and self._last_seq is not None
             ):
@@ -290,6 +326,35 @@ class UdpPlant:
 
     # -- link health ---------------------------------------------------------------------------
 
+    def arm(self, running: bool) -> str | None:
+        """Arm the watchdog while a run is in progress, disarm it while the server holds.
+
+        Armed, more than ``watchdog_ticks`` ticks without a fresh measurement are a fault (an
+        outage, counted once) and so is the rig's CMD_TIMEOUT bit. Disarmed, neither is: an idle
+        server that stalls for a moment (start-up, a garbage collection) and the rig that holds
+        on its own meanwhile are both in the safe state already. SENSOR_FAULT, HW_ESTOP, a
+        non-finite theta and an outage that began while armed stay faults either way. The
+        watchdog is armed from construction.
+
+        Parameters
+        ----------
+        running : bool
+            True from just before a run starts (so a start on a dead link is refused) to the
+            tick it ends; False otherwise.
+
+        Returns
+        -------
+        str or None
+            :attr:`fault` as it stands once the change is made.
+        """
+        self._armed = bool(running)
+        return self.fault
+
+    @property
+    def armed(self) -> bool:
+        """True while the watchdog counts (see :meth:`arm`)."""
+        return self._armed
+
     @property
     def fault(self) -> str | None:
         """None while the link is healthy, else why not (for the server's guarded tick).
@@ -297,16 +362,19 @@ class UdpPlant:
         The reason text stays the same for as long as the condition lasts, so a caller that
         raises an alarm when the reason changes raises one per outage, not one per tick.
         """
-        if self._age_ticks > self.watchdog_ticks:
+        return self._link_fault(self._armed)
+
+    def _link_fault(self, armed: bool) -> str | None:
+        if self._age_ticks > self.watchdog_ticks and (armed or self._down):
             limit = f"{self.watchdog_ticks} ticks ({self.watchdog_ticks * self.Ts * 1e3:g} ms)"
             if self._last_seq is None:
                 return f"no measurement from the rig at {self.rig} for more than {limit}"
             return f"rig link stale: no fresh measurement for more than {limit}"
         if self._last_seq is None:
             return None  # the first ticks after start-up: the rig has not had time to answer
-        if self._status & STATUS_FAULT_MASK:
-            names = status_names(self._status & STATUS_FAULT_MASK)
-            return f"rig reports {', '.join(names)}"
+        bits = self._fault_bits if armed else self._fault_bits & ~STATUS_CMD_TIMEOUT
+        if bits:
+            return f"rig reports {', '.join(status_names(bits))}"
         if not math.isfinite(self._theta):
             return f"rig reports a non-finite theta ({self._theta})"
         return None
@@ -336,18 +404,19 @@ class UdpPlant:
         -------
         dict
             Counters ``sent, received, lost, late, duplicate, out_of_order, stale, malformed,
-            rx_errors, send_errors, stale_reads, outages`` (cumulative); ``rtt_p50_ms``,
+            rx_errors, send_errors, stale_reads, outages, resyncs`` (cumulative); ``rtt_p50_ms``,
             ``rtt_p99_ms``, ``rtt_max_ms`` over the last 1024 round trips (None before any);
             ``age_ticks`` (ticks since the last fresh measurement); ``wait_p50_ms``,
             ``wait_p99_ms``: how long fresh measurements waited between arrival and the tick that
-            used them (the phase of the two clocks); ``healthy``, ``fault``,
+            used them (the phase of the two clocks); ``healthy``, ``fault``: the link's
+            condition as the armed watchdog sees it, also while disarmed; ``armed``;
             ``rig``, ``rig_status`` (names of the rig's status bits), ``watchdog_ticks``,
             ``rtt_clock`` (``"kernel"`` receive timestamps or ``"user"``).
         """
         n = min(self._rtt_n, _RTT_RING)
         rtts = sorted(self._rtt_ms[:n])
         ages = sorted(self._age_ms[: min(self._age_n, _RTT_RING)])
-        fault = self.fault
+        fault = self._link_fault(True)
         return {
             "sent": self.sent,
             "received": self.received,
@@ -361,6 +430,7 @@ class UdpPlant:
             "send_errors": self.send_errors,
             "stale_reads": self.stale_reads,
             "outages": self.outages,
+            "resyncs": self.resyncs,
             "rtt_p50_ms": _pct(rtts, 0.50),
             "rtt_p99_ms": _pct(rtts, 0.99),
             "rtt_max_ms": rtts[-1] if rtts else None,
@@ -369,6 +439,7 @@ class UdpPlant:
             "wait_p99_ms": _pct(ages, 0.99),
             "healthy": fault is None,
             "fault": fault,
+            "armed": self._armed,
             "rig": self.rig,
             "rig_status": status_names(self._status),
             "watchdog_ticks": self.watchdog_ticks,
@@ -383,33 +454,56 @@ class UdpPlant:
 
     # -- internals -----------------------------------------------------------------------------
 
-    def _accept(self, seq: int) -> bool:
-        """Classify a valid measurement's sequence number; True if it is the newest so far."""
+    def _classify(self, seq: int) -> int:
+        """Sort a valid measurement by its sequence number (and count it).
+
+        Returns ``_FRESH`` (the newest so far: use its theta), ``_FILLED`` (a late one of the
+        current sequence, not seen before) or ``_DROPPED`` (duplicate or implausible).
+        """
         last = self._last_seq
-        if last is None or self._down:
-            # First contact, or the link was down (the rig may have restarted): a new baseline.
-            self._last_seq = seq
-            self._seen = 1
-            return True
+        if last is None or self._rebase_next:
+            # First contact, or the first after silence past the watchdog (the rig may have
+            # restarted): a new baseline, whatever its seq.
+            self._rebase(seq)
+            return _FRESH
         d = seq_delta(seq, last)
-        if 0 < d <= _MAX_JUMP:
+        if 0 < d <= JUMP_WINDOW:
             self.lost += d - 1
             self._seen = ((self._seen << d) | 1) & _WINDOW_MASK
             self._last_seq = seq
-            return True
-        if d == 0:
-            self.duplicate += 1
-        elif -_WINDOW < d < 0:
+            self._cand_seq = None
+            return _FRESH
+        if -_WINDOW < d <= 0:
+            self._cand_seq = None  # the current sequence is alive: no run of implausible ones
             bit = 1 << -d
             if self._seen & bit:
                 self.duplicate += 1
-            else:
-                self._seen |= bit
-                self.out_of_order += 1
-                self.lost -= 1  # it was counted lost when the gap opened
+                return _DROPPED
+            self._seen |= bit
+            self.out_of_order += 1
+            self.lost -= 1  # it was counted lost when the gap opened
+            return _FILLED
+        # Implausible: far ahead, or behind the window. Believed only once JUMP_CONFIRM in a
+        # row agree with each other; until then the current sequence is kept.
+        cand = self._cand_seq
+        if cand is not None and 0 < seq_delta(seq, cand) <= JUMP_WINDOW:
+            self._cand_n += 1
         else:
-            self.stale += 1
-        return False
+            self._cand_n = 1
+        self._cand_seq = seq
+        if self._cand_n >= JUMP_CONFIRM:
+            self.resyncs += 1
+            self._rebase(seq)
+            return _FRESH
+        self.stale += 1
+        return _DROPPED
+
+    def _rebase(self, seq: int) -> None:
+        self._last_seq = seq
+        self._seen = 1
+        self._cand_seq = None
+        self._cand_n = 0
+        self._rebase_next = False
 
     def _send(self, flags: int, u1: float, u2: float) -> None:
         seq = seq_next(self._seq)
