@@ -76,6 +76,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from .app import create_app
     from .plants import PlantError, make_live_plant
+    from .security import guarded_http_protocol, redacting_log_config
 
     settings = _settings(args)
     if not settings.loopback and not settings.token:
@@ -102,8 +103,14 @@ def _serve(args: argparse.Namespace) -> int:
         port=settings.port,
         workers=1,
         log_level=settings.log_level,
+        log_config=redacting_log_config(),
         access_log=bool(args.access_log),
         ws_max_size=65536,
         timeout_graceful_shutdown=3,
+        # Limits (server/security.py): a request head must arrive in time, open connections are
+        # capped (a fast 503 beyond), idle kept-alive ones are closed, heads are bounded.
+        http=guarded_http_protocol(settings.http_header_timeout_s, settings.http_max_connections),
+        timeout_keep_alive=settings.http_keep_alive_s,
+        h11_max_incomplete_event_size=settings.http_max_header_bytes,
     )
     return 0

@@ -3,7 +3,9 @@
 FastAPI's default 422 body echoes the offending input; an ``inf`` or ``NaN`` in a request then
 fails to serialise and the client gets a 500. This handler writes its own body: ``message`` (one
 line: field, what is wrong, the allowed range) and ``detail`` (a list of ``loc``, ``field``,
-``msg``, ``type``, and ``input`` only when it is a finite JSON scalar).
+``msg``, ``type``, and ``input`` only when it is a finite JSON scalar). At most the first
+:data:`MAX_REPORTED_ERRORS` (20) errors are listed; ``omitted`` counts the rest (a body of a
+thousand bad fields gets a short reply, not a long one).
 """
 
 from __future__ import annotations
@@ -22,7 +24,10 @@ from pam_control.references import ReferenceError
 
 from .loop_service import CommandError
 
-__all__ = ["FieldError", "field_bounds", "install_error_handlers"]
+__all__ = ["MAX_REPORTED_ERRORS", "FieldError", "field_bounds", "install_error_handlers"]
+
+#: Validation errors listed in a 422 reply; the rest are only counted (``omitted``).
+MAX_REPORTED_ERRORS = 20
 
 
 class FieldError(ValueError):
@@ -105,7 +110,9 @@ def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         detail: list[dict[str, Any]] = []
         lines: list[str] = []
-        for err in exc.errors():
+        errors = exc.errors()
+        omitted = max(0, len(errors) - MAX_REPORTED_ERRORS)
+        for err in errors[:MAX_REPORTED_ERRORS]:
             loc = [p for p in err.get("loc", ()) if isinstance(p, str | int)]
             names = [p for p in loc if isinstance(p, str) and p not in ("body", "query", "path")]
             field = str(names[-1]) if names else (str(loc[0]) if loc else "request")
@@ -130,6 +137,11 @@ def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
                 line += f" (allowed: {bound})"
             lines.append(line)
         message = "; ".join(lines) if lines else "invalid request"
+        if omitted:
+            message += f"; and {omitted} more error{'s' if omitted > 1 else ''} not listed"
+            return JSONResponse(
+                {"message": message, "detail": detail, "omitted": omitted}, status_code=422
+            )
         return _error_response(422, message, detail)
 
     @app.exception_handler(FieldError)

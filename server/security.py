@@ -1,4 +1,6 @@
-"""Who may talk to the rig: bearer token, Host check, and Origin check (an ASGI middleware).
+"""Who may talk to the rig, and how much they may ask: an ASGI middleware and an HTTP protocol.
+
+:class:`SecurityMiddleware` (in front of the app, HTTP and WebSocket):
 
 - **Token** (``settings.token``): ``/api/*``, ``/metrics`` and ``/ws`` need
   ``Authorization: Bearer <token>`` or ``?token=<token>`` (browsers cannot set headers on a
@@ -12,21 +14,69 @@
   server's own (``http(s)://`` + an accepted ``Host``) or listed in ``allowed_origins``;
   otherwise 403. A request without ``Origin`` (a script) is let in, behind the token. No CORS
   headers are sent, so other sites cannot read the API either.
+- **Cross-site reads**: a GET or HEAD of ``/api/*`` or ``/metrics`` whose ``Origin`` is not the
+  server's own, or that a browser marks ``Sec-Fetch-Site: cross-site`` / ``same-site`` (another
+  origin) without an accepted ``Origin``, gets 403: the same rule as the WebSocket's, so no
+  other page can pull data in with ``<script src>`` or ``<img>`` either. Scripts send neither
+  header and stay allowed; the dashboard's own fetches are ``same-origin``.
+- **Framing**: every HTTP response carries ``Content-Security-Policy: frame-ancestors 'none'``
+  and ``X-Frame-Options: DENY`` (no clickjacking of the e-stop), unhandled errors' 500 included.
+- **Request bodies**: at most ``http_max_body_bytes`` (64 KB; a route that needs more gets a
+  larger cap in ``body_limits``). A ``Content-Length`` above it is refused with 413 before a
+  byte of the body is read; a chunked body is counted as it streams and refused with 413 as
+  soon as it passes the cap. A body not complete within ``http_body_timeout_s`` gets 408. Both
+  close the connection. The body is read here, before the app sees it.
+
+:func:`guarded_http_protocol` makes the uvicorn HTTP/1.1 protocol (h11) that ``pam-control
+serve`` runs, adding what uvicorn lacks: a **request-head timeout** (uvicorn arms its keep-alive
+timer only after a first response, so a client trickling its headers a byte at a time, or
+sending nothing, holds a connection forever) and a **connection cap** answered with a fast 503
+(``Retry-After: 1``) carrying the headers above.
+
+:class:`TokenRedactor` is a logging filter that rewrites ``token=VALUE`` and ``Authorization`` /
+``Bearer`` credentials in log records to ``***`` (uvicorn's access log prints every query
+string); ``serve`` installs it on every handler through uvicorn's log config
+(:func:`redacting_log_config`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import copy
 import hmac
 import json
+import logging
+import re
+from collections.abc import Callable, Mapping
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 from .settings import Settings, is_loopback_host
 
-__all__ = ["SecurityMiddleware"]
+__all__ = [
+    "BODY_LIMITS",
+    "FRAME_HEADERS",
+    "SecurityMiddleware",
+    "TokenRedactor",
+    "guarded_http_protocol",
+    "redact",
+    "redacting_log_config",
+]
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 _LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+
+#: Sent on every HTTP response: the pages must not be framed by another site (clickjacking).
+FRAME_HEADERS: tuple[tuple[bytes, bytes], ...] = (
+    (b"content-security-policy", b"frame-ancestors 'none'"),
+    (b"x-frame-options", b"DENY"),
+)
+_FRAME_NAMES = frozenset(name for name, _ in FRAME_HEADERS)
+
+#: Request-body caps (bytes) for paths that need more than ``http_max_body_bytes``. No route
+#: does today (the largest body, ``PUT /api/model``, is well under 1 KB); an upload route would
+#: add its path here.
+BODY_LIMITS: dict[str, int] = {}
 
 
 def _hostname(host_header: str) -> str:
@@ -44,18 +94,37 @@ def _norm_origin(origin: str) -> str:
     return origin.strip().rstrip("/").lower()
 
 
+def _json_reply(
+    status: int, message: str, extra_headers: list[tuple[bytes, bytes]] | None = None, **fields: Any
+) -> tuple[list[tuple[bytes, bytes]], bytes]:
+    body = json.dumps({"message": message, "detail": message, **fields}).encode()
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        *FRAME_HEADERS,
+        *(extra_headers or []),
+    ]
+    return headers, body
+
+
 class SecurityMiddleware:
-    """Token, Host and Origin checks in front of the app (HTTP and WebSocket).
+    """Token, Host, Origin and cross-site checks, framing headers and body limits.
 
     Parameters
     ----------
     app : ASGI app
         The wrapped application.
     settings : Settings
-        ``token``, ``host``, ``allowed_hosts``, ``allowed_origins``.
+        ``token``, ``host``, ``allowed_hosts``, ``allowed_origins``, ``http_max_body_bytes``,
+        ``http_body_timeout_s``.
+    body_limits : mapping of str to int, optional
+        Path -> body cap (bytes) for the paths that need more than the default; defaults to
+        :data:`BODY_LIMITS`.
     """
 
-    def __init__(self, app: Any, settings: Settings) -> None:
+    def __init__(
+        self, app: Any, settings: Settings, body_limits: Mapping[str, int] | None = None
+    ) -> None:
         self.app = app
         self.token = settings.token.encode() if settings.token else None
         self.allowed_origins = {_norm_origin(o) for o in settings.allowed_origins}
@@ -69,6 +138,9 @@ class SecurityMiddleware:
             if name:
                 hosts.add(name)
         self.allowed_hosts = hosts
+        self.max_body_bytes = int(settings.http_max_body_bytes)
+        self.body_timeout_s = float(settings.http_body_timeout_s)
+        self.body_limits = dict(BODY_LIMITS if body_limits is None else body_limits)
 
     # -- checks --------------------------------------------------------------------------------
     def host_ok(self, host_header: str | None) -> bool:
@@ -101,6 +173,26 @@ class SecurityMiddleware:
             return any(hmac.compare_digest(v.encode(), self.token) for v in vals)
         return False
 
+    def cross_site_read(self, headers: dict[str, str]) -> str | None:
+        """Why a data GET/HEAD is refused as cross-site, or None if it is not.
+
+        An ``Origin`` that is accepted lets it in; any other ``Origin`` refuses it; without one,
+        ``Sec-Fetch-Site: cross-site`` or ``same-site`` (another origin of the same site)
+        refuses it. Neither header (a script, curl): let in.
+        """
+        origin = headers.get("origin")
+        host = headers.get("host")
+        if origin is not None:
+            return None if self.origin_ok(origin, host) else f"origin {origin!r} not allowed"
+        site = headers.get("sec-fetch-site", "").strip().lower()
+        if site in ("cross-site", "same-site"):
+            return f"a {site} read of this path is not allowed"
+        return None
+
+    def body_limit(self, path: str) -> int:
+        """The request-body cap (bytes) for ``path``."""
+        return self.body_limits.get(path, self.max_body_bytes)
+
     # -- ASGI ----------------------------------------------------------------------------------
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         kind = scope["type"]
@@ -110,28 +202,133 @@ class SecurityMiddleware:
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
         host = headers.get("host")
         path: str = scope.get("path", "")
+        method: str = scope.get("method", "GET")
+        has_body = kind == "http" and (
+            "transfer-encoding" in headers or headers.get("content-length", "0").strip() != "0"
+        )
         if not self.host_ok(host):
-            await self._deny(scope, send, 403, f"host {host!r} not allowed")
+            await self._deny(scope, send, 403, f"host {host!r} not allowed", has_body)
             return
         protected = kind == "websocket" or path.startswith("/api") or path == "/metrics"
         if protected and not self.token_ok(headers, scope.get("query_string", b"")):
-            await self._deny(scope, send, 401, "missing or wrong bearer token")
+            await self._deny(scope, send, 401, "missing or wrong bearer token", has_body)
             return
         origin = headers.get("origin")
-        needs_origin = kind == "websocket" or scope.get("method", "GET") not in _SAFE_METHODS
+        needs_origin = kind == "websocket" or method not in _SAFE_METHODS
         if origin is not None and needs_origin and not self.origin_ok(origin, host):
-            await self._deny(scope, send, 403, f"origin {origin!r} not allowed")
+            await self._deny(scope, send, 403, f"origin {origin!r} not allowed", has_body)
             return
-        await self.app(scope, receive, send)
+        if kind == "websocket":
+            await self.app(scope, receive, send)
+            return
+        if protected and method in ("GET", "HEAD"):
+            why = self.cross_site_read(headers)
+            if why is not None:
+                await self._deny(scope, send, 403, why, has_body)
+                return
+        if has_body:
+            replay = await self._read_body(scope, headers, receive, send)
+            if replay is None:
+                return  # answered (413 / 408) or the client has gone
+            receive = replay
+        await self._run_app(scope, receive, send)
 
-    async def _deny(self, scope: dict[str, Any], send: Any, status: int, message: str) -> None:
-        body = json.dumps({"message": message, "detail": message}).encode()
-        headers = [
-            (b"content-type", b"application/json"),
-            (b"content-length", str(len(body)).encode()),
-        ]
+    async def _run_app(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        started = False
+
+        async def send_framed(message: dict[str, Any]) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+                hdrs = [h for h in message.get("headers", []) if h[0].lower() not in _FRAME_NAMES]
+                message = {**message, "headers": [*hdrs, *FRAME_HEADERS]}
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_framed)
+        except Exception:
+            if not started:  # answer the 500 here, with the framing headers; then let it be logged
+                hdrs, body = _json_reply(500, "internal server error")
+                await send({"type": "http.response.start", "status": 500, "headers": hdrs})
+                await send({"type": "http.response.body", "body": body})
+            raise
+
+    async def _read_body(
+        self, scope: dict[str, Any], headers: dict[str, str], receive: Any, send: Any
+    ) -> Callable[[], Any] | None:
+        """Read the whole body within its cap and deadline; a ``receive`` that replays it.
+
+        Returns None when the request has been answered here (413, 408) or the client left.
+        """
+        path: str = scope.get("path", "")
+        cap = self.body_limit(path)
+        declared = headers.get("content-length")
+        if declared is not None and "transfer-encoding" not in headers:
+            try:
+                n = int(declared)
+            except ValueError:
+                n = -1
+            if n > cap:
+                await self._too_large(send, path, cap)
+                return None
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.body_timeout_s
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            remaining = deadline - loop.time()
+            try:
+                if remaining <= 0.0:
+                    raise TimeoutError
+                message = await asyncio.wait_for(receive(), remaining)
+            except TimeoutError:
+                msg = f"request body not received within {self.body_timeout_s:g} s"
+                hdrs, body = _json_reply(
+                    408, msg, [(b"connection", b"close")], limit_s=self.body_timeout_s
+                )
+                await send({"type": "http.response.start", "status": 408, "headers": hdrs})
+                await send({"type": "http.response.body", "body": body})
+                return None
+            if message["type"] != "http.request":
+                return None  # http.disconnect: nobody to answer
+            chunk = message.get("body", b"")
+            total += len(chunk)
+            if total > cap:
+                await self._too_large(send, path, cap)
+                return None
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        pending: dict[str, Any] | None = {
+            "type": "http.request",
+            "body": b"".join(chunks),
+            "more_body": False,
+        }
+
+        async def replay() -> Any:
+            nonlocal pending
+            if pending is not None:
+                message, pending = pending, None
+                return message
+            return await receive()
+
+        return replay
+
+    async def _too_large(self, send: Any, path: str, cap: int) -> None:
+        msg = f"request body larger than {cap} bytes (the limit for {path})"
+        hdrs, body = _json_reply(413, msg, [(b"connection", b"close")], limit_bytes=cap)
+        await send({"type": "http.response.start", "status": 413, "headers": hdrs})
+        await send({"type": "http.response.body", "body": body})
+
+    async def _deny(
+        self, scope: dict[str, Any], send: Any, status: int, message: str, close: bool = False
+    ) -> None:
+        extra: list[tuple[bytes, bytes]] = []
         if status == 401:
-            headers.append((b"www-authenticate", b'Bearer realm="pam-control"'))
+            extra.append((b"www-authenticate", b'Bearer realm="pam-control"'))
+        if close:  # a body is on its way that nobody will read: do not wait for it
+            extra.append((b"connection", b"close"))
+        headers, body = _json_reply(status, message, extra)
         if scope["type"] == "http":
             await send({"type": "http.response.start", "status": status, "headers": headers})
             await send({"type": "http.response.body", "body": body})
@@ -143,3 +340,172 @@ class SecurityMiddleware:
             await send({"type": "websocket.http.response.body", "body": body})
         else:  # no denial-response extension: a close before accept (the server answers 403)
             await send({"type": "websocket.close", "code": 1008})
+
+
+# -- the HTTP protocol -------------------------------------------------------------------------
+class _ConnectionCap:
+    """ASGI wrapper of one connection's requests: a 503 while too many connections are open."""
+
+    def __init__(self, app: Any, connections: set[Any], max_connections: int) -> None:
+        self.app = app
+        self.connections = connections
+        self.max_connections = max_connections
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http" and len(self.connections) > self.max_connections:
+            msg = f"too many connections (the limit is {self.max_connections}); try again"
+            extra = [(b"retry-after", b"1"), (b"connection", b"close")]
+            hdrs, body = _json_reply(503, msg, extra, limit_connections=self.max_connections)
+            await send({"type": "http.response.start", "status": 503, "headers": hdrs})
+            await send({"type": "http.response.body", "body": body})
+            return
+        await self.app(scope, receive, send)
+
+
+def guarded_http_protocol(header_timeout_s: float, max_connections: int | None) -> type[Any]:
+    """uvicorn's h11 HTTP/1.1 protocol with a request-head timeout and a connection cap.
+
+    Parameters
+    ----------
+    header_timeout_s : float
+        A request head (request line and headers) must be complete this long (s) after the
+        connection opens, or after the first byte of the next request on a kept-alive
+        connection; otherwise the connection is closed (with a 408 if part of a head came).
+        Idle kept-alive connections are closed by uvicorn's ``timeout_keep_alive`` as before.
+    max_connections : int or None
+        While more connections than this are open (HTTP and WebSocket), a request gets a 503
+        with ``Retry-After: 1`` and ``Connection: close`` as soon as its head is read. None:
+        no cap.
+
+    Returns
+    -------
+    type
+        A subclass of ``uvicorn.protocols.http.h11_impl.H11Protocol`` for uvicorn's ``http=``.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    timeout = float(header_timeout_s)
+    cap = max_connections
+
+    class GuardedH11Protocol(H11Protocol):
+        """H11Protocol + a request-head deadline + a connection cap (see the factory)."""
+
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self._head_timer: asyncio.TimerHandle | None = None
+            if cap is not None:
+                self.limit_concurrency = None  # the cap below replaces uvicorn's check
+                self.app = _ConnectionCap(self.app, self.connections, cap)
+
+        def connection_made(self, transport: Any) -> None:
+            super().connection_made(transport)
+            self._arm_head_timer()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel_head_timer()
+            super().connection_lost(exc)
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+                if self._head_timer is None and self.timeout_keep_alive_task is None:
+                    self._arm_head_timer()  # the first bytes of the next request's head
+            else:
+                self._cancel_head_timer()  # a head is complete (or the connection switched)
+
+        def on_response_complete(self) -> None:
+            self._cancel_head_timer()
+            super().on_response_complete()
+
+        def _arm_head_timer(self) -> None:
+            self._cancel_head_timer()
+            self._head_timer = self.loop.call_later(timeout, self._head_timed_out)
+
+        def _cancel_head_timer(self) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _head_timed_out(self) -> None:
+            self._head_timer = None
+            if self.transport.is_closing() or self.conn.their_state is not h11.IDLE:
+                return
+            partial = bool(self.conn.trailing_data[0])
+            if partial:
+                msg = f"request head not received within {timeout:g} s"
+                hdrs, body = _json_reply(408, msg, [(b"connection", b"close")], limit_s=timeout)
+                head = b"HTTP/1.1 408 Request Timeout\r\n" + b"".join(
+                    k + b": " + v + b"\r\n" for k, v in hdrs
+                )
+                self.transport.write(head + b"\r\n" + body)
+            self.transport.close()
+
+    return GuardedH11Protocol
+
+
+# -- log redaction -----------------------------------------------------------------------------
+_TOKEN_RE = re.compile(r"(?i)(token=)[^&\s\"'#;,]+")
+_AUTH_RE = re.compile(r"(?i)(authorization[\"']?\s*[:=]\s*[\"']?)(bearer\s+|basic\s+)?[^\s\"',;]+")
+_BEARER_RE = re.compile(r"(?i)\b(bearer\s+)(?!\*\*\*)[A-Za-z0-9._~+/=-]+")
+
+
+def redact(text: str) -> str:
+    """``text`` with ``token=VALUE``, ``Authorization: ...`` and ``Bearer VALUE`` as ``***``."""
+    if not any(k in text.lower() for k in ("token", "authorization", "bearer")):
+        return text
+    text = _TOKEN_RE.sub(r"\1***", text)
+    text = _AUTH_RE.sub(lambda m: m.group(1) + (m.group(2) or "") + "***", text)
+    return _BEARER_RE.sub(r"\1***", text)
+
+
+class TokenRedactor(logging.Filter):
+    """A logging filter that redacts credentials (see :func:`redact`) in every record.
+
+    The message and each string argument are rewritten in place (uvicorn's access formatter
+    unpacks its five arguments, so they stay five); the record is never dropped.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """Redact ``record`` in place; always True (the record is kept)."""
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        args = record.args
+        if isinstance(args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in args)
+        elif isinstance(args, Mapping):
+            record.args = {k: redact(v) if isinstance(v, str) else v for k, v in args.items()}
+        return True
+
+
+def redacting_log_config(base: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """uvicorn's log config with :class:`TokenRedactor` on every handler, and our loggers.
+
+    Parameters
+    ----------
+    base : mapping, optional
+        A ``logging.config.dictConfig`` dict; defaults to uvicorn's ``LOGGING_CONFIG``.
+
+    Returns
+    -------
+    dict
+        A copy with a ``redact_tokens`` filter on each handler and the ``pam_control`` logger
+        (warnings and up, as before) writing through uvicorn's ``default`` handler.
+    """
+    if base is None:
+        from uvicorn.config import LOGGING_CONFIG
+
+        base = LOGGING_CONFIG
+    cfg = copy.deepcopy(dict(base))
+    cfg.setdefault("filters", {})["redact_tokens"] = {"()": TokenRedactor}
+    for handler in cfg.get("handlers", {}).values():
+        names = list(handler.get("filters", []))
+        if "redact_tokens" not in names:
+            names.append("redact_tokens")
+        handler["filters"] = names
+    loggers = cfg.setdefault("loggers", {})
+    if "default" in cfg.get("handlers", {}):
+        loggers.setdefault(
+            "pam_control", {"handlers": ["default"], "level": "WARNING", "propagate": False}
+        )
+    return cfg

@@ -59,6 +59,38 @@ class Settings(BaseSettings):
         default_factory=list, description="extra Host names accepted besides loopback and host"
     )
 
+    # -- HTTP limits (server/security.py; docs/server.md "Web-side limits") ---------------------
+    http_max_body_bytes: int = Field(
+        default=65536,
+        ge=1024,
+        le=64 * 1024 * 1024,
+        description="request bodies larger than this (bytes) get 413 before they are read",
+    )
+    http_body_timeout_s: float = Field(
+        default=10.0, gt=0.0, le=600.0, description="a request body must arrive within this (s)"
+    )
+    http_header_timeout_s: float = Field(
+        default=10.0,
+        gt=0.0,
+        le=600.0,
+        description="a request head must arrive within this (s) of the connection or its 1st byte",
+    )
+    http_keep_alive_s: int = Field(
+        default=5, ge=1, le=600, description="idle kept-alive connections are closed after this (s)"
+    )
+    http_max_connections: int = Field(
+        default=100,
+        ge=2,
+        le=100_000,
+        description="open connections (HTTP + WebSocket) beyond which requests get a fast 503",
+    )
+    http_max_header_bytes: int = Field(
+        default=16384,
+        ge=1024,
+        le=1024 * 1024,
+        description="a request head larger than this (bytes) gets 400",
+    )
+
     # -- plant and control ---------------------------------------------------------------------
     plant: Literal["twin", "twin-itv", "arx", "udp"] = Field(
         default="twin", description="which plant to drive"

@@ -492,9 +492,9 @@ def test_cross_site_writes_and_rebinding_are_refused(app_client: AppClient) -> N
     assert r.status_code == 403 and "origin" in r.json()["message"]
     assert app_client.service.state == "stopped"
     assert c.post("/api/start", headers={"Origin": "http://testserver"}).status_code == 200
-    # a foreign page may GET (the browser will not let it read the answer: no CORS headers)
+    # a foreign page may not GET data either (tests/test_web_limits.py has the whole rule)
     r = c.get("/api/status", headers={"Origin": "http://evil.example"})
-    assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+    assert r.status_code == 403 and "access-control-allow-origin" not in r.headers
     # DNS rebinding: the page's own name resolved to 127.0.0.1
     r = c.post(
         "/api/estop", headers={"Host": "evil.example:8000", "Origin": "http://evil.example:8000"}
