@@ -16,11 +16,16 @@ WORKDIR /src/web
 COPY web/package.json web/package-lock.json ./
 # The same files and stamp as hatch_build.py makes (VENDOR_FILES, and the lock's SHA-256), so
 # the Python stage's build hook finds web/vendor/ current and needs no Node.
-RUN npm ci --no-audit --no-fund --loglevel=error \
- && mkdir -p vendor \
- && cp node_modules/uplot/dist/uPlot.esm.js node_modules/uplot/dist/uPlot.min.css \
-       node_modules/uplot/LICENSE vendor/ \
- && sha256sum package-lock.json | cut -d ' ' -f 1 > vendor/.stamp
+RUN npm ci --omit=peer --ignore-scripts --no-audit --no-fund --loglevel=error \
+ && mkdir -p vendor && cd node_modules \
+ && cp uplot/dist/uPlot.esm.js uplot/dist/uPlot.min.css uplot/LICENSE ../vendor/ \
+ && cp swagger-ui-dist/swagger-ui-bundle.js swagger-ui-dist/swagger-ui.css \
+       swagger-ui-dist/favicon-32x32.png swagger-ui-dist/swagger-ui-bundle.js.LICENSE.txt ../vendor/ \
+ && cp swagger-ui-dist/LICENSE ../vendor/swagger-ui.LICENSE \
+ && cp swagger-ui-dist/NOTICE ../vendor/swagger-ui.NOTICE \
+ && cp redoc/bundles/redoc.standalone.js redoc/bundles/redoc.standalone.js.LICENSE.txt ../vendor/ \
+ && cp redoc/LICENSE ../vendor/redoc.LICENSE \
+ && cd .. && sha256sum package-lock.json | cut -d ' ' -f 1 > vendor/.stamp
 
 # ---- stage 2: build the wheel (the hook puts the page into it as server/web/)
 FROM python:3.12-slim AS build

@@ -35,6 +35,7 @@ from .hub import Hub
 from .loop_service import LoopService
 from .plants import make_live_plant
 from .routers import ROUTERS
+from .routers.docs import router as docs_router
 from .schemas import ControllerIn, LoadIn, ReferenceIn
 from .security import SecurityMiddleware
 from .settings import Settings
@@ -174,11 +175,14 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         description="Live control of a pneumatic-muscle joint: a 200 Hz ASMC/SMC loop, REST for "
         "gains, reference and load, and a WebSocket stream (/ws). See docs/server.md.",
         lifespan=lifespan,
+        docs_url=None,  # /docs and /redoc: server/routers/docs.py, from web/vendor/, no CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     install_error_handlers(app, field_bounds([ControllerIn, ReferenceIn, LoadIn]))
     for r in ROUTERS:
         app.include_router(r)
+    app.include_router(docs_router)
     for mod in extras:
         extra_router: APIRouter | None = getattr(mod, "router", None)
         if extra_router is not None:

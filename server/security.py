@@ -21,6 +21,7 @@
   header and stay allowed; the dashboard's own fetches are ``same-origin``.
 - **Framing**: every HTTP response carries ``Content-Security-Policy: frame-ancestors 'none'``
   and ``X-Frame-Options: DENY`` (no clickjacking of the e-stop), unhandled errors' 500 included.
+  A route that sets its own CSP keeps it, with ``frame-ancestors 'none'`` added if missing.
 - **Request bodies**: at most ``http_max_body_bytes`` (64 KB; a route that needs more gets a
   larger cap in ``body_limits``). A ``Content-Length`` above it is refused with 413 before a
   byte of the body is read; a chunked body is counted as it streams and refused with 413 as
@@ -92,6 +93,23 @@ def _hostname(host_header: str) -> str:
 
 def _norm_origin(origin: str) -> str:
     return origin.strip().rstrip("/").lower()
+
+
+def _with_frame_headers(headers: Any) -> list[tuple[bytes, bytes]]:
+    """``headers`` with :data:`FRAME_HEADERS`: a route's own CSP is kept, with frame-ancestors."""
+    out: list[tuple[bytes, bytes]] = []
+    csp_seen = False
+    for name, value in headers:
+        low = name.lower()
+        if low == b"content-security-policy" and not csp_seen:
+            csp_seen = True
+            if b"frame-ancestors" not in value.lower():
+                value = value.rstrip(b"; ") + b"; frame-ancestors 'none'"
+            out.append((name, value))
+        elif low not in _FRAME_NAMES:
+            out.append((name, value))
+    out.extend(h for h in FRAME_HEADERS if not (csp_seen and h[0] == b"content-security-policy"))
+    return out
 
 
 def _json_reply(
@@ -240,8 +258,7 @@ class SecurityMiddleware:
             nonlocal started
             if message["type"] == "http.response.start":
                 started = True
-                hdrs = [h for h in message.get("headers", []) if h[0].lower() not in _FRAME_NAMES]
-                message = {**message, "headers": [*hdrs, *FRAME_HEADERS]}
+                message = {**message, "headers": _with_frame_headers(message.get("headers", []))}
             await send(message)
 
         try:

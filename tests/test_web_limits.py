@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import select
 import socket
 import time
@@ -26,7 +27,7 @@ from typing import Any
 
 import httpx
 import pytest
-from conftest import AppClient, LiveServer
+from conftest import ROOT, AppClient, LiveServer
 from websockets.sync.client import connect
 
 from server.errors import MAX_REPORTED_ERRORS
@@ -488,3 +489,106 @@ def test_live_tokens_never_reach_the_log(live_server_factory: Callable[..., Live
     assert [ln for ln in log.splitlines() if token in ln] == [
         ln for ln in log.splitlines() if ln.startswith("pam-control: open http")
     ]
+
+
+# -- the API docs, from this server only -----------------------------------------------------------
+def test_docs_pages_load_only_local_assets(app_client_factory: Callable[..., AppClient]) -> None:
+    c = app_client_factory().client
+    for path, assets in (
+        ("/docs", ["/vendor/swagger-ui-bundle.js", "/vendor/swagger-ui.css"]),
+        ("/redoc", ["/vendor/redoc.standalone.js"]),
+    ):
+        r = c.get(path)
+        assert r.status_code == 200, r.text
+        assert "http://" not in r.text and "https://" not in r.text and "//cdn" not in r.text
+        for a in [*assets, "/vendor/favicon-32x32.png", "/openapi.json"]:
+            assert f'"{a}' in r.text or f"'{a}'" in r.text, (path, a)
+            if a.startswith("/vendor/"):
+                assert c.get(a).status_code == 200, a
+        csp = r.headers["content-security-policy"]
+        assert "default-src 'self'" in csp and csp.endswith("frame-ancestors 'none'")
+        assert r.headers["x-frame-options"] == "DENY"
+    assert '"validatorUrl": null' in c.get("/docs").text  # no badge fetched from outside
+    assert c.get("/docs/oauth2-redirect").status_code == 200
+    assert "/docs" not in c.get("/openapi.json").json()["paths"]
+
+
+def test_docs_without_built_assets_say_so(
+    app_client_factory: Callable[..., AppClient], tmp_path: Any
+) -> None:
+    web = tmp_path / "web"
+    web.mkdir()
+    (web / "index.html").write_text("<!doctype html><title>dash</title>")
+    c = app_client_factory(web_dir=web).client
+    for path in ("/docs", "/redoc"):
+        r = c.get(path)
+        assert r.status_code == 503 and "not built" in r.text and "uv sync" in r.text
+
+
+def test_docs_render_in_a_browser_without_any_outside_request(limited: LiveServer) -> None:
+    """Chromium loads /docs and /redoc: both UIs render, and nothing is fetched from elsewhere.
+
+    ReDoc 2's sidebar credit is an <img> of an outside URL; the docs pages' CSP blocks it in the
+    browser (it never goes on the network), which is the one outside request allowed, as failed.
+    """
+    from conftest import CHROMIUM, CHROMIUM_ARGS
+
+    if not CHROMIUM.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI is set but Debian's Chromium is missing at {CHROMIUM}")
+        pytest.skip(f"needs Debian's Chromium at {CHROMIUM}")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    base = limited.base_url
+    launch = {"executable_path": str(CHROMIUM), "headless": True, "args": CHROMIUM_ARGS}
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(**launch)
+        try:
+            for path, rendered in (
+                ("/docs", "document.querySelectorAll('.opblock').length > 5"),
+                ("/redoc", "document.querySelectorAll('[data-section-id]').length > 5"),
+            ):
+                ctx = browser.new_context()
+                page = ctx.new_page()
+                done: list[str] = []
+                blocked: list[str] = []
+                errors: list[str] = []
+                page.on("requestfinished", lambda req, d=done: d.append(req.url))
+                page.on(
+                    "requestfailed",
+                    lambda req, b=blocked: b.append(f"{req.url} {req.failure}"),
+                )
+                page.on(
+                    "console", lambda m, e=errors: e.append(m.text) if m.type == "error" else None
+                )
+                page.on("pageerror", lambda exc, e=errors: e.append(str(exc)))
+                page.goto(base + path)
+                page.wait_for_function(f"() => {rendered}", timeout=30_000)
+                page.wait_for_load_state("networkidle")
+                local = (base + "/", "data:", "blob:")
+                assert [u for u in done if not u.startswith(local)] == [], path
+                assert any(u.endswith("/openapi.json") for u in done), done
+                assert all("BLOCKED_BY_CSP" in b or "csp" in b.lower() for b in blocked), blocked
+                others = [e for e in errors if "Content Security Policy" not in e]
+                assert others == [], (path, others)
+                ctx.close()
+        finally:
+            browser.close()
+
+
+def test_the_dockerfile_vendors_the_same_files_as_the_build_hook() -> None:
+    """The image's node stage must leave web/vendor/ as hatch_build.py would (or it rebuilds)."""
+    import ast
+
+    hook: dict[str, Any] = {}  # the hook's constants, read without importing hatchling
+    for node in ast.parse((ROOT / "hatch_build.py").read_text()).body:
+        name = getattr(getattr(node, "target", None), "id", None)
+        if isinstance(node, ast.AnnAssign) and name in ("VENDOR_FILES", "NPM_CI") and node.value:
+            hook[str(name)] = ast.literal_eval(node.value)
+    docker = (ROOT / "Dockerfile").read_text()
+    assert "npm ci --omit=peer --ignore-scripts" in docker
+    assert " ".join(hook["NPM_CI"][:3]) == "ci --omit=peer --ignore-scripts"
+    assert len(hook["VENDOR_FILES"]) >= 12
+    for src, dest in hook["VENDOR_FILES"]:
+        assert src in docker, src
+        if dest != src.rsplit("/", 1)[-1]:
+            assert f"../vendor/{dest}" in docker, dest
