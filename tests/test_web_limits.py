@@ -522,7 +522,7 @@ def test_docs_without_built_assets_say_so(
     c = app_client_factory(web_dir=web).client
     for path in ("/docs", "/redoc"):
         r = c.get(path)
-        assert r.status_code == 503 and "not built" in r.text and "uv sync" in r.text
+        assert r.status_code == 200 and "not built" in r.text and "uv sync" in r.text
 
 
 def test_docs_render_in_a_browser_without_any_outside_request(limited: LiveServer) -> None:

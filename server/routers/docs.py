@@ -6,7 +6,7 @@ into ``web/vendor/`` with uPlot: ``/vendor/swagger-ui-bundle.js``, ``/vendor/swa
 ``/vendor/redoc.standalone.js``, ``/vendor/favicon-32x32.png``. Swagger UI's online validator
 badge (a request to an outside host) is off, and each page carries a Content-Security-Policy that
 lets it load from this server only, so a stray outside URL would be blocked, not fetched. When
-the assets were never built the pages say so (503) instead of rendering blank.
+the assets were never built the pages say so instead of rendering blank.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def _missing(request: Request, *names: str) -> HTMLResponse | None:
         "(<code>uv sync</code>, which needs Node.js and npm) to fetch them. The API description "
         'itself is at <a href="openapi.json">openapi.json</a>.'
     )
-    return HTMLResponse(text, status_code=503)
+    return HTMLResponse(text)  # 200: the page is there, it says what is missing
 
 
 def _csp(resp: HTMLResponse) -> HTMLResponse:
