@@ -592,3 +592,63 @@ def test_the_dockerfile_vendors_the_same_files_as_the_build_hook() -> None:
         assert src in docker, src
         if dest != src.rsplit("/", 1)[-1]:
             assert f"../vendor/{dest}" in docker, dest
+
+
+# -- large replies off the event loop ------------------------------------------------------------
+def test_samples_json_is_the_same_values_as_before(app_client: AppClient) -> None:
+    """orjson's bytes parse to exactly what the former ``json.dumps`` reply held (NaN -> null)."""
+    from server.hub import samples_columns
+
+    app_client.step(30)  # stopped: s and p_hat are NaN on hold ticks
+    app_client.client.post("/api/start")
+    app_client.step(30)
+    r = app_client.client.get("/api/samples", params={"last": 50})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+    assert int(r.headers["content-length"]) == len(r.content)
+    hub = app_client.hub
+    samples = hub.last_samples(50)
+    old: dict[str, Any] = {"n": len(samples), **samples_columns(samples)}
+    old["events"] = hub.events_since(samples[0].k)
+    expected = json.loads(json.dumps(old, allow_nan=False, separators=(",", ":")))
+    got = json.loads(r.content)
+    assert got == expected
+    assert None in got["s"] and got["events"]  # the NaNs came out as null; the start event
+    assert all(isinstance(x, float) for x in got["theta"])
+
+
+def test_samples_are_encoded_in_a_worker_thread(
+    app_client: AppClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import threading
+
+    import server.routers.samples as mod
+
+    threads: list[int] = []
+    real = mod.encode_samples
+
+    def spy(*args: Any) -> bytes:
+        threads.append(threading.get_ident())
+        return real(*args)
+
+    monkeypatch.setattr(mod, "encode_samples", spy)
+    app_client.step(5)
+    assert app_client.client.get("/api/samples?last=5").status_code == 200
+
+    async def loop_thread() -> int:
+        return threading.get_ident()
+
+    portal = app_client.client.portal
+    assert portal is not None
+    assert threads and threads[0] != portal.call(loop_thread)
+
+
+def test_a_full_history_streams_in_pieces(app_client: AppClient) -> None:
+    from server.routers.samples import CHUNK_BYTES
+
+    app_client.step(12_000)  # 60 s of history
+    r = app_client.client.get("/api/samples", params={"last": 120_000})
+    assert r.status_code == 200
+    assert len(r.content) > 4 * CHUNK_BYTES
+    assert int(r.headers["content-length"]) == len(r.content)
+    d = json.loads(r.content)
+    assert d["n"] == 12_000 and len(d["k"]) == 12_000 and d["k"][-1] == 11_999
