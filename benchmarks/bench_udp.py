@@ -9,10 +9,13 @@ Prints figures; asserts nothing about time.
    difference).
 2. Per-tick plant cost: ``UdpPlant.read() + write()`` with one measurement waiting each tick
    (real loopback sockets), against ``ArxPlant.read() + write()``, in the same process.
-3. Live: ``pam-control rig --plant twin`` and ``pam-control serve --plant udp`` as processes, a
-   WebSocket client counting samples, one run of ``--seconds``: samples per second over the
-   WebSocket, ticks per second, the link's counters, round trip, phase-lock wait, the server's
-   lateness, the rig's own late wake-ups.
+3. Live: ``pam-control rig --plant twin --noise-deg 0`` and ``pam-control serve --plant udp`` as
+   processes, a WebSocket client collecting samples, one run of ``--seconds`` from rest on the
+   0.5 Hz, 20 deg sine: samples per second over the WebSocket, ticks per second, the tracking
+   RMSE over the wall-clock link against the baseline measured in the same run (the same law on
+   the noise-free twin directly, no network: ``simulate``), the link's counters, round trip,
+   phase-lock wait, the server's lateness, the rig's own late wake-ups. These are the figures
+   tests/test_udp_e2e.py used to assert and no longer does: a busy machine moves them.
 """
 
 from __future__ import annotations
@@ -34,8 +37,14 @@ import timeit
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from pam_control.controllers import ControllerConfig, SlidingModeController
+from pam_control.experiments import make_plant
 from pam_control.plants.arx import ArxPlant
+from pam_control.references import Reference
 from pam_control.rigproto import decode_measurement, encode_command, encode_measurement
+from pam_control.simulate import simulate
 from server.udp_plant import UdpPlant
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,6 +104,25 @@ def bench_tick(n: int = 20_000) -> None:
     rig.close()
 
 
+REF = {"kind": "pure_sine", "amplitude_deg": 20.0, "freq_hz": 0.5, "offset_deg": 0.0}
+STEADY_S = 0.5  # the RMSE is taken from here on (the start from rest excluded)
+
+
+def direct_rmse(config: dict[str, Any], n_ticks: int, steady_ticks: int) -> float:
+    """The baseline: the same law on the noise-free twin directly (no network), RMSE in deg."""
+    c = dict(config)
+    kind = c.pop("type", c.pop("kind", "asmc"))
+    fields = set(ControllerConfig.__dataclass_fields__)
+    ctrl = SlidingModeController(
+        ControllerConfig(kind=kind, **{k: v for k, v in c.items() if k in fields})
+    )
+    ref = Reference(REF["kind"], REF["amplitude_deg"], REF["freq_hz"], REF["offset_deg"])
+    plant = make_plant("twin", seed=0, noise_std_deg=0.0)
+    tr = simulate(plant, ctrl, ref, n_ticks * plant.Ts)
+    e = tr.columns["e"][steady_ticks:]
+    return float(np.sqrt(np.mean(e * e)))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -110,7 +138,7 @@ def bench_live(seconds: float, drop: float) -> None:
     py = [sys.executable, "-m", "pam_control.cli"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
     rig = subprocess.Popen(
-        [*py, "rig", "--plant", "twin", "--port", "0", "--drop", str(drop)],
+        [*py, "rig", "--plant", "twin", "--port", "0", "--drop", str(drop), "--noise-deg", "0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -143,22 +171,25 @@ def bench_live(seconds: float, drop: float) -> None:
                 raise RuntimeError("the server did not come up")
             time.sleep(0.05)
         http = httpx.Client(base_url=base, timeout=10)
-        http.put(
-            "/api/reference",
-            json={"kind": "pure_sine", "amplitude_deg": 20, "freq_hz": 0.5, "offset_deg": 0},
-        )
+        http.put("/api/reference", json=REF)
+        config = http.get("/api/controller").json()
         time.sleep(1.0)  # let the phase lock settle
+        control_request(("127.0.0.1", rig_port), "reset")  # the run starts from rest
         st0 = http.get("/api/status").json()
         rs0 = control_request(("127.0.0.1", rig_port), "status")["status"]
         n = 0
         alarms: list[str] = []
+        ks: list[int] = []
+        es: list[float | None] = []
         with connect(base.replace("http", "ws") + "/ws") as ws:
-            http.post("/api/start")
+            k_start = http.post("/api/start").json()["k"]
             t0 = time.monotonic()
             while time.monotonic() - t0 < seconds:
                 msg = json.loads(ws.recv(timeout=5))
                 if msg["type"] == "samples":
                     n += len(msg["k"])
+                    ks.extend(msg["k"])
+                    es.extend(msg["e"])
                 elif msg["type"] == "event" and msg.get("action") == "raise":
                     alarms.append(msg["reason"])
             elapsed = time.monotonic() - t0
@@ -180,9 +211,22 @@ def bench_live(seconds: float, drop: float) -> None:
     def d(key: str, a: dict[str, Any] = link, b: dict[str, Any] = st0["link"]) -> int:
         return int(a[key]) - int(b[key])
 
-    print(f"live, {seconds:g} s, rig --drop {drop:g}:")
+    k_arr = np.array(ks)
+    e_arr = np.array([np.nan if v is None else v for v in es], dtype=float)
+    steady = round(STEADY_S / 0.005)
+    sel = (k_arr >= k_start + steady) & np.isfinite(e_arr)
+    n_run = int(k_arr.max() - k_start + 1) if ks else 0
+    rmse_udp = float(np.sqrt(np.mean(e_arr[sel] ** 2))) if sel.any() else float("nan")
+    rmse_direct = direct_rmse(config, n_run, steady) if n_run > steady else float("nan")
+
+    print(f"live, {seconds:g} s, rig --drop {drop:g} --noise-deg 0:")
     print(f"  WebSocket samples     {n / elapsed:7.1f} /s  ({n} in {elapsed:.2f} s)")
     print(f"  server ticks          {ticks / elapsed:7.1f} /s  (k advanced {ticks})")
+    print(
+        f"  tracking RMSE         {rmse_udp:7.3f} deg over UDP  (baseline, the twin directly "
+        f"in this run: {rmse_direct:.3f} deg; ratio {rmse_udp / rmse_direct:.3f}; "
+        f"{int(sel.sum())} ticks from {STEADY_S:g} s)"
+    )
     print(
         f"  link                  sent {d('sent')}, received {d('received')}, lost {d('lost')}, "
         f"late {d('late')}, stale reads {d('stale_reads')}, malformed {d('malformed')}, "
