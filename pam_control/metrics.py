@@ -244,20 +244,22 @@ class CommandHealth:
 
     Notes
     -----
-    Amber from 5 % saturated, 0.1 V mean |du| per tick or 20 reversals per second; red from 25 %,
-    0.5 V or 60/s. A proportional regulator such as the ITV2030 follows a few volts per second
-    comfortably; a 100 Hz relay (every reversal, 1-2 V per tick) wears it out.
+    Amber from 5 % saturated, 0.1 V mean |du| per tick or 60 reversals per second; red from 25 %,
+    0.5 V or 120/s. A proportional regulator such as the ITV2030 follows a few volts per second
+    comfortably, and dither of a few tens of millivolts (the hardware preset reverses 10-35
+    times per second through the 10 mV dead band on the twin) moves its spool by less than its
+    own hysteresis; a 100 Hz relay (1-2 V per tick, every tick) wears it out.
     """
 
     AMBER: ClassVar[dict[str, float]] = {
         "saturated_fraction": 0.05,
         "mean_abs_du_v": 0.1,
-        "du_flips_per_s": 20.0,
+        "du_flips_per_s": 60.0,
     }
     RED: ClassVar[dict[str, float]] = {
         "saturated_fraction": 0.25,
         "mean_abs_du_v": 0.5,
-        "du_flips_per_s": 60.0,
+        "du_flips_per_s": 120.0,
     }
 
     __slots__ = (
