@@ -738,7 +738,10 @@ def robustness_study(
                 "max_chattering_v": max(r["chattering_v"] for r in recs),
                 "mean_flips_per_s": float(np.mean([r["du_sign_flips_per_s"] for r in recs])),
                 "diverged": any(r["diverged"] for r in recs),
-                "cells": {f"{r['signal']} {r['freq_hz']:g} Hz": r["rmse_deg"] for r in recs},
+                "cells": {
+                    f"{r['signal'].replace('_sine', '')} {r['freq_hz']:g} Hz": r["rmse_deg"]
+                    for r in recs
+                },
             }
         )
     return out
