@@ -32,8 +32,10 @@ from pam_control.references import Reference
 
 from .errors import field_bounds, install_error_handlers
 from .hub import Hub
+from .loop_api import install as install_loop_api
 from .loop_service import LoopService
 from .plants import make_live_plant
+from .remote import loop_process_enabled, start_loop_process
 from .routers import ROUTERS
 from .routers.docs import router as docs_router
 from .schemas import ControllerIn, LoadIn, ReferenceIn
@@ -64,8 +66,13 @@ def _optional_modules() -> list[Any]:
     return mods
 
 
-def build_service(settings: Settings, plant: Plant) -> LoopService:
-    """The loop service for ``plant`` with the settings' initial controller and limits."""
+def build_service(
+    settings: Settings, plant: Plant, *, service_cls: type[LoopService] = LoopService
+) -> LoopService:
+    """The loop service for ``plant`` with the settings' initial controller and limits.
+
+    ``service_cls`` is the class to make (the loop process passes its subclass).
+    """
     base = TABLE2_GAINS[settings.controller]
     bl = settings.boundary_layer_deg if settings.mode == "safe" else None
     config = ControllerConfig(
@@ -79,7 +86,7 @@ def build_service(settings: Settings, plant: Plant) -> LoopService:
     controller = SlidingModeController(config)
     reference = Reference("pure_sine", amplitude_deg=20.0, freq_hz=0.1)
     guard = Guard(theta_limit_deg=settings.theta_limit_deg, u_raw_limit_v=settings.u_raw_limit_v)
-    return LoopService(
+    return service_cls(
         plant,
         controller,
         reference,
@@ -119,10 +126,18 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
     settings = settings if settings is not None else Settings()
     extras = _optional_modules()
 
+    in_process = not loop_process_enabled(settings, plant)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        the_plant = plant if plant is not None else make_live_plant(settings)
-        service = build_service(settings, the_plant)
+        service: Any
+        the_plant: Plant | None
+        if in_process:
+            the_plant = plant if plant is not None else make_live_plant(settings)
+            service = build_service(settings, the_plant)
+        else:  # the loop process builds its own plant and service (server/remote.py)
+            the_plant = None
+            service = await start_loop_process(settings)
         hub = Hub(service, settings.ws_frame_hz, settings.ws_queue_s, settings.history_s)
         app.state.service = service
         app.state.hub = hub
@@ -167,6 +182,8 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
                         hub.disconnect(q)
         finally:
             sys.setswitchinterval(old_switch)
+            if not in_process:
+                await service.shutdown()  # idempotent; stops the loop process on a failed start
             await _call_optional(the_plant, "close")
 
     app = FastAPI(
@@ -183,6 +200,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
     for r in ROUTERS:
         app.include_router(r)
     app.include_router(docs_router)
+    install_loop_api(app)
     for mod in extras:
         extra_router: APIRouter | None = getattr(mod, "router", None)
         if extra_router is not None:

@@ -3,7 +3,8 @@
 Builds :class:`server.settings.Settings` from the ``PAM_`` environment, overrides what the command
 line gives, refuses a non-loopback bind without a token, makes the plant first (so a bad
 ``--plant`` / ``--rig`` is a one-line error, not a traceback from inside uvicorn), prints the URL
-and runs uvicorn with one worker (the loop and the hub live in one process).
+and runs uvicorn with one worker (the hub lives in it; the loop in its own process unless
+``PAM_LOOP_PROCESS=0`` or ``--timing asyncio``: docs/server.md).
 """
 
 from __future__ import annotations
@@ -72,10 +73,13 @@ def _settings(args: argparse.Namespace) -> Any:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    import inspect
+
     import uvicorn
 
     from .app import create_app
     from .plants import PlantError, make_live_plant
+    from .remote import loop_process_enabled
     from .security import guarded_http_protocol, redacting_log_config
 
     settings = _settings(args)
@@ -90,7 +94,14 @@ def _serve(args: argparse.Namespace) -> int:
         plant = make_live_plant(settings)
     except PlantError as exc:
         raise ArgError(str(exc)) from None
-    app = create_app(settings, plant=plant)
+    if loop_process_enabled(settings):
+        # The loop process builds its own plant from the settings: this one only checked them.
+        close = getattr(plant, "close", None)
+        if callable(close) and not inspect.iscoroutinefunction(close):
+            close()
+        app = create_app(settings)
+    else:
+        app = create_app(settings, plant=plant)
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
     url = f"http://{host}:{settings.port}/"
     mode = "SIMULATED" if getattr(plant, "simulated", True) else "REAL RIG"

@@ -24,6 +24,7 @@ from typing import Any, Protocol
 from pam_control.loop import TRACE_COLUMNS, Sample
 
 from .loop_service import LoopService
+from .loop_wire import LoopUnavailableError
 
 __all__ = ["ClientQueue", "Hub", "jsonable", "samples_columns"]
 
@@ -185,7 +186,10 @@ class Hub:
     def connect(self, hello_status: dict[str, Any] | None = None) -> ClientQueue:
         """Register a client; its queue starts with the ``hello`` message."""
         q = ClientQueue(self.queue_samples)
-        status = hello_status if hello_status is not None else self.status()
+        try:
+            status = hello_status if hello_status is not None else self.status()
+        except LoopUnavailableError as exc:  # the loop process is down: say so, and why
+            status = exc.body
         q.push_other(
             _dumps({"type": "hello", "server_time": time.time(), "status": jsonable(status)})
         )

@@ -40,6 +40,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel, continuous
 
 from .errors import FieldError
+from .loop_wire import LoopCall
 from .storage import Retention, RunStore, ServiceRecorder, _clean
 
 __all__ = [
@@ -648,7 +649,8 @@ async def _finish_identify(
                     k: v for k, v in m.items() if k not in ("a", "b", "Ts", "source")
                 }
         await svc.apply(
-            lambda s: s.emit(
+            LoopCall(
+                "emit",
                 "identify",
                 action="done",
                 run_id=run_id,
@@ -804,6 +806,11 @@ async def lifespan(app: Any) -> AsyncIterator[None]:
     """
     settings = app.state.settings
     service = app.state.service
+    remote_runs = getattr(service, "runs_context", None)
+    if callable(remote_runs):  # the loop process records the runs (server/remote.py)
+        app.state.runs = remote_runs()
+        yield
+        return
     loop = asyncio.get_running_loop()
 
     def on_alarm(message: str) -> None:

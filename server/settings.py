@@ -142,6 +142,29 @@ class Settings(BaseSettings):
         default=60.0, ge=1.0, le=3600.0, description="window of the lateness/compute percentiles"
     )
 
+    # -- the loop process (server/loop_process.py, server/remote.py; docs/server.md) ------------
+    loop_process: bool | None = Field(
+        default=None,
+        description="run the control loop in its own OS process; None: yes with timing=thread",
+    )
+    loop_clock: Literal["sleep", "spin"] = Field(
+        default="sleep",
+        description="loop process: sleep to each deadline (clock_nanosleep), or sleep to "
+        "loop_spin_us before it and spin",
+    )
+    loop_spin_us: float = Field(
+        default=500.0, ge=0.0, le=4000.0, description="loop_clock=spin: the spun part (us)"
+    )
+    loop_cpu: int | None = Field(
+        default=None, ge=0, le=4095, description="loop process: pin the timing thread to this CPU"
+    )
+    loop_start_timeout_s: float = Field(
+        default=60.0, gt=0.0, le=600.0, description="the loop process must be ready within this"
+    )
+    loop_command_timeout_s: float = Field(
+        default=5.0, gt=0.0, le=600.0, description="a command must be acknowledged within this"
+    )
+
     # -- streaming and history -------------------------------------------------------------------
     ws_frame_hz: float = Field(
         default=40.0, ge=20.0, le=50.0, description="samples frames per second"

@@ -1,0 +1,75 @@
+"""``GET /api/loop``, ``POST /api/loop/restart``: where the loop runs; a restart after it died.
+
+With the loop in its own process (:mod:`server.remote`) the restart is the operator's decision:
+a loop process that died did so for a reason (killed, out of memory, a bug), a real rig has
+meanwhile gone to its own safe state (its command timeout), and a new loop process starts in the
+safe state with an alarm, so only an explicit start drives the valves again. While the loop is
+down, ``/api/status`` and every command answer 503 with the reason (:func:`install`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from .loop_service import CommandError
+from .loop_wire import LoopUnavailableError
+
+__all__ = ["install", "router"]
+
+router = APIRouter(prefix="/api", tags=["loop"])
+
+
+def _remote(request: Request) -> Any:
+    svc = request.app.state.service
+    return svc if callable(getattr(svc, "restart", None)) else None
+
+
+@router.get("/loop")
+async def get_loop(request: Request) -> dict[str, Any]:
+    """Where the loop runs (``process`` or ``thread``), whether it is alive, and why not."""
+    svc = _remote(request)
+    if svc is None:
+        return {
+            "mode": "thread",
+            "alive": True,
+            "reason": None,
+            "pid": os.getpid(),
+            "timing": request.app.state.settings.timing,
+            "restart": None,
+        }
+    info: dict[str, Any] = svc.info()
+    return info
+
+
+@router.post(
+    "/loop/restart",
+    responses={
+        409: {"description": "the loop process is running, or the loop runs in this process"},
+        503: {"description": "the server is shutting down, or the new process did not start"},
+    },
+)
+async def restart_loop(request: Request) -> dict[str, Any]:
+    """Start a new loop process after one died; it continues k in the safe state, with an alarm."""
+    svc = _remote(request)
+    if svc is None:
+        raise CommandError("the loop runs in the server process (PAM_LOOP_PROCESS is off)")
+    try:
+        info: dict[str, Any] = await svc.restart()
+    except RuntimeError as exc:  # LoopStartError
+        raise LoopUnavailableError(str(exc)) from exc
+    return info
+
+
+def install(app: FastAPI) -> None:
+    """Add the routes and the 503 reply for :class:`~server.loop_wire.LoopUnavailableError`."""
+
+    @app.exception_handler(LoopUnavailableError)
+    async def _down(_request: Request, exc: LoopUnavailableError) -> JSONResponse:
+        body = {"message": str(exc), "detail": exc.reason, **exc.body}
+        return JSONResponse(body, status_code=503, headers={"Retry-After": "1"})
+
+    app.include_router(router)

@@ -1,0 +1,203 @@
+"""What crosses between the web process and the loop process: plain data only.
+
+A command is a name and arguments; a reply is a tick and a value; an error is its type's name,
+its message and its fields. Closures cannot cross a process boundary, so the changes the web
+side asks of the loop are either the loop service's own coroutine methods called by name
+(``start``, ``set_controller``, ...) or a :class:`LoopCall`: a named loop-side method with
+plain-data arguments, which is also an ordinary callable for :meth:`LoopService.apply` in the
+same process (so the routers' code is the same in both modes).
+
+Objects of the contract (controller settings, references, ARX models) travel as their JSON forms
+(``to_dict``) with a tag, and are rebuilt (and so validated again) on the other side. Errors
+come back as the same exception types, so the HTTP codes do not depend on where the loop runs.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pam_control.controllers.base import ConfigBase, GainError
+from pam_control.model import ArxModel
+from pam_control.references import Reference, ReferenceError
+
+from .loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
+
+__all__ = [
+    "LOOP_CALLS",
+    "LoopCall",
+    "LoopUnavailableError",
+    "decode",
+    "decode_error",
+    "encode",
+    "encode_error",
+]
+
+#: Loop-side methods a :class:`LoopCall` may name (run at a tick boundary, microseconds each).
+LOOP_CALLS: frozenset[str] = frozenset({"emit", "raise_alarm"})
+
+_TAG = "__pam__"
+
+
+class LoopUnavailableError(ServiceStoppedError):
+    """The loop process is not running (it died or is restarting): HTTP 503 with a reason.
+
+    Parameters
+    ----------
+    reason : str
+        Why (``"loop process killed by SIGKILL"``, ...).
+    body : dict, optional
+        What ``/api/status`` answers meanwhile (``loop.alive`` false, the reason, ...).
+    """
+
+    status_code = 503
+
+    def __init__(self, reason: str, body: dict[str, Any] | None = None) -> None:
+        super().__init__(f"the control loop is not running: {reason}")
+        self.reason = reason
+        self.body = body if body is not None else {"loop": {"alive": False, "reason": reason}}
+
+
+class LoopCall:
+    """A named loop-side call with plain-data arguments: ``LoopCall("emit", "identify", ...)``.
+
+    Calling it with a service runs ``service.<name>(*args, **kwargs)``; pass it to
+    ``service.apply`` to run it at a tick boundary, in this process or in the loop process.
+
+    Parameters
+    ----------
+    name : str
+        One of :data:`LOOP_CALLS`.
+    *args, **kwargs
+        Plain data (numbers, strings, lists, dicts, None).
+    """
+
+    __slots__ = ("args", "kwargs", "name")
+
+    def __init__(self, name: str, *args: Any, **kwargs: Any) -> None:
+        if name not in LOOP_CALLS:
+            known = ", ".join(sorted(LOOP_CALLS))
+            raise ValueError(f"{name!r} is not a loop call (one of {known})")
+        self.name = name
+        self.args = args
+        self.kwargs = kwargs
+
+    def __call__(self, service: Any) -> Any:
+        return getattr(service, self.name)(*self.args, **self.kwargs)
+
+    def to_wire(self) -> dict[str, Any]:
+        """The call as plain data."""
+        return {"name": self.name, "args": encode(list(self.args)), "kwargs": encode(self.kwargs)}
+
+    @classmethod
+    def from_wire(cls, d: dict[str, Any]) -> LoopCall:
+        """Rebuild (and check the name of) a call from :meth:`to_wire`."""
+        return cls(str(d["name"]), *decode(d.get("args") or []), **decode(d.get("kwargs") or {}))
+
+    def __repr__(self) -> str:
+        return f"LoopCall({self.name!r}, ...)"
+
+
+def encode(v: Any) -> Any:
+    """``v`` as plain data: contract objects tagged, tuples as lists, numpy as Python numbers."""
+    if v is None or isinstance(v, bool | int | str):
+        return v
+    if isinstance(v, float):
+        return v
+    if isinstance(v, ConfigBase):
+        return {_TAG: "config", "v": v.to_dict()}
+    if isinstance(v, Reference):
+        return {_TAG: "reference", "v": v.to_dict()}
+    if isinstance(v, ArxModel):
+        return {_TAG: "arx", "a": list(v.a), "b": list(v.b), "Ts": v.Ts}
+    if isinstance(v, dict):
+        return {str(k): encode(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [encode(x) for x in v]
+    tolist = getattr(v, "tolist", None)  # numpy arrays and scalars
+    if callable(tolist):
+        return encode(tolist())
+    raise TypeError(f"{type(v).__name__} cannot cross to the loop process (plain data only)")
+
+
+def decode(v: Any) -> Any:
+    """Inverse of :func:`encode` (contract objects rebuilt, and so validated)."""
+    if isinstance(v, list):
+        return [decode(x) for x in v]
+    if not isinstance(v, dict):
+        return v
+    tag = v.get(_TAG)
+    if tag is None:
+        return {k: decode(x) for k, x in v.items()}
+    if tag == "config":
+        from pam_control.controllers.registry import config_from_dict
+
+        return config_from_dict(v["v"])
+    if tag == "reference":
+        return Reference(**v["v"])
+    if tag == "arx":
+        return ArxModel(a=tuple(v["a"]), b=tuple(v["b"]), Ts=float(v["Ts"]))
+    raise ValueError(f"unknown tag {tag!r} from the loop process")
+
+
+_BUILTIN_ERRORS: dict[str, type[Exception]] = {
+    e.__name__: e
+    for e in (ValueError, TypeError, KeyError, LookupError, RuntimeError, TimeoutError, OSError)
+}
+_COMMAND_ERRORS: dict[str, type[Exception]] = {
+    e.__name__: e
+    for e in (CommandError, ServiceStoppedError, OpenLoopAbortedError, LoopUnavailableError)
+}
+
+
+def _plain_value(x: Any) -> Any:
+    try:
+        out = encode(x)
+    except TypeError:
+        return repr(x)
+    if isinstance(out, float) and not math.isfinite(out):
+        return repr(out)
+    return out
+
+
+def encode_error(exc: BaseException) -> dict[str, Any]:
+    """An exception as plain data (type name, message, and the fields of the known ones)."""
+    d: dict[str, Any] = {"type": type(exc).__name__, "message": str(exc)}
+    if isinstance(exc, GainError | ReferenceError):
+        d["family"] = "gain" if isinstance(exc, GainError) else "reference"
+        d["field"] = exc.field
+        d["value"] = _plain_value(exc.value)
+        d["bound"] = exc.bound
+    elif isinstance(exc, CommandError):
+        d["family"] = "command"
+        d["status_code"] = int(getattr(exc, "status_code", 409))
+    elif isinstance(exc, OpenLoopAbortedError):
+        d["family"] = "open_loop"
+    elif isinstance(exc, ValueError):
+        d["family"] = "value"
+    return d
+
+
+def decode_error(d: dict[str, Any]) -> Exception:
+    """The exception :func:`encode_error` described, as the same type where it is known."""
+    name = str(d.get("type", "RuntimeError"))
+    msg = str(d.get("message", ""))
+    family = d.get("family")
+    if family == "gain":
+        return GainError(str(d["field"]), d.get("value"), str(d["bound"]))
+    if family == "reference":
+        return ReferenceError(str(d["field"]), d.get("value"), str(d["bound"]))
+    if family == "command" or name in _COMMAND_ERRORS:
+        cls = _COMMAND_ERRORS.get(name, CommandError)
+        err = cls(msg) if cls is not LoopUnavailableError else LoopUnavailableError(msg)
+        code = d.get("status_code")
+        if code is not None and int(code) != getattr(err, "status_code", None):
+            err.status_code = int(code)  # type: ignore[attr-defined]
+        return err
+    if family == "open_loop":
+        return OpenLoopAbortedError(msg)
+    if name in _BUILTIN_ERRORS:
+        return _BUILTIN_ERRORS[name](msg)
+    if family == "value":
+        return ValueError(msg)
+    return RuntimeError(f"{name}: {msg}")
