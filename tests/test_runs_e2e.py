@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
+from pam_control import rundata
 from pam_control.loop import TRACE_COLUMNS
 from pam_control.simulate import Trace
 
@@ -45,16 +46,20 @@ def _free_port() -> int:
 class Server:
     """``pam-control serve --db DB`` in a subprocess; restartable on the same database."""
 
-    def __init__(self, db: Path, log: Path, plant: str = "twin") -> None:
+    def __init__(
+        self, db: Path, log: Path, plant: str = "twin", env: dict[str, str] | None = None
+    ) -> None:
         self.db = db
         self.log = log
         self.plant = plant
+        self.env = dict(env or {})
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> None:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
+        env.update(self.env)
         cmd = [sys.executable, "-m", "pam_control.cli", "serve", "--host", "127.0.0.1"]
         cmd += ["--port", str(self.port), "--plant", self.plant, "--db", str(self.db)]
         with self.log.open("ab") as fh:
@@ -221,7 +226,9 @@ def test_a_clean_5_s_run_is_stored_tick_for_tick(server: Server) -> None:
 
 
 def test_kill_9_mid_run_loses_at_most_100_ms(tmp_path: Path) -> None:
-    srv = Server(tmp_path / "runs.db", tmp_path / "server.log")
+    # The loop in the server process (PAM_LOOP_PROCESS=0): it dies with it, and the run is
+    # marked interrupted at the next start. With the loop process, see the test after this one.
+    srv = Server(tmp_path / "runs.db", tmp_path / "server.log", env={"PAM_LOOP_PROCESS": "0"})
     srv.start()
     ws = None
     try:
@@ -265,6 +272,87 @@ def test_kill_9_mid_run_loses_at_most_100_ms(tmp_path: Path) -> None:
         if ws is not None:
             ws.close()
         srv.stop()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(") ", 1)[1][0] != "Z"  # a zombie has ended
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def test_kill_9_of_the_web_process_the_loop_ends_the_run_safe_and_records_it(
+    tmp_path: Path,
+) -> None:
+    srv = Server(tmp_path / "runs.db", tmp_path / "server.log", env={"PAM_LOOP_PROCESS": "1"})
+    srv.start()
+    ws = None
+    loop_pid = None
+    try:
+        ws = Stream(srv.url)
+        loop_pid = int(srv.call("GET", "/api/loop")["pid"])
+        k0 = srv.call("POST", "/api/start")["k"]
+        ws.wait_k(k0 + 300)  # 1.5 s into the run
+        srv.kill9()
+        ws.thread.join(10)  # the stream ends with the web process
+        streamed_last = ws.last_k
+        deadline = time.monotonic() + 20.0
+        while _pid_alive(loop_pid) and time.monotonic() < deadline:
+            time.sleep(0.02)  # the loop process ends the run, commits it, and exits
+        assert not _pid_alive(loop_pid), "the loop process outlived its web process"
+        loop_pid = None
+        con = sqlite3.connect(f"file:{srv.db}?mode=ro", uri=True)
+        try:
+            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            rid, ended, incomplete, k_first, k_last, ticks = con.execute(
+                "SELECT id, ended, incomplete, k_first, k_last, ticks FROM runs"
+            ).fetchone()
+            ks = [
+                r[0] for r in con.execute("SELECT k FROM samples WHERE run_id=? ORDER BY k", (rid,))
+            ]
+            end = con.execute(
+                "SELECT k, payload FROM events WHERE run_id=? AND kind='run' ORDER BY seq DESC",
+                (rid,),
+            ).fetchone()
+        finally:
+            con.close()
+        end_ev = json.loads(end[1])
+        print(
+            f"\nkill -9 of the web process: run k={k0}.., last streamed k={streamed_last}, "
+            f"stored k={k_first}..{k_last} ({ticks} ticks), ended={ended} at k={end[0]} "
+            f"({end_ev['reason']})"
+        )
+        # the loop ran on, noticed, entered the safe state at a tick boundary and ended the run
+        # there; the recorder, in the loop process, stored every tick up to it
+        assert ended == "trip" and not incomplete
+        assert end_ev["action"] == "trip" and "web process lost" in end_ev["reason"]
+        assert k_first == k0 and k_last >= streamed_last and end[0] == k_last + 1
+        assert ks == list(range(k0, k_last + 1)) and ticks == len(ks) == end_ev["ticks"]
+        if not ws.gaps:  # what the stream showed is what was stored, bit for bit
+            con = sqlite3.connect(f"file:{srv.db}?mode=ro", uri=True)
+            try:
+                n = streamed_last - k0 + 1
+                stored = rundata.read_samples(con, rid, 0, n, 1, TRACE_COLUMNS)
+            finally:
+                con.close()
+            nan = np.nan
+            _assert_same(
+                {
+                    c: np.asarray([nan if v is None else v for v in stored[c]])
+                    for c in TRACE_COLUMNS
+                },
+                ws.trace(k0, streamed_last + 1),
+            )
+        srv.start()  # the same database: the run stays as the loop ended it
+        run = srv.call("GET", "/api/runs")["runs"][0]
+        assert run["id"] == rid and run["ended"] == "trip" and not run["incomplete"]
+    finally:
+        if ws is not None:
+            ws.close()
+        srv.stop()
+        if loop_pid is not None and _pid_alive(loop_pid):
+            os.kill(loop_pid, signal.SIGKILL)  # the loop process this test started
 
 
 def test_identification_through_the_server_matches_the_cli(server: Server, tmp_path: Path) -> None:

@@ -1,0 +1,475 @@
+"""The loop in its own process: shared memory, the wire, the proxy, e-stop, faults, recovery.
+
+- Units (no processes): the shared rings and timing block, the wire format, and the loop-side
+  service driven tick by tick (the e-stop counter, a lost parent).
+- The proxy against a real loop process with manual timing (``PAM_LOOP_PROCESS=1``,
+  ``timing="manual"``): the in-process REST contract of tests/test_server_api.py, run again
+  unchanged, and the e-stop path checked on the k's.
+- A real ``pam-control serve`` (the loop process with its own deadline thread): e-stop through
+  the dedicated path during a request flood, ``kill -9`` of the loop (503 with the reason, the
+  stream says so, a restart recovers in the safe state). ``kill -9`` of the web process is in
+  tests/test_runs_e2e.py (the run must be recorded to its end).
+
+Only loopback; only processes these tests start are ended; no assertion is on a time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any
+
+import httpx
+import numpy as np
+import pytest
+import test_server_api as api_tests
+from websockets.sync.client import connect
+
+from pam_control.controllers import ControllerConfig
+from pam_control.controllers.base import GainError
+from pam_control.loop import TRACE_COLUMNS, Sample
+from pam_control.model import PAPER_MODEL
+from pam_control.references import Reference, ReferenceError
+from server.loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
+from server.loop_wire import (
+    LoopCall,
+    LoopUnavailableError,
+    decode,
+    decode_error,
+    encode,
+    encode_error,
+)
+from server.shm import (
+    H_ESTOP_DONE,
+    H_ESTOP_DONE_K,
+    H_ESTOP_REQ,
+    EventReader,
+    EventWriter,
+    LoopShm,
+    SampleReader,
+    SampleWriter,
+    ShmTimingStats,
+)
+from server.timing import TimingStats
+
+if TYPE_CHECKING:
+    from conftest import AppClient, LiveServer
+
+
+def _sample(k: int) -> Sample:
+    return Sample(k, k * 0.005, 1.0, 2.0, -1.0, math.nan, 0.5, 3.0, 1.5, 3.5, 0.5, 0.0, math.inf)
+
+
+@pytest.fixture
+def mem() -> Iterator[LoopShm]:
+    m = LoopShm.create(ring_rows=16, window=8, event_slots=4, event_bytes=256)
+    try:
+        yield m
+    finally:
+        m.close()
+        m.unlink()
+
+
+# -- shared memory -----------------------------------------------------------------------------
+
+
+def test_sample_ring_round_trip_bit_for_bit(mem: LoopShm) -> None:
+    w, r = SampleWriter(mem), SampleReader(mem)
+    w.write([_sample(k) for k in range(10)])
+    first, rows = r.read()
+    assert first == 0 and len(rows) == 10
+    for k, row in enumerate(rows):
+        got = Sample(int(row[0]), *row[1:])
+        want = _sample(k)
+        assert got.k == k and math.isnan(got.s) and got.p_true == math.inf
+        assert all(a == b for a, b in zip(got, want, strict=True) if a == a)
+    assert r.read() == (10, [])  # nothing new
+
+
+def test_a_reader_that_falls_behind_loses_the_oldest_rows_and_counts_them(mem: LoopShm) -> None:
+    w, r = SampleWriter(mem), SampleReader(mem)
+    w.write([_sample(k) for k in range(40)])  # 40 rows through a ring of 16
+    first, rows = r.read()
+    assert r.lost == 40 - 16 + 1 or r.lost == 40 - 16  # the slot being written may be dropped
+    assert first == r.lost and [int(x[0]) for x in rows] == list(range(first, 40))
+    w.write([_sample(40)])
+    assert r.read()[1][0][0] == 40.0
+
+
+def test_a_row_half_written_is_not_read_until_it_is_complete(mem: LoopShm) -> None:
+    w, r = SampleWriter(mem), SampleReader(mem)
+    w.write([_sample(0), _sample(1)])
+    mem.samples[1, -1] = -1.0  # as the writer leaves a slot while filling it
+    first, rows = r.read()
+    assert first == 0 and len(rows) == 1 and r.next == 1
+    mem.samples[1, -1] = 1.0
+    first, rows = r.read()
+    assert first == 1 and [int(x[0]) for x in rows] == [1]
+
+
+def test_events_are_stamped_and_held_back_until_their_samples_are_read(mem: LoopShm) -> None:
+    sw = SampleWriter(mem)
+    ew = EventWriter(mem, sw)
+    er = EventReader(mem)
+    sw.write([_sample(0), _sample(1)])
+    ew.write({"kind": "load", "k": 2, "mass_kg": 2.0})
+    sw.write([_sample(2)])
+    ew.write({"kind": "alarm", "k": 3, "reason": "x" * 1000})  # larger than a slot: a stub
+    assert er.read(max_stamp=1) == []  # stamped 2: not before samples 0..1 are all read
+    got = er.read(max_stamp=3)
+    assert [(s, e["kind"]) for s, e in got] == [(2, "load"), (3, "alarm")]
+    assert got[1][1]["truncated"] is True and "reason" not in got[1][1]
+    for i in range(6):  # 4 slots: a reader 6 behind has lost 2
+        ew.write({"kind": "n", "k": 10 + i})
+    got = er.read(max_stamp=10)
+    assert er.lost == 2 and [e["k"] for _, e in got] == [12, 13, 14, 15]
+
+
+def test_shared_timing_figures_equal_the_in_process_ones() -> None:
+    m = LoopShm.create(ring_rows=4, window=50)
+    try:
+        a, b = TimingStats(0.005, 50), ShmTimingStats(m, 0.005)
+        rng = np.random.default_rng(3)
+        t = 10_000_000_000
+        for _ in range(137):
+            t += 5_000_000
+            late = int(rng.integers(0, 3_000_000))
+            comp = int(rng.integers(10_000, 200_000))
+            skip = int(rng.random() < 0.05)
+            a.record(t, late, comp, skip)
+            b.record(t, late, comp, skip)
+        reader = ShmTimingStats(m, 0.005)  # the web side's view of the same block
+        assert reader.snapshot() == a.snapshot()
+        assert reader.histogram() == a.histogram()
+        assert (reader.ticks, reader.overruns, reader.ticks_skipped) == (
+            a.ticks,
+            a.overruns,
+            a.ticks_skipped,
+        )
+        assert (reader.lateness_sum_ns, reader.compute_sum_ns) == (
+            a.lateness_sum_ns,
+            a.compute_sum_ns,
+        )
+        del a, b, reader
+    finally:
+        m.close()
+        m.unlink()
+
+
+# -- the wire ----------------------------------------------------------------------------------
+
+
+def test_contract_objects_and_errors_cross_as_plain_data() -> None:
+    cfg = ControllerConfig(kind="smc", k_sw=0.75, alpha=0.2, phi=0.04, mode="paper")
+    ref = Reference("mixed_sine", 10.0, 0.25)
+    wire = encode({"c": cfg, "r": ref, "m": PAPER_MODEL, "x": (1, 2.5, None), "a": np.arange(3)})
+    assert json.loads(json.dumps(wire)) == wire  # JSON-able: plain data only
+    back = decode(wire)
+    assert back == {"c": cfg, "r": ref, "m": PAPER_MODEL, "x": [1, 2.5, None], "a": [0, 1, 2]}
+    with pytest.raises(TypeError, match="plain data"):
+        encode(object())
+    for exc in (
+        GainError("k_sw", 1e6, "in (0, 90] deg"),
+        ReferenceError("freq_hz", 9, "in [0.01, 5] Hz"),
+        CommandError("cannot start: plant fault"),
+        ServiceStoppedError("shutting down"),
+        OpenLoopAbortedError("e-stop"),
+        ValueError("u_sequence[1] must be finite"),
+    ):
+        got = decode_error(json.loads(json.dumps(encode_error(exc))))
+        assert type(got) is type(exc) and str(got) == str(exc)
+        assert getattr(got, "status_code", None) == getattr(exc, "status_code", None)
+    odd = CommandError("teapot")
+    odd.status_code = 418
+    assert decode_error(encode_error(odd)).status_code == 418  # type: ignore[attr-defined]
+    assert isinstance(decode_error({"type": "ZeroDivisionError", "message": "x"}), RuntimeError)
+
+
+def test_a_loop_call_names_a_loop_method_and_runs_in_process_too() -> None:
+    class Svc:
+        def emit(self, kind: str, **fields: Any) -> dict[str, Any]:
+            return {"kind": kind, **fields}
+
+    call = LoopCall("emit", "note", text="hello")
+    assert call(Svc()) == {"kind": "note", "text": "hello"}
+    again = LoopCall.from_wire(json.loads(json.dumps(call.to_wire())))
+    assert again(Svc()) == {"kind": "note", "text": "hello"}
+    with pytest.raises(ValueError, match="not a loop call"):
+        LoopCall("_do_reset")
+    assert LoopUnavailableError("gone").status_code == 503
+
+
+# -- the loop side, tick by tick (in this process) ---------------------------------------------
+
+
+@pytest.fixture
+def loop_side() -> Iterator[tuple[Any, LoopShm]]:
+    from server.app import build_service
+    from server.loop_process import ProcessLoopService
+    from server.plants import make_live_plant
+    from server.settings import Settings
+
+    settings = Settings(plant="arx", timing="manual", record=False)
+    m = LoopShm.create(ring_rows=64, window=64)
+    svc = build_service(settings, make_live_plant(settings), service_cls=ProcessLoopService)
+    assert isinstance(svc, ProcessLoopService)
+    svc.bind(m, os.getppid())
+    try:
+        yield svc, m
+    finally:
+        svc.stats = TimingStats(0.005, 1)  # drop the views before closing the block
+        m.close()
+        m.unlink()
+
+
+def test_the_estop_counter_is_applied_at_the_next_boundary_ahead_of_everything(
+    loop_side: tuple[Any, LoopShm],
+) -> None:
+    svc, m = loop_side
+    svc._do_start()
+    svc.step(30)
+    k = svc.k
+    u_last = svc.controller.u
+    m.header[H_ESTOP_REQ] = 1  # what the web side writes on POST /api/estop
+    svc.step(1)
+    assert int(m.header[H_ESTOP_DONE]) == 1 and int(m.header[H_ESTOP_DONE_K]) == k
+    assert svc.state == "safe" and svc.alarms[0]["source"] == "estop"
+    out = svc.drain()
+    held = [s for s in out if isinstance(s, Sample)]
+    assert held[-1].k == k and held[-1].u == u_last  # tick k already held the last command
+    assert [e["action"] for e in out if isinstance(e, dict) and e["kind"] == "run"] == [
+        "start",
+        "estop",
+    ]
+    assert svc.estop_ack(1) == (k, {"changed": True})  # the acknowledgement: no second e-stop
+    assert len(svc.alarms) == 1
+
+
+def test_a_lost_parent_holds_the_last_command_and_ends_the_run(
+    loop_side: tuple[Any, LoopShm],
+) -> None:
+    svc, _m = loop_side
+    seen: list[Any] = []
+    svc.on_orphan = lambda: seen.append(svc.k)
+    svc._do_start()
+    svc.step(40)
+    u_last = svc.controller.u
+    k = svc.k
+    svc.lost_reason = "command pipe closed"  # what the reader thread sets at end-of-file
+    svc.step(10)
+    assert seen == [k] and svc.orphaned == "command pipe closed"
+    assert svc.state == "safe" and svc.alarms[0]["source"] == "supervisor"
+    out = svc.drain()
+    ends = [e for e in out if isinstance(e, dict) and e.get("ends_run")]
+    assert len(ends) == 1 and ends[0]["action"] == "trip" and ends[0]["k"] == k
+    assert "web process lost" in ends[0]["reason"] and ends[0]["ticks"] == 40
+    held = [s.u for s in out if isinstance(s, Sample) and s.k >= k]
+    assert u_last != 0.0 and held == [u_last] * 10  # the safe state for a fault: hold
+
+
+# -- the proxy against a real loop process, manual timing ----------------------------------------
+
+#: Tests of the in-process contract that use only the public API: they must pass unchanged.
+CONTRACT = [
+    "test_status_names_the_plant_and_counts_ticks",
+    "test_start_stop_reset_and_run_events",
+    "test_estop_holds_the_last_command_and_only_start_resumes",
+    "test_gain_patch_applies_exactly_at_the_replied_k",
+    "test_reference_put_restarts_the_trajectory_at_k",
+    "test_load_post_steps_the_plant_at_k",
+    "test_put_controller_replaces_the_whole_configuration",
+    "test_open_loop_sequence_drives_u_then_holds",
+    "test_ws_hello_then_every_tick_in_order_and_events",
+]
+
+
+@pytest.fixture
+def remote_client(app_client_factory: Callable[..., AppClient]) -> AppClient:
+    ac = app_client_factory(loop_process=True)
+    from server.remote import RemoteLoopService
+
+    assert isinstance(ac.service, RemoteLoopService)
+    return ac
+
+
+@pytest.mark.parametrize("name", CONTRACT)
+def test_the_in_process_contract_holds_with_the_loop_process(
+    remote_client: AppClient, name: str
+) -> None:
+    getattr(api_tests, name)(remote_client)
+
+
+@pytest.mark.parametrize("case", [0, 3, 9, 21, 23, 31], ids=lambda i: api_tests.BAD[i][1])
+def test_bad_input_is_refused_the_same_way(remote_client: AppClient, case: int) -> None:
+    api_tests.test_bad_input_is_4xx_naming_the_field_and_changes_nothing(
+        remote_client, *api_tests.BAD[case]
+    )
+
+
+def test_loop_calls_closures_and_errors_through_the_proxy(remote_client: AppClient) -> None:
+    ac = remote_client
+    portal = ac.client.portal
+    assert portal is not None
+    ac.step(3)
+    applied = portal.call(ac.service.apply, LoopCall("emit", "note", text="hello"))
+    assert applied.k == 3 and applied.value["kind"] == "note"
+    ac.step(1)
+    ev = api_tests.samples(ac, 1)["events"]
+    assert ev[-1]["kind"] == "note" and ev[-1]["k"] == 3 and ev[-1]["text"] == "hello"
+    with pytest.raises(TypeError, match="LoopCall"):
+        portal.call(ac.service.apply, lambda s: s.k)
+    with pytest.raises(GainError, match="alpha"):  # raised in the loop process, same type here
+        portal.call(ac.service.patch_controller, {"alpha": 2.0})
+    r = ac.client.get("/api/loop").json()
+    assert r["mode"] == "process" and r["alive"] is True and r["pid"] != os.getpid()
+    assert ac.client.post("/api/loop/restart").status_code == 409  # it is running
+
+
+def test_estop_is_applied_within_two_ticks_of_reaching_the_loop(remote_client: AppClient) -> None:
+    ac = remote_client
+    ac.client.post("/api/start")
+    ac.step(25)
+    r = ac.client.post("/api/estop").json()
+    st = ac.client.get("/api/status").json()
+    es = st["loop"]["process"]["estop"]
+    assert es["applied"] == es["requested"] == 1 and r["k"] == es["applied_k"]
+    assert 0 <= es["applied_k"] - es["request_k"] <= 2
+    assert st["state"] == "safe" and st["alarms"][0]["source"] == "estop"
+    ac.step(5)
+    d = api_tests.samples(ac, 5)
+    assert [e["action"] for e in d["events"] if e["kind"] == "run"] == ["estop"]
+    assert len({*d["u"]}) == 1  # held
+
+
+# -- a real server: the loop process with its deadline thread --------------------------------
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(") ", 1)[1][0] != "Z"  # a zombie has ended
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)  # polling for a state, not a timed assertion
+    return cond()
+
+
+@pytest.fixture
+def proc_server(live_server_factory: Callable[..., LiveServer]) -> Iterator[LiveServer]:
+    srv = live_server_factory("--plant", "arx", env={"PAM_LOOP_PROCESS": "1"})
+    pids: list[int] = []
+    try:
+        pids.append(int(httpx.get(srv.base_url + "/api/loop").json()["pid"]))
+        srv.pids = pids  # type: ignore[attr-defined]
+        yield srv
+    finally:
+        srv.stop()
+        for pid in pids:  # a loop process this test started, if it outlived its server
+            if _pid_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_estop_through_the_dedicated_path_during_a_request_flood(proc_server: LiveServer) -> None:
+    srv = proc_server
+    with srv.client() as c:
+        assert c.post("/api/start").json()["state"] == "running"
+        stop = threading.Event()
+
+        def flood() -> None:
+            with srv.client() as fc:
+                while not stop.is_set():
+                    fc.get("/api/samples", params={"last": 12000})
+
+        threads = [threading.Thread(target=flood, daemon=True) for _ in range(3)]
+        for t in threads:
+            t.start()
+        try:
+            time.sleep(1.0)  # let the flood build up (no assertion on time)
+            r = c.post("/api/estop")
+            assert r.status_code == 200 and r.json()["state"] == "safe"
+            es = c.get("/api/status").json()["loop"]["process"]["estop"]
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(30)
+    assert es["applied"] == es["requested"] >= 1 and r.json()["k"] == es["applied_k"]
+    assert 0 <= es["applied_k"] - es["request_k"] <= 2, es
+
+
+def test_kill_9_of_the_loop_is_503_with_the_reason_then_a_restart_recovers_safe(
+    proc_server: LiveServer,
+) -> None:
+    srv = proc_server
+    pids: list[int] = srv.pids  # type: ignore[attr-defined]
+    with srv.client() as c, connect(srv.ws_url, open_timeout=10) as ws:
+        assert json.loads(ws.recv(timeout=10))["type"] == "hello"
+        k0 = c.post("/api/start").json()["k"]
+        assert _wait(lambda: c.get("/api/status").json()["k"] > k0 + 100)
+        os.kill(pids[0], signal.SIGKILL)
+        assert _wait(lambda: c.get("/api/status").status_code == 503)
+        r = c.get("/api/status")
+        body = r.json()
+        assert body["loop"]["alive"] is False and "SIGKILL" in body["loop"]["reason"]
+        assert "SIGKILL" in body["message"] and r.headers["retry-after"] == "1"
+        for method, path, js in (
+            ("POST", "/api/start", None),
+            ("POST", "/api/estop", None),
+            ("PATCH", "/api/controller", {"k_sw": 0.6}),
+            ("POST", "/api/load", {"mass_kg": 1.0}),
+        ):
+            rr = c.request(method, path, json=js)
+            assert rr.status_code == 503 and "SIGKILL" in rr.json()["message"], (path, rr.text)
+        down: dict[str, Any] | None = None
+        last_k = -1
+        while down is None:  # the stream ends with the last ticks, then says why
+            m = json.loads(ws.recv(timeout=10))
+            if m["type"] == "samples":
+                assert m["k"][0] == last_k + 1 or last_k == -1
+                last_k = m["k"][-1]
+            elif m["type"] == "event" and m["kind"] == "loop":
+                down = m
+        assert down["alive"] is False and "SIGKILL" in down["reason"] and down["k"] == last_k + 1
+        with connect(srv.ws_url, open_timeout=10) as ws2:  # a new client learns it at once
+            hello = json.loads(ws2.recv(timeout=10))
+            assert hello["status"]["loop"]["alive"] is False
+        info = c.post("/api/loop/restart").json()
+        pids.append(int(info["pid"]))
+        assert info["alive"] is True and info["restarts"] == 1 and info["pid"] != pids[0]
+        st = c.get("/api/status").json()
+        assert st["state"] == "safe" and st["loop"]["alive"] is True
+        assert st["alarms"][0]["source"] == "loop" and "SIGKILL" in st["alarms"][0]["reason"]
+        assert st["k"] >= last_k + 1  # the numbering continues
+        assert c.post("/api/start").json()["state"] == "running"
+        restart: dict[str, Any] | None = None
+        while restart is None:
+            m = json.loads(ws.recv(timeout=10))
+            if m["type"] == "event" and m["kind"] == "loop":
+                restart = m
+        assert restart["action"] == "restart" and restart["alive"] is True
+        got: list[int] = []
+        while len(got) < 50:
+            m = json.loads(ws.recv(timeout=10))
+            if m["type"] == "samples":
+                got.extend(m["k"])
+        assert got[0] >= last_k + 1 and got == list(range(got[0], got[0] + len(got)))
+    assert not _wait(lambda: not _pid_alive(pids[1]), 0.5)  # the new loop process runs on
+
+
+def test_trace_columns_cross_unchanged(proc_server: LiveServer) -> None:
+    with proc_server.client() as c:
+        c.post("/api/start")
+        assert _wait(lambda: c.get("/api/samples", params={"last": 50}).json()["n"] == 50)
+        d = c.get("/api/samples", params={"last": 50}).json()
+    assert set(TRACE_COLUMNS) <= set(d) and d["k"] == list(range(d["k"][0], d["k"][0] + 50))
