@@ -12,11 +12,13 @@ is never used. Where it is absent the tests are skipped with the reason -- excep
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import itertools
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -378,6 +380,41 @@ def test_server_restart_is_survived_by_reconnecting(browser: Any) -> None:
     finally:
         ctx.close()
         srv.stop()
+
+
+def test_a_dead_loop_process_is_shown_and_a_restart_recovers_in_the_safe_state(
+    browser: Any,
+) -> None:
+    srv = serve()
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    pids: list[int] = []
+    try:
+        dash = Page(ctx.new_page(), srv.base_url)
+        dash.open()
+        dash.wait("() => __pam.ring.lastK > 50")
+        pids.append(int(get(srv.base_url + "/api/loop")["pid"]))
+        os.kill(pids[0], signal.SIGKILL)  # the loop process this test's server started
+        # The stream stays up (the web process is fine) and says why the loop is gone.
+        dash.wait("() => document.getElementById('run-state').textContent === 'LOOP DOWN'")
+        assert "SIGKILL" in dash.js("() => document.getElementById('alarms').textContent")
+        assert dash.js("() => document.getElementById('conn-state').textContent") == "connected"
+        dash.shot("dashboard-loop-down.png")
+        st, body = call("POST", srv.base_url + "/api/loop/restart")
+        assert st == 200, body
+        pids.append(int(body["pid"]))
+        dash.wait("() => document.getElementById('run-state').textContent === 'SAFE STATE'")
+        dash.page.get_by_role("button", name="Start", exact=True).click()
+        dash.wait("() => document.getElementById('run-state').textContent === 'RUNNING'")
+        # While the loop was down /api/status answered 503 (the page showed its reason).
+        others = [p for p in dash.problems if "503" not in p]
+        assert others == []
+    finally:
+        ctx.close()
+        srv.stop()
+        for pid in pids:  # a loop process that outlived its server (not expected)
+            with contextlib.suppress(OSError, IndexError):
+                if Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z":
+                    os.kill(pid, signal.SIGKILL)
 
 
 def test_token_from_the_url_opens_rest_and_stream(browser: Any) -> None:

@@ -237,7 +237,12 @@ function onEvent(ev, fromHistory = false) {
     const m = ev.mass_kg ?? ev.load_kg;
     if (typeof m === "number") setLoad(m);
   }
-  if (ev.kind === "run" || ev.kind === "alarm" || ev.kind === "load") pollStatus();
+  if (ev.kind === "loop" && ev.alive === false) {
+    // The loop process died: say so at once (the status poll brings the rest).
+    const alarm = { source: "loop", reason: ev.reason, k: ev.k };
+    showStatus({ loop: { alive: false, reason: ev.reason }, alarms: [alarm] });
+  }
+  if (["run", "alarm", "load", "loop"].includes(ev.kind)) pollStatus();
 }
 
 // ---------------------------------------------------------------- drawing (rAF only)
@@ -375,7 +380,13 @@ function showStatus(st) {
     state.controller = st.controller;
   }
   const rs = $("run-state");
-  if (st.safe_state || st.state === "safe") {
+  // The loop runs in its own process; /api/status (503) and the stream say when it is down.
+  const loopDown = !!st.loop && typeof st.loop === "object" && st.loop.alive === false;
+  rs.title = loopDown ? `control loop down: ${st.loop.reason || "?"} (POST /api/loop/restart)` : "";
+  if (loopDown) {
+    rs.className = "pill run-safe";
+    rs.textContent = "LOOP DOWN";
+  } else if (st.safe_state || st.state === "safe") {
     rs.className = "pill run-safe";
     rs.textContent = "SAFE STATE";
   } else if (st.running) {
@@ -423,7 +434,7 @@ async function pollStatus() {
   polling = true;
   try {
     const r = await api.status();
-    if (r.ok) showStatus(r.data);
+    if (r.ok || (r.status === 503 && r.data && r.data.loop)) showStatus(r.data);
   } catch (err) {
     if (err instanceof AuthError) askToken();
   } finally {
