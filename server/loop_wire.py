@@ -100,10 +100,18 @@ class LoopCall:
 
 def encode(v: Any) -> Any:
     """``v`` as plain data: contract objects tagged, tuples as lists, numpy as Python numbers."""
-    if v is None or isinstance(v, bool | int | str):
+    if v is None or type(v) in (bool, int, float, str):
         return v
+    # Subclasses as their base types (a trip reason is a str carrying its safe state; numpy's
+    # float64 is a float): what crosses is the value, never the class.
+    if isinstance(v, bool):
+        return bool(v)
+    if isinstance(v, int):
+        return int(v)
     if isinstance(v, float):
-        return v
+        return float(v)
+    if isinstance(v, str):
+        return str(v)
     if isinstance(v, ConfigBase):
         return {_TAG: "config", "v": v.to_dict()}
     if isinstance(v, Reference):

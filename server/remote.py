@@ -414,20 +414,13 @@ class RemoteLoopService:
                 msg = conn.recv()
             except (EOFError, OSError):
                 break
-            kind = msg.get("type")
-            if kind in ("ready", "failed"):
-                if kind == "ready":
-                    self._apply_status(msg)
-                if not ready.done():
-                    ready.set_result(msg)
-            elif kind == "reply":
-                self._on_reply(msg)
-            elif kind == "status":
-                self._apply_status(msg)
-            elif kind == "open_loop":
-                self._on_open_loop(msg)
-            elif kind == "bye":
-                bye = str(msg.get("reason"))
+            except Exception:  # a message that cannot be read: log it, never stop reading
+                log.exception("unreadable message from the loop process")
+                continue
+            try:
+                bye = self._on_message(msg, ready) or bye
+            except Exception:
+                log.exception("message from the loop process failed: %.200r", msg)
         with contextlib.suppress(OSError):
             conn.close()
         proc.join(5.0)
@@ -436,6 +429,26 @@ class RemoteLoopService:
         if not ready.done():
             ready.set_exception(LoopStartError(reason))
         self._on_down(gen, reason, code)
+
+    def _on_message(
+        self, msg: dict[str, Any], ready: concurrent.futures.Future[dict[str, Any]]
+    ) -> str | None:
+        """One message from the loop process (reader thread); a ``bye`` returns its reason."""
+        kind = msg.get("type")
+        if kind in ("ready", "failed"):
+            if kind == "ready":
+                self._apply_status(msg)
+            if not ready.done():
+                ready.set_result(msg)
+        elif kind == "reply":
+            self._on_reply(msg)
+        elif kind == "status":
+            self._apply_status(msg)
+        elif kind == "open_loop":
+            self._on_open_loop(msg)
+        elif kind == "bye":
+            return str(msg.get("reason"))
+        return None
 
     def _on_down(self, gen: int, reason: str, code: int | None) -> None:
         """The loop process is gone (reader thread)."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 import signal
 import threading
 import time
@@ -32,7 +33,7 @@ from websockets.sync.client import connect
 
 from pam_control.controllers import ControllerConfig
 from pam_control.controllers.base import GainError
-from pam_control.loop import TRACE_COLUMNS, Sample
+from pam_control.loop import TRACE_COLUMNS, SafeState, Sample, Trip
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference, ReferenceError
 from server.loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
@@ -173,6 +174,10 @@ def test_contract_objects_and_errors_cross_as_plain_data() -> None:
     assert back == {"c": cfg, "r": ref, "m": PAPER_MODEL, "x": [1, 2.5, None], "a": [0, 1, 2]}
     with pytest.raises(TypeError, match="plain data"):
         encode(object())
+    # a trip reason is a str carrying its safe state: the text crosses, not the class
+    trip = encode({"reason": Trip("theta beyond the limit", "theta_limit", SafeState())})
+    assert type(trip["reason"]) is str and pickle.loads(pickle.dumps(trip)) == trip
+    assert type(encode(np.float64(0.5))) is float and type(encode(np.int64(3))) is int
     for exc in (
         GainError("k_sw", 1e6, "in (0, 90] deg"),
         ReferenceError("freq_hz", 9, "in [0.01, 5] Hz"),
