@@ -274,9 +274,7 @@ def _cmd_table3(args: argparse.Namespace) -> int:
     if args.split:
         print()
         print(format_error_split(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     if args.csv:
         import csv
 
@@ -292,10 +290,15 @@ def _cmd_trend(args: argparse.Namespace) -> int:
 
     recs = trend_study(duration_s=args.duration, seed=args.seed, mode=args.mode)
     print(format_trend_study(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     return 0
+
+
+def _write_json(path: str | None, records: Any) -> None:
+    """Write ``records`` as indented JSON to ``path`` (nothing when None)."""
+    if path:
+        with open(path, "w") as fh:
+            json.dump(records, fh, indent=1, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:
@@ -371,9 +374,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{row} {rm:>9} {mx:>8} {sat:>6} {du:>7}  {r['diverged']}")
     how = "vectorised" if recs and recs[0]["batched"] else "one by one (not batched)"
     print(f"{len(recs)} runs of {base.kind} on {args.plant}, {how}, best first")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1)
+    _write_json(args.json, recs)
     return 0
 
 
@@ -385,9 +386,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     print(f"controller {cfg.kind}{' (' + args.preset + ')' if args.preset else ''}, design "
           "model Table I, on variants of the twin")  # fmt: skip
     print(format_robustness(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     return 0
 
 
@@ -396,9 +395,7 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
 
     recs = ablation_study(seed=args.seed)
     print(format_ablation(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     return 0
 
 

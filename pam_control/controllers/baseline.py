@@ -23,7 +23,7 @@ from typing import ClassVar, Literal
 from ..model import PAPER_MODEL, ArxModel, continuous
 from ..valves import U_MAX_V
 from .base import ConfigBase, GainError, Param, RefWindow
-from .hardware import DELAY_MAX_TICKS
+from .common import SLEW_PARAM, U_MAX_PARAM, delay_param, limit, lumped_inverse
 from .smc import check_design_model
 
 __all__ = ["PID_PARAMS", "PidConfig", "TwoDofPID"]
@@ -33,26 +33,9 @@ PID_PARAMS: tuple[Param, ...] = (
     Param("ki", 0.5, "integral gain", "V/(deg s)", lo=0.0, hi=100.0),
     Param("kd", 0.002, "derivative gain (on the error, filtered)", "V s/deg", lo=0.0, hi=1.0),
     Param("tau_d", 0.02, "derivative filter time constant", "s", lo=0.0, hi=1.0, lo_open=True),
-    Param(
-        "delay_ticks",
-        4,
-        "input dead time the feedforward leads by",
-        "ticks",
-        type="int",
-        lo=0,
-        hi=DELAY_MAX_TICKS,
-    ),
-    Param(
-        "slew_v_per_s",
-        20.0,
-        "slew-rate limit on u; null: off",
-        "V/s",
-        lo=0.0,
-        hi=1.0e4,
-        lo_open=True,
-        nullable=True,
-    ),
-    Param("u_max", U_MAX_V, "command limit", "V", lo=0.0, hi=U_MAX_V, lo_open=True),
+    delay_param("input dead time the feedforward leads by"),
+    SLEW_PARAM,
+    U_MAX_PARAM,
 )
 
 
@@ -183,30 +166,13 @@ class TwoDofPID:
             self._e_prev = at(0.0) - y_k
             # Bumpless: the integrator holds what the feedforward does not explain of u_prev.
             self.u_i = self.u - (wn2 * y_k) * inv_kw2
-        inv2 = 0.5 / Ts
-        rc = at(D + 0.5)
-        rcp = at(D + 1.5)
-        rcm = at(D - 0.5)
-        u_ff = ((rcp - 2.0 * rc + rcm) / (Ts * Ts) + c1 * (rcp - rcm) * inv2 + wn2 * rc) * inv_kw2
-        if u_ff > u_max:
-            u_ff = u_max
-        elif u_ff < -u_max:
-            u_ff = -u_max
+        u_ff = lumped_inverse(at, D + 0.5, Ts, inv_kw2, c1, wn2, u_max)
         e = at(0.0) - y_k
         # Filtered derivative of the error: u_d tracks kd de/dt through a first-order lag.
         u_d = a_d * self.u_d + (1.0 - a_d) * kd * (e - self._e_prev) / Ts
         u_i = self.u_i
         u_raw = u_ff + kp * e + u_i + u_d
-        u_prev = self.u
-        u = u_raw
-        if u - u_prev > slew:
-            u = u_prev + slew
-        elif u_prev - u > slew:
-            u = u_prev - slew
-        if u > u_max:
-            u = u_max
-        elif u < -u_max:
-            u = -u_max
+        u = limit(u_raw, self.u, slew, u_max)
         # Conditional integration: no integration that pushes further into a limit.
         di = ki_ts * e
         if not ((u != u_raw) and ((di > 0.0) == (u_raw > u))):

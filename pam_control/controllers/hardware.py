@@ -58,12 +58,10 @@ import scipy.linalg
 from ..model import PAPER_MODEL, ArxModel, continuous
 from ..valves import U_MAX_V
 from .base import ConfigBase, GainError, Param, RefWindow
+from .common import SLEW_PARAM, U_MAX_PARAM, delay_param, limit, lumped_inverse
 from .smc import check_design_model
 
 __all__ = ["HW_PARAMS", "HardwareASMC", "HardwareConfig", "ObserverDesign", "design_observer"]
-
-#: Largest input delay the law compensates (ticks): 200 ms.
-DELAY_MAX_TICKS = 40
 
 HW_PARAMS: tuple[Param, ...] = (
     Param(
@@ -94,15 +92,7 @@ HW_PARAMS: tuple[Param, ...] = (
         hi=1000.0,
         lo_open=True,
     ),
-    Param(
-        "delay_ticks",
-        4,
-        "input dead time compensated (valve + tubing)",
-        "ticks",
-        type="int",
-        lo=0,
-        hi=DELAY_MAX_TICKS,
-    ),
+    delay_param("input dead time compensated (valve + tubing)"),
     Param(
         "noise_deg",
         0.05,
@@ -122,17 +112,8 @@ HW_PARAMS: tuple[Param, ...] = (
         lo_open=True,
     ),
     Param("model_rate", 50.0, "model-error rate on omega (observer)", "deg/s^2", lo=0.0, hi=1.0e5),
-    Param(
-        "slew_v_per_s",
-        20.0,
-        "slew-rate limit on u; null: off",
-        "V/s",
-        lo=0.0,
-        hi=1.0e4,
-        lo_open=True,
-        nullable=True,
-    ),
-    Param("u_max", U_MAX_V, "command limit", "V", lo=0.0, hi=U_MAX_V, lo_open=True),
+    SLEW_PARAM,
+    U_MAX_PARAM,
 )
 
 
@@ -420,16 +401,7 @@ class HardwareASMC:
         r0 = at(D)
         rd = (at(D + 1.0) - at(D - 1.0)) * inv2
         # Feedforward at the middle of the hold interval.
-        rc = at(D + ff_h)
-        rcp = at(D + ff_h + 1.0)
-        rcm = at(D + ff_h - 1.0)
-        rcd = (rcp - rcm) * inv2
-        rcdd = (rcp - 2.0 * rc + rcm) / (Ts * Ts)
-        u_ff = ff_w * (rcdd + c1 * rcd + wn2 * rc) * inv_kw2
-        if u_ff > u_max:
-            u_ff = u_max
-        elif u_ff < -u_max:
-            u_ff = -u_max
+        u_ff = ff_w * lumped_inverse(at, D + ff_h, Ts, inv_kw2, c1, wn2, u_max)
         e = r0 - th
         de = rd - om
         sigma = de + lam * e
@@ -437,15 +409,7 @@ class HardwareASMC:
         sw = 1.0 if sw > 1.0 else (-1.0 if sw < -1.0 else sw)
         u_fb = (-wn2 * e + (lam - c1) * de + k_s * sigma + eta * sw) * inv_kw2
         u_raw = u_ff + u_fb - d_w * d
-        u = u_raw
-        if u - u_prev > slew:
-            u = u_prev + slew
-        elif u_prev - u > slew:
-            u = u_prev - slew
-        if u > u_max:
-            u = u_max
-        elif u < -u_max:
-            u = -u_max
+        u = limit(u_raw, u_prev, slew, u_max)
         buf.append(u if self._AW else u_raw)
         del buf[0]
         self.e = ref.at(0.0) - y_k
