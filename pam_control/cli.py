@@ -399,6 +399,39 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiments import make_plant
+    from .scenario import Experiment, ExperimentError, run_offline
+
+    try:
+        exp = Experiment.from_toml(args.file)
+    except ExperimentError as exc:
+        raise ArgError(f"{args.file}: {exc}") from None
+    plant_name = args.plant or exp.plant
+    if args.plant is None:
+        raise ArgError(
+            "argument --plant: give the simulated plant to run the file offline "
+            f"(the file expects {exp.plant!r}); live runs go to the server's POST /api/experiments"
+        )
+    plant = make_plant(plant_name, seed=args.seed)
+    tr, events = run_offline(exp, plant)
+    name = exp.preset or exp.controller.kind
+    print(f"experiment {args.file}: {exp.n_ticks} ticks on {plant.name}, controller {name}")
+    for ev in events:
+        what = {k: v for k, v in ev.items() if k not in ("k", "t", "kind")}
+        print(f"  k={ev['k']:>7}  t={ev['t']:9.3f} s  {ev['kind']} {what if what else ''}")
+    m = tr.metrics(0.0, 2.0)
+    print(
+        f"RMSE {m['rmse_deg']:.3f} deg, max|e| {m['max_abs_e_deg']:.3f} deg, saturated "
+        f"{100 * m['saturated_fraction']:.1f} %, mean |du| {m['chattering_v']:.4f} V/tick"
+    )
+    if args.out:
+        tr.to_csv(args.out)
+        print(f"wrote {len(tr)} ticks to {args.out}")
+    _write_json(args.json, {"experiment": exp.to_dict(), "events": events, "metrics": m})
+    return 0
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     try:
         from . import identify
@@ -497,6 +530,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_ablation)
+
+    p = sub.add_parser("experiment", help="a declarative experiment file (TOML), offline")
+    p.add_argument("file", help="the experiment file")
+    p.add_argument("--plant", choices=plants, default=None, help="run offline on this plant")
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument("--out", default=None, help="trace CSV path")
+    p.add_argument("--json", default=None, help="events as applied and metrics")
+    p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("identify", help="least-squares ARX model from a plant or a trace CSV")
     src = p.add_mutually_exclusive_group(required=True)

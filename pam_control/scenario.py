@@ -1,0 +1,405 @@
+"""Declarative experiments: a controller, a reference, a duration and events at exact ticks.
+
+An experiment is data (a TOML file, or the same as JSON over REST)::
+
+    duration_s = 10.0
+    start_ramp_s = 1.0              # the reference ramps in from the measured angle (0: no ramp)
+    plant = "twin"                  # what the file expects to run on (offline: what to simulate)
+
+    [controller]                    # a preset, or a whole controller body ({"type": ..., ...})
+    preset = "hardware"
+
+    [reference]                     # as PUT /api/reference
+    kind = "pure_sine"
+    amplitude_deg = 20.0
+    freq_hz = 0.1
+
+    [[events]]
+    t = 5.0                         # run time (s), or k = 1000 (ticks from the run's start)
+    load = { mass_kg = 5.0 }
+
+    [[events]]
+    t = 8.0
+    controller = { lam = 10.0 }     # a patch of the controller in force
+
+An event has exactly one of ``load``, ``controller`` (a patch; with ``type``, another kind),
+``reference`` (a whole reference) or ``estop`` (``true``). It applies at the boundary before its
+tick ``k = round(t / Ts)``, so tick k is the first with it; events at the same tick apply in the
+file's order. A new reference is blended in over ``reference_blend_s`` on the run's clock
+(:class:`Blend`), so a change of frequency or amplitude does not step. An e-stop ends control at
+its tick: the rest of the run is the safe state of :class:`pam_control.loop.SafePolicy`.
+
+:func:`run_offline` runs an experiment through :func:`pam_control.loop.tick` -- the tick the live
+server runs -- so the same file gives the same ticks offline and live.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .controllers import (
+    ConfigBase,
+    GainError,
+    config_from_dict,
+    make_controller,
+    patch_config,
+    preset,
+    switch_controller,
+)
+from .loop import SafePolicy, Sample, hold_tick, tick
+from .plants.base import Plant, check_load
+from .references import RampIn, Reference, ReferenceError, Trajectory
+from .simulate import Trace
+
+__all__ = [
+    "EVENT_KINDS",
+    "Blend",
+    "Event",
+    "Experiment",
+    "ExperimentError",
+    "run_offline",
+]
+
+#: What an event may change.
+EVENT_KINDS: tuple[str, ...] = ("load", "controller", "reference", "estop")
+#: Longest experiment (s): a day.
+DURATION_MAX_S = 86400.0
+#: Most events in one experiment.
+EVENTS_MAX = 10_000
+
+
+class ExperimentError(ValueError):
+    """An experiment that cannot run; ``field`` is the path of the bad entry (``events[2].t``)."""
+
+    def __init__(self, field: str, value: object, bound: str) -> None:
+        self.field = field
+        self.value = value
+        self.bound = bound
+        super().__init__(f"{field} must be {bound} (got {value!r})")
+
+
+class Blend:
+    """A reference change without a step: ``old`` into ``new`` over ``[t0, t0 + T]`` (s).
+
+    ``r(t) = old(t) + (new(t) - old(t)) w((t - t0) / T)``, ``w`` the quintic blend of
+    :class:`~pam_control.references.RampIn`; both on the run's clock.
+    """
+
+    __slots__ = ("T", "new", "old", "t0")
+
+    def __init__(self, old: Trajectory, new: Trajectory, t0: float, T: float) -> None:
+        self.old = old
+        self.new = new
+        self.t0 = float(t0)
+        self.T = float(T)
+
+    def value(self, t: float) -> float:
+        """r(t) (deg)."""
+        x = (t - self.t0) / self.T if self.T > 0.0 else 1.0
+        if x >= 1.0:
+            return self.new.value(t)
+        a = self.old.value(t)
+        if x <= 0.0:
+            return a
+        w = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+        return a + (self.new.value(t) - a) * w
+
+
+@dataclass(frozen=True)
+class Event:
+    """One scheduled change.
+
+    Attributes
+    ----------
+    k : int
+        Tick from the run's start at whose boundary it applies.
+    kind : {"load", "controller", "reference", "estop"}
+        What it changes.
+    value : dict
+        ``{"mass_kg": m}``, a controller patch, a reference body, or ``{}`` for an e-stop.
+    """
+
+    k: int
+    kind: str
+    value: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The event as given in a file, with its tick."""
+        return {"k": self.k, self.kind: True if self.kind == "estop" else dict(self.value)}
+
+
+def _num(path: str, v: object, lo: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ExperimentError(path, v, f"a number in [{lo:g}, {hi:g}]")
+    if not lo <= v <= hi:
+        raise ExperimentError(path, v, f"in [{lo:g}, {hi:g}]")
+    return float(v)
+
+
+def _reference(path: str, body: object) -> Reference:
+    if not isinstance(body, Mapping):
+        raise ExperimentError(path, body, "a table (kind, amplitude_deg, freq_hz, ...)")
+    known = set(Reference.__dataclass_fields__)
+    for name in body:
+        if name not in known:
+            raise ExperimentError(f"{path}.{name}", body[name], "a reference field")
+    try:
+        return Reference(**dict(body))
+    except ReferenceError as exc:
+        raise ExperimentError(f"{path}.{exc.field}", exc.value, exc.bound) from None
+
+
+def _controller(path: str, body: object) -> tuple[ConfigBase, str | None]:
+    if not isinstance(body, Mapping):
+        raise ExperimentError(path, body, "a table: {preset = NAME} or a controller body")
+    try:
+        if "preset" in body:
+            if len(body) != 1:
+                other = next(n for n in body if n != "preset")
+                raise ExperimentError(f"{path}.{other}", body[other], "absent beside preset")
+            name = body["preset"]
+            return preset(str(name)).config, str(name)
+        return config_from_dict(body, whole=True), None
+    except GainError as exc:
+        raise ExperimentError(f"{path}.{exc.field}", exc.value, exc.bound) from None
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A validated experiment (see the module docstring).
+
+    Attributes
+    ----------
+    controller : ConfigBase
+        The controller at the start.
+    preset : str or None
+        The preset it came from.
+    reference : Reference
+        The reference at the start, on the run's clock.
+    duration_s : float
+        Run length (s).
+    events : tuple of Event
+        Sorted by tick (stable: the file's order within a tick).
+    plant : str or None
+        The plant the file expects.
+    start_ramp_s : float
+        Ramp-in of the reference from the measured angle (s).
+    reference_blend_s : float
+        Blend time of a reference change (s).
+    Ts : float
+        Sample time (s).
+    source : dict
+        The body it was made from.
+    """
+
+    controller: ConfigBase
+    reference: Reference
+    duration_s: float
+    events: tuple[Event, ...] = ()
+    preset: str | None = None
+    plant: str | None = None
+    start_ramp_s: float = 1.0
+    reference_blend_s: float = 0.5
+    Ts: float = 0.005
+    source: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def n_ticks(self) -> int:
+        """Ticks in the run: ``round(duration_s / Ts)``."""
+        return round(self.duration_s / self.Ts)
+
+    @classmethod
+    def from_dict(cls, body: Mapping[str, Any], Ts: float = 0.005) -> Experiment:
+        """Validate a body (a parsed TOML file or a JSON request).
+
+        Raises
+        ------
+        ExperimentError
+            Naming the entry (``events[1].load.mass_kg``) and its bound.
+        """
+        if not isinstance(body, Mapping):
+            raise ExperimentError("experiment", body, "a table")
+        known = {
+            "controller",
+            "reference",
+            "duration_s",
+            "events",
+            "plant",
+            "start_ramp_s",
+            "reference_blend_s",
+            "label",
+            "notes",
+        }
+        for name in body:
+            if name not in known:
+                raise ExperimentError(name, body[name], "one of " + ", ".join(sorted(known)))
+        for name in ("controller", "reference", "duration_s"):
+            if name not in body:
+                raise ExperimentError(name, None, "given")
+        duration = _num("duration_s", body["duration_s"], Ts, DURATION_MAX_S)
+        cfg, preset_name = _controller("controller", body["controller"])
+        ref = _reference("reference", body["reference"])
+        ramp = _num("start_ramp_s", body.get("start_ramp_s", 1.0), 0.0, 60.0)
+        blend = _num("reference_blend_s", body.get("reference_blend_s", 0.5), 0.0, 60.0)
+        plant = body.get("plant")
+        if plant is not None and not isinstance(plant, str):
+            raise ExperimentError("plant", plant, "a plant name")
+        n = round(duration / Ts)
+        raw = body.get("events", [])
+        if not isinstance(raw, Sequence) or isinstance(raw, str | bytes):
+            raise ExperimentError("events", raw, "a list of events")
+        if len(raw) > EVENTS_MAX:
+            raise ExperimentError("events", f"{len(raw)} events", f"at most {EVENTS_MAX}")
+        events: list[Event] = []
+        current = cfg
+        for i, ev in enumerate(raw):
+            events.append(_event(f"events[{i}]", ev, n, Ts))
+        events.sort(key=lambda e: e.k)  # stable: file order within a tick
+        for i, ev in enumerate(events):  # controller patches must apply in sequence
+            if ev.kind == "controller":
+                try:
+                    current = patch_config(current, ev.value)
+                except GainError as exc:
+                    raise ExperimentError(
+                        f"events[{i}].controller.{exc.field}", exc.value, exc.bound
+                    ) from None
+        return cls(
+            controller=cfg,
+            reference=ref,
+            duration_s=duration,
+            events=tuple(events),
+            preset=preset_name,
+            plant=plant,
+            start_ramp_s=ramp,
+            reference_blend_s=blend,
+            Ts=Ts,
+            source=dict(body),
+        )
+
+    @classmethod
+    def from_toml(cls, path: str | Path, Ts: float = 0.005) -> Experiment:
+        """Read and validate a TOML experiment file.
+
+        Raises
+        ------
+        ExperimentError
+            For a file that is not TOML (``field`` "file") or an entry out of bounds.
+        """
+        try:
+            with open(path, "rb") as fh:
+                body = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ExperimentError("file", str(path), f"valid TOML ({exc})") from None
+        return cls.from_dict(body, Ts)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The experiment as a body (events with their ticks)."""
+        return {
+            "controller": self.controller.to_dict(),
+            "preset": self.preset,
+            "reference": self.reference.to_dict(),
+            "duration_s": self.duration_s,
+            "start_ramp_s": self.start_ramp_s,
+            "reference_blend_s": self.reference_blend_s,
+            "plant": self.plant,
+            "events": [e.to_dict() for e in self.events],
+        }
+
+
+def _event(path: str, ev: object, n: int, Ts: float) -> Event:
+    if not isinstance(ev, Mapping):
+        raise ExperimentError(path, ev, "a table with t or k and one of " + ", ".join(EVENT_KINDS))
+    when = [w for w in ("t", "k") if w in ev]
+    if len(when) != 1:
+        raise ExperimentError(path, dict(ev), "given exactly one of t (s) or k (ticks)")
+    if when[0] == "t":
+        t = _num(f"{path}.t", ev["t"], 0.0, (n - 1) * Ts)
+        k = round(t / Ts)
+    else:
+        kv = ev["k"]
+        if isinstance(kv, bool) or not isinstance(kv, int) or not 0 <= kv < n:
+            raise ExperimentError(f"{path}.k", kv, f"an integer in [0, {n - 1}]")
+        k = int(kv)
+    what = [name for name in ev if name not in ("t", "k")]
+    if len(what) != 1 or what[0] not in EVENT_KINDS:
+        raise ExperimentError(path, what, "exactly one of " + ", ".join(EVENT_KINDS))
+    kind = what[0]
+    value = ev[kind]
+    if kind == "estop":
+        if value is not True:
+            raise ExperimentError(f"{path}.estop", value, "true")
+        return Event(k, "estop", {})
+    if kind == "load":
+        if not isinstance(value, Mapping) or set(value) != {"mass_kg"}:
+            raise ExperimentError(f"{path}.load", value, "a table {mass_kg = M}")
+        try:
+            m = check_load(value["mass_kg"])
+        except ValueError as exc:
+            raise ExperimentError(f"{path}.load.mass_kg", value["mass_kg"], str(exc)) from None
+        return Event(k, "load", {"mass_kg": m})
+    if kind == "reference":
+        ref = _reference(f"{path}.reference", value)
+        return Event(k, "reference", ref.to_dict())
+    if not isinstance(value, Mapping) or not value:
+        raise ExperimentError(f"{path}.controller", value, "a table of controller fields")
+    return Event(k, "controller", dict(value))
+
+
+def run_offline(
+    exp: Experiment, plant: Plant, policy: SafePolicy | None = None
+) -> tuple[Trace, list[dict[str, Any]]]:
+    """Run ``exp`` on a simulated ``plant`` through the live loop's tick function.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The experiment.
+    plant : Plant
+        The rig, at rest (its load at the start is the plant's).
+    policy : SafePolicy, optional
+        Safe state after an e-stop event (default: hold).
+
+    Returns
+    -------
+    (Trace, list of dict)
+        The run (t from the run's start) and the events as applied, each with its ``k``.
+    """
+    policy = policy if policy is not None else SafePolicy(Ts=plant.Ts)
+    Ts = plant.Ts
+    cfg = exp.controller
+    ctrl = make_controller(cfg)
+    ref_now: Trajectory = exp.reference
+    # The ramp starts where the joint is: the simulated plant's noise-free angle at rest.
+    theta0 = float(getattr(plant, "theta_true", 0.0))
+    traj: Trajectory = (
+        RampIn(exp.reference, theta0, exp.start_ramp_s) if exp.start_ramp_s > 0 else ref_now
+    )
+    pending = list(exp.events)
+    applied: list[dict[str, Any]] = []
+    safe = None
+    out: list[Sample] = []
+    for k in range(exp.n_ticks):
+        while pending and pending[0].k == k:
+            ev = pending.pop(0)
+            if ev.kind == "load":
+                plant.set_load(ev.value["mass_kg"])
+            elif ev.kind == "controller":
+                cfg = patch_config(cfg, ev.value)
+                ctrl = switch_controller(ctrl, cfg)
+            elif ev.kind == "reference":
+                new = Reference(**ev.value)
+                traj = Blend(traj, new, k * Ts, exp.reference_blend_s)
+            elif safe is None:  # estop
+                safe = policy.enter("estop", ctrl.u, k)
+            applied.append({"k": k, "t": k * Ts, "kind": ev.kind, **ev.value})
+        if safe is not None:
+            out.append(hold_tick(k, plant, traj, 0, safe.command(k)))
+        else:
+            out.append(tick(k, plant, ctrl, traj))
+    trace = Trace.from_samples(out, Ts, {"experiment": exp.to_dict(), "plant": plant.name})
+    return trace, applied
