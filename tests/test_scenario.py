@@ -105,7 +105,7 @@ def test_estop_event_holds_the_load() -> None:
             {"events": [{"t": 1.0, "controller": {"k_sw": 1}}]},
             "events[0].controller.k_sw",
             "a field of type 'asmc_hw'",
-        ),  # fmt: skip
+        ),
         ({"speed": 3}, "speed", "one of"),
     ],
 )
