@@ -407,13 +407,12 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         exp = Experiment.from_toml(args.file)
     except ExperimentError as exc:
         raise ArgError(f"{args.file}: {exc}") from None
-    plant_name = args.plant or exp.plant
     if args.plant is None:
         raise ArgError(
             "argument --plant: give the simulated plant to run the file offline "
             f"(the file expects {exp.plant!r}); live runs go to the server's POST /api/experiments"
         )
-    plant = make_plant(plant_name, seed=args.seed)
+    plant = make_plant(args.plant, seed=args.seed)
     tr, events = run_offline(exp, plant)
     name = exp.preset or exp.controller.kind
     print(f"experiment {args.file}: {exp.n_ticks} ticks on {plant.name}, controller {name}")
