@@ -19,6 +19,7 @@ __all__ = [
     "CommandHealth",
     "ErrorSplit",
     "chattering_index",
+    "command_metrics",
     "control_effort",
     "du_sign_flips_per_s",
     "error_split",
@@ -122,10 +123,43 @@ def _play_reversals(u: Sequence[float], h: float) -> int:
     return flips
 
 
-def saturated_fraction(u_raw: ArrayLike, u_max: float) -> float:
-    """Fraction of ticks whose unclipped command exceeded ``u_max`` (V) in magnitude."""
+def saturated_fraction(u_raw: ArrayLike, u_max: float | ArrayLike) -> float:
+    """Fraction of ticks whose unclipped command exceeded ``u_max`` (V) in magnitude.
+
+    ``u_max`` is one limit, or one per tick (the limit in force at each).
+    """
     a = _arr(u_raw)
-    return float(np.mean(np.abs(a) > u_max))
+    return float(np.mean(np.abs(a) > np.asarray(u_max, dtype=float)))
+
+
+def command_metrics(
+    u: ArrayLike, u_raw: ArrayLike, u_max: float | ArrayLike, Ts: float
+) -> dict[str, float]:
+    """What the valves saw over a stretch of consecutive ticks: the command-health figures.
+
+    Parameters
+    ----------
+    u, u_raw : array_like
+        Applied and unclipped commands (V), one per tick, same length (>= 1).
+    u_max : float or array_like
+        The command limit in force (V): one value, or one per tick.
+    Ts : float
+        Sample time (s).
+
+    Returns
+    -------
+    dict
+        ``saturated_fraction`` (:func:`saturated_fraction`), ``chattering_v`` (mean |du| per
+        tick, V: :func:`chattering_index`) and ``du_sign_flips_per_s`` (1/s:
+        :func:`du_sign_flips_per_s`), the definitions :func:`summary` and
+        :class:`CommandHealth` use.
+    """
+    ua = _arr(u)
+    return {
+        "saturated_fraction": saturated_fraction(u_raw, u_max),
+        "chattering_v": chattering_index(ua),
+        "du_sign_flips_per_s": du_sign_flips_per_s(ua, Ts),
+    }
 
 
 def summary(

@@ -24,10 +24,14 @@ from typing import Any
 import numpy as np
 
 from .loop import TRACE_COLUMNS
+from .metrics import command_metrics
 from .simulate import Trace
+from .valves import U_MAX_V
 
 __all__ = [
+    "COMMAND_METRICS",
     "DB_ENV",
+    "CommandColumns",
     "RunNotFoundError",
     "connect_ro",
     "count_runs",
@@ -37,8 +41,10 @@ __all__ = [
     "iter_csv_chunks",
     "list_runs",
     "load_run_trace",
+    "read_command_columns",
     "read_samples",
     "resolve_db_path",
+    "run_command_metrics",
     "run_events",
     "run_segments",
 ]
@@ -285,19 +291,117 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
     return Trace(cols, Ts, params)
 
 
+#: The command figures of a run and of each segment (:func:`.metrics.command_metrics`).
+COMMAND_METRICS: tuple[str, ...] = ("saturated_fraction", "chattering_v", "du_sign_flips_per_s")
+
+
+class CommandColumns:
+    """A run's commands tick by tick: ``k``, ``u``, ``u_raw`` (V) and the ``u_max`` in force (V).
+
+    ``u_max`` comes from the controller the run started with (``settings.controller``) and every
+    ``controller`` event after it (a change applies from its k on).
+    """
+
+    __slots__ = ("Ts", "k", "u", "u_max", "u_raw")
+
+    def __init__(
+        self,
+        k: np.ndarray,
+        u: np.ndarray,
+        u_raw: np.ndarray,
+        u_max: np.ndarray,
+        Ts: float,
+    ) -> None:
+        self.k = k
+        self.u = u
+        self.u_raw = u_raw
+        self.u_max = u_max
+        self.Ts = Ts
+
+    def metrics(self, k_from: int | None = None, k_to: int | None = None) -> dict[str, Any]:
+        """:data:`COMMAND_METRICS` over the ticks ``k_from <= k < k_to`` (None: no bound).
+
+        Ticks with a non-finite ``u`` are left out; each figure is None when no tick is left.
+        """
+        lo = 0 if k_from is None else int(np.searchsorted(self.k, k_from, "left"))
+        hi = len(self.k) if k_to is None else int(np.searchsorted(self.k, k_to, "left"))
+        u, ur, um = self.u[lo:hi], self.u_raw[lo:hi], self.u_max[lo:hi]
+        ok = np.isfinite(u)
+        if not ok.any():
+            return dict.fromkeys(COMMAND_METRICS)
+        ur = np.where(np.isfinite(ur[ok]), ur[ok], 0.0)
+        return command_metrics(u[ok], ur, um[ok], self.Ts)
+
+
+def _u_max_of(controller: object) -> float | None:
+    if isinstance(controller, Mapping):
+        v = controller.get("u_max")
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+            return float(v)
+    return None
+
+
+def read_command_columns(
+    con: sqlite3.Connection, run_id: int, events: list[dict[str, Any]] | None = None
+) -> CommandColumns:
+    """A run's ``k``, ``u``, ``u_raw`` and the ``u_max`` in force at each tick.
+
+    Raises
+    ------
+    RunNotFoundError
+        No such run.
+    """
+    row = con.execute("SELECT Ts, settings FROM runs WHERE id=?", (run_id,)).fetchone()
+    if row is None:
+        raise RunNotFoundError(run_id, "the database")
+    Ts = float(row[0] or 0.005)
+    settings = json.loads(row[1]) if row[1] else {}
+    evs = run_events(con, run_id) if events is None else events
+    start = _u_max_of(settings.get("controller") if isinstance(settings, dict) else None)
+    changes: list[tuple[int, float]] = []
+    for ev in evs:
+        um = _u_max_of(ev.get("controller")) if ev.get("kind") == "controller" else None
+        if um is not None and isinstance(ev.get("k"), int):
+            changes.append((int(ev["k"]), um))
+    rows = con.execute(
+        "SELECT k, u, u_raw FROM samples WHERE run_id=? ORDER BY k", (run_id,)
+    ).fetchall()
+    data = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    k = data[:, 0].astype(np.int64)
+    u_max = np.full(len(k), start if start is not None else U_MAX_V)
+    for kc, um in sorted(changes):
+        u_max[np.searchsorted(k, kc, "left") :] = um
+    return CommandColumns(k, data[:, 1].copy(), data[:, 2].copy(), u_max, Ts)
+
+
+def run_command_metrics(
+    con: sqlite3.Connection,
+    run_id: int,
+    events: list[dict[str, Any]] | None = None,
+    columns: CommandColumns | None = None,
+) -> dict[str, Any]:
+    """A whole run's :data:`COMMAND_METRICS`: saturated fraction (|u_raw| > the u_max in force),
+    mean |du| per tick (V) and command reversals per second (1/s); None for a run without ticks.
+    """
+    cols = read_command_columns(con, run_id, events) if columns is None else columns
+    return cols.metrics()
+
+
 def run_segments(
     con: sqlite3.Connection,
     run_id: int,
     events: list[dict[str, Any]] | None = None,
     max_segments: int | None = None,
+    columns: CommandColumns | None = None,
 ) -> list[dict[str, Any]]:
-    """Tracking metrics between consecutive events of a run.
+    """Tracking and command metrics between consecutive events of a run.
 
     The run's ticks ``[k_first, k_last]`` are cut at every event's k (a change applies at the
     boundary before its tick, so an event at k opens the segment that starts at k). Each segment
     reports ``k_from``, ``k_to`` (exclusive), ``start_s``/``stop_s`` from the run's first tick
     (s), ``ticks`` and ``rmse_deg``, ``max_abs_e_deg`` over its finite e samples (None when it has
-    none), and the kinds of the events that open it.
+    none), the command figures of :data:`COMMAND_METRICS` (:class:`CommandColumns`), and the
+    kinds of the events that open it.
 
     Parameters
     ----------
@@ -310,6 +414,8 @@ def run_segments(
     max_segments : int, optional
         Return at most this many (the first ones): a script that changes a gain at 20 Hz for an
         hour makes 72,000 segments.
+    columns : CommandColumns, optional
+        The run's commands (:func:`read_command_columns`), if already read.
     """
     row = con.execute("SELECT k_first, k_last, Ts FROM runs WHERE id=?", (run_id,)).fetchone()
     if row is None:
@@ -335,6 +441,7 @@ def run_segments(
         for ev in evs
         if ev.get("k") is not None and ev["k"] <= k_first
     ]
+    cols = read_command_columns(con, run_id, evs) if columns is None else columns
     out: list[dict[str, Any]] = []
     for i in range(len(cuts) - 1):
         a, b = cuts[i], cuts[i + 1]
@@ -352,6 +459,7 @@ def run_segments(
                 "ticks": int(n),
                 "rmse_deg": math.sqrt(se2 / n_e) if n_e and se2 is not None else None,
                 "max_abs_e_deg": float(mx) if mx is not None else None,
+                **cols.metrics(a, b),
                 "opened_by": first_kinds if i == 0 else opened.get(a, []),
             }
         )

@@ -233,7 +233,8 @@ def list_runs(
 
 @router.get("/api/runs/{run_id}", tags=["runs"])
 def get_run(ctx: Ctx, run_id: RunId) -> dict[str, Any]:
-    """One run: metadata, settings, events, and metrics per segment between events."""
+    """One run: metadata, settings, events, whole-run command metrics (``saturated_fraction``,
+    ``chattering_v``, ``du_sign_flips_per_s``) and metrics per segment between events."""
     con = _open(ctx)
     try:
         r = rundata.get_run(con, run_id)
@@ -243,10 +244,15 @@ def get_run(ctx: Ctx, run_id: RunId) -> dict[str, Any]:
             con.execute("SELECT count(*) FROM events WHERE run_id=?", (run_id,)).fetchone()[0]
         )
         events = rundata.run_events(con, run_id, MAX_EVENTS)
-        segments = rundata.run_segments(con, run_id, events, MAX_SEGMENTS)
+        commands = rundata.read_command_columns(
+            con, run_id, events if n_events <= MAX_EVENTS else None
+        )
+        segments = rundata.run_segments(con, run_id, events, MAX_SEGMENTS, commands)
     finally:
         con.close()
     out = _run_view(ctx, r, full=True)
+    # What the valves saw over the whole run (mean |du| per tick, reversals per second).
+    out.update(commands.metrics())
     out["events"] = events
     out["events_total"] = n_events
     out["segments"] = segments

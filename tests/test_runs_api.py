@@ -23,6 +23,7 @@ from fastapi.testclient import TestClient
 
 from pam_control.cli import main as cli_main
 from pam_control.loop import TRACE_COLUMNS
+from pam_control.metrics import chattering_index, du_sign_flips_per_s, saturated_fraction
 from pam_control.model import PAPER_MODEL
 from pam_control.rundata import load_run_trace
 from pam_control.simulate import Trace
@@ -80,7 +81,8 @@ def _make(tmp_path: Path, **kw: Any) -> Iterator[Live]:
 
 @pytest.fixture
 def live(tmp_path: Path) -> Iterator[Live]:
-    yield from _make(tmp_path)
+    # The paper's law (Table II ASMC, safe mode), whose gains the runs below change by PATCH.
+    yield from _make(tmp_path, controller="asmc")
 
 
 def _ok(r: Any, status: int = 200) -> Any:
@@ -144,6 +146,18 @@ def test_a_run_is_recorded_tick_for_tick_with_its_events_and_segments(live: Live
         assert s["max_abs_e_deg"] == pytest.approx(float(np.max(np.abs(part))), rel=1e-12)
     assert segs[1]["start_s"] == pytest.approx((k1 - k0) * 0.005)
     assert run["rmse_deg"] == pytest.approx(math.sqrt(float(np.mean(e**2))), rel=1e-9)
+    # What the valves saw: the command-health figures, per segment and for the whole run, are
+    # pam_control.metrics' on the recorded commands (u_max 2 V throughout).
+    u, u_raw = expected.u, expected.u_raw
+    for s in segs:
+        i, j = s["k_from"] - k0, s["k_to"] - k0
+        assert s["saturated_fraction"] == pytest.approx(saturated_fraction(u_raw[i:j], 2.0))
+        assert s["chattering_v"] == pytest.approx(chattering_index(u[i:j]), rel=1e-12)
+        assert s["du_sign_flips_per_s"] == pytest.approx(du_sign_flips_per_s(u[i:j], 0.005))
+    assert d["saturated_fraction"] == pytest.approx(saturated_fraction(u_raw, 2.0))
+    assert d["chattering_v"] == pytest.approx(chattering_index(u), rel=1e-12)
+    assert d["du_sign_flips_per_s"] == pytest.approx(du_sign_flips_per_s(u, 0.005))
+    assert d["chattering_v"] > 0.0 and d["du_sign_flips_per_s"] >= 0.0
 
 
 def test_endings_estop_trip_and_shutdown(tmp_path: Path) -> None:
