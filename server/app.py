@@ -25,21 +25,34 @@ from fastapi import APIRouter, FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from pam_control import __version__
-from pam_control.controllers import TABLE2_GAINS, ControllerConfig, SlidingModeController
+from pam_control.controllers import (
+    TABLE2_GAINS,
+    ConfigBase,
+    ControllerConfig,
+    make_controller,
+    preset,
+)
 from pam_control.loop import Guard
 from pam_control.plants.base import Plant
 from pam_control.references import Reference
 
 from .errors import field_bounds, install_error_handlers
 from .hub import Hub
-from .loop_service import LoopService
+from .loop_service import LoopService, paper_mode_message
 from .plants import make_live_plant
 from .routers import ROUTERS
-from .schemas import ControllerIn, LoadIn, ReferenceIn
+from .schemas import LoadIn, PresetIn, ReferenceIn, SafetyIn
 from .security import SecurityMiddleware
 from .settings import Settings
 
-__all__ = ["OPTIONAL_ROUTER_MODULES", "build_service", "create_app"]
+__all__ = [
+    "OPTIONAL_ROUTER_MODULES",
+    "PaperStartError",
+    "build_service",
+    "check_initial_controller",
+    "create_app",
+    "initial_controller",
+]
 
 log = logging.getLogger("pam_control.server")
 
@@ -63,8 +76,21 @@ def _optional_modules() -> list[Any]:
     return mods
 
 
-def build_service(settings: Settings, plant: Plant) -> LoopService:
-    """The loop service for ``plant`` with the settings' initial controller and limits."""
+class PaperStartError(ValueError):
+    """An initial controller in the paper's mode on a real rig without ``confirm_paper``."""
+
+
+def initial_controller(settings: Settings) -> tuple[ConfigBase, str | None]:
+    """The initial controller's configuration and the preset it comes from.
+
+    The preset (``settings.preset``, ``hardware`` by default), unless one of ``controller``,
+    ``mode``, ``boundary_layer_deg`` is given: then the paper's law with Table II's gains of
+    ``controller`` (default ``asmc``) in ``mode`` (default ``safe``), with the boundary layer in
+    safe mode, as before presets existed (no preset).
+    """
+    if not settings.legacy_controller:
+        p = preset(settings.preset)
+        return p.config, p.name
     base = TABLE2_GAINS[settings.controller]
     bl = settings.boundary_layer_deg if settings.mode == "safe" else None
     config = ControllerConfig(
@@ -75,7 +101,38 @@ def build_service(settings: Settings, plant: Plant) -> LoopService:
         mode=settings.mode,
         boundary_layer=bl,
     )
-    controller = SlidingModeController(config)
+    return config, None
+
+
+def check_initial_controller(settings: Settings, plant: Plant) -> tuple[ConfigBase, str | None]:
+    """:func:`initial_controller`, refused in the paper's mode on a real rig unless confirmed.
+
+    Raises
+    ------
+    PaperStartError
+        If the configuration is in the paper's mode, ``plant`` is not simulated and
+        ``settings.confirm_paper`` is false; the message names ``--confirm-paper``.
+    """
+    config, preset_name = initial_controller(settings)
+    simulated = bool(getattr(plant, "simulated", True))
+    if not simulated and getattr(config, "mode", None) == "paper" and not settings.confirm_paper:
+        raise PaperStartError(
+            paper_mode_message(plant.name, "--confirm-paper (PAM_CONFIRM_PAPER=true)")
+        )
+    return config, preset_name
+
+
+def build_service(settings: Settings, plant: Plant) -> LoopService:
+    """The loop service for ``plant`` with the settings' initial controller, limits and safety.
+
+    Raises
+    ------
+    PaperStartError
+        If the initial controller is in the paper's mode, the plant is not simulated and
+        ``settings.confirm_paper`` is false.
+    """
+    config, preset_name = check_initial_controller(settings, plant)
+    controller = make_controller(config)
     reference = Reference("pure_sine", amplitude_deg=20.0, freq_hz=0.1)
     guard = Guard(theta_limit_deg=settings.theta_limit_deg, u_raw_limit_v=settings.u_raw_limit_v)
     return LoopService(
@@ -86,6 +143,10 @@ def build_service(settings: Settings, plant: Plant) -> LoopService:
         timing=settings.timing,
         timing_window_s=settings.timing_window_s,
         rt_priority=settings.rt_priority,
+        preset=preset_name,
+        estop_safe=settings.estop_safe,
+        safe_ramp_s=settings.safe_ramp_s,
+        start_ramp_s=settings.start_ramp_s,
     )
 
 
@@ -171,12 +232,14 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
     app = FastAPI(
         title="pam-control",
         version=__version__,
-        description="Live control of a pneumatic-muscle joint: a 200 Hz ASMC/SMC loop, REST for "
-        "gains, reference and load, and a WebSocket stream (/ws). See docs/server.md.",
+        description="Live control of a pneumatic-muscle joint: a 200 Hz loop running any "
+        "controller kind of the registry (asmc, smc, asmc_hw, pid2dof), REST for the controller "
+        "and its presets, reference, load and safe states, and a WebSocket stream (/ws). See "
+        "docs/server.md.",
         lifespan=lifespan,
     )
     app.state.settings = settings
-    install_error_handlers(app, field_bounds([ControllerIn, ReferenceIn, LoadIn]))
+    install_error_handlers(app, field_bounds([ReferenceIn, LoadIn, SafetyIn, PresetIn]))
     for r in ROUTERS:
         app.include_router(r)
     for mod in extras:

@@ -2,7 +2,8 @@
 
 Builds :class:`server.settings.Settings` from the ``PAM_`` environment, overrides what the command
 line gives, refuses a non-loopback bind without a token, makes the plant first (so a bad
-``--plant`` / ``--rig`` is a one-line error, not a traceback from inside uvicorn), prints the URL
+``--plant`` / ``--rig`` is a one-line error, not a traceback from inside uvicorn), refuses an
+initial controller in the paper's mode on a real rig without ``--confirm-paper``, prints the URL
 and runs uvicorn with one worker (the loop and the hub live in one process).
 """
 
@@ -12,6 +13,8 @@ import argparse
 from typing import Any
 
 from pam_control.cli import ArgError
+from pam_control.controllers import PRESETS
+from pam_control.loop import SAFE_MODES
 
 __all__ = ["register_serve"]
 
@@ -41,6 +44,26 @@ def register_serve(sub: Any) -> None:
     )
     p.add_argument("--autostart", action="store_true", default=None, help="start a run at once")
     p.add_argument(
+        "--preset",
+        choices=tuple(PRESETS),
+        default=None,
+        help="initial controller preset (default hardware; or PAM_PRESET)",
+    )
+    p.add_argument(
+        "--estop-safe",
+        dest="estop_safe",
+        choices=SAFE_MODES,
+        default=None,
+        help="safe state after an e-stop: hold (default), ramp to P0, vent",
+    )
+    p.add_argument(
+        "--confirm-paper",
+        dest="confirm_paper",
+        action="store_true",
+        default=None,
+        help="allow an initial controller in the paper's mode on a real rig (--plant udp)",
+    )
+    p.add_argument(
         "--log-level",
         choices=("critical", "error", "warning", "info", "debug"),
         default=None,
@@ -57,7 +80,20 @@ def _settings(args: argparse.Namespace) -> Any:
 
     overrides = {
         name: getattr(args, name)
-        for name in ("host", "port", "plant", "rig", "token", "db", "record", "timing", "autostart")
+        for name in (
+            "host",
+            "port",
+            "plant",
+            "rig",
+            "token",
+            "db",
+            "record",
+            "timing",
+            "autostart",
+            "preset",
+            "estop_safe",
+            "confirm_paper",
+        )
         if getattr(args, name, None) is not None
     }
     if getattr(args, "log_level", None) is not None:
@@ -67,6 +103,8 @@ def _settings(args: argparse.Namespace) -> Any:
     except ValidationError as exc:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err.get("loc") else "setting"
+        if not err.get("loc"):  # a check across settings: its message names them
+            raise ArgError(str(err["msg"]).removeprefix("Value error, ")) from None
         flag = "--" + name.replace("_", "-") if name in overrides else "PAM_" + name.upper()
         raise ArgError(f"{flag}: {err['msg']}") from None
 
@@ -74,7 +112,7 @@ def _settings(args: argparse.Namespace) -> Any:
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from .app import create_app
+    from .app import PaperStartError, check_initial_controller, create_app
     from .plants import PlantError, make_live_plant
 
     settings = _settings(args)
@@ -89,6 +127,13 @@ def _serve(args: argparse.Namespace) -> int:
         plant = make_live_plant(settings)
     except PlantError as exc:
         raise ArgError(str(exc)) from None
+    try:
+        check_initial_controller(settings, plant)
+    except PaperStartError as exc:
+        close = getattr(plant, "close", None)
+        if callable(close):
+            close()
+        raise ArgError(f"refusing to start: {exc}") from None
     app = create_app(settings, plant=plant)
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
     url = f"http://{host}:{settings.port}/"

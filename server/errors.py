@@ -17,12 +17,17 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from pam_control.controllers import GainError
+from pam_control.controllers import KINDS, GainError
 from pam_control.references import ReferenceError
 
 from .loop_service import CommandError
 
-__all__ = ["FieldError", "field_bounds", "install_error_handlers"]
+__all__ = ["FieldError", "controller_bounds", "field_bounds", "install_error_handlers"]
+
+#: The tags of the controller PUT body's union (a kind, or ``preset``): pydantic puts the tag in
+#: an error's ``loc`` (``["body", "asmc", "alpha"]``); the reply drops it and names the kind.
+_TAGS = frozenset((*KINDS, "preset"))
+_TYPE_BOUND = "one of " + ", ".join(map(repr, KINDS))
 
 
 class FieldError(ValueError):
@@ -46,6 +51,11 @@ def field_bounds(models: list[type[BaseModel]]) -> dict[str, str]:
             if text:
                 out[name] = text
     return out
+
+
+def controller_bounds() -> dict[str, dict[str, str]]:
+    """``kind -> field -> bound`` text from the registry's field records (``in (0, 90] deg``)."""
+    return {k: {p.name: p.bound() for p in s.params} for k, s in KINDS.items()}
 
 
 def _bound_text(prop: dict[str, Any]) -> str:
@@ -101,27 +111,46 @@ def _error_response(status: int, message: str, detail: list[dict[str, Any]]) -> 
 def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
     """Register the 422 / 409 / HTTP error handlers on ``app``."""
 
+    per_kind = controller_bounds()
+
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         detail: list[dict[str, Any]] = []
         lines: list[str] = []
         for err in exc.errors():
             loc = [p for p in err.get("loc", ()) if isinstance(p, str | int)]
+            kind: str | None = None
+            if len(loc) >= 2 and loc[0] == "body" and loc[1] in _TAGS:
+                kind = str(loc.pop(1))  # the union's tag: which kind the body was read as
             names = [p for p in loc if isinstance(p, str) and p not in ("body", "query", "path")]
             field = str(names[-1]) if names else (str(loc[0]) if loc else "request")
             etype = str(err.get("type", "value_error"))
             msg = str(err.get("msg", "invalid"))
+            kind_fields = per_kind.get(kind or "", {})
             if etype == "json_invalid":
                 field = "body"
                 msg = "malformed JSON: " + str(err.get("ctx", {}).get("error", "cannot parse"))
+            elif etype == "controller_type":
+                field = "type"
+                loc = ["body", "type"]
             elif etype == "extra_forbidden":
-                msg = "unknown field (not allowed)"
+                if kind_fields:
+                    msg = f"not a field of type {kind!r} (its fields: {', '.join(kind_fields)})"
+                else:
+                    msg = "unknown field (not allowed)"
             entry: dict[str, Any] = {"loc": loc, "field": field, "msg": msg, "type": etype}
+            if kind is not None and kind in KINDS:
+                entry["kind"] = kind
             if "input" in err and etype not in ("json_invalid", "missing"):
                 safe = _safe_input(err["input"])
                 if safe is not None or err["input"] is None:
                     entry["input"] = safe
-            bound = bounds.get(field)
+            if field == "type" and (etype == "controller_type" or kind is not None):
+                bound: str | None = _TYPE_BOUND
+            elif kind_fields:
+                bound = kind_fields.get(field)
+            else:
+                bound = bounds.get(field)
             if bound and etype != "extra_forbidden":
                 entry["allowed"] = bound
             detail.append(entry)

@@ -12,9 +12,19 @@ Changes never touch the loop's objects directly: they are functions queued with
 change is atomic with respect to ticks and its reply names k. The loop emits its samples and
 events into an outbox that the WebSocket hub drains (the loop never awaits anything).
 
-States: ``stopped`` (holding: u = 0, both muscles at P0), ``running`` (the law drives the valves,
-or an open-loop sequence does), ``safe`` (holding after an e-stop, a trip or a plant fault, with
-an alarm raised). Only an explicit start leaves ``stopped`` or ``safe``.
+States: ``stopped`` (the safe state after a stop: the valves keep the last command), ``running``
+(the law drives the valves, or an open-loop sequence does), ``safe`` (the safe state after an
+e-stop, a trip or a plant fault, with an alarm raised). Only an explicit start leaves ``stopped``
+or ``safe``. While no law drives the valves each tick applies the command of a
+:class:`~pam_control.loop.SafeState`, whose mode (hold, ramp to P0, vent) the
+:class:`~pam_control.loop.SafePolicy` picks per cause.
+
+A start is bumpless: the law is reset with the command the safe state applies now
+(``reset(u_prev)``) and, unless ``start_ramp_s`` is 0, the reference the run follows ramps in from
+the angle measured at the run's first tick (:class:`~pam_control.references.RampIn`), so neither
+the command nor the reference steps. Every tick feeds a
+:class:`~pam_control.metrics.CommandHealth` with the applied command (saturated: the law asked
+for more than its ``u_max``), reset at each run start.
 """
 
 from __future__ import annotations
@@ -27,15 +37,34 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Literal, NamedTuple, Protocol, cast
 
-from pam_control.controllers import ControllerConfig, RefWindow, SlidingModeController
-from pam_control.loop import Guard, SafePolicy, SafeState, Sample, guarded_tick, hold_tick
+from pam_control.controllers import (
+    PRESETS,
+    ConfigBase,
+    Controller,
+    GainError,
+    RefWindow,
+    patch_config,
+    spec,
+    switch_controller,
+)
+from pam_control.loop import (
+    SAFE_MODES,
+    TRIP_CAUSES,
+    Guard,
+    SafePolicy,
+    SafeState,
+    Sample,
+    guarded_tick,
+    hold_tick,
+)
+from pam_control.metrics import CommandHealth
 from pam_control.model import ArxModel
 from pam_control.plants.base import Plant
-from pam_control.references import Reference
+from pam_control.references import RampIn, Reference, Trajectory
 from pam_control.valves import U_MAX_V
 
 from .timing import DeadlineScheduler, TimingSnapshot, TimingStats
@@ -47,6 +76,7 @@ __all__ = [
     "LoopService",
     "OpenLoopAbortedError",
     "OpenLoopHandle",
+    "PaperModeError",
     "ServiceStoppedError",
     "State",
 ]
@@ -82,6 +112,71 @@ class ServiceStoppedError(CommandError):
     """The loop is not running (shutting down); HTTP 503."""
 
     status_code = 503
+
+
+class PaperModeError(CommandError):
+    """The paper's mode on a plant that is not simulated, without the confirmation; HTTP 409."""
+
+
+def paper_mode_message(plant_name: str, flag: str = "?confirm=paper") -> str:
+    """Why the paper's mode needs a confirmation on a real rig, naming ``flag``."""
+    return (
+        f"mode 'paper' on a real rig (plant {plant_name!r} is not simulated): the paper's law "
+        "has no anti-windup and no projection, so its adaptive estimate winds up while the "
+        "command is saturated (and K_sw / b1 = 40 V drives the valves bang-bang); use mode "
+        f"'safe' or the 'hardware' preset, or confirm with {flag}"
+    )
+
+
+class _StartRamp:
+    """The reference of a run's first ``ramp_s``: :class:`RampIn` from the first measurement.
+
+    Unbound until :meth:`bind` gives it the angle read at the run's first tick (before the law
+    runs), so the ramp starts exactly where the joint is.
+    """
+
+    __slots__ = ("_ramp", "base", "end_tick", "ramp_s")
+
+    def __init__(self, base: Trajectory, ramp_s: float, Ts: float) -> None:
+        self.base = base
+        self.ramp_s = float(ramp_s)
+        # The last tick whose preview can still reach into the ramp (the laws look a few ticks
+        # back and ahead); from it on the reference is the base alone.
+        self.end_tick = math.ceil(self.ramp_s / Ts) + 2
+        self._ramp: RampIn | None = None
+
+    @property
+    def bound(self) -> bool:
+        """True once the start angle is known."""
+        return self._ramp is not None
+
+    def bind(self, theta_deg: float) -> None:
+        """Ramp in from ``theta_deg`` (deg); a non-finite angle (a trip follows) means none."""
+        start = theta_deg if math.isfinite(theta_deg) else self.base.value(0.0)
+        self._ramp = RampIn(self.base, start, self.ramp_s)
+
+    def value(self, t: float) -> float:
+        """r(t) (deg)."""
+        ramp = self._ramp
+        return ramp.value(t) if ramp is not None else self.base.value(t)
+
+
+class _BindOnRead:
+    """The plant for a run's first tick: its measurement also binds the start ramp."""
+
+    __slots__ = ("_plant", "_ramp")
+
+    def __init__(self, plant: Plant, ramp: _StartRamp) -> None:
+        self._plant = plant
+        self._ramp = ramp
+
+    def read(self) -> float:
+        y = self._plant.read()
+        self._ramp.bind(y)
+        return y
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._plant, name)
 
 
 class OpenLoopAbortedError(Exception):
@@ -179,8 +274,8 @@ class LoopService:
     ----------
     plant : Plant
         The rig (simulated or real).
-    controller : SlidingModeController
-        The law.
+    controller : Controller
+        The law (any kind of :data:`pam_control.controllers.KINDS`).
     reference : Reference
         The initial reference trajectory.
     guard : Guard
@@ -193,12 +288,25 @@ class LoopService:
         Bound of the outbox the hub drains, in seconds of ticks (normally it holds one frame).
     model_source : str
         Where the controller's design model came from ("paper" for Table I).
+    rt_priority : int
+        SCHED_FIFO priority of the timing thread (0: off).
+    preset : str or None
+        The preset ``controller`` was set from (shown in the status), or None.
+    estop_safe : {"hold", "ramp", "vent"}
+        The safe state after an e-stop (:class:`~pam_control.loop.SafePolicy`).
+    safe_ramp_s : float
+        Duration of a ramp to P0 (s), in (0, 60].
+    start_ramp_s : float
+        A start ramps the reference in from the measured angle over this (s), in [0, 60];
+        0: no ramp.
+    health_window_s : float
+        Window of the command-health figures (s).
     """
 
     def __init__(
         self,
         plant: Plant,
-        controller: SlidingModeController,
+        controller: Controller,
         reference: Reference,
         *,
         guard: Guard | None = None,
@@ -207,10 +315,18 @@ class LoopService:
         outbox_s: float = 60.0,
         model_source: str = "paper",
         rt_priority: int = 0,
+        preset: str | None = None,
+        estop_safe: Literal["hold", "ramp", "vent"] = "hold",
+        safe_ramp_s: float = 2.0,
+        start_ramp_s: float = 1.0,
+        health_window_s: float = 2.0,
     ) -> None:
         self.plant = plant
         self.controller = controller
         self.reference = reference
+        #: The preset the controller was last set from while its configuration still equals
+        #: the preset's, else None.
+        self.preset = preset
         self.guard = guard if guard is not None else Guard()
         self.timing = timing
         self.Ts = float(plant.Ts)
@@ -229,9 +345,12 @@ class LoopService:
         self._alarm_seq = 0
         self._last_fault: str | None = None
         self._open: _OpenLoopDriver | None = None
-        self.safe_policy = SafePolicy(Ts=self.Ts)
+        self.safe_policy = SafePolicy(estop=estop_safe, ramp_s=safe_ramp_s, Ts=self.Ts)
+        self.start_ramp_s = _check_start_ramp(start_ramp_s)
         #: The command while no law drives the valves (stopped, e-stopped, tripped).
         self._safe = SafeState("vent", 0.0, 0, cause="reset")
+        self._ramp: _StartRamp | None = None
+        self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
         self._outbox_max = max(16, round(outbox_s / self.Ts))
         self._outbox: deque[Sample | Event] = deque(maxlen=self._outbox_max)
@@ -380,16 +499,67 @@ class LoopService:
         """Stop any run, return plant and controller to rest, clear alarms; stays stopped."""
         return await self.apply(LoopService._do_reset)
 
-    async def set_controller(self, config: ControllerConfig) -> Applied:
-        """Switch to ``config`` (bumpless: the law's state is kept)."""
-        return await self.apply(lambda s: s._do_controller(lambda _cur: config))
+    async def set_controller(
+        self, config: ConfigBase, *, preset: str | None = None, confirm_paper: bool = False
+    ) -> Applied:
+        """Switch to ``config``, of any kind (bumpless: see :meth:`patch_controller`).
 
-    async def patch_controller(self, changes: dict[str, Any]) -> Applied:
-        """Change some controller fields (``type`` or ``kind``, ``k_sw``, ...); GainError if bad."""
+        Parameters
+        ----------
+        config : ConfigBase
+            The whole configuration.
+        preset : str, optional
+            The preset it comes from (shown as ``preset`` in the status).
+        confirm_paper : bool
+            Allow the paper's mode on a plant that is not simulated.
+
+        Raises
+        ------
+        PaperModeError
+            The paper's mode on a real rig without ``confirm_paper`` (nothing changes).
+        CommandError
+            The kind cannot run on the design model in force.
+        """
+        return await self.apply(
+            lambda s: s._do_controller(lambda _cur: config, preset, confirm_paper)
+        )
+
+    async def patch_controller(
+        self, changes: Mapping[str, Any], *, confirm_paper: bool = False
+    ) -> Applied:
+        """Change some fields; with ``type`` of another family, that kind's defaults + ``changes``.
+
+        Same law family: the law's state is kept (``configure``). Another family: a new law on
+        the same design model, started from the command applied (``reset(u_prev)``), through
+        :func:`pam_control.controllers.switch_controller`.
+
+        Raises
+        ------
+        GainError
+            An unknown field or a value out of bounds (nothing changes).
+        PaperModeError
+            As for :meth:`set_controller`.
+        """
         ch = dict(changes)
-        if "type" in ch:
-            ch["kind"] = ch.pop("type")
-        return await self.apply(lambda s: s._do_controller(lambda cur: replace(cur, **ch)))
+        if "kind" in ch:
+            ch["type"] = ch.pop("kind")
+        return await self.apply(
+            lambda s: s._do_controller(lambda cur: patch_config(cur, ch), None, confirm_paper)
+        )
+
+    async def set_safety(self, changes: Mapping[str, Any]) -> Applied:
+        """Change ``estop`` (mode), ``ramp_s`` (s) and/or ``start_ramp_s`` (s) at the boundary.
+
+        The new policy applies from the next safe-state entry on (a safe state in force keeps
+        its command). Emits a ``safety`` event; ``value`` is :meth:`safety`.
+
+        Raises
+        ------
+        ValueError
+            A value out of bounds, naming the field (nothing changes).
+        """
+        ch = dict(changes)
+        return await self.apply(lambda s: s._do_safety(ch))
 
     async def set_reference(self, reference: Reference) -> Applied:
         """Switch the reference; it starts at its own t = 0 at the tick it applies."""
@@ -446,12 +616,31 @@ class LoopService:
             "plant": self.plant.name,
             "simulated": bool(getattr(self.plant, "simulated", True)),
             "controller": self.controller.config.to_dict(),
+            "preset": self.preset,
             "model": self.controller.model.to_dict(self.model_source),
             "reference": self.reference.to_dict(),
             "load_kg": self.plant.load_kg,
         }
 
+    def needs_paper_confirm(self, config: ConfigBase) -> bool:
+        """True when ``config`` is in the paper's mode and the plant is not simulated."""
+        simulated = bool(getattr(self.plant, "simulated", True))
+        return not simulated and getattr(config, "mode", None) == "paper"
+
+    def safety(self) -> dict[str, Any]:
+        """The ``/api/safety`` body: policy, start ramp, modes, mode per cause, the safe state."""
+        pol = self.safe_policy
+        return {
+            "estop": pol.estop,
+            "ramp_s": pol.ramp_s,
+            "start_ramp_s": self.start_ramp_s,
+            "modes": list(SAFE_MODES),
+            "per_cause": {c: pol.mode_for(c) for c in TRIP_CAUSES},
+            "active": None if self._state == "running" else self._safe.to_dict(),
+        }
+
     def _begin_run(self, open_loop: bool = False, label: str | None = None) -> None:
+        self.command_health.reset()
         self._run_id += 1
         self._run_active = self._run_id
         self._run_start_k = self._k
@@ -519,8 +708,11 @@ class LoopService:
         if self._state == "running":
             return {"changed": False}
         self._clear_alarms("start")
-        self.controller.reset()
+        u_now = self._safe.command(self._k)
+        self.controller.reset(u_prev=u_now if math.isfinite(u_now) else 0.0)
         self._k_ref = self._k
+        ramp_s = self.start_ramp_s
+        self._ramp = _StartRamp(self.reference, ramp_s, self.Ts) if ramp_s > 0.0 else None
         self._begin_run()
         return {"changed": True}
 
@@ -533,7 +725,10 @@ class LoopService:
         return {"changed": True}
 
     def _do_estop(self) -> dict[str, Any]:
-        self._enter_safe("estop")
+        if self._state == "running":
+            self._enter_safe("estop")
+        # Already in a safe state (stopped, tripped, e-stopped): it keeps its command, so an
+        # e-stop never moves a held load.
         self._end_run("estop", "e-stop")
         self._state = "safe"
         u = self._safe.command(self._k)
@@ -579,21 +774,66 @@ class LoopService:
         self._raise_alarm("trip", reason)
 
     def _do_controller(
-        self, make: Callable[[ControllerConfig], ControllerConfig]
-    ) -> ControllerConfig:
-        cur = self.controller.config
+        self,
+        make: Callable[[ConfigBase], ConfigBase],
+        preset: str | None = None,
+        confirm_paper: bool = False,
+    ) -> ConfigBase:
+        current = self.controller
+        cur = current.config
         new = make(cur)  # GainError (a ValueError) propagates with nothing changed
-        self.controller.configure(new)
+        if not confirm_paper and self.needs_paper_confirm(new):
+            raise PaperModeError(paper_mode_message(self.plant.name))
+        try:
+            self.controller = switch_controller(current, new)
+        except GainError:
+            raise
+        except ValueError as exc:  # e.g. a design model without a continuous equivalent
+            raise CommandError(
+                f"cannot run type {new.kind!r} on the design model in force: {exc}"
+            ) from exc
+        old_d, new_d = cur.to_dict(), new.to_dict()
+        missing = object()
         changed = [
-            f for f in ControllerConfig.__dataclass_fields__ if getattr(cur, f) != getattr(new, f)
+            f
+            for f in dict.fromkeys([*old_d, *new_d])
+            if old_d.get(f, missing) != new_d.get(f, missing)
         ]
-        changed = ["type" if f == "kind" else f for f in changed]
-        self.emit("controller", controller=new.to_dict(), changed=changed)
+        if preset is not None:
+            self.preset = preset
+        elif self.preset is not None and PRESETS[self.preset].config != new:
+            self.preset = None
+        self.emit("controller", controller=new_d, changed=changed, preset=self.preset)
         return new
+
+    def _do_safety(self, changes: dict[str, Any]) -> dict[str, Any]:
+        pol = self.safe_policy
+        try:
+            new = replace(
+                pol,
+                estop=changes.get("estop", pol.estop),
+                ramp_s=changes.get("ramp_s", pol.ramp_s),
+            )
+        except (TypeError, ValueError) as exc:
+            raise ValueError(str(exc)) from None
+        start = _check_start_ramp(changes.get("start_ramp_s", self.start_ramp_s))
+        self.safe_policy = new
+        self.start_ramp_s = start
+        body = self.safety()
+        self.emit(
+            "safety",
+            estop=body["estop"],
+            ramp_s=body["ramp_s"],
+            start_ramp_s=body["start_ramp_s"],
+            per_cause=body["per_cause"],
+            changed=sorted(changes),
+        )
+        return body
 
     def _do_reference(self, reference: Reference) -> Reference:
         self.reference = reference
         self._k_ref = self._k
+        self._ramp = None  # a new reference starts at its own t = 0 (the start ramp is over)
         self.emit("reference", reference=reference.to_dict())
         return reference
 
@@ -616,6 +856,7 @@ class LoopService:
         if self._open is not None:
             raise CommandError("an open-loop sequence is already running")
         handle = OpenLoopHandle(self._k, len(seq), fut)
+        self._ramp = None
         if self._state != "running":
             self._clear_alarms("open loop start")
             self._k_ref = self._k
@@ -633,11 +874,24 @@ class LoopService:
         plant = self.plant
         if self._state == "running":
             drv = self._open
-            ctrl = cast(SlidingModeController, drv) if drv is not None else self.controller
+            ctrl = cast(Controller, drv) if drv is not None else self.controller
+            ref: Trajectory = self.reference
+            tick_plant = plant
+            ramp = self._ramp
+            if ramp is not None:
+                if not ramp.bound:
+                    tick_plant = cast(Plant, _BindOnRead(plant, ramp))
+                if k - self._k_ref >= ramp.end_tick:
+                    self._ramp = None
+                else:
+                    ref = ramp
             sample, reason = guarded_tick(
-                k, plant, ctrl, self.reference, self._k_ref, self.guard, self.safe_policy
+                k, tick_plant, ctrl, ref, self._k_ref, self.guard, self.safe_policy
             )
             self._push(sample)
+            u_raw = sample.u_raw
+            u_max = getattr(ctrl.config, "u_max", U_MAX_V) if drv is None else math.inf
+            self.command_health.push(sample.u, u_raw > u_max or u_raw < -u_max)
             if reason is not None:
                 self._do_trip(reason)
             elif drv is not None and drv.finished:
@@ -653,6 +907,7 @@ class LoopService:
             fault = getattr(plant, "fault", None)
             sample = hold_tick(k, plant, self.reference, self._k_ref, self._safe.command(k))
             self._push(sample)
+            self.command_health.push(sample.u, False)
             if fault is not None and fault != self._last_fault:
                 self._state = "safe"
                 self._raise_alarm("fault", str(fault))
@@ -773,6 +1028,8 @@ class LoopService:
             "simulated": bool(getattr(plant, "simulated", True)),
             "plant_fault": getattr(plant, "fault", None),
             "controller": self.controller.config.to_dict(),
+            "preset": self.preset,
+            "controller_signals": dict(spec(self.controller.config.kind).signals),
             "model": self.controller.model.to_dict(self.model_source),
             "reference": self.reference.to_dict(),
             "load_kg": plant.load_kg,
@@ -788,6 +1045,8 @@ class LoopService:
                 "outbox_dropped": self.outbox_dropped,
             },
             "alarms": list(self._alarms),
+            "command_health": self.command_health.snapshot(),
+            "safety": self.safety(),
             "uptime_s": time.time() - self._started_wall,
         }
         stats_fn = getattr(plant, "link_stats", None)
@@ -797,3 +1056,14 @@ class LoopService:
             except Exception as exc:  # a broken link_stats must not break /api/status
                 out["link"] = {"error": repr(exc)}
         return out
+
+
+def _check_start_ramp(value: object) -> float:
+    """``start_ramp_s`` validated: a number in [0, 60] s."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not (math.isfinite(value) and 0.0 <= value <= 60.0)
+    ):
+        raise ValueError(f"start_ramp_s must be in [0, 60] s (got {value!r})")
+    return float(value)

@@ -4,97 +4,147 @@ Every request model forbids unknown fields, rejects NaN and infinities, and is s
 (a number must be a JSON number, not a string or a boolean). Bounds that depend on the server's
 configuration (a reference's peak against ``theta_limit_deg``) are checked by the router and
 reported in the same 422 form.
+
+The controller models are not written here field by field: they are generated from each kind's
+:class:`~pam_control.controllers.Param` records in :data:`pam_control.controllers.KINDS`
+(:func:`controller_put_model`, :func:`controller_patch_model`, :func:`controller_out_model`), so
+the registry stays the one source of a field's type, default, bounds, unit and meaning, and the
+OpenAPI document lists every kind.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    create_model,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticUndefined
 
+from pam_control.controllers import KINDS, PRESETS, KindSpec, Param
+from pam_control.loop import SAFE_MODES
 from pam_control.plants.base import LOAD_MAX_KG
-from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ, KINDS
-from pam_control.valves import U_MAX_V
+from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ
+from pam_control.references import KINDS as REF_KINDS
 
 __all__ = [
-    "K_SW_MAX_DEG",
-    "PHI_MAX",
+    "CONTROLLER_OUT",
+    "CONTROLLER_PATCH",
+    "CONTROLLER_PUT",
+    "PUT_TAGS",
+    "RAMP_S_MAX",
     "SAMPLES_LAST_MAX",
     "CommandOut",
-    "ControllerIn",
-    "ControllerOut",
-    "ControllerPatch",
+    "ControllerOutBody",
+    "ControllerPatchBase",
+    "ControllerPutBody",
     "LoadIn",
     "LoadOut",
+    "PresetIn",
     "ReferenceIn",
     "ReferenceOut",
+    "SafetyIn",
+    "SafetyOut",
+    "controller_out_model",
+    "controller_patch_model",
+    "controller_put_model",
+    "patch_body_schema",
 ]
 
-#: Sanity bounds of the server (the law only needs > 0): a switching gain beyond the joint's
-#: whole range, or an adaptation rate above 10 per tick, is a typo, not an experiment.
-K_SW_MAX_DEG = 90.0
-PHI_MAX = 10.0
-BOUNDARY_LAYER_MAX_DEG = 90.0
-P_MAX_MAX_DEG = 1000.0
 ANGLE_MAX_DEG = 180.0
 TIME_MAX_S = 86400.0
 SAMPLES_LAST_MAX = 120_000
+#: Longest safe-state ramp to P0 and start ramp (s).
+RAMP_S_MAX = 60.0
 
 RefKind = Literal["pure_sine", "mixed_sine", "step", "square", "triangle", "chirp", "constant"]
-assert set(RefKind.__args__) == set(KINDS)  # type: ignore[attr-defined]
+assert set(RefKind.__args__) == set(REF_KINDS)  # type: ignore[attr-defined]
+SafeModeName = Literal["hold", "ramp", "vent"]
+assert set(SafeModeName.__args__) == set(SAFE_MODES)  # type: ignore[attr-defined]
 
 _IN = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
-class ControllerIn(BaseModel):
-    """A whole controller configuration (PUT /api/controller)."""
+# -- controller models, generated from the registry ---------------------------------------------
+def _camel(kind: str) -> str:
+    return "".join(part[:1].upper() + part[1:] for part in kind.split("_"))
+
+
+def _value_type(p: Param) -> Any:
+    """The Python type of a field (``Literal`` of the choices, ``int`` or ``float``)."""
+    if p.type == "choice":
+        return Literal[p.choices]
+    return int if p.type == "int" else float
+
+
+def _bounds(p: Param) -> dict[str, Any]:
+    """``gt``/``ge``/``lt``/``le`` of ``Field`` from the record's bounds."""
+    kw: dict[str, Any] = {}
+    conv: Callable[[float], float] = int if p.type == "int" else float
+    if p.lo is not None:
+        kw["gt" if p.lo_open else "ge"] = conv(p.lo)
+    if p.hi is not None:
+        kw["lt" if p.hi_open else "le"] = conv(p.hi)
+    return kw
+
+
+def _describe(p: Param) -> str:
+    unit = f" ({p.unit})" if p.unit else ""
+    return f"{p.doc}{unit}; {p.bound()}"
+
+
+def _drop_default(schema: dict[str, Any]) -> None:
+    # A PATCH field is optional but not nullable: "omitted" is not a value worth documenting.
+    schema.pop("default", None)
+
+
+#: The default of a field that may be omitted but not null (typed Any for the type checker).
+_OMITTED: Any = None
+
+
+def _not_null(v: object) -> object:
+    if v is None:
+        raise ValueError("must not be null (omit the field to keep it)")
+    return v
+
+
+def controller_put_model(s: KindSpec) -> type[BaseModel]:
+    """The whole configuration of kind ``s`` (PUT): required fields without a default."""
+    fields: dict[str, Any] = {
+        "type": (Literal[s.kind], Field(description=f"controller kind: {s.title}")),
+    }
+    for p in s.params:
+        t = _value_type(p)
+        default = PydanticUndefined if p.required else p.default
+        fields[p.name] = (
+            t | None if p.nullable else t,
+            Field(default, description=_describe(p), **_bounds(p)),
+        )
+    model: type[BaseModel] = create_model(
+        f"Controller{_camel(s.kind)}",
+        __config__=_IN,
+        __doc__=f"A whole configuration of {s.title} (PUT /api/controller).",
+        **fields,
+    )
+    return model
+
+
+class ControllerPatchBase(BaseModel):
+    """Some fields of one controller kind (PATCH /api/controller); at least one."""
 
     model_config = _IN
-
-    type: Literal["asmc", "smc"] = Field(description="ASMC (adaptive) or SMC")
-    k_sw: float = Field(gt=0.0, le=K_SW_MAX_DEG, description="switching gain K_sw (deg), > 0")
-    alpha: float = Field(gt=0.0, lt=1.0, description="sliding-surface coefficient, 0 < alpha < 1")
-    phi: float = Field(gt=0.0, le=PHI_MAX, description="adaptation rate phi, > 0")
-    mode: Literal["paper", "safe"] = Field(description="exact paper law, or with anti-windup")
-    boundary_layer: float | None = Field(
-        default=None,
-        gt=0.0,
-        le=BOUNDARY_LAYER_MAX_DEG,
-        description="boundary layer Phi (deg), safe mode",
-    )
-    p_max: float | None = Field(
-        default=None,
-        gt=0.0,
-        le=P_MAX_MAX_DEG,
-        description="projection bound on p_hat (deg), safe mode",
-    )
-    u_max: float = Field(default=U_MAX_V, gt=0.0, le=U_MAX_V, description="command limit (V)")
-
-
-class ControllerPatch(BaseModel):
-    """Some controller fields (PATCH /api/controller); null clears boundary_layer / p_max."""
-
-    model_config = _IN
-
-    type: Literal["asmc", "smc"] | None = Field(default=None, description="ASMC or SMC")
-    k_sw: float | None = Field(default=None, gt=0.0, le=K_SW_MAX_DEG, description="K_sw (deg)")
-    alpha: float | None = Field(default=None, gt=0.0, lt=1.0, description="0 < alpha < 1")
-    phi: float | None = Field(default=None, gt=0.0, le=PHI_MAX, description="phi > 0")
-    mode: Literal["paper", "safe"] | None = Field(default=None, description="paper or safe")
-    boundary_layer: float | None = Field(default=None, gt=0.0, le=BOUNDARY_LAYER_MAX_DEG)
-    p_max: float | None = Field(default=None, gt=0.0, le=P_MAX_MAX_DEG)
-    u_max: float | None = Field(default=None, gt=0.0, le=U_MAX_V, description="command limit (V)")
-
-    @field_validator("type", "k_sw", "alpha", "phi", "mode", "u_max", mode="before")
-    @classmethod
-    def _not_null(cls, v: object) -> object:
-        # Only boundary_layer and p_max may be cleared with null; the others must stay set.
-        if v is None:
-            raise ValueError("must not be null (omit the field to keep it)")
-        return v
 
     @model_validator(mode="after")
-    def _not_empty(self) -> ControllerPatch:
+    def _not_empty(self) -> ControllerPatchBase:
         if not self.model_fields_set:
             raise ValueError("give at least one of " + ", ".join(type(self).model_fields))
         return self
@@ -104,18 +154,172 @@ class ControllerPatch(BaseModel):
         return {f: getattr(self, f) for f in self.model_fields_set}
 
 
-class ControllerOut(BaseModel):
-    """The controller configuration in force; ``k``: the tick it applied at (on a change)."""
+def controller_patch_model(s: KindSpec) -> type[ControllerPatchBase]:
+    """Some fields of kind ``s`` (PATCH); ``null`` only for the nullable ones."""
+    fields: dict[str, Any] = {
+        "type": (
+            Annotated[Literal[s.kind], BeforeValidator(_not_null)],
+            Field(None, description=f"controller kind: {s.title}", json_schema_extra=_drop_default),
+        ),
+    }
+    for p in s.params:
+        t = _value_type(p)
+        typ = t | None if p.nullable else Annotated[t, BeforeValidator(_not_null)]
+        fields[p.name] = (
+            typ,
+            Field(None, description=_describe(p), json_schema_extra=_drop_default, **_bounds(p)),
+        )
+    model: type[ControllerPatchBase] = create_model(
+        f"ControllerPatch{_camel(s.kind)}",
+        __base__=ControllerPatchBase,
+        __doc__=f"Some fields of {s.title} (PATCH /api/controller).",
+        **fields,
+    )
+    return model
 
-    type: Literal["asmc", "smc"]
-    k_sw: float
-    alpha: float
-    phi: float
-    mode: Literal["paper", "safe"]
-    boundary_layer: float | None
-    p_max: float | None
-    u_max: float
-    k: int | None = None
+
+def controller_out_model(s: KindSpec) -> type[BaseModel]:
+    """The configuration of kind ``s`` in force, with ``k`` and ``preset``."""
+    fields: dict[str, Any] = {"type": (Literal[s.kind], ...)}
+    for p in s.params:
+        t = _value_type(p)
+        fields[p.name] = (t | None if p.nullable else t, Field(description=_describe(p)))
+    fields["k"] = (
+        int | None,
+        Field(None, description="the first tick with this configuration (on a change)"),
+    )
+    fields["preset"] = (
+        str | None,
+        Field(None, description="the preset the configuration was last set from, or null"),
+    )
+    model: type[BaseModel] = create_model(
+        f"Controller{_camel(s.kind)}Out",
+        __doc__=f"{s.title}: the configuration in force.",
+        **fields,
+    )
+    return model
+
+
+class PresetIn(BaseModel):
+    """A built-in preset by name (PUT /api/controller)."""
+
+    model_config = _IN
+
+    preset: Literal[tuple(PRESETS)] = Field(  # type: ignore[valid-type]
+        description="built-in preset: " + ", ".join(PRESETS)
+    )
+
+
+#: Per kind: the PUT, PATCH and reply models.
+CONTROLLER_PUT: dict[str, type[BaseModel]] = {k: controller_put_model(s) for k, s in KINDS.items()}
+CONTROLLER_PATCH: dict[str, type[ControllerPatchBase]] = {
+    k: controller_patch_model(s) for k, s in KINDS.items()
+}
+CONTROLLER_OUT: dict[str, type[BaseModel]] = {k: controller_out_model(s) for k, s in KINDS.items()}
+#: The tags of the PUT body: every kind, and ``preset``.
+PUT_TAGS: tuple[str, ...] = (*KINDS, "preset")
+
+_TYPE_BOUND = "one of " + ", ".join(map(repr, KINDS))
+
+
+def _put_tag(v: Any) -> str | None:
+    """Which model a PUT body is: its ``type``, or ``preset`` for ``{"preset": ...}``."""
+    if isinstance(v, dict):
+        t = v.get("type")
+        if isinstance(t, str):
+            return t
+        if "type" not in v and "preset" in v:
+            return "preset"
+        return None
+    if isinstance(v, PresetIn):
+        return "preset"
+    t = getattr(v, "type", None)
+    return t if isinstance(t, str) else None
+
+
+if TYPE_CHECKING:
+    ControllerPutBody = BaseModel
+    ControllerOutBody = dict[str, Any]
+else:
+    ControllerPutBody = Annotated[
+        Union[
+            (
+                *(Annotated[m, Tag(k)] for k, m in CONTROLLER_PUT.items()),
+                Annotated[PresetIn, Tag("preset")],
+            )
+        ],
+        Discriminator(
+            _put_tag,
+            custom_error_type="controller_type",
+            custom_error_message=f"type must be {_TYPE_BOUND} (or give only 'preset')",
+        ),
+    ]
+    ControllerOutBody = Annotated[
+        Union[tuple(CONTROLLER_OUT.values())],  # noqa: UP007
+        Field(discriminator="type"),
+    ]
+
+
+def patch_body_schema() -> dict[str, Any]:
+    """The OpenAPI schema of the PATCH body: any one kind's fields (``anyOf`` the kinds)."""
+    return {
+        "anyOf": [m.model_json_schema() for m in CONTROLLER_PATCH.values()],
+        "description": "some fields of the kind in force; with 'type' of another kind, that "
+        "kind's defaults and the given fields",
+    }
+
+
+# -- safety ---------------------------------------------------------------------------------------
+class SafetyIn(BaseModel):
+    """Safe-state settings (PUT /api/safety); give at least one."""
+
+    model_config = _IN
+
+    estop: Annotated[SafeModeName, BeforeValidator(_not_null)] = Field(
+        _OMITTED,
+        description="safe state after an e-stop: hold, ramp (to P0) or vent",
+        json_schema_extra=_drop_default,
+    )
+    ramp_s: Annotated[float, BeforeValidator(_not_null)] = Field(
+        _OMITTED,
+        gt=0.0,
+        le=RAMP_S_MAX,
+        description="duration of a ramp to P0 (s), in (0, 60]",
+        json_schema_extra=_drop_default,
+    )
+    start_ramp_s: Annotated[float, BeforeValidator(_not_null)] = Field(
+        _OMITTED,
+        ge=0.0,
+        le=RAMP_S_MAX,
+        description="a start ramps the reference in from the measured angle over this (s), "
+        "in [0, 60]; 0: no ramp",
+        json_schema_extra=_drop_default,
+    )
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> SafetyIn:
+        if not self.model_fields_set:
+            raise ValueError("give at least one of estop, ramp_s, start_ramp_s")
+        return self
+
+    def changes(self) -> dict[str, Any]:
+        """Only the fields the request gave."""
+        return {f: getattr(self, f) for f in self.model_fields_set}
+
+
+class SafetyOut(BaseModel):
+    """Safe-state settings in force and the safe state now (GET/PUT /api/safety)."""
+
+    estop: SafeModeName = Field(description="safe state after an e-stop")
+    ramp_s: float = Field(description="duration of a ramp to P0 (s)")
+    start_ramp_s: float = Field(description="start ramp of the reference (s); 0: none")
+    modes: list[str] = Field(description="the safe-state modes")
+    per_cause: dict[str, str] = Field(description="the safe-state mode for every trip cause")
+    active: dict[str, Any] | None = Field(
+        description="the safe state now (mode, cause, u_start, k_start, ramp_ticks); null while "
+        "running"
+    )
+    k: int | None = Field(None, description="the first tick with the change (on a PUT)")
 
 
 class ReferenceIn(BaseModel):

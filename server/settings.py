@@ -11,10 +11,15 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["Settings", "default_web_dir", "is_loopback_host"]
+from pam_control.controllers import PRESETS
+
+__all__ = ["LEGACY_CONTROLLER_FIELDS", "Settings", "default_web_dir", "is_loopback_host"]
+
+#: The settings that choose the paper's law as the initial controller instead of the preset.
+LEGACY_CONTROLLER_FIELDS = frozenset({"controller", "mode", "boundary_layer_deg"})
 
 
 def default_web_dir() -> Path:
@@ -75,12 +80,37 @@ class Settings(BaseSettings):
         description="|theta| beyond this trips; bounds reference peaks",
     )
     u_raw_limit_v: float = Field(default=1.0e4, gt=0.0, description="|u_raw| beyond this trips (V)")
-    controller: Literal["asmc", "smc"] = Field(
-        default="asmc", description="initial controller type"
+    preset: str = Field(
+        default="hardware",
+        description="initial controller: a built-in preset (" + ", ".join(PRESETS) + ")",
     )
-    mode: Literal["paper", "safe"] = Field(default="safe", description="initial controller mode")
+    controller: Literal["asmc", "smc"] = Field(
+        default="asmc",
+        description="initial law, the paper's (Table II gains), instead of the preset: used only "
+        "when this, mode or boundary_layer_deg is given",
+    )
+    mode: Literal["paper", "safe"] = Field(
+        default="safe", description="the paper's law's mode (with controller)"
+    )
     boundary_layer_deg: float | None = Field(
-        default=0.5, gt=0.0, description="initial boundary layer (safe mode); None: sign(s)"
+        default=0.5, gt=0.0, description="the paper's law's boundary layer (safe mode); None: sign"
+    )
+    confirm_paper: bool = Field(
+        default=False,
+        description="allow an initial controller in the paper's mode on a plant that is not "
+        "simulated (it winds up under saturation)",
+    )
+    estop_safe: Literal["hold", "ramp", "vent"] = Field(
+        default="hold", description="safe state after an e-stop: hold, ramp (to P0) or vent"
+    )
+    safe_ramp_s: float = Field(
+        default=2.0, gt=0.0, le=60.0, description="duration of a safe-state ramp to P0 (s)"
+    )
+    start_ramp_s: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=60.0,
+        description="a start ramps the reference in from the measured angle over this (s); 0: no",
     )
     autostart: bool = Field(default=False, description="start a run as soon as the server is up")
 
@@ -138,6 +168,29 @@ class Settings(BaseSettings):
     def _empty_db_is_default(cls, v: object) -> object:
         # PAM_DB= (empty) means "the default path", as the runs CLI reads it, not the cwd ".".
         return None if isinstance(v, str) and v.strip() == "" else v
+
+    @field_validator("preset")
+    @classmethod
+    def _check_preset(cls, v: str) -> str:
+        if v not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(map(repr, PRESETS))} (got {v!r})")
+        return v
+
+    @model_validator(mode="after")
+    def _preset_or_paper_law(self) -> Settings:
+        legacy = sorted(LEGACY_CONTROLLER_FIELDS & self.model_fields_set)
+        if legacy and "preset" in self.model_fields_set:
+            raise ValueError(
+                f"preset and {', '.join(legacy)} both given: the initial controller is either a "
+                "preset or the paper's law (controller, mode, boundary_layer_deg), not both"
+            )
+        return self
+
+    @property
+    def legacy_controller(self) -> bool:
+        """True when the initial law is the paper's (``controller``/``mode``/``boundary_layer_deg``
+        given), not the preset."""
+        return bool(LEGACY_CONTROLLER_FIELDS & self.model_fields_set)
 
     @field_validator("rig")
     @classmethod

@@ -199,9 +199,8 @@ def test_a_clean_5_s_run_is_stored_tick_for_tick(server: Server) -> None:
         assert run["ended"] == "stopped" and not run["incomplete"]
         assert run["plant"] == "twin"
         assert run["reference"]["amplitude_deg"] == 10.0 and run["reference"]["freq_hz"] == 0.5
-        assert {k: run["controller"][k] for k in ("type", "k_sw", "alpha", "phi", "mode")} == {
-            k: ctrl[k] for k in ("type", "k_sw", "alpha", "phi", "mode")
-        }
+        # the configuration in force at the start, whatever its kind
+        assert run["controller"] == {k: v for k, v in ctrl.items() if k not in ("k", "preset")}
         csv = httpx.get(f"{server.url}/api/runs/{run['id']}/samples.csv", timeout=30).text
         tr = Trace.from_csv(io.StringIO(csv))
         assert np.array_equal(tr.k, np.arange(k0, k1))  # contiguous, exactly the loop's ticks

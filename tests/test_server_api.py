@@ -27,6 +27,19 @@ if TYPE_CHECKING:
 A1, A2 = PAPER_MODEL.a
 B1, B2 = PAPER_MODEL.b
 
+#: This file checks the loop against the paper's law written out independently (eq. 11), so its
+#: servers run that law -- the server's initial controller before presets (Table II ASMC, safe
+#: mode, 0.5 deg boundary layer) -- and start without the reference's start ramp. The default
+#: (the ``hardware`` preset, a 1 s start ramp) is tested in test_controller_api.py.
+PAPER_LAW = {"controller": "asmc", "start_ramp_s": 0.0}
+
+
+@pytest.fixture
+def app_client(app_client_factory: Any) -> AppClient:
+    """The app in process, ``--plant arx``, manual ticking, the paper's law in safe mode."""
+    ac: AppClient = app_client_factory(**PAPER_LAW)
+    return ac
+
 
 def samples(ac: AppClient, last: int) -> dict[str, Any]:
     r = ac.client.get("/api/samples", params={"last": last})
@@ -154,7 +167,7 @@ class FaultyArx(ArxPlant):
 
 def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: Any) -> None:
     plant = FaultyArx()
-    ac = app_client_factory(plant=plant)
+    ac = app_client_factory(plant=plant, **PAPER_LAW)
     ac.client.post("/api/start")
     ac.step(10)
     u_last = samples(ac, 1)["u"][0]
@@ -179,7 +192,7 @@ def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: 
 
 def test_non_finite_measurement_trips_to_hold(app_client_factory: Any) -> None:
     plant = FaultyArx()
-    ac = app_client_factory(plant=plant)
+    ac = app_client_factory(plant=plant, **PAPER_LAW)
     events: list[dict[str, Any]] = []
 
     class Rec:
@@ -205,7 +218,7 @@ def test_non_finite_measurement_trips_to_hold(app_client_factory: Any) -> None:
 
 
 def test_theta_beyond_the_limit_trips(app_client_factory: Any) -> None:
-    ac = app_client_factory(theta_limit_deg=5.0)
+    ac = app_client_factory(theta_limit_deg=5.0, **PAPER_LAW)
     ac.client.put("/api/reference", json={"kind": "constant", "amplitude_deg": 0.0})
     ac.client.patch("/api/controller", json={"type": "smc", "k_sw": 0.75})
     ac.client.post("/api/start")

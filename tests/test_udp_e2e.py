@@ -105,7 +105,13 @@ def start_server(
     rig_port: int, db_dir: Path, watchdog_ticks: int | None = None, port: int = 0
 ) -> LiveServer:
     """``pam-control serve --plant udp --rig 127.0.0.1:PORT`` (the shared conftest harness)."""
-    env = {"PAM_DB": str(db_dir / f"runs-{time.monotonic_ns()}.db")}
+    # The paper's law in safe mode (what _direct_rmse runs on the twin directly), started without
+    # the reference's start ramp: these tests compare the link, not the laws.
+    env = {
+        "PAM_DB": str(db_dir / f"runs-{time.monotonic_ns()}.db"),
+        "PAM_CONTROLLER": "asmc",
+        "PAM_START_RAMP_S": "0",
+    }
     if watchdog_ticks is not None:
         env["PAM_RIG_WATCHDOG_TICKS"] = str(watchdog_ticks)
     args = ["--plant", "udp", "--rig", f"127.0.0.1:{rig_port}"]

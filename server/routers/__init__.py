@@ -1,6 +1,18 @@
 """One router per resource; ``server.app`` includes them all in one place."""
 
-from . import controller, health, load, metrics, reference, run, samples, status, stream, web
+from . import (
+    controller,
+    health,
+    load,
+    metrics,
+    reference,
+    run,
+    safety,
+    samples,
+    status,
+    stream,
+    web,
+)
 
 #: In the order they are included.
 ROUTERS = (
@@ -10,6 +22,7 @@ ROUTERS = (
     controller.router,
     reference.router,
     load.router,
+    safety.router,
     samples.router,
     metrics.router,
     stream.router,

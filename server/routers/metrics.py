@@ -1,9 +1,11 @@
-"""``GET /metrics``: Prometheus text format (ticks, lateness histogram, overruns, clients, link)."""
+"""``GET /metrics``: Prometheus text format (ticks, lateness, overruns, clients, command health,
+link)."""
 
 from __future__ import annotations
 
 import math
 import re
+from typing import Any, cast
 
 from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse
@@ -12,6 +14,9 @@ from ..deps import HubDep
 from ..hub import Hub
 
 router = APIRouter(tags=["metrics"])
+
+#: ``pam_command_health_level``'s values, in order.
+HEALTH_LEVELS = ("ok", "amber", "red")
 
 _NAME_BAD = re.compile(r"[^a-zA-Z0-9_]")
 
@@ -101,6 +106,32 @@ def render_metrics(hub: Hub) -> str:
     metric("pam_alarms_active", "gauge", "Active alarms.", len(svc.alarms))
     metric("pam_tick", "gauge", "Index of the next tick.", svc.k)
     metric("pam_load_kg", "gauge", "Load mass in force (kg).", svc.plant.load_kg)
+    health = cast(dict[str, Any], svc.command_health.snapshot())
+    window = f"over the last {health['window_s']:g} s"
+    metric(
+        "pam_command_saturated_fraction",
+        "gauge",
+        f"Fraction of ticks whose command the law asked beyond u_max, {window}.",
+        float(health["saturated_fraction"]),
+    )
+    metric(
+        "pam_command_mean_abs_du_v",
+        "gauge",
+        f"Mean |u_k - u_k-1| per tick (V), {window}.",
+        float(health["mean_abs_du_v"]),
+    )
+    metric(
+        "pam_command_du_flips_per_s",
+        "gauge",
+        f"Reversals of the command's direction per second as the valve sees them, {window}.",
+        float(health["du_flips_per_s"]),
+    )
+    metric(
+        "pam_command_health_level",
+        "gauge",
+        "Command health: 0 ok, 1 amber, 2 red.",
+        HEALTH_LEVELS.index(str(health["level"])),
+    )
     link = getattr(svc.plant, "link_stats", None)
     if callable(link):
         try:
