@@ -484,15 +484,19 @@ class LoopService:
 
     # -- commands (coroutines for the routers) --------------------------------------------------
     async def start(self) -> Applied:
-        """Start a run: the law (re)starts from rest state, the reference from its t = 0."""
+        """Start a run, bumpless: the law is reset from the command the safe state applies now,
+        the reference starts at its t = 0, ramped in from the measured angle over
+        ``start_ramp_s`` (0: no ramp)."""
         return await self.apply(LoopService._do_start)
 
     async def stop(self) -> Applied:
-        """Stop the run: hold (u = 0)."""
+        """Stop the run: the safe state for a stop (hold: the valves keep the last command)."""
         return await self.apply(lambda s: s._do_stop("stop", "stop"))
 
     async def estop(self) -> Applied:
-        """E-stop: hold at once, alarm, the run ends; only an explicit start resumes."""
+        """E-stop: the e-stop's safe state (``safe_policy.estop``, hold by default) at once, an
+        alarm, the run ends; only an explicit start resumes. In a safe state already, the
+        command in force is kept."""
         return await self.apply(LoopService._do_estop, urgent=True)
 
     async def reset(self) -> Applied:

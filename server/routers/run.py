@@ -18,13 +18,14 @@ def _reply(service: LoopService, applied: Applied) -> CommandOut:
 
 @router.post("/start", responses={409: {"description": "the plant has a fault"}})
 async def start(service: ServiceDep) -> CommandOut:
-    """Start a run: controller from rest, reference from its t = 0; clears alarms."""
+    """Start a run, bumpless: the law from the command applied, the reference from its t = 0
+    ramped in from the measured angle (``start_ramp_s``); clears alarms."""
     return _reply(service, await service.start())
 
 
 @router.post("/stop")
 async def stop(service: ServiceDep) -> CommandOut:
-    """Stop the run: hold (u = 0, both muscles at P0)."""
+    """Stop the run: hold (the valves keep the last command, so a load stays where it is)."""
     return _reply(service, await service.stop())
 
 
@@ -36,5 +37,6 @@ async def reset(service: ServiceDep) -> CommandOut:
 
 @router.post("/estop")
 async def estop(service: ServiceDep) -> CommandOut:
-    """E-stop: safe state at the next tick boundary, alarm; only start resumes."""
+    """E-stop: the e-stop's safe state (``GET /api/safety``: hold by default) at the next tick
+    boundary, alarm; only start resumes. An e-stop in a safe state keeps its command."""
     return _reply(service, await service.estop())
