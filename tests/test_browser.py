@@ -142,8 +142,77 @@ def ensure_running(server: LiveServer) -> None:
     assert st == 200, body
 
 
+def kinds_of(server: LiveServer) -> dict[str, dict[str, Any]]:
+    """``GET /api/controller/kinds`` by type."""
+    return {k["type"]: k for k in get(server.base_url + "/api/controller/kinds")["kinds"]}
+
+
+def presets_of(server: LiveServer) -> dict[str, dict[str, Any]]:
+    """``GET /api/controller/presets`` by name."""
+    return {p["name"]: p for p in get(server.base_url + "/api/controller/presets")["presets"]}
+
+
+def controller(server: LiveServer) -> dict[str, Any]:
+    """The controller in force: ``type`` and its fields, without ``k`` and ``preset``."""
+    body = get(server.base_url + "/api/controller")
+    return {k: v for k, v in body.items() if k not in ("k", "preset")}
+
+
+def put_preset(server: LiveServer, name: str, confirm: bool = False) -> dict[str, Any]:
+    url = server.base_url + "/api/controller" + ("?confirm=paper" if confirm else "")
+    st, body = call("PUT", url, {"preset": name})
+    assert st == 200, body
+    return dict(body)
+
+
+def field_label(f: dict[str, Any]) -> str:
+    """A generated input's accessible name: the field's name and unit."""
+    return f"{f['name']} ({f['unit']})" if f["unit"] else str(f["name"])
+
+
+def short_bound(f: dict[str, Any]) -> str:
+    """The bound the page shows under a field, computed here from the kinds' description."""
+    if f["type"] == "choice":
+        return ""
+    lo, hi = f.get("min"), f.get("max")
+    if lo is not None and hi is not None:
+        left, right = "(["[not f["min_exclusive"]], ")]"[not f["max_exclusive"]]
+        text = f"{left}{lo:g}, {hi:g}{right}"
+    elif lo is not None:
+        text = f"{'>' if f['min_exclusive'] else '>='} {lo:g}"
+    elif hi is not None:
+        text = f"{'<' if f['max_exclusive'] else '<='} {hi:g}"
+    else:
+        text = "any number"
+    if f["type"] == "int":
+        text = "integer " + text
+    return text + " or empty" if f["nullable"] else text
+
+
+def controller_requests(page: Any) -> list[Any]:
+    """Every PUT/PATCH of /api/controller the page sends from now on."""
+    sent: list[Any] = []
+
+    def on(req: Any) -> None:
+        if "/api/controller" in req.url and req.method in ("PUT", "PATCH"):
+            sent.append(req)
+
+    page.on("request", on)
+    return sent
+
+
+@pytest.fixture
+def hardware(server: LiveServer) -> Iterator[None]:
+    """The module's server on the default "hardware" preset before and after the test."""
+    put_preset(server, "hardware")
+    yield
+    put_preset(server, "hardware")
+
+
 # ------------------------------------------------------------------------------ tests
-def test_page_loads_without_console_errors_and_fits_1280x800(dash: Page) -> None:
+def test_page_loads_without_console_errors_and_fits_1280x800(
+    hardware: None, dash: Page, server: LiveServer
+) -> None:
     dash.wait("() => __pam.ring.length > 400")
     page = dash.page
     # All five charts exist, each with a canvas.
@@ -155,7 +224,16 @@ def test_page_loads_without_console_errors_and_fits_1280x800(dash: Page) -> None
     )
     assert size[0] <= 1280 and size[1] <= 800, size
     assert size[2] <= size[3], f"control panel needs scrolling: {size}"
-    for name in ("E-STOP", "Start", "Stop", "Reset", "Apply", "Revert", "Apply reference"):
+    for name in (
+        "E-STOP",
+        "Start",
+        "Stop",
+        "Reset",
+        "Apply",
+        "Revert",
+        "Apply reference",
+        "Apply preset",
+    ):
         box = page.get_by_role("button", name=name, exact=True).bounding_box()
         assert box is not None and box["y"] + box["height"] <= 800, (name, box)
     for name in ("Add load", "Remove load", "Pause", "Download CSV"):
@@ -164,14 +242,24 @@ def test_page_loads_without_console_errors_and_fits_1280x800(dash: Page) -> None
     for i in range(5):
         box = page.locator(".chart").nth(i).bounding_box()
         assert box is not None and box["y"] + box["height"] <= 801, (i, box)
-    # Every control is labelled with its quantity (reachable by label, as a screen reader does).
+    # The header keeps every group on screen at 1280 px, and the alarms readable.
+    boxes = dash.js(
+        "() => [...document.querySelector('.topbar').children].map(e => {"
+        " const r = e.getBoundingClientRect(); return [e.id || e.className, r.left, r.right]; })"
+    )
+    assert all(0 <= left and right <= 1280 for _, left, right in boxes), boxes
+    assert all(a[2] <= b[1] + 0.5 for a, b in itertools.pairwise(boxes)), boxes  # no overlap
+    alarms = page.locator(".alarms-box").bounding_box()
+    assert alarms is not None and alarms["width"] >= 60, alarms
+    # Every control is labelled with its quantity (reachable by label, as a screen reader does):
+    # the controller's fields are those of the kind in force, as the server describes it.
+    kind = kinds_of(server)[controller(server)["type"]]
+    for f in kind["fields"]:
+        assert page.get_by_label(field_label(f), exact=True).count() == 1, f
     for label in (
-        "K_sw (deg)",
-        "α (alpha)",
-        "φ (phi)",
-        "Φ boundary layer (deg)",
-        "Controller type",
-        "Mode",
+        "Preset",
+        "Controller kind",
+        "E-STOP:",
         "Reference kind",
         "Amplitude (deg)",
         "Frequency (Hz)",
@@ -208,28 +296,181 @@ def test_charts_update_live_with_every_tick(dash: Page, server: LiveServer) -> N
     assert hi == pytest.approx(dash.js("() => __pam.ring.lastT"), abs=1.0)
 
 
-def test_set_k_sw_and_apply_changes_controller(dash: Page, server: LiveServer) -> None:
+def test_apply_patches_the_changed_fields(hardware: None, dash: Page, server: LiveServer) -> None:
     page = dash.page
-    old = get(server.base_url + "/api/controller")
-    new_k_sw = 0.65 if old["k_sw"] != 0.65 else 0.7
-    page.get_by_label("K_sw (deg)", exact=True).fill(str(new_k_sw))
+    old = controller(server)
+    assert old["type"] == "asmc_hw"  # the default live controller: the "hardware" preset
+    lam = page.get_by_label("lam (rad/s)", exact=True)
+    new_lam = 15.0 if old["lam"] != 15.0 else 16.0
+    sent = controller_requests(page)
+    lam.fill(str(new_lam))
     page.get_by_role("button", name="Apply", exact=True).click()
     dash.wait("() => document.getElementById('ctl-msg').textContent.startsWith('applied at k=')")
-    ctl = get(server.base_url + "/api/controller")
-    assert ctl["k_sw"] == new_k_sw
-    assert {k: ctl[k] for k in ("type", "alpha", "phi", "mode")} == {
-        k: old[k] for k in ("type", "alpha", "phi", "mode")
-    }
+    # Same kind: a PATCH with the one field that changed.
+    assert [(r.method, r.post_data_json) for r in sent] == [("PATCH", {"lam": new_lam})]
+    ctl = controller(server)
+    assert ctl == {**old, "lam": new_lam}
     applied_k = int(page.locator("#ctl-msg").inner_text().split("k=")[1])
     # The change is an event: a marker at the tick it applied at.
     dash.wait(
         "(k) => __pam.state.events.some(e => e.kind === 'controller' && e.k === k)", applied_k
     )
+    # The heading names the preset the server reports (none: the settings are custom now).
+    preset = get(server.base_url + "/api/controller")["preset"]
+    now = page.locator("#ctl-now").inner_text()
+    assert now == (f"preset {preset}" if preset else "custom")
     # Revert puts unapplied edits back to the applied set; the server is not touched.
-    page.get_by_label("K_sw (deg)", exact=True).fill("3.5")
+    lam.fill("3.5")
+    page.get_by_label("Controller kind", exact=True).select_option("pid2dof")
+    assert page.get_by_label("kp (V/deg)", exact=True).count() == 1
     page.get_by_role("button", name="Revert", exact=True).click()
-    assert float(page.get_by_label("K_sw (deg)", exact=True).input_value()) == new_k_sw
-    assert get(server.base_url + "/api/controller")["k_sw"] == new_k_sw
+    assert page.get_by_label("Controller kind", exact=True).input_value() == "asmc_hw"
+    assert float(page.get_by_label("lam (rad/s)", exact=True).input_value()) == new_lam
+    assert controller(server)["lam"] == new_lam
+    assert len(sent) == 1
+    assert dash.problems == []
+
+
+def test_controller_form_is_generated_from_the_kinds(
+    hardware: None, dash: Page, server: LiveServer
+) -> None:
+    page = dash.page
+    kinds = kinds_of(server)
+    applied = controller(server)
+    options = page.locator("#ctl-type option").evaluate_all("os => os.map(o => o.value)")
+    assert options == list(kinds)
+    select = page.get_by_label("Controller kind", exact=True)
+    for t, kind in kinds.items():
+        select.select_option(t)
+        names = page.locator("#ctl-fields > .field").evaluate_all(
+            "els => els.map(e => e.dataset.field)"
+        )
+        assert names == [f["name"] for f in kind["fields"]], t
+        # Another kind's fields start from its defaults; the kind in force shows its settings.
+        values = applied if t == applied["type"] else kind["defaults"]
+        for f in kind["fields"]:
+            inp = page.get_by_label(field_label(f), exact=True)
+            assert inp.count() == 1, (t, f["name"])
+            shown, want = inp.input_value(), values[f["name"]]
+            if f["type"] == "choice":
+                assert shown == (want or ""), (t, f["name"])
+                options = inp.locator("option").evaluate_all("os => os.map(o => o.value)")
+                assert [o for o in options if o] == f["choices"]
+                continue
+            assert (shown == "") if want is None else (float(shown) == want), (t, f["name"])
+            # The bounds are the server's: min/max on the input, the bound under it, the
+            # meaning and the server's bound text in its title.
+            for attr in ("min", "max"):
+                got = inp.get_attribute(attr)
+                assert (got is None) if f.get(attr) is None else (float(got) == f[attr])
+            assert page.locator(f"#err-ctl-{f['name']}").inner_text() == short_bound(f)
+            title = inp.get_attribute("title") or ""
+            assert f["doc"] in title and f["bound"] in title
+    # Applying another kind is a PUT of its whole body; the charts name its signals.
+    select.select_option("pid2dof")
+    sent = controller_requests(page)
+    page.get_by_role("button", name="Apply", exact=True).click()
+    dash.wait("() => document.getElementById('ctl-msg').textContent.startsWith('applied at k=')")
+    assert [(r.method, r.post_data_json) for r in sent] == [("PUT", kinds["pid2dof"]["defaults"])]
+    assert controller(server) == kinds["pid2dof"]["defaults"]
+    signals = status(server)["controller_signals"]
+    assert signals == kinds["pid2dof"]["signals"]
+    want = [f"s: {signals['s']}", f"p̂: {signals['p_hat']}"]
+    dash.wait(
+        "(w) => { const l = __pam.charts.legendLabels();"
+        " return l[2][0] === w[0] && l[3][0] === w[1]; }",
+        want,
+    )
+    legend = page.locator("#chart-s .u-legend").inner_text()
+    assert signals["s"] in legend
+    assert page.locator("#chart-s").get_attribute("aria-label") == f"Chart: {want[0]}"
+    assert dash.problems == []
+
+
+def test_signal_labels_follow_the_controller_in_force(
+    hardware: None, dash: Page, server: LiveServer
+) -> None:
+    signals = status(server)["controller_signals"]
+    want = [f"s: {signals['s']}", f"p̂: {signals['p_hat']}"]
+    dash.wait(
+        "(w) => { const l = __pam.charts.legendLabels();"
+        " return l[2][0] === w[0] && l[3][0] === w[1]; }",
+        want,
+    )
+    # A change made elsewhere (REST) renames them too.
+    put_preset(server, "paper_smc")
+    smc = status(server)["controller_signals"]
+    assert smc != signals
+    dash.wait("(s) => __pam.charts.legendLabels()[2][0] === 's: ' + s", smc["s"])
+    # s_k is in degrees for the paper's law, deg/s for the hardware law's sigma.
+    assert dash.js("() => __pam.charts.charts[2]._yLabel") == "deg"
+    put_preset(server, "hardware")
+    dash.wait("(s) => __pam.charts.legendLabels()[2][0] === 's: ' + s", signals["s"])
+    assert dash.js("() => __pam.charts.charts[2]._yLabel") == "deg/s"
+
+
+def test_hardware_preset_applies_its_body(hardware: None, dash: Page, server: LiveServer) -> None:
+    page = dash.page
+    presets = presets_of(server)
+    listing = get(server.base_url + "/api/controller/presets")
+    assert listing["default"] == "hardware"
+    # Another preset put from outside: the page follows (the controller event).
+    put_preset(server, "baseline")
+    dash.wait("() => document.getElementById('ctl-now').textContent === 'preset baseline'")
+    assert page.get_by_label("Controller kind", exact=True).input_value() == "pid2dof"
+    options = page.locator("#ctl-preset option:not([disabled])").evaluate_all(
+        "os => os.map(o => [o.value, o.textContent, o.title])"
+    )
+    assert [o[0] for o in options] == list(presets)
+    assert ["hardware", "hardware (default)", presets["hardware"]["description"]] in options
+    sel = page.get_by_label("Preset", exact=True)
+    sel.select_option("hardware")
+    assert page.locator("#ctl-preset-desc").inner_text() == presets["hardware"]["description"]
+    sent = controller_requests(page)
+    page.get_by_role("button", name="Apply preset", exact=True).click()
+    dash.wait(
+        "() => document.getElementById('ctl-msg').textContent"
+        ".startsWith('preset hardware applied at k=')"
+    )
+    assert [(r.method, r.post_data_json) for r in sent] == [("PUT", {"preset": "hardware"})]
+    body = presets["hardware"]["body"]
+    assert controller(server) == body
+    assert get(server.base_url + "/api/controller")["preset"] == "hardware"
+    # The form shows the applied body.
+    kind = kinds_of(server)[body["type"]]
+    assert page.get_by_label("Controller kind", exact=True).input_value() == body["type"]
+    for f in kind["fields"]:
+        shown = page.get_by_label(field_label(f), exact=True).input_value()
+        want = body[f["name"]]
+        assert (shown == "") if want is None else (float(shown) == want), f["name"]
+    assert page.locator("#ctl-now").inner_text() == "preset hardware"
+    assert page.locator("#paper-warning").is_hidden()
+    dash.shot("dashboard-controller.png")
+    assert dash.problems == []
+
+
+def test_paper_mode_is_flagged(hardware: None, dash: Page, server: LiveServer) -> None:
+    page = dash.page
+    assert page.locator("#paper-warning").is_hidden()
+    assert page.locator("#paper-flag").is_hidden()
+    page.get_by_label("Preset", exact=True).select_option("paper")
+    page.get_by_role("button", name="Apply preset", exact=True).click()
+    # A simulation needs no confirmation.
+    dash.wait(
+        "() => document.getElementById('ctl-msg').textContent.startsWith('preset paper applied')"
+    )
+    assert not dash.js("() => document.getElementById('dlg-paper').open")
+    assert controller(server)["mode"] == "paper"
+    assert page.locator("#paper-warning").is_visible()
+    assert "PAPER MODE" in page.locator("#paper-warning").inner_text()
+    assert page.locator("#paper-flag").is_visible()
+    dash.shot("dashboard-paper-mode.png")
+    # Safe mode is not the paper's law: the warning goes.
+    page.get_by_label("mode", exact=True).select_option("safe")
+    page.get_by_role("button", name="Apply", exact=True).click()
+    dash.wait("() => document.getElementById('paper-warning').hidden")
+    assert controller(server)["mode"] == "safe"
+    assert page.locator("#paper-flag").is_hidden()
     assert dash.problems == []
 
 
@@ -272,49 +513,152 @@ def test_estop_puts_server_in_safe_state(dash: Page, server: LiveServer) -> None
     assert dash.problems == []
 
 
-def test_bad_gain_is_refused_in_the_page(dash: Page, server: LiveServer) -> None:
+def test_bad_gain_is_refused_in_the_page(hardware: None, dash: Page, server: LiveServer) -> None:
     page = dash.page
-    before = get(server.base_url + "/api/controller")
-    page.get_by_label("α (alpha)", exact=True).fill("1.5")
+    before = controller(server)
+    fields = {f["name"]: f for f in kinds_of(server)[before["type"]]["fields"]}
+    sent = controller_requests(page)
+    lam = page.get_by_label("lam (rad/s)", exact=True)
+    lam.fill(f"{fields['lam']['max'] + 50:g}")
+    # Refused while typing, and again on Apply: the field's name and the server's bound.
+    assert page.locator("#err-ctl-lam").inner_text() == f"lam must be {fields['lam']['bound']}"
+    page.get_by_label("delay_ticks (ticks)", exact=True).fill("2.5")
     page.get_by_role("button", name="Apply", exact=True).click()
-    assert page.locator("#err-alpha").inner_text() == "α must be in (0, 1)"
-    assert page.get_by_label("α (alpha)", exact=True).get_attribute("aria-invalid") == "true"
-    assert get(server.base_url + "/api/controller") == before  # nothing was sent
+    assert page.locator("#err-ctl-lam").inner_text() == "lam must be in (0, 200] rad/s"
+    assert lam.get_attribute("aria-invalid") == "true"
+    assert (
+        page.locator("#err-ctl-delay_ticks").inner_text()
+        == f"delay_ticks must be {fields['delay_ticks']['bound']}"
+        == "delay_ticks must be an integer in [0, 40] ticks"
+    )
+    assert page.locator("#ctl-msg").inner_text() == "not sent: fix the marked fields"
+    # An empty field that may not be empty.
+    page.get_by_label("k_s (rad/s)", exact=True).fill("")
+    page.get_by_role("button", name="Apply", exact=True).click()
+    assert (
+        page.locator("#err-ctl-k_s").inner_text() == f"k_s is required ({fields['k_s']['bound']})"
+    )
+    assert sent == []
+    assert controller(server) == before  # nothing was sent
+    dash.shot("dashboard-bad-gain-page.png")
+    # Revert clears the marks.
+    page.get_by_role("button", name="Revert", exact=True).click()
+    assert lam.get_attribute("aria-invalid") is None
+    assert page.locator("#err-ctl-lam").inner_text() == short_bound(fields["lam"])
 
 
-def test_bad_gain_shows_the_server_message(browser: Any, server: LiveServer) -> None:
-    # The page takes its bounds from /openapi.json; with them stripped, only the server can
-    # object, so what appears beside the field is the server's own message.
+def test_bad_gain_shows_the_server_message(
+    hardware: None, browser: Any, server: LiveServer
+) -> None:
+    # The page takes its bounds from /api/controller/kinds; with them stripped, only the server
+    # can object, so what appears beside the field is the server's own message.
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     page = ctx.new_page()
 
     def strip_bounds(route: Any) -> None:
         resp = route.fetch()
-        spec = resp.json()
-        for schema in spec.get("components", {}).get("schemas", {}).values():
-            for prop in schema.get("properties", {}).values():
-                for alt in [prop, *prop.get("anyOf", [])]:
-                    for key in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"):
-                        alt.pop(key, None)
-        route.fulfill(response=resp, json=spec)
+        body = resp.json()
+        for kind in body["kinds"]:
+            for f in kind["fields"]:
+                for key in ("min", "max", "min_exclusive", "max_exclusive"):
+                    f.pop(key, None)
+        route.fulfill(response=resp, json=body)
 
-    page.route("**/openapi.json", strip_bounds)
+    page.route("**/api/controller/kinds", strip_bounds)
     dash = Page(page, server.base_url)
     dash.open()
-    before = get(server.base_url + "/api/controller")
-    page.get_by_label("K_sw (deg)", exact=True).fill("-1")
+    before = controller(server)
+    page.get_by_label("lam (rad/s)", exact=True).fill("-1")
     page.get_by_role("button", name="Apply", exact=True).click()
-    dash.wait("() => document.getElementById('err-k_sw').textContent !== ''")
-    shown = page.locator("#err-k_sw").inner_text()
-    code, body = call("PATCH", server.base_url + "/api/controller", {"k_sw": -1.0})
+    dash.wait("() => document.getElementById('err-ctl-lam').classList.contains('bad')")
+    shown = page.locator("#err-ctl-lam").inner_text()
+    code, body = call("PATCH", server.base_url + "/api/controller", {"lam": -1.0})
     assert code == 422
-    entry = next(d for d in body["detail"] if d["field"] == "k_sw")
-    assert entry["msg"] in shown and entry["allowed"] in shown
-    assert get(server.base_url + "/api/controller") == before
+    entry = next(d for d in body["detail"] if d.get("field") == "lam" or "lam" in d["loc"])
+    assert entry["msg"] in shown
+    if entry.get("allowed"):
+        assert entry["allowed"] in shown
+    assert controller(server) == before
     dash.shot("dashboard-bad-gain.png")
     # The only failed request is the rejected PATCH itself, answered 422.
     assert [p for p in dash.problems if "422" not in p] == []
     ctx.close()
+
+
+def test_command_health_gauges_follow_the_status(dash: Page, server: LiveServer) -> None:
+    page = dash.page
+    # The status the page polls (~2 Hz) is answered with one real /api/status body, so what the
+    # gauges show can be compared with it exactly; then only its level is changed.
+    body = status(server)
+    health = body["command_health"]
+    assert set(health) >= {"window_s", "saturated_fraction", "mean_abs_du_v", "du_flips_per_s"}
+    served = {"body": body}
+    page.route("**/api/status", lambda route: route.fulfill(json=served["body"]))
+    want = [
+        f"{100 * health['saturated_fraction']:.1f}",
+        f"{health['mean_abs_du_v']:.3f}",
+        f"{health['du_flips_per_s']:.1f}",
+    ]
+    texts = "() => ['h-sat', 'h-du', 'h-flips'].map(i => document.getElementById(i).textContent)"
+    dash.wait(f"(w) => JSON.stringify(({texts})()) === JSON.stringify(w)", want)
+    box = page.locator("#cmd-health")
+    for level in ("red", "amber", "ok", health["level"]):
+        served["body"] = {**body, "command_health": {**health, "level": level}}
+        dash.wait(
+            "(l) => document.getElementById('cmd-health').classList.contains('health-' + l)",
+            level,
+        )
+        classes = (box.get_attribute("class") or "").split()
+        assert [c for c in classes if c.startswith("health-")] == [f"health-{level}"]
+        assert page.locator("#h-level").text_content() == level
+        if level == "red":
+            dash.shot("dashboard-health-red.png")
+    assert dash.js(f"({texts})") == want
+    page.unroute("**/api/status")
+    assert dash.problems == []
+
+
+def test_safe_state_is_armed_shown_and_switchable(dash: Page, server: LiveServer) -> None:
+    page = dash.page
+    base = server.base_url
+    safety = get(base + "/api/safety")
+    sel = page.get_by_label("E-STOP:", exact=True)
+    assert sel.input_value() == safety["estop"]
+    assert sel.locator("option").evaluate_all("os => os.map(o => o.value)") == safety["modes"]
+    ensure_running(server)  # no safe state in force (a stop holds one too)
+    dash.wait("() => document.getElementById('safe-active').hidden")
+    try:
+        sent: list[Any] = []
+        page.on(
+            "request",
+            lambda r: (
+                sent.append(r) if r.url.endswith("/api/safety") and r.method == "PUT" else None
+            ),
+        )
+        sel.select_option("ramp")
+        dash.wait(
+            "() => document.getElementById('run-msg').textContent === 'E-STOP safe state: ramp'"
+        )
+        assert [r.post_data_json for r in sent] == [{"estop": "ramp"}]
+        assert get(base + "/api/safety")["estop"] == "ramp"
+        ensure_running(server)
+        page.get_by_role("button", name="E-STOP", exact=True).click()
+        dash.wait("() => document.getElementById('run-state').textContent === 'SAFE STATE'")
+        active = get(base + "/api/safety")["active"]
+        assert active["mode"] == "ramp" and active["cause"] == "estop"
+        dash.wait("() => !document.getElementById('safe-active').hidden")
+        assert page.locator("#safe-active").inner_text() == "SAFE: ramp · estop"
+        dash.shot("dashboard-safe-state.png")
+        # Changed elsewhere (REST): the selector follows the status.
+        st, _ = call("PUT", base + "/api/safety", {"estop": "hold"})
+        assert st == 200
+        dash.wait("() => document.getElementById('sel-estop').value === 'hold'")
+    finally:
+        call("PUT", base + "/api/safety", {"estop": safety["estop"]})
+    page.get_by_role("button", name="Start", exact=True).click()
+    dash.wait("() => document.getElementById('safe-active').hidden")
+    assert get(base + "/api/safety")["active"] is None
+    assert dash.problems == []
 
 
 def test_pause_freezes_the_view_while_recording_continues(dash: Page) -> None:
@@ -397,11 +741,11 @@ def test_token_from_the_url_opens_rest_and_stream(browser: Any) -> None:
         page.goto(f"{srv.base_url}/?token={token}")
         dash.wait("() => window.__pam && __pam.state.connected && __pam.stats.draws > 2")
         assert "token" not in page.url
-        page.get_by_label("K_sw (deg)", exact=True).fill("0.55")
+        page.get_by_label("lam (rad/s)", exact=True).fill("13.5")
         page.get_by_role("button", name="Apply", exact=True).click()
         dash.wait("() => document.getElementById('ctl-msg').textContent.startsWith('applied')")
         st, body = call_auth("GET", srv.base_url + "/api/controller", token)
-        assert st == 200 and body["k_sw"] == 0.55
+        assert st == 200 and body["lam"] == 13.5
         assert dash.problems == []
     finally:
         ctx.close()
@@ -459,6 +803,63 @@ def test_real_rig_is_unmistakable(browser: Any) -> None:
         rig.wait(10)
 
 
+def test_real_rig_asks_before_paper_mode(browser: Any) -> None:
+    rig, rig_port = start_rig_emulator()
+    srv = None
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        args = ["--plant", "udp", "--rig", f"127.0.0.1:{rig_port}", "--no-record"]
+        srv = LiveServer(args=args).start()
+        assert status(srv)["simulated"] is False
+        # The server itself refuses the paper's law on a real rig without the confirmation.
+        code, body = call("PUT", srv.base_url + "/api/controller", {"preset": "paper"})
+        assert code == 409, body
+        dash = Page(ctx.new_page(), srv.base_url)
+        dash.open()
+        page = dash.page
+        sent = controller_requests(page)
+        page.get_by_label("Preset", exact=True).select_option("paper")
+        page.get_by_role("button", name="Apply preset", exact=True).click()
+        dash.wait("() => document.getElementById('dlg-paper').open")
+        assert "real rig" in page.locator("#dlg-paper-text").inner_text()
+        # The question is not modal: E-STOP stays in reach.
+        assert page.get_by_role("button", name="E-STOP", exact=True).is_enabled()
+        assert dash.js("() => !document.querySelector('.topbar').closest('[inert]')")
+        dash.shot("dashboard-paper-confirm.png")
+        page.get_by_role("button", name="Cancel", exact=True).click()
+        dash.wait("() => !document.getElementById('dlg-paper').open")
+        assert page.locator("#ctl-msg").inner_text() == "not sent: paper mode was not confirmed"
+        assert sent == []
+        assert get(srv.base_url + "/api/controller")["preset"] == "hardware"
+        # Confirmed: sent with ?confirm=paper, and the page then warns.
+        page.get_by_role("button", name="Apply preset", exact=True).click()
+        dash.wait("() => document.getElementById('dlg-paper').open")
+        page.get_by_role("button", name="Apply paper mode", exact=True).click()
+        dash.wait(
+            "() => document.getElementById('ctl-msg').textContent"
+            ".startsWith('preset paper applied')"
+        )
+        assert [(r.method, r.url.split("/api/")[1]) for r in sent] == [
+            ("PUT", "controller?confirm=paper")
+        ]
+        assert sent[0].post_data_json == {"preset": "paper"}
+        ctl = get(srv.base_url + "/api/controller")
+        assert ctl["preset"] == "paper" and ctl["mode"] == "paper"
+        assert page.locator("#paper-warning").is_visible()
+        # Leaving paper mode needs no confirmation.
+        page.get_by_label("Preset", exact=True).select_option("hardware")
+        page.get_by_role("button", name="Apply preset", exact=True).click()
+        dash.wait("() => document.getElementById('paper-warning').hidden")
+        assert len(sent) == 2 and "confirm" not in sent[1].url
+        assert dash.problems == []
+    finally:
+        ctx.close()
+        if srv is not None:
+            srv.stop()
+        rig.terminate()
+        rig.wait(10)
+
+
 def test_apply_reference_and_the_servers_peak_check(dash: Page, server: LiveServer) -> None:
     page = dash.page
     page.get_by_label("Frequency (Hz)", exact=True).fill("0.2")
@@ -481,16 +882,16 @@ def test_apply_reference_and_the_servers_peak_check(dash: Page, server: LiveServ
 
 
 def test_keyboard_reaches_estop_first_and_enter_applies_gains(
-    dash: Page, server: LiveServer
+    hardware: None, dash: Page, server: LiveServer
 ) -> None:
     page = dash.page
     page.locator("body").focus()
     page.keyboard.press("Tab")
     assert dash.js("() => document.activeElement.textContent.trim()") == "E-STOP"
     # Gains can be set without a mouse: focus by label, type, Enter submits the form (Apply).
-    page.get_by_label("α (alpha)", exact=True).focus()
+    page.get_by_label("k_s (rad/s)", exact=True).focus()
     page.keyboard.press("Control+A")
-    page.keyboard.type("0.12")
+    page.keyboard.type("11.5")
     page.keyboard.press("Enter")
     dash.wait("() => document.getElementById('ctl-msg').textContent.startsWith('applied at k=')")
-    assert get(server.base_url + "/api/controller")["alpha"] == 0.12
+    assert get(server.base_url + "/api/controller")["k_s"] == 11.5

@@ -94,11 +94,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 @pytest.fixture(scope="module")
 def runs(server: LiveServer) -> dict[str, int]:
-    """Two finished runs: A with a load step half-way, B with another K_sw."""
+    """Two finished runs: A with a load step half-way, B with a controller change half-way."""
     a = record_run(server, 600, ("POST", "/api/load", {"mass_kg": 2.0}))
     post(server, "/api/load", {"mass_kg": 0.0})
-    b = record_run(server, 500, ("PATCH", "/api/controller", {"k_sw": 0.8}))
-    status, body = call("PATCH", server.base_url + "/api/controller", {"k_sw": 0.5})
+    b = record_run(server, 500, ("PATCH", "/api/controller", {"lam": 15.0}))
+    status, body = call("PUT", server.base_url + "/api/controller", {"preset": "hardware"})
     assert status == 200, body
     return {"a": a, "b": b}
 

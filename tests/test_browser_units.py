@@ -172,57 +172,180 @@ def test_bounds_come_from_the_servers_request_models(page: Any) -> None:
     from server.app import create_app
     from server.settings import Settings
 
-    # The schema the page reads: the real app's /openapi.json (no lifespan needed for it).
+    # The schema the page reads for the reference and the load: the real app's /openapi.json
+    # (no lifespan needed for it). The controller's bounds come from /api/controller/kinds.
     app = create_app(Settings(plant="arx", timing="manual", record=False, gc_freeze=False))
     spec = app.openapi()
     got = run(
         page,
         "bounds.js",
         """
-        const gains = ["k_sw", "alpha", "phi", "boundary_layer"];
-        const c = m.boundsFromOpenApi(arg, "/api/controller", "patch", gains);
         const r = m.boundsFromOpenApi(arg, "/api/reference", "put", ["freq_hz", "amplitude_deg"]);
         const l = m.boundsFromOpenApi(arg, "/api/load", "post", ["mass_kg"]);
         const chk = (label, text, b) => m.checkNumber(label, text, b).error;
-        return {c, r, l, none: m.boundsFromOpenApi(arg, "/api/nope", "get", ["x"]),
-          msgs: [chk("K_sw", "0", c.k_sw), chk("K_sw", "90", c.k_sw), chk("K_sw", "90.5", c.k_sw),
-                 chk("α", "1", c.alpha), chk("α", "0.5", c.alpha), chk("α", "abc", c.alpha),
-                 chk("Φ", "", c.boundary_layer), chk("Load mass", "", l.mass_kg),
-                 chk("K_sw", "", {...c.k_sw, nullable: false}),
+        return {r, l, none: m.boundsFromOpenApi(arg, "/api/nope", "get", ["x"]),
+          defaults: Object.keys(m.DEFAULT_BOUNDS),
+          msgs: [chk("Load mass", "", l.mass_kg), chk("Load mass", "20.5", l.mass_kg),
+                 chk("Load mass", "2", l.mass_kg), chk("Amplitude", "abc", r.amplitude_deg),
                  chk("Frequency", "0.001", r.freq_hz), chk("x", "Infinity", {})]};
         """,
         spec,
     )
-
-    def numeric(b: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in b.items() if k != "nullable"}
-
-    # (PATCH fields are optional, so the schema may allow null for any of them; the page
-    # treats only an empty boundary layer as null -- see controls.js.)
-    assert numeric(got["c"]["k_sw"]) == {"min": 0, "exclusiveMin": True, "max": 90}
-    assert numeric(got["c"]["alpha"]) == {
-        "min": 0,
-        "exclusiveMin": True,
-        "max": 1,
-        "exclusiveMax": True,
-    }
-    assert got["c"]["boundary_layer"]["nullable"] is True
     assert got["r"]["freq_hz"] == {"min": 0.01, "max": 5}
     assert got["l"]["mass_kg"] == {"min": 0, "max": 20}
     assert got["none"] is None
+    assert got["defaults"] == ["reference", "load"]  # no controller field is built in
     assert got["msgs"] == [
-        "K_sw must be in (0, 90]",
-        "",
-        "K_sw must be in (0, 90]",
-        "α must be in (0, 1)",
-        "",
-        "α must be a finite number",
-        "",
         "Load mass is required (in [0, 20])",
-        "K_sw is required (in (0, 90])",
+        "Load mass must be in [0, 20]",
+        "",
+        "Amplitude must be a finite number",
         "Frequency must be in [0.01, 5]",
         "x must be a finite number",
     ]
+
+
+def _probes(p: Any) -> list[Any]:
+    """Values around a field's bounds (and a few that are never numbers)."""
+    if p.type == "choice":
+        return [*p.choices, "nope", ""]
+    out: list[Any] = ["", "abc", "Infinity", "NaN", "1e999"]
+    for b in (p.lo, p.hi):
+        if b is not None:
+            out += [b, b - 1, b + 1, b - 1e-6, b + 1e-6, b + 0.5]
+    out += [p.default, 0, -1, 2.5, 1e9]
+    return [x for x in out if x is not None]
+
+
+def test_controller_checks_agree_with_the_param_records(page: Any) -> None:
+    from pam_control.controllers.base import GainError
+    from pam_control.controllers.registry import KINDS, describe_kinds
+
+    # The page checks a generated field against the server's description of it; for every field
+    # of every kind and values around its bounds it refuses exactly what Param.check refuses,
+    # with the message "NAME must be BOUND" in the server's own bound text.
+    cases = []
+    params = []
+    for kind in describe_kinds():
+        for f in kind["fields"]:
+            param = next(p for p in KINDS[kind["type"]].params if p.name == f["name"])
+            for v in _probes(param):
+                text = v if isinstance(v, str) else repr(v)
+                cases.append({"f": f, "text": text})
+                params.append(param)
+    got = run(
+        page,
+        "bounds.js",
+        "return arg.map(c => ({...m.checkField(c.f, c.text), hint: m.shortBound(c.f)}));",
+        cases,
+    )
+    for case, param, g in zip(cases, params, got, strict=True):
+        text = case["text"]
+        value: Any
+        if text == "":
+            value = None
+        elif param.type == "choice":
+            value = text
+        else:
+            try:
+                value = int(text)
+            except ValueError:
+                # JS reads "Infinity" and "1e999" as infinite, "NaN" and "abc" as not a number.
+                value = float(text) if text not in ("abc",) else text
+        try:
+            param.check(value)
+            ok = True
+        except GainError:
+            ok = False
+        if text == "" and not param.nullable:
+            assert g["error"] == f"{param.name} is required ({param.bound()})", case
+        elif ok:
+            assert g["error"] == "", (case, g)
+        else:
+            assert g["error"] == f"{param.name} must be {param.bound()}", (case, g)
+    hints = {c["f"]["name"]: g["hint"] for c, g in zip(cases, got, strict=True)}
+    assert hints["alpha"] == "(0, 1)"
+    assert hints["delay_ticks"] == "integer [0, 40]"
+    assert hints["slew_v_per_s"] == "(0, 10000] or empty"
+    assert hints["eta"] == "[0, 1000]"
+    assert hints["mode"] == ""
+
+
+def test_controller_panel_helpers(page: Any) -> None:
+    from pam_control.controllers.registry import PRESETS, describe_kinds
+
+    kinds = {k["type"]: k for k in describe_kinds()}
+    bodies = {p.name: p.body() for p in PRESETS.values()}
+    got = run(
+        page,
+        "ctlpanel.js",
+        """
+        const {kinds, bodies} = arg;
+        const paper = Object.fromEntries(Object.entries(bodies).map(
+          ([n, b]) => [n, m.isPaper(kinds[b.type], b)]));
+        const hw = bodies.hardware;
+        const edited = {...hw, lam: 15, slew_v_per_s: null};
+        return {
+          paper,
+          changed: m.changedFields(kinds.asmc_hw, edited, hw),
+          none: m.changedFields(kinds.asmc_hw, {...hw}, hw),
+          config: m.configOf({...hw, k: 12, preset: "hardware"}, kinds.asmc_hw),
+          nulls: kinds.asmc.fields.filter(f => f.nullable).map(m.nullMeaning),
+          same: [m.sameValue(null, ""), m.sameValue(1, 1.0), m.sameValue(0, null),
+                 m.sameValue("a", "a")],
+          ids: [m.fieldId("type"), m.errId("type")],
+        };
+        """,
+        {"kinds": kinds, "bodies": bodies},
+    )
+    # Paper mode is a choice field set to "paper": the paper's presets, not the others.
+    assert got["paper"] == {n: b.get("mode") == "paper" for n, b in bodies.items()}
+    assert got["changed"] == {"lam": 15, "slew_v_per_s": None}
+    assert got["none"] == {}
+    assert got["config"] == bodies["hardware"]
+    assert got["nulls"] == ["sign(s)", "from the model"]
+    assert got["same"] == [True, True, False, True]
+    assert got["ids"] == ["ctl-f-type", "err-ctl-type"]
+
+
+def test_header_helpers_and_signal_units(page: Any) -> None:
+    from pam_control.controllers.registry import describe_kinds
+
+    got = run(
+        page,
+        "header.js",
+        """
+        const ch = {window_s: 2, saturated_fraction: 0.1234, mean_abs_du_v: 0.01234,
+                    du_flips_per_s: 12.34, level: "amber"};
+        return {t: m.healthTexts(ch), none: m.healthTexts(null),
+                cls: ["ok", "amber", "red", "purple", undefined].map(l => m.levelClass({level: l})),
+                active: [m.activeText({mode: "ramp", cause: "estop"}), m.activeText(null)]};
+        """,
+    )
+    assert got["t"] == {"sat": "12.3", "du": "0.012", "flips": "12.3"}
+    assert got["none"] == {"sat": "–", "du": "–", "flips": "–"}
+    assert got["cls"] == [
+        "health-ok",
+        "health-amber",
+        "health-red",
+        "health-unknown",
+        "health-unknown",
+    ]
+    assert got["active"] == ["ramp · estop", ""]
+    signals = {k["type"]: k["signals"] for k in describe_kinds()}
+    units = run(
+        page,
+        "charts.js",
+        "return Object.fromEntries(Object.entries(arg).map(([k, s]) => "
+        "[k, [m.signalUnit(s.s), m.signalUnit(s.p_hat)]]));",
+        signals,
+    )
+    assert units == {
+        "asmc": ["deg", "deg"],
+        "smc": ["deg", "deg"],
+        "asmc_hw": ["deg/s", "deg"],
+        "pid2dof": ["", "deg"],
+    }
 
 
 def test_error_bodies_become_field_messages(page: Any) -> None:
@@ -252,3 +375,27 @@ def test_error_bodies_become_field_messages(page: Any) -> None:
     assert got[2] == {"fields": {}, "message": "nope"}
     assert got[3] == {"fields": {}, "message": "text body"}
     assert got[4] == {"fields": {}, "message": "HTTP 503"}
+
+
+def test_no_controller_field_is_written_into_the_page() -> None:
+    import re
+
+    from pam_control.controllers.registry import all_params
+
+    # The controller form, its labels and checks come from /api/controller/kinds; web/ names no
+    # controller field by hand. The exceptions are the two chart overlays that read a setting
+    # (main.js's OVERLAY_FIELDS: the s band and the u limits) and the u chart's "u_max" caption.
+    # ("mode" is left out: it is also the safe state's mode, and a word in the page's text.)
+    names = set(all_params()) - {"mode"}
+    hits = []
+    for f in [*sorted((WEB / "js").glob("*.js")), WEB / "index.html", WEB / "dashboard.css"]:
+        for i, line in enumerate(f.read_text().splitlines(), 1):
+            for n in names:
+                if not re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", line):
+                    continue
+                if f.name == "main.js" and line.startswith("const OVERLAY_FIELDS = "):
+                    continue
+                if f.name == "charts.js" and n == "u_max" and "u_max" in line and "`" in line:
+                    continue
+                hits.append(f"{f.name}:{i}: {n}: {line.strip()}")
+    assert hits == []

@@ -113,10 +113,18 @@ export async function request(method, path, body) {
   return { ok: true, status: resp.status, data, fields: {}, message: "" };
 }
 
+/** "?confirm=paper" when the caller confirmed the paper's law on a real rig. */
+const confirmQuery = (confirm) => (confirm ? "?confirm=paper" : "");
+
 export const api = {
   status: () => request("GET", "/api/status"),
   controller: () => request("GET", "/api/controller"),
-  putController: (c) => request("PUT", "/api/controller", c),
+  putController: (c, confirm = false) => request("PUT", `/api/controller${confirmQuery(confirm)}`, c),
+  patchController: (c, confirm = false) => request("PATCH", `/api/controller${confirmQuery(confirm)}`, c),
+  kinds: () => request("GET", "/api/controller/kinds"),
+  presets: () => request("GET", "/api/controller/presets"),
+  safety: () => request("GET", "/api/safety"),
+  putSafety: (s) => request("PUT", "/api/safety", s),
   reference: () => request("GET", "/api/reference"),
   putReference: (r) => request("PUT", "/api/reference", r),
   load: () => request("GET", "/api/load"),

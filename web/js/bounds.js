@@ -1,17 +1,20 @@
-// Field bounds for the page's own checks. The server is the authority: its request models carry
-// the physical bounds and publish them in /openapi.json, so the page reads them from there and
-// stays in step with the server. The built-in table is only used when the schema cannot be read.
+// Field bounds for the page's own checks. The server is the authority, and the page takes every
+// bound from it: the controller's fields (any kind) from /api/controller/kinds, which the
+// server generates from the controllers' own Param records; the reference's and the load's from
+// the request models in /openapi.json. The built-in table is only used for those two when the
+// schema cannot be read; nothing here knows a controller field.
 
 /** @typedef {{min?: number, max?: number, exclusiveMin?: boolean, exclusiveMax?: boolean, nullable?: boolean}} Bound */
 
-/** Fallback bounds (DESIGN.md section 3 and the server issue), used without a schema. */
+/**
+ * One settings field as GET /api/controller/kinds describes it.
+ * @typedef {{name: string, type: "float"|"int"|"choice", default: any, doc: string, unit: string,
+ *   nullable: boolean, required: boolean, bound: string, min?: number, min_exclusive?: boolean,
+ *   max?: number, max_exclusive?: boolean, choices?: string[]}} FieldSpec
+ */
+
+/** Fallback bounds of the reference and load forms (the server issue), used without a schema. */
 export const DEFAULT_BOUNDS = {
-  controller: {
-    k_sw: { min: 0, exclusiveMin: true },
-    alpha: { min: 0, max: 1, exclusiveMin: true, exclusiveMax: true },
-    phi: { min: 0, exclusiveMin: true },
-    boundary_layer: { min: 0, exclusiveMin: true, nullable: true },
-  },
   reference: {
     amplitude_deg: { min: 0 },
     freq_hz: { min: 0.01, max: 5 },
@@ -105,4 +108,62 @@ export function checkNumber(label, text, bound = {}) {
   const highOk = typeof bound.max !== "number" || (bound.exclusiveMax ? v < bound.max : v <= bound.max);
   if (!lowOk || !highOk) return { value: null, error: `${label} must be ${describeBound(bound)}` };
   return { value: v, error: "" };
+}
+
+/**
+ * A kinds-endpoint field's bound in this module's terms.
+ * @param {FieldSpec} f
+ * @returns {Bound}
+ */
+export function fieldBound(f) {
+  const b = { nullable: !!f.nullable };
+  if (typeof f.min === "number") {
+    b.min = f.min;
+    b.exclusiveMin = !!f.min_exclusive;
+  }
+  if (typeof f.max === "number") {
+    b.max = f.max;
+    b.exclusiveMax = !!f.max_exclusive;
+  }
+  return b;
+}
+
+/**
+ * The short bound shown under a field, e.g. "(0, 90]", "integer [0, 40]", "(0, 2] or empty".
+ * @param {FieldSpec} f
+ */
+export function shortBound(f) {
+  if (f.type === "choice") return "";
+  const b = fieldBound(f);
+  let text = describeBound(b);
+  if (text.startsWith("in ")) text = text.slice(3);
+  if (text === "a finite number") text = "any number";
+  if (f.type === "int") text = `integer ${text}`;
+  return f.nullable ? `${text} or empty` : text;
+}
+
+/**
+ * Check one generated field's value against the server's description of it. Messages name the
+ * field and give the server's own bound text, as the server's GainError does: "NAME must be in
+ * (0, 1)", "NAME must be an integer in [0, 40] ticks", "NAME is required (in (0, 90] deg)".
+ * @param {FieldSpec} f
+ * @param {string} text the input's value
+ * @param {boolean} [badInput] the browser holds text it could not read as a number
+ * @returns {{value: number|string|null, error: string}}
+ */
+export function checkField(f, text, badInput = false) {
+  const s = String(text ?? "").trim();
+  const bad = { value: null, error: `${f.name} must be ${f.bound}` };
+  if (s === "" && !badInput) {
+    if (f.nullable) return { value: null, error: "" };
+    return { value: null, error: `${f.name} is required (${f.bound})` };
+  }
+  if (f.type === "choice") return (f.choices || []).includes(s) ? { value: s, error: "" } : bad;
+  const v = Number(s);
+  if (badInput || !Number.isFinite(v)) return bad;
+  if (f.type === "int" && !Number.isInteger(v)) return bad;
+  const b = fieldBound(f);
+  const lowOk = typeof b.min !== "number" || (b.exclusiveMin ? v > b.min : v >= b.min);
+  const highOk = typeof b.max !== "number" || (b.exclusiveMax ? v < b.max : v <= b.max);
+  return lowOk && highOk ? { value: v, error: "" } : bad;
 }

@@ -25,7 +25,11 @@ export const EVENT_STYLE = {
 /** A past run drawn over the charts (runs.js): its θ on chart 1, its e on chart 2. */
 export const OVERLAY_STROKE = "#ae3ec9";
 
-/** What each chart shows: columns of the ring, with labels naming the quantity and unit. */
+/**
+ * What each chart shows: columns of the ring, with labels naming the quantity and unit. A series
+ * with a `symbol` is a controller signal: what it means depends on the controller's kind, and
+ * its label follows the server's "controller_signals" (setSignals).
+ */
 export const CHART_SPECS = [
   {
     id: "chart-theta",
@@ -46,13 +50,13 @@ export const CHART_SPECS = [
     id: "chart-s",
     yLabel: "deg",
     band: true,
-    series: [{ col: "s", label: "s_k (deg)", stroke: "#7b3fb5", width: 1 }],
+    series: [{ col: "s", label: "s_k (deg)", symbol: "s", stroke: "#7b3fb5", width: 1 }],
   },
   {
     id: "chart-p",
     yLabel: "deg",
     series: [
-      { col: "p_hat", label: "p̂_k (deg)", stroke: "#1c7c3a", width: 1.25 },
+      { col: "p_hat", label: "p̂_k (deg)", symbol: "p̂", stroke: "#1c7c3a", width: 1.25 },
       { col: "p_true", label: "p true (deg)", stroke: "#e07000", width: 1.25, dash: [5, 3], simOnly: true },
     ],
   },
@@ -70,6 +74,18 @@ export const CHART_SPECS = [
 ];
 
 const fmtVal = (u, v) => (v == null || v !== v ? "–" : v.toFixed(3));
+
+/**
+ * The unit in a signal's meaning: the first parenthesised group that reads as a unit
+ * ("... (deg/s)" -> "deg/s"; "(5)", "(b1 + b2)" and "(NaN)" are not units), or "".
+ */
+export function signalUnit(meaning) {
+  for (const m of String(meaning || "").matchAll(/\(([^()]*)\)/g)) {
+    const t = m[1].trim();
+    if (t !== "NaN" && /^[A-Za-z°µ%]+(?:[/*·^.][A-Za-z0-9°µ%()^]+)*$/.test(t)) return t;
+  }
+  return "";
+}
 
 const linearPaths = uPlot.paths.linear();
 
@@ -282,7 +298,8 @@ export class ChartGroup {
           gap: 3,
           grid: GRID,
           ticks: TICKS,
-          label: spec.yLabel,
+          // A function, so a controller signal's unit can change without rebuilding the chart.
+          label: (self) => (self._yLabel !== undefined ? self._yLabel : spec.yLabel),
           labelFont: FONT,
           labelSize: 12,
         },
@@ -306,6 +323,46 @@ export class ChartGroup {
     const u = new uPlot(opts, data, el);
     u._spec = spec;
     return u;
+  }
+
+  /**
+   * Name the controller signals (s, p_hat) after what they mean for the controller in force:
+   * the legend, the y axis's unit and the chart's accessible name.
+   * @param {Object<string, string>} signals e.g. {"s": "sliding variable ... (deg/s)", "p_hat": "..."}
+   * @returns {boolean} whether anything changed (the caller redraws)
+   */
+  setSignals(signals) {
+    if (!signals || typeof signals !== "object") return false;
+    const key = JSON.stringify(signals);
+    if (key === this._signalsKey) return false;
+    this._signalsKey = key;
+    for (const u of this.charts) {
+      const spec = u._spec;
+      let named = false;
+      spec.series.forEach((s, i) => {
+        const meaning = s.symbol ? signals[s.col] : undefined;
+        if (typeof meaning !== "string" || !meaning) return;
+        const label = `${s.symbol}: ${meaning}`;
+        u.series[i + 1].label = label;
+        const row = u.root.querySelectorAll(".u-legend .u-series")[i + 1];
+        const text = row && row.querySelector(".u-label");
+        if (text) text.textContent = label;
+        if (!named) {
+          named = true;
+          u._yLabel = signalUnit(meaning);
+          u._signalLabel = label;
+          document.getElementById(spec.id).setAttribute("aria-label", `Chart: ${label}`);
+        }
+      });
+      if (named) u.redraw(false, true);
+    }
+    this.resize();
+    return true;
+  }
+
+  /** The legend labels now shown, chart by chart (for tests). */
+  legendLabels() {
+    return this.charts.map((u) => u.series.slice(1).map((s) => s.label));
   }
 
   /** Show or hide the true disturbance (only the simulated plant knows it). */

@@ -1,22 +1,17 @@
-// The control panel: run buttons, controller gains (Apply / Revert), reference, load.
+// The control panel's run buttons, reference and load. (The controller's form is generated from
+// the server's description of every kind: ctlpanel.js.)
 //
 // Every field is checked in the page against the bounds the server publishes (bounds.js) and
 // then by the server; whichever complains, the message appears beside the field it names.
 // "Applied" is always what the server last confirmed, never what was typed.
 
-import { AuthError, api, request } from "./api.js";
+import { AuthError, api } from "./api.js";
 import { DEFAULT_BOUNDS, boundsFromOpenApi, checkNumber } from "./bounds.js";
 
 const $ = (id) => document.getElementById(id);
 
 /** The quantity each field sets, as named in messages. */
 const LABELS = {
-  type: "Controller type",
-  mode: "Mode",
-  k_sw: "K_sw",
-  alpha: "α",
-  phi: "φ",
-  boundary_layer: "Φ",
   kind: "Reference kind",
   amplitude_deg: "Amplitude",
   freq_hz: "Frequency",
@@ -25,12 +20,6 @@ const LABELS = {
 };
 
 const FORMS = {
-  controller: {
-    prefix: "ctl-",
-    selects: ["type", "mode"],
-    numbers: ["k_sw", "alpha", "phi", "boundary_layer"],
-    msg: "ctl-msg",
-  },
   reference: {
     prefix: "ref-",
     selects: ["kind"],
@@ -43,7 +32,7 @@ const FORMS = {
 const input = (form, f) => $(FORMS[form].prefix + f);
 
 /** The tick at which a change takes effect, from a reply of any of the server's shapes. */
-function appliedK(data) {
+export function appliedK(data) {
   if (!data || typeof data !== "object") return undefined;
   for (const key of ["applied_at_k", "k_applied", "at_k", "effective_k", "k"]) {
     if (typeof data[key] === "number") return data[key];
@@ -57,12 +46,12 @@ function unwrap(data, key) {
 }
 
 /**
- * Wire the panel.
+ * Wire the run buttons, the reference and the load.
  * @param {{onApplied: (what: string, data: object) => void, onRun: () => void, onAuth: () => void}} hooks
  */
 export function initControls(hooks) {
   const bounds = JSON.parse(JSON.stringify(DEFAULT_BOUNDS));
-  const applied = { controller: null, reference: null, load: null };
+  const applied = { reference: null, load: null };
 
   function setError(form, field, text) {
     const el = $(`err-${field}`);
@@ -144,6 +133,7 @@ export function initControls(hooks) {
       return await fn();
     } catch (err) {
       if (err instanceof AuthError) hooks.onAuth();
+      else if (form === "run") $("run-msg").textContent = String(err);
       else setMsg(form, String(err), true);
       return null;
     }
@@ -158,37 +148,6 @@ export function initControls(hooks) {
     if (!anyDirty) fill(form, data);
     else markDirty(form);
   }
-
-  // --- controller
-  $("form-controller").addEventListener("submit", async (e) => {
-    e.preventDefault();
-    clearErrors("controller");
-    const body = collect("controller");
-    if (!body) {
-      setMsg("controller", "not sent: fix the marked fields", true);
-      return;
-    }
-    const r = await send("controller", () => request("PATCH", "/api/controller", body));
-    if (!r) return;
-    if (!r.ok) {
-      showServerError("controller", r);
-      return;
-    }
-    const cfg = unwrap(r.data, "controller");
-    applied.controller = cfg;
-    hooks.onApplied("controller", cfg);
-    fill("controller", cfg);
-    const k = appliedK(r.data);
-    setMsg("controller", k === undefined ? "applied" : `applied at k=${k}`);
-  });
-
-  $("btn-revert").addEventListener("click", () => {
-    clearErrors("controller");
-    if (applied.controller) {
-      fill("controller", applied.controller);
-      setMsg("controller", "fields restored to the applied set");
-    }
-  });
 
   // --- reference
   $("form-reference").addEventListener("submit", async (e) => {
@@ -242,7 +201,7 @@ export function initControls(hooks) {
 
   // --- run
   async function run(action) {
-    const r = await send("controller", () => api.run(action));
+    const r = await send("run", () => api.run(action));
     const msg = $("run-msg");
     if (!r) return;
     if (!r.ok) {
@@ -273,8 +232,7 @@ export function initControls(hooks) {
   }
 
   async function refresh() {
-    const [c, r, l] = await Promise.all([api.controller(), api.reference(), api.load()]);
-    if (c.ok) setApplied("controller", unwrap(c.data, "controller"));
+    const [r, l] = await Promise.all([api.reference(), api.load()]);
     if (r.ok) setApplied("reference", unwrap(r.data, "reference"));
     if (l.ok && l.data) {
       const m = l.data.mass_kg ?? l.data.load_kg;
@@ -287,7 +245,6 @@ export function initControls(hooks) {
     const r = await api.openapi();
     if (!r.ok || !r.data) return;
     const sources = {
-      controller: [["/api/controller", "patch"], ["/api/controller", "put"]],
       reference: [["/api/reference", "put"]],
       load: [["/api/load", "post"]],
     };
@@ -296,10 +253,9 @@ export function initControls(hooks) {
         const b = boundsFromOpenApi(r.data, path, method, FORMS[form].numbers);
         if (b) {
           for (const f of FORMS[form].numbers) {
-            // A field the schema leaves open keeps only the finite-number check. PATCH makes
-            // every field optional (null in the schema), but only an empty boundary layer
-            // means something (none: sign(s)); any other empty field is an error.
-            bounds[form][f] = { ...(b[f] || {}), nullable: f === "boundary_layer" };
+            // A field the schema leaves open keeps only the finite-number check; none of these
+            // may be left empty.
+            bounds[form][f] = { ...(b[f] || {}), nullable: false };
             const el = input(form, f);
             const bf = bounds[form][f];
             if (typeof bf.min === "number") el.min = String(bf.min);

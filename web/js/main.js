@@ -5,7 +5,9 @@
 import { AuthError, api, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
 import { initControls } from "./controls.js";
+import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { download, traceCsv } from "./csv.js";
+import { initSafety, showCommandHealth } from "./header.js";
 import { SinceStats, errorStats } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
 import { initRuns } from "./runs.js";
@@ -14,7 +16,7 @@ import { Stream } from "./stream.js";
 const RATE_HZ = 200;
 const MAX_WINDOW_S = 60;
 const RING_CAPACITY = MAX_WINDOW_S * RATE_HZ; // 12,000 samples per column
-const STATUS_POLL_MS = 1000;
+const STATUS_POLL_MS = 500; // the header's loop and command health, ~2 Hz
 const METRICS_EVERY_MS = 250;
 
 const $ = (id) => document.getElementById(id);
@@ -38,6 +40,7 @@ const state = {
   gaps: 0,
   connected: false,
   controller: null, // the applied controller set, as the server reports it
+  controllerPaper: false, // it runs the paper's law as printed (paper mode)
   // Benchmarks only: redraw on every animation frame, not just when samples arrived.
   redrawEveryFrame: false,
 };
@@ -75,7 +78,7 @@ const charts = new ChartGroup({
   // A recorded run on the charts (runs.js) brings its own events.
   events: () => (state.frozen && state.frozen.events) || state.events,
   band: () => bandInfo(),
-  limits: () => ({ uMax: (state.controller && state.controller.u_max) || 2.0 }),
+  limits: () => ({ uMax: commandLimit() }),
   onZoom: (min, max) => {
     if (state.live) pause();
     state.frozen.zoom = [min, max];
@@ -95,13 +98,30 @@ const charts = new ChartGroup({
   },
 });
 
+/**
+ * The two chart overlays that read a controller setting: the band on the s chart and the command
+ * limits on the u chart. These are the only controller field names the page uses; the form, its
+ * labels and checks come from /api/controller/kinds (ctlpanel.js).
+ */
+const OVERLAY_FIELDS = { layer: "boundary_layer", switching: "k_sw", uMax: "u_max" };
+
+function commandLimit() {
+  const c = state.controller;
+  const m = c && c[OVERLAY_FIELDS.uMax];
+  return typeof m === "number" && m > 0 ? m : 2.0;
+}
+
+/** The s chart's band: the law's boundary layer outside paper mode, else ±K_sw; else none. */
 function bandInfo() {
   const c = state.controller;
   if (!c) return { half: 0, label: "" };
-  if (c.mode === "safe" && c.boundary_layer) {
-    return { half: c.boundary_layer, label: `±Φ boundary layer ${c.boundary_layer}` };
+  const layer = c[OVERLAY_FIELDS.layer];
+  if (!state.controllerPaper && typeof layer === "number" && layer > 0) {
+    return { half: layer, label: `±Φ boundary layer ${layer}` };
   }
-  return { half: c.k_sw, label: `±K_sw ${c.k_sw}` };
+  const ksw = c[OVERLAY_FIELDS.switching];
+  if (typeof ksw === "number" && ksw > 0) return { half: ksw, label: `±K_sw ${ksw}` };
+  return { half: 0, label: "" };
 }
 
 function frozenRange() {
@@ -227,8 +247,9 @@ function onEvent(ev, fromHistory = false) {
   if (fromHistory) return;
   if (ev.kind === "controller") {
     const c = ev.controller || ev.config || ev.settings;
-    if (c && typeof c === "object" && "k_sw" in c) controls.setApplied("controller", c);
+    if (c && typeof c === "object" && "type" in c) ctl.setApplied(c);
     else refreshSettings();
+    pollStatus(); // the preset's name and the signals' meaning come with the status
   } else if (ev.kind === "reference") {
     const r = ev.reference || ev.config;
     if (r && typeof r === "object" && "kind" in r) controls.setApplied("reference", r);
@@ -237,7 +258,7 @@ function onEvent(ev, fromHistory = false) {
     const m = ev.mass_kg ?? ev.load_kg;
     if (typeof m === "number") setLoad(m);
   }
-  if (ev.kind === "run" || ev.kind === "alarm" || ev.kind === "load") pollStatus();
+  if (["run", "alarm", "load", "safety"].includes(ev.kind)) pollStatus();
 }
 
 // ---------------------------------------------------------------- drawing (rAF only)
@@ -363,17 +384,35 @@ function showStatus(st) {
     state.simulated = p.simulated;
     charts.setSimulated(p.simulated);
     const b = $("plant-badge");
+    // Two lines: what it is, large; which one, small (a rig's address is long).
+    const main = document.createElement("span");
+    const sub = document.createElement("span");
+    main.className = "badge-main";
+    sub.className = "badge-sub";
     if (p.simulated) {
       b.className = "badge plant-sim";
-      b.textContent = `SIMULATED · ${String(p.kind).toUpperCase()}`;
+      main.textContent = "SIMULATED";
+      sub.textContent = String(p.kind).toUpperCase();
     } else {
       b.className = "badge plant-real";
-      b.textContent = `REAL RIG${p.detail ? " · " + p.detail : ""}`;
+      main.textContent = "REAL RIG";
+      sub.textContent = p.detail || "";
     }
+    b.replaceChildren(main, sub);
+    const which = sub.textContent ? ` · ${sub.textContent}` : "";
+    b.title = `Which plant the loop drives: ${main.textContent}${which}`;
   }
-  if (st.controller && typeof st.controller === "object" && "k_sw" in st.controller) {
-    state.controller = st.controller;
+  if (st.controller && typeof st.controller === "object" && "type" in st.controller) {
+    // The form follows the status only when it differs from what the page holds (the event
+    // normally brought it already).
+    const a = ctl.applied;
+    const same = a && Object.keys(a).every((key) => a[key] === st.controller[key]);
+    if (!same) ctl.setApplied(st.controller, { preset: st.preset });
   }
+  if ("preset" in st) ctl.setPreset(st.preset);
+  if (st.controller_signals && charts.setSignals(st.controller_signals)) state.viewDirty = true;
+  if (st.command_health) showCommandHealth(st.command_health);
+  if (st.safety) safety.show(st.safety);
   const rs = $("run-state");
   if (st.safe_state || st.state === "safe") {
     rs.className = "pill run-safe";
@@ -445,19 +484,28 @@ $("form-token").addEventListener("submit", () => {
 });
 
 const controls = initControls({
-  onApplied: (what, data) => {
-    if (what === "controller") {
-      state.controller = data;
-      state.viewDirty = true;
-    }
-  },
+  onApplied: () => {},
   onRun: () => pollStatus(),
   onAuth: () => askToken(),
 });
 
+const ctl = initControllerPanel({
+  onApplied: (body, kind) => {
+    state.controller = body;
+    state.controllerPaper = isPaper(kind, body);
+    // The kind's own description of its signals, until the status confirms it.
+    if (kind && kind.signals) charts.setSignals(kind.signals);
+    state.viewDirty = true;
+  },
+  simulated: () => state.simulated,
+  onAuth: () => askToken(),
+});
+
+const safety = initSafety({ onAuth: () => askToken(), onChange: () => pollStatus() });
+
 async function refreshSettings() {
   try {
-    await controls.refresh();
+    await Promise.all([controls.refresh(), ctl.refresh()]);
   } catch (err) {
     if (err instanceof AuthError) askToken();
   }
@@ -471,7 +519,7 @@ const runs = initRuns({ state, charts, pause, onAuth: () => askToken() });
 async function start() {
   takeTokenFromUrl();
   try {
-    await controls.loadBounds();
+    await Promise.all([controls.loadBounds(), ctl.load()]);
     // One status call up front: it shows the header at once and finds out about a token.
     const r = await api.status();
     if (r.ok) showStatus(r.data);
@@ -486,5 +534,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs };
+window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety };
 start();

@@ -139,13 +139,18 @@ function when(iso) {
   return `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())} ${time}`;
 }
 
+/**
+ * A recorded run's controller, e.g. "ASMC safe · NAME 0.5 · ...": its kind and its choices, then
+ * every number it was recorded with (whatever the kind's fields are).
+ */
 function controllerText(c) {
   if (!c || typeof c !== "object") return "";
-  const parts = [`${String(c.type || "?").toUpperCase()} ${c.mode || ""}`.trim()];
-  if (typeof c.k_sw === "number") parts.push(`K_sw ${c.k_sw}`);
-  if (typeof c.alpha === "number") parts.push(`α ${c.alpha}`);
-  if (c.type === "asmc" && typeof c.phi === "number") parts.push(`φ ${c.phi}`);
-  if (c.mode === "safe" && typeof c.boundary_layer === "number") parts.push(`Φ ${c.boundary_layer}`);
+  const skip = ["type", "k", "preset"];
+  const entries = Object.entries(c).filter(([key, v]) => !skip.includes(key) && v !== null);
+  const choices = entries.filter(([, v]) => typeof v === "string").map(([, v]) => v);
+  const head = [String(c.type || "?").toUpperCase(), ...choices].join(" ");
+  const parts = [head];
+  for (const [key, v] of entries) if (typeof v === "number") parts.push(`${key} ${v}`);
   return parts.join(" · ");
 }
 
@@ -155,7 +160,7 @@ function referenceText(r) {
   return `${kind} ${fix(r.amplitude_deg, 1)}° ${fix(r.freq_hz, 2)} Hz offset ${fix(r.offset_deg, 1)}°`;
 }
 
-/** The controller's name and mode, e.g. "ASMC safe". */
+/** The controller's kind and choices, e.g. "ASMC safe". */
 const ctlName = (c) => controllerText(c).split(" · ")[0];
 
 const SEGMENT_HEADS = ["from–to (s)", "opened by", "RMSE °", "max|e| °"];
