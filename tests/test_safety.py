@@ -358,3 +358,17 @@ def test_estop_hold_on_the_udp_path_keeps_the_load(udp: Lockstep) -> None:
     link = udp.plant.link_stats()
     assert link["lost"] == 0 and link["stale_reads"] == 0 and link["healthy"]
     assert math.isfinite(theta[-1]) and k_e == d["k"][i]
+
+
+def test_serve_flags_set_the_safe_state_and_the_preset() -> None:
+    from pam_control.cli import build_parser
+    from server.cli import _settings
+
+    argv = ["serve", "--estop-safe", "vent", "--preset", "baseline", "--confirm-paper"]
+    s = _settings(build_parser().parse_args(argv))
+    assert (s.estop_safe, s.preset, s.confirm_paper) == ("vent", "baseline", True)
+    s = _settings(build_parser().parse_args(["serve"]))
+    assert (s.estop_safe, s.preset, s.confirm_paper) == ("hold", "hardware", False)
+    assert (s.safe_ramp_s, s.start_ramp_s) == (2.0, 1.0)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--estop-safe", "drop"])
