@@ -8,7 +8,10 @@ the tick index k; the reference is evaluated at ``(k - k_ref) Ts`` so that a ref
 **Safe state.** While no law drives the valves (stopped, after an e-stop or a trip) each tick is a
 :func:`hold_tick` with the command of a :class:`SafeState`:
 
-- ``hold``: keep the valves at the last applied command, so a hanging load stays where it is;
+- ``hold``: keep the valves at the command last applied -- its mean over the last
+  ``hold_window_s`` (0.1 s: about what a regulator's own lag averages), so the law's reaction to
+  the last noise sample, or a relay's last switch, is not what is held -- so a hanging load stays
+  where it is;
 - ``ramp``: move the command linearly to u = 0 (both muscles at P0) over ``ramp_s``;
 - ``vent``: u = 0 at once (both muscles at P0: a hanging load swings the joint down).
 
@@ -33,6 +36,7 @@ __all__ = [
     "SAFE_MODES",
     "TRACE_COLUMNS",
     "TRIP_CAUSES",
+    "CommandMean",
     "Guard",
     "SafePolicy",
     "SafeState",
@@ -148,6 +152,43 @@ class SafeState:
         }
 
 
+class CommandMean:
+    """The mean of the last ``n`` applied commands (V), O(1) per tick: what ``hold`` holds.
+
+    Parameters
+    ----------
+    n : int
+        Window (ticks, >= 1).
+    """
+
+    __slots__ = ("_buf", "_i", "_n", "_sum")
+
+    def __init__(self, n: int = 20) -> None:
+        self._n = max(1, int(n))
+        self.reset()
+
+    def reset(self, u: float = 0.0) -> None:
+        """Fill the window with ``u`` (V)."""
+        self._buf = [float(u)] * self._n
+        self._sum = float(u) * self._n
+        self._i = 0
+
+    def push(self, u: float) -> None:
+        """Record one tick's applied command (V); a non-finite value counts as 0."""
+        if not math.isfinite(u):
+            u = 0.0
+        i = self._i
+        self._sum += u - self._buf[i]
+        self._buf[i] = u
+        self._i = (i + 1) % self._n
+        if self._i == 0:  # re-add once per window so rounding cannot drift
+            self._sum = math.fsum(self._buf)
+
+    def mean(self) -> float:
+        """The mean over the window (V)."""
+        return self._sum / self._n
+
+
 @dataclass(frozen=True)
 class SafePolicy:
     """Which safe-state mode each cause gets.
@@ -160,17 +201,28 @@ class SafePolicy:
         Duration of a ``ramp`` to P0 (s), > 0.
     Ts : float
         Sample time (s).
+    hold_window_s : float
+        The held command is the mean of the applied commands over this window (s), in
+        [Ts, 1]; the caller keeps it (:class:`CommandMean` of :attr:`hold_ticks`).
     """
 
     estop: SafeMode = "hold"
     ramp_s: float = 2.0
     Ts: float = 0.005
+    hold_window_s: float = 0.1
+
+    @property
+    def hold_ticks(self) -> int:
+        """:attr:`hold_window_s` in ticks."""
+        return max(1, round(self.hold_window_s / self.Ts))
 
     def __post_init__(self) -> None:
         if self.estop not in SAFE_MODES:
             raise ValueError(f"estop must be one of {', '.join(SAFE_MODES)} (got {self.estop!r})")
         if not (math.isfinite(self.ramp_s) and 0.0 < self.ramp_s <= 60.0):
             raise ValueError(f"ramp_s must be in (0, 60] s (got {self.ramp_s!r})")
+        if not (math.isfinite(self.hold_window_s) and self.Ts <= self.hold_window_s <= 1.0):
+            raise ValueError(f"hold_window_s must be in [Ts, 1] s (got {self.hold_window_s!r})")
 
     def mode_for(self, cause: str) -> SafeMode:
         """The mode for ``cause`` (see the module docstring)."""
@@ -290,17 +342,20 @@ def guarded_tick(
     k_ref: int = 0,
     guard: Guard = Guard(),
     policy: SafePolicy = SafePolicy(),
+    u_hold: float | None = None,
 ) -> tuple[Sample, Trip | None]:
     """:func:`tick` with the live loop's safety checks; returns ``(sample, trip)``.
 
     Before the law runs: a plant fault (``plant.fault`` not None, e.g. a stale link), a non-finite
     measurement or |theta| beyond the limit puts this very tick in the safe state ``policy`` gives
-    that cause, starting from the last applied command. After the law: a non-finite or diverging
+    that cause, starting from ``u_hold`` (the command last applied). After the law: a non-finite or diverging
     ``u_raw`` is not written; the tick applies the safe state (``diverging``: a ramp to P0 from
     the previous command). ``trip`` is None when all is well; else its text is the reason,
     ``trip.cause`` the cause and ``trip.safe`` the :class:`SafeState` to keep from the next tick.
+    ``u_hold`` is the command a safe state starts from (V): the caller's :class:`CommandMean`;
+    None for the controller's last command.
     """
-    u_last = controller.u
+    u_last = controller.u if u_hold is None else u_hold
     fault = getattr(plant, "fault", None)
     if fault is not None:
         trip = Trip(str(fault), "fault", policy.enter("fault", u_last, k))

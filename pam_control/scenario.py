@@ -51,7 +51,7 @@ from .controllers import (
     preset,
     switch_controller,
 )
-from .loop import SafePolicy, Sample, hold_tick, tick
+from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
 from .references import RampIn, Reference, ReferenceError, Trajectory
 from .simulate import Trace
@@ -382,6 +382,7 @@ def run_offline(
     pending = list(exp.events)
     applied: list[dict[str, Any]] = []
     safe = None
+    u_mean = CommandMean(policy.hold_ticks)
     out: list[Sample] = []
     for k in range(exp.n_ticks):
         while pending and pending[0].k == k:
@@ -395,11 +396,12 @@ def run_offline(
                 new = Reference(**ev.value)
                 traj = Blend(traj, new, k * Ts, exp.reference_blend_s)
             elif safe is None:  # estop
-                safe = policy.enter("estop", ctrl.u, k)
+                safe = policy.enter("estop", u_mean.mean(), k)
             applied.append({"k": k, "t": k * Ts, "kind": ev.kind, **ev.value})
         if safe is not None:
             out.append(hold_tick(k, plant, traj, 0, safe.command(k)))
         else:
             out.append(tick(k, plant, ctrl, traj))
+        u_mean.push(out[-1].u)
     trace = Trace.from_samples(out, Ts, {"experiment": exp.to_dict(), "plant": plant.name})
     return trace, applied

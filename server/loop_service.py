@@ -54,6 +54,7 @@ from pam_control.controllers import (
 from pam_control.loop import (
     SAFE_MODES,
     TRIP_CAUSES,
+    CommandMean,
     Guard,
     SafePolicy,
     SafeState,
@@ -349,6 +350,11 @@ class LoopService:
         self.start_ramp_s = _check_start_ramp(start_ramp_s)
         #: The command while no law drives the valves (stopped, e-stopped, tripped).
         self._safe = SafeState("vent", 0.0, 0, cause="reset")
+        #: The mean of the applied commands over the hold window: what ``hold`` keeps.
+        self._u_mean = CommandMean(self.safe_policy.hold_ticks)
+        arm = getattr(plant, "arm", None)
+        #: A rig link's watchdog switch (``UdpPlant.arm``), armed only while running.
+        self._arm: Callable[[bool], None] | None = arm if callable(arm) else None
         self._ramp: _StartRamp | None = None
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
@@ -703,8 +709,16 @@ class LoopService:
             self.emit("alarm", action="clear", alarm_ids=ids, reason=why)
 
     def _check_can_run(self) -> None:
+        # A rig link's watchdog is armed only while running (so an idle server does not trip
+        # itself on its own start-up stalls); arm it before the check, so a start on a link
+        # already silent past the watchdog is refused.
+        arm = self._arm
+        if arm is not None:
+            arm(True)
         fault = getattr(self.plant, "fault", None)
         if fault is not None:
+            if arm is not None:
+                arm(False)
             raise CommandError(f"cannot start: plant fault: {fault}")
 
     def _do_start(self) -> dict[str, Any]:
@@ -759,8 +773,9 @@ class LoopService:
         return {"changed": True}
 
     def _enter_safe(self, cause: str) -> None:
-        """Enter the safe state ``safe_policy`` gives ``cause``, from the command now applied."""
-        u_now = self._safe.command(self._k) if self._state != "running" else self.controller.u
+        """Enter the safe state ``safe_policy`` gives ``cause``, from the command now applied
+        (while running: its mean over the policy's hold window)."""
+        u_now = self._safe.command(self._k) if self._state != "running" else self._u_mean.mean()
         if self._open is not None or not math.isfinite(u_now):
             u_now = 0.0
         self._safe = self.safe_policy.enter(cause, u_now, self._k)
@@ -876,6 +891,8 @@ class LoopService:
             self._boundary()
         k = self._k
         plant = self.plant
+        if self._arm is not None:
+            self._arm(self._state == "running")
         if self._state == "running":
             drv = self._open
             ctrl = cast(Controller, drv) if drv is not None else self.controller
@@ -890,9 +907,17 @@ class LoopService:
                 else:
                     ref = ramp
             sample, reason = guarded_tick(
-                k, tick_plant, ctrl, ref, self._k_ref, self.guard, self.safe_policy
+                k,
+                tick_plant,
+                ctrl,
+                ref,
+                self._k_ref,
+                self.guard,
+                self.safe_policy,
+                self._u_mean.mean(),
             )
             self._push(sample)
+            self._u_mean.push(sample.u)
             u_raw = sample.u_raw
             u_max = getattr(ctrl.config, "u_max", U_MAX_V) if drv is None else math.inf
             self.command_health.push(sample.u, u_raw > u_max or u_raw < -u_max)
@@ -911,6 +936,7 @@ class LoopService:
             fault = getattr(plant, "fault", None)
             sample = hold_tick(k, plant, self.reference, self._k_ref, self._safe.command(k))
             self._push(sample)
+            self._u_mean.push(sample.u)
             self.command_health.push(sample.u, False)
             if fault is not None and fault != self._last_fault:
                 self._state = "safe"

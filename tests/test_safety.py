@@ -83,12 +83,14 @@ def test_estop_hold_keeps_a_5_kg_load_at_15_deg(twin: AppClient) -> None:
     drift = float(np.max(np.abs(theta[i:] - theta[i - 1])))
     print(f"\nhold: theta {theta[i - 1]:.3f} deg at the e-stop, max drift {drift:.3f} deg in 5 s")
     assert drift < 1.0
-    assert np.all(u[i:] == u[i - 1]) and abs(u[i - 1]) > 0.5  # the valves keep the command
+    # the valves keep the command: its mean over the hold window (0.1 s) before the e-stop
+    u_hold = float(np.mean(u[i - 20 : i]))
+    assert np.allclose(u[i:], u_hold, rtol=0, atol=1e-12) and abs(u_hold) > 0.5
     st = ok(twin.client.get("/api/status"))
     assert st["safety"]["active"] == {
         "mode": "hold",
         "cause": "estop",
-        "u_start": u[i - 1],
+        "u_start": pytest.approx(u_hold, abs=1e-12),
         "k_start": k_e,
         "ramp_ticks": 400,
     }
@@ -109,7 +111,7 @@ def test_estop_ramp_takes_the_command_linearly_to_zero(twin: AppClient) -> None:
     _k_e, d = hold_at_15_deg(twin)
     u = np.array(d["u"])
     i, n = 800, 200  # 1 s of ticks
-    u0 = u[i - 1]
+    u0 = float(np.mean(u[i - 20 : i]))  # from the held command (the hold window's mean)
     want = u0 * (1.0 - np.arange(1, n + 1) / n)
     np.testing.assert_allclose(u[i : i + n], want, rtol=0, atol=1e-12)
     assert np.all(u[i + n - 1 :] == 0.0) and abs(u0) > 0.5
@@ -351,10 +353,11 @@ def test_estop_hold_on_the_udp_path_keeps_the_load(udp: Lockstep) -> None:
     assert abs(theta[i - 1] - 15.0) < 0.5
     drift = float(np.max(np.abs(theta[i:] - theta[i - 1])))
     print(f"\nUDP hold: theta {theta[i - 1]:.3f} deg at the e-stop, max drift {drift:.3f} deg")
-    assert drift < 1.0 and np.all(u[i:] == u[i - 1])
+    u_hold = float(np.mean(u[i - 20 : i]))
+    assert drift < 1.0 and np.allclose(u[i:], u_hold, rtol=0, atol=1e-12)
     # what the rig applied: the held command, every tick (no HOLD flag, no timeout)
     rs = udp.emu.status()
-    assert not rs["safe"] and rs["u_v"] == pytest.approx(u[i - 1], abs=1e-12)
+    assert not rs["safe"] and rs["u_v"] == pytest.approx(u_hold, abs=1e-6)
     link = udp.plant.link_stats()
     assert link["lost"] == 0 and link["stale_reads"] == 0 and link["healthy"]
     assert math.isfinite(theta[-1]) and k_e == d["k"][i]

@@ -72,6 +72,22 @@ def test_reference_change_is_blended_not_stepped() -> None:
     assert (b.value(0.5), b.value(2.0), b.value(3.5)) == (0.0, 2.0, 4.0)
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_estop_hold_keeps_the_load_within_1_deg_on_any_seed(seed: int) -> None:
+    """Issue acceptance: E-STOP under 5 kg at 15 deg with hold, theta within 1 deg for 5 s --
+    on 20 noise seeds (holding the last tick's command instead of the 0.1 s mean failed 2)."""
+    body = {
+        "controller": {"preset": "hardware"},
+        "reference": {"kind": "constant", "amplitude_deg": 0.0, "offset_deg": 15.0},
+        "duration_s": 9.0,
+        "events": [{"t": 0.0, "load": {"mass_kg": 5.0}}, {"t": 4.0, "estop": True}],
+    }
+    tr, _ = run_offline(Experiment.from_dict(body), make_plant("twin", seed=seed))
+    theta = tr.theta
+    assert abs(theta[799] - 15.0) < 0.5
+    assert np.max(np.abs(theta[800:] - theta[799])) < 1.0
+
+
 def test_estop_event_holds_the_load() -> None:
     body = {
         "controller": {"preset": "hardware"},
