@@ -346,14 +346,14 @@ def guarded_tick(
 ) -> tuple[Sample, Trip | None]:
     """:func:`tick` with the live loop's safety checks; returns ``(sample, trip)``.
 
-    Before the law runs: a plant fault (``plant.fault`` not None, e.g. a stale link), a non-finite
-    measurement or |theta| beyond the limit puts this very tick in the safe state ``policy`` gives
-    that cause, starting from ``u_hold`` (the command last applied). After the law: a non-finite or diverging
-    ``u_raw`` is not written; the tick applies the safe state (``diverging``: a ramp to P0 from
-    the previous command). ``trip`` is None when all is well; else its text is the reason,
-    ``trip.cause`` the cause and ``trip.safe`` the :class:`SafeState` to keep from the next tick.
-    ``u_hold`` is the command a safe state starts from (V): the caller's :class:`CommandMean`;
-    None for the controller's last command.
+    Before the law runs: a plant fault (``plant.fault`` not None, e.g. a stale link), a
+    non-finite measurement or |theta| beyond the limit puts this very tick in the safe state
+    ``policy`` gives that cause, starting from ``u_hold``. After the law: a non-finite or
+    diverging ``u_raw`` is not written; the tick applies the safe state (``diverging``: a ramp to
+    P0). ``trip`` is None when all is well; else its text is the reason, ``trip.cause`` the cause
+    and ``trip.safe`` the :class:`SafeState` to keep from the next tick. ``u_hold`` is the
+    command a safe state starts from (V): the caller's :class:`CommandMean` of the applied
+    commands; None for the controller's last command.
     """
     u_last = controller.u if u_hold is None else u_hold
     fault = getattr(plant, "fault", None)
