@@ -421,9 +421,10 @@ def test_2_pause_trips_to_the_safe_state_and_only_an_explicit_start_resumes(
             f"state {rs['state']}, its own hold {rs['safe']}"
         )
         assert trip_ms <= 50.0
-        # A link fault holds the last applied command (the load stays) from then on.
-        u_last = w["u"][w["k"] < alarm["k"]][-1]
-        assert held.size > 0 and np.all(held == u_last)
+        # A link fault holds the command last applied (its mean over the 0.1 s hold window):
+        # the load stays, from then on.
+        u_last = float(np.mean(w["u"][w["k"] < alarm["k"]][-20:]))
+        assert held.size > 0 and np.allclose(held, u_last, rtol=0, atol=1e-12)
         assert not st["running"]
         assert any("rig link stale" in a["reason"] for a in st["alarms"])
         assert st["link"]["outages"] == outages0 + 1
@@ -439,7 +440,7 @@ def test_2_pause_trips_to_the_safe_state_and_only_an_explicit_start_resumes(
         st = rigged.status()
         assert not st["running"] and st["state"] == "safe"
         after = ws.window(k_healed, k_healed + 60)
-        assert len(after["u"]) == 60 and np.all(after["u"] == u_last)
+        assert len(after["u"]) == 60 and np.allclose(after["u"], u_last, rtol=0, atol=1e-12)
         rs = rigged.rig_status()
         assert rs["state"] == "running" and not rs["safe"]  # following the server's held command
         # The explicit start works.
