@@ -29,11 +29,13 @@ from .controllers import (
 from .metrics import error_split, steady_state_start_s, window_mask
 from .model import PAPER_MODEL, TABLE1_K_WN_ZETA
 from .plants.base import Plant
+from .plants.registry import PLANTS, make_plant
 from .references import Reference
 from .simulate import simulate, simulate_batch
 
 __all__ = [
     "PAPER_TABLE3",
+    "PLANTS",
     "TABLE3_CELLS",
     "TREND_VARIANTS",
     "ablation_study",
@@ -80,48 +82,6 @@ for (_sig, _f), (_a0, _s0, _a5, _s5) in zip(
     PAPER_TABLE3[(_sig, _f, 0.0, "smc")] = _s0
     PAPER_TABLE3[(_sig, _f, 5.0, "asmc")] = _a5
     PAPER_TABLE3[(_sig, _f, 5.0, "smc")] = _s5
-
-PLANTS = ("arx", "twin", "twin-itv")
-
-
-def make_plant(name: str, load_kg: float = 0.0, seed: int | None = None, **kwargs: Any) -> Plant:
-    """A simulated plant by name: ``arx`` (Table I), ``twin`` (the physics rig) or ``twin-itv``.
-
-    ``twin-itv`` is the twin with the ITV2030 datasheet's valve response
-    (:data:`pam_control.plants.twin.ITV2030_PARAMS`: 20 ms dead time, 25-58 ms pressure lag).
-
-    Parameters
-    ----------
-    name : {"arx", "twin", "twin-itv"}
-        Which plant.
-    load_kg : float
-        Load present from the start (kg).
-    seed : int or None
-        Seed for noise (and mismatch, for ``arx`` with ``mismatch`` > 0).
-    **kwargs
-        Passed to the plant's constructor.
-
-    Raises
-    ------
-    ValueError
-        For an unknown name.
-    """
-    if name == "arx":
-        from .plants.arx import ArxPlant
-
-        return ArxPlant(load_kg=load_kg, seed=seed, **kwargs)
-    if name == "twin":
-        from .plants.twin import TwinPlant  # type: ignore[import-not-found,unused-ignore]
-
-        plant: Plant = TwinPlant(load_kg=load_kg, seed=seed, **kwargs)
-        return plant
-    if name == "twin-itv":
-        from .plants.twin import ITV2030_PARAMS, TwinPlant
-
-        kwargs.setdefault("params", ITV2030_PARAMS)
-        itv: Plant = TwinPlant(load_kg=load_kg, seed=seed, name="twin-itv", **kwargs)
-        return itv
-    raise ValueError(f"plant must be one of {', '.join(PLANTS)} (got {name!r})")
 
 
 def default_duration_s(reference: Reference) -> float:

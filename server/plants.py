@@ -1,9 +1,9 @@
-"""The live plant factory: which rig the server drives (``arx``, ``twin`` or ``udp``).
+"""The live plant factory: which rig the server drives (``arx``, ``twin``, ``twin-itv`` or ``udp``).
 
 ``make_live_plant(settings)`` is the one place that turns ``settings.plant`` into an object with
-the :class:`pam_control.plants.base.Plant` interface. Simulated plants come from
-:func:`pam_control.experiments.make_plant`; the UDP link to a real rig is imported lazily from
-``server.udp_plant`` (another room) so the server runs without it.
+the :class:`pam_control.plants.base.Plant` interface. Simulated plants come from the plant
+registry, :func:`pam_control.plants.registry.make_plant` (whose ``PLANTS`` lists their names);
+``udp`` is the link to a real rig, :class:`server.udp_plant.UdpPlant`.
 
 A plant may also offer, and the server then uses:
 
@@ -16,16 +16,13 @@ A plant may also offer, and the server then uses:
 
 from __future__ import annotations
 
-import logging
-
-from pam_control.experiments import make_plant
 from pam_control.plants.base import Plant
+from pam_control.plants.registry import make_plant
 
 from .settings import Settings
+from .udp_plant import UdpPlant
 
 __all__ = ["PlantError", "make_live_plant"]
-
-log = logging.getLogger("pam_control.server")
 
 
 class PlantError(ValueError):
@@ -38,40 +35,26 @@ def make_live_plant(settings: Settings) -> Plant:
     Parameters
     ----------
     settings : Settings
-        Uses ``plant``, ``rig`` and ``seed``.
+        Uses ``plant``, ``rig`` (``HOST:PORT``), ``rig_watchdog_ticks`` and ``seed``.
 
     Returns
     -------
     Plant
-        The rig. For ``twin``, when ``pam_control.plants.twin`` is not available yet, the ARX
-        plant is returned instead and a line is logged (its ``name`` then says ``arx``).
+        The rig: a simulated plant from the registry, or the UDP link for ``udp``.
 
     Raises
     ------
     PlantError
-        For ``udp`` without ``rig`` or without the rig-link module, or another construction error.
+        For ``udp`` without ``rig``, or any construction error (the message names the setting).
     """
     name = settings.plant
     if name == "udp":
         if not settings.rig:
             raise PlantError("--rig HOST:PORT (PAM_RIG) is required with --plant udp")
         try:
-            from .udp_plant import UdpPlant  # type: ignore[import-not-found,unused-ignore]
-        except ImportError as exc:
-            raise PlantError(
-                f"--plant udp is not available: the rig link failed to import ({exc})"
-            ) from None
-        try:
-            plant: Plant = UdpPlant(settings.rig, watchdog_ticks=settings.rig_watchdog_ticks)
+            return UdpPlant(settings.rig, watchdog_ticks=settings.rig_watchdog_ticks)
         except (OSError, ValueError) as exc:
             raise PlantError(f"--plant udp --rig {settings.rig}: {exc}") from exc
-        return plant
-    if name == "twin":
-        try:
-            return make_plant("twin", seed=settings.seed)
-        except ImportError as exc:
-            log.warning("plant 'twin' is not available (%s); falling back to 'arx'", exc)
-            return make_plant("arx", seed=settings.seed)
     try:
         return make_plant(name, seed=settings.seed)
     except ValueError as exc:

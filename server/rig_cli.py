@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 from pam_control.cli import ArgError, bounded_float, bounded_int
+from pam_control.plants.registry import PLANTS, make_plant
 
 __all__ = ["register_rig"]
 
@@ -31,9 +32,7 @@ def register_rig(sub: Any) -> None:
     p.add_argument(
         "--port", type=bounded_int(0, 65535), default=9870, help="UDP port [0, 65535]; 0: any"
     )
-    p.add_argument(
-        "--plant", choices=("twin", "twin-itv", "arx"), default="twin", help="simulated rig"
-    )
+    p.add_argument("--plant", choices=PLANTS, default="twin", help="simulated rig")
     p.add_argument(
         "--drop",
         type=bounded_float(0.0, 1.0, hi_open=True),
@@ -84,8 +83,6 @@ def register_rig(sub: Any) -> None:
 
 
 def _rig(args: argparse.Namespace) -> int:
-    from pam_control.experiments import make_plant
-
     from .rig_emulator import RigEmulator
 
     kwargs: dict[str, Any] = {}
@@ -93,9 +90,6 @@ def _rig(args: argparse.Namespace) -> int:
         kwargs["noise_std_deg"] = args.noise_deg
     try:
         plant = make_plant(args.plant, load_kg=args.load_kg, seed=args.seed, **kwargs)
-    except ImportError:
-        msg = f"--plant {args.plant} is not available in this build; use --plant arx"
-        raise ArgError(msg) from None
     except TypeError as exc:
         raise ArgError(f"--plant {args.plant}: {exc}") from None
 

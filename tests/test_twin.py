@@ -14,9 +14,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pam_control.experiments import make_plant
 from pam_control.model import PAPER_MODEL
 from pam_control.plants.base import Plant
+from pam_control.plants.registry import make_plant
 from pam_control.plants.twin import (
     DEFAULT_PARAMS,
     ITV2030_PARAMS,
