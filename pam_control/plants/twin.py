@@ -1,6 +1,6 @@
 """The physics twin of the antagonistic PAM rig: muscles, valves, hysteresis, joint, potentiometer.
 
-This room is the simulated rig that behaves like hardware, behind the same plant interface as the
+This module is the simulated rig that behaves like hardware, behind the same plant interface as the
 ARX plant (:class:`pam_control.plants.base.PlantBase`), so the dashboard, the experiments and gain
 tuning run against something with the real rig's large-signal behaviour: valve range and flow
 limits, pressure hysteresis, friction, end stops, a switchable load, a quantised noisy sensor.
@@ -50,12 +50,13 @@ identification step (0.03 MPa) in a fraction of a millisecond, while a full swin
 0.006 MPa, the bang-bang command) takes 5-8 ms. ``docs/twin.md`` section 3 has the argument and
 the figures.
 
-**Calibration** (:func:`calibrate`). The muscle data fix ``A0, a, b, k``; the rest contraction
-``eps0`` is where ``dF/dP = 500 N/MPa`` (the value the ARX plant's load reasoning uses, so both
-plants see the same load offset of 0.098 V/kg). The valve parameters are fixed (above). Pulley
-radius, inertia and viscous damping are then set so that the twin, identified as the paper's
-Table I was (ARX(2, 2) least squares on a small excitation around P0, :mod:`pam_control.identify`),
-gives K = 27.8 deg/V, wn = 6.06 rad/s, zeta = 0.714.
+**Calibration** (:func:`pam_control.calibration.calibrate`, a layer above this one). The muscle
+data fix ``A0, a, b, k``; the rest contraction ``eps0`` is where ``dF/dP = 500 N/MPa`` (the value
+the ARX plant's load reasoning uses, so both plants see the same load offset of 0.098 V/kg). The
+valve parameters are fixed (above). Pulley radius, inertia and viscous damping are then set so
+that the twin, identified as the paper's Table I was (ARX(2, 2) least squares on a small
+excitation around P0, :mod:`pam_control.identify`), gives K = 27.8 deg/V, wn = 6.06 rad/s,
+zeta = 0.714.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..model import PAPER_MODEL, TABLE1_K_WN_ZETA
+from ..model import PAPER_MODEL
 from ..valves import K0_V_PER_MPA, P0_MPA, U0_V, VALVE_MAX_MPA, VALVE_MAX_V, VALVE_MIN_MPA
 from .arx import DF_DP_N_PER_MPA, G_M_S2
 from .base import PlantBase
@@ -76,7 +77,6 @@ __all__ = [
     "P_ATM_MPA",
     "TwinParams",
     "TwinPlant",
-    "calibrate",
     "joint_stiffness_nm_per_rad",
     "muscle_force_n",
     "static_gain_radius_m",
@@ -112,11 +112,12 @@ class TwinParams:
     df_dp_rest_n_per_mpa : float
         dF/dP at the rest contraction (N/MPa); fixes ``eps0`` (same 500 N/MPa as the ARX plant).
     pulley_radius_m : float
-        R (m); set by :func:`calibrate` for the static gain.
+        R (m); set by :func:`~pam_control.calibration.calibrate` for the static gain.
     inertia_kgm2 : float
-        J of pulley and arm without load (kg m^2); set by :func:`calibrate`.
+        J of pulley and arm without load (kg m^2); set by
+        :func:`~pam_control.calibration.calibrate`.
     viscous_nms : float
-        c (N m s / rad); set by :func:`calibrate`.
+        c (N m s / rad); set by :func:`~pam_control.calibration.calibrate`.
     coulomb_nm : float
         Coulomb friction torque tau_c (N m) of bearings and pot.
     coulomb_speed_rad_s : float
@@ -336,9 +337,9 @@ DEFAULT_PARAMS = TwinParams()
 #: filling (``prop_band / fill_rate`` = 0.25 MPa / 10 MPa/s) and about 58 ms exhausting at P0,
 #: fully open only beyond 0.25 MPa of error, so a 0.2 MPa step reaches 90 % in about 80 ms (the
 #: datasheet: "response time 0.1 s or less"). Pulley radius, inertia and damping re-calibrated
-#: with :func:`calibrate` (defaults) so that identification still gives Table I's K, wn, zeta;
-#: the b split then is not Table I's (b1 < 0: the dead time). The plant ``twin-itv``;
-#: ``docs/twin.md`` section 6 shows what the Table II gains do on it.
+#: with :func:`pam_control.calibration.calibrate` (defaults) so that identification still gives
+#: Table I's K, wn, zeta; the b split then is not Table I's (b1 < 0: the dead time). The plant
+#: ``twin-itv``; ``docs/twin.md`` section 6 shows what the Table II gains do on it.
 ITV2030_PARAMS = replace(
     DEFAULT_PARAMS,
     dead_time_s=0.02,
@@ -672,59 +673,3 @@ def joint_stiffness_nm_per_rad(params: TwinParams) -> float:
     q = 1.0 - d["k"] * d["eps0"]
     f_eps = -2.0 * d["area_n_per_mpa"] * P0_MPA * d["a"] * d["k"] * q
     return -2.0 * params.pulley_radius_m**2 * f_eps / params.length_m
-
-
-def calibrate(
-    base: TwinParams = DEFAULT_PARAMS,
-    target: tuple[float, float, float] = TABLE1_K_WN_ZETA,
-    seeds: tuple[int, ...] = (0, 1),
-    iterations: int = 10,
-    verbose: bool = False,
-) -> TwinParams:
-    """Calibrate pulley radius, inertia and damping on identification, as the paper's model was.
-
-    Table I is an identification result on the real rig (reference [17]): what the twin must
-    reproduce is what identification *sees* around P0, not the bare joint. Starting from the
-    closed-form radius for the static gain and inertia/damping for (wn, zeta) of the bare joint,
-    each iteration runs :func:`pam_control.identify.identify_plant` (default settings: 60 s,
-    +/- 0.3 V, output error) with a PRBS and a multisine for every seed, averages the identified
-    (K, wn, zeta) and corrects multiplicatively ``R *= K_id / K``, ``J' = J (wn_id / wn)^2``,
-    ``c *= (zeta / zeta_id) sqrt(J' / J)`` (for the bare joint K ~ 1/R, wn ~ J^-1/2 and
-    zeta ~ c J^-1/2). It converges in about six iterations; ~1 min. :data:`DEFAULT_PARAMS` holds
-    the result for the defaults (rounded), and a test re-identifies it.
-
-    Returns
-    -------
-    TwinParams
-        ``base`` with ``pulley_radius_m``, ``inertia_kgm2`` and ``viscous_nms`` replaced.
-    """
-    from ..identify import identify_plant
-
-    K_t, wn_t, z_t = target
-    p = replace(base, pulley_radius_m=static_gain_radius_m(base, K_t))
-    k_th = joint_stiffness_nm_per_rad(p)
-    J = k_th / wn_t**2
-    p = replace(p, inertia_kgm2=J, viscous_nms=2.0 * z_t * wn_t * J)
-    for it in range(iterations):
-        res = []
-        for seed in seeds:
-            for exc in ("prbs", "multisine"):
-                fit, _ = identify_plant(TwinPlant(params=p, seed=seed), exc, seed=seed)
-                if fit.K is None or fit.wn is None or fit.zeta is None:
-                    raise RuntimeError(f"identification has no (K, wn, zeta) at iteration {it}")
-                res.append((fit.K, fit.wn, fit.zeta))
-        K_id, wn_id, z_id = (float(v) for v in np.mean(np.array(res), axis=0))
-        if verbose:
-            print(
-                f"iteration {it}: R={p.pulley_radius_m:.5f} J={p.inertia_kgm2:.5f} "
-                f"c={p.viscous_nms:.5f} -> K={K_id:.3f} wn={wn_id:.4f} zeta={z_id:.4f}"
-            )
-        J_new = p.inertia_kgm2 * (wn_id / wn_t) ** 2
-        c_new = p.viscous_nms * (z_t / z_id) * math.sqrt(J_new / p.inertia_kgm2)
-        p = replace(
-            p,
-            pulley_radius_m=p.pulley_radius_m * K_id / K_t,
-            inertia_kgm2=J_new,
-            viscous_nms=c_new,
-        )
-    return p
