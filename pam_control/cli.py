@@ -403,12 +403,63 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    try:
-        from . import identify
-    except ImportError:  # pragma: no cover - arrives with the identification work
-        raise ArgError("identify is not available in this build") from None
-    result: int = identify.cli_main(args)
-    return result
+    """``pam-control identify``: excite a plant, or read a trace CSV or a recorded run, and fit."""
+    import numpy as np
+
+    from .identify import identify_plant, identify_trace
+    from .model import TABLE1_K_WN_ZETA
+    from .plants.registry import make_plant
+    from .rundata import load_run_trace
+    from .simulate import Trace
+
+    na, nb = int(args.na), int(args.nb)
+    method = getattr(args, "method", "oe") or "oe"
+    holdout = getattr(args, "holdout", 0.25)
+    if args.plant is not None:
+        kw: dict[str, Any] = {"noise_std_deg": 0.05} if args.plant == "arx" else {}
+        plant = make_plant(args.plant, seed=args.seed, **kw)
+        fit, _ = identify_plant(
+            plant,
+            args.excitation,
+            args.duration,
+            args.amplitude_v,
+            args.seed,
+            na,
+            nb,
+            holdout,
+            method,
+        )
+        source = f"plant {args.plant}, {args.excitation} ±{args.amplitude_v:g} V, "
+        source += f"{args.duration:g} s, seed {args.seed}"
+    else:
+        if args.from_csv is not None:
+            trace = Trace.from_csv(args.from_csv)
+            source = f"trace {args.from_csv}"
+        elif args.run is not None:
+            trace = load_run_trace(args.db, args.run)
+            source = f"run {args.run}"
+        else:  # pragma: no cover - argparse requires one source
+            raise ArgError("one of --plant, --from, --run is required")
+        ok = np.isfinite(trace["u"]) & np.isfinite(trace["theta"])
+        if not np.all(ok):
+            raise ArgError("the trace has rows without u or theta; identify needs every row")
+        try:
+            fit = identify_trace(trace, na, nb, holdout, method)
+        except ValueError as exc:
+            raise ArgError(str(exc)) from None
+        fit.extra["source"] = source
+    print(f"identify: {source}")
+    print(fit.format())
+    if fit.K is not None and fit.wn is not None and fit.zeta is not None:
+        K1, wn1, z1 = TABLE1_K_WN_ZETA
+        print(
+            f"  Table I (a2 = +0.9576): K = {K1:g} deg/V, wn = {wn1:g} rad/s, zeta = {z1:g}; "
+            f"ours / Table I: {fit.K / K1:.3f}, {fit.wn / wn1:.3f}, {fit.zeta / z1:.3f}"
+        )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(fit.to_dict(), fh, indent=1)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -417,7 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    plants = ("arx", "twin", "twin-itv")
+    from .plants.registry import PLANTS
+
+    plants = PLANTS
     p = sub.add_parser("simulate", help="one closed-loop run to a trace CSV")
     _add_common_run_args(p, plants)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0, help="deg [0, 90]")

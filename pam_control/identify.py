@@ -1,9 +1,11 @@
 """System identification: excitation design and ARX(na, nb) least squares with standard errors.
 
-This room turns input/output data of a rig -- run here on a simulated plant with a small
-excitation around P0, or read from a trace CSV or a recorded run -- into the model the controller
-is designed on (eq. 3 without p), with the paper's Table I presentation: coefficients with +/-
-one standard error, the fit on held-out data, and the continuous equivalent (K, wn, zeta).
+This module turns input/output data of a rig -- run here on a simulated plant with a small
+excitation around P0, or any :class:`~pam_control.simulate.Trace` (a trace CSV or a recorded run,
+which the command ``pam-control identify`` in :mod:`pam_control.cli` reads) -- into the model the
+controller is designed on (eq. 3 without p), with the paper's Table I presentation: coefficients
+with +/- one standard error, the fit on held-out data, and the continuous equivalent (K, wn,
+zeta). It raises ``ValueError`` for bad arguments or data and imports nothing above it.
 
 Two least-squares criteria fit the same model ``A(q) y = B(q) u + c``:
 
@@ -29,9 +31,7 @@ as a zero (b1 < 0 on the twin). b1 multiplies ``u_{k-1}`` in the regression
 
 from __future__ import annotations
 
-import argparse
 import cmath
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .model import TABLE1_K_WN_ZETA, ArxModel, continuous
+from .model import ArxModel, continuous
 from .plants.base import Plant
 from .simulate import Trace
 from .valves import U_MAX_V, valve_voltages
@@ -49,7 +49,6 @@ __all__ = [
     "EXCITATIONS",
     "METHODS",
     "ArxFit",
-    "cli_main",
     "design_excitation",
     "fit_arx",
     "identify_plant",
@@ -785,64 +784,3 @@ def identify_plant(
     fit = identify_trace(trace, na, nb, holdout_fraction, method)
     fit.extra.update({"excitation": excitation, "amplitude_v": amplitude_v, "plant": plant.name})
     return fit, trace
-
-
-# -- the command ---------------------------------------------------------------------------------
-def cli_main(args: argparse.Namespace) -> int:
-    """``pam-control identify``: excite a plant, or read a trace CSV or a recorded run, and fit."""
-    from .cli import ArgError
-
-    na, nb = int(args.na), int(args.nb)
-    method = getattr(args, "method", "oe") or "oe"
-    holdout = getattr(args, "holdout", 0.25)
-    if args.plant is not None:
-        from .experiments import make_plant
-
-        kw: dict[str, Any] = {"noise_std_deg": 0.05} if args.plant == "arx" else {}
-        plant = make_plant(args.plant, seed=args.seed, **kw)
-        fit, _ = identify_plant(
-            plant,
-            args.excitation,
-            args.duration,
-            args.amplitude_v,
-            args.seed,
-            na,
-            nb,
-            holdout,
-            method,
-        )
-        source = f"plant {args.plant}, {args.excitation} ±{args.amplitude_v:g} V, "
-        source += f"{args.duration:g} s, seed {args.seed}"
-    else:
-        if args.from_csv is not None:
-            trace = Trace.from_csv(args.from_csv)
-            source = f"trace {args.from_csv}"
-        elif args.run is not None:
-            try:
-                from .rundata import load_run_trace  # type: ignore[import-not-found,unused-ignore]
-            except ImportError:
-                raise ArgError("identify --run needs the run storage (not available)") from None
-            trace = load_run_trace(args.db, args.run)
-            source = f"run {args.run}"
-        else:  # pragma: no cover - argparse requires one source
-            raise ArgError("one of --plant, --from, --run is required")
-        ok = np.isfinite(trace["u"]) & np.isfinite(trace["theta"])
-        if not np.all(ok):
-            raise ArgError("the trace has rows without u or theta; identify needs every row")
-        try:
-            fit = identify_trace(trace, na, nb, holdout, method)
-        except ValueError as exc:
-            raise ArgError(str(exc)) from None
-        fit.extra["source"] = source
-    print(f"identify: {source}")
-    print(fit.format())
-    if fit.K is not None and fit.wn is not None and fit.zeta is not None:
-        K1, wn1, z1 = TABLE1_K_WN_ZETA
-        print(
-            f"  Table I (a2 = +0.9576): K = {K1:g} deg/V, wn = {wn1:g} rad/s, zeta = {z1:g}; "
-            f"ours / Table I: {fit.K / K1:.3f}, {fit.wn / wn1:.3f}, {fit.zeta / z1:.3f}"
-        )
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(fit.to_dict(), fh, indent=1)
-    return 0

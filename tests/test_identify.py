@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,7 +13,6 @@ import pytest
 
 from pam_control import cli
 from pam_control.controllers import TABLE2_GAINS, SlidingModeController
-from pam_control.experiments import make_plant
 from pam_control.identify import (
     design_excitation,
     fit_arx,
@@ -25,6 +23,7 @@ from pam_control.identify import (
 )
 from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, continuous, zoh
 from pam_control.plants.arx import ArxPlant
+from pam_control.plants.registry import make_plant
 from pam_control.plants.twin import DEFAULT_PARAMS, TwinPlant
 from pam_control.references import Reference
 from pam_control.simulate import Trace, simulate
@@ -312,9 +311,11 @@ def test_cli_identify_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "not a trace CSV" in capsys.readouterr().err
 
 
-def test_cli_identify_run_without_run_storage(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+def test_cli_identify_run_without_a_database(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setitem(sys.modules, "pam_control.rundata", None)  # import fails
-    assert cli.main(["identify", "--run", "1"]) == 2
-    assert "run storage (not available)" in capsys.readouterr().err
+    missing = tmp_path / "none.sqlite"
+    assert cli.main(["identify", "--run", "1", "--db", str(missing)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("pam-control identify: error: no run database at")
+    assert not missing.exists()  # a read never creates the database
