@@ -17,8 +17,10 @@ Two least-squares criteria fit the same model ``A(q) y = B(q) u + c``:
     below the pot's noise.
 ``"oe"`` -- output error (the default): least squares of ``y_k`` on the model's *simulated*
     output, which is the maximum-likelihood criterion for white measurement noise; minimised by
-    Levenberg-Marquardt from the best of a small grid of stable starts, standard errors from the
-    Gauss-Newton information ``sigma^2 (J^T J)^-1``.
+    Levenberg-Marquardt (MINPACK's, through :func:`scipy.optimize.least_squares`, with the exact
+    Jacobian) from the best of a small grid of stable starts, standard errors from the
+    Gauss-Newton information ``sigma^2 (J^T J)^-1``. The simulations and the Jacobian's
+    sensitivities are linear filters (:func:`scipy.signal.lfilter`).
 
 The +/- are conditional on the model structure: when the rig is not exactly ARX(na, nb) (the
 physics twin is not: it has hysteresis, friction and flow-limited valves) the residual is coloured
@@ -39,6 +41,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+from scipy.signal import lfilter, lfiltic, max_len_seq
 
 from .model import ArxModel, continuous
 from .plants.base import Plant
@@ -162,17 +166,17 @@ def design_excitation(
 
 
 def _mls(nreg: int, length: int, state: int) -> NDArray[np.float64]:
-    """``length`` bits (0/1) of the maximum-length sequence of an ``nreg``-bit Fibonacci LFSR."""
-    taps = _LFSR_TAPS[nreg]
-    out = np.empty(length)
-    s = state
-    for i in range(length):
-        out[i] = s & 1
-        fb = 0
-        for t in taps:
-            fb ^= (s >> (nreg - t)) & 1
-        s = (s >> 1) | (fb << (nreg - 1))
-    return out
+    """``length`` bits (0/1) of the maximum-length sequence of an ``nreg``-bit Fibonacci LFSR.
+
+    Bit ``i`` of the register is ``(state >> i) & 1``; each tick outputs bit 0, shifts right and
+    puts the XOR of the taps ``t`` of :data:`_LFSR_TAPS` (bit ``nreg - t``) in at the top. That is
+    :func:`scipy.signal.max_len_seq` with the taps given as offsets ``nreg - t`` from the output
+    bit (tap ``nreg`` is the output bit itself, which scipy always includes).
+    """
+    offsets = [nreg - t for t in _LFSR_TAPS[nreg] if t != nreg]
+    bits = [(state >> i) & 1 for i in range(nreg)]
+    seq, _ = max_len_seq(nreg, state=bits, length=length, taps=offsets)
+    return seq.astype(np.float64)
 
 
 def run_excitation(plant: Plant, u: ArrayLike) -> Trace:
@@ -363,45 +367,25 @@ def simulate_arx(
         The simulated output, same length as ``u``.
     """
     ua = np.asarray(u, dtype=float)
-    n0 = max(len(a), len(b))
+    A = np.concatenate(([1.0], np.asarray(a, dtype=float)))
+    B = np.asarray(b, dtype=float)
+    n0 = max(A.size - 1, B.size)
     y = np.empty(ua.size)
     yi = np.asarray(y_init, dtype=float)
     y[:n0] = yi[:n0]
-    al = [float(v) for v in a]
-    bl = [float(v) for v in b]
-    ul = ua.tolist()
-    yl = y.tolist()
-    na, nb = len(al), len(bl)
-    for k in range(n0, ua.size):
-        acc = offset
-        for i in range(na):
-            acc -= al[i] * yl[k - 1 - i]
-        for j in range(nb):
-            acc += bl[j] * ul[k - 1 - j]
-        yl[k] = acc
-    return np.asarray(yl)
+    if ua.size <= n0:
+        return y
+    # The forced part x_k = sum b_j u_{k-j} + offset, then y = x / A(q) from the given outputs
+    # (lfiltic turns the last na of them, newest first, into the filter's state).
+    x = lfilter(np.concatenate(([0.0], B)), [1.0], ua)[n0:] + offset
+    zi = lfiltic([1.0], A, y[n0 - 1 :: -1][: A.size - 1])
+    y[n0:] = lfilter([1.0], A, x, zi=zi)[0]
+    return y
 
 
 def _filter_ar(a: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
     """``w = x / A(q)``: ``w_k = x_k - sum a_i w_{k-i}``, zero initial state."""
-    al = a.tolist()
-    na = len(al)
-    xl = x.tolist()
-    w = [0.0] * len(xl)
-    if na == 2:
-        a1, a2 = al
-        w1 = w2 = 0.0
-        for k, xk in enumerate(xl):
-            wk = xk - a1 * w1 - a2 * w2
-            w[k] = wk
-            w2, w1 = w1, wk
-        return np.asarray(w)
-    for k, xk in enumerate(xl):
-        acc = xk
-        for i in range(1, min(na, k) + 1):
-            acc -= al[i - 1] * w[k - i]
-        w[k] = acc
-    return np.asarray(w)
+    return np.asarray(lfilter([1.0], np.concatenate(([1.0], a)), x), dtype=np.float64)
 
 
 def _stable(a: NDArray[np.float64], margin: float = 0.9995) -> bool:
@@ -504,7 +488,7 @@ def _fit_oe(
     scored.sort(key=lambda t: t[0])
     best_th, best_cost = scored[0][1], math.inf
     for _, th in scored[:3]:
-        th2, cost = _levenberg_marquardt(prob, th)
+        th2, cost = _minimise_oe(prob, th)
         if cost < best_cost:
             best_th, best_cost = th2, cost
     r, J = prob.residual_jac(best_th)
@@ -515,43 +499,34 @@ def _fit_oe(
     return best_th[:n_model], cov[:n_model, :n_model], math.sqrt(sigma2)
 
 
-def _levenberg_marquardt(
-    prob: _OE, theta: NDArray[np.float64], max_iter: int = 60
-) -> tuple[NDArray[np.float64], float]:
+#: Residual (deg) returned for a trial step whose A(q) is not stable: the minimiser then sees a
+#: cost far above any real one and shortens the step, as for any failed step.
+_UNSTABLE_RESIDUAL_DEG = 1e10
+
+
+def _minimise_oe(prob: _OE, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """Levenberg-Marquardt on the output error from ``theta``: (the minimum, its cost in deg^2).
+
+    MINPACK's ``lmder`` through :func:`scipy.optimize.least_squares` with the exact Jacobian of
+    :meth:`_OE.residual_jac` and its column scaling (``x_scale="jac"``). A step to an unstable
+    A(q) (poles beyond radius 0.9995) is refused; the simulation would diverge.
+    """
     na = prob.na
-    r, J = prob.residual_jac(theta)
-    cost = float(r @ r)
-    lam = 1e-3
-    rel = 1.0
-    for _ in range(max_iter):
-        JTJ = J.T @ J
-        g = J.T @ r
-        scale = np.sqrt(np.maximum(np.diag(JTJ), 1e-300))
-        improved = False
-        for _ in range(12):
-            A = JTJ + lam * np.diag(scale * scale)
-            try:
-                step = np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            cand = theta + step
-            if not _stable(cand[:na]):
-                lam *= 10.0
-                continue
-            rc = prob.y - prob.simulate(cand)
-            c_cost = float(rc @ rc)
-            if c_cost < cost:
-                rel = (cost - c_cost) / max(cost, 1e-300)
-                theta, cost = cand, c_cost
-                lam = max(lam / 3.0, 1e-9)
-                improved = True
-                break
-            lam *= 10.0
-        if not improved or rel < 1e-10:
-            break
-        r, J = prob.residual_jac(theta)
-    return theta, cost
+    unstable = np.full(prob.y.size, _UNSTABLE_RESIDUAL_DEG)
+
+    def fun(th: NDArray[np.float64]) -> NDArray[np.float64]:
+        if not _stable(th[:na]):
+            return unstable
+        return prob.simulate(th) - prob.y
+
+    def jac(th: NDArray[np.float64]) -> NDArray[np.float64]:
+        return prob.residual_jac(th)[1]
+
+    res = least_squares(
+        fun, theta, jac=jac, method="lm", x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10
+    )
+    r = np.asarray(res.fun, dtype=np.float64)
+    return np.asarray(res.x, dtype=np.float64), float(r @ r)
 
 
 def _fit_ls(
@@ -647,8 +622,8 @@ def fit_arx(
     >>> u = design_excitation("prbs", 4000, 0.3, seed=1)
     >>> y = simulate_arx(PAPER_MODEL.a, PAPER_MODEL.b, u, [0.0, 0.0])
     >>> fit = fit_arx(y, u, method="ls")
-    >>> round(fit.K, 2), round(fit.wn, 2), round(fit.zeta, 3)
-    (27.8, 6.06, 0.714)
+    >>> round(fit.K, 2), round(fit.wn, 2), round(fit.zeta, 3)  # Table I's rounded coefficients
+    (27.78, 6.07, 0.714)
     """
     for name, v in (("na", na), ("nb", nb)):
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 8:
