@@ -150,28 +150,57 @@ def zoh(K: float, wn: float, zeta: float, Ts: float = 0.005) -> ArxModel:
     ------
     ValueError
         If ``wn``, ``zeta`` or ``Ts`` is not positive.
+
+    Notes
+    -----
+    A closed form (about a microsecond). It agrees with :func:`scipy.signal.cont2discrete`
+    (``method="zoh"``, a matrix exponential: some milliseconds) and with an exact computation to
+    1e-9 (``a``; ``b`` relative to its largest) for ``1e-3 <= wn Ts <= 12`` and any damping,
+    a double pole (``zeta = 1``) included.
+
+    Examples
+    --------
+    >>> m = zoh(27.8, 6.06, 0.714)
+    >>> [round(v, 4) for v in (*m.a, *m.b)]
+    [-1.9568, 0.9577, 0.0126, 0.0124]
     """
     if not (wn > 0 and zeta > 0 and Ts > 0):
         raise ValueError(f"wn, zeta and Ts must be > 0 (got wn={wn}, zeta={zeta}, Ts={Ts})")
-    # Poles of the continuous system, mapped by z = exp(s Ts); the ZOH zeros follow from the step
-    # response sampled at Ts (G(z) = (1 - z^-1) Z{step}), written with complex arithmetic so the
-    # same lines serve under-, critically (limit) and over-damped systems.
-    root = cmath.sqrt(zeta * zeta - 1.0)
-    s1 = wn * (-zeta + root)
-    s2 = wn * (-zeta - root)
-    if abs(s1 - s2) < 1e-9 * wn:  # critically damped: nudge to avoid 0/0
-        s1 *= 1.0 + 1e-7
-    z1 = cmath.exp(s1 * Ts)
-    z2 = cmath.exp(s2 * Ts)
-    a1 = -(z1 + z2).real
-    a2 = (z1 * z2).real
-    # Unit step response of K s1 s2 / ((s - s1)(s - s2)):
-    # y(t) = K [1 + (s2 e^{s1 t} - s1 e^{s2 t}) / (s1 - s2)].
-    y1 = K * (1.0 + (s2 * z1 - s1 * z2) / (s1 - s2))
-    # G(z) = b1 z^-1 + b2 z^-2 over 1 + a1 z^-1 + a2 z^-2; matching the step response at k=1, 2.
-    b1 = y1.real
-    b2 = K * (1.0 + a1 + a2) - b1
-    return ArxModel(a=(a1, a2), b=(b1, b2), Ts=Ts)
+    # Poles s = -sigma +/- d, sigma = zeta wn, d^2 = wn^2 (zeta^2 - 1); z = exp(s Ts). The ZOH
+    # numerator follows from the step response sampled at Ts, y_1 = K (1 - E (C + sigma S)),
+    # with E = exp(-sigma Ts), C = cosh(d Ts) and S = sinh(d Ts) / d -- cos(wd Ts) and
+    # sin(wd Ts) / wd when underdamped, and C = 1, S = Ts at a double pole: both are even in d,
+    # so one real formula serves every damping without dividing by s1 - s2. C - 1 and 1 - E are
+    # formed without cancellation (half-angle and expm1).
+    x = zeta * wn * Ts
+    q = (wn * Ts) ** 2 * (zeta * zeta - 1.0)  # (d Ts)^2, negative when underdamped
+    w = math.sqrt(abs(q))
+    if zeta > 1.0 and w > 1.0:
+        # Well-separated real poles (and E C would overflow for very large d Ts): the poles
+        # themselves, the slow one from s1 s2 = wn^2 so it does not cancel.
+        s2 = -(zeta * wn + wn * math.sqrt((zeta - 1.0) * (zeta + 1.0)))
+        s1 = wn * wn / s2
+        e1, e2 = math.expm1(s1 * Ts), math.expm1(s2 * Ts)
+        a1 = -(e1 + e2 + 2.0)
+        a2 = (1.0 + e1) * (1.0 + e2)
+        dc = e1 * e2  # 1 + a1 + a2 = (1 - z1)(1 - z2)
+        # y_1 / K = s1 s2 (g(s1) - g(s2)) / (s1 - s2), g(s) = (e^{s Ts} - 1) / s
+        b1 = K * s1 * s2 * (e1 / s1 - e2 / s2) / (s1 - s2)
+        return ArxModel(a=(a1, a2), b=(b1, K * dc - b1), Ts=Ts)
+    if zeta < 1.0:
+        c_m1 = -2.0 * math.sin(0.5 * w) ** 2  # C - 1
+        sinc = math.sin(w) / w if w > 1e-4 else 1.0 + q / 6.0  # S / Ts
+    else:
+        c_m1 = 2.0 * math.sinh(0.5 * w) ** 2
+        sinc = math.sinh(w) / w if w > 1e-4 else 1.0 + q / 6.0
+    E = math.exp(-x)
+    em1 = math.expm1(-x)  # E - 1
+    a1 = -2.0 * E * (1.0 + c_m1)
+    a2 = E * E
+    dc = em1 * em1 - 2.0 * E * c_m1  # 1 + a1 + a2 = (1 - E)^2 + 2 E (1 - C)
+    b1 = K * (-em1 - E * c_m1 - E * x * sinc)
+    # G(z) = (b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2), its static gain K
+    return ArxModel(a=(a1, a2), b=(b1, K * dc - b1), Ts=Ts)
 
 
 def continuous(model: ArxModel) -> tuple[float, float, float]:

@@ -284,14 +284,7 @@ ZOH_GRID = [
 ]
 
 
-def _critical(case: tuple[float, float, float, float]) -> object:
-    if abs(case[2] - 1.0) <= 1e-6:
-        reason = "zoh divides by s1 - s2: cancellation at and near a double pole"
-        return pytest.param(*case, marks=pytest.mark.xfail(strict=False, reason=reason))
-    return case
-
-
-@pytest.mark.parametrize(("K", "wn", "zeta", "Ts"), [_critical(c) for c in ZOH_GRID])
+@pytest.mark.parametrize(("K", "wn", "zeta", "Ts"), ZOH_GRID)
 def test_zoh_is_cont2discrete_and_exact(K: float, wn: float, zeta: float, Ts: float) -> None:
     m = zoh(K, wn, zeta, Ts)
     num, den, _ = cont2discrete(([K * wn * wn], [1.0, 2.0 * zeta * wn, wn * wn]), Ts, method="zoh")
