@@ -7,11 +7,13 @@
 #
 # then open http://<host>:8000/?token=<the token>. The container binds 0.0.0.0 and therefore
 # refuses to start without PAM_TOKEN (the token is read from the environment only, so it never
-# shows in `ps`). Runs are kept in the volume /data (PAM_DB). Other PAM_* settings (PAM_PLANT,
+# shows in `ps`; docker/entrypoint.sh). `hadolint Dockerfile` is clean, and tests/test_docker.py
+# runs each stage's commands outside a container. Runs are kept in the volume /data (PAM_DB). Other PAM_* settings (PAM_PLANT,
 # PAM_RIG, PAM_ALLOWED_ORIGINS, ...) pass through `-e` as well.
 
 # ---- stage 1: the dashboard's third-party assets, exactly as web/package-lock.json locks them
 FROM node:20-bookworm-slim AS web
+SHELL ["/bin/bash", "-o", "pipefail", "-c"]
 WORKDIR /src/web
 COPY web/package.json web/package-lock.json ./
 # The same files and stamp as hatch_build.py makes (VENDOR_FILES, and the lock's SHA-256), so
@@ -41,22 +43,15 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     PAM_PORT=8000 PAM_DB=/data/runs.sqlite
 COPY --from=build /wheels /wheels
 RUN pip install /wheels/*.whl && rm -rf /wheels \
- && useradd --system --uid 10001 --user-group --home-dir /home/pam --create-home pam \
+ && groupadd --system --gid 10001 pam \
+ && useradd --system --uid 10001 --gid pam --home-dir /home/pam --create-home pam \
  && mkdir -p /data && chown pam:pam /data
-COPY --chmod=755 <<'EOF' /usr/local/bin/pam-entrypoint
-#!/bin/sh
-# Bind all interfaces only behind a token taken from the environment.
-set -eu
-if [ -z "${PAM_TOKEN:-}" ]; then
-  echo "pam-control: refusing to serve on 0.0.0.0 without a token: run with -e PAM_TOKEN=<8+ characters>" >&2
-  exit 2
-fi
-exec pam-control serve --host 0.0.0.0 --port "${PAM_PORT}" "$@"
-EOF
-USER pam
+# docker/entrypoint.sh: refuses to start without PAM_TOKEN, then `pam-control serve`.
+COPY --chmod=755 docker/entrypoint.sh /usr/local/bin/pam-entrypoint
+USER 10001:10001
 WORKDIR /home/pam
 VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=3s --start-period=10s \
-  CMD python -c "import urllib.request,os; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('PAM_PORT', '8000'), timeout=2)"
+  CMD ["python", "-c", "import urllib.request,os; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('PAM_PORT', '8000'), timeout=2)"]
 ENTRYPOINT ["/usr/local/bin/pam-entrypoint"]
