@@ -1,6 +1,6 @@
 """The rig protocol's packet codec: bytes in, named tuples out, and back.
 
-This room is pure: no sockets, no clock. The server's UDP plant and the rig emulator both use it,
+This module is pure: no sockets, no clock. The server's UDP plant and the rig emulator both use it,
 and ``docs/rig-protocol.md`` describes the same layouts byte by byte for hardware authors.
 
 Two packets, both in network byte order (big-endian, what LabVIEW's Flatten To String writes):

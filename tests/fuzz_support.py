@@ -1,4 +1,4 @@
-"""Schema fuzzing shared by the server's and the runs room's fuzz tests (schemathesis)."""
+"""Schema fuzzing shared by the fuzz tests of the server and of the runs API (schemathesis)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The controller and the ARX plant checked against the paper's equations, written out here.
 
 Nothing in this file calls the law: the expected values are computed from eq. (3), (4), (5),
-(11), (12) in the causal form of DESIGN.md section 3, with plain Python arithmetic.
+(11), (12) in the causal form of docs/design.md section 3, with plain Python arithmetic.
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def test_hand_computed_first_ticks() -> None:
 
 
 def test_first_tick_with_table2_gains_saturates() -> None:
-    """K_sw / b1 = 40 V: the switching term alone exceeds u_max (DESIGN.md section 4)."""
+    """K_sw / b1 = 40 V: the switching term alone exceeds u_max (docs/design.md section 4)."""
     c = SlidingModeController(TABLE2_GAINS["asmc"])
     u = c.step(1.0, 1.0, 0.0)
     # (1 + 0.04 + 0.1 - 1 + 0.5) / 0.0126 = 0.64 / 0.0126

@@ -17,7 +17,7 @@ at zero contraction falling to zero at about 25 %, Festo DMSP datasheet force cu
 authority; 20 kg takes almost all of it. The load's added inertia is ignored here (the twin has it).
 
 **Mismatch.** With a seed, the true plant's (a1, a2, b1, b2) are drawn uniformly within
-``mismatch`` times Table I's +/- bounds; since those bounds span unstable plants (DESIGN.md
+``mismatch`` times Table I's +/- bounds; since those bounds span unstable plants (docs/design.md
 section 4), draws are rejected until the plant is stable with a DC gain between 0.5 and 2 times
 Table I's.
 
