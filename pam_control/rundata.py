@@ -1,7 +1,7 @@
 """Read recorded runs from the run database (read-only, stdlib :mod:`sqlite3`).
 
 The live server (``server/storage.py``) records every run of the loop -- metadata, events and
-one row per tick in the trace columns -- in an SQLite file. This room reads it back for the
+one row per tick in the trace columns -- in an SQLite file. This module reads it back for the
 offline side: :func:`load_run_trace` gives a :class:`~pam_control.simulate.Trace` (so
 ``pam-control identify --run ID`` fits a recorded run exactly like a trace CSV), and
 :func:`iter_csv_chunks` streams a run as trace CSV text, chunk by chunk, never holding the run in

@@ -2,7 +2,7 @@
 
 The lifespan owns every background task: it makes the plant (unless one is given), the
 controller and the :class:`~server.loop_service.LoopService`, the :class:`~server.hub.Hub`, enters
-the lifespans of routers from other rooms, starts the hub's pump and the loop's timing, and after
+the lifespans of optional router modules, starts the hub's pump and the loop's timing, and after
 ``yield`` stops them in the reverse order so the last events (a run ended by ``shutdown``) still
 reach the listeners. Nothing runs at import time.
 """
@@ -57,8 +57,8 @@ __all__ = [
 
 log = logging.getLogger("pam_control.server")
 
-# routers from other rooms ------------------------------------------------------------------
-#: Modules that may exist (owned by other rooms). Each, if importable, provides ``router`` (an
+# optional router modules -------------------------------------------------------------------
+#: Router modules loaded if importable. Each, if importable, provides ``router`` (an
 #: APIRouter) and optionally ``lifespan(app)`` (an async context manager factory) entered after
 #: the loop service exists (``app.state.service``) and before the first tick, exited after the
 #: last tick and the final delivery of events. To add one: append its module name here.

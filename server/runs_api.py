@@ -374,7 +374,7 @@ def validate_model(
     the unit circle; ``|b2 / b1| >= 1`` -- the model's zero ``-b2/b1`` is then on or outside the
     unit circle (non-minimum phase), the law's command recursion
     ``u_k = (... - b2 u_{k-1}) / b1`` is unstable and the command diverges into saturation
-    (DESIGN.md section 4). An ARX(2, 2) fit of a plant with dead time (the twin, a real rig)
+    (docs/design.md section 4). An ARX(2, 2) fit of a plant with dead time (the twin, a real rig)
     typically lands there: b1 < 0 < b2 with b2 > |b1|.
 
     Warnings (accepted, said): ``0.95 <= |b2/b1| < 1``: the command rings with alternating sign

@@ -1,6 +1,6 @@
 """Run storage: every run of the live loop, every event and every tick, in SQLite (WAL).
 
-This room owns the run database's *writes*. A run starts with Start and ends with Stop, E-stop,
+This module owns the run database's *writes*. A run starts with Start and ends with Stop, E-stop,
 a trip or shutdown; a run the server never ended (a crash, ``kill -9``) is marked
 ``interrupted`` the next time the database is opened. Reads live in
 :mod:`pam_control.rundata` so the offline command line shares them.

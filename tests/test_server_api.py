@@ -60,7 +60,7 @@ def law_u_raw(
     alpha: float,
     bl: float | None,
 ) -> float:
-    """Eq. (11) from DESIGN.md section 3, written out independently of the controller code."""
+    """Eq. (11) from docs/design.md section 3, written out independently of the controller code."""
     if bl:
         sw = max(-1.0, min(1.0, s / bl))
     else:

@@ -3,7 +3,7 @@
 Each of the server's own operations gets ``EXAMPLES`` generated requests that follow the schema
 (positive) and as many that break it (negative: wrong types, out-of-range numbers, missing and
 unknown fields), sent to a real uvicorn on 127.0.0.1. The run is bounded by the example counts
-(about 25 s here, 700 cases). The operations of other rooms (``/api/runs``, ``/api/model``,
+(about 25 s here, 700 cases). The operations of other routers (``/api/runs``, ``/api/model``,
 ``/api/identify``) are left to their own tests.
 """
 

@@ -1,4 +1,4 @@
-// REST client for the server's /api (DESIGN.md section 5). The page talks to the server only
+// REST client for the server's /api (docs/design.md section 5). The page talks to the server only
 // through this module and stream.js.
 //
 // A token, when the server wants one, comes from ?token= in the page's URL (then kept in

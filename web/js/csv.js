@@ -1,5 +1,5 @@
 // Download the samples on screen as a trace CSV: the same columns, in the same order, as
-// `pam-control simulate --out` and /api/runs/{id}/samples.csv (DESIGN.md section 5).
+// `pam-control simulate --out` and /api/runs/{id}/samples.csv (docs/design.md section 5).
 
 import { TRACE_COLUMNS } from "./ring.js";
 

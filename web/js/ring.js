@@ -4,7 +4,7 @@
 // i + capacity, so the newest n samples are always one contiguous stretch: views() hands uPlot
 // zero-copy subarrays and nothing is copied or shifted per frame.
 
-/** The trace CSV columns (DESIGN.md section 5), in order. */
+/** The trace CSV columns (docs/design.md section 5), in order. */
 export const TRACE_COLUMNS = [
   "k", "t", "ref", "theta", "e", "s", "p_hat", "u_raw", "u", "u1", "u2", "load_kg", "p_true",
 ];

@@ -1,4 +1,4 @@
-// Ingest: the WebSocket /ws (DESIGN.md section 5). It only parses and hands messages on; it
+// Ingest: the WebSocket /ws (docs/design.md section 5). It only parses and hands messages on; it
 // never touches a chart (drawing happens on requestAnimationFrame, in charts.js). When the
 // socket closes it reconnects by itself with a capped back-off, so a server restart is ridden
 // out without a page reload.
