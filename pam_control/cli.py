@@ -274,9 +274,7 @@ def _cmd_table3(args: argparse.Namespace) -> int:
     if args.split:
         print()
         print(format_error_split(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     if args.csv:
         import csv
 
@@ -292,10 +290,15 @@ def _cmd_trend(args: argparse.Namespace) -> int:
 
     recs = trend_study(duration_s=args.duration, seed=args.seed, mode=args.mode)
     print(format_trend_study(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     return 0
+
+
+def _write_json(path: str | None, records: Any) -> None:
+    """Write ``records`` as indented JSON to ``path`` (nothing when None)."""
+    if path:
+        with open(path, "w") as fh:
+            json.dump(records, fh, indent=1, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:
@@ -371,9 +374,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{row} {rm:>9} {mx:>8} {sat:>6} {du:>7}  {r['diverged']}")
     how = "vectorised" if recs and recs[0]["batched"] else "one by one (not batched)"
     print(f"{len(recs)} runs of {base.kind} on {args.plant}, {how}, best first")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1)
+    _write_json(args.json, recs)
     return 0
 
 
@@ -385,9 +386,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     print(f"controller {cfg.kind}{' (' + args.preset + ')' if args.preset else ''}, design "
           "model Table I, on variants of the twin")  # fmt: skip
     print(format_robustness(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
     return 0
 
 
@@ -396,19 +395,100 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
 
     recs = ablation_study(seed=args.seed)
     print(format_ablation(recs))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(recs, fh, indent=1, default=_json_default)
+    _write_json(args.json, recs)
+    return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiments import make_plant
+    from .scenario import Experiment, ExperimentError, run_offline
+
+    try:
+        exp = Experiment.from_toml(args.file)
+    except ExperimentError as exc:
+        raise ArgError(f"{args.file}: {exc}") from None
+    if args.plant is None:
+        raise ArgError(
+            "argument --plant: give the simulated plant to run the file offline "
+            f"(the file expects {exp.plant!r}); live runs go to the server's POST /api/experiments"
+        )
+    plant = make_plant(args.plant, seed=args.seed)
+    tr, events = run_offline(exp, plant)
+    name = exp.preset or exp.controller.kind
+    print(f"experiment {args.file}: {exp.n_ticks} ticks on {plant.name}, controller {name}")
+    for ev in events:
+        what = {k: v for k, v in ev.items() if k not in ("k", "t", "kind")}
+        print(f"  k={ev['k']:>7}  t={ev['t']:9.3f} s  {ev['kind']} {what if what else ''}")
+    m = tr.metrics(0.0, 2.0)
+    print(
+        f"RMSE {m['rmse_deg']:.3f} deg, max|e| {m['max_abs_e_deg']:.3f} deg, saturated "
+        f"{100 * m['saturated_fraction']:.1f} %, mean |du| {m['chattering_v']:.4f} V/tick"
+    )
+    if args.out:
+        tr.to_csv(args.out)
+        print(f"wrote {len(tr)} ticks to {args.out}")
+    _write_json(args.json, {"experiment": exp.to_dict(), "events": events, "metrics": m})
     return 0
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    try:
-        from . import identify
-    except ImportError:  # pragma: no cover - arrives with the identification work
-        raise ArgError("identify is not available in this build") from None
-    result: int = identify.cli_main(args)
-    return result
+    """``pam-control identify``: excite a plant, or read a trace CSV or a recorded run, and fit."""
+    import numpy as np
+
+    from .identify import identify_plant, identify_trace
+    from .model import TABLE1_K_WN_ZETA
+    from .plants.registry import make_plant
+    from .rundata import load_run_trace
+    from .simulate import Trace
+
+    na, nb = int(args.na), int(args.nb)
+    method = getattr(args, "method", "oe") or "oe"
+    holdout = getattr(args, "holdout", 0.25)
+    if args.plant is not None:
+        kw: dict[str, Any] = {"noise_std_deg": 0.05} if args.plant == "arx" else {}
+        plant = make_plant(args.plant, seed=args.seed, **kw)
+        fit, _ = identify_plant(
+            plant,
+            args.excitation,
+            args.duration,
+            args.amplitude_v,
+            args.seed,
+            na,
+            nb,
+            holdout,
+            method,
+        )
+        source = f"plant {args.plant}, {args.excitation} ±{args.amplitude_v:g} V, "
+        source += f"{args.duration:g} s, seed {args.seed}"
+    else:
+        if args.from_csv is not None:
+            trace = Trace.from_csv(args.from_csv)
+            source = f"trace {args.from_csv}"
+        elif args.run is not None:
+            trace = load_run_trace(args.db, args.run)
+            source = f"run {args.run}"
+        else:  # pragma: no cover - argparse requires one source
+            raise ArgError("one of --plant, --from, --run is required")
+        ok = np.isfinite(trace["u"]) & np.isfinite(trace["theta"])
+        if not np.all(ok):
+            raise ArgError("the trace has rows without u or theta; identify needs every row")
+        try:
+            fit = identify_trace(trace, na, nb, holdout, method)
+        except ValueError as exc:
+            raise ArgError(str(exc)) from None
+        fit.extra["source"] = source
+    print(f"identify: {source}")
+    print(fit.format())
+    if fit.K is not None and fit.wn is not None and fit.zeta is not None:
+        K1, wn1, z1 = TABLE1_K_WN_ZETA
+        print(
+            f"  Table I (a2 = +0.9576): K = {K1:g} deg/V, wn = {wn1:g} rad/s, zeta = {z1:g}; "
+            f"ours / Table I: {fit.K / K1:.3f}, {fit.wn / wn1:.3f}, {fit.zeta / z1:.3f}"
+        )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(fit.to_dict(), fh, indent=1)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -417,7 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    plants = ("arx", "twin", "twin-itv")
+    from .plants.registry import PLANTS
+
+    plants = PLANTS
     p = sub.add_parser("simulate", help="one closed-loop run to a trace CSV")
     _add_common_run_args(p, plants)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0, help="deg [0, 90]")
@@ -500,6 +582,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_ablation)
+
+    p = sub.add_parser("experiment", help="a declarative experiment file (TOML), offline")
+    p.add_argument("file", help="the experiment file")
+    p.add_argument("--plant", choices=plants, default=None, help="run offline on this plant")
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument("--out", default=None, help="trace CSV path")
+    p.add_argument("--json", default=None, help="events as applied and metrics")
+    p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("identify", help="least-squares ARX model from a plant or a trace CSV")
     src = p.add_mutually_exclusive_group(required=True)

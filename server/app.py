@@ -2,7 +2,7 @@
 
 The lifespan owns every background task: it makes the plant (unless one is given), the
 controller and the :class:`~server.loop_service.LoopService`, the :class:`~server.hub.Hub`, enters
-the lifespans of routers from other rooms, starts the hub's pump and the loop's timing, and after
+the lifespans of optional router modules, starts the hub's pump and the loop's timing, and after
 ``yield`` stops them in the reverse order so the last events (a run ended by ``shutdown``) still
 reach the listeners. Nothing runs at import time.
 """
@@ -25,29 +25,33 @@ from fastapi import APIRouter, FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from pam_control import __version__
-from pam_control.controllers import TABLE2_GAINS, ControllerConfig, SlidingModeController
-from pam_control.loop import Guard
 from pam_control.plants.base import Plant
-from pam_control.references import Reference
 
+from .build import PaperStartError, build_service, check_initial_controller, initial_controller
 from .errors import field_bounds, install_error_handlers
 from .hub import Hub
 from .loop_api import install as install_loop_api
-from .loop_service import LoopService
 from .plants import make_live_plant
 from .remote import loop_process_enabled, start_loop_process
 from .routers import ROUTERS
 from .routers.docs import router as docs_router
-from .schemas import ControllerIn, LoadIn, ReferenceIn
+from .schemas import LoadIn, PresetIn, ReferenceIn, SafetyIn
 from .security import SecurityMiddleware
 from .settings import Settings
 
-__all__ = ["OPTIONAL_ROUTER_MODULES", "build_service", "create_app"]
+__all__ = [
+    "OPTIONAL_ROUTER_MODULES",
+    "PaperStartError",
+    "build_service",
+    "check_initial_controller",
+    "create_app",
+    "initial_controller",
+]
 
 log = logging.getLogger("pam_control.server")
 
-# routers from other rooms ------------------------------------------------------------------
-#: Modules that may exist (owned by other rooms). Each, if importable, provides ``router`` (an
+# optional router modules -------------------------------------------------------------------
+#: Router modules loaded if importable. Each, if importable, provides ``router`` (an
 #: APIRouter) and optionally ``lifespan(app)`` (an async context manager factory) entered after
 #: the loop service exists (``app.state.service``) and before the first tick, exited after the
 #: last tick and the final delivery of events. To add one: append its module name here.
@@ -64,37 +68,6 @@ def _optional_modules() -> list[Any]:
                 raise
             log.debug("optional router %s not present", name)
     return mods
-
-
-def build_service(
-    settings: Settings, plant: Plant, *, service_cls: type[LoopService] = LoopService
-) -> LoopService:
-    """The loop service for ``plant`` with the settings' initial controller and limits.
-
-    ``service_cls`` is the class to make (the loop process passes its subclass).
-    """
-    base = TABLE2_GAINS[settings.controller]
-    bl = settings.boundary_layer_deg if settings.mode == "safe" else None
-    config = ControllerConfig(
-        kind=settings.controller,
-        k_sw=base.k_sw,
-        alpha=base.alpha,
-        phi=base.phi,
-        mode=settings.mode,
-        boundary_layer=bl,
-    )
-    controller = SlidingModeController(config)
-    reference = Reference("pure_sine", amplitude_deg=20.0, freq_hz=0.1)
-    guard = Guard(theta_limit_deg=settings.theta_limit_deg, u_raw_limit_v=settings.u_raw_limit_v)
-    return service_cls(
-        plant,
-        controller,
-        reference,
-        guard=guard,
-        timing=settings.timing,
-        timing_window_s=settings.timing_window_s,
-        rt_priority=settings.rt_priority,
-    )
 
 
 async def _call_optional(obj: object, name: str) -> None:
@@ -189,14 +162,16 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
     app = FastAPI(
         title="pam-control",
         version=__version__,
-        description="Live control of a pneumatic-muscle joint: a 200 Hz ASMC/SMC loop, REST for "
-        "gains, reference and load, and a WebSocket stream (/ws). See docs/server.md.",
+        description="Live control of a pneumatic-muscle joint: a 200 Hz loop running any "
+        "controller kind of the registry (asmc, smc, asmc_hw, pid2dof), REST for the controller "
+        "and its presets, reference, load and safe states, and a WebSocket stream (/ws). See "
+        "docs/server.md.",
         lifespan=lifespan,
         docs_url=None,  # /docs and /redoc: server/routers/docs.py, from web/vendor/, no CDN
         redoc_url=None,
     )
     app.state.settings = settings
-    install_error_handlers(app, field_bounds([ControllerIn, ReferenceIn, LoadIn]))
+    install_error_handlers(app, field_bounds([ReferenceIn, LoadIn, SafetyIn, PresetIn]))
     for r in ROUTERS:
         app.include_router(r)
     app.include_router(docs_router)

@@ -30,7 +30,8 @@ sender
     Writes replies and status snapshots to the web side, so no other thread ever blocks on the
     pipe.
 
-If the web process dies the loop enters the safe state for a fault (hold the last command),
+If the web process dies the loop enters the safe state for a fault (``hold``: the command
+applied, its mean over the policy's hold window),
 ends the run (``trip``, reason ``web process lost``), raises an alarm, keeps holding for
 :data:`ORPHAN_HOLD_TICKS` ticks while the recorder commits the run's last ticks and events,
 then shuts down and exits. A real rig's own command timeout (50 ms, docs/rig-protocol.md)
@@ -265,9 +266,10 @@ class ProcessLoopService(LoopService):
         return int(self._hdr[H_ESTOP_DONE_K]), {"changed": True}
 
     def _orphan(self, reason: str) -> None:
-        """The web process is gone: safe state (hold the last command), end the run, alarm."""
+        """The web process is gone: the safe state for a fault (hold), end the run, alarm."""
         self.orphaned = reason
-        self._enter_safe("fault")
+        if self._state == "running":  # a safe state already in force keeps its command
+            self._enter_safe("fault")
         self._end_run("trip", f"web process lost: {reason}")
         self._state = "safe"
         u = self._safe.command(self._k)
@@ -370,7 +372,7 @@ class LoopChild:
 
     # -- life cycle ------------------------------------------------------------------------------
     async def run(self) -> int:
-        from .app import build_service
+        from .build import build_service
         from .hub import Hub
         from .plants import make_live_plant
         from .settings import Settings

@@ -21,7 +21,7 @@ from pam_control.controllers.base import ConfigBase, GainError
 from pam_control.model import ArxModel
 from pam_control.references import Reference, ReferenceError
 
-from .loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
+from .loop_service import CommandError, OpenLoopAbortedError, PaperModeError, ServiceStoppedError
 
 __all__ = [
     "LOOP_CALLS",
@@ -154,7 +154,13 @@ _BUILTIN_ERRORS: dict[str, type[Exception]] = {
 }
 _COMMAND_ERRORS: dict[str, type[Exception]] = {
     e.__name__: e
-    for e in (CommandError, ServiceStoppedError, OpenLoopAbortedError, LoopUnavailableError)
+    for e in (
+        CommandError,
+        ServiceStoppedError,
+        PaperModeError,
+        OpenLoopAbortedError,
+        LoopUnavailableError,
+    )
 }
 
 

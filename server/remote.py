@@ -198,6 +198,16 @@ class _ControllerView:
         return m
 
 
+class _HealthView:
+    """``service.command_health`` of the proxy: the loop's last reported figures."""
+
+    def __init__(self, svc: RemoteLoopService) -> None:
+        self._svc = svc
+
+    def snapshot(self) -> dict[str, Any]:
+        return dict(self._svc._status.get("command_health") or {})
+
+
 class _RemoteStore:
     """``RunsContext.store`` when the loop process records: its writer, reached by commands."""
 
@@ -746,13 +756,17 @@ class RemoteLoopService:
         self.estop_requests += 1
         return await self._command({"op": "estop", "n": n}, urgent=True)
 
-    async def set_controller(self, config: Any) -> Applied:
-        """Switch the controller settings."""
-        return await self._call("set_controller", config)
+    async def set_controller(self, config: Any, **kw: Any) -> Applied:
+        """Switch the controller settings (``preset``, ``confirm_paper`` as in-process)."""
+        return await self._call("set_controller", config, **kw)
 
-    async def patch_controller(self, changes: dict[str, Any]) -> Applied:
-        """Change some controller fields."""
-        return await self._call("patch_controller", dict(changes))
+    async def patch_controller(self, changes: dict[str, Any], **kw: Any) -> Applied:
+        """Change some controller fields (``confirm_paper`` as in-process)."""
+        return await self._call("patch_controller", dict(changes), **kw)
+
+    async def set_safety(self, changes: dict[str, Any]) -> Applied:
+        """Change the safe-state policy."""
+        return await self._call("set_safety", dict(changes))
 
     async def set_reference(self, reference: Reference) -> Applied:
         """Switch the reference."""
@@ -871,6 +885,21 @@ class RemoteLoopService:
         """The reference in force."""
         ref: Reference = self._decoded("reference")
         return ref
+
+    @property
+    def preset(self) -> str | None:
+        """The preset the controller in force comes from, or None."""
+        p = self._status.get("preset")
+        return None if p is None else str(p)
+
+    def safety(self) -> dict[str, Any]:
+        """The ``/api/safety`` body (policy, modes, the safe state in force)."""
+        return dict(self._status.get("safety") or {})
+
+    @property
+    def command_health(self) -> _HealthView:
+        """The command-health figures the loop last reported (``snapshot()``)."""
+        return _HealthView(self)
 
     @property
     def model_source(self) -> str:

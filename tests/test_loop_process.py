@@ -239,14 +239,14 @@ def test_the_estop_counter_is_applied_at_the_next_boundary_ahead_of_everything(
     svc._do_start()
     svc.step(30)
     k = svc.k
-    u_last = svc.controller.u
     m.header[H_ESTOP_REQ] = 1  # what the web side writes on POST /api/estop
     svc.step(1)
     assert int(m.header[H_ESTOP_DONE]) == 1 and int(m.header[H_ESTOP_DONE_K]) == k
     assert svc.state == "safe" and svc.alarms[0]["source"] == "estop"
     out = svc.drain()
     held = [s for s in out if isinstance(s, Sample)]
-    assert held[-1].k == k and held[-1].u == u_last  # tick k already held the last command
+    assert held[-1].k == k and held[-1].u == svc._safe.command(k)  # tick k was held already
+    assert svc._safe.cause == "estop"
     assert [e["action"] for e in out if isinstance(e, dict) and e["kind"] == "run"] == [
         "start",
         "estop",
@@ -263,7 +263,6 @@ def test_a_lost_parent_holds_the_last_command_and_ends_the_run(
     svc.on_orphan = lambda: seen.append(svc.k)
     svc._do_start()
     svc.step(40)
-    u_last = svc.controller.u
     k = svc.k
     svc.lost_reason = "command pipe closed"  # what the reader thread sets at end-of-file
     svc.step(10)
@@ -274,7 +273,9 @@ def test_a_lost_parent_holds_the_last_command_and_ends_the_run(
     assert len(ends) == 1 and ends[0]["action"] == "trip" and ends[0]["k"] == k
     assert "web process lost" in ends[0]["reason"] and ends[0]["ticks"] == 40
     held = [s.u for s in out if isinstance(s, Sample) and s.k >= k]
-    assert u_last != 0.0 and held == [u_last] * 10  # the safe state for a fault: hold
+    safe = svc._safe  # the safe state for a fault: hold the command applied (its recent mean)
+    assert (safe.mode, safe.cause, safe.k_start) == ("hold", "fault", k)
+    assert safe.u_start != 0.0 and held == [safe.u_start] * 10
 
 
 # -- the proxy against a real loop process, manual timing ----------------------------------------

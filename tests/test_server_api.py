@@ -12,6 +12,7 @@ import json
 import math
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
@@ -26,6 +27,19 @@ if TYPE_CHECKING:
 
 A1, A2 = PAPER_MODEL.a
 B1, B2 = PAPER_MODEL.b
+
+#: This file checks the loop against the paper's law written out independently (eq. 11), so its
+#: servers run that law -- the server's initial controller before presets (Table II ASMC, safe
+#: mode, 0.5 deg boundary layer) -- and start without the reference's start ramp. The default
+#: (the ``hardware`` preset, a 1 s start ramp) is tested in test_controller_api.py.
+PAPER_LAW = {"controller": "asmc", "start_ramp_s": 0.0}
+
+
+@pytest.fixture
+def app_client(app_client_factory: Any) -> AppClient:
+    """The app in process, ``--plant arx``, manual ticking, the paper's law in safe mode."""
+    ac: AppClient = app_client_factory(**PAPER_LAW)
+    return ac
 
 
 def samples(ac: AppClient, last: int) -> dict[str, Any]:
@@ -46,7 +60,7 @@ def law_u_raw(
     alpha: float,
     bl: float | None,
 ) -> float:
-    """Eq. (11) from DESIGN.md section 3, written out independently of the controller code."""
+    """Eq. (11) from docs/design.md section 3, written out independently of the controller code."""
     if bl:
         sw = max(-1.0, min(1.0, s / bl))
     else:
@@ -109,7 +123,7 @@ def test_estop_holds_the_last_command_and_only_start_resumes(app_client: AppClie
     ac = app_client
     ac.client.post("/api/start")
     ac.step(50)
-    u_last = samples(ac, 1)["u"][0]
+    u_last = float(np.mean(samples(ac, 20)["u"]))  # the hold window: the last 0.1 s
     r = ac.client.post("/api/estop").json()
     k_e = r["k"]
     assert r["state"] == "safe"
@@ -118,8 +132,9 @@ def test_estop_holds_the_last_command_and_only_start_resumes(app_client: AppClie
     assert st["safe_state"] and st["alarms"][0]["source"] == "estop"
     d = samples(ac, 20)
     assert d["k"][0] == k_e
-    # the default e-stop safe state is "hold": the valves keep the last applied command
-    assert u_last != 0.0 and all(u == u_last for u in d["u"])
+    # the default e-stop safe state is "hold": the valves keep the command last applied (its
+    # mean over the hold window)
+    assert u_last != 0.0 and all(u == pytest.approx(u_last, abs=1e-12) for u in d["u"])
     assert all(
         u1 == pytest.approx(2.0 + u_last) and u2 == pytest.approx(2.0 - u_last)
         for u1, u2 in zip(d["u1"], d["u2"], strict=True)
@@ -154,10 +169,10 @@ class FaultyArx(ArxPlant):
 
 def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: Any) -> None:
     plant = FaultyArx()
-    ac = app_client_factory(plant=plant)
+    ac = app_client_factory(plant=plant, **PAPER_LAW)
     ac.client.post("/api/start")
     ac.step(10)
-    u_last = samples(ac, 1)["u"][0]
+    u_last = float(np.mean(samples(ac, 10)["u"] + [0.0] * 10))  # ten ticks run, ten at rest
     plant.fault = "no fresh measurement for 4 ticks"
     ac.step(5)
     st = ac.client.get("/api/status").json()
@@ -166,7 +181,7 @@ def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: 
     assert st["alarms"][0]["reason"] == plant.fault and st["alarms"][0]["k"] == 10
     assert st["link"] == {"sent": 12, "lost": 1, "rtt_p99_ms": 0.25}
     d = samples(ac, 5)
-    assert u_last != 0.0 and d["u"] == [u_last] * 5  # a fault holds the last command
+    assert u_last != 0.0 and d["u"] == pytest.approx([u_last] * 5, abs=1e-12)  # a fault holds
     trip = [e for e in d["events"] if e["kind"] == "run"]
     assert trip == [] or trip[0]["action"] == "trip"
     r = ac.client.post("/api/start")
@@ -179,7 +194,7 @@ def test_plant_fault_trips_start_is_refused_until_it_clears(app_client_factory: 
 
 def test_non_finite_measurement_trips_to_hold(app_client_factory: Any) -> None:
     plant = FaultyArx()
-    ac = app_client_factory(plant=plant)
+    ac = app_client_factory(plant=plant, **PAPER_LAW)
     events: list[dict[str, Any]] = []
 
     class Rec:
@@ -193,7 +208,7 @@ def test_non_finite_measurement_trips_to_hold(app_client_factory: Any) -> None:
     ac.client.post("/api/start")
     plant.nan_from = 25
     ac.step(25)
-    u_last = samples(ac, 1)["u"][0]
+    u_last = float(np.mean(samples(ac, 20)["u"]))
     ac.step(5)
     st = ac.client.get("/api/status").json()
     assert st["state"] == "safe"
@@ -201,11 +216,12 @@ def test_non_finite_measurement_trips_to_hold(app_client_factory: Any) -> None:
     assert len(ends) == 1 and ends[0]["action"] == "trip" and ends[0]["k"] == 25
     assert "non-finite" in ends[0]["reason"]
     d = samples(ac, 5)
-    assert d["theta"] == [None] * 5 and d["u"] == [u_last] * 5 and u_last != 0.0
+    assert d["theta"] == [None] * 5 and u_last != 0.0
+    assert d["u"] == pytest.approx([u_last] * 5, abs=1e-12)
 
 
 def test_theta_beyond_the_limit_trips(app_client_factory: Any) -> None:
-    ac = app_client_factory(theta_limit_deg=5.0)
+    ac = app_client_factory(theta_limit_deg=5.0, **PAPER_LAW)
     ac.client.put("/api/reference", json={"kind": "constant", "amplitude_deg": 0.0})
     ac.client.patch("/api/controller", json={"type": "smc", "k_sw": 0.75})
     ac.client.post("/api/start")
