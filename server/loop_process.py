@@ -103,7 +103,7 @@ class ChildSpec:
     Attributes
     ----------
     settings : dict
-        ``Settings.model_dump()`` without the token.
+        ``Settings.model_dump(exclude_unset=True)`` (the fields given) without the token.
     layout : Layout
         The shared-memory block to attach to.
     parent_pid : int

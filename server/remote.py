@@ -332,8 +332,10 @@ class RemoteLoopService:
         ctx = mp.get_context("spawn")  # a fresh interpreter: never fork a threaded process
         cmd_r, cmd_w = ctx.Pipe(duplex=False)
         out_r, out_w = ctx.Pipe(duplex=False)
-        dump = st.model_dump()
-        dump.pop("token", None)  # the loop process serves no requests
+        # The fields that were given (some settings depend on which were: the preset or the
+        # paper's law), without the token: the loop process serves no requests.
+        dump = st.model_dump(exclude_unset=True)
+        dump.pop("token", None)
         spec = ChildSpec(
             settings=dump,
             layout=mem.layout,

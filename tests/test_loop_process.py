@@ -296,7 +296,8 @@ CONTRACT = [
 
 @pytest.fixture
 def remote_client(app_client_factory: Callable[..., AppClient]) -> AppClient:
-    ac = app_client_factory(loop_process=True)
+    # the settings of test_server_api's own app_client (the paper's law, no start ramp)
+    ac = app_client_factory(loop_process=True, **api_tests.PAPER_LAW)
     from server.remote import RemoteLoopService
 
     assert isinstance(ac.service, RemoteLoopService)
@@ -432,7 +433,7 @@ def test_kill_9_of_the_loop_is_503_with_the_reason_then_a_restart_recovers_safe(
         for method, path, js in (
             ("POST", "/api/start", None),
             ("POST", "/api/estop", None),
-            ("PATCH", "/api/controller", {"k_sw": 0.6}),
+            ("PATCH", "/api/controller", {"u_max": 1.5}),
             ("POST", "/api/load", {"mass_kg": 1.0}),
         ):
             rr = c.request(method, path, json=js)
