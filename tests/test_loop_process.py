@@ -480,3 +480,29 @@ def test_trace_columns_cross_unchanged(proc_server: LiveServer) -> None:
         assert _wait(lambda: c.get("/api/samples", params={"last": 50}).json()["n"] == 50)
         d = c.get("/api/samples", params={"last": 50}).json()
     assert set(TRACE_COLUMNS) <= set(d) and d["k"] == list(range(d["k"][0], d["k"][0] + 50))
+
+
+def test_the_command_channel_is_bounded_but_an_estop_always_goes_through() -> None:
+    import concurrent.futures
+    import queue
+
+    from server.remote import MAX_IN_FLIGHT, LoopBusyError, RemoteLoopService
+    from server.settings import Settings
+
+    svc = RemoteLoopService(Settings(plant="arx", record=False))
+    svc.alive = True  # no process: only the channel's bookkeeping is exercised
+    svc._outq = queue.SimpleQueue()
+    futs = [svc._send({"op": "call", "name": "stop"}) for _ in range(MAX_IN_FLIGHT)]
+    with pytest.raises(LoopBusyError, match="full") as exc:
+        svc._send({"op": "call", "name": "stop"})
+    assert exc.value.status_code == 503
+    urgent = svc._send({"op": "estop", "n": 1}, urgent=True)
+    assert svc._outq.qsize() == MAX_IN_FLIGHT + 1 and not urgent.done()
+    svc._on_down(svc._gen, "loop process killed by SIGKILL", -9)  # every waiter learns why
+    for f in (*futs, urgent):
+        with pytest.raises(LoopUnavailableError, match="SIGKILL"):
+            f.result(0)
+    assert isinstance(svc._send({"op": "call"}), concurrent.futures.Future)
+    with pytest.raises(LoopUnavailableError) as down:
+        svc.status()
+    assert down.value.body["loop"]["alive"] is False and down.value.body["state"] == "down"
