@@ -9,9 +9,11 @@ overruns over the window (set to the duration), the loop process's CPU use, and 
 
 Variants (settings of the loop process):
 
-``sleep``           ``clock_nanosleep`` to each absolute deadline (``PAM_LOOP_CLOCK=sleep``)
+``sleep``           ``clock_nanosleep`` to each absolute deadline, normal scheduling
+                    (``PAM_LOOP_RT_PRIORITY=0``)
 ``spin``            sleep to 0.5 ms before it, then spin (``PAM_LOOP_CLOCK=spin``)
-``fifo``            ``sleep`` with the timing thread SCHED_FIFO 10 (``PAM_RT_PRIORITY=10``)
+``fifo``            ``sleep`` with the timing thread SCHED_FIFO 10 (``PAM_LOOP_RT_PRIORITY=10``,
+                    the default where permitted)
 ``cpu1``            ``sleep`` with the timing thread pinned to CPU 1 (``PAM_LOOP_CPU=1``)
 ``fifo+cpu1``       both
 ``spin+fifo``       spin under SCHED_FIFO
@@ -40,13 +42,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_isolation import _result, _spawn
 from bench_server_common import Server
 
+_OFF = {"PAM_LOOP_RT_PRIORITY": "0"}
+_FIFO = {"PAM_LOOP_RT_PRIORITY": "10"}
 VARIANTS: dict[str, dict[str, str]] = {
-    "sleep": {"PAM_LOOP_CLOCK": "sleep"},
-    "spin": {"PAM_LOOP_CLOCK": "spin", "PAM_LOOP_SPIN_US": "500"},
-    "fifo": {"PAM_LOOP_CLOCK": "sleep", "PAM_RT_PRIORITY": "10"},
-    "cpu1": {"PAM_LOOP_CLOCK": "sleep", "PAM_LOOP_CPU": "1"},
-    "fifo+cpu1": {"PAM_LOOP_CLOCK": "sleep", "PAM_RT_PRIORITY": "10", "PAM_LOOP_CPU": "1"},
-    "spin+fifo": {"PAM_LOOP_CLOCK": "spin", "PAM_LOOP_SPIN_US": "500", "PAM_RT_PRIORITY": "10"},
+    "sleep": {"PAM_LOOP_CLOCK": "sleep", **_OFF},
+    "spin": {"PAM_LOOP_CLOCK": "spin", "PAM_LOOP_SPIN_US": "500", **_OFF},
+    "fifo": {"PAM_LOOP_CLOCK": "sleep", **_FIFO},
+    "cpu1": {"PAM_LOOP_CLOCK": "sleep", "PAM_LOOP_CPU": "1", **_OFF},
+    "fifo+cpu1": {"PAM_LOOP_CLOCK": "sleep", "PAM_LOOP_CPU": "1", **_FIFO},
+    "spin+fifo": {"PAM_LOOP_CLOCK": "spin", "PAM_LOOP_SPIN_US": "500", **_FIFO},
 }
 
 _HOG = "import time\nend = time.monotonic() + {d}\nwhile time.monotonic() < end:\n    pass\n"
@@ -81,7 +85,9 @@ def run(variant: str, hogs: int, duration: float) -> dict[str, Any]:
             p.wait(timeout=duration + 30)
         cpu1, t1 = _cpu_s(pid), time.monotonic()
         s1 = srv.status()["loop"]
+        got = s1["process"]["clock"]  # what the timing thread was given, not what was asked
         return {
+            "applied": f"{got['clock']}, FIFO {got['rt_priority']}, cpu {got['cpu']}",
             "p50_ms": s1["lateness_p50_ms"],
             "p99_ms": s1["lateness_p99_ms"],
             "max_ms": s1["lateness_max_ms"],
@@ -114,15 +120,15 @@ def main() -> int:
         flush=True,
     )
     print(
-        "| load | clock | lateness p50 ms | p99 ms | max ms | overruns | ticks/s | loop CPU % "
-        "| sleeper p99 ms | sleeper max ms |\n|---|---|---|---|---|---|---|---|---|---|",
+        "| load | clock | applied | lateness p50 ms | p99 ms | max ms | overruns | ticks/s | "
+        "loop CPU % | sleeper p99 ms | sleeper max ms |\n" + "|---" * 11 + "|",
         flush=True,
     )
     for load, hogs in (("quiet", 0), (f"busy ({args.hogs} hogs)", args.hogs)):
         for name in names:
             r = run(name, hogs, args.duration)
             print(
-                f"| {load} | {name} | {_f(r['p50_ms'])} | {_f(r['p99_ms'], 2)} | "
+                f"| {load} | {name} | {r['applied']} | {_f(r['p50_ms'])} | {_f(r['p99_ms'], 2)} | "
                 f"{_f(r['max_ms'], 1)} | {r['overruns']} | {_f(r['rate_hz'], 1)} | "
                 f"{_f(r['cpu_pct'], 1)} | {_f(r['sleeper_p99_ms'], 2)} | "
                 f"{_f(r['sleeper_max_ms'], 1)} |",

@@ -1,8 +1,10 @@
 """Isolation of the loop from the web side: attacks on a running server, in-process vs process.
 
-For each mode (``PAM_LOOP_PROCESS=0``: the loop on a thread of the server process, the way it
-was; ``=1``: the loop in its own process) a server is started (the twin, a run in progress,
-runs recorded), and each attack is replayed against it for ``--duration`` seconds:
+For each mode (``thread``: ``PAM_LOOP_PROCESS=0``, the loop on a thread of the server process,
+the way it was; ``process-normal``: the loop in its own process with normal scheduling;
+``process``: the default, the loop process with its timing thread SCHED_FIFO where permitted) a
+server is started (the twin, a run in progress, runs recorded), and each attack is replayed
+against it for ``--duration`` seconds:
 
 ``idle``            nothing (the reference row)
 ``get-flood``       4 parallel clients fetching ``/api/samples?last=120000`` (the whole history)
@@ -415,7 +417,13 @@ def main() -> int:
     ap.add_argument("--base", default="")
     ap.add_argument("--estop-at", type=float, default=5.0)
     ap.add_argument("--only", default="", help="comma-separated attacks")
-    ap.add_argument("--modes", default="0,1", help="PAM_LOOP_PROCESS values, in order")
+    ap.add_argument(
+        "--modes",
+        default="thread,process-normal,process",
+        help="in order: thread (PAM_LOOP_PROCESS=0), process-normal (the loop process with "
+        "normal scheduling, PAM_LOOP_RT_PRIORITY=0), process (the default: SCHED_FIFO where "
+        "permitted)",
+    )
     ap.add_argument("--json", default="", help="write the results here too")
     args = ap.parse_args()
     if args.role == "sleeper":
@@ -433,10 +441,14 @@ def main() -> int:
     )
     print(HEADER, flush=True)
     results: dict[str, list[dict[str, Any]]] = {}
-    for mode in args.modes.split(","):
-        label = "process" if mode == "1" else "in-process"
+    modes = {
+        "thread": {"PAM_LOOP_PROCESS": "0"},
+        "process-normal": {"PAM_LOOP_PROCESS": "1", "PAM_LOOP_RT_PRIORITY": "0"},
+        "process": {"PAM_LOOP_PROCESS": "1"},
+    }
+    for label in args.modes.split(","):
         env = {
-            "PAM_LOOP_PROCESS": mode,
+            **modes[label],
             "PAM_RECORD": "true",
             "PAM_HTTP_MAX_CONNECTIONS": "3000",
             "PAM_TIMING_WINDOW_S": str(max(1.0, args.duration / 4)),

@@ -10,8 +10,9 @@ Threads of this process:
 
 ``pam-loop`` (the timing thread)
     Sleeps to absolute deadlines (``loop_clock``: plain ``clock_nanosleep``, or sleep to
-    ``loop_spin_us`` before the deadline and spin), optionally SCHED_FIFO (``rt_priority``) and
-    pinned to a CPU (``loop_cpu``). At every tick boundary, ahead of everything else, it reads
+    ``loop_spin_us`` before the deadline and spin), SCHED_FIFO where permitted
+    (``loop_rt_priority``, :data:`AUTO_RT_PRIORITY` by default) and optionally pinned to a CPU
+    (``loop_cpu``). At every tick boundary, ahead of everything else, it reads
     the shared-memory e-stop counter (an e-stop is applied there, at the first boundary after
     the web side wrote it) and checks that its parent is alive (``os.getppid()``, and the
     command pipe's end-of-file seen by the reader thread); then the queued commands; then the
@@ -76,6 +77,7 @@ from .shm import (
 from .timing import DeadlineScheduler, TimingSnapshot
 
 __all__ = [
+    "AUTO_RT_PRIORITY",
     "CHILD_PUMP_HZ",
     "ORPHAN_HOLD_TICKS",
     "ChildSpec",
@@ -94,6 +96,9 @@ ORPHAN_HOLD_TICKS = 20
 MAX_COMMANDS_PER_BOUNDARY = 4
 #: Status snapshots pushed to the web side at least this often (s).
 STATUS_EVERY_S = 0.2
+#: SCHED_FIFO priority of the timing thread by default, where the process may have it
+#: (benchmarks/bench_clock.py, docs/server.md): the tails of plain sleep under CPU load, gone.
+AUTO_RT_PRIORITY = 10
 
 
 @dataclass(frozen=True)
@@ -163,6 +168,7 @@ class ProcessLoopService(LoopService):
         clock: str = "sleep",
         spin_us: float = 500.0,
         cpu: int | None = None,
+        rt_priority: int | None = None,
     ) -> None:
         """Attach to the shared block and the parent (call once, before ticking).
 
@@ -178,6 +184,9 @@ class ProcessLoopService(LoopService):
             With ``spin``: the last part of the wait, spun (µs).
         cpu : int or None
             Pin the timing thread to this CPU.
+        rt_priority : int or None
+            SCHED_FIFO priority of the timing thread; None: :data:`AUTO_RT_PRIORITY` where the
+            process may (quietly normal scheduling where it may not); 0: off.
         """
         self.mem = mem
         self._hdr = mem.header
@@ -191,6 +200,10 @@ class ProcessLoopService(LoopService):
         self.clock = clock
         self.spin_ns = round(spin_us * 1e3)
         self.cpu = cpu
+        self.rt_auto = rt_priority is None
+        self.rt_priority = AUTO_RT_PRIORITY if rt_priority is None else int(rt_priority)
+        #: What the timing thread got: its SCHED_FIFO priority (0: normal) and CPU set.
+        self.clock_applied: dict[str, Any] = {"clock": clock, "rt_priority": 0, "cpu": None}
         #: Set by the reader thread when the command pipe ends (the web process is gone).
         self.lost_reason: str | None = None
         #: Set at the tick boundary that entered the safe state for a lost parent.
@@ -289,13 +302,18 @@ class ProcessLoopService(LoopService):
         if self.cpu is not None:
             try:  # pid 0: this thread only (Linux)
                 os.sched_setaffinity(0, {int(self.cpu)})
+                self.clock_applied["cpu"] = int(self.cpu)
             except (AttributeError, OSError, ValueError) as exc:
                 log.warning("loop_cpu %s not applied: %s", self.cpu, exc)
         if self.rt_priority > 0:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+                self.clock_applied["rt_priority"] = self.rt_priority
             except (AttributeError, OSError) as exc:
-                log.warning("rt_priority %d not applied: %s", self.rt_priority, exc)
+                if self.rt_auto:  # the default: FIFO where permitted, else normal scheduling
+                    log.info("SCHED_FIFO not permitted (%s): normal scheduling", exc)
+                else:
+                    log.warning("rt_priority %d not applied: %s", self.rt_priority, exc)
         sleep = spin_sleep(self.spin_ns) if self.clock == "spin" else time.sleep
         sched = DeadlineScheduler(self.period_ns, sleep=sleep)
         halt = self._halt.is_set
@@ -399,6 +417,11 @@ class LoopChild:
                 clock=settings.loop_clock,
                 spin_us=settings.loop_spin_us,
                 cpu=settings.loop_cpu,
+                rt_priority=(
+                    settings.loop_rt_priority
+                    if settings.loop_rt_priority is not None
+                    else (settings.rt_priority or None)
+                ),
             )
             if spec.k0 or spec.run_id0 or spec.restart_reason:
                 svc.continue_from(spec.k0, spec.run_id0, spec.restart_reason)
@@ -631,7 +654,11 @@ class LoopChild:
         svc = self.svc
         assert svc is not None
         self._status_seq += 1
-        extra: dict[str, Any] = {"run_counter": svc.run_counter, "orphaned": svc.orphaned}
+        extra: dict[str, Any] = {
+            "run_counter": svc.run_counter,
+            "orphaned": svc.orphaned,
+            "clock": dict(svc.clock_applied),
+        }
         runs = self.runs
         if runs is not None and runs.store is not None:
             extra["recorder"] = runs.store.status()

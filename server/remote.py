@@ -586,9 +586,7 @@ class RemoteLoopService:
             "started_at": self.started_at,
             "down_at": self.down_at,
             "start_method": "spawn",
-            "clock": self.settings.loop_clock,
-            "rt_priority": self.settings.rt_priority,
-            "cpu": self.settings.loop_cpu,
+            "clock": self._extra.get("clock") or {"clock": self.settings.loop_clock},
             "restart": "POST /api/loop/restart",
         }
 
@@ -1026,6 +1024,7 @@ class RemoteLoopService:
                     "samples_lost": self.samples_lost,
                     "events_lost": self.events_lost,
                     "commands_waiting": len(self._pending),
+                    "clock": self._extra.get("clock"),
                     "estop": self.estop_figures(),
                 },
             }

@@ -188,6 +188,13 @@ class Settings(BaseSettings):
     loop_cpu: int | None = Field(
         default=None, ge=0, le=4095, description="loop process: pin the timing thread to this CPU"
     )
+    loop_rt_priority: int | None = Field(
+        default=None,
+        ge=0,
+        le=99,
+        description="loop process: SCHED_FIFO priority of the timing thread; None: rt_priority "
+        "if given, else 10 where permitted (root or CAP_SYS_NICE); 0: off",
+    )
     loop_start_timeout_s: float = Field(
         default=60.0, gt=0.0, le=600.0, description="the loop process must be ready within this"
     )
