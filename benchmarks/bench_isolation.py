@@ -100,8 +100,12 @@ async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any
     estop: dict[str, Any] = {}
 
     async def press() -> None:
-        await asyncio.sleep(estop_at)
         async with httpx.AsyncClient(base_url=base, timeout=30) as c:
+            # A connection made and kept alive first (as the dashboard's is): the press itself
+            # is then one request on it, not a TLS-context load and a TCP handshake.
+            await asyncio.sleep(max(0.0, estop_at - 1.0))
+            await c.get("/healthz")
+            await asyncio.sleep(max(0.0, estop_at - (time.monotonic() - t_start)))
             t_send = time.time()
             t0 = time.perf_counter()
             r = await c.post("/api/estop")
@@ -111,6 +115,7 @@ async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any
             with contextlib.suppress(ValueError):
                 estop["k"] = r.json().get("k")
 
+    t_start = time.monotonic()
     async with websockets.connect(ws_url, max_size=2**24, open_timeout=30) as ws:
         await ws.recv()  # hello
         task = asyncio.create_task(press())
