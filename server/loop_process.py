@@ -54,7 +54,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, ClassVar
 
 from pam_control.loop import SafeState
 
@@ -337,16 +337,31 @@ class ProcessLoopService(LoopService):
 class _Sender:
     """A thread writing messages to the web side; nothing else ever blocks on the pipe."""
 
+    #: The marker of "send the latest status snapshot" (compared by identity).
+    _STATUS: ClassVar[dict[str, Any]] = {}
+
     def __init__(self, conn: Connection) -> None:
         self.conn = conn
         self.q: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()
         self.broken = False
+        self._status: dict[str, Any] | None = None
+        self._lock = threading.Lock()
         self.thread = threading.Thread(target=self._run, name="pam-loop-sender", daemon=True)
         self.thread.start()
 
     def send(self, msg: dict[str, Any]) -> None:
         if not self.broken:
             self.q.put(msg)
+
+    def send_status(self, msg: dict[str, Any]) -> None:
+        """Queue a status snapshot; one not sent yet is replaced (at most one ever waits)."""
+        if self.broken:
+            return
+        with self._lock:
+            waiting = self._status is not None
+            self._status = msg
+        if not waiting:
+            self.q.put(self._STATUS)
 
     def close(self, timeout_s: float = 2.0) -> None:
         self.q.put(None)
@@ -356,9 +371,14 @@ class _Sender:
 
     def _run(self) -> None:
         while True:
-            msg = self.q.get()
+            msg: dict[str, Any] | None = self.q.get()
             if msg is None:
                 return
+            if msg is self._STATUS:
+                with self._lock:
+                    msg, self._status = self._status, None
+                if msg is None:  # pragma: no cover - defensive
+                    continue
             try:
                 self.conn.send(msg)
             except (OSError, EOFError, ValueError):
@@ -679,7 +699,7 @@ class LoopChild:
             if svc is not None:
                 svc.changed = False
             self._last_push = now
-            self.out.send({"type": "status", **self._status_msg()})
+            self.out.send_status({"type": "status", **self._status_msg()})
 
     def _reply(
         self,
