@@ -301,6 +301,7 @@ class RemoteLoopService:
         self._down_event: dict[str, Any] | None = None
         self._gen = 0
         self._proc: Any = None
+        self._gone: threading.Event | None = None
         self._outq: queue.SimpleQueue[dict[str, Any] | None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._started_wall = time.time()
@@ -353,8 +354,12 @@ class RemoteLoopService:
         gen = self._gen
         ready: concurrent.futures.Future[dict[str, Any]] = concurrent.futures.Future()
         outq: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()
+        gone = threading.Event()  # set by the reader once the process is reaped (its only join)
         threading.Thread(
-            target=self._reader, args=(gen, out_r, proc, ready), name="pam-loop-rx", daemon=True
+            target=self._reader,
+            args=(gen, out_r, proc, ready, gone),
+            name="pam-loop-rx",
+            daemon=True,
         ).start()
         threading.Thread(
             target=self._sender, args=(cmd_w, outq), name="pam-loop-tx", daemon=True
@@ -362,9 +367,9 @@ class RemoteLoopService:
         try:
             msg = await asyncio.wait_for(asyncio.wrap_future(ready), st.loop_start_timeout_s)
         except BaseException as exc:
-            if proc.is_alive():
+            if not gone.is_set():
                 proc.kill()
-            await asyncio.to_thread(proc.join, 10.0)
+            await asyncio.to_thread(gone.wait, 10.0)
             outq.put(None)
             mem.close()
             mem.unlink()
@@ -375,7 +380,7 @@ class RemoteLoopService:
             raise
         if msg.get("type") == "failed":
             outq.put(None)
-            await asyncio.to_thread(proc.join, 10.0)
+            await asyncio.to_thread(gone.wait, 10.0)
             mem.close()
             mem.unlink()
             raise LoopStartError(f"the loop process could not start: {msg.get('error')}")
@@ -391,6 +396,7 @@ class RemoteLoopService:
         self.period_ns = round(self.Ts * 1e9)
         self._snap = None
         self._proc = proc
+        self._gone = gone
         self._outq = outq
         self.pid = int(msg["pid"])
         self.exitcode = None
@@ -419,6 +425,7 @@ class RemoteLoopService:
         conn: Connection,
         proc: Any,
         ready: concurrent.futures.Future[dict[str, Any]],
+        gone: threading.Event,
     ) -> None:
         bye: str | None = None
         while True:
@@ -435,8 +442,13 @@ class RemoteLoopService:
                 log.exception("message from the loop process failed: %.200r", msg)
         with contextlib.suppress(OSError):
             conn.close()
-        proc.join(5.0)
+        proc.join(5.0)  # the only join of this process (two threads must not reap it)
         code = proc.exitcode
+        if code is None:  # pragma: no cover - the pipe ended but the process lives on: end it
+            proc.kill()
+            proc.join(5.0)
+            code = proc.exitcode
+        gone.set()
         reason = _describe_exit(code, bye)
         if not ready.done():
             ready.set_exception(LoopStartError(reason))
@@ -823,12 +835,12 @@ class RemoteLoopService:
             fut = self._send({"op": "shutdown"}, urgent=True)
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(asyncio.wrap_future(fut), 30.0)
-        if proc is not None:
-            await asyncio.to_thread(proc.join, 10.0)
-            if proc.is_alive():  # pragma: no cover - a wedged loop process
-                log.error("the loop process did not stop; killing it")
-                proc.kill()
-                await asyncio.to_thread(proc.join, 5.0)
+        gone = self._gone
+        stopped = gone is None or await asyncio.to_thread(gone.wait, 10.0)
+        if proc is not None and gone is not None and not stopped:  # pragma: no cover - wedged
+            log.error("the loop process did not stop; killing it")
+            proc.kill()
+            await asyncio.to_thread(gone.wait, 5.0)
         self._shutting_down = True
         self.alive = False
         if self.reason is None:

@@ -23,6 +23,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import httpx
@@ -506,3 +507,18 @@ def test_the_command_channel_is_bounded_but_an_estop_always_goes_through() -> No
     with pytest.raises(LoopUnavailableError) as down:
         svc.status()
     assert down.value.body["loop"]["alive"] is False and down.value.body["state"] == "down"
+
+
+def test_sigterm_stops_the_loop_process_in_order_and_leaves_nothing(
+    live_server_factory: Callable[..., LiveServer],
+) -> None:
+    srv = live_server_factory("--plant", "arx", "--autostart", env={"PAM_LOOP_PROCESS": "1"})
+    assert srv.proc is not None
+    web_pid = srv.proc.pid
+    loop_pid = int(httpx.get(srv.base_url + "/api/loop").json()["pid"])
+    assert srv.stop() in (0, -15)
+    log = srv.log()
+    for bad in ("Traceback", "did not stop", "leaked", "Exception ignored"):
+        assert bad not in log, log
+    assert _wait(lambda: not _pid_alive(loop_pid), 10.0)
+    assert not list(Path("/dev/shm").glob(f"pam-loop-{web_pid}-*"))

@@ -293,6 +293,8 @@ def test_kill_9_of_the_web_process_the_loop_ends_the_run_safe_and_records_it(
         loop_pid = int(srv.call("GET", "/api/loop")["pid"])
         k0 = srv.call("POST", "/api/start")["k"]
         ws.wait_k(k0 + 300)  # 1.5 s into the run
+        assert srv.proc is not None
+        web_pid = srv.proc.pid
         srv.kill9()
         ws.thread.join(10)  # the stream ends with the web process
         streamed_last = ws.last_k
@@ -301,6 +303,7 @@ def test_kill_9_of_the_web_process_the_loop_ends_the_run_safe_and_records_it(
             time.sleep(0.02)  # the loop process ends the run, commits it, and exits
         assert not _pid_alive(loop_pid), "the loop process outlived its web process"
         loop_pid = None
+        assert not list(Path("/dev/shm").glob(f"pam-loop-{web_pid}-*"))  # it unlinked the block
         con = sqlite3.connect(f"file:{srv.db}?mode=ro", uri=True)
         try:
             assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
