@@ -8,8 +8,8 @@
 # then open http://<host>:8000/?token=<the token>. The container binds 0.0.0.0 and therefore
 # refuses to start without PAM_TOKEN (the token is read from the environment only, so it never
 # shows in `ps`; docker/entrypoint.sh). `hadolint Dockerfile` is clean, and tests/test_docker.py
-# runs each stage's commands outside a container. Runs are kept in the volume /data (PAM_DB). Other PAM_* settings (PAM_PLANT,
-# PAM_RIG, PAM_ALLOWED_ORIGINS, ...) pass through `-e` as well.
+# runs each stage's commands outside a container. Runs are kept in the volume /data (PAM_DB).
+# Other PAM_* settings (PAM_PLANT, PAM_RIG, PAM_ALLOWED_ORIGINS, ...) pass through `-e` as well.
 
 # ---- stage 1: the dashboard's third-party assets, exactly as web/package-lock.json locks them
 FROM node:20-bookworm-slim AS web
@@ -19,15 +19,18 @@ COPY web/package.json web/package-lock.json ./
 # The same files and stamp as hatch_build.py makes (VENDOR_FILES, and the lock's SHA-256), so
 # the Python stage's build hook finds web/vendor/ current and needs no Node.
 RUN npm ci --omit=peer --ignore-scripts --no-audit --no-fund --loglevel=error \
- && mkdir -p vendor && cd node_modules \
- && cp uplot/dist/uPlot.esm.js uplot/dist/uPlot.min.css uplot/LICENSE ../vendor/ \
- && cp swagger-ui-dist/swagger-ui-bundle.js swagger-ui-dist/swagger-ui.css \
-       swagger-ui-dist/favicon-32x32.png swagger-ui-dist/swagger-ui-bundle.js.LICENSE.txt ../vendor/ \
- && cp swagger-ui-dist/LICENSE ../vendor/swagger-ui.LICENSE \
- && cp swagger-ui-dist/NOTICE ../vendor/swagger-ui.NOTICE \
- && cp redoc/bundles/redoc.standalone.js redoc/bundles/redoc.standalone.js.LICENSE.txt ../vendor/ \
- && cp redoc/LICENSE ../vendor/redoc.LICENSE \
- && cd .. && sha256sum package-lock.json | cut -d ' ' -f 1 > vendor/.stamp
+ && mkdir -p vendor \
+ && cp node_modules/uplot/dist/uPlot.esm.js node_modules/uplot/dist/uPlot.min.css \
+       node_modules/uplot/LICENSE vendor/ \
+ && cp node_modules/swagger-ui-dist/swagger-ui-bundle.js node_modules/swagger-ui-dist/swagger-ui.css \
+       node_modules/swagger-ui-dist/favicon-32x32.png \
+       node_modules/swagger-ui-dist/swagger-ui-bundle.js.LICENSE.txt vendor/ \
+ && cp node_modules/swagger-ui-dist/LICENSE vendor/swagger-ui.LICENSE \
+ && cp node_modules/swagger-ui-dist/NOTICE vendor/swagger-ui.NOTICE \
+ && cp node_modules/redoc/bundles/redoc.standalone.js \
+       node_modules/redoc/bundles/redoc.standalone.js.LICENSE.txt vendor/ \
+ && cp node_modules/redoc/LICENSE vendor/redoc.LICENSE \
+ && sha256sum package-lock.json | cut -d ' ' -f 1 > vendor/.stamp
 
 # ---- stage 2: build the wheel (the hook puts the page into it as server/web/)
 FROM python:3.12-slim AS build

@@ -223,7 +223,7 @@ def test_dry_build_runs_every_stage_outside_a_container(tmp_path: Path) -> None:
         _run([*shell, cmd], cwd=workdir, env=base_env)
     consts = hatch_build_constants()
     vendor = workdir / "vendor"
-    names = {Path(str(f)).name for f in consts["VENDOR_FILES"]}  # type: ignore[attr-defined]
+    names = {dst for _src, dst in consts["VENDOR_FILES"]}  # type: ignore[attr-defined]
     assert {p.name for p in vendor.iterdir()} == names | {consts["STAMP"]}
     digest = hashlib.sha256((workdir / "package-lock.json").read_bytes()).hexdigest()
     assert (vendor / str(consts["STAMP"])).read_text().strip() == digest

@@ -591,7 +591,7 @@ def test_the_dockerfile_vendors_the_same_files_as_the_build_hook() -> None:
     for src, dest in hook["VENDOR_FILES"]:
         assert src in docker, src
         if dest != src.rsplit("/", 1)[-1]:
-            assert f"../vendor/{dest}" in docker, dest
+            assert f"vendor/{dest}" in docker, dest
 
 
 # -- large replies off the event loop ------------------------------------------------------------
