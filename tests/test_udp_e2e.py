@@ -500,8 +500,10 @@ def test_3_five_percent_loss_keeps_the_loop_running_and_is_counted(tolerant: Rig
     )
     assert running
     assert lost > 0 and meas_dropped > 0 and cmd_dropped > 0
-    # Every measurement the rig dropped is counted lost by the server (no other loss on loopback).
-    assert lost == meas_dropped
+    # Every measurement the rig dropped is counted lost by the server (no other loss on
+    # loopback) -- except one dropped just before the two status reads: the server counts a loss
+    # only when the next packet arrives, and the reads are not atomic with the link.
+    assert meas_dropped - 1 <= lost <= meas_dropped
     assert stale_reads >= lost
     assert link["stale"] == before["stale"] and link["resyncs"] == before["resyncs"]
 
