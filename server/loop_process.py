@@ -315,19 +315,7 @@ class ProcessLoopService(LoopService):
                 else:
                     log.warning("rt_priority %d not applied: %s", self.rt_priority, exc)
         sleep = spin_sleep(self.spin_ns) if self.clock == "spin" else time.sleep
-        sched = DeadlineScheduler(self.period_ns, sleep=sleep)
-        halt = self._halt.is_set
-        record = self.stats.record
-        clock = time.monotonic_ns
-        tick = self._safe_tick
-        nudge = getattr(self.plant, "phase_nudge_ns", None)
-        nudge = nudge if callable(nudge) else None
-        while not halt():
-            w = sched.wait()
-            tick()
-            record(w.now_ns, w.lateness_ns, clock() - w.now_ns, w.skipped)
-            if nudge is not None:
-                sched.next_ns += nudge()
+        self._run_deadlines(DeadlineScheduler(self.period_ns, sleep=sleep))
 
     def timing_snapshot(self, max_age_s: float = 0.2) -> TimingSnapshot:
         """Zeros: the web side computes the figures from the shared block."""

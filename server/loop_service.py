@@ -973,7 +973,10 @@ class LoopService:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
             except (AttributeError, OSError) as exc:
                 log.warning("rt_priority %d not applied: %s", self.rt_priority, exc)
-        sched = DeadlineScheduler(self.period_ns)
+        self._run_deadlines(DeadlineScheduler(self.period_ns))
+
+    def _run_deadlines(self, sched: DeadlineScheduler) -> None:
+        """Tick at ``sched``'s deadlines until halted, recording the timing (timing thread)."""
         halt = self._halt.is_set
         record = self.stats.record
         clock = time.monotonic_ns

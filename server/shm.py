@@ -44,7 +44,7 @@ import orjson
 
 from pam_control.loop import TRACE_COLUMNS
 
-from .timing import LATENESS_BUCKETS_S, TimingSnapshot
+from .timing import LATENESS_BUCKETS_S, TimingSnapshot, window_snapshot
 
 __all__ = [
     "H_BEAT_NS",
@@ -380,26 +380,16 @@ class ShmTimingStats:
             first, last = int(w[0, 2]), int(w[n - 1, 2])
         else:
             first, last = int(w[i, 2]), int(w[i - 1, 2])
-        la = w[:, 0].astype(np.float64) / 1e6
-        ca = w[:, 1].astype(np.float64) / 1e6
-        lp = np.percentile(la, [50.0, 99.0])
-        cp = np.percentile(ca, [50.0, 99.0])
-        span_s = (last - first) / 1e9
-        rate = (n - 1) / span_s if span_s > 0 else 0.0
-        return TimingSnapshot(
-            period_ms=self.period_s * 1e3,
+        return window_snapshot(
+            w[:, 0].astype(np.float64),
+            w[:, 1].astype(np.float64),
+            first,
+            last,
+            period_s=self.period_s,
             ticks=ticks,
-            window_ticks=n,
-            lateness_p50_ms=float(lp[0]),
-            lateness_p99_ms=float(lp[1]),
-            lateness_max_ms=float(la.max()),
-            lateness_max_total_ms=self.lateness_max_total_ns / 1e6,
-            compute_p50_ms=float(cp[0]),
-            compute_p99_ms=float(cp[1]),
-            compute_max_ms=float(ca.max()),
+            lateness_max_total_ns=self.lateness_max_total_ns,
             overruns=self.overruns,
             ticks_skipped=self.ticks_skipped,
-            rate_hz=rate,
         )
 
     def histogram(self) -> list[tuple[float, int]]:

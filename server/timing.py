@@ -20,7 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LATENESS_BUCKETS_S", "DeadlineScheduler", "TimingSnapshot", "TimingStats", "Wake"]
+__all__ = [
+    "LATENESS_BUCKETS_S",
+    "DeadlineScheduler",
+    "TimingSnapshot",
+    "TimingStats",
+    "Wake",
+    "window_snapshot",
+]
 
 #: Upper bounds (s) of the lateness histogram's buckets (+Inf is implied).
 LATENESS_BUCKETS_S: tuple[float, ...] = (
@@ -197,26 +204,16 @@ class TimingStats:
             first, last = wall[0], wall[n - 1]
         else:
             first, last = wall[i], wall[i - 1]
-        la = np.asarray(late, dtype=np.float64) / 1e6
-        ca = np.asarray(comp, dtype=np.float64) / 1e6
-        lp = np.percentile(la, [50.0, 99.0])
-        cp = np.percentile(ca, [50.0, 99.0])
-        span_s = (last - first) / 1e9
-        rate = (n - 1) / span_s if span_s > 0 else 0.0
-        return TimingSnapshot(
-            period_ms=self.period_s * 1e3,
+        return window_snapshot(
+            np.asarray(late, dtype=np.float64),
+            np.asarray(comp, dtype=np.float64),
+            first,
+            last,
+            period_s=self.period_s,
             ticks=ticks,
-            window_ticks=n,
-            lateness_p50_ms=float(lp[0]),
-            lateness_p99_ms=float(lp[1]),
-            lateness_max_ms=float(la.max()),
-            lateness_max_total_ms=self.lateness_max_total_ns / 1e6,
-            compute_p50_ms=float(cp[0]),
-            compute_p99_ms=float(cp[1]),
-            compute_max_ms=float(ca.max()),
+            lateness_max_total_ns=self.lateness_max_total_ns,
             overruns=self.overruns,
             ticks_skipped=self.ticks_skipped,
-            rate_hz=rate,
         )
 
     def histogram(self) -> list[tuple[float, int]]:
@@ -227,3 +224,40 @@ class TimingStats:
             acc += c
             out.append((b, acc))
         return out
+
+
+def window_snapshot(
+    late_ns: np.ndarray,
+    comp_ns: np.ndarray,
+    first_wall_ns: int,
+    last_wall_ns: int,
+    *,
+    period_s: float,
+    ticks: int,
+    lateness_max_total_ns: int,
+    overruns: int,
+    ticks_skipped: int,
+) -> TimingSnapshot:
+    """The figures of a non-empty window of ticks: lateness and compute times (ns, float64) and
+    the wall clock (ns) of its first and last tick (the in-process and the shared-memory stats)."""
+    n = len(late_ns)
+    la = late_ns / 1e6
+    ca = comp_ns / 1e6
+    lp = np.percentile(la, [50.0, 99.0])
+    cp = np.percentile(ca, [50.0, 99.0])
+    span_s = (last_wall_ns - first_wall_ns) / 1e9
+    return TimingSnapshot(
+        period_ms=period_s * 1e3,
+        ticks=ticks,
+        window_ticks=n,
+        lateness_p50_ms=float(lp[0]),
+        lateness_p99_ms=float(lp[1]),
+        lateness_max_ms=float(la.max()),
+        lateness_max_total_ms=lateness_max_total_ns / 1e6,
+        compute_p50_ms=float(cp[0]),
+        compute_p99_ms=float(cp[1]),
+        compute_max_ms=float(ca.max()),
+        overruns=overruns,
+        ticks_skipped=ticks_skipped,
+        rate_hz=(n - 1) / span_s if span_s > 0 else 0.0,
+    )
