@@ -72,12 +72,19 @@ class Server:
         body: dict[str, Any] = r.json()
         return body
 
-    def rss_mb(self) -> float:
-        """Resident set size of the server process (MB), from /proc."""
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
+    def rss_mb(self, pid: int | None = None) -> float:
+        """Resident set size (MB) of the server process, or of ``pid``, from /proc."""
+        with contextlib.suppress(OSError):
+            text = Path(f"/proc/{pid or self.proc.pid}/status").read_text()
+            for line in text.splitlines():
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
         return float("nan")
+
+    def loop_pid(self) -> int | None:
+        """The loop process's pid (``GET /api/loop``), or None when the loop runs in-process."""
+        body = httpx.get(self.base + "/api/loop", timeout=10).json()
+        return int(body["pid"]) if body.get("mode") == "process" else None
 
     def stop(self) -> None:
         if self.proc.poll() is None:
