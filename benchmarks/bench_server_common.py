@@ -45,6 +45,7 @@ class Server:
         self.tmp = tempfile.TemporaryDirectory(prefix="pam-bench-")
         full = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
         full.update({"PAM_DB": str(Path(self.tmp.name) / "runs.db"), "PAM_RECORD": "false"})
+        full["PAM_ESTOP_PORT"] = "0"  # a free port: port + 1 may be another server's
         full.update(env)
         main = "import sys; from pam_control.cli import main; sys.exit(main(sys.argv[1:]))"
         cmd = [*(prefix or []), sys.executable, "-c", main, "serve"]

@@ -29,6 +29,7 @@ from pam_control.plants.base import Plant
 
 from .build import PaperStartError, build_service, check_initial_controller, initial_controller
 from .errors import field_bounds, install_error_handlers
+from .estop_port import EstopListener
 from .hub import Hub
 from .loop_api import install as install_loop_api
 from .plants import make_live_plant
@@ -79,6 +80,25 @@ async def _call_optional(obj: object, name: str) -> None:
         await result
 
 
+def _estop_listener(settings: Settings, service: Any, in_process: bool) -> EstopListener | None:
+    """The dedicated e-stop port (server/estop_port.py), started; None where there is none.
+
+    Only with the loop in its own process and real timing: the listener reaches the loop
+    through the shared e-stop counter. A port that cannot be had is logged; the dashboard then
+    uses ``POST /api/estop`` on the main port.
+    """
+    if in_process or not settings.estop_listener or settings.timing != "thread":
+        return None
+    try:
+        listener = EstopListener(settings, service.estop_direct, main_port=settings.port or None)
+    except OSError as exc:
+        log.error("e-stop port not opened (%s): the e-stop goes through the main port", exc)
+        return None
+    listener.start()
+    log.info("e-stop port %d (POST /api/estop, outside the event loop)", listener.port)
+    return listener
+
+
 def create_app(settings: Settings | None = None, *, plant: Plant | None = None) -> FastAPI:
     """Make the app.
 
@@ -114,6 +134,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         hub = Hub(service, settings.ws_frame_hz, settings.ws_queue_s, settings.history_s)
         app.state.service = service
         app.state.hub = hub
+        app.state.estop_listener = listener = _estop_listener(settings, service, in_process)
         old_switch = sys.getswitchinterval()
         await _call_optional(the_plant, "start")
         try:
@@ -154,6 +175,8 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
                     for q in list(hub.clients):
                         hub.disconnect(q)
         finally:
+            if listener is not None:
+                listener.close()
             sys.setswitchinterval(old_switch)
             if not in_process:
                 await service.shutdown()  # idempotent; stops the loop process on a failed start

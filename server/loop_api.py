@@ -40,8 +40,11 @@ async def get_loop(request: Request) -> dict[str, Any]:
             "pid": os.getpid(),
             "timing": request.app.state.settings.timing,
             "restart": None,
+            "estop_port": None,
         }
     info: dict[str, Any] = svc.info()
+    listener = getattr(request.app.state, "estop_listener", None)
+    info["estop_port"] = None if listener is None else listener.info()
     return info
 
 

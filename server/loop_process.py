@@ -31,6 +31,12 @@ sender
     Writes replies and status snapshots to the web side, so no other thread ever blocks on the
     pipe.
 
+If the web process's event loop falls silent while a run is in progress (the web side writes a
+heartbeat into shared memory at its frame rate; a stopped process, ``SIGSTOP`` or a debugger, or
+an event loop blocked for ``web_timeout_s``, 1 s by default), the loop enters the same safe
+state, ends the run (``trip``, reason ``web process unresponsive``) and raises an alarm, and
+stays in the safe state when the web side comes back: only a start resumes.
+
 If the web process dies the loop enters the safe state for a fault (``hold``: the command
 applied, its mean over the policy's hold window),
 ends the run (``trip``, reason ``web process lost``), raises an alarm, keeps holding for
@@ -68,6 +74,7 @@ from .shm import (
     H_K,
     H_K_DONE,
     H_PID,
+    H_WEB_BEAT_NS,
     EventWriter,
     Layout,
     LoopShm,
@@ -169,6 +176,7 @@ class ProcessLoopService(LoopService):
         spin_us: float = 500.0,
         cpu: int | None = None,
         rt_priority: int | None = None,
+        web_timeout_s: float = 1.0,
     ) -> None:
         """Attach to the shared block and the parent (call once, before ticking).
 
@@ -187,6 +195,9 @@ class ProcessLoopService(LoopService):
         rt_priority : int or None
             SCHED_FIFO priority of the timing thread; None: :data:`AUTO_RT_PRIORITY` where the
             process may (quietly normal scheduling where it may not); 0: off.
+        web_timeout_s : float
+            The web side's heartbeat older than this (s) while running: the safe state for a
+            fault (:meth:`_web_silent`); 0: not watched.
         """
         self.mem = mem
         self._hdr = mem.header
@@ -197,6 +208,9 @@ class ProcessLoopService(LoopService):
         self.changed = False
         self._parent_pid = int(parent_pid)
         self._estop_seen = int(self._hdr[H_ESTOP_DONE])
+        self.web_timeout_ns = round(float(web_timeout_s) * 1e9)
+        #: Set while the web side's heartbeat is stale (after the safe state it caused).
+        self.web_silent: str | None = None
         self.clock = clock
         self.spin_ns = round(spin_us * 1e3)
         self.cpu = cpu
@@ -247,7 +261,8 @@ class ProcessLoopService(LoopService):
     def _tick(self) -> None:
         hdr = self._hdr
         hdr[H_K] = self._k
-        hdr[H_BEAT_NS] = time.monotonic_ns()
+        now = time.monotonic_ns()
+        hdr[H_BEAT_NS] = now
         req = int(hdr[H_ESTOP_REQ])
         if req != self._estop_seen:
             self._estop_now(req)
@@ -255,6 +270,14 @@ class ProcessLoopService(LoopService):
             self.lost_reason is not None or os.getppid() != self._parent_pid
         ):
             self._orphan(self.lost_reason or f"web process {self._parent_pid} exited")
+        if self.web_timeout_ns > 0:
+            beat = int(hdr[H_WEB_BEAT_NS])
+            if beat > 0 and now - beat > self.web_timeout_ns:
+                if self.web_silent is None:
+                    self._web_silent((now - beat) / 1e9)
+            elif self.web_silent is not None:
+                self.web_silent = None
+                log.warning("the web process answers again; the loop stays in the safe state")
         super()._tick()
 
     def _safe_tick(self) -> None:
@@ -277,6 +300,28 @@ class ProcessLoopService(LoopService):
         if self._estop_seen < n:
             self._estop_now(max(n, int(self._hdr[H_ESTOP_REQ])))
         return int(self._hdr[H_ESTOP_DONE_K]), {"changed": True}
+
+    def _web_silent(self, age_s: float) -> None:
+        """The web side's heartbeat is ``age_s`` old: while running, the safe state for a fault.
+
+        Its event loop is stopped or blocked, so no operator can see the rig or reach its
+        e-stop through it. A safe state already in force keeps its command; the loop stays in
+        the safe state when the web side comes back (only a start resumes).
+        """
+        reason = f"web process unresponsive for {age_s:.2f} s"
+        self.web_silent = reason
+        log.warning("%s", reason)
+        if self._state != "running":
+            return
+        self._enter_safe("fault")
+        self._end_run("trip", reason)
+        self._state = "safe"
+        u = self._safe.command(self._k)
+        if u == 0.0:
+            self.plant.hold()
+        else:
+            self.plant.write(u)
+        self._raise_alarm("supervisor", reason)
 
     def _orphan(self, reason: str) -> None:
         """The web process is gone: the safe state for a fault (hold), end the run, alarm."""
@@ -430,6 +475,7 @@ class LoopChild:
                     if settings.loop_rt_priority is not None
                     else (settings.rt_priority or None)
                 ),
+                web_timeout_s=settings.web_timeout_s,
             )
             if spec.k0 or spec.run_id0 or spec.restart_reason:
                 svc.continue_from(spec.k0, spec.run_id0, spec.restart_reason)

@@ -65,6 +65,7 @@ from .shm import (
     H_ESTOP_REQ_K,
     H_K_DONE,
     H_PID,
+    H_WEB_BEAT_NS,
     EventReader,
     LoopShm,
     SampleReader,
@@ -314,6 +315,11 @@ class RemoteLoopService:
         self.samples_lost = 0
         self.events_lost = 0
         self.estop_requests = 0
+        #: E-stops that came through the dedicated listener (:mod:`server.estop_port`).
+        self.estop_direct_requests = 0
+        # The e-stop counter is written from the event loop and from the listener's thread; the
+        # block is closed only under this lock, so that thread never reads a closed block.
+        self._mem_lock = threading.Lock()
 
     # -- the process ---------------------------------------------------------------------------
     async def launch(
@@ -758,15 +764,62 @@ class RemoteLoopService:
     async def estop(self) -> Applied:
         """E-stop: the shared counter first (applied at the loop's next tick boundary, ahead of
         every queued command), then the acknowledged command that brings back its k."""
-        mem = self._mem
-        if not self.alive or mem is None:
-            raise LoopUnavailableError(self.reason or "not running", self.down_body())
-        hdr = mem.header
-        hdr[H_ESTOP_REQ_K] = int(hdr[H_K_DONE])
-        n = int(hdr[H_ESTOP_REQ]) + 1
-        hdr[H_ESTOP_REQ] = n
+        n = self._request_estop()
         self.estop_requests += 1
         return await self._command({"op": "estop", "n": n}, urgent=True)
+
+    def _request_estop(self) -> int:
+        """Increment the shared e-stop counter (any thread); the request's number."""
+        with self._mem_lock:
+            mem = self._mem
+            if not self.alive or mem is None:
+                raise LoopUnavailableError(self.reason or "not running", self.down_body())
+            hdr = mem.header
+            hdr[H_ESTOP_REQ_K] = int(hdr[H_K_DONE])
+            n = int(hdr[H_ESTOP_REQ]) + 1
+            hdr[H_ESTOP_REQ] = n
+            return n
+
+    def estop_direct(self, timeout_s: float = 0.5) -> dict[str, Any]:
+        """E-stop from a thread that is not the event loop (the e-stop listener).
+
+        Increments the shared counter and waits, polling the block every 0.5 ms, until the loop
+        has applied it at a tick boundary: no command pipe, no event loop involved.
+
+        Parameters
+        ----------
+        timeout_s : float
+            How long to wait for the loop to apply it (s).
+
+        Returns
+        -------
+        dict
+            The ``POST /api/estop`` reply: ``k`` (the first tick in the safe state), ``state``
+            (``"safe"``), ``changed``, ``run_id`` (None: an e-stop ends the run).
+
+        Raises
+        ------
+        LoopUnavailableError
+            The loop process is not running.
+        TimeoutError
+            It did not apply the request within ``timeout_s`` (stopped, wedged).
+        """
+        n = self._request_estop()
+        with self._mem_lock:
+            self.estop_direct_requests += 1
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._mem_lock:
+                mem = self._mem
+                if not self.alive or mem is None:
+                    raise LoopUnavailableError(self.reason or "not running", self.down_body())
+                hdr = mem.header
+                if int(hdr[H_ESTOP_DONE]) >= n:
+                    k = int(hdr[H_ESTOP_DONE_K])
+                    return {"k": k, "state": "safe", "changed": True, "run_id": None}
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the loop did not apply the e-stop within {timeout_s:g} s")
+            time.sleep(0.0005)
 
     async def set_controller(self, config: Any, **kw: Any) -> Applied:
         """Switch the controller settings (``preset``, ``confirm_paper`` as in-process)."""
@@ -829,6 +882,7 @@ class RemoteLoopService:
     async def shutdown(self) -> None:
         """Stop the loop process in order (the run ends with ``shutdown``, the recorder closes)."""
         self._accepting = False
+        self._disarm_heartbeat()
         proc = self._proc
         if self.alive and proc is not None:
             self._shutting_down = True
@@ -852,7 +906,17 @@ class RemoteLoopService:
         self._backlog.extend(self._read_ring())
         self._close_mem()
 
+    def _disarm_heartbeat(self) -> None:
+        """The loop stops watching the web side's heartbeat (an orderly stop may take a while)."""
+        mem = self._mem
+        if mem is not None:
+            mem.header[H_WEB_BEAT_NS] = 0
+
     def _close_mem(self) -> None:
+        with self._mem_lock:
+            self._close_mem_locked()
+
+    def _close_mem_locked(self) -> None:
         mem = self._mem
         if mem is None:
             return
@@ -993,10 +1057,11 @@ class RemoteLoopService:
         """The e-stop path: requests made here, the last one applied, and the ticks involved."""
         mem = self._mem
         if mem is None:
-            return {"requests": self.estop_requests}
+            return {"requests": self.estop_requests, "direct": self.estop_direct_requests}
         h = mem.header
         return {
             "requests": self.estop_requests,
+            "direct": self.estop_direct_requests,
             "requested": int(h[H_ESTOP_REQ]),
             "applied": int(h[H_ESTOP_DONE]),
             "request_k": int(h[H_ESTOP_REQ_K]),
@@ -1074,6 +1139,10 @@ class RemoteLoopService:
         """Everything new, in tick order (the hub calls this at its frame rate)."""
         out = self._backlog
         self._backlog = []
+        mem = self._mem
+        if mem is not None and self._ticking and not self._shutting_down:
+            # the heartbeat: this event loop is alive (the loop goes safe when it falls silent)
+            mem.header[H_WEB_BEAT_NS] = time.monotonic_ns()
         out.extend(self._read_ring())
         if self._down_event is not None:
             out.append(self._down_event)

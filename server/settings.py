@@ -201,6 +201,24 @@ class Settings(BaseSettings):
     loop_command_timeout_s: float = Field(
         default=5.0, gt=0.0, le=600.0, description="a command must be acknowledged within this"
     )
+    web_timeout_s: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=60.0,
+        description="loop process: the web side's event loop silent this long (hung, stopped) "
+        "while running: the safe state for a fault and the run ends; 0: not watched",
+    )
+    estop_listener: bool = Field(
+        default=True,
+        description="a dedicated e-stop port outside the web event loop (loop process only)",
+    )
+    estop_port: int | None = Field(
+        default=None,
+        ge=0,
+        le=65535,
+        description="TCP port of the e-stop listener; None: port + 1 (a free port if taken or "
+        "when port is 0); 0: a free port",
+    )
 
     # -- streaming and history -------------------------------------------------------------------
     ws_frame_hz: float = Field(

@@ -6,8 +6,9 @@ block, created by the web process (which also unlinks it), holds:
 
 ``header``
     64 int64 slots: the loop's pid and current k, the e-stop request and acknowledgement counters
-    (:data:`H_ESTOP_REQ` is the one slot the web side writes), the sample and event write
-    counters, and the cumulative timing counters and lateness histogram.
+    (:data:`H_ESTOP_REQ` and :data:`H_ESTOP_REQ_K`), the web side's heartbeat
+    (:data:`H_WEB_BEAT_NS`; those three are the slots the web side writes), the sample and event
+    write counters, and the cumulative timing counters and lateness histogram.
 ``samples``
     A ring of ``ring_rows`` rows of float64: the trace columns of
     :data:`pam_control.loop.TRACE_COLUMNS` (k as a float, exact below 2**53), then the row's
@@ -55,6 +56,7 @@ __all__ = [
     "H_K",
     "H_K_DONE",
     "H_PID",
+    "H_WEB_BEAT_NS",
     "EventReader",
     "EventWriter",
     "Layout",
@@ -79,6 +81,9 @@ H_EVENTS = 8  #: events written to the event ring
 H_BEAT_NS = 9  #: time.monotonic_ns() of the last tick boundary
 H_EVENTS_OVERSIZE = 10  #: events too large for a slot (stored as a stub)
 H_K_DONE = 11  #: the next tick to run (written after each tick): ``k`` of ``/api/status``
+#: time.monotonic_ns() when the web side's event loop last read the rings (the web side writes
+#: it at its frame rate; 0: not armed, the loop does not watch it)
+H_WEB_BEAT_NS = 12
 # timing counters
 H_T_TICKS = 16
 H_T_OVERRUNS = 17

@@ -102,6 +102,8 @@ class LiveServer:
         if not self.port:
             self.port = free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
+        # the e-stop listener on a free port: port + 1 may be the next test server's port
+        env["PAM_ESTOP_PORT"] = "0"
         env.update(self.env)
         if "--token" in self.args:
             self.token = self.args[self.args.index("--token") + 1]

@@ -490,14 +490,42 @@ def test_add_load_changes_status(dash: Page, server: LiveServer) -> None:
     assert dash.problems == []
 
 
+def test_estop_falls_back_to_the_main_port_when_its_own_port_fails(
+    dash: Page, server: LiveServer
+) -> None:
+    ensure_running(server)
+    page = dash.page
+    port = get(server.base_url + "/api/loop")["estop_port"]["port"]
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    page.route(f"http://127.0.0.1:{port}/**", lambda route: route.abort("connectionrefused"))
+    try:
+        page.get_by_role("button", name="E-STOP", exact=True).click()
+        dash.wait("() => document.getElementById('run-state').textContent === 'SAFE STATE'")
+    finally:
+        page.unroute(f"http://127.0.0.1:{port}/**")
+    assert posts == [f"http://127.0.0.1:{port}/api/estop", server.base_url + "/api/estop"]
+    assert status(server)["safe_state"] is True
+    dash.problems.clear()  # the refused request is logged by the browser: expected here
+    page.get_by_role("button", name="Start", exact=True).click()
+    dash.wait("() => document.getElementById('run-state').textContent === 'RUNNING'")
+
+
 def test_estop_puts_server_in_safe_state(dash: Page, server: LiveServer) -> None:
     ensure_running(server)
     page = dash.page
     assert status(server)["running"] is True
+    port = get(server.base_url + "/api/loop")["estop_port"]["port"]
+    direct = status(server)["loop"]["process"]["estop"]["direct"]
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
     page.get_by_role("button", name="E-STOP", exact=True).click()
     dash.wait("() => document.getElementById('run-state').textContent === 'SAFE STATE'")
     st = status(server)
     assert st["safe_state"] is True and st["running"] is False
+    # the button went to the e-stop port (outside the web event loop), not the main port
+    assert posts == [f"http://127.0.0.1:{port}/api/estop"]
+    assert st["loop"]["process"]["estop"]["direct"] == direct + 1
     assert any(a.get("source") == "estop" for a in st["alarms"])
     dash.wait("() => document.getElementById('alarms').classList.contains('active')")
     # The default e-stop safe state holds the last command: u constant, u1 = 2 + u, u2 = 2 - u.
@@ -742,11 +770,23 @@ def test_a_dead_loop_process_is_shown_and_a_restart_recovers_in_the_safe_state(
         dash.wait("() => document.getElementById('run-state').textContent === 'LOOP DOWN'")
         assert "SIGKILL" in dash.js("() => document.getElementById('alarms').textContent")
         assert dash.js("() => document.getElementById('conn-state').textContent") == "connected"
+        restart = dash.page.get_by_role("button", name="Restart loop", exact=True)
+        assert restart.is_visible()
         dash.shot("dashboard-loop-down.png")
-        st, body = call("POST", srv.base_url + "/api/loop/restart")
-        assert st == 200, body
-        pids.append(int(body["pid"]))
+        dialogs: list[str] = []
+
+        def accept(d: Any) -> None:
+            dialogs.append(d.message)
+            d.accept()
+
+        dash.page.on("dialog", accept)
+        restart.click()  # the operator's decision, confirmed
         dash.wait("() => document.getElementById('run-state').textContent === 'SAFE STATE'")
+        assert len(dialogs) == 1 and "safe state" in dialogs[0]
+        info = get(srv.base_url + "/api/loop")
+        assert info["alive"] is True and info["restarts"] == 1
+        pids.append(int(info["pid"]))
+        assert not restart.is_visible()
         dash.page.get_by_role("button", name="Start", exact=True).click()
         dash.wait("() => document.getElementById('run-state').textContent === 'RUNNING'")
         # While the loop was down /api/status answered 503 (the page showed its reason).

@@ -50,6 +50,7 @@ from server.shm import (
     H_ESTOP_DONE,
     H_ESTOP_DONE_K,
     H_ESTOP_REQ,
+    H_WEB_BEAT_NS,
     EventReader,
     EventWriter,
     LoopShm,
@@ -279,6 +280,44 @@ def test_a_lost_parent_holds_the_last_command_and_ends_the_run(
     assert safe.u_start != 0.0 and held == [safe.u_start] * 10
 
 
+def test_a_silent_web_side_while_running_holds_and_ends_the_run_once(
+    loop_side: tuple[Any, LoopShm],
+) -> None:
+    svc, m = loop_side
+    svc._do_start()
+    svc.step(20)
+    assert svc.state == "running"  # no heartbeat yet (0): not watched
+    m.header[H_WEB_BEAT_NS] = time.monotonic_ns()  # the web side's event loop is alive
+    svc.step(20)
+    assert svc.state == "running" and svc.web_silent is None
+    k = svc.k
+    m.header[H_WEB_BEAT_NS] = time.monotonic_ns() - 3_000_000_000  # silent for 3 s (> 1 s)
+    svc.step(5)
+    assert svc.state == "safe" and "unresponsive" in (svc.web_silent or "")
+    alarms = svc.alarms
+    assert len(alarms) == 1 and alarms[0]["source"] == "supervisor" and alarms[0]["k"] == k
+    out = svc.drain()
+    ends = [e for e in out if isinstance(e, dict) and e.get("ends_run")]
+    assert len(ends) == 1 and ends[0]["action"] == "trip" and ends[0]["k"] == k
+    safe = svc._safe
+    assert (safe.mode, safe.cause) == ("hold", "fault") and safe.u_start != 0.0
+    assert [s.u for s in out if isinstance(s, Sample) and s.k >= k] == [safe.u_start] * 5
+    m.header[H_WEB_BEAT_NS] = time.monotonic_ns()  # it answers again: still safe, one alarm
+    svc.step(5)
+    assert svc.state == "safe" and svc.web_silent is None and len(svc.alarms) == 1
+    svc._do_start()  # only a start resumes
+    svc.step(5)
+    assert svc.state == "running"
+
+
+def test_a_silent_web_side_while_stopped_changes_nothing(loop_side: tuple[Any, LoopShm]) -> None:
+    svc, m = loop_side
+    svc.step(5)
+    m.header[H_WEB_BEAT_NS] = time.monotonic_ns() - 3_000_000_000
+    svc.step(5)
+    assert svc.state == "stopped" and not svc.alarms and svc.web_silent is not None
+
+
 # -- the proxy against a real loop process, manual timing ----------------------------------------
 
 #: Tests of the in-process contract that use only the public API: they must pass unchanged.
@@ -452,9 +491,14 @@ def test_kill_9_of_the_loop_is_503_with_the_reason_then_a_restart_recovers_safe(
         with connect(srv.ws_url, open_timeout=10) as ws2:  # a new client learns it at once
             hello = json.loads(ws2.recv(timeout=10))
             assert hello["status"]["loop"]["alive"] is False
+        metrics = c.get("/metrics")  # readable while the loop is down: the loop's gauges
+        assert metrics.status_code == 200 and "pam_loop_up 0" in metrics.text
+        assert "pam_loop_restarts_total 0" in metrics.text
         info = c.post("/api/loop/restart").json()
         pids.append(int(info["pid"]))
         assert info["alive"] is True and info["restarts"] == 1 and info["pid"] != pids[0]
+        metrics = c.get("/metrics").text
+        assert "pam_loop_up 1" in metrics and "pam_loop_restarts_total 1" in metrics
         st = c.get("/api/status").json()
         assert st["state"] == "safe" and st["loop"]["alive"] is True
         assert st["alarms"][0]["source"] == "loop" and "SIGKILL" in st["alarms"][0]["reason"]

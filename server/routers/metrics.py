@@ -3,15 +3,20 @@ link)."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
+from collections.abc import Callable
 from typing import Any, cast
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
 from ..deps import HubDep
+from ..estop_port import EstopListener
 from ..hub import Hub
+from ..loop_wire import LoopUnavailableError
+from ..remote import RemoteLoopService
 
 router = APIRouter(tags=["metrics"])
 
@@ -33,17 +38,48 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
-def render_metrics(hub: Hub) -> str:
-    """The metrics page as text."""
+def render_metrics(hub: Hub, estop_listener: EstopListener | None = None) -> str:
+    """The metrics page as text (while the loop process is down: the loop's gauges only)."""
     svc = hub.service
-    st = svc.stats
-    snap = svc.timing_snapshot()
     lines: list[str] = []
 
     def metric(name: str, kind: str, help_: str, value: float) -> None:
         lines.append(f"# HELP {name} {help_}")
         lines.append(f"# TYPE {name} {kind}")
         lines.append(f"{name} {_num(value)}")
+
+    remote: Any = svc
+    alive, restarts = (
+        (bool(remote.alive), int(remote.restarts))
+        if isinstance(remote, RemoteLoopService)
+        else (True, 0)
+    )
+    metric("pam_loop_up", "gauge", "1 while the control loop runs (its process alive).", alive)
+    metric(
+        "pam_loop_restarts_total",
+        "counter",
+        "Loop processes started after one died (POST /api/loop/restart).",
+        restarts,
+    )
+    if estop_listener is not None:
+        metric(
+            "pam_estop_port_requests_total",
+            "counter",
+            "E-stops requested on the dedicated e-stop port.",
+            estop_listener.requests,
+        )
+    if not alive:
+        return "\n".join(lines) + "\n"
+    with contextlib.suppress(LoopUnavailableError):  # it died while this page was made
+        _loop_metrics(svc, hub, metric, lines)
+    return "\n".join(lines) + "\n"
+
+
+def _loop_metrics(
+    svc: Any, hub: Hub, metric: Callable[[str, str, str, float], None], lines: list[str]
+) -> None:
+    st = svc.stats
+    snap = svc.timing_snapshot()
 
     metric("pam_ticks_total", "counter", "Loop ticks executed.", st.ticks)
     metric(
@@ -142,10 +178,10 @@ def render_metrics(hub: Hub) -> str:
             if isinstance(value, bool | int | float):
                 name = "pam_link_" + _NAME_BAD.sub("_", str(key))
                 metric(name, "gauge", f"Rig link: {key}.", value)
-    return "\n".join(lines) + "\n"
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
-async def get_metrics(hub: HubDep) -> PlainTextResponse:
+async def get_metrics(hub: HubDep, request: Request) -> PlainTextResponse:
     """Prometheus text exposition format 0.0.4."""
-    return PlainTextResponse(render_metrics(hub), media_type="text/plain; version=0.0.4")
+    listener = getattr(request.app.state, "estop_listener", None)
+    return PlainTextResponse(render_metrics(hub, listener), media_type="text/plain; version=0.0.4")

@@ -116,7 +116,52 @@ export async function request(method, path, body) {
 /** "?confirm=paper" when the caller confirmed the paper's law on a real rig. */
 const confirmQuery = (confirm) => (confirm ? "?confirm=paper" : "");
 
+// The e-stop port (GET /api/loop: estop_port): a listener of the server's outside its event loop,
+// so an e-stop never queues behind the dashboard's own traffic or anyone else's
+// (docs/server.md). The page falls back to POST /api/estop on the main port when there is no
+// such port, the page is served over https (a plain-http port would be mixed content), or the
+// direct request fails or takes longer than ESTOP_DIRECT_MS.
+let estopPort = null;
+const ESTOP_DIRECT_MS = 400;
+
+/** Use this e-stop port (a number), or none (null). */
+export function setEstopPort(port) {
+  estopPort = Number.isInteger(port) && port > 0 && port < 65536 ? port : null;
+}
+
+/** The direct e-stop URL, or null when the page cannot use one. */
+export function estopUrl() {
+  if (estopPort === null || location.protocol !== "http:") return null;
+  const u = new URL(`http://${location.hostname}:${estopPort}/api/estop`);
+  const t = getToken();
+  if (t) u.searchParams.set("token", t);
+  return u.href;
+}
+
+/** POST to the e-stop port; the reply as `request` gives it, or null to take the main port. */
+async function estopDirect() {
+  const url = estopUrl();
+  if (url === null) return null;
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), ESTOP_DIRECT_MS);
+  try {
+    // No custom header and no body: a "simple" cross-origin request, sent without a preflight.
+    const resp = await fetch(url, { method: "POST", cache: "no-store", signal: ctl.signal, credentials: "omit" });
+    const data = await resp.json();
+    if (resp.ok) return { ok: true, status: resp.status, data, fields: {}, message: "" };
+  } catch {
+    /* unreachable, refused or too slow: the main port */
+  } finally {
+    clearTimeout(timer);
+  }
+  return null;
+}
+
 export const api = {
+  loop: () => request("GET", "/api/loop"),
+  restartLoop: () => request("POST", "/api/loop/restart"),
+  /** E-stop: the e-stop port first, else (or if that fails) POST /api/estop. */
+  estop: async () => (await estopDirect()) ?? request("POST", "/api/estop"),
   status: () => request("GET", "/api/status"),
   controller: () => request("GET", "/api/controller"),
   putController: (c, confirm = false) => request("PUT", `/api/controller${confirmQuery(confirm)}`, c),
@@ -130,6 +175,6 @@ export const api = {
   load: () => request("GET", "/api/load"),
   postLoad: (m) => request("POST", "/api/load", { mass_kg: m }),
   samples: (n) => request("GET", `/api/samples?last=${n}`),
-  run: (action) => request("POST", `/api/${action}`),
+  run: (action) => (action === "estop" ? api.estop() : request("POST", `/api/${action}`)),
   openapi: () => request("GET", "/openapi.json"),
 };

@@ -2,7 +2,7 @@
 // controls. Ingest (stream.js) and drawing (charts.js) meet only here, through the ring and a
 // dirty flag: a WebSocket message never draws, a frame never parses.
 
-import { AuthError, api, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
+import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
@@ -422,6 +422,7 @@ function showStatus(st) {
   // The loop runs in its own process; /api/status (503) and the stream say when it is down.
   const loopDown = !!st.loop && typeof st.loop === "object" && st.loop.alive === false;
   rs.title = loopDown ? `control loop down: ${st.loop.reason || "?"} (POST /api/loop/restart)` : "";
+  $("btn-loop-restart").hidden = !loopDown;
   if (loopDown) {
     rs.className = "pill run-safe";
     rs.textContent = "LOOP DOWN";
@@ -524,6 +525,33 @@ async function refreshSettings() {
 
 $("btn-estop").addEventListener("click", () => controls.run("estop"));
 
+/** Where the loop runs; its e-stop port (used by E-STOP when there is one). */
+async function refreshLoop() {
+  const r = await api.loop();
+  if (r.ok && r.data) setEstopPort(r.data.estop_port ? r.data.estop_port.port : null);
+}
+
+$("btn-loop-restart").addEventListener("click", async () => {
+  const ok = window.confirm(
+    "Start a new control loop process? It starts in the safe state (valves at P0); only Start drives the valves again.",
+  );
+  if (!ok) return;
+  const btn = $("btn-loop-restart");
+  btn.disabled = true;
+  try {
+    const r = await api.restartLoop();
+    const msg = $("run-msg");
+    msg.textContent = r.ok ? "loop restarted (safe state)" : `restart: ${r.message}`;
+    msg.classList.toggle("bad", !r.ok);
+    await refreshLoop();
+  } catch (err) {
+    if (err instanceof AuthError) askToken();
+  } finally {
+    btn.disabled = false;
+    pollStatus();
+  }
+});
+
 const runs = initRuns({ state, charts, pause, onAuth: () => askToken() });
 
 // ---------------------------------------------------------------- start
@@ -534,6 +562,7 @@ async function start() {
     // One status call up front: it shows the header at once and finds out about a token.
     const r = await api.status();
     if (r.ok) showStatus(r.data);
+    await refreshLoop();
   } catch (err) {
     if (err instanceof AuthError) {
       askToken();
