@@ -5,6 +5,10 @@ end event in the database carries the loop process's wall time when it entered t
 minus the kill's time, that is the detection. Also: the ticks between the last one stored and
 the end (none may be missing), and when the loop process was gone.
 
+``web-hang``: the web process is stopped with SIGSTOP for 2 s and continued; the run's end event
+gives when the loop went to the safe state: minus the stop's time, that is the detection
+(``PAM_WEB_TIMEOUT_S``, 1 s, plus at most a tick); the state after SIGCONT and the ticks stored.
+
 ``loop``: the loop process is killed with SIGKILL; this script polls ``/api/status`` every
 millisecond and reads the WebSocket stream: the time to the first 503, and to the ``loop`` down
 event. Then ``POST /api/loop/restart``: its duration, and the state the new loop is in.
@@ -79,6 +83,42 @@ def web_kill() -> dict[str, Any]:
         srv.stop()
 
 
+def web_hang() -> dict[str, Any]:
+    srv = Server({"PAM_LOOP_PROCESS": "1", "PAM_RECORD": "true"}, ["--plant", "twin"])
+    db = Path(srv.tmp.name) / "runs.db"
+    try:
+        httpx.post(srv.base + "/api/start", timeout=30)
+        time.sleep(1.5)
+        t_stop = time.time()
+        os.kill(srv.proc.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        os.kill(srv.proc.pid, signal.SIGCONT)
+        st = httpx.get(srv.base + "/api/status", timeout=30).json()
+        httpx.post(srv.base + "/api/stop", timeout=30)  # flushes the recorder
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        try:
+            rid, ended, k_first, k_last = con.execute(
+                "SELECT id, ended, k_first, k_last FROM runs"
+            ).fetchone()
+            payload = con.execute(
+                "SELECT payload FROM events WHERE run_id=? AND kind='run' ORDER BY seq DESC",
+                (rid,),
+            ).fetchone()[0]
+            n = con.execute("SELECT count(*) FROM samples WHERE run_id=?", (rid,)).fetchone()[0]
+        finally:
+            con.close()
+        end = json.loads(payload)
+        return {
+            "detect_ms": (end["wall_time"] - t_stop) * 1e3,
+            "ended": ended,
+            "reason": end.get("reason"),
+            "state_after": st.get("state"),
+            "missing": (k_last - k_first + 1) - n,
+        }
+    finally:
+        srv.stop()
+
+
 def loop_kill() -> dict[str, Any]:
     srv = Server({"PAM_LOOP_PROCESS": "1", "PAM_RECORD": "true"}, ["--plant", "twin"])
     try:
@@ -137,6 +177,9 @@ def main() -> int:
     webs = [web_kill() for _ in range(args.repeat)]
     for w in webs:
         print("kill -9 web:", json.dumps(w), flush=True)
+    hangs = [web_hang() for _ in range(args.repeat)]
+    for h in hangs:
+        print("SIGSTOP web:", json.dumps(h), flush=True)
     loops = [loop_kill() for _ in range(args.repeat)]
     for lp in loops:
         print("kill -9 loop:", json.dumps(lp), flush=True)
@@ -148,6 +191,8 @@ def main() -> int:
     print(f"web killed -> the loop's safe state (ms): {med(webs, 'detect_ms')}")
     print(f"web killed -> the loop process gone (ms): {med(webs, 'gone_ms')}")
     print(f"ticks missing from the stored runs: {sum(w['missing'] for w in webs)}")
+    print(f"web stopped -> the loop's safe state (ms): {med(hangs, 'detect_ms')}")
+    print(f"ticks missing from those runs: {sum(h['missing'] for h in hangs)}")
     print(f"loop killed -> /api/status 503 (ms): {med(loops, 'status_503_ms')}")
     print(f"loop killed -> the stream's loop event (ms): {med(loops, 'event_ms')}")
     print(f"restart (s): {med(loops, 'restart_s')}; state after: {loops[0]['state_after']}")

@@ -17,10 +17,13 @@ against it for ``--duration`` seconds:
 
 During every attack, in the same window: a bare Python loop sleeping to 5 ms deadlines in a
 separate process (the machine's own baseline), and a monitor process that reads the WebSocket
-stream (ticks lost: missing k or gap messages) and, halfway, POSTs ``/api/estop`` (its reply
-time; when the loop applied it: the e-stop event's time stamp minus the send time, in ms and
-ticks; with the loop process also the loop's own count, applied k minus the k when the request
-reached it).
+stream (ticks lost: missing k or gap messages) and, halfway, presses e-stop the way the
+dashboard does: ``POST /api/estop`` on the e-stop port when the server has one (the loop
+process), else on the main port (its reply time; when the loop applied it: the e-stop event's
+time stamp minus the send time, in ms and ticks; with the loop process also the loop's own
+count, applied k minus the k when the request reached it). With an e-stop port it also presses
+the main port's ``POST /api/estop`` 0.5 s later, on a kept-alive connection (its reply time:
+what the e-stop costs without the port).
 
 Loop figures: ticks/s from ``/metrics`` over the attack; lateness p99 from ``/api/status``,
 whose window is set to a quarter of the attack (so it lies inside it; ``*`` marks a row where it
@@ -91,7 +94,7 @@ def sleeper_main(duration: float) -> None:
     )
 
 
-async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any]:
+async def _monitor(base: str, duration: float, estop_at: float, port: int) -> dict[str, Any]:
     import websockets
 
     ws_url = base.replace("http://", "ws://") + "/ws"
@@ -100,7 +103,10 @@ async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any
     estop: dict[str, Any] = {}
 
     async def press() -> None:
-        async with httpx.AsyncClient(base_url=base, timeout=30) as c:
+        async with (
+            httpx.AsyncClient(base_url=base, timeout=30) as c,
+            httpx.AsyncClient(timeout=30) as d,  # made first: a client loads a TLS context
+        ):
             # A connection made and kept alive first (as the dashboard's is): the press itself
             # is then one request on it, not a TLS-context load and a TCP handshake.
             await asyncio.sleep(max(0.0, estop_at - 1.0))
@@ -108,12 +114,20 @@ async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any
             await asyncio.sleep(max(0.0, estop_at - (time.monotonic() - t_start)))
             t_send = time.time()
             t0 = time.perf_counter()
-            r = await c.post("/api/estop")
+            if port:  # a new TCP connection (the port closes each), as a browser's fetch
+                r = await d.post(f"http://127.0.0.1:{port}/api/estop")
+            else:
+                r = await c.post("/api/estop")
             estop["reply_ms"] = (time.perf_counter() - t0) * 1e3
             estop["sent_at"] = t_send
             estop["status"] = r.status_code
             with contextlib.suppress(ValueError):
                 estop["k"] = r.json().get("k")
+            if port:
+                await asyncio.sleep(0.5)
+                t0 = time.perf_counter()
+                r = await c.post("/api/estop")
+                estop["main_reply_ms"] = (time.perf_counter() - t0) * 1e3
 
     t_start = time.monotonic()
     async with websockets.connect(ws_url, max_size=2**24, open_timeout=30) as ws:
@@ -137,7 +151,12 @@ async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any
                 out["gaps"] += 1
                 out["gap_ticks"] += int(m.get("dropped", 0))
                 last_k = m["to_k"]
-            elif t == "event" and m.get("kind") == "alarm" and m.get("source") == "estop":
+            elif (
+                t == "event"
+                and m.get("kind") == "alarm"
+                and m.get("source") == "estop"
+                and "event_k" not in estop
+            ):
                 estop["event_k"] = m["k"]
                 estop["event_wall"] = m["wall_time"]
         with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -146,9 +165,9 @@ async def _monitor(base: str, duration: float, estop_at: float) -> dict[str, Any
     return out
 
 
-def monitor_main(base: str, duration: float, estop_at: float) -> None:
+def monitor_main(base: str, duration: float, estop_at: float, port: int) -> None:
     """A WebSocket reader in its own process; it presses e-stop at ``estop_at`` s."""
-    print(json.dumps(asyncio.run(_monitor(base, duration, estop_at))))
+    print(json.dumps(asyncio.run(_monitor(base, duration, estop_at, port))))
 
 
 def _spawn(*args: str) -> subprocess.Popen[str]:
@@ -339,9 +358,10 @@ def run_attack(srv: Server, name: str, duration: float) -> dict[str, Any]:
     m0 = _metrics(base)
     t0 = time.monotonic()
     sleeper = _spawn("--role", "sleeper", "--duration", str(duration))
+    listener = httpx.get(base + "/api/loop", timeout=30).json().get("estop_port") or {}
     monitor = _spawn(
         "--role", "monitor", "--base", base, "--duration", str(duration), "--estop-at",
-        str(duration / 2),
+        str(duration / 2), "--estop-port", str(listener.get("port") or 0),
     )  # fmt: skip
     end = time.monotonic() + duration
     requests = asyncio.run(ATTACKS[name](base, end))
@@ -379,6 +399,8 @@ def run_attack(srv: Server, name: str, duration: float) -> dict[str, Any]:
         "estop_in_loop_ticks": in_loop,
         "estop_reply_ms": es.get("reply_ms"),
         "estop_status": es.get("status"),
+        "estop_via": "port" if listener.get("port") else "main",
+        "main_reply_ms": es.get("main_reply_ms"),
     }
 
 
@@ -396,14 +418,14 @@ def _row(mode: str, r: dict[str, Any]) -> str:
         f"| {mode} | {r['attack']} | {_fmt(r['ticks_per_s'])} | {_fmt(r['p99_ms'], 2)}{star} | "
         f"{_fmt(r['sleeper_p99_ms'], 2)} | {r['lost']} | "
         f"{_fmt(applied)} ms ({_fmt(ticks)}) | {_fmt(r['estop_in_loop_ticks'])} | "
-        f"{_fmt(r['estop_reply_ms'])} ms |"
+        f"{_fmt(r['estop_reply_ms'])} ms ({r['estop_via']}) | {_fmt(r['main_reply_ms'])} ms |"
     )
 
 
 HEADER = (
     "| mode | attack | loop ticks/s | loop lateness p99 ms | sleeper p99 ms | ticks lost at "
     "a client | e-stop applied after send (ticks) | in-loop ticks (k applied - k arrived) | "
-    "e-stop reply |\n|---|---|---|---|---|---|---|---|---|"
+    "e-stop reply (path) | main port's reply |\n|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -421,6 +443,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="s per attack")
     ap.add_argument("--base", default="")
     ap.add_argument("--estop-at", type=float, default=5.0)
+    ap.add_argument("--estop-port", type=int, default=0, help="(monitor) the e-stop port")
     ap.add_argument("--only", default="", help="comma-separated attacks")
     ap.add_argument(
         "--modes",
@@ -435,7 +458,7 @@ def main() -> int:
         sleeper_main(args.duration)
         return 0
     if args.role == "monitor":
-        monitor_main(args.base, args.duration, args.estop_at)
+        monitor_main(args.base, args.duration, args.estop_at, args.estop_port)
         return 0
     _raise_nofile(4096)  # 1,100 idle sockets + 700 WebSockets, here and in the servers
     names = [n for n in (args.only.split(",") if args.only else ATTACKS) if n]

@@ -817,9 +817,14 @@ class RemoteLoopService:
                 if int(hdr[H_ESTOP_DONE]) >= n:
                     k = int(hdr[H_ESTOP_DONE_K])
                     return {"k": k, "state": "safe", "changed": True, "run_id": None}
-            if time.monotonic() > deadline:
+                beat = int(hdr[H_BEAT_NS])
+            now = time.monotonic()
+            if now > deadline:
                 raise TimeoutError(f"the loop did not apply the e-stop within {timeout_s:g} s")
-            time.sleep(0.0005)
+            # Asleep until just after the next boundary (the last one + a period): every wake-up
+            # has to win the interpreter lock back, so as few as possible.
+            wait_ns = beat + self.period_ns + 200_000 - time.monotonic_ns()
+            time.sleep(min(max(wait_ns, 200_000), 2 * self.period_ns) / 1e9)
 
     async def set_controller(self, config: Any, **kw: Any) -> Applied:
         """Switch the controller settings (``preset``, ``confirm_paper`` as in-process)."""

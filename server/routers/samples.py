@@ -42,10 +42,14 @@ def encode_samples(samples: list[Sample], events: list[dict[str, Any]]) -> bytes
     bytes
         UTF-8 JSON.
     """
-    body: dict[str, Any] = {"n": len(samples)}
-    body.update(samples_columns(samples))
-    body["events"] = events
-    return orjson.dumps(body)
+    # Column by column: one orjson call holds the interpreter lock for its whole run (a 2 MB
+    # body at once: several ms), so the pieces let the web process's other threads (the e-stop
+    # port's among them) in between. The bytes are those of one orjson.dumps of the dict.
+    parts = [b'{"n":', orjson.dumps(len(samples))]
+    for name, col in samples_columns(samples).items():
+        parts += [b",", orjson.dumps(name), b":", orjson.dumps(col)]
+    parts += [b',"events":', orjson.dumps(events), b"}"]
+    return b"".join(parts)
 
 
 def _pieces(data: bytes) -> Iterator[bytes]:
