@@ -5,7 +5,9 @@ one row per tick in the trace columns -- in an SQLite file. This module reads it
 offline side: :func:`load_run_trace` gives a :class:`~pam_control.simulate.Trace` (so
 ``pam-control identify --run ID`` fits a recorded run exactly like a trace CSV), and
 :func:`iter_csv_chunks` streams a run as trace CSV text, chunk by chunk, never holding the run in
-memory. Nothing here writes: connections are opened with SQLite's ``mode=ro``.
+memory. Nothing here writes: connections are opened with SQLite's ``mode=ro``, and refuse a file
+whose schema version is not this code's (the schema, its version and its migrations are in
+:mod:`pam_control.runschema`).
 
 It also owns where the database lives by default (:func:`default_db_path`), so the server and the
 command line agree on it.
@@ -25,6 +27,7 @@ import numpy as np
 
 from .loop import TRACE_COLUMNS
 from .metrics import command_metrics
+from .runschema import SAMPLE_SELECT_SQL, check_readable
 from .simulate import Trace
 from .valves import U_MAX_V
 
@@ -55,7 +58,7 @@ DB_ENV = "PAM_DB"
 #: Rows fetched per round trip when streaming a run (bounded memory: ~13 floats per row).
 _CHUNK_ROWS = 5000
 
-_SAMPLE_SELECT = "SELECT " + ",".join(TRACE_COLUMNS) + " FROM samples WHERE run_id=? ORDER BY k"
+_SAMPLE_SELECT = SAMPLE_SELECT_SQL
 
 
 class RunNotFoundError(LookupError, ValueError):
@@ -102,6 +105,9 @@ def connect_ro(db_path: str | os.PathLike[str] | None) -> sqlite3.Connection:
     ------
     FileNotFoundError
         If there is no database at the path (a read never creates one).
+    pam_control.runschema.SchemaVersionError
+        The file's schema version is not the one this code reads
+        (:func:`.runschema.check_readable`).
     """
     path = resolve_db_path(db_path)
     if not path.is_file():
@@ -111,6 +117,11 @@ def connect_ro(db_path: str | os.PathLike[str] | None) -> sqlite3.Connection:
     # server has it open).
     con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, check_same_thread=False)
     con.execute("PRAGMA busy_timeout=5000")
+    try:
+        check_readable(con, path)
+    except BaseException:
+        con.close()
+        raise
     return con
 
 

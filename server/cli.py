@@ -115,6 +115,9 @@ def _serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from pam_control.rundata import resolve_db_path
+    from pam_control.runschema import check_writable
+
     from .app import PaperStartError, check_initial_controller, create_app
     from .plants import PlantError, make_live_plant
     from .remote import loop_process_enabled
@@ -128,6 +131,10 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if settings.port == 0:
         raise ArgError("--port must be in 1..65535 (0 would hide the URL)")
+    if settings.record:
+        # A database from a newer pam-control is refused here, in one line, not by a traceback
+        # from the lifespan (the run store refuses it too, and never overwrites it).
+        check_writable(resolve_db_path(None if settings.db is None else str(settings.db)))
     try:
         plant = make_live_plant(settings)
     except PlantError as exc:

@@ -57,6 +57,7 @@ from multiprocessing.connection import Connection
 from typing import Any, ClassVar
 
 from pam_control.loop import SafeState
+from pam_control.runschema import SchemaError
 
 from .loop_service import CommandError, LoopService, OpenLoopHandle
 from .loop_wire import LoopCall, decode, encode, encode_error
@@ -448,7 +449,10 @@ class LoopChild:
 
             svc.on_orphan = _orphaned
         except Exception as exc:
-            log.exception("the loop process could not start")
+            if isinstance(exc, SchemaError):  # a known refusal: its message says it all
+                log.error("the loop process could not start: %s", exc)
+            else:
+                log.exception("the loop process could not start")
             self.out.send({"type": "failed", "error": f"{type(exc).__name__}: {exc}"})
             self.out.close()
             return 1

@@ -38,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from pam_control import rundata
 from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel, continuous
+from pam_control.runschema import SchemaError
 
 from .errors import FieldError
 from .loop_wire import LoopCall
@@ -170,6 +171,8 @@ def _open(ctx: RunsContext) -> sqlite3.Connection:
         return rundata.connect_ro(ctx.db_path)
     except FileNotFoundError:
         raise HTTPException(404, f"no run database at {ctx.db_path}") from None
+    except SchemaError as exc:  # e.g. written by a newer pam-control: say so, touch nothing
+        raise HTTPException(503, str(exc)) from None
 
 
 def _run_view(ctx: RunsContext, r: dict[str, Any], full: bool = False) -> dict[str, Any]:
@@ -213,7 +216,9 @@ def list_runs(
     """Recorded runs, newest first, with whole-run RMSE and max |e| (deg)."""
     try:
         con = _open(ctx)
-    except HTTPException:
+    except HTTPException as exc:
+        if exc.status_code != 404:
+            raise
         return {"total": 0, "limit": limit, "offset": offset, "runs": [], "db": str(ctx.db_path)}
     try:
         total = rundata.count_runs(con)
@@ -271,6 +276,8 @@ def get_run_csv(ctx: Ctx, run_id: RunId) -> StreamingResponse:
         raise HTTPException(404, f"no run database at {ctx.db_path}") from None
     except rundata.RunNotFoundError:
         raise HTTPException(404, f"run {run_id} not found") from None
+    except SchemaError as exc:
+        raise HTTPException(503, str(exc)) from None
     return StreamingResponse(
         chunks,
         media_type="text/csv; charset=utf-8",

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from pam_control.loop import TRACE_COLUMNS
+from pam_control.runschema import INSERT_SAMPLE_SQL, SCHEMA_VERSION, ensure_schema
 
 __all__ = [
     "ENDINGS",
@@ -56,65 +57,8 @@ log = logging.getLogger("pam_control.server.storage")
 #: How a run can end.
 ENDINGS: tuple[str, ...] = ("stopped", "estop", "trip", "shutdown", "interrupted")
 
-SCHEMA_VERSION = 1
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (
-    key   TEXT PRIMARY KEY,
-    value TEXT NOT NULL
-);
-CREATE TABLE IF NOT EXISTS runs (
-    id                INTEGER PRIMARY KEY AUTOINCREMENT,
-    kind              TEXT NOT NULL DEFAULT 'control',   -- 'control' | 'identify'
-    started_at        TEXT NOT NULL,                     -- ISO 8601, UTC
-    started_unix      REAL NOT NULL,                     -- s since the epoch (retention by age)
-    stopped_at        TEXT,
-    updated_at        TEXT,                              -- last commit of this run's data
-    ended             TEXT,                              -- NULL while recording; see ENDINGS
-    incomplete        INTEGER NOT NULL DEFAULT 0,
-    incomplete_reason TEXT,
-    plant             TEXT,
-    controller_type   TEXT,
-    mode              TEXT,
-    gains             TEXT,                              -- JSON {k_sw, alpha, phi, ...}
-    reference         TEXT,                              -- JSON, the contract's form
-    Ts                REAL NOT NULL DEFAULT 0.005,
-    k_first           INTEGER,
-    k_last            INTEGER,
-    ticks             INTEGER NOT NULL DEFAULT 0,
-    samples_dropped   INTEGER NOT NULL DEFAULT 0,
-    sum_n             INTEGER NOT NULL DEFAULT 0,        -- finite e samples
-    sum_e2            REAL NOT NULL DEFAULT 0.0,         -- sum of e^2 (deg^2)
-    max_abs_e_deg     REAL,
-    settings          TEXT,                              -- JSON: everything in force at start
-    summary           TEXT                               -- JSON: results (e.g. an ARX fit)
-);
-CREATE TABLE IF NOT EXISTS events (
-    seq     INTEGER PRIMARY KEY,
-    run_id  INTEGER NOT NULL REFERENCES runs(id) ON DELETE CASCADE,
-    k       INTEGER,
-    kind    TEXT NOT NULL,
-    payload TEXT
-);
-CREATE INDEX IF NOT EXISTS events_by_run ON events(run_id, seq);
-CREATE TABLE IF NOT EXISTS samples (
-    run_id  INTEGER NOT NULL,
-    k       INTEGER NOT NULL,
-    -- Untyped on purpose: with REAL affinity SQLite stores integral floats as integers and
-    -- -0.0 comes back as 0.0; untyped columns keep every IEEE double bit for bit.
-    -- (NaN is stored as NULL, as SQLite always does, and read back as NaN.)
-    t, ref, theta, e, s, p_hat, u_raw, u, u1, u2, load_kg, p_true,
-    PRIMARY KEY (run_id, k)
-) WITHOUT ROWID;
-"""
-
-_INSERT_SAMPLE = (
-    "INSERT OR REPLACE INTO samples (run_id,"
-    + ",".join(TRACE_COLUMNS)
-    + ") VALUES (?"
-    + ",?" * len(TRACE_COLUMNS)
-    + ")"
-)
+# The schema (its DDL, version and migrations) lives next to its reader: pam_control.runschema.
+_INSERT_SAMPLE = INSERT_SAMPLE_SQL
 
 _E_INDEX = TRACE_COLUMNS.index("e")
 
@@ -264,6 +208,13 @@ class RunStore:
         -------
         RunStore
             ``self``, so ``store = RunStore(p).open()`` reads well.
+
+        Raises
+        ------
+        pam_control.runschema.SchemaVersionError
+            The file has a newer schema version than this code's (it is left untouched).
+        pam_control.runschema.SchemaError
+            Not a run database, or a migration failed (rolled back).
         """
         if self._thread is not None:
             return self
@@ -273,17 +224,23 @@ class RunStore:
             # auto_vacuum must be chosen before the first table exists; it lets retention give
             # the space of deleted runs back to the file system.
             con.execute("PRAGMA auto_vacuum=INCREMENTAL")
-            mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            if str(mode).lower() != "wal":
-                raise sqlite3.OperationalError(f"cannot use WAL on {self.path} (got {mode})")
             con.execute("PRAGMA synchronous=NORMAL")
             con.execute("PRAGMA foreign_keys=ON")
             con.execute("PRAGMA busy_timeout=5000")
-            con.executescript(_SCHEMA)
-            con.execute(
-                "INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
-                (str(SCHEMA_VERSION),),
-            )
+            # Reads schema_version first: creates a new file, migrates an older one (after a
+            # backup), refuses a newer one (SchemaVersionError) before anything is written to it.
+            opened = ensure_schema(con, self.path)
+            mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise sqlite3.OperationalError(f"cannot use WAL on {self.path} (got {mode})")
+            if opened.found is not None and opened.found != opened.version:
+                log.warning(
+                    "run database %s migrated from schema version %d to %d (backup: %s)",
+                    self.path,
+                    opened.found,
+                    opened.version,
+                    opened.backup,
+                )
             self.interrupted_on_open = self._mark_interrupted(con)
             self._apply_retention(con)
         except BaseException:
