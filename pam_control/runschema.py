@@ -8,7 +8,8 @@ reader's ``SELECT`` are generated from that one list.
 Every database records the version of its schema in ``meta.schema_version``. Opening one for
 writing (:func:`ensure_schema`) reads it first:
 
-- no tables yet: the schema of :data:`SCHEMA_VERSION` is created, in one transaction;
+- no tables yet: the schema of :data:`SCHEMA_VERSION` is created, in one transaction, with
+  ``auto_vacuum=INCREMENTAL``;
 - :data:`SCHEMA_VERSION`: the database opens as it is;
 - older: the file is copied to a backup next to it, then :data:`MIGRATIONS` take it, step by step
   (version N to N + 1), to :data:`SCHEMA_VERSION` in one transaction, the version row updated in
@@ -383,6 +384,11 @@ def ensure_schema(
     copy = None
     if found is not None and found < target and backup and str(path) != ":memory:":
         copy = _backup(con, Path(path), found)
+    if found is None:
+        # Chosen before the first table exists (it cannot change later without a VACUUM): lets
+        # the writer give the space of deleted runs back to the file system. Set on an existing
+        # file it would rewrite the header, so only here.
+        con.execute("PRAGMA auto_vacuum=INCREMENTAL")
     con.execute("BEGIN IMMEDIATE")
     step: Migration | None = None
     try:

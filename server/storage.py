@@ -221,13 +221,11 @@ class RunStore:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         con = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
         try:
-            # auto_vacuum must be chosen before the first table exists; it lets retention give
-            # the space of deleted runs back to the file system.
-            con.execute("PRAGMA auto_vacuum=INCREMENTAL")
             con.execute("PRAGMA synchronous=NORMAL")
             con.execute("PRAGMA foreign_keys=ON")
             con.execute("PRAGMA busy_timeout=5000")
-            # Reads schema_version first: creates a new file, migrates an older one (after a
+            # Reads schema_version first: creates a new file (auto_vacuum=INCREMENTAL, so
+            # retention gives the space of deleted runs back), migrates an older one (after a
             # backup), refuses a newer one (SchemaVersionError) before anything is written to it.
             opened = ensure_schema(con, self.path)
             mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
