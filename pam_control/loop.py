@@ -47,23 +47,6 @@ __all__ = [
     "tick",
 ]
 
-#: The trace CSV columns, in order (the public contract).
-TRACE_COLUMNS: tuple[str, ...] = (
-    "k",
-    "t",
-    "ref",
-    "theta",
-    "e",
-    "s",
-    "p_hat",
-    "u_raw",
-    "u",
-    "u1",
-    "u2",
-    "load_kg",
-    "p_true",
-)
-
 SafeMode = Literal["hold", "ramp", "vent"]
 #: The safe-state modes.
 SAFE_MODES: tuple[str, ...] = ("hold", "ramp", "vent")
@@ -95,6 +78,12 @@ class Sample(NamedTuple):
     u2: float
     load_kg: float
     p_true: float
+
+
+#: The trace columns, in order (the public contract): :class:`Sample`'s fields, the one list.
+#: The trace CSV, the run database's samples table (:mod:`.runschema`), the WebSocket's samples
+#: frames and its hello (which the dashboard takes them from) all follow it.
+TRACE_COLUMNS: tuple[str, ...] = Sample._fields
 
 
 class SafeState:

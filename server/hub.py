@@ -190,9 +190,11 @@ class Hub:
             status = hello_status if hello_status is not None else self.status()
         except LoopUnavailableError as exc:  # the loop process is down: say so, and why
             status = exc.body
-        q.push_other(
-            _dumps({"type": "hello", "server_time": time.time(), "status": jsonable(status)})
-        )
+        # columns: the samples frames' trace columns in order (TRACE_COLUMNS), so the page
+        # keeps no copy of the list.
+        hello = {"type": "hello", "server_time": time.time(), "status": jsonable(status)}
+        hello["columns"] = list(TRACE_COLUMNS)
+        q.push_other(_dumps(hello))
         self.clients.add(q)
         self.connects += 1
         return q

@@ -31,10 +31,10 @@ from typing import Any
 import pytest
 from conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer
 
+from pam_control.loop import TRACE_COLUMNS
+
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "artifacts"
-TRACE_COLUMNS = ["k", "t", "ref", "theta", "e", "s", "p_hat", "u_raw", "u", "u1", "u2"]
-TRACE_COLUMNS += ["load_kg", "p_true"]
 WAIT_MS = 15_000  # upper bound of a condition wait; a pass normally takes a fraction of it
 
 if not CHROMIUM.exists() and not os.environ.get("CI"):
@@ -680,6 +680,50 @@ def test_pause_freezes_the_view_while_recording_continues(dash: Page) -> None:
     assert page.locator("#view-state").inner_text() == "LIVE"
 
 
+def test_the_page_takes_the_trace_columns_from_the_hello(browser: Any, server: LiveServer) -> None:
+    # The page keeps no list of its own: a hello naming the columns in another order, with one
+    # more, gives a ring (and a CSV) in exactly that order. The WebSocket is relayed to the real
+    # server and only the hello is rewritten.
+    assert dash_columns(browser, server, None) == list(TRACE_COLUMNS)
+    shuffled = ["k", "t", "u2", "u1", *[c for c in TRACE_COLUMNS[2:] if c not in ("u1", "u2")]]
+    shuffled.append("x_extra")
+    assert dash_columns(browser, server, shuffled) == shuffled
+
+
+def dash_columns(browser: Any, server: LiveServer, columns: list[str] | None) -> list[str]:
+    """The ring's columns and the CSV header of a page whose hello says ``columns``."""
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+    try:
+        pg = ctx.new_page()
+        if columns is not None:
+
+            def relay(ws: Any) -> None:
+                srv = ws.connect_to_server()
+
+                def from_server(msg: str | bytes) -> None:
+                    m = json.loads(msg)
+                    if m.get("type") == "hello":
+                        m["columns"] = columns
+                        msg = json.dumps(m)
+                    ws.send(msg)
+
+                srv.on_message(from_server)
+
+            pg.route_web_socket("**/ws*", relay)
+        p = Page(pg, server.base_url)
+        p.open()
+        p.wait("() => __pam.ring.length > 50")
+        ring_cols = p.js("() => __pam.ring.columns")
+        with pg.expect_download() as info:
+            pg.get_by_role("button", name="Download CSV", exact=True).click()
+        header = Path(info.value.path()).read_text().splitlines()[0].split(",")
+        assert header == ring_cols
+        assert not p.problems, p.problems
+        return list(ring_cols)
+    finally:
+        ctx.close()
+
+
 def test_download_csv_has_the_trace_columns(dash: Page) -> None:
     page = dash.page
     dash.wait("() => __pam.ring.length > 1000")
@@ -687,7 +731,7 @@ def test_download_csv_has_the_trace_columns(dash: Page) -> None:
         page.get_by_role("button", name="Download CSV", exact=True).click()
     text = Path(info.value.path()).read_text()
     rows = list(csv.reader(io.StringIO(text)))
-    assert rows[0] == TRACE_COLUMNS
+    assert rows[0] == list(TRACE_COLUMNS)
     data = rows[1:]
     ks = [int(r[0]) for r in data]
     assert len(ks) > 900 and all(b - a == 1 for a, b in itertools.pairwise(ks))

@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from conftest import CHROMIUM, CHROMIUM_ARGS
 
+from pam_control.loop import TRACE_COLUMNS
+
 WEB = Path(__file__).resolve().parents[1] / "web"
 ORIGIN = "http://dashboard.test"
 
@@ -119,6 +121,31 @@ def test_ring_snapshot_is_a_copy_and_lower_bound_is_a_bisection(page: Any) -> No
     assert got["lb"] == [int(np.searchsorted(a, x, side="left")) for x in (-1, 0, 0.5, 0.7, 2, 3)]
 
 
+def test_ring_columns_are_set_from_a_list_and_a_new_list_empties_it(page: Any) -> None:
+    got = run(
+        page,
+        "ring.js",
+        """
+        const r = new m.SampleRing(4);
+        const before = [...r.columns];  // only its own axis before the hello
+        const changed = r.setColumns(arg);
+        const held = [...r.columns];
+        r.pushColumns({k: [1, 2], t: [0.005, 0.01], theta: [3, 4]}, 0, 2);
+        const same = r.setColumns([...arg]);
+        const kept = r.length;
+        const other = r.setColumns(["k", "t", "theta"]);
+        return {before, changed, held, same, kept, other, len: r.length,
+                noAxis: new m.SampleRing(2, ["v"]).columns};
+        """,
+        list(TRACE_COLUMNS),
+    )
+    assert got["before"] == ["k", "t"]
+    assert got["changed"] is True and got["held"] == list(TRACE_COLUMNS)
+    assert got["same"] is False and got["kept"] == 2  # the same list keeps the samples
+    assert got["other"] is True and got["len"] == 0
+    assert got["noAxis"] == ["k", "t", "v"]
+
+
 def test_error_metrics_match_numpy(page: Any) -> None:
     rng = np.random.default_rng(5)
     e = rng.normal(0.0, 2.0, 1000)
@@ -157,8 +184,9 @@ def test_csv_has_the_trace_columns_and_empty_cells_for_unknowns(page: Any) -> No
           u_raw: [3, -40, 0.1],
           u: [2, -2, 0.1], u1: [4, 0, 2.1], u2: [0, 4, 1.9], load_kg: [0, 0, 5],
           p_true: [NaN, NaN, NaN]};
-        return m.traceCsv(cols, 1, 3);
+        return m.traceCsv(cols, 1, 3, arg);
         """,
+        list(TRACE_COLUMNS),
     )
     lines = text.splitlines()
     assert lines[0] == "k,t,ref,theta,e,s,p_hat,u_raw,u,u1,u2,load_kg,p_true"

@@ -454,3 +454,29 @@ def test_a_reader_refuses_an_older_version_it_cannot_migrate(
     ):
         check_readable(con, db)
     con.close()
+
+
+# ------------------------------------------------------------------ the docs follow the one list
+DOCS = ["README.md", "docs/runs.md", "docs/server.md", "docs/dashboard.md"]
+_NAME = re.compile(r"[a-z_][a-z_0-9]*")
+
+
+@pytest.mark.parametrize("doc", DOCS)
+def test_the_docs_list_the_trace_columns_in_order(doc: str) -> None:
+    # Every place a doc writes the columns out (from "t, ref, theta" on) names them all, in
+    # order; a list ends at the first name that is not a trace column (e.g. sent_at).
+    text = (Path(__file__).resolve().parents[1] / doc).read_text()
+    starts = [m.start() for m in re.finditer(r"\bt[\"',\s`]+ref[\"',\s`]+theta\b", text)]
+    assert starts, f"{doc} no longer lists the trace columns: drop it from DOCS"
+    for at in starts:
+        names: list[str] = []
+        pos = at
+        while (m := _NAME.search(text, pos)) and re.fullmatch(r"[\"',\s`]*", text[pos : m.start()]):
+            if m[0] not in TRACE_COLUMNS:
+                break
+            names.append(m[0])
+            pos = m.end()
+        if len(names) < 8:  # a choice of columns (a default, an example): in order
+            assert names == [c for c in TRACE_COLUMNS if c in names], f"{doc}: {names}"
+        else:  # the list: all of it
+            assert names == list(TRACE_COLUMNS[1:]), f"{doc}: {names}"

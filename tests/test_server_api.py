@@ -447,6 +447,8 @@ def test_ws_hello_then_every_tick_in_order_and_events(app_client: AppClient) -> 
     with ac.client.websocket_connect("/ws") as ws:
         hello = ws.receive_json()
         assert hello["type"] == "hello" and hello["status"]["plant"] == "arx"
+        # The trace columns, in order: the page takes them from here (it keeps no copy).
+        assert hello["columns"] == list(TRACE_COLUMNS)
         ac.step(12)
         ac.client.post("/api/load", json={"mass_kg": 2.0})
         ac.step(8)
@@ -456,6 +458,7 @@ def test_ws_hello_then_every_tick_in_order_and_events(app_client: AppClient) -> 
             m = ws.receive_json()
             if m["type"] == "samples":
                 assert set(TRACE_COLUMNS) <= set(m) and isinstance(m["sent_at"], float)
+                assert [c for c in m if c in TRACE_COLUMNS] == hello["columns"]
                 assert m["k"][0] == m["k0"] and len(m["k"]) == m["n"]
                 got.extend(m["k"])
             elif m["type"] == "event":

@@ -433,7 +433,8 @@ export class ChartGroup {
   draw(cols, range) {
     for (const u of this.charts) {
       const data = [cols.t];
-      for (const s of u._spec.series) data.push(cols[s.col]);
+      // A column the ring does not hold (before the server's hello lists them) is unknown.
+      for (const s of u._spec.series) data.push(cols[s.col] || this._blank(cols.t.length));
       if (u._ovIdx) data.push(cols[u._spec.overlay.col] || this._blank(cols.t.length));
       u.batch(() => {
         u.setData(data);

@@ -1,18 +1,17 @@
 // Download the samples on screen as a trace CSV: the same columns, in the same order, as
 // `pam-control simulate --out` and /api/runs/{id}/samples.csv (docs/design.md section 5).
 
-import { TRACE_COLUMNS } from "./ring.js";
-
 /**
  * CSV text of rows i0..i1 of the given columns.
  * @param {Object<string, ArrayLike<number>>} cols
  * @param {number} i0
  * @param {number} i1 one past the last row
+ * @param {string[]} columns the trace columns in order (the server's hello: ring.columns)
  * @returns {string}
  */
-export function traceCsv(cols, i0, i1) {
-  const lines = [TRACE_COLUMNS.join(",")];
-  const arrays = TRACE_COLUMNS.map((c) => cols[c]);
+export function traceCsv(cols, i0, i1, columns) {
+  const lines = [columns.join(",")];
+  const arrays = columns.map((c) => cols[c]);
   for (let i = i0; i < i1; i++) {
     const row = new Array(arrays.length);
     for (let j = 0; j < arrays.length; j++) {

@@ -146,6 +146,7 @@ function addEvent(k, kind, text) {
 function restartSince(k) {
   since.restart(k);
   const v = ring.views();
+  if (!v.e) return; // before the hello: the ring holds no e yet
   const i0 = lowerBound(v.k, k);
   since.add(v.e, i0, v.e.length);
 }
@@ -203,7 +204,12 @@ async function backfill(helloK) {
 }
 
 const stream = new Stream(() => wsUrl("/ws"), {
-  hello: (status) => {
+  hello: (status, columns) => {
+    // The trace columns, in the server's order (pam_control.loop.TRACE_COLUMNS): the ring's.
+    if (Array.isArray(columns) && ring.setColumns(columns)) {
+      state.events = [];
+      since.restart(null);
+    }
     showStatus(status);
     backfill(status.k);
     refreshSettings();
@@ -353,7 +359,7 @@ $("sel-window").addEventListener("change", (e) => {
 });
 $("btn-csv").addEventListener("click", () => {
   const { cols, i0, i1 } = visibleSlice();
-  const text = traceCsv(cols, i0, i1);
+  const text = traceCsv(cols, i0, i1, ring.columns);
   const k0 = i1 > i0 ? cols.k[i0] : 0;
   const k1 = i1 > i0 ? cols.k[i1 - 1] : 0;
   download(text, `pam-trace-k${k0}-k${k1}.csv`);
@@ -524,7 +530,13 @@ async function refreshSettings() {
 
 $("btn-estop").addEventListener("click", () => controls.run("estop"));
 
-const runs = initRuns({ state, charts, pause, onAuth: () => askToken() });
+const runs = initRuns({
+  state,
+  charts,
+  pause,
+  onAuth: () => askToken(),
+  columns: () => ring.columns,
+});
 
 // ---------------------------------------------------------------- start
 async function start() {

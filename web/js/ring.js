@@ -4,22 +4,42 @@
 // i + capacity, so the newest n samples are always one contiguous stretch: views() hands uPlot
 // zero-copy subarrays and nothing is copied or shifted per frame.
 
-/** The trace CSV columns (docs/design.md section 5), in order. */
-export const TRACE_COLUMNS = [
-  "k", "t", "ref", "theta", "e", "s", "p_hat", "u_raw", "u", "u1", "u2", "load_kg", "p_true",
-];
+//
+// The ring keeps no list of the trace columns: the server's WebSocket hello carries them
+// (pam_control.loop.TRACE_COLUMNS, in order) and main.js hands them to setColumns().
+
+/** The columns the ring itself reads: tick index and time (s). Held until the hello says more. */
+export const AXIS_COLUMNS = ["k", "t"];
 
 export class SampleRing {
   /**
    * @param {number} capacity samples kept (60 s at 200 Hz = 12,000)
-   * @param {string[]} columns column names
+   * @param {string[]} columns column names (k and t are always held)
    */
-  constructor(capacity, columns = TRACE_COLUMNS) {
+  constructor(capacity, columns = AXIS_COLUMNS) {
     this.capacity = capacity;
-    this.columns = columns;
+    this.columns = [];
     this.cols = {};
-    for (const c of columns) this.cols[c] = new Float64Array(2 * capacity);
     this.total = 0; // samples ever pushed since the last clear
+    this.setColumns(columns);
+  }
+
+  /**
+   * Hold these columns, in this order (the trace columns of the server's hello). A list other
+   * than the one held empties the ring; the same list keeps every sample.
+   * @param {string[]} columns
+   * @returns {boolean} whether the list changed
+   */
+  setColumns(columns) {
+    const want = [...AXIS_COLUMNS.filter((c) => !columns.includes(c)), ...columns];
+    if (want.length === this.columns.length && want.every((c, i) => c === this.columns[i])) {
+      return false;
+    }
+    this.columns = want;
+    this.cols = {};
+    for (const c of want) this.cols[c] = new Float64Array(2 * this.capacity);
+    this.total = 0;
+    return true;
   }
 
   /** Number of samples held (at most the capacity). */

@@ -12,7 +12,7 @@
 
 import { AuthError, getToken, request } from "./api.js";
 import { boundsFromOpenApi, checkNumber } from "./bounds.js";
-import { TRACE_COLUMNS, lowerBound } from "./ring.js";
+import { lowerBound } from "./ring.js";
 
 /** Runs listed in the drawer (newest first). */
 export const LIST_LIMIT = 30;
@@ -180,6 +180,7 @@ function endedText(run) {
  *   charts: import("./charts.js").ChartGroup,
  *   pause: () => void,
  *   onAuth: () => void,
+ *   columns: () => string[],
  * }} ctx `state` is the dashboard's (live, frozen, ts, viewDirty)
  */
 export function initRuns(ctx) {
@@ -475,7 +476,7 @@ export function initRuns(ctx) {
   async function viewRun(id) {
     const run = rs.runs.find((x) => x.id === id) || { id };
     setMsg("runs-msg", `loading run ${id}…`);
-    const columns = TRACE_COLUMNS.filter((c) => c !== "k");
+    const columns = ctx.columns().filter((c) => c !== "k");
     let loaded;
     let detail;
     try {

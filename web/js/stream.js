@@ -9,7 +9,7 @@ export class Stream {
   /**
    * @param {() => string} url builds the URL at each (re)connect (the token may change)
    * @param {{
-   *   hello?: (status: object) => void,
+   *   hello?: (status: object, columns?: string[]) => void,
    *   samples?: (frame: object, recvMs: number) => void,
    *   event?: (ev: object) => void,
    *   gap?: (msg: object) => void,
@@ -85,7 +85,7 @@ export class Stream {
     this.messages += 1;
     switch (m && m.type) {
       case "hello":
-        if (this.on.hello) this.on.hello(m.status || {});
+        if (this.on.hello) this.on.hello(m.status || {}, m.columns);
         break;
       case "samples":
         if (this.on.samples) this.on.samples(m, recvMs);
