@@ -25,7 +25,9 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import TRACE_COLUMNS, WAIT_MS, Page, browser, call, get
+from test_browser import WAIT_MS, Page, browser, call, get
+
+from pam_control.loop import TRACE_COLUMNS
 
 __all__ = ["browser"]  # the fixture, imported for pytest
 
@@ -206,7 +208,7 @@ def test_download_link_returns_the_runs_trace_csv(
     text = Path(info.value.path()).read_text()
     rows = list(csv.reader(io.StringIO(text)))
     assert rows == run_csv(server, runs["a"])  # the server's export, byte for byte as parsed
-    assert rows[0] == TRACE_COLUMNS
+    assert rows[0] == list(TRACE_COLUMNS)
     run = get(server.base_url + f"/api/runs/{runs['a']}")
     ks = [int(r[0]) for r in rows[1:]]
     assert len(ks) == run["ticks"] and ks[0] == run["k_first"] and ks[-1] == run["k_last"]
@@ -421,7 +423,7 @@ def test_download_link_carries_the_token(browser: Any, tmp_path: Path) -> None:
         with dash.page.expect_download() as info:
             link.click()
         rows = list(csv.reader(io.StringIO(Path(info.value.path()).read_text())))
-        assert rows[0] == TRACE_COLUMNS and len(rows) >= 2
+        assert rows[0] == list(TRACE_COLUMNS) and len(rows) >= 2
         assert dash.problems == []
     finally:
         ctx.close()
