@@ -356,7 +356,7 @@ def guarded_tick(
     commands; None for the controller's last command.
     """
     u_last = controller.u if u_hold is None else u_hold
-    fault = getattr(plant, "fault", None)
+    fault = plant.fault
     if fault is not None:
         trip = Trip(str(fault), "fault", policy.enter("fault", u_last, k))
         return hold_tick(k, plant, reference, k_ref, trip.safe.command(k)), trip
@@ -369,7 +369,7 @@ def guarded_tick(
         reason = f"theta {y:.2f} deg beyond the limit {guard.theta_limit_deg:g} deg"
         return _trip_after_read(k, plant, reference, k_ref, y, policy, u_last, "theta_limit",
                                 reason)  # fmt: skip
-    fault = getattr(plant, "fault", None)
+    fault = plant.fault
     if fault is not None:
         return _trip_after_read(k, plant, reference, k_ref, y, policy, u_last, "fault",
                                 str(fault))  # fmt: skip

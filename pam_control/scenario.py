@@ -375,7 +375,8 @@ def run_offline(
     ctrl = make_controller(cfg)
     ref_now: Trajectory = exp.reference
     # The ramp starts where the joint is: the simulated plant's noise-free angle at rest.
-    theta0 = float(getattr(plant, "theta_true", 0.0))
+    theta0 = plant.theta_true
+    theta0 = theta0 if math.isfinite(theta0) else 0.0  # unknown (hardware): from 0 deg
     traj: Trajectory = (
         RampIn(exp.reference, theta0, exp.start_ramp_s) if exp.start_ramp_s > 0 else ref_now
     )

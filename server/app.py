@@ -17,7 +17,7 @@ import inspect
 import logging
 import os
 import sys
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from typing import Any
 
@@ -70,9 +70,9 @@ def _optional_modules() -> list[Any]:
     return mods
 
 
-async def _call_optional(obj: object, name: str) -> None:
-    fn: Callable[[], Any] | None = getattr(obj, name, None)
-    if not callable(fn):
+async def _call_optional(fn: Callable[[], Awaitable[None] | None] | None) -> None:
+    """Call a plant's ``start`` or ``close`` (None: no plant here), awaiting a coroutine's."""
+    if fn is None:
         return
     result = fn()
     if inspect.isawaitable(result):
@@ -115,7 +115,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         app.state.service = service
         app.state.hub = hub
         old_switch = sys.getswitchinterval()
-        await _call_optional(the_plant, "start")
+        await _call_optional(the_plant.start if the_plant is not None else None)
         try:
             async with contextlib.AsyncExitStack() as stack:
                 for mod in extras:
@@ -157,7 +157,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
             sys.setswitchinterval(old_switch)
             if not in_process:
                 await service.shutdown()  # idempotent; stops the loop process on a failed start
-            await _call_optional(the_plant, "close")
+            await _call_optional(the_plant.close if the_plant is not None else None)
 
     app = FastAPI(
         title="pam-control",

@@ -62,7 +62,7 @@ def check_initial_controller(settings: Settings, plant: Plant) -> tuple[ConfigBa
         ``settings.confirm_paper`` is false; the message names ``--confirm-paper``.
     """
     config, preset_name = initial_controller(settings)
-    simulated = bool(getattr(plant, "simulated", True))
+    simulated = bool(plant.simulated)
     if not simulated and getattr(config, "mode", None) == "paper" and not settings.confirm_paper:
         raise PaperStartError(
             paper_mode_message(plant.name, "--confirm-paper (PAM_CONFIRM_PAPER=true)")

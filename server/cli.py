@@ -135,21 +135,18 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         check_initial_controller(settings, plant)
     except PaperStartError as exc:
-        close = getattr(plant, "close", None)
-        if callable(close):
-            close()
+        plant.close()
         raise ArgError(f"refusing to start: {exc}") from None
     if loop_process_enabled(settings):
         # The loop process builds its own plant from the settings: this one only checked them.
-        close = getattr(plant, "close", None)
-        if callable(close) and not inspect.iscoroutinefunction(close):
-            close()
+        if not inspect.iscoroutinefunction(plant.close):
+            plant.close()
         app = create_app(settings)
     else:
         app = create_app(settings, plant=plant)
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
     url = f"http://{host}:{settings.port}/"
-    mode = "SIMULATED" if getattr(plant, "simulated", True) else "REAL RIG"
+    mode = "SIMULATED" if plant.simulated else "REAL RIG"
     print(f"pam-control: serving {url} (plant {plant.name}, {mode}); API docs at {url}docs")
     if settings.token:
         print(f"pam-control: open {url}?token={settings.token} in a browser")

@@ -57,6 +57,7 @@ from multiprocessing.connection import Connection
 from typing import Any, ClassVar
 
 from pam_control.loop import SafeState
+from pam_control.plants.base import Plant
 
 from .loop_service import CommandError, LoopService, OpenLoopHandle
 from .loop_wire import LoopCall, decode, encode, encode_error
@@ -394,7 +395,7 @@ class LoopChild:
         self._handles: dict[int, OpenLoopHandle] = {}
         self._next_handle = 0
         self._db_ids_sent: set[int] = set()
-        self._plant: Any = None
+        self._plant: Plant | None = None
 
     # -- life cycle ------------------------------------------------------------------------------
     async def run(self) -> int:
@@ -434,11 +435,9 @@ class LoopChild:
             if spec.k0 or spec.run_id0 or spec.restart_reason:
                 svc.continue_from(spec.k0, spec.run_id0, spec.restart_reason)
             self.svc = svc
-            start = getattr(plant, "start", None)
-            if callable(start):
-                res = start()
-                if asyncio.iscoroutine(res):
-                    await res
+            res = plant.start()
+            if asyncio.iscoroutine(res):
+                await res
             self.hub = Hub(svc, CHILD_PUMP_HZ, 1.0, 1.0)  # the outbox to the recorder
             if settings.record:
                 self.runs = await asyncio.to_thread(self._open_store, settings, svc)
@@ -530,10 +529,9 @@ class LoopChild:
         if self.runs is not None and self.runs.store is not None:
             await asyncio.to_thread(self.runs.store.close)
             log.debug("run store closed")
-        close = getattr(self._plant, "close", None)
-        if callable(close):
+        if self._plant is not None:
             try:
-                res = close()
+                res = self._plant.close()
                 if asyncio.iscoroutine(res):
                     await res
             except Exception:

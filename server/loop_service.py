@@ -352,9 +352,6 @@ class LoopService:
         self._safe = SafeState("vent", 0.0, 0, cause="reset")
         #: The mean of the applied commands over the hold window: what ``hold`` keeps.
         self._u_mean = CommandMean(self.safe_policy.hold_ticks)
-        arm = getattr(plant, "arm", None)
-        #: A rig link's watchdog switch (``UdpPlant.arm``), armed only while running.
-        self._arm: Callable[[bool], None] | None = arm if callable(arm) else None
         self._ramp: _StartRamp | None = None
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
@@ -624,7 +621,7 @@ class LoopService:
         """What a run starts with: plant, controller, model, reference, load."""
         return {
             "plant": self.plant.name,
-            "simulated": bool(getattr(self.plant, "simulated", True)),
+            "simulated": bool(self.plant.simulated),
             "controller": self.controller.config.to_dict(),
             "preset": self.preset,
             "model": self.controller.model.to_dict(self.model_source),
@@ -634,7 +631,7 @@ class LoopService:
 
     def needs_paper_confirm(self, config: ConfigBase) -> bool:
         """True when ``config`` is in the paper's mode and the plant is not simulated."""
-        simulated = bool(getattr(self.plant, "simulated", True))
+        simulated = bool(self.plant.simulated)
         return not simulated and getattr(config, "mode", None) == "paper"
 
     def safety(self) -> dict[str, Any]:
@@ -712,13 +709,11 @@ class LoopService:
         # A rig link's watchdog is armed only while running (so an idle server does not trip
         # itself on its own start-up stalls); arm it before the check, so a start on a link
         # already silent past the watchdog is refused.
-        arm = self._arm
-        if arm is not None:
-            arm(True)
-        fault = getattr(self.plant, "fault", None)
+        plant = self.plant
+        plant.arm(True)
+        fault = plant.fault
         if fault is not None:
-            if arm is not None:
-                arm(False)
+            plant.arm(False)
             raise CommandError(f"cannot start: plant fault: {fault}")
 
     def _do_start(self) -> dict[str, Any]:
@@ -789,7 +784,7 @@ class LoopService:
             self._safe = self.safe_policy.enter("loop_error", self.controller.u, self._k)
         self._end_run("trip", reason)
         self._state = "safe"
-        self._last_fault = getattr(self.plant, "fault", None)  # one alarm, not a second "fault"
+        self._last_fault = self.plant.fault  # one alarm, not a second "fault"
         self._raise_alarm("trip", reason)
 
     def _do_controller(
@@ -891,8 +886,7 @@ class LoopService:
             self._boundary()
         k = self._k
         plant = self.plant
-        if self._arm is not None:
-            self._arm(self._state == "running")
+        plant.arm(self._state == "running")
         if self._state == "running":
             drv = self._open
             ctrl = cast(Controller, drv) if drv is not None else self.controller
@@ -933,7 +927,7 @@ class LoopService:
                 self._state = "stopped"
                 return
         else:
-            fault = getattr(plant, "fault", None)
+            fault = plant.fault
             sample = hold_tick(k, plant, self.reference, self._k_ref, self._safe.command(k))
             self._push(sample)
             self._u_mean.push(sample.u)
@@ -982,14 +976,12 @@ class LoopService:
         clock = time.monotonic_ns
         tick = self._safe_tick
         # A plant on its own clock (the UDP rig) may ask to shift our deadlines to lock onto it.
-        nudge = getattr(self.plant, "phase_nudge_ns", None)
-        nudge = nudge if callable(nudge) else None
+        nudge = self.plant.phase_nudge_ns
         while not halt():
             w = sched.wait()
             tick()
             record(w.now_ns, w.lateness_ns, clock() - w.now_ns, w.skipped)
-            if nudge is not None:
-                sched.next_ns += nudge()
+            sched.next_ns += nudge()
 
     async def _async_main(self) -> None:
         sched = DeadlineScheduler(self.period_ns)
@@ -1058,8 +1050,8 @@ class LoopService:
             "safe_state": self._state == "safe",
             "holding": self._state != "running",
             "plant": plant.name,
-            "simulated": bool(getattr(plant, "simulated", True)),
-            "plant_fault": getattr(plant, "fault", None),
+            "simulated": bool(plant.simulated),
+            "plant_fault": plant.fault,
             "controller": self.controller.config.to_dict(),
             "preset": self.preset,
             "controller_signals": dict(spec(self.controller.config.kind).signals),
@@ -1082,12 +1074,12 @@ class LoopService:
             "safety": self.safety(),
             "uptime_s": time.time() - self._started_wall,
         }
-        stats_fn = getattr(plant, "link_stats", None)
-        if callable(stats_fn):
-            try:
-                out["link"] = dict(stats_fn())
-            except Exception as exc:  # a broken link_stats must not break /api/status
-                out["link"] = {"error": repr(exc)}
+        try:
+            link = plant.link_stats()
+            if link is not None:  # a plant without a link: no "link" key
+                out["link"] = dict(link)
+        except Exception as exc:  # a broken link_stats must not break /api/status
+            out["link"] = {"error": repr(exc)}
         return out
 
 

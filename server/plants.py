@@ -5,11 +5,14 @@ the :class:`pam_control.plants.base.Plant` interface. Simulated plants come from
 registry, :func:`pam_control.plants.registry.make_plant` (whose ``PLANTS`` lists their names);
 ``udp`` is the link to a real rig, :class:`server.udp_plant.UdpPlant`.
 
-A plant may also offer, and the server then uses:
+A plant also has the optional abilities :data:`pam_control.plants.base.ABILITIES`, with their
+defaults in :class:`pam_control.plants.base.PlantBase`; the server uses:
 
 - ``fault``: None or a reason string; checked by ``guarded_tick`` every tick (a trip);
-- ``link_stats()``: a dict of numbers, shown as ``"link"`` in ``/api/status`` and as gauges in
-  ``/metrics``;
+- ``arm(running)``: the watchdog switch, armed only while a run is in progress;
+- ``link_stats()``: None, or a dict of numbers, shown as ``"link"`` in ``/api/status`` and as
+  gauges in ``/metrics``;
+- ``phase_nudge_ns()``: added to the next tick deadline (0: the loop's own clock);
 - ``start()`` / ``close()`` (plain or ``async``): called by the app's lifespan before the first
   tick and after the last.
 """

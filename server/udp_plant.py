@@ -38,9 +38,8 @@ import socket
 import struct
 import sys
 import time
-from typing import Any
 
-from pam_control.plants.base import check_load
+from pam_control.plants.base import LinkStats, PlantBase, check_load
 from pam_control.rigproto import (
     CMD_HOLD,
     ECHO_AGE_NONE,
@@ -119,7 +118,7 @@ def parse_rig_address(rig: str) -> tuple[str, int]:
     return host, port
 
 
-class UdpPlant:
+class UdpPlant(PlantBase):
     """A rig speaking the rig protocol at ``HOST:PORT``.
 
     Parameters
@@ -142,6 +141,7 @@ class UdpPlant:
     Ts = 0.005
 
     def __init__(self, rig: str, watchdog_ticks: int = DEFAULT_WATCHDOG_TICKS, Ts: float = 0.005):
+        super().__init__()
         host, port = parse_rig_address(rig)
         if isinstance(watchdog_ticks, bool) or not isinstance(watchdog_ticks, int):
             raise ValueError(f"watchdog_ticks must be an integer >= 1 (got {watchdog_ticks!r})")
@@ -172,7 +172,6 @@ class UdpPlant:
         except OSError as exc:
             self._sock.close()
             raise ValueError(f"rig {rig!r}: cannot open a UDP socket to it: {exc}") from None
-        self._load_kg = 0.0
         self._closed = False
         self.phase_target_ms = PHASE_TARGET_MS
 
@@ -397,12 +396,12 @@ class UdpPlant:
         recent = [self._age_ms[(i - j) % _RTT_RING] for j in range(1, _PHASE_WINDOW + 1)]
         return phase_step_ns(recent, self.phase_target_ms, self.Ts * 1e3)
 
-    def link_stats(self) -> dict[str, Any]:
+    def link_stats(self) -> LinkStats:
         """Link counters and round-trip times, for ``/api/status`` (``link``) and ``/metrics``.
 
         Returns
         -------
-        dict
+        LinkStats
             Counters ``sent, received, lost, late, duplicate, out_of_order, stale, malformed,
             rx_errors, send_errors, stale_reads, outages, resyncs`` (cumulative); ``rtt_p50_ms``,
             ``rtt_p99_ms``, ``rtt_max_ms`` over the last 1024 round trips (None before any);

@@ -151,9 +151,10 @@ def test_estop_holds_the_last_command_and_only_start_resumes(app_client: AppClie
 class FaultyArx(ArxPlant):
     """The ARX plant with a settable ``fault`` and ``link_stats`` (like the UDP plant)."""
 
+    fault: str | None = None  # a plain attribute over PlantBase's read-only default
+
     def __init__(self) -> None:
         super().__init__()
-        self.fault: str | None = None
         self.nan_from: int | None = None
         self.reads = 0
 

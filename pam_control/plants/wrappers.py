@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Awaitable
 
-from .base import Plant
+from .base import LinkStats, Plant
 
 __all__ = ["InputGain"]
 
@@ -13,7 +14,7 @@ class InputGain:
     """A plant whose actuator gain is off by ``gain`` (the valve driver or the muscles' dF/dP).
 
     ``write(u)`` applies ``gain * u``, clipped to the valves' +/- 2 V; everything else is the
-    wrapped plant's.
+    wrapped plant's, the optional abilities (:data:`~pam_control.plants.base.ABILITIES`) too.
 
     Parameters
     ----------
@@ -62,3 +63,33 @@ class InputGain:
     def p_true(self) -> float:
         """The wrapped plant's true disturbance (deg)."""
         return self.plant.p_true
+
+    @property
+    def fault(self) -> str | None:
+        """The wrapped plant's fault."""
+        return self.plant.fault
+
+    @property
+    def theta_true(self) -> float:
+        """The wrapped plant's noise-free angle (deg)."""
+        return self.plant.theta_true
+
+    def arm(self, running: bool) -> str | None:
+        """Arm or disarm the wrapped plant's watchdog; its fault after."""
+        return self.plant.arm(running)
+
+    def phase_nudge_ns(self) -> int:
+        """The wrapped plant's deadline shift (ns)."""
+        return self.plant.phase_nudge_ns()
+
+    def link_stats(self) -> LinkStats | None:
+        """The wrapped plant's link figures."""
+        return self.plant.link_stats()
+
+    def start(self) -> Awaitable[None] | None:
+        """Start the wrapped plant."""
+        return self.plant.start()
+
+    def close(self) -> Awaitable[None] | None:
+        """Close the wrapped plant."""
+        return self.plant.close()

@@ -132,16 +132,14 @@ def render_metrics(hub: Hub) -> str:
         "Command health: 0 ok, 1 amber, 2 red.",
         HEALTH_LEVELS.index(str(health["level"])),
     )
-    link = getattr(svc.plant, "link_stats", None)
-    if callable(link):
-        try:
-            stats = dict(link())
-        except Exception:
-            stats = {}
-        for key, value in stats.items():
-            if isinstance(value, bool | int | float):
-                name = "pam_link_" + _NAME_BAD.sub("_", str(key))
-                metric(name, "gauge", f"Rig link: {key}.", value)
+    try:
+        stats = dict(svc.plant.link_stats() or {})
+    except Exception:
+        stats = {}
+    for key, value in stats.items():
+        if isinstance(value, bool | int | float):
+            name = "pam_link_" + _NAME_BAD.sub("_", str(key))
+            metric(name, "gauge", f"Rig link: {key}.", value)
     return "\n".join(lines) + "\n"
 
 
