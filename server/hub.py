@@ -23,6 +23,7 @@ from typing import Any, Protocol
 
 from pam_control.loop import TRACE_COLUMNS, Sample
 
+from .events import AnyEvent
 from .loop_service import LoopService
 from .loop_wire import LoopUnavailableError
 
@@ -176,7 +177,7 @@ class Hub:
         self.frame_period_s = 1.0 / frame_hz
         self.queue_samples = max(1, round(queue_s / service.Ts))
         self.history: deque[Sample] = deque(maxlen=max(1, round(history_s / service.Ts)))
-        self.events: deque[dict[str, Any]] = deque(maxlen=1000)
+        self.events: deque[AnyEvent] = deque(maxlen=1000)
         self.clients: set[ClientQueue] = set()
         self.frames = 0
         self.listener_errors = 0
@@ -274,8 +275,8 @@ class Hub:
         for c in self.clients:
             c.push_frame(n, k0, k1, text)
 
-    def _event(self, ev: dict[str, Any]) -> None:
-        ev = jsonable(ev)
+    def _event(self, event: AnyEvent) -> None:
+        ev: AnyEvent = jsonable(event)  # the same keys, non-finite floats as None
         self.events.append(ev)
         for lst in self.service.listeners:
             try:
@@ -296,6 +297,6 @@ class Hub:
         start = max(0, len(h) - n)
         return list(itertools.islice(h, start, None))
 
-    def events_since(self, k0: int) -> list[dict[str, Any]]:
+    def events_since(self, k0: int) -> list[AnyEvent]:
         """Events of the history with ``k >= k0``."""
         return [e for e in self.events if e.get("k", -1) >= k0]

@@ -56,9 +56,10 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, ClassVar
 
-from pam_control.loop import SafeState
+from pam_control.loop import SafeState, Sample
 from pam_control.plants.base import Plant
 
+from .events import AnyEvent
 from .loop_service import CommandError, LoopService, OpenLoopHandle
 from .loop_wire import LoopCall, decode, encode, encode_error
 from .shm import (
@@ -234,7 +235,7 @@ class ProcessLoopService(LoopService):
         """The last run id given (runs are numbered across restarts of the loop process)."""
         return self._run_id
 
-    def _push(self, item: Any) -> None:
+    def _push(self, item: Sample | AnyEvent) -> None:
         # Into the rings at once, on the thread that made it (the timing thread while ticking),
         # so the web side sees every tick the loop ran; and into the outbox, for the recorder.
         super()._push(item)

@@ -68,6 +68,22 @@ from pam_control.plants.base import Plant
 from pam_control.references import RampIn, Reference, Trajectory
 from pam_control.valves import U_MAX_V
 
+from .events import (
+    AlarmEvent,
+    AnyEvent,
+    ControllerEvent,
+    Event,
+    EventStamp,
+    LoadEvent,
+    ModelEvent,
+    OpenLoopEvent,
+    OtherEvent,
+    ReferenceEvent,
+    RunAction,
+    RunEvent,
+    RunSettings,
+    SafetyEvent,
+)
 from .timing import DeadlineScheduler, TimingSnapshot, TimingStats
 
 __all__ = [
@@ -85,7 +101,6 @@ __all__ = [
 log = logging.getLogger("pam_control.server")
 
 State = Literal["stopped", "running", "safe"]
-Event = dict[str, Any]
 
 
 class Listener(Protocol):
@@ -99,7 +114,7 @@ class Listener(Protocol):
     def on_samples(self, samples: list[Sample]) -> None:
         """New ticks, in order."""
 
-    def on_event(self, event: dict[str, Any]) -> None:
+    def on_event(self, event: AnyEvent) -> None:
         """One event (``kind``, ``k``, ``t``, ``wall_time`` and the kind's fields)."""
 
 
@@ -356,7 +371,7 @@ class LoopService:
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
         self._outbox_max = max(16, round(outbox_s / self.Ts))
-        self._outbox: deque[Sample | Event] = deque(maxlen=self._outbox_max)
+        self._outbox: deque[Sample | AnyEvent] = deque(maxlen=self._outbox_max)
         self.outbox_dropped = 0
         self.tick_errors = 0
         self._lock = threading.Lock()
@@ -461,21 +476,35 @@ class LoopService:
             else:
                 _settle(fut, Applied(k, value))
 
-    def emit(self, kind: str, **fields: Any) -> Event:
-        """Emit an event at the current tick into the outbox (loop side only)."""
+    def emit(self, kind: str, **fields: Any) -> OtherEvent:
+        """Emit an event of any kind at the current tick into the outbox (loop side only).
+
+        For extensions (``LoopCall("emit", kind, ...)``); the server's own kinds are made typed
+        (:mod:`server.events`) and pushed by ``_emit``.
+        """
         k = self._k
-        ev: Event = {"kind": kind, "k": k, "t": k * self.Ts, "wall_time": time.time(), **fields}
+        ev: OtherEvent = {"kind": kind, "k": k, "t": k * self.Ts, "wall_time": time.time()}
+        ev.update(fields)
         self._push(ev)
         return ev
 
-    def _push(self, item: Sample | Event) -> None:
+    def _stamp(self) -> EventStamp:
+        """The stamp of an event at the current tick: ``k``, ``t`` (s), ``wall_time`` (s)."""
+        k = self._k
+        return {"k": k, "t": k * self.Ts, "wall_time": time.time()}
+
+    def _emit(self, ev: Event) -> None:
+        """Push one of the server's own events (built on :meth:`_stamp`) into the outbox."""
+        self._push(ev)
+
+    def _push(self, item: Sample | AnyEvent) -> None:
         if len(self._outbox) == self._outbox_max:
             self.outbox_dropped += 1
         self._outbox.append(item)
 
-    def drain(self) -> list[Sample | Event]:
+    def drain(self) -> list[Sample | AnyEvent]:
         """Take everything in the outbox, in order (event loop thread; the hub calls this)."""
-        out: list[Sample | Event] = []
+        out: list[Sample | AnyEvent] = []
         q = self._outbox
         pop = q.popleft
         append = out.append
@@ -617,7 +646,7 @@ class LoopService:
         return await self.apply(lambda s: s._do_open_loop(seq, fut, label))
 
     # -- loop-side implementations ------------------------------------------------------------
-    def settings_snapshot(self) -> dict[str, Any]:
+    def settings_snapshot(self) -> RunSettings:
         """What a run starts with: plant, controller, model, reference, load."""
         return {
             "plant": self.plant.name,
@@ -652,30 +681,48 @@ class LoopService:
         self._run_active = self._run_id
         self._run_start_k = self._k
         self._state = "running"
-        fields: dict[str, Any] = {"open_loop": open_loop, **self.settings_snapshot()}
-        if label is not None:
-            fields["label"] = label
-        self.emit(
-            "run", action="start", run_id=self._run_id, starts_run=True, ends_run=False, **fields
+        ev = RunEvent(
+            kind="run",
+            **self._stamp(),
+            action="start",
+            run_id=self._run_id,
+            starts_run=True,
+            ends_run=False,
+            open_loop=open_loop,
+            **self.settings_snapshot(),
         )
+        if label is not None:
+            ev["label"] = label
+        self._emit(ev)
 
-    def _end_run(self, action: str, reason: str) -> None:
+    def _end_run(self, action: RunAction, reason: str) -> None:
         """End the run in progress (if any) with ``action``; abort an open-loop sequence."""
         if self._open is not None:
             drv = self._open
             self._open = None
             _settle(drv.handle.done, exc=OpenLoopAbortedError(reason))
-            self.emit("open_loop", action="abort", reason=reason, ticks_done=drv.i)
+            self._emit(
+                OpenLoopEvent(
+                    kind="open_loop",
+                    **self._stamp(),
+                    action="abort",
+                    reason=reason,
+                    ticks_done=drv.i,
+                )
+            )
         if self._run_active is not None:
             start_k = self._run_start_k if self._run_start_k is not None else self._k
-            self.emit(
-                "run",
-                action=action,
-                run_id=self._run_active,
-                starts_run=False,
-                ends_run=True,
-                reason=reason,
-                ticks=self._k - start_k,
+            self._emit(
+                RunEvent(
+                    kind="run",
+                    **self._stamp(),
+                    action=action,
+                    run_id=self._run_active,
+                    starts_run=False,
+                    ends_run=True,
+                    reason=reason,
+                    ticks=self._k - start_k,
+                )
             )
             self._run_active = None
             self._run_start_k = None
@@ -697,13 +744,24 @@ class LoopService:
         }
         self._alarms.append(alarm)
         del self._alarms[:-20]  # keep the newest 20
-        self.emit("alarm", action="raise", alarm_id=alarm["id"], source=source, reason=reason)
+        self._emit(
+            AlarmEvent(
+                kind="alarm",
+                **self._stamp(),
+                action="raise",
+                alarm_id=self._alarm_seq,
+                source=source,
+                reason=reason,
+            )
+        )
 
     def _clear_alarms(self, why: str) -> None:
         if self._alarms:
             ids = [a["id"] for a in self._alarms]
             self._alarms = []
-            self.emit("alarm", action="clear", alarm_ids=ids, reason=why)
+            self._emit(
+                AlarmEvent(kind="alarm", **self._stamp(), action="clear", alarm_ids=ids, reason=why)
+            )
 
     def _check_can_run(self) -> None:
         # A rig link's watchdog is armed only while running (so an idle server does not trip
@@ -729,7 +787,7 @@ class LoopService:
         self._begin_run()
         return {"changed": True}
 
-    def _do_stop(self, action: str, reason: str) -> dict[str, Any]:
+    def _do_stop(self, action: RunAction, reason: str) -> dict[str, Any]:
         if self._state != "running":
             return {"changed": False}
         self._enter_safe("stop")
@@ -762,9 +820,26 @@ class LoopService:
         self._clear_alarms("reset")
         self._state = "stopped"
         self._last_fault = None
-        self.emit("run", action="reset", run_id=None, starts_run=False, ends_run=False)
+        self._emit(
+            RunEvent(
+                kind="run",
+                **self._stamp(),
+                action="reset",
+                run_id=None,
+                starts_run=False,
+                ends_run=False,
+            )
+        )
         if self.plant.load_kg != prev_load:
-            self.emit("load", mass_kg=self.plant.load_kg, previous_kg=prev_load, reason="reset")
+            self._emit(
+                LoadEvent(
+                    kind="load",
+                    **self._stamp(),
+                    mass_kg=self.plant.load_kg,
+                    previous_kg=prev_load,
+                    reason="reset",
+                )
+            )
         return {"changed": True}
 
     def _enter_safe(self, cause: str) -> None:
@@ -817,7 +892,15 @@ class LoopService:
             self.preset = preset
         elif self.preset is not None and PRESETS[self.preset].config != new:
             self.preset = None
-        self.emit("controller", controller=new_d, changed=changed, preset=self.preset)
+        self._emit(
+            ControllerEvent(
+                kind="controller",
+                **self._stamp(),
+                controller=new_d,
+                changed=changed,
+                preset=self.preset,
+            )
+        )
         return new
 
     def _do_safety(self, changes: dict[str, Any]) -> dict[str, Any]:
@@ -834,13 +917,16 @@ class LoopService:
         self.safe_policy = new
         self.start_ramp_s = start
         body = self.safety()
-        self.emit(
-            "safety",
-            estop=body["estop"],
-            ramp_s=body["ramp_s"],
-            start_ramp_s=body["start_ramp_s"],
-            per_cause=body["per_cause"],
-            changed=sorted(changes),
+        self._emit(
+            SafetyEvent(
+                kind="safety",
+                **self._stamp(),
+                estop=body["estop"],
+                ramp_s=body["ramp_s"],
+                start_ramp_s=body["start_ramp_s"],
+                per_cause=body["per_cause"],
+                changed=sorted(changes),
+            )
         )
         return body
 
@@ -848,19 +934,21 @@ class LoopService:
         self.reference = reference
         self._k_ref = self._k
         self._ramp = None  # a new reference starts at its own t = 0 (the start ramp is over)
-        self.emit("reference", reference=reference.to_dict())
+        self._emit(ReferenceEvent(kind="reference", **self._stamp(), reference=reference.to_dict()))
         return reference
 
     def _do_load(self, mass_kg: float) -> float:
         prev = self.plant.load_kg
         self.plant.set_load(mass_kg)  # ValueError from check_load, nothing changed
-        self.emit("load", mass_kg=self.plant.load_kg, previous_kg=prev)
+        self._emit(
+            LoadEvent(kind="load", **self._stamp(), mass_kg=self.plant.load_kg, previous_kg=prev)
+        )
         return self.plant.load_kg
 
     def _do_model(self, model: ArxModel, source: str) -> ArxModel:
         self.controller.set_model(model)
         self.model_source = source
-        self.emit("model", model=model.to_dict(source))
+        self._emit(ModelEvent(kind="model", **self._stamp(), model=model.to_dict(source)))
         return model
 
     def _do_open_loop(
@@ -876,7 +964,11 @@ class LoopService:
             self._k_ref = self._k
             self._begin_run(open_loop=True, label=label)
         self._open = _OpenLoopDriver(seq, handle)
-        self.emit("open_loop", action="start", n=len(seq), label=label)
+        self._emit(
+            OpenLoopEvent(
+                kind="open_loop", **self._stamp(), action="start", n=len(seq), label=label
+            )
+        )
         return handle
 
     # -- the tick -------------------------------------------------------------------------------
@@ -921,7 +1013,9 @@ class LoopService:
                 self._k = k + 1  # the sequence's last tick is done: events at the next tick
                 self._open = None
                 _settle(drv.handle.done, k + 1)
-                self.emit("open_loop", action="end", n=len(drv.seq))
+                self._emit(
+                    OpenLoopEvent(kind="open_loop", **self._stamp(), action="end", n=len(drv.seq))
+                )
                 self._safe = SafeState("vent", 0.0, k + 1, cause="stop")
                 self._end_run("stop", "open loop done")
                 self._state = "stopped"

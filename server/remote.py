@@ -45,6 +45,7 @@ from pam_control.loop import Sample
 from pam_control.model import ArxModel
 from pam_control.references import Reference
 
+from .events import AnyEvent, LoopEvent
 from .loop_process import ChildSpec, child_main
 from .loop_service import (
     Applied,
@@ -297,8 +298,8 @@ class RemoteLoopService:
         self._mem: LoopShm | None = None
         self._samples: SampleReader | None = None
         self._events: EventReader | None = None
-        self._backlog: list[Sample | dict[str, Any]] = []
-        self._down_event: dict[str, Any] | None = None
+        self._backlog: list[Sample | AnyEvent] = []
+        self._down_event: LoopEvent | None = None
         self._gen = 0
         self._proc: Any = None
         self._gone: threading.Event | None = None
@@ -493,7 +494,7 @@ class RemoteLoopService:
         if was_alive and not self._shutting_down:
             log.error("%s: the control loop is down; POST /api/loop/restart to restart", reason)
             k = self.k
-            ev = {
+            ev: LoopEvent = {
                 "kind": "loop",
                 "action": "down",
                 "alive": False,
@@ -508,7 +509,7 @@ class RemoteLoopService:
                 with contextlib.suppress(RuntimeError):
                     loop.call_soon_threadsafe(self._down_on_loop, ev)
 
-    def _down_on_loop(self, ev: dict[str, Any]) -> None:
+    def _down_on_loop(self, ev: LoopEvent) -> None:
         self._down_event = ev
         handles = list(self._handles.values())
         self._handles.clear()
@@ -569,19 +570,18 @@ class RemoteLoopService:
                 self._down_event = None
             await self.launch(k0=k0, run_id0=run0, restart_reason=reason)
             self.restarts += 1
-            self._backlog.append(
-                {
-                    "kind": "loop",
-                    "action": "restart",
-                    "alive": True,
-                    "reason": reason,
-                    "pid": self.pid,
-                    "restarts": self.restarts,
-                    "k": k0,
-                    "t": k0 * self.Ts,
-                    "wall_time": time.time(),
-                }
-            )
+            restarted: LoopEvent = {
+                "kind": "loop",
+                "action": "restart",
+                "alive": True,
+                "reason": reason,
+                "pid": self.pid,
+                "restarts": self.restarts,
+                "k": k0,
+                "t": k0 * self.Ts,
+                "wall_time": time.time(),
+            }
+            self._backlog.append(restarted)
             log.warning("loop process restarted (pid %s) after: %s", self.pid, reason)
             self.start_ticking()
             return self.info()
@@ -1046,7 +1046,7 @@ class RemoteLoopService:
         return st
 
     # -- samples and events --------------------------------------------------------------------
-    def _read_ring(self) -> list[Sample | dict[str, Any]]:
+    def _read_ring(self) -> list[Sample | AnyEvent]:
         sr, er = self._samples, self._events
         if sr is None or er is None:
             return []
@@ -1055,7 +1055,7 @@ class RemoteLoopService:
         first, rows = sr.read(avail)
         self.samples_lost = sr.lost
         self.events_lost = er.lost
-        out: list[Sample | dict[str, Any]] = []
+        out: list[Sample | AnyEvent] = []
         i = 0
         n = len(rows)
         for stamp, ev in events:
@@ -1070,7 +1070,7 @@ class RemoteLoopService:
             i += 1
         return out
 
-    def drain(self) -> list[Sample | dict[str, Any]]:
+    def drain(self) -> list[Sample | AnyEvent]:
         """Everything new, in tick order (the hub calls this at its frame rate)."""
         out = self._backlog
         self._backlog = []

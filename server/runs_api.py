@@ -40,6 +40,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel, continuous
 
 from .errors import FieldError
+from .events import AnyEvent
 from .loop_wire import LoopCall
 from .storage import Retention, RunStore, ServiceRecorder, _clean
 
@@ -582,7 +583,7 @@ class _Collector:
         self.samples.extend(samples)
         self.last_k = samples[-1].k
 
-    def on_event(self, event: dict[str, Any]) -> None:
+    def on_event(self, event: AnyEvent) -> None:
         pass
 
 

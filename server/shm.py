@@ -35,6 +35,7 @@ import contextlib
 import os
 import secrets
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from typing import Any
@@ -262,7 +263,7 @@ class EventWriter:
         self.index = int(mem.header[H_EVENTS])
         self.header = mem.header
 
-    def write(self, event: dict[str, Any]) -> None:
+    def write(self, event: Mapping[str, Any]) -> None:
         """Append one event (JSON-able: the hub has already made it so)."""
         data = orjson.dumps(event, default=str, option=orjson.OPT_SERIALIZE_NUMPY)
         if len(data) > self.slot_bytes:

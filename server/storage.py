@@ -40,7 +40,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from pam_control.loop import TRACE_COLUMNS
+from pam_control.loop import TRACE_COLUMNS, Sample
+
+from .events import AnyEvent
 
 __all__ = [
     "ENDINGS",
@@ -864,11 +866,11 @@ class ServiceRecorder:
         #: The service's run counter -> the database run id (a future, resolved by the writer).
         self.db_ids: dict[int, Future[int]] = {}
 
-    def on_samples(self, samples: list[Any]) -> None:
+    def on_samples(self, samples: list[Sample]) -> None:
         """Queue ticks (only while a run is open)."""
         self.store.on_samples(samples)
 
-    def on_event(self, event: dict[str, Any]) -> None:
+    def on_event(self, event: AnyEvent) -> None:
         """Queue an event; open or close a run on ``run`` events."""
         if event.get("kind") == "run" and event.get("starts_run"):
             meta = {

@@ -18,6 +18,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from ..deps import HubDep
+from ..events import AnyEvent
 from ..hub import Sample, samples_columns
 from ..schemas import SAMPLES_LAST_MAX
 
@@ -27,7 +28,7 @@ router = APIRouter(prefix="/api", tags=["samples"])
 CHUNK_BYTES = 65536
 
 
-def encode_samples(samples: list[Sample], events: list[dict[str, Any]]) -> bytes:
+def encode_samples(samples: list[Sample], events: list[AnyEvent]) -> bytes:
     """The reply's JSON: ``{"n", <trace columns>..., "events"}`` (non-finite floats as null).
 
     Parameters
