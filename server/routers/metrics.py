@@ -168,16 +168,14 @@ def _loop_metrics(
         "Command health: 0 ok, 1 amber, 2 red.",
         HEALTH_LEVELS.index(str(health["level"])),
     )
-    link = getattr(svc.plant, "link_stats", None)
-    if callable(link):
-        try:
-            stats = dict(link())
-        except Exception:
-            stats = {}
-        for key, value in stats.items():
-            if isinstance(value, bool | int | float):
-                name = "pam_link_" + _NAME_BAD.sub("_", str(key))
-                metric(name, "gauge", f"Rig link: {key}.", value)
+    try:
+        stats = dict(svc.plant.link_stats() or {})
+    except Exception:
+        stats = {}
+    for key, value in stats.items():
+        if isinstance(value, bool | int | float):
+            name = "pam_link_" + _NAME_BAD.sub("_", str(key))
+            metric(name, "gauge", f"Rig link: {key}.", value)
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
