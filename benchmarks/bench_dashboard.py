@@ -15,7 +15,7 @@ stream runs at 200 samples/s:
 
 Two phases of ``--duration`` each: ``stream``, the page as shipped (it redraws when samples
 have arrived, i.e. at the stream's frame rate of ~40/s), and ``every-frame``, which makes it
-redraw all five charts on every animation frame, to show the headroom.
+redraw all five charts on every animation frame, to show the margin left.
 
 Usage::
 
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         what = (
             "redraw when samples arrive (the page as shipped)"
             if mode == "stream"
-            else "redraw on every animation frame (headroom)"
+            else "redraw on every animation frame (margin)"
         )
         print(
             f"[{mode}] {what}: {fig['charts']:.0f} charts, {fig['series_drawn']:.0f} series x "

@@ -202,7 +202,7 @@ def test_twin_with_datasheet_valves_identifies_as_table_i_but_b1_is_negative(
 ) -> None:
     # twin-itv: 20 ms dead time and a 25-58 ms pressure lag, re-calibrated on identification.
     # (K, wn, zeta) still within 10 % of Table I's, a2 > 0; the fit is poorer (an ARX(2, 2) has no
-    # room for the delay) and the delay shows as b1 < 0 < b2, unlike Table I.
+    # space for the delay) and the delay shows as b1 < 0 < b2, unlike Table I.
     fit, _ = identify_plant(make_plant("twin-itv", seed=seed), excitation, seed=seed)
     assert fit.a[1] > 0.0
     assert fit.K == pytest.approx(27.8, rel=0.10)

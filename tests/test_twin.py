@@ -487,7 +487,7 @@ def test_datasheet_valves_dead_time_then_first_order_and_slower_exhaust() -> Non
 
 
 def test_dead_time_delays_the_response_by_whole_ticks() -> None:
-    # off by default (Table I leaves no room for it); when set to one tick, the twin answers a
+    # off by default (Table I admits none); when set to one tick, the twin answers a
     # command exactly one tick later, pressures and angle
     late = TwinPlant(params=replace(P, dead_time_s=0.005), noise_std_deg=0.0, quantise=False)
     u = 0.8 * np.sign(np.sin(np.arange(300) * 0.05))

@@ -14,7 +14,7 @@ exact update of the regulators' pressure response:
    ``u_i / k0`` clamped to the ITV2030-212S output range 0.005-0.5 MPa
    (:mod:`pam_control.valves`).
 2. **Dead time** ``dead_time_s`` (pilot valve and tubing transport) on the command; 0 by
-   default, because Table I leaves no room for it (below, and ``docs/twin.md`` section 3).
+   default, because Table I admits none (below, and ``docs/twin.md`` section 3).
 3. **Dead band** ``dead_band_mpa`` (the regulator's sensitivity): the set point the regulator acts
    on moves only when the command leaves a band of +/- ``dead_band_mpa`` around it (a play
    operator, rate-independent).
@@ -125,7 +125,7 @@ class TwinParams:
     theta_stop_deg : float
         End stops (deg).
     dead_time_s : float
-        Valve dead time (s), rounded to whole sub-steps; 0 (Table I leaves no room for it).
+        Valve dead time (s), rounded to whole sub-steps; 0 (Table I admits none).
     supply_mpa : float
         Supply pressure (MPa, gauge); above the valve's 0.5 MPa range (the regulator needs it).
     fill_rate_mpa_s : float
