@@ -1,8 +1,11 @@
 """Closed-loop runs: single (Python floats, the live tick) and vectorised batch (numpy, many runs).
 
 A single run steps :func:`pam_control.loop.tick` and returns a :class:`Trace`. The batch runner
-advances many ARX-plant runs at once, one numpy array across runs per quantity, implementing the
-same law line for line; a test holds the two equal run by run.
+advances many ARX-plant runs at once, one numpy array across runs per quantity: the plant through
+:func:`~pam_control.plants.arx.arx_step`, the very function :class:`~pam_control.plants.ArxPlant`
+steps on floats, and the law through :func:`~pam_control.controllers.smc.law_batch`, the array
+form kept beside the per-tick law (why two forms: that module's docstring); tests hold the batch
+equal to the single runs, run by run.
 """
 
 from __future__ import annotations
@@ -18,11 +21,12 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .controllers import Controller, ControllerConfig, GainError, default_p_max, spec
+from .controllers import Controller, ControllerConfig, GainError, spec
+from .controllers.smc import BatchGains, law_batch
 from .loop import TRACE_COLUMNS, Sample, tick
 from .metrics import summary
 from .model import PAPER_MODEL, ArxModel
-from .plants.arx import _NOISE_BLOCK, LOAD_V_PER_KG
+from .plants.arx import _NOISE_BLOCK, LOAD_V_PER_KG, arx_step
 from .plants.base import Plant
 from .references import Reference, Trajectory
 
@@ -321,26 +325,7 @@ def simulate_batch(
     pa2 = np.array([m.a[1] for m in models])
     pb1 = np.array([m.b[0] for m in models])
     pb2 = np.array([m.b[1] for m in models])
-    da1, da2 = design_model.a
-    db1, db2 = design_model.b
-    k_sw = np.array([c.k_sw for c in configs], dtype=float)
-    alpha = np.array([c.alpha for c in configs], dtype=float)
-    phi = np.array([c.phi for c in configs], dtype=float)
-    adaptive = np.array([c.kind == "asmc" for c in configs])
-    safe = np.array([c.mode == "safe" for c in configs])
-    safe_ad = safe & adaptive
-    bl = np.array(
-        [
-            float(c.boundary_layer) if (c.boundary_layer and c.mode == "safe") else 0.0
-            for c in configs
-        ]
-    )
-    has_bl = bl > 0.0
-    bl_div = np.where(has_bl, bl, 1.0)
-    u_max = np.array([c.u_max for c in configs], dtype=float)
-    p_max = np.array(
-        [c.p_max if c.p_max is not None else default_p_max(design_model, c.u_max) for c in configs]
-    )
+    g = BatchGains.from_configs(configs, design_model)
 
     t = np.arange(n_ticks + 1) * Ts
     r_all = np.array([reference.value(float(x)) for x in t])
@@ -383,26 +368,9 @@ def simulate_batch(
             ym = y + noise[:, k] if noise is not None else y.copy()
             if k == 0:
                 ym_prev = ym.copy()
-            e = r_all[k] - ym
-            s = e + alpha * e_prev
-            p_hat = np.where(adaptive, p_prev - phi * s, 0.0)
-            sw = np.where(has_bl, np.clip(s / bl_div, -1.0, 1.0), np.sign(s))
-            base = (
-                r_all[k + 1] + da1 * ym + da2 * ym_prev - db2 * u_prev + alpha * e - s + k_sw * sw
+            e, s, p_hat, u_raw, u = law_batch(
+                g, r_all[k], r_all[k + 1], ym, ym_prev, e_prev, p_prev, u_prev
             )
-            if safe_ad.any():
-                p_c = np.clip(p_hat, -p_max, p_max)
-                p_hat = np.where(safe_ad, p_c, p_hat)
-                u_raw = (base - p_hat) / db1
-                freeze = (
-                    safe_ad
-                    & ((u_raw > u_max) | (u_raw < -u_max))
-                    & ((u_raw > 0.0) == ((p_prev - p_hat) / db1 > 0.0))
-                    & (p_hat != p_prev)
-                )
-                p_hat = np.where(freeze, np.clip(p_prev, -p_max, p_max), p_hat)
-            u_raw = (base - p_hat) / db1
-            u = np.clip(u_raw, -u_max, u_max)
             if record:
                 rec["theta"][:, k] = ym
                 rec["e"][:, k] = e
@@ -415,10 +383,9 @@ def simulate_batch(
                 np.maximum(max_e, np.abs(e), out=max_e)
                 count += 1
             bad |= ~np.isfinite(ym) | (np.abs(ym) > 180.0)
-            # plant
+            # plant: the per-tick plant's own equation, on arrays
             d = d_load if k >= k_load else 0.0
-            p = pb1 * d + pb2 * d_prev
-            y_next = -pa1 * y - pa2 * y_prev + pb1 * u + pb2 * u_prev_plant + p
+            y_next, _ = arx_step(y, y_prev, u, u_prev_plant, d, d_prev, pa1, pa2, pb1, pb2)
             y_prev = y
             y = y_next
             u_prev_plant = u

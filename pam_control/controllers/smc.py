@@ -13,13 +13,26 @@ One law serves both. In causal form at tick k, after reading y_k::
 a tick where it would drive an already saturated command further into saturation (conditional
 integration), p_hat is projected onto [-p_max, p_max], and an optional boundary layer replaces
 sign(s) by sat(s / Phi). Angles in degrees, commands in volts.
+
+**Two forms of one law.** :meth:`SlidingModeController.step` is the law on Python floats (the live
+tick); :func:`law_batch` is the same law on numpy arrays across runs (the batch runner,
+:func:`pam_control.simulate.simulate_batch`), line for line in the same order of operations. A
+single "float or ndarray" definition was measured (``benchmarks/bench_batch.py``): it keeps the
+batch speed but makes the live step 2.5 to 3 times slower (the type-dispatching helpers for
+branches and clipping cost more than the arithmetic), so both forms stay, side by side in this
+module, and ``tests/test_law_forms.py`` holds them equal to 1e-12 on thousands of random gains,
+states and inputs and on random closed-loop runs. A change to the law is an edit to both and
+fails that test until they agree.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
 
 from ..model import PAPER_MODEL, ArxModel
 from ..valves import U_MAX_V
@@ -28,10 +41,12 @@ from .base import ConfigBase, GainError, Param, RefWindow
 __all__ = [
     "SMC_PARAMS",
     "TABLE2_GAINS",
+    "BatchGains",
     "ControllerConfig",
     "SlidingModeController",
     "check_design_model",
     "default_p_max",
+    "law_batch",
 ]
 
 Kind = Literal["asmc", "smc"]
@@ -392,3 +407,127 @@ class SlidingModeController:
         self.u = u
         self._y_prev = y_k
         return u
+
+
+Arr = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BatchGains:
+    """The settings of many runs of the law as arrays across runs, for :func:`law_batch`.
+
+    Build it with :meth:`from_configs`; the fields mirror what
+    :meth:`SlidingModeController._apply` derives for one run (a1..b2 the shared design model).
+    """
+
+    a1: float
+    a2: float
+    b1: float
+    b2: float
+    k_sw: Arr
+    alpha: Arr
+    phi: Arr
+    adaptive: NDArray[np.bool_]
+    safe_ad: NDArray[np.bool_]
+    has_bl: NDArray[np.bool_]
+    bl_div: Arr
+    p_max: Arr
+    u_max: Arr
+
+    @classmethod
+    def from_configs(
+        cls, configs: Sequence[ControllerConfig], model: ArxModel = PAPER_MODEL
+    ) -> BatchGains:
+        """One entry per configuration; ``model`` is the design model all runs share.
+
+        Raises
+        ------
+        ValueError
+            If the model is not ARX(2, 2) or b1 is (near) zero.
+        """
+        check_design_model(model)
+        adaptive = np.array([c.kind == "asmc" for c in configs], dtype=bool)
+        safe = np.array([c.mode == "safe" for c in configs], dtype=bool)
+        bl = np.array(
+            [
+                float(c.boundary_layer) if (c.boundary_layer and c.mode == "safe") else 0.0
+                for c in configs
+            ]
+        )
+        has_bl = bl > 0.0
+        return cls(
+            a1=model.a[0],
+            a2=model.a[1],
+            b1=model.b[0],
+            b2=model.b[1],
+            k_sw=np.array([c.k_sw for c in configs], dtype=float),
+            alpha=np.array([c.alpha for c in configs], dtype=float),
+            phi=np.array([c.phi for c in configs], dtype=float),
+            adaptive=adaptive,
+            safe_ad=safe & adaptive,
+            has_bl=has_bl,
+            bl_div=np.where(has_bl, bl, 1.0),
+            p_max=np.array(
+                [
+                    c.p_max if c.p_max is not None else default_p_max(model, c.u_max)
+                    for c in configs
+                ],
+                dtype=float,
+            ),
+            u_max=np.array([c.u_max for c in configs], dtype=float),
+        )
+
+
+def law_batch(
+    g: BatchGains,
+    r_k: float | Arr,
+    r_next: float | Arr,
+    y_k: Arr,
+    y_prev: Arr,
+    e_prev: Arr,
+    p_prev: Arr,
+    u_prev: Arr,
+) -> tuple[Arr, Arr, Arr, Arr, Arr]:
+    """One tick of :meth:`SlidingModeController.step` for many runs at once (numpy arrays).
+
+    The same law in the same order of operations, so each run equals the per-tick object's to
+    the last bit (``tests/test_law_forms.py``). Call it under ``np.errstate(all="ignore")`` if
+    runs may diverge.
+
+    Parameters
+    ----------
+    g : BatchGains
+        The runs' settings.
+    r_k, r_next : float or ndarray
+        Reference at ticks k and k + 1 (deg), shared or per run.
+    y_k, y_prev : ndarray
+        Measured angle at ticks k and k - 1 (deg); at the first tick ``y_prev = y_k``.
+    e_prev, p_prev, u_prev : ndarray
+        e_{k-1} (deg), p_hat_{k-1} (deg), u_{k-1} (V); zeros at the first tick.
+
+    Returns
+    -------
+    e, s, p_hat, u_raw, u : ndarray
+        Eq. (4), (5), (12), the unclipped and the applied command (V).
+    """
+    alpha = g.alpha
+    e = r_k - y_k
+    s = e + alpha * e_prev
+    p_hat = np.where(g.adaptive, p_prev - g.phi * s, 0.0)
+    sw = np.where(g.has_bl, np.clip(s / g.bl_div, -1.0, 1.0), np.sign(s))
+    base = r_next + g.a1 * y_k + g.a2 * y_prev - g.b2 * u_prev + alpha * e - s + g.k_sw * sw
+    b1, u_max, safe_ad = g.b1, g.u_max, g.safe_ad
+    if safe_ad.any():
+        p_max = g.p_max
+        p_hat = np.where(safe_ad, np.clip(p_hat, -p_max, p_max), p_hat)
+        u_raw = (base - p_hat) / b1
+        # Conditional integration, as in the per-tick step.
+        freeze = (
+            safe_ad
+            & ((u_raw > u_max) | (u_raw < -u_max))
+            & ((u_raw > 0.0) == ((p_prev - p_hat) / b1 > 0.0))
+            & (p_hat != p_prev)
+        )
+        p_hat = np.where(freeze, np.clip(p_prev, -p_max, p_max), p_hat)
+    u_raw = (base - p_hat) / b1
+    return e, s, p_hat, u_raw, np.clip(u_raw, -u_max, u_max)

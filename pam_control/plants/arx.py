@@ -22,19 +22,29 @@ section 4), draws are rejected until the plant is stable with a DC gain between 
 Table I's.
 
 **Noise.** Seeded Gaussian potentiometer noise on the reading (deg), not fed into the dynamics.
+
+**One definition.** :func:`arx_step` is eq. (3) with the load, written once: its arithmetic has no
+branch and no ``math`` call, so the same expression advances one run on Python floats
+(:meth:`ArxPlant.write`) and many runs on numpy arrays
+(:func:`pam_control.simulate.simulate_batch`).
+The call costs about 60 ns a tick over an inlined copy (``benchmarks/bench_batch.py``).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel
 from ..valves import K0_V_PER_MPA
 from .base import PlantBase
 
-__all__ = ["LOAD_V_PER_KG", "ArxPlant", "draw_mismatch", "load_offset_v"]
+__all__ = ["LOAD_V_PER_KG", "ArxPlant", "arx_step", "draw_mismatch", "load_offset_v"]
+
+F = TypeVar("F", float, NDArray[np.float64])
 
 G_M_S2 = 9.80665
 #: Muscle force per pressure (N/MPa) of a DMSP-10 class muscle near its working contraction.
@@ -48,6 +58,50 @@ _NOISE_BLOCK = 4096
 def load_offset_v(mass_kg: float) -> float:
     """Input-equivalent offset (V) of a hanging load of ``mass_kg`` (negative: it pulls down)."""
     return -LOAD_V_PER_KG * mass_kg
+
+
+def arx_step(
+    y: F,
+    y_prev: F,
+    u: F,
+    u_prev: F,
+    d: float,
+    d_prev: float,
+    a1: F | float,
+    a2: F | float,
+    b1: F | float,
+    b2: F | float,
+) -> tuple[F, F]:
+    """Eq. (3) with the load's input-side offset: one tick of an ARX(2, 2) plant.
+
+    Every argument is a Python float (one run) or a numpy array across runs (a batch); the
+    arithmetic is the same for both, term for term, so the two paths agree bit for bit.
+
+    Parameters
+    ----------
+    y, y_prev : float or ndarray
+        theta_k and theta_{k-1} without noise (deg).
+    u, u_prev : float or ndarray
+        u_k and u_{k-1} (V).
+    d, d_prev : float
+        The load's input-equivalent offset at ticks k and k - 1 (V, :func:`load_offset_v`).
+    a1, a2, b1, b2 : float or ndarray
+        The true plant's coefficients.
+
+    Returns
+    -------
+    y_next : float or ndarray
+        theta_{k+1} (deg).
+    p : float or ndarray
+        p_{k+1} of eq. (3), the load's part (deg).
+
+    Examples
+    --------
+    >>> arx_step(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.9, 0.9, 0.01, 0.01)
+    (0.01, 0.0)
+    """
+    p = b1 * d + b2 * d_prev
+    return -a1 * y - a2 * y_prev + b1 * u + b2 * u_prev + p, p  # type: ignore[return-value]
 
 
 def draw_mismatch(
@@ -171,8 +225,9 @@ class ArxPlant(PlantBase):
         a1, a2 = self.model.a
         b1, b2 = self.model.b
         d = -LOAD_V_PER_KG * self._load_kg
-        p = b1 * d + b2 * self._d_prev
-        y_next = -a1 * self._y - a2 * self._y_prev + b1 * u + b2 * self._u_prev + p
+        y_next, p = arx_step(
+            self._y, self._y_prev, u, self._u_prev, d, self._d_prev, a1, a2, b1, b2
+        )
         self._y_prev = self._y
         self._y = y_next
         self._u_prev = u
