@@ -18,8 +18,9 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.signal import cont2discrete, lfilter, lfiltic, max_len_seq
 
-from pam_control import identify as ident
 from pam_control.identify import design_excitation, fit_arx, run_excitation, simulate_arx
+from pam_control.identify import estimators as est
+from pam_control.identify import excitation as exc
 from pam_control.model import PAPER_MODEL, zoh
 from pam_control.plants.registry import make_plant
 
@@ -29,7 +30,7 @@ F = NDArray[np.float64]
 # -- plain-Python references ---------------------------------------------------------------------
 def _lfsr_reference(nreg: int, length: int, state: int) -> F:
     """Fibonacci LFSR: output bit 0, shift right, XOR of bits ``nreg - t`` in at the top."""
-    taps = ident._LFSR_TAPS[nreg]
+    taps = exc._LFSR_TAPS[nreg]
     out = np.empty(length)
     s = state
     for i in range(length):
@@ -67,7 +68,7 @@ def _simulate_arx_reference(a: F, b: F, u: F, y_init: F, offset: float) -> F:
     return np.asarray(y)
 
 
-def _levenberg_marquardt_reference(prob: ident._OE, theta: F, max_iter: int = 60) -> F:
+def _levenberg_marquardt_reference(prob: est._OE, theta: F, max_iter: int = 60) -> F:
     """Damped Gauss-Newton with diagonal scaling; a step to an unstable A(q) is refused."""
     na = prob.na
     r, J = prob.residual_jac(theta)
@@ -84,7 +85,7 @@ def _levenberg_marquardt_reference(prob: ident._OE, theta: F, max_iter: int = 60
                 lam *= 10.0
                 continue
             cand = theta + step
-            if not ident._stable(cand[:na]):
+            if not est._stable(cand[:na]):
                 lam *= 10.0
                 continue
             rc = prob.y - prob.simulate(cand)
@@ -102,11 +103,11 @@ def _levenberg_marquardt_reference(prob: ident._OE, theta: F, max_iter: int = 60
     return theta
 
 
-def _least_squares_scipy(prob: ident._OE, theta: F) -> F:
+def _least_squares_scipy(prob: est._OE, theta: F) -> F:
     """The same output error minimised by MINPACK's Levenberg-Marquardt (scipy)."""
 
     def fun(th: F) -> F:
-        if not ident._stable(th[: prob.na]):
+        if not est._stable(th[: prob.na]):
             return np.full(prob.y.size, 1e10)
         return prob.simulate(th) - prob.y
 
@@ -124,13 +125,13 @@ def _least_squares_scipy(prob: ident._OE, theta: F) -> F:
 
 
 def _oe_fit_with(
-    refine: Callable[[ident._OE, F], F], y: F, u: F, na: int, nb: int
+    refine: Callable[[est._OE, F], F], y: F, u: F, na: int, nb: int
 ) -> tuple[F, float]:
     """``fit_arx``'s output-error search (starts, best three refined) with another refinement."""
-    prob = ident._OE(y, u, na, nb)
-    starts = ident._starts(na, 0.005)
-    ls_a = ident._fit_ls(y, u, na, nb)[0][:na]
-    if ident._stable(ls_a):
+    prob = est._OE(y, u, na, nb)
+    starts = est._starts(na, 0.005)
+    ls_a = est._fit_ls(y, u, na, nb)[0][:na]
+    if est._stable(ls_a):
         starts.append(ls_a)
     scored = []
     for a in starts:
@@ -150,7 +151,7 @@ def _oe_fit_with(
 # -- the register --------------------------------------------------------------------------------
 def test_mls_is_the_lfsr_and_scipys_max_len_seq() -> None:
     rng = np.random.default_rng(0)
-    for nreg, taps in ident._LFSR_TAPS.items():
+    for nreg, taps in exc._LFSR_TAPS.items():
         offsets = [nreg - t for t in taps if t != nreg]
         for state in (1, 2**nreg - 1, int(rng.integers(1, 2**nreg))):
             n = min(2**nreg + 37, 3000)
@@ -158,13 +159,13 @@ def test_mls_is_the_lfsr_and_scipys_max_len_seq() -> None:
             sp, _ = max_len_seq(nreg, state=bits, length=n, taps=offsets)
             ref = _lfsr_reference(nreg, n, state)
             np.testing.assert_array_equal(sp, ref)
-            np.testing.assert_array_equal(ident._mls(nreg, n, state), ref)
+            np.testing.assert_array_equal(exc._mls(nreg, n, state), ref)
 
 
 @pytest.mark.parametrize("nreg", [5, 9, 12])
 def test_mls_has_full_period(nreg: int) -> None:
     period = 2**nreg - 1
-    seq = ident._mls(nreg, 2 * period, 1)
+    seq = exc._mls(nreg, 2 * period, 1)
     np.testing.assert_array_equal(seq[:period], seq[period:])
     assert int(seq[:period].sum()) == 2 ** (nreg - 1)  # one more 1 than 0s
     starts = {tuple(seq[k : k + nreg]) for k in range(period)}  # every non-zero state once
@@ -185,7 +186,7 @@ def test_ar_filter_is_lfilter(a: F) -> None:
     ref = _ar_filter_reference(a, x)
     tol = 1e-9 * float(np.max(np.abs(ref)))
     np.testing.assert_allclose(lfilter([1.0], np.concatenate(([1.0], a)), x), ref, rtol=0, atol=tol)
-    np.testing.assert_allclose(ident._filter_ar(a, x), ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(est._filter_ar(a, x), ref, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize(
@@ -243,7 +244,7 @@ def test_output_error_fit_of_an_ill_conditioned_model_is_at_least_as_good() -> N
     # ARX(3, 3) of the twin: a near pole-zero cancellation, a long flat valley in the cost.
     y, u = _id_data("twin", "prbs", 20.0)
     fit = fit_arx(y, u, na=3, nb=3, holdout_fraction=0.0)
-    prob = ident._OE(y, u, 3, 3)
+    prob = est._OE(y, u, 3, 3)
     _, ref_cost = _oe_fit_with(_levenberg_marquardt_reference, y, u, 3, 3)
     n_dof = y.size - 7 - prob.n0
     assert fit.sigma_deg**2 * n_dof <= ref_cost * (1.0 + 1e-9)
