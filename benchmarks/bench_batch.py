@@ -18,15 +18,16 @@ run four ways:
 
 Every run of every path is first checked equal to (a) (max |du|, goal 0). Then the figures, each
 path against its baseline measured in the same process (batch against (a), per tick against (b);
-best of ``--repeat``, the paths interleaved so that load on the machine hits them alike), for the
-whole read -> step -> write cycle and for the law step and the plant write alone. Asserts
-nothing about time. The decision taken from these figures is in pam_control/controllers/smc.py's
-module docstring.
+best CPU time of ``--repeat``, the paths interleaved so that load on the machine hits them
+alike), for the whole read -> step -> write cycle, for the law step and the plant write alone, and
+for the live tick (``loop.tick``). Asserts nothing about time. The decision taken from these
+figures is in pam_control/controllers/smc.py's module docstring.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import platform
 import time
@@ -330,13 +331,17 @@ def configs_for(n: int, seed: int = 0) -> list[ControllerConfig]:
 
 
 def interleaved(fns: dict[str, Any], repeat: int) -> dict[str, float]:
-    """Best wall time (s) of each function, the functions run in turn ``repeat`` times."""
+    """Best CPU time (s) of each function, the functions run in turn ``repeat`` times.
+
+    CPU time of this process, not wall time: on a shared machine a preempted run would
+    otherwise count the other processes' time.
+    """
     best = dict.fromkeys(fns, math.inf)
     for _ in range(repeat):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             fn()
-            best[name] = min(best[name], time.perf_counter() - t0)
+            best[name] = min(best[name], time.process_time() - t0)
     return best
 
 
@@ -410,8 +415,12 @@ def main() -> None:
         sb, sc = SlidingModeController(cfg).step, OnceController(cfg).step
         t = interleaved(
             {
-                "b": lambda s=sb: timeit.timeit(lambda: s(1.0, 1.01, 0.5), number=nc),
-                "c1": lambda s=sc: timeit.timeit(lambda: s(1.0, 1.01, 0.5), number=nc),
+                "b": lambda s=sb: timeit.timeit(
+                    timer=time.process_time, stmt=lambda: s(1.0, 1.01, 0.5), number=nc
+                ),
+                "c1": lambda s=sc: timeit.timeit(
+                    timer=time.process_time, stmt=lambda: s(1.0, 1.01, 0.5), number=nc
+                ),
             },
             args.repeat,
         )
@@ -422,8 +431,12 @@ def main() -> None:
     pb, pc = InlinePlant(load_kg=load), ArxPlant(load_kg=load)
     t = interleaved(
         {
-            "b": lambda: timeit.timeit(lambda: pb.write(0.1), number=nc),
-            "b'": lambda: timeit.timeit(lambda: pc.write(0.1), number=nc),
+            "b": lambda: timeit.timeit(
+                timer=time.process_time, stmt=lambda: pb.write(0.1), number=nc
+            ),
+            "b'": lambda: timeit.timeit(
+                timer=time.process_time, stmt=lambda: pc.write(0.1), number=nc
+            ),
         },
         args.repeat,
     )
@@ -432,14 +445,21 @@ def main() -> None:
         f"  plant write: inline (b) {tb / nc * 1e9:5.0f} ns   ArxPlant/arx_step (b') "
         f"{tn / nc * 1e9:5.0f} ns   (b') / (b) = {tn / tb:4.2f}"
     )
-    ctrl, ref_l = SlidingModeController(ControllerConfig(mode="safe")), Reference()
+    # Each plant with its own controller (the loop stays closed and finite), k advancing.
+    cb, cc = (SlidingModeController(ControllerConfig(mode="safe")) for _ in range(2))
+    kb, kc = itertools.count(), itertools.count()
     t = interleaved(
         {
-            "b": lambda: timeit.timeit(lambda: tick(0, pb, ctrl, ref_l), number=nc),
-            "b'": lambda: timeit.timeit(lambda: tick(0, pc, ctrl, ref_l), number=nc),
+            "b": lambda: timeit.timeit(
+                timer=time.process_time, stmt=lambda: tick(next(kb), pb, cb, ref), number=nc
+            ),
+            "b'": lambda: timeit.timeit(
+                timer=time.process_time, stmt=lambda: tick(next(kc), pc, cc, ref), number=nc
+            ),
         },
         args.repeat,
     )
+    assert math.isfinite(pb.theta_true) and pb.theta_true == pc.theta_true
     tb, tn = t["b"], t["b'"]
     print(
         f"  live tick (loop.tick): inline plant (b) {tb / nc * 1e9:5.0f} ns   ArxPlant/arx_step "
