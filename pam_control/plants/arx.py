@@ -27,7 +27,8 @@ Table I's.
 branch and no ``math`` call, so the same expression advances one run on Python floats
 (:meth:`ArxPlant.write`) and many runs on numpy arrays
 (:func:`pam_control.simulate.simulate_batch`).
-The call costs about 60 ns a tick over an inlined copy (``benchmarks/bench_batch.py``).
+The call costs under 100 ns a tick over an inlined copy, 4 % of a live tick
+(``benchmarks/bench_batch.py``).
 """
 
 from __future__ import annotations
