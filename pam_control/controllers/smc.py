@@ -20,10 +20,10 @@ tick); :func:`law_batch` is the same law on numpy arrays across runs (the batch 
 single "float or ndarray" definition was measured (``benchmarks/bench_batch.py``): it keeps the
 batch speed (1.05 times today's) but makes the live step about 3 times slower, and a
 read-step-write cycle 2.2 times (the type-dispatching helpers for branches and clipping cost more
-than the arithmetic), so both forms stay, side by side in this
-module, and ``tests/test_law_forms.py`` holds them equal to 1e-12 on thousands of random gains,
-states and inputs and on random closed-loop runs. A change to the law is an edit to both and
-fails that test until they agree.
+than the arithmetic), so both forms stay, side by side in this module, and
+``tests/test_law_forms.py`` holds them equal to 1e-12 on thousands of random gains, states and
+inputs and on random closed-loop runs. A change to the law is an edit to both and fails that test
+until they agree.
 """
 
 from __future__ import annotations
