@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -255,6 +256,16 @@ def test_dry_build_runs_every_stage_outside_a_container(tmp_path: Path) -> None:
     _run(["/bin/sh", "-c", mapped], cwd=workdir, env=env)
     assert not called.exists(), "the wheel build called npm/node: web/vendor/ was not current"
     (wheel,) = (root / "wheels").glob("pam_control-*.whl")
+    # docs/design.md section 2, "The name server": exactly two top-level packages, and every
+    # command entry point inside them
+    with zipfile.ZipFile(wheel) as zf:
+        names = zf.namelist()
+        tops = {n.split("/", 1)[0] for n in names if "/" in n and ".dist-info" not in n}
+        (ep_name,) = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
+        eps = zf.read(ep_name).decode()
+    assert tops == {"pam_control", "server"}, tops
+    targets = re.findall(r"=\s*([\w.]+):", eps)
+    assert targets and all(t.split(".")[0] in tops for t in targets), eps
 
     # 3. runtime: the wheel in a fresh venv, the entrypoint where the image has it
     (run,) = runtime.all("RUN")
