@@ -10,18 +10,17 @@ thousand bad fields gets a short reply, not a long one).
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from pam_control.controllers import KINDS, GainError
 from pam_control.references import ReferenceError
 
+from .jsonenc import JsonResponse
 from .loop_service import CommandError
 
 __all__ = [
@@ -109,14 +108,14 @@ def _safe_input(v: Any) -> Any:
     if isinstance(v, int):
         return v if abs(v) < 2**53 else None
     if isinstance(v, float):
-        return v if math.isfinite(v) else None
+        return v  # NaN/inf: null in the reply (server.jsonenc)
     if isinstance(v, str):
         return v if len(v) <= 80 else v[:77] + "..."
     return None
 
 
-def _error_response(status: int, message: str, detail: list[dict[str, Any]]) -> JSONResponse:
-    return JSONResponse({"message": message, "detail": detail}, status_code=status)
+def _error_response(status: int, message: str, detail: list[dict[str, Any]]) -> JsonResponse:
+    return JsonResponse({"message": message, "detail": detail}, status_code=status)
 
 
 def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
@@ -125,7 +124,7 @@ def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
     per_kind = controller_bounds()
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation(_request: Request, exc: RequestValidationError) -> JsonResponse:
         detail: list[dict[str, Any]] = []
         lines: list[str] = []
         errors = exc.errors()
@@ -174,37 +173,37 @@ def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
         message = "; ".join(lines) if lines else "invalid request"
         if omitted:
             message += f"; and {omitted} more error{'s' if omitted > 1 else ''} not listed"
-            return JSONResponse(
+            return JsonResponse(
                 {"message": message, "detail": detail, "omitted": omitted}, status_code=422
             )
         return _error_response(422, message, detail)
 
     @app.exception_handler(FieldError)
-    async def _field(_request: Request, exc: FieldError) -> JSONResponse:
+    async def _field(_request: Request, exc: FieldError) -> JsonResponse:
         entry = {"loc": [exc.where, exc.field], "field": exc.field, "msg": str(exc)}
         return _error_response(422, f"{exc.field}: {exc}", [{**entry, "type": "value_error"}])
 
     @app.exception_handler(GainError)
-    async def _gain(_request: Request, exc: GainError) -> JSONResponse:
+    async def _gain(_request: Request, exc: GainError) -> JsonResponse:
         field = "type" if exc.field == "kind" else exc.field
         msg = f"must be {exc.bound}"
         entry = {"loc": ["body", field], "field": field, "msg": msg, "type": "value_error"}
         return _error_response(422, f"{field}: {msg}", [entry])
 
     @app.exception_handler(ReferenceError)
-    async def _ref(_request: Request, exc: ReferenceError) -> JSONResponse:
+    async def _ref(_request: Request, exc: ReferenceError) -> JsonResponse:
         msg = f"must be {exc.bound}"
         entry = {"loc": ["body", exc.field], "field": exc.field, "msg": msg, "type": "value_error"}
         return _error_response(422, f"{exc.field}: {msg}", [entry])
 
     @app.exception_handler(CommandError)
-    async def _command(_request: Request, exc: CommandError) -> JSONResponse:
-        return JSONResponse({"message": str(exc), "detail": str(exc)}, status_code=exc.status_code)
+    async def _command(_request: Request, exc: CommandError) -> JsonResponse:
+        return JsonResponse({"message": str(exc), "detail": str(exc)}, status_code=exc.status_code)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(_request: Request, exc: StarletteHTTPException) -> JsonResponse:
         text = str(exc.detail)
-        return JSONResponse(
+        return JsonResponse(
             {"message": text, "detail": exc.detail},
             status_code=exc.status_code,
             headers=getattr(exc, "headers", None),

@@ -14,34 +14,22 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import json
 import logging
-import math
 import time
 from collections import deque
 from typing import Any, Protocol
 
 from pam_control.loop import TRACE_COLUMNS, Sample
 
+from .jsonenc import clean, dumps_text
 from .loop_service import LoopService
 from .loop_wire import LoopUnavailableError
 
-__all__ = ["ClientQueue", "Hub", "jsonable", "samples_columns"]
+__all__ = ["ClientQueue", "Hub", "samples_columns"]
 
 log = logging.getLogger("pam_control.server")
 
 _FLOAT_COLUMNS = tuple(c for c in TRACE_COLUMNS if c != "k")
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` with non-finite floats replaced by None (JSON has no NaN/inf), recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
-    return obj
 
 
 def samples_columns(samples: list[Sample]) -> dict[str, list[Any]]:
@@ -54,10 +42,6 @@ def samples_columns(samples: list[Sample]) -> dict[str, list[Any]]:
         # x - x is 0.0 for a finite float and NaN for NaN or +/-inf.
         out[name] = [x if x - x == 0.0 else None for x in col]
     return out
-
-
-def _dumps(obj: Any) -> str:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False)
 
 
 class ClientQueue:
@@ -132,7 +116,7 @@ class ClientQueue:
         if self.gap is not None:
             from_k, to_k, dropped = self.gap
             self.gap = None
-            return _dumps({"type": "gap", "from_k": from_k, "to_k": to_k, "dropped": dropped})
+            return dumps_text({"type": "gap", "from_k": from_k, "to_k": to_k, "dropped": dropped})
         if not self.items:
             return None
         n, _k0, _k1, text = self.items.popleft()
@@ -190,9 +174,7 @@ class Hub:
             status = hello_status if hello_status is not None else self.status()
         except LoopUnavailableError as exc:  # the loop process is down: say so, and why
             status = exc.body
-        q.push_other(
-            _dumps({"type": "hello", "server_time": time.time(), "status": jsonable(status)})
-        )
+        q.push_other(dumps_text({"type": "hello", "server_time": time.time(), "status": status}))
         self.clients.add(q)
         self.connects += 1
         return q
@@ -268,14 +250,14 @@ class Hub:
         frame: dict[str, Any] = {"type": "samples", "k0": batch[0].k, "n": len(batch)}
         frame.update(samples_columns(batch))
         frame["sent_at"] = time.time()
-        text = _dumps(frame)
+        text = dumps_text(frame)
         self.frames += 1
         n, k0, k1 = len(batch), batch[0].k, batch[-1].k
         for c in self.clients:
             c.push_frame(n, k0, k1, text)
 
     def _event(self, ev: dict[str, Any]) -> None:
-        ev = jsonable(ev)
+        ev = clean(ev)
         self.events.append(ev)
         for lst in self.service.listeners:
             try:
@@ -285,7 +267,7 @@ class Hub:
                 if self.listener_errors <= 10:
                     log.exception("listener %r failed on an event", lst)
         if self.clients:
-            text = _dumps({"type": "event", **ev})
+            text = dumps_text({"type": "event", **ev})
             for c in self.clients:
                 c.push_other(text)
 

@@ -13,8 +13,8 @@ import os
 from typing import Any
 
 from fastapi import APIRouter, FastAPI, Request
-from fastapi.responses import JSONResponse
 
+from .jsonenc import JsonResponse
 from .loop_service import CommandError
 from .loop_wire import LoopUnavailableError
 
@@ -68,8 +68,8 @@ def install(app: FastAPI) -> None:
     """Add the routes and the 503 reply for :class:`~server.loop_wire.LoopUnavailableError`."""
 
     @app.exception_handler(LoopUnavailableError)
-    async def _down(_request: Request, exc: LoopUnavailableError) -> JSONResponse:
+    async def _down(_request: Request, exc: LoopUnavailableError) -> JsonResponse:
         body = {"message": str(exc), "detail": exc.reason, **exc.body}
-        return JSONResponse(body, status_code=503, headers={"Retry-After": "1"})
+        return JsonResponse(body, status_code=503, headers={"Retry-After": "1"})
 
     app.include_router(router)

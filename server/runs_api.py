@@ -40,8 +40,9 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel, continuous
 
 from .errors import FieldError
+from .jsonenc import clean
 from .loop_wire import LoopCall
-from .storage import Retention, RunStore, ServiceRecorder, _clean
+from .storage import Retention, RunStore, ServiceRecorder
 
 __all__ = [
     "B1_MIN",
@@ -83,7 +84,7 @@ class _IdentifyJob:
     task: asyncio.Task[dict[str, Any]] | None = None
 
     def view(self) -> dict[str, Any]:
-        return _clean(
+        return clean(
             {
                 "state": self.state,
                 "request": self.request,
@@ -220,7 +221,7 @@ def list_runs(
         runs = rundata.list_runs(con, limit, offset)
     finally:
         con.close()
-    return _clean(
+    return clean(
         {
             "total": total,
             "limit": limit,
@@ -259,7 +260,7 @@ def get_run(ctx: Ctx, run_id: RunId) -> dict[str, Any]:
     out["segments"] = segments
     # Bounded replies: a run with thousands of changes lists the first ones and says so.
     out["truncated"] = n_events > len(events) or len(segments) >= MAX_SEGMENTS
-    return _clean(out)
+    return clean(out)
 
 
 @router.get("/api/runs/{run_id}/samples.csv", tags=["runs"], response_class=StreamingResponse)
@@ -443,7 +444,7 @@ def model_view(model: ArxModel, source: str, info: dict[str, Any] | None = None)
     }
     if info:
         out.update(info)
-    return _clean(out)
+    return clean(out)
 
 
 def _service(ctx: RunsContext) -> Any:
@@ -629,7 +630,7 @@ async def _finish_identify(
         )
         run_id = await _db_run_id(ctx, svc_run)
         job.run_id = run_id
-        fit_d = _clean(fit.to_dict())
+        fit_d = clean(fit.to_dict())
         candidates = _law_candidates(fit, body, run_id)
         chosen = next((c for c in candidates if c["valid"]), None)
         result: dict[str, Any] = {
@@ -644,7 +645,7 @@ async def _finish_identify(
             "applied": None,
         }
         if run_id is not None and ctx.store is not None:
-            summary = {"identify": fit_d, "models": _clean(candidates)}
+            summary = {"identify": fit_d, "models": clean(candidates)}
             await asyncio.to_thread(
                 lambda: ctx.store.set_summary(run_id, summary).result(30)  # type: ignore[union-attr]
             )
@@ -750,7 +751,7 @@ def _law_candidates(fit: Any, body: IdentifyRequest, run_id: int | None) -> list
                 "warnings": w2,
             }
         )
-    cleaned: list[dict[str, Any]] = _clean(out)
+    cleaned: list[dict[str, Any]] = clean(out)
     return cleaned
 
 

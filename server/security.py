@@ -45,13 +45,13 @@ from __future__ import annotations
 import asyncio
 import copy
 import hmac
-import json
 import logging
 import re
 from collections.abc import Callable, Mapping
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+from .jsonenc import dumps
 from .settings import Settings, is_loopback_host
 
 __all__ = [
@@ -115,7 +115,7 @@ def _with_frame_headers(headers: Any) -> list[tuple[bytes, bytes]]:
 def _json_reply(
     status: int, message: str, extra_headers: list[tuple[bytes, bytes]] | None = None, **fields: Any
 ) -> tuple[list[tuple[bytes, bytes]], bytes]:
-    body = json.dumps({"message": message, "detail": message, **fields}).encode()
+    body = dumps({"message": message, "detail": message, **fields})
     headers = [
         (b"content-type", b"application/json"),
         (b"content-length", str(len(body)).encode()),

@@ -44,6 +44,7 @@ import orjson
 
 from pam_control.loop import TRACE_COLUMNS
 
+from .jsonenc import dumps
 from .timing import LATENESS_BUCKETS_S, TimingSnapshot, window_snapshot
 
 __all__ = [
@@ -264,7 +265,7 @@ class EventWriter:
 
     def write(self, event: dict[str, Any]) -> None:
         """Append one event (JSON-able: the hub has already made it so)."""
-        data = orjson.dumps(event, default=str, option=orjson.OPT_SERIALIZE_NUMPY)
+        data = dumps(event)
         if len(data) > self.slot_bytes:
             # Too large for a slot: its identity only (the loop process's recorder has it all).
             self.header[H_EVENTS_OVERSIZE] += 1
@@ -273,7 +274,7 @@ class EventWriter:
                 v = event.get(key)
                 if v is None or isinstance(v, int | float) or (isinstance(v, str) and len(v) < 64):
                     stub[key] = v
-            data = orjson.dumps(stub)
+            data = dumps(stub)
         i = self.index
         slot = i % self.slots
         meta = self.meta_base + slot * 24

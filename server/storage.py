@@ -42,6 +42,8 @@ from typing import Any
 
 from pam_control.loop import TRACE_COLUMNS
 
+from .jsonenc import dumps_text
+
 __all__ = [
     "ENDINGS",
     "SCHEMA_VERSION",
@@ -430,7 +432,7 @@ class RunStore:
                 raise LookupError(f"run {run_id} not found")
             cur = json.loads(row[0]) if row[0] else {}
             cur.update(summary)
-            con.execute("UPDATE runs SET summary=? WHERE id=?", (_dumps(cur), run_id))
+            con.execute("UPDATE runs SET summary=? WHERE id=?", (dumps_text(cur), run_id))
 
         return self.call(_set)
 
@@ -545,10 +547,10 @@ class RunStore:
                     meta.get("plant"),
                     ctrl.get("type"),
                     ctrl.get("mode"),
-                    _dumps(gains),
-                    _dumps(meta.get("reference") or {}),
+                    dumps_text(gains),
+                    dumps_text(meta.get("reference") or {}),
                     float(meta.get("Ts") or 0.005),
-                    _dumps(settings),
+                    dumps_text(settings),
                 ),
             )
             run_id = int(cur.lastrowid or 0)
@@ -636,7 +638,7 @@ class RunStore:
             if item[0] == "__event__":
                 ev = item[1]
                 payload = {k: v for k, v in ev.items() if k not in ("k", "kind", "type")}
-                events.append((rid, ev.get("k"), str(ev.get("kind", "event")), _dumps(payload)))
+                events.append((rid, ev.get("k"), str(ev.get("kind", "event")), dumps_text(payload)))
                 continue
             k = int(item[0])
             if k_first is None:
@@ -817,25 +819,6 @@ class RunStore:
             con.executescript("PRAGMA incremental_vacuum;")
             con.execute("PRAGMA wal_checkpoint(PASSIVE)")
         return n
-
-
-def _clean(o: Any) -> Any:
-    """JSON-safe copy: NaN/inf become None (strict JSON has no NaN)."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, Mapping):
-        return {str(k): _clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
-    if hasattr(o, "item") and callable(o.item):  # numpy scalars
-        return _clean(o.item())
-    if hasattr(o, "to_dict") and callable(o.to_dict):
-        return _clean(o.to_dict())
-    return o
-
-
-def _dumps(o: Any) -> str:
-    return json.dumps(_clean(o), separators=(",", ":"), default=str)
 
 
 #: The loop service's ``run`` event actions that end a run, and how the run is stored as ended.

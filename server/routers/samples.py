@@ -3,8 +3,9 @@
 A full history is 12 000 ticks of 13 columns (60 s at 200 Hz), a few MB of JSON: built on the
 event loop it would hold every WebSocket frame and request behind it for tens of ms. Only the
 snapshot is taken on the loop (a list of the immutable samples, and the events); the columns
-and the JSON (orjson) are made in a worker thread, and the bytes go out in 64 KB pieces. The
-JSON is the one ``json.dumps`` would write, value for value (NaN and infinities as null).
+and the JSON (:func:`server.jsonenc.dumps`) are made in a worker thread, and the bytes go out in
+64 KB pieces. The JSON is the one ``json.dumps`` would write, value for value (NaN and infinities
+as null).
 """
 
 from __future__ import annotations
@@ -13,12 +14,12 @@ import asyncio
 from collections.abc import Iterator
 from typing import Annotated, Any
 
-import orjson
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from ..deps import HubDep
 from ..hub import Sample, samples_columns
+from ..jsonenc import dumps
 from ..schemas import SAMPLES_LAST_MAX
 
 router = APIRouter(prefix="/api", tags=["samples"])
@@ -45,7 +46,7 @@ def encode_samples(samples: list[Sample], events: list[dict[str, Any]]) -> bytes
     body: dict[str, Any] = {"n": len(samples)}
     body.update(samples_columns(samples))
     body["events"] = events
-    return orjson.dumps(body)
+    return dumps(body)
 
 
 def _pieces(data: bytes) -> Iterator[bytes]:

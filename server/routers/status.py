@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter
-from fastapi.responses import JSONResponse
 
 from ..deps import HubDep
-from ..hub import jsonable
+from ..jsonenc import JsonResponse
 
 router = APIRouter(prefix="/api", tags=["status"])
 
 
 @router.get("/status")
-async def get_status(hub: HubDep) -> JSONResponse:
+async def get_status(hub: HubDep) -> JsonResponse:
     """Everything the dashboard's header shows (see docs/server.md for the fields)."""
-    body: dict[str, Any] = jsonable(hub.status())
-    return JSONResponse(body)
+    return JsonResponse(hub.status())

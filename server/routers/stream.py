@@ -10,6 +10,7 @@ import time
 from fastapi import APIRouter, WebSocket
 
 from ..hub import ClientQueue, Hub
+from ..jsonenc import dumps_text
 
 router = APIRouter(tags=["stream"])
 
@@ -61,4 +62,4 @@ async def _receive(websocket: WebSocket, q: ClientQueue) -> None:
 def _reply(q: ClientQueue, obj: dict[str, object]) -> None:
     # A client flooding us while not reading: at most 32 replies wait; the rest are dropped.
     if q.n_other < 32:
-        q.push_other(json.dumps(obj, allow_nan=False, default=str))
+        q.push_other(dumps_text(obj))
