@@ -7,6 +7,7 @@ Kinds (``type``): ``asmc`` and ``smc`` (the paper's law, eq. 10-12, paper and sa
 
 from .base import ConfigBase, Controller, GainError, Param, RefWindow
 from .baseline import PidConfig, TwoDofPID
+from .design import B1_MIN, check_design_model, design_problems, pole_radius
 from .hardware import HardwareASMC, HardwareConfig
 from .registry import (
     KINDS,
@@ -27,11 +28,11 @@ from .smc import (
     TABLE2_GAINS,
     ControllerConfig,
     SlidingModeController,
-    check_design_model,
     default_p_max,
 )
 
 __all__ = [
+    "B1_MIN",
     "KINDS",
     "PRESETS",
     "TABLE2_GAINS",
@@ -53,9 +54,11 @@ __all__ = [
     "config_from_dict",
     "default_p_max",
     "describe_kinds",
+    "design_problems",
     "kind_names",
     "make_controller",
     "patch_config",
+    "pole_radius",
     "preset",
     "spec",
     "switch_controller",

@@ -59,7 +59,7 @@ from ..model import PAPER_MODEL, ArxModel, continuous
 from ..valves import U_MAX_V
 from .base import ConfigBase, GainError, Param, RefWindow
 from .common import SLEW_PARAM, U_MAX_PARAM, delay_param, limit, lumped_inverse
-from .smc import check_design_model
+from .design import check_design_model
 
 __all__ = ["HW_PARAMS", "HardwareASMC", "HardwareConfig", "ObserverDesign", "design_observer"]
 
@@ -309,7 +309,8 @@ class HardwareASMC:
         Raises
         ------
         ValueError
-            If the model is not ARX(2, 2), b1 ~ 0, or it has no continuous equivalent.
+            If the model is not ARX(2, 2), |b1| < B1_MIN (:mod:`.design`), or it has no
+            continuous equivalent.
         """
         self._des = self._design(self._cfg, model)
         self._model = model

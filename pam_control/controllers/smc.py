@@ -24,13 +24,13 @@ from typing import ClassVar, Literal
 from ..model import PAPER_MODEL, ArxModel
 from ..valves import U_MAX_V
 from .base import ConfigBase, GainError, Param, RefWindow
+from .design import check_design_model
 
 __all__ = [
     "SMC_PARAMS",
     "TABLE2_GAINS",
     "ControllerConfig",
     "SlidingModeController",
-    "check_design_model",
     "default_p_max",
 ]
 
@@ -154,20 +154,6 @@ TABLE2_GAINS: dict[str, ControllerConfig] = {
 }
 
 
-def check_design_model(model: ArxModel) -> None:
-    """The design-model rule every law shares: ARX(2, 2) with b1 away from zero.
-
-    Raises
-    ------
-    ValueError
-        If the model is not ARX(2, 2) or |b1| < 1e-6.
-    """
-    if model.na != 2 or model.nb != 2:
-        raise ValueError(f"the law needs an ARX(2, 2) model, got na={model.na}, nb={model.nb}")
-    if abs(model.b[0]) < 1e-6:
-        raise ValueError(f"b1 must be away from zero (|b1| >= 1e-6), got {model.b[0]}")
-
-
 def default_p_max(model: ArxModel, u_max: float = U_MAX_V) -> float:
     """Default projection bound on p_hat (deg): twice the most the command can offset per tick.
 
@@ -273,7 +259,7 @@ class SlidingModeController:
         Raises
         ------
         ValueError
-            If the model is not ARX(2, 2) or b1 is (near) zero.
+            If the model is not ARX(2, 2) or |b1| < B1_MIN (:mod:`.design`).
         """
         check_design_model(model)
         self._model = model
