@@ -2,9 +2,9 @@
 
 The lifespan owns every background task: it makes the plant (unless one is given), the
 controller and the :class:`~server.loop_service.LoopService`, the :class:`~server.hub.Hub`, enters
-the lifespans of optional router modules, starts the hub's pump and the loop's timing, and after
-``yield`` stops them in the reverse order so the last events (a run ended by ``shutdown``) still
-reach the listeners. Nothing runs at import time.
+the run storage's lifespan (:mod:`server.runs_context`: the run store and its recorder), starts
+the hub's pump and the loop's timing, and after ``yield`` stops them in the reverse order so the
+last events (a run ended by ``shutdown``) still reach the listeners. Nothing runs at import time.
 """
 
 from __future__ import annotations
@@ -12,16 +12,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
-import importlib
 import inspect
 import logging
 import os
 import sys
 from collections.abc import AsyncIterator, Callable
-from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import APIRouter, FastAPI
+from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from pam_control import __version__
@@ -33,14 +32,14 @@ from .hub import Hub
 from .loop_api import install as install_loop_api
 from .plants import make_live_plant
 from .remote import loop_process_enabled, start_loop_process
-from .routers import ROUTERS
+from .routers import ROUTERS, RUNS_ROUTERS
 from .routers.docs import router as docs_router
+from .runs_context import lifespan as runs_lifespan
 from .schemas import LoadIn, PresetIn, ReferenceIn, SafetyIn
 from .security import SecurityMiddleware
 from .settings import Settings
 
 __all__ = [
-    "OPTIONAL_ROUTER_MODULES",
     "PaperStartError",
     "build_service",
     "check_initial_controller",
@@ -49,25 +48,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("pam_control.server")
-
-# optional router modules -------------------------------------------------------------------
-#: Router modules loaded if importable. Each, if importable, provides ``router`` (an
-#: APIRouter) and optionally ``lifespan(app)`` (an async context manager factory) entered after
-#: the loop service exists (``app.state.service``) and before the first tick, exited after the
-#: last tick and the final delivery of events. To add one: append its module name here.
-OPTIONAL_ROUTER_MODULES: tuple[str, ...] = ("server.runs_api",)
-
-
-def _optional_modules() -> list[Any]:
-    mods = []
-    for name in OPTIONAL_ROUTER_MODULES:
-        try:
-            mods.append(importlib.import_module(name))
-        except ModuleNotFoundError as exc:
-            if exc.name != name:  # the module exists but something it imports does not
-                raise
-            log.debug("optional router %s not present", name)
-    return mods
 
 
 async def _call_optional(obj: object, name: str) -> None:
@@ -97,8 +77,6 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         lifespan runs.
     """
     settings = settings if settings is not None else Settings()
-    extras = _optional_modules()
-
     in_process = not loop_process_enabled(settings, plant)
 
     @asynccontextmanager
@@ -117,13 +95,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         old_switch = sys.getswitchinterval()
         await _call_optional(the_plant, "start")
         try:
-            async with contextlib.AsyncExitStack() as stack:
-                for mod in extras:
-                    hook: Callable[[FastAPI], AbstractAsyncContextManager[Any]] | None = getattr(
-                        mod, "lifespan", None
-                    )
-                    if hook is not None:
-                        await stack.enter_async_context(hook(app))
+            async with runs_lifespan(app):
                 hub.status()  # warm the status path (numpy percentiles) before the first tick
                 if settings.gc_freeze:
                     # Everything alive now (modules, app, plant) leaves the collector's view, so
@@ -176,10 +148,8 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         app.include_router(r)
     app.include_router(docs_router)
     install_loop_api(app)
-    for mod in extras:
-        extra_router: APIRouter | None = getattr(mod, "router", None)
-        if extra_router is not None:
-            app.include_router(extra_router)
+    for r in RUNS_ROUTERS:
+        app.include_router(r)
     if settings.web_dir.is_dir():
         # Last, so every route above wins; serves the dashboard's other files (JS, CSS, vendor).
         app.mount("/", StaticFiles(directory=settings.web_dir), name="web")

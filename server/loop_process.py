@@ -476,7 +476,7 @@ class LoopChild:
         return 0
 
     def _open_store(self, settings: Any, svc: LoopService) -> Any:
-        from .runs_api import make_runs_context
+        from .runs_context import make_runs_context
         from .storage import Retention
 
         loop = self.loop

@@ -1082,10 +1082,10 @@ class RemoteLoopService:
 
     # -- run storage -------------------------------------------------------------------------------
     def runs_context(self) -> Any:
-        """The :class:`server.runs_api.RunsContext` for this app: the loop process records."""
+        """The :class:`server.runs_context.RunsContext` for this app: the loop process records."""
         from pam_control import rundata
 
-        from .runs_api import RunsContext
+        from .runs_context import RunsContext
 
         db = self.settings.db
         path = rundata.resolve_db_path(None if db is None else str(db))

@@ -3,10 +3,13 @@
 from . import (
     controller,
     health,
+    identify,
     load,
     metrics,
+    model,
     reference,
     run,
+    runs,
     safety,
     samples,
     status,
@@ -29,4 +32,8 @@ ROUTERS = (
     web.router,
 )
 
-__all__ = ["ROUTERS"]
+#: The run storage's routers (recorded runs, the design model, identification); they need
+#: ``app.state.runs`` (:mod:`server.runs_context`) and come after the loop API.
+RUNS_ROUTERS = (runs.router, model.router, identify.router)
+
+__all__ = ["ROUTERS", "RUNS_ROUTERS"]

@@ -1,0 +1,254 @@
+"""What the run, model and identify routes share (``app.state.runs``), and the lifespan making it.
+
+:class:`RunsContext` holds the run database's path, its writer and the loop service's listener
+feeding it (when recording is on), the loop service (typed by :class:`RunsService`, what these
+routes need of the in-process :class:`~server.loop_service.LoopService` and of the loop
+process's :class:`~server.remote.RemoteLoopService` alike), the known uncertainty of design
+models, and the state of the identification experiment. :func:`lifespan` is entered by the
+app's lifespan once the loop service exists (:mod:`server.app`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal, Protocol
+
+from fastapi import Depends, FastAPI, HTTPException, Request
+
+from pam_control import rundata
+from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel
+
+from .jsonenc import clean
+from .loop_service import Applied, Listener
+from .loop_wire import LoopCall
+from .settings import Settings
+from .storage import Retention, RunStore, ServiceRecorder
+
+__all__ = [
+    "IdentifyJob",
+    "RunsContext",
+    "RunsDep",
+    "RunsService",
+    "lifespan",
+    "make_runs_context",
+    "require_service",
+]
+
+log = logging.getLogger("pam_control.server.runs")
+
+
+class _HasModel(Protocol):
+    @property
+    def model(self) -> ArxModel: ...
+
+
+class RunsService(Protocol):
+    """What the runs, model and identify routes use of the loop service (either kind)."""
+
+    @property
+    def Ts(self) -> float:  # noqa: N802 - the loop's sample time (s), named as everywhere
+        """The loop's sample time (s)."""
+
+    @property
+    def state(self) -> str:
+        """``"idle"``, ``"running"``, ... (the run state)."""
+
+    @property
+    def run_id(self) -> int | None:
+        """The service's counter of the current or last run."""
+
+    @property
+    def controller(self) -> _HasModel:
+        """The law in force (its design ``model``)."""
+
+    @property
+    def model_source(self) -> str:
+        """Where the design model came from."""
+
+    def add_listener(self, listener: Listener) -> None:
+        """Receive the samples and events (from the hub's pump)."""
+
+    def remove_listener(self, listener: Listener) -> None:
+        """Stop receiving them."""
+
+    async def apply(self, fn: LoopCall, *, urgent: bool = False) -> Applied:
+        """Run ``fn`` on the loop at a tick boundary."""
+
+    async def set_model(self, model: ArxModel, source: str = "custom") -> Applied:
+        """Switch the law's design model."""
+
+    async def set_open_loop(
+        self, u_sequence: Sequence[float] | None, *, label: str = "open_loop"
+    ) -> Applied:
+        """Drive the plant open loop (V per tick); ``value`` is an OpenLoopHandle."""
+
+
+@dataclass
+class IdentifyJob:
+    """The current or last identification experiment (``GET /api/identify``)."""
+
+    state: Literal["idle", "running", "done", "failed"] = "idle"
+    request: dict[str, Any] = field(default_factory=dict)
+    k_start: int | None = None
+    n: int | None = None
+    run_id: int | None = None
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    started_at: float | None = None
+    task: asyncio.Task[dict[str, Any]] | None = None
+
+    def view(self) -> dict[str, Any]:
+        """The reply body: state, request, k_start, n, run_id, error, result."""
+        out: dict[str, Any] = clean(
+            {
+                "state": self.state,
+                "request": self.request,
+                "k_start": self.k_start,
+                "n": self.n,
+                "run_id": self.run_id,
+                "error": self.error,
+                "result": self.result,
+            }
+        )
+        return out
+
+
+@dataclass
+class RunsContext:
+    """What the runs, model and identify routes need; ``app.state.runs``.
+
+    Attributes
+    ----------
+    db_path : Path
+        The run database.
+    store : RunStore or None
+        The writer (None when recording is off: the routes then only read).
+    recorder : ServiceRecorder or None
+        The loop service's listener feeding ``store``.
+    service : RunsService or None
+        The loop service (for ``/api/model`` and identification).
+    model_info : dict
+        Known uncertainty of models by coefficients: ``(a, b) -> {"a_std", "b_std", ...}``.
+    identify : IdentifyJob
+        The current or last identification experiment.
+    """
+
+    db_path: Path
+    store: RunStore | None = None
+    recorder: ServiceRecorder | None = None
+    service: RunsService | None = None
+    model_info: dict[tuple[tuple[float, ...], tuple[float, ...]], dict[str, Any]] = field(
+        default_factory=dict
+    )
+    identify: IdentifyJob = field(default_factory=IdentifyJob)
+
+    def __post_init__(self) -> None:
+        self.model_info[(PAPER_MODEL.a, PAPER_MODEL.b)] = {
+            "a_std": list(PAPER_MODEL_STD.a),
+            "b_std": list(PAPER_MODEL_STD.b),
+            "std_source": "Table I of the paper (one standard error)",
+        }
+
+
+def make_runs_context(
+    db_path: str | Path | None,
+    service: RunsService | None = None,
+    record: bool = True,
+    **store_kw: Any,
+) -> RunsContext:
+    """Create the context; with ``record``, open the store and register its listener.
+
+    Call :meth:`RunStore.close` on ``ctx.store`` at shutdown (after the loop has stopped, so the
+    shutdown event has been recorded).
+    """
+    path = rundata.resolve_db_path(None if db_path is None else str(db_path))
+    ctx = RunsContext(path, service=service)
+    if record:
+        Ts = float(service.Ts) if service is not None else 0.005
+        alarm = store_kw.pop("on_alarm", None)
+        store = RunStore(path, Ts=Ts, on_alarm=alarm, **store_kw).open()
+        ctx.store = store
+        ctx.recorder = ServiceRecorder(store, Ts)
+        if service is not None:
+            service.add_listener(ctx.recorder)
+    return ctx
+
+
+def _runs(request: Request) -> RunsContext:
+    ctx: RunsContext | None = getattr(request.app.state, "runs", None)
+    if ctx is None:
+        raise HTTPException(503, "run storage is not configured on this server")
+    return ctx
+
+
+#: The app's :class:`RunsContext` (503 when run storage is not configured).
+RunsDep = Annotated[RunsContext, Depends(_runs)]
+
+
+def require_service(ctx: RunsContext) -> RunsService:
+    """``ctx.service``, or 503 when this server has no control loop."""
+    if ctx.service is None:
+        raise HTTPException(503, "no control loop on this server")
+    return ctx.service
+
+
+@contextlib.asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """Entered by the app's lifespan once the loop service exists, before the first tick.
+
+    Opens the run store when recording is on (``settings.record``, default True), registers the
+    recorder as the service's listener, and puts the :class:`RunsContext` in ``app.state.runs``.
+    On exit (after the last tick and the final delivery of events, so a run ended by shutdown is
+    stored as such) it closes the store.
+    """
+    settings: Settings = app.state.settings
+    service: RunsService = app.state.service
+    remote_runs = getattr(service, "runs_context", None)
+    if callable(remote_runs):  # the loop process records the runs (server/remote.py)
+        app.state.runs = remote_runs()
+        yield
+        return
+    loop = asyncio.get_running_loop()
+
+    def on_alarm(message: str) -> None:
+        # From the writer thread: the alarm is raised on the loop at a tick boundary, like any
+        # other change, so it reaches /api/status, every client and the run's events.
+        def _submit() -> None:
+            if getattr(service, "_accepting", True):
+                task = loop.create_task(
+                    service.apply(LoopCall("raise_alarm", "recording", message))
+                )
+                task.add_done_callback(lambda t: t.cancelled() or t.exception())
+
+        with contextlib.suppress(RuntimeError):  # the event loop has closed
+            loop.call_soon_threadsafe(_submit)
+
+    max_mb = settings.retention_max_mb
+    days = settings.retention_days
+    retention = Retention(
+        max_bytes=None if max_mb is None else int(max_mb * 1024 * 1024),
+        max_age_s=None if days is None else float(days) * 86400.0,
+    )
+    ctx = await asyncio.to_thread(
+        make_runs_context,
+        settings.db,
+        service,
+        settings.record,
+        retention=retention,
+        on_alarm=on_alarm,
+    )
+    app.state.runs = ctx
+    if ctx.store is not None:
+        log.info("recording runs to %s", ctx.db_path)
+    try:
+        yield
+    finally:
+        if ctx.recorder is not None:
+            service.remove_listener(ctx.recorder)
+        if ctx.store is not None:
+            await asyncio.to_thread(ctx.store.close)
