@@ -42,7 +42,7 @@ from pam_control.metrics import (
     du_sign_flips_per_s,
     saturated_fraction,
 )
-from pam_control.model import PAPER_MODEL, TABLE1_K_WN_ZETA, continuous
+from pam_control.model import PAPER_MODEL, TABLE1_K_WN_ZETA, ArxModel, continuous
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import RampIn, Reference
 from pam_control.simulate import simulate, simulate_batch
@@ -447,3 +447,16 @@ def test_reversals_are_counted_through_the_valve_dead_band() -> None:
     # up, down (1), tiny up 5 mV inside the band (no), up again: down -> up (2)
     assert du_sign_flips_per_s(u, TS) * (len(u) - 1) * TS == pytest.approx(2)
     assert du_sign_flips_per_s(u, TS, deadband_v=0.0) * (len(u) - 1) * TS == pytest.approx(4)
+
+
+@pytest.mark.parametrize("b1", [0.0, 5e-4, -9.99e-4])
+def test_one_b1_rule_for_every_law_and_for_a_model_switch(b1: float) -> None:
+    # The laws' constructors and set_model, and PUT /api/model's check, refuse the same b1.
+    from pam_control.controllers import B1_MIN, check_design_model, design_problems
+
+    model = ArxModel(a=PAPER_MODEL.a, b=(b1, 0.0124))
+    with pytest.raises(ValueError, match=rf"\|b1\| >= {B1_MIN} deg/V"):
+        check_design_model(model)
+    problems, _ = design_problems(list(model.a), list(model.b))
+    assert problems[0] == f"b: b1 must be away from zero, |b1| >= {B1_MIN} deg/V (got {b1:.6g})"
+    check_design_model(ArxModel(a=PAPER_MODEL.a, b=(B1_MIN, 0.0005)))  # the bound itself passes
