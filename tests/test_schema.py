@@ -34,7 +34,8 @@ from pam_control.runschema import (
     ensure_schema,
     read_schema_version,
 )
-from server.runs_api import RunsContext, _open
+from server.routers.runs import _open
+from server.runs_context import RunsContext
 from server.storage import RunStore
 
 # The run store's DDL and sample INSERT as written until the schema moved to pam_control

@@ -11,6 +11,9 @@ Modules, each importing only those after it (an import-linter contract in pyproj
 
 ``experiment``
     :func:`identify_plant` (reset, settle, excite, fit) and :func:`identify_trace`.
+``candidates``
+    :func:`law_candidates`: the models a fit offers the law (the fit, its second-order
+    equivalent), each checked by the one design rule; :func:`zoh_b_std`.
 ``excitation``
     :func:`design_excitation` (PRBS, multisine) and :func:`run_excitation` (the open-loop run).
 ``estimators``
@@ -21,6 +24,7 @@ The names below are re-exported here, so ``from pam_control.identify import fit_
 to import them.
 """
 
+from .candidates import law_candidates, zoh_b_std
 from .estimators import METHODS, ArxFit, fit_arx, simulate_arx
 from .excitation import EXCITATIONS, design_excitation, run_excitation
 from .experiment import identify_plant, identify_trace
@@ -33,6 +37,8 @@ __all__ = [
     "fit_arx",
     "identify_plant",
     "identify_trace",
+    "law_candidates",
     "run_excitation",
     "simulate_arx",
+    "zoh_b_std",
 ]

@@ -3,8 +3,9 @@
 A full history is 12 000 ticks of 13 columns (60 s at 200 Hz), a few MB of JSON: built on the
 event loop it would hold every WebSocket frame and request behind it for tens of ms. Only the
 snapshot is taken on the loop (a list of the immutable samples, and the events); the columns
-and the JSON (orjson) are made in a worker thread, and the bytes go out in 64 KB pieces. The
-JSON is the one ``json.dumps`` would write, value for value (NaN and infinities as null).
+and the JSON (:func:`server.jsonenc.dumps`) are made in a worker thread, and the bytes go out in
+64 KB pieces. The JSON is the one ``json.dumps`` would write, value for value (NaN and infinities
+as null).
 """
 
 from __future__ import annotations
@@ -13,13 +14,13 @@ import asyncio
 from collections.abc import Iterator
 from typing import Annotated
 
-import orjson
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from ..deps import HubDep
 from ..events import AnyEvent
 from ..hub import Sample, samples_columns
+from ..jsonenc import dumps
 from ..schemas import SAMPLES_LAST_MAX
 
 router = APIRouter(prefix="/api", tags=["samples"])
@@ -45,11 +46,11 @@ def encode_samples(samples: list[Sample], events: list[AnyEvent]) -> bytes:
     """
     # Column by column: one orjson call holds the interpreter lock for its whole run (a 2 MB
     # body at once: several ms), so the pieces let the web process's other threads (the e-stop
-    # port's among them) in between. The bytes are those of one orjson.dumps of the dict.
-    parts = [b'{"n":', orjson.dumps(len(samples))]
+    # port's among them) in between. The bytes are those of one dumps() of the dict.
+    parts = [b'{"n":', dumps(len(samples))]
     for name, col in samples_columns(samples).items():
-        parts += [b",", orjson.dumps(name), b":", orjson.dumps(col)]
-    parts += [b',"events":', orjson.dumps(events), b"}"]
+        parts += [b",", dumps(name), b":", dumps(col)]
+    parts += [b',"events":', dumps(events), b"}"]
     return b"".join(parts)
 
 
