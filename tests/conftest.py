@@ -72,7 +72,7 @@ class LiveServer:
     args: list[str] = field(default_factory=list)
     env: dict[str, str] = field(default_factory=dict)
     port: int = 0
-    startup_timeout_s: float = 30.0
+    startup_timeout_s: float = 120.0  # a bound, not a timing: a loaded machine imports slowly
     proc: subprocess.Popen[bytes] | None = None
     log_path: Path | None = None
     token: str | None = None

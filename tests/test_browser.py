@@ -35,7 +35,7 @@ from pam_control.loop import TRACE_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "artifacts"
-WAIT_MS = 15_000  # upper bound of a condition wait; a pass normally takes a fraction of it
+WAIT_MS = 45_000  # upper bound of a condition wait; a pass normally takes a fraction of it
 
 if not CHROMIUM.exists() and not os.environ.get("CI"):
     pytest.skip(
