@@ -16,6 +16,7 @@ from typing import Any
 from pam_control.cli import ArgError
 from pam_control.controllers import PRESETS
 from pam_control.loop import SAFE_MODES
+from pam_control.plants.registry import PLANTS
 
 __all__ = ["register_serve"]
 
@@ -27,9 +28,7 @@ def register_serve(sub: Any) -> None:
     )
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
-    p.add_argument(
-        "--plant", choices=("twin", "twin-itv", "arx", "udp"), default=None, help="default twin"
-    )
+    p.add_argument("--plant", choices=(*PLANTS, "udp"), default=None, help="default twin")
     p.add_argument("--rig", default=None, help="HOST:PORT of the rig (with --plant udp)")
     p.add_argument("--token", default=None, help="bearer token (or PAM_TOKEN)")
     p.add_argument("--db", default=None, help="run database path (or PAM_DB)")

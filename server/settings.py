@@ -15,8 +15,18 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from pam_control.controllers import PRESETS
+from pam_control.plants.registry import PLANTS
 
-__all__ = ["LEGACY_CONTROLLER_FIELDS", "Settings", "default_web_dir", "is_loopback_host"]
+__all__ = [
+    "LEGACY_CONTROLLER_FIELDS",
+    "LIVE_PLANTS",
+    "Settings",
+    "default_web_dir",
+    "is_loopback_host",
+]
+
+#: The plants the server can drive: the simulated ones of the registry, and the real rig over UDP.
+LIVE_PLANTS: tuple[str, ...] = (*PLANTS, "udp")
 
 #: The settings that choose the paper's law as the initial controller instead of the preset.
 LEGACY_CONTROLLER_FIELDS = frozenset({"controller", "mode", "boundary_layer_deg"})
@@ -97,8 +107,9 @@ class Settings(BaseSettings):
     )
 
     # -- plant and control ---------------------------------------------------------------------
-    plant: Literal["twin", "twin-itv", "arx", "udp"] = Field(
-        default="twin", description="which plant to drive"
+    plant: str = Field(
+        default="twin",
+        description="which plant to drive: a simulated one (pam_control.plants.PLANTS) or udp",
     )
     rig: str | None = Field(default=None, description="HOST:PORT of the rig for plant=udp")
     rig_watchdog_ticks: int = Field(
@@ -248,6 +259,15 @@ class Settings(BaseSettings):
     def _empty_db_is_default(cls, v: object) -> object:
         # PAM_DB= (empty) means "the default path", as the runs CLI reads it, not the cwd ".".
         return None if isinstance(v, str) and v.strip() == "" else v
+
+    @field_validator("plant")
+    @classmethod
+    def _check_plant(cls, v: str) -> str:
+        if v not in LIVE_PLANTS:
+            raise ValueError(
+                f"plant must be one of {', '.join(map(repr, LIVE_PLANTS))} (got {v!r})"
+            )
+        return v
 
     @field_validator("preset")
     @classmethod
