@@ -618,6 +618,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_identify)
 
+    _add_tune(sub)
+
     for ep in entry_points(group="pam_control.commands"):
         try:
             register = ep.load()
@@ -628,6 +630,157 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         register(sub)
     return parser
+
+
+# -- tune (pam_control.tune) --------------------------------------------------------------------
+
+
+def _dask_address(text: str) -> str:
+    """``--dask``: ``local`` or ``tcp://HOST:PORT``."""
+    host, _, port = text.removeprefix("tcp://").rpartition(":")
+    if text == "local" or (text.startswith("tcp://") and host and port.isdigit()):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r} is not 'local' or tcp://HOST:PORT")
+
+
+def _cells(text: str) -> tuple[tuple[str, float], ...]:
+    from .tune import parse_cells
+
+    try:
+        return parse_cells(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _add_tune(sub: Any) -> None:
+    from .tune import DEFAULT_BUDGET, DEFAULT_VARIANTS, TUNE_PLANTS, TUNE_SPACE
+
+    p = sub.add_parser(
+        "tune",
+        help="gains of one controller kind for the worst of seeded plant variants (Table III cost)",
+    )
+    p.add_argument("--plant", choices=tuple(TUNE_PLANTS), default="twin-itv")
+    p.add_argument(
+        "--preset", choices=_presets(), default=None, help="start from it (default hardware)"
+    )
+    p.add_argument(
+        "--kind", choices=tuple(TUNE_SPACE), default=None, help="the kind (default the preset's)"
+    )
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=1, help="variants and DE")
+    p.add_argument(
+        "--budget",
+        type=bounded_int(1, 100_000),
+        default=DEFAULT_BUDGET,
+        help=f"candidates scored at most [1, 100000] (default {DEFAULT_BUDGET})",
+    )
+    p.add_argument(
+        "--quantile",
+        type=bounded_float(0.0, 1.0, lo_open=True),
+        default=1.0,
+        help="of the variants' scores (0, 1] (default 1: the worst)",
+    )
+    p.add_argument(
+        "--cells",
+        type=_cells,
+        default=None,
+        help="Table III rows, e.g. pure:0.8,mixed:0.4 (default all six)",
+    )
+    p.add_argument(
+        "--variants",
+        type=bounded_int(0, 1000),
+        default=DEFAULT_VARIANTS,
+        help=f"drawn variants beside the nominal 0 and 5 kg [0, 1000] (default {DEFAULT_VARIANTS})",
+    )
+    p.add_argument("--fields", default=None, help="comma list of the kind's tuned fields")
+    p.add_argument("--method", choices=("nelder-mead", "de"), default="nelder-mead")
+    p.add_argument(
+        "--w-sat", type=bounded_float(0.0, 1000.0), default=None, help="per saturated fraction"
+    )
+    p.add_argument("--w-du", type=bounded_float(0.0, 1000.0), default=None, help="per V/tick")
+    p.add_argument(
+        "--duration",
+        type=bounded_float(0.0, 3600.0, lo_open=True),
+        default=None,
+        help="s per cell (default Table III's: 3 periods, at least 20 s)",
+    )
+    p.add_argument(
+        "--dask", type=_dask_address, default=None, help="local, or tcp://HOST:PORT of a scheduler"
+    )
+    p.add_argument(
+        "--workers", type=bounded_int(1, 256), default=2, help="with --dask local [1, 256]"
+    )
+    p.add_argument("--no-table3", action="store_true", help="skip Table III of both at the end")
+    p.add_argument("--json", default=None, help="write the result to this JSON file")
+    p.set_defaults(func=_cmd_tune)
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    from .controllers import preset
+    from .tune import TUNE_SPACE, CostWeights, DaskExecutor, format_tune, table3_summary, tune
+
+    kind = args.kind
+    if args.preset is not None:
+        pk = preset(args.preset).config.kind
+        if kind is not None and kind != pk:
+            raise ArgError(f"argument --kind: preset {args.preset!r} is a {pk!r} controller")
+        if pk not in TUNE_SPACE:
+            raise ArgError(f"argument --preset: one of a kind in {', '.join(TUNE_SPACE)}")
+    fields = None
+    if args.fields:
+        fields = [f.strip() for f in args.fields.split(",") if f.strip()]
+        k = kind or (preset(args.preset).config.kind if args.preset else "asmc_hw")
+        names = [f.name for f in TUNE_SPACE[k]]
+        bad = [f for f in fields if f not in names]
+        if bad or not fields:
+            raise ArgError(f"argument --fields: among {', '.join(names)} (got {args.fields!r})")
+    w = CostWeights()
+    weights = CostWeights(
+        sat=w.sat if args.w_sat is None else args.w_sat,
+        du=w.du if args.w_du is None else args.w_du,
+    )
+    extra: dict[str, Any] = {} if args.cells is None else {"cells": args.cells}
+    with ExitStack() as stack:
+        ex = None
+        if args.dask is not None:
+            ex = stack.enter_context(DaskExecutor(args.dask, args.workers))
+            print(f"dask: scheduler {ex.address}", file=sys.stderr)
+        best = [math.inf]
+
+        def progress(rec: dict[str, Any]) -> None:
+            best[0] = min(best[0], rec["cost"])
+            vals = " ".join(f"{k}={v:g}" for k, v in rec["params"].items())
+            print(
+                f"eval {rec['n']:>4}/{args.budget}  cost {rec['cost']:.4f}  best {best[0]:.4f}  "
+                f"{vals}",
+                file=sys.stderr,
+            )
+
+        result = tune(
+            kind=kind,
+            preset_name=args.preset,
+            plant=args.plant,
+            seed=args.seed,
+            budget=args.budget,
+            quantile=args.quantile,
+            n_variants=args.variants,
+            fields=fields,
+            method=args.method,
+            weights=weights,
+            duration_s=args.duration,
+            executor=ex,
+            progress=progress,
+            **extra,
+        )
+    if not args.no_table3:
+        result.table3 = {
+            "start": table3_summary(result.start),
+            "tuned": table3_summary(result.controller),
+        }
+    print(format_tune(result))
+    _write_json(args.json, result.to_dict())
+    return 0
 
 
 def _fail(message: str) -> int:
