@@ -464,9 +464,7 @@ def candidate_figures(
 
     All ``len(bodies) x len(variants) x len(cells)`` tasks go to ``executor`` as one batch.
     """
-    tasks = [
-        (dict(b), plant, v, c, duration_s) for b in bodies for v in variants for c in cells
-    ]
+    tasks = [(dict(b), plant, v, c, duration_s) for b in bodies for v in variants for c in cells]
     flat = executor.map(evaluate_cell, tasks)
     nv, nc = len(variants), len(cells)
     return [
@@ -553,7 +551,7 @@ class TuneResult:
         }
 
 
-class _Budget(Exception):
+class _BudgetSpentError(Exception):
     """The evaluation budget is spent."""
 
 
@@ -656,7 +654,7 @@ def tune(
     evaluations: list[dict[str, Any]] = []
 
     def body_of(values: Sequence[float]) -> dict[str, Any]:
-        return start_cfg.with_changes(  # type: ignore[no-any-return]
+        return start_cfg.with_changes(
             **{f.name: v for f, v in zip(space, values, strict=True)}
         ).to_dict()
 
@@ -685,7 +683,7 @@ def tune(
                 if progress is not None:
                     progress(rec)
         if any(v not in cache for v in batch):
-            raise _Budget
+            raise _BudgetSpentError
         return [cache[v][0] for v in batch]
 
     def decode(z: Iterable[float]) -> tuple[float, ...]:
@@ -729,7 +727,7 @@ def tune(
                 updating="deferred",
                 workers=lambda fn, zs: run([decode(z) for z in zs]),
             )
-    except _Budget:
+    except _BudgetSpentError:
         pass
     best_vals = min(cache, key=lambda v: (cache[v][0], v != start_vals))
     cost, figs, per_v = cache[best_vals]
