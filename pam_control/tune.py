@@ -79,9 +79,10 @@ __all__ = [
 #: The plants a tune runs on: the twins, whose parameters the variants change.
 TUNE_PLANTS: dict[str, TwinParams] = {"twin": DEFAULT_PARAMS, "twin-itv": ITV2030_PARAMS}
 
-#: Evaluations (candidates scored) by default: about 8 minutes in process on one core of a
-#: 2-CPU machine with all 6 cells and 6 variants (docs/tuning.md, *Time*).
-DEFAULT_BUDGET = 60
+#: Evaluations (candidates scored) by default: 40 at 7.5 s each in process with all 6 cells and
+#: 6 variants is 5 minutes on an idle core, under 10 on a shared 2-CPU machine; 60 took longer
+#: than 10 minutes there (docs/tuning.md section 5).
+DEFAULT_BUDGET = 40
 
 #: Drawn variants by default (beside the two nominal ones).
 DEFAULT_VARIANTS = 4
