@@ -809,11 +809,11 @@ def format_tune(result: TuneResult) -> str:
         scale = "log" if f["log"] else "linear"
         lines.append(f"{f['name']:<16}{a:>12.4g}{b:>12.4g}  [{f['lo']:g}, {f['hi']:g}] {scale}")
     lines.append(f"cost: start {result.start_cost:.4f}, tuned {result.cost:.4f}")
-    lines.append(f"{'variant':<60}{'start':>9}{'tuned':>9}")
+    lines.append(f"{'variant':<66}{'start':>9}{'tuned':>9}")
     for v, a, b in zip(
         result.variants, result.start_variant_scores, result.variant_scores, strict=True
     ):
-        lines.append(f"{v.label:<60}{a:>9.4f}{b:>9.4f}")
+        lines.append(f"{v.label:<66}{a:>9.4f}{b:>9.4f}")
     if result.table3:
         lines.append(
             f"Table III, 12 cells: {'':<8}{'worst ratio':>12}{'sat %':>8}{'|du| V':>9}"
