@@ -2,8 +2,10 @@
 
 The simulator and the live server both call :func:`tick` (or :func:`guarded_tick`, its version
 with the live loop's trip checks), so what is tested offline is what runs live. Time arrives as
-the tick index k; the reference is evaluated at ``(k - k_ref) Ts`` so that a reference set at tick
-``k_ref`` starts at its own t = 0. Any :class:`~pam_control.controllers.Controller` kind runs here.
+the tick index k and the run's origin ``k_ref`` (the tick the run started at): the reference is
+evaluated at the run time ``t = (k - k_ref) Ts``, and ``t`` is what a :class:`Sample` carries, so
+every run starts at t = 0 with its reference at phase 0 while k stays the loop's tick counter.
+Any :class:`~pam_control.controllers.Controller` kind runs here.
 
 **Safe state.** While no law drives the valves (stopped, after an e-stop or a trip) each tick is a
 :func:`hold_tick` with the command of a :class:`SafeState`:
@@ -260,7 +262,7 @@ def tick(
     Parameters
     ----------
     k : int
-        Tick index; t = k Ts.
+        Tick index (the loop's counter).
     plant : Plant
         The rig.
     controller : Controller
@@ -268,7 +270,7 @@ def tick(
     reference : Trajectory
         The trajectory.
     k_ref : int
-        Tick at which the reference started (its t = 0).
+        Tick at which the run started: its t = 0, the sample's ``t`` is ``(k - k_ref) Ts`` (s).
 
     Returns
     -------
@@ -285,7 +287,7 @@ def tick(
     plant.write(u)
     u1, u2 = valve_voltages(u)
     c = controller
-    return Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, u, u1, u2, plant.load_kg, p_true)
+    return Sample(k, kr * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, u, u1, u2, plant.load_kg, p_true)
 
 
 def hold_tick(
@@ -300,11 +302,12 @@ def hold_tick(
     Ts = plant.Ts
     y = plant.read()
     p_true = plant.p_true
-    r = reference.value((k - k_ref) * Ts)
+    t = (k - k_ref) * Ts
+    r = reference.value(t)
     _write(plant, u)
     u1, u2 = valve_voltages(u)
     nan = float("nan")
-    return Sample(k, k * Ts, r, y, r - y, nan, nan, u, u, u1, u2, plant.load_kg, p_true)
+    return Sample(k, t, r, y, r - y, nan, nan, u, u, u1, u2, plant.load_kg, p_true)
 
 
 @dataclass(frozen=True)
@@ -373,11 +376,11 @@ def guarded_tick(
         us = st.command(k)
         _write(plant, us)
         u1, u2 = valve_voltages(us)
-        s = Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, us, u1, u2, plant.load_kg, p_true)
+        s = Sample(k, kr * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, us, u1, u2, plant.load_kg, p_true)
         return s, Trip(f"diverging command u_raw={c.u_raw:.4g} V", "diverging", st)
     plant.write(u)
     u1, u2 = valve_voltages(u)
-    s = Sample(k, k * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, u, u1, u2, plant.load_kg, p_true)
+    s = Sample(k, kr * Ts, r, y, c.e, c.s, c.p_hat, c.u_raw, u, u1, u2, plant.load_kg, p_true)
     return s, None
 
 
@@ -395,9 +398,10 @@ def _trip_after_read(
     Ts = plant.Ts
     st = policy.enter(cause, u_last, k)
     u = st.command(k)
-    r = reference.value((k - k_ref) * Ts)
+    t = (k - k_ref) * Ts
+    r = reference.value(t)
     _write(plant, u)
     u1, u2 = valve_voltages(u)
     nan = float("nan")
-    s = Sample(k, k * Ts, r, y, r - y, nan, nan, u, u, u1, u2, plant.load_kg, plant.p_true)
+    s = Sample(k, t, r, y, r - y, nan, nan, u, u, u1, u2, plant.load_kg, plant.p_true)
     return s, Trip(reason, cause, st)

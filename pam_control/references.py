@@ -31,6 +31,7 @@ __all__ = [
     "FREQ_MAX_HZ",
     "FREQ_MIN_HZ",
     "KINDS",
+    "Blend",
     "RampIn",
     "Reference",
     "ReferenceError",
@@ -251,3 +252,48 @@ class RampIn:
         x = t / T
         w = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
         return self.start_deg + (r - self.start_deg) * w
+
+
+class Blend:
+    """A reference change without a step: ``old`` into ``new`` over ``[t0, t0 + T]`` (s).
+
+    ``r(t) = old(t) + (new(t) - old(t)) w((t - t0) / T)``, ``w`` the quintic of :class:`RampIn`,
+    both trajectories on the same (run) clock: r, r' and r'' are continuous at both ends (w, w'
+    and w'' vanish at 0 and w', w'' at 1), so neither the reference nor a feedforward computed
+    from it kicks. From ``t0 + T`` on it is ``new(t)``; ``T = 0`` switches at ``t0``.
+
+    Why a blend on the run clock rather than a phase-continuous restart of the new reference:
+    it works alike for every kind (a sine, a square, a chirp, a mixed sine), it depends on t
+    alone (the law's planned reference can look ahead through it), and an amplitude change of
+    the same sine keeps its phase exactly.
+
+    Parameters
+    ----------
+    old, new : Trajectory
+        From and to (deg).
+    t0 : float
+        Start of the blend (s, run time).
+    T : float
+        Its length (s), >= 0.
+    """
+
+    __slots__ = ("T", "new", "old", "t0")
+
+    def __init__(self, old: Trajectory, new: Trajectory, t0: float, T: float) -> None:
+        if not (math.isfinite(T) and T >= 0.0):
+            raise ReferenceError("T", T, ">= 0 s")
+        self.old = old
+        self.new = new
+        self.t0 = float(t0)
+        self.T = float(T)
+
+    def value(self, t: float) -> float:
+        """r(t) (deg)."""
+        x = (t - self.t0) / self.T if self.T > 0.0 else (1.0 if t >= self.t0 else 0.0)
+        if x >= 1.0:
+            return self.new.value(t)
+        a = self.old.value(t)
+        if x <= 0.0:
+            return a
+        w = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+        return a + (self.new.value(t) - a) * w

@@ -1,7 +1,9 @@
 """Declarative experiments: a controller, a reference, a duration and events at exact ticks.
 
-An experiment is data (a TOML file, or the same as JSON over REST)::
+An experiment is data (a TOML file, a JSON file, or the same as JSON over REST: one parser,
+:meth:`Experiment.from_dict`, for all three)::
 
+    name = "load-and-gain"          # optional, as is label (both stored with the run)
     duration_s = 10.0
     start_ramp_s = 1.0              # the reference ramps in from the measured angle (0: no ramp)
     plant = "twin"                  # what the file expects to run on (offline: what to simulate)
@@ -35,6 +37,7 @@ server runs -- so the same file gives the same ticks offline and live.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -53,7 +56,7 @@ from .controllers import (
 )
 from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
-from .references import RampIn, Reference, ReferenceError, Trajectory
+from .references import Blend, RampIn, Reference, ReferenceError, Trajectory
 from .simulate import Trace
 
 __all__ = [
@@ -71,6 +74,8 @@ EVENT_KINDS: tuple[str, ...] = ("load", "controller", "reference", "estop")
 DURATION_MAX_S = 86400.0
 #: Most events in one experiment.
 EVENTS_MAX = 10_000
+#: Longest name, label or notes (characters).
+TEXT_MAX = 1000
 
 
 class ExperimentError(ValueError):
@@ -81,33 +86,6 @@ class ExperimentError(ValueError):
         self.value = value
         self.bound = bound
         super().__init__(f"{field} must be {bound} (got {value!r})")
-
-
-class Blend:
-    """A reference change without a step: ``old`` into ``new`` over ``[t0, t0 + T]`` (s).
-
-    ``r(t) = old(t) + (new(t) - old(t)) w((t - t0) / T)``, ``w`` the quintic blend of
-    :class:`~pam_control.references.RampIn`; both on the run's clock.
-    """
-
-    __slots__ = ("T", "new", "old", "t0")
-
-    def __init__(self, old: Trajectory, new: Trajectory, t0: float, T: float) -> None:
-        self.old = old
-        self.new = new
-        self.t0 = float(t0)
-        self.T = float(T)
-
-    def value(self, t: float) -> float:
-        """r(t) (deg)."""
-        x = (t - self.t0) / self.T if self.T > 0.0 else 1.0
-        if x >= 1.0:
-            return self.new.value(t)
-        a = self.old.value(t)
-        if x <= 0.0:
-            return a
-        w = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
-        return a + (self.new.value(t) - a) * w
 
 
 @dataclass(frozen=True)
@@ -193,6 +171,8 @@ class Experiment:
         Blend time of a reference change (s).
     Ts : float
         Sample time (s).
+    name, label : str or None
+        What the experiment is called, and a free label stored with its run.
     source : dict
         The body it was made from.
     """
@@ -206,6 +186,8 @@ class Experiment:
     start_ramp_s: float = 1.0
     reference_blend_s: float = 0.5
     Ts: float = 0.005
+    name: str | None = None
+    label: str | None = None
     source: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @property
@@ -233,6 +215,7 @@ class Experiment:
             "start_ramp_s",
             "reference_blend_s",
             "label",
+            "name",
             "notes",
         }
         for name in body:
@@ -249,6 +232,12 @@ class Experiment:
         plant = body.get("plant")
         if plant is not None and not isinstance(plant, str):
             raise ExperimentError("plant", plant, "a plant name")
+        texts: dict[str, str | None] = {}
+        for name in ("name", "label", "notes"):
+            v = body.get(name)
+            if v is not None and (not isinstance(v, str) or len(v) > TEXT_MAX):
+                raise ExperimentError(name, v, f"a string of at most {TEXT_MAX} characters")
+            texts[name] = v
         n = round(duration / Ts)
         raw = body.get("events", [])
         if not isinstance(raw, Sequence) or isinstance(raw, str | bytes):
@@ -278,8 +267,29 @@ class Experiment:
             start_ramp_s=ramp,
             reference_blend_s=blend,
             Ts=Ts,
+            name=texts["name"],
+            label=texts["label"],
             source=dict(body),
         )
+
+    @classmethod
+    def from_file(cls, path: str | Path, Ts: float = 0.005) -> Experiment:
+        """Read and validate an experiment file: JSON for a ``.json`` name, else TOML.
+
+        Raises
+        ------
+        ExperimentError
+            For a file that cannot be read or parsed (``field`` "file") or an entry out of
+            bounds.
+        """
+        if str(path).lower().endswith(".json"):
+            try:
+                with open(path, "rb") as fh:
+                    body = json.load(fh)
+            except (OSError, ValueError) as exc:
+                raise ExperimentError("file", str(path), f"a readable JSON file ({exc})") from None
+            return cls.from_dict(body, Ts)
+        return cls.from_toml(path, Ts)
 
     @classmethod
     def from_toml(cls, path: str | Path, Ts: float = 0.005) -> Experiment:
@@ -295,6 +305,8 @@ class Experiment:
                 body = tomllib.load(fh)
         except tomllib.TOMLDecodeError as exc:
             raise ExperimentError("file", str(path), f"valid TOML ({exc})") from None
+        except OSError as exc:
+            raise ExperimentError("file", str(path), f"a readable file ({exc})") from None
         return cls.from_dict(body, Ts)
 
     def to_dict(self) -> dict[str, Any]:
@@ -307,6 +319,8 @@ class Experiment:
             "start_ramp_s": self.start_ramp_s,
             "reference_blend_s": self.reference_blend_s,
             "plant": self.plant,
+            "name": self.name,
+            "label": self.label,
             "events": [e.to_dict() for e in self.events],
         }
 

@@ -99,4 +99,5 @@ def build_service(
         estop_safe=settings.estop_safe,
         safe_ramp_s=settings.safe_ramp_s,
         start_ramp_s=settings.start_ramp_s,
+        reference_blend_s=settings.reference_blend_s,
     )

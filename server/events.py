@@ -39,7 +39,8 @@ RunAction = Literal["start", "stop", "estop", "trip", "shutdown", "reset"]
 
 
 class EventStamp(TypedDict):
-    """Where an event sits: before tick ``k``, at ``t = k * Ts`` (s), ``wall_time`` (epoch s)."""
+    """Where an event sits: before tick ``k``, at run time ``t`` (s since the run's start, or
+    the last one's while none is in progress), ``wall_time`` (epoch s)."""
 
     k: int
     t: float
@@ -77,6 +78,8 @@ class RunEvent(EventStamp):
     reference: NotRequired[dict[str, object]]
     load_kg: NotRequired[float]
     label: NotRequired[str]
+    #: A run an experiment started: its body, each event with its run tick ``k``, and ``Ts``.
+    experiment: NotRequired[dict[str, object]]
     # An end.
     reason: NotRequired[str]
     ticks: NotRequired[int]

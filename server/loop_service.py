@@ -65,7 +65,9 @@ from pam_control.loop import (
 from pam_control.metrics import CommandHealth
 from pam_control.model import ArxModel
 from pam_control.plants.base import Plant
-from pam_control.references import RampIn, Reference, Trajectory
+from pam_control.references import Blend, RampIn, Reference, Trajectory
+from pam_control.scenario import Event as ScheduledEvent
+from pam_control.scenario import Experiment, ExperimentError
 from pam_control.valves import U_MAX_V
 
 from .events import (
@@ -96,11 +98,14 @@ __all__ = [
     "PaperModeError",
     "ServiceStoppedError",
     "State",
+    "check_experiment",
 ]
 
 log = logging.getLogger("pam_control.server")
 
 State = Literal["stopped", "running", "safe"]
+#: The reason of the stop that ends an experiment's run at its duration.
+EXPERIMENT_DONE = "experiment done"
 
 
 class Listener(Protocol):
@@ -193,6 +198,75 @@ class _BindOnRead:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._plant, name)
+
+
+class _ExperimentRun:
+    """An experiment's schedule and progress, loop side.
+
+    ``pending`` holds the events not applied yet, by absolute tick (``k_start`` + the run tick);
+    the loop applies each at exactly its boundary and stops the run at ``k_start + n_ticks``.
+    """
+
+    __slots__ = (
+        "applied",
+        "body",
+        "ended",
+        "exp",
+        "k_end",
+        "k_start",
+        "pending",
+        "reason",
+        "run_id",
+    )
+
+    def __init__(self, exp: Experiment, body: dict[str, Any], k_start: int, run_id: int) -> None:
+        self.exp = exp
+        self.body = body
+        self.k_start = k_start
+        self.run_id = run_id
+        self.pending: deque[tuple[int, int, ScheduledEvent]] = deque(
+            (k_start + ev.k, i, ev) for i, ev in enumerate(exp.events)
+        )
+        #: Index of each event -> the absolute tick it was applied at.
+        self.applied: dict[int, int] = {}
+        self.ended: str | None = None
+        self.reason: str | None = None
+        self.k_end: int | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.ended is None
+
+    def to_dict(self, k_now: int, Ts: float) -> dict[str, Any]:
+        """Plain data: what ``GET /api/experiments/current`` shows."""
+        exp = self.exp
+        last = self.k_end if self.k_end is not None else k_now
+        return {
+            "name": exp.name,
+            "label": exp.label,
+            "run_id": self.run_id,
+            "state": "running" if self.ended is None else "ended",
+            "ended": self.ended,
+            "reason": self.reason,
+            "k_start": self.k_start,
+            "k_end": self.k_end,
+            "n_ticks": exp.n_ticks,
+            "duration_s": exp.duration_s,
+            "run_ticks_done": min(exp.n_ticks, last - self.k_start),
+            "t": min(exp.n_ticks, last - self.k_start) * Ts,
+            "events": [
+                {
+                    "k": ev.k,
+                    "t": ev.k * Ts,
+                    "k_abs": self.k_start + ev.k,
+                    "kind": ev.kind,
+                    "applied_k": (
+                        None if self.applied.get(i) is None else self.applied[i] - self.k_start
+                    ),
+                }
+                for i, ev in enumerate(exp.events)
+            ],
+        }
 
 
 class OpenLoopAbortedError(Exception):
@@ -317,6 +391,9 @@ class LoopService:
         0: no ramp.
     health_window_s : float
         Window of the command-health figures (s).
+    reference_blend_s : float
+        A reference changed during a run is blended in over this (s), in [0, 60]
+        (:class:`~pam_control.references.Blend`); 0: it switches at once.
     """
 
     def __init__(
@@ -336,6 +413,7 @@ class LoopService:
         safe_ramp_s: float = 2.0,
         start_ramp_s: float = 1.0,
         health_window_s: float = 2.0,
+        reference_blend_s: float = 0.5,
     ) -> None:
         self.plant = plant
         self.controller = controller
@@ -352,6 +430,8 @@ class LoopService:
         self.rt_priority = int(rt_priority)
         self.listeners: list[Listener] = []
         self._k = 0
+        #: The tick the run time t counts from: the last run's start (or reset); a sample's and
+        #: an event's ``t`` is ``(k - _k_ref) Ts`` and the reference is evaluated at that t.
         self._k_ref = 0
         self._state: State = "stopped"
         self._run_id = 0
@@ -368,6 +448,13 @@ class LoopService:
         #: The mean of the applied commands over the hold window: what ``hold`` keeps.
         self._u_mean = CommandMean(self.safe_policy.hold_ticks)
         self._ramp: _StartRamp | None = None
+        self.reference_blend_s = _check_blend(reference_blend_s)
+        #: The trajectory a run follows: the reference, its start ramp, a blend into a new one.
+        self._traj: Trajectory = reference
+        #: From this tick on ``_traj`` is ``reference`` alone (the ramp or blend is over).
+        self._traj_until: int | None = None
+        #: The experiment in progress, or the last one (``experiment_status``).
+        self._exp: _ExperimentRun | None = None
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
         self._outbox_max = max(16, round(outbox_s / self.Ts))
@@ -483,15 +570,17 @@ class LoopService:
         (:mod:`server.events`) and pushed by ``_emit``.
         """
         k = self._k
-        ev: OtherEvent = {"kind": kind, "k": k, "t": k * self.Ts, "wall_time": time.time()}
+        t = (k - self._k_ref) * self.Ts
+        ev: OtherEvent = {"kind": kind, "k": k, "t": t, "wall_time": time.time()}
         ev.update(fields)
         self._push(ev)
         return ev
 
     def _stamp(self) -> EventStamp:
-        """The stamp of an event at the current tick: ``k``, ``t`` (s), ``wall_time`` (s)."""
+        """The stamp of an event at the current tick: ``k``, ``t`` (run time, s), ``wall_time``
+        (epoch s)."""
         k = self._k
-        return {"k": k, "t": k * self.Ts, "wall_time": time.time()}
+        return {"k": k, "t": (k - self._k_ref) * self.Ts, "wall_time": time.time()}
 
     def _emit(self, ev: Event) -> None:
         """Push one of the server's own events (built on :meth:`_stamp`) into the outbox."""
@@ -598,8 +687,38 @@ class LoopService:
         return await self.apply(lambda s: s._do_safety(ch))
 
     async def set_reference(self, reference: Reference) -> Applied:
-        """Switch the reference; it starts at its own t = 0 at the tick it applies."""
+        """Switch the reference, on the run's clock; ``value`` is ``{"reference", "changed"}``.
+
+        The same reference again changes nothing (``changed`` false, no event). During a run a
+        new one is blended in over ``reference_blend_s`` from the tick it applies at
+        (:class:`~pam_control.references.Blend`), so the reference never steps; while no run is
+        in progress it is simply the reference the next start ramps into.
+        """
         return await self.apply(lambda s: s._do_reference(reference))
+
+    async def start_experiment(self, body: Mapping[str, Any]) -> Applied:
+        """Start an experiment (:class:`pam_control.scenario.Experiment`'s body) as a new run.
+
+        Validated here (before anything is applied), then at one tick boundary: the
+        controller and the reference are set, a run starts (its start event carries the
+        experiment), and the loop applies each scheduled event at exactly its boundary,
+        ``k_start`` + its run tick, and stops the run at ``k_start + n_ticks``. ``value`` is
+        :meth:`experiment_status` (``run_id``, ``k_start``, each event's ``k`` and ``k_abs``).
+
+        Raises
+        ------
+        ExperimentError
+            An entry out of bounds (a ValueError naming it; nothing changes).
+        CommandError
+            A run or an experiment is in progress, the plant is not the one the experiment
+            expects, or the plant has a fault (409; nothing changes).
+        PaperModeError
+            A controller in the paper's mode on a plant that is not simulated.
+        """
+        data = dict(body)
+        exp = Experiment.from_dict(data, self.Ts)
+        check_experiment(exp, self.guard.theta_limit_deg, self.plant)
+        return await self.apply(lambda s: s._do_experiment(exp, data))
 
     async def set_load(self, mass_kg: float) -> Applied:
         """Load step to ``mass_kg`` (kg), effective at the next tick; ValueError if out of range."""
@@ -675,7 +794,12 @@ class LoopService:
             "active": None if self._state == "running" else self._safe.to_dict(),
         }
 
-    def _begin_run(self, open_loop: bool = False, label: str | None = None) -> None:
+    def _begin_run(
+        self,
+        open_loop: bool = False,
+        label: str | None = None,
+        experiment: dict[str, Any] | None = None,
+    ) -> None:
         self.command_health.reset()
         self._run_id += 1
         self._run_active = self._run_id
@@ -693,6 +817,8 @@ class LoopService:
         )
         if label is not None:
             ev["label"] = label
+        if experiment is not None:
+            ev["experiment"] = experiment
         self._emit(ev)
 
     def _end_run(self, action: RunAction, reason: str) -> None:
@@ -710,6 +836,12 @@ class LoopService:
                     ticks_done=drv.i,
                 )
             )
+        exp = self._exp
+        if exp is not None and exp.running:
+            exp.ended = action if reason != EXPERIMENT_DONE else "done"
+            exp.reason = reason
+            exp.k_end = self._k
+            exp.pending.clear()
         if self._run_active is not None:
             start_k = self._run_start_k if self._run_start_k is not None else self._k
             self._emit(
@@ -739,7 +871,7 @@ class LoopService:
             "source": source,
             "reason": reason,
             "k": self._k,
-            "t": self._k * self.Ts,
+            "t": (self._k - self._k_ref) * self.Ts,
             "wall_time": time.time(),
         }
         self._alarms.append(alarm)
@@ -774,18 +906,83 @@ class LoopService:
             plant.arm(False)
             raise CommandError(f"cannot start: plant fault: {fault}")
 
-    def _do_start(self) -> dict[str, Any]:
+    def _do_start(
+        self, ramp_s: float | None = None, experiment: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         self._check_can_run()
         if self._state == "running":
             return {"changed": False}
         self._clear_alarms("start")
         u_now = self._safe.command(self._k)
         self.controller.reset(u_prev=u_now if math.isfinite(u_now) else 0.0)
-        self._k_ref = self._k
-        ramp_s = self.start_ramp_s
-        self._ramp = _StartRamp(self.reference, ramp_s, self.Ts) if ramp_s > 0.0 else None
-        self._begin_run()
+        self._k_ref = self._k  # run time t = 0, the reference at its phase 0
+        ramp_s = self.start_ramp_s if ramp_s is None else ramp_s
+        if ramp_s > 0.0:
+            self._ramp = _StartRamp(self.reference, ramp_s, self.Ts)
+            self._traj = self._ramp
+            self._traj_until = self._k + self._ramp.end_tick
+        else:
+            self._ramp = None
+            self._traj = self.reference
+            self._traj_until = None
+        self._begin_run(experiment=experiment)
         return {"changed": True}
+
+    def _do_experiment(self, exp: Experiment, body: dict[str, Any]) -> dict[str, Any]:
+        """Set the controller and reference and start the experiment's run (one boundary)."""
+        cur = self._exp
+        if cur is not None and cur.running:
+            raise CommandError(
+                f"an experiment is in progress (run {cur.run_id}, "
+                f"{exp.n_ticks - (self._k - cur.k_start)} ticks left); wait or stop it"
+            )
+        if self._state == "running":
+            raise CommandError(
+                f"a run is in progress (run {self._run_active}); stop it before an experiment"
+            )
+        if exp.plant is not None and exp.plant != self.plant.name:
+            raise CommandError(
+                f"the experiment expects plant {exp.plant!r}; this server runs {self.plant.name!r}"
+            )
+        self._check_can_run()
+        self._do_controller(lambda _cur: exp.controller, exp.preset)
+        self._do_reference(exp.reference)
+        record = {**body, "events": [e.to_dict() for e in exp.events], "Ts": self.Ts}
+        self._do_start(exp.start_ramp_s, experiment=record)
+        run_id = self._run_active
+        assert run_id is not None
+        self._exp = _ExperimentRun(exp, record, self._k, run_id)
+        return self.experiment_status() or {}
+
+    def experiment_status(self) -> dict[str, Any] | None:
+        """The experiment in progress, or the last one (plain data), or None."""
+        exp = self._exp
+        return None if exp is None else exp.to_dict(self._k, self.Ts)
+
+    def _run_schedule(self, exp: _ExperimentRun) -> None:
+        """Apply the experiment's events due at this boundary; stop its run at its end."""
+        k = self._k
+        if k >= exp.k_start + exp.exp.n_ticks:
+            self._do_stop("stop", EXPERIMENT_DONE)
+            return
+        pending = exp.pending
+        while pending and pending[0][0] <= k:
+            _k_abs, i, ev = pending.popleft()
+            exp.applied[i] = k
+            try:
+                if ev.kind == "load":
+                    self._do_load(float(ev.value["mass_kg"]))
+                elif ev.kind == "controller":
+                    self._do_controller(_patcher(ev.value))
+                elif ev.kind == "reference":
+                    self._do_reference(Reference(**ev.value), exp.exp.reference_blend_s)
+                else:  # estop: the run ends, the schedule with it
+                    self._do_estop()
+                    return
+            except Exception as exc:  # validated beforehand: not expected; say so, go on
+                self._raise_alarm(
+                    "experiment", f"event {i} ({ev.kind}) at run tick {ev.k} failed: {exc}"
+                )
 
     def _do_stop(self, action: RunAction, reason: str) -> dict[str, Any]:
         if self._state != "running":
@@ -930,12 +1127,23 @@ class LoopService:
         )
         return body
 
-    def _do_reference(self, reference: Reference) -> Reference:
+    def _do_reference(self, reference: Reference, blend_s: float | None = None) -> dict[str, Any]:
+        if reference == self.reference:  # re-sent unchanged: nothing happens, no event
+            return {"reference": self.reference, "changed": False}
         self.reference = reference
-        self._k_ref = self._k
-        self._ramp = None  # a new reference starts at its own t = 0 (the start ramp is over)
+        T = self.reference_blend_s if blend_s is None else blend_s
+        if self._state == "running" and T > 0.0:
+            # On the run's clock, blended in from the trajectory followed now (a start ramp or
+            # an earlier blend included): r, r' and r'' stay continuous.
+            t0 = (self._k - self._k_ref) * self.Ts
+            self._traj = Blend(self._traj, reference, t0, T)
+            self._traj_until = self._k + math.ceil(T / self.Ts) + 2
+        else:
+            self._traj = reference
+            self._traj_until = None
+            self._ramp = None
         self._emit(ReferenceEvent(kind="reference", **self._stamp(), reference=reference.to_dict()))
-        return reference
+        return {"reference": reference, "changed": True}
 
     def _do_load(self, mass_kg: float) -> float:
         prev = self.plant.load_kg
@@ -959,6 +1167,8 @@ class LoopService:
             raise CommandError("an open-loop sequence is already running")
         handle = OpenLoopHandle(self._k, len(seq), fut)
         self._ramp = None
+        self._traj = self.reference
+        self._traj_until = None
         if self._state != "running":
             self._clear_alarms("open loop start")
             self._k_ref = self._k
@@ -976,22 +1186,25 @@ class LoopService:
         """Boundary commands, then tick k (loop thread)."""
         if self._cmds:
             self._boundary()
+        exp = self._exp
+        if exp is not None and exp.ended is None and self._state == "running":
+            self._run_schedule(exp)
         k = self._k
         plant = self.plant
         plant.arm(self._state == "running")
         if self._state == "running":
             drv = self._open
             ctrl = cast(Controller, drv) if drv is not None else self.controller
-            ref: Trajectory = self.reference
+            until = self._traj_until
+            if until is not None and k >= until:  # the ramp or blend is over
+                self._traj = self.reference
+                self._traj_until = None
+                self._ramp = None
+            ref: Trajectory = self._traj
             tick_plant = plant
             ramp = self._ramp
-            if ramp is not None:
-                if not ramp.bound:
-                    tick_plant = cast(Plant, _BindOnRead(plant, ramp))
-                if k - self._k_ref >= ramp.end_tick:
-                    self._ramp = None
-                else:
-                    ref = ramp
+            if ramp is not None and not ramp.bound:
+                tick_plant = cast(Plant, _BindOnRead(plant, ramp))
             sample, reason = guarded_tick(
                 k,
                 tick_plant,
@@ -1153,7 +1366,8 @@ class LoopService:
             "reference": self.reference.to_dict(),
             "load_kg": plant.load_kg,
             "k": k,
-            "t": k * self.Ts,
+            "t": (k - self._k_ref) * self.Ts,
+            "t_origin_k": self._k_ref,
             "run_id": self._run_active,
             "open_loop": self._open is not None,
             "theta_limit_deg": self.guard.theta_limit_deg,
@@ -1166,6 +1380,7 @@ class LoopService:
             "alarms": list(self._alarms),
             "command_health": self.command_health.snapshot(),
             "safety": self.safety(),
+            "experiment": self.experiment_status(),
             "uptime_s": time.time() - self._started_wall,
         }
         try:
@@ -1175,6 +1390,67 @@ class LoopService:
         except Exception as exc:  # a broken link_stats must not break /api/status
             out["link"] = {"error": repr(exc)}
         return out
+
+
+def check_experiment(exp: Experiment, theta_limit_deg: float, plant: Plant) -> None:
+    """Refuse what a loop with this limit and plant cannot run, before anything is applied.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The parsed experiment.
+    theta_limit_deg : float
+        The loop's trip limit (deg): no reference peak may exceed it.
+    plant : Plant
+        The live plant (its ``name`` and ``simulated``).
+
+    Raises
+    ------
+    ExperimentError
+        A reference (at the start or in an event) whose peak exceeds ``theta_limit_deg``.
+    PaperModeError
+        A controller (at the start or after an event's patch) in the paper's mode on a plant
+        that is not simulated.
+    """
+    refs = [("reference", exp.reference)] + [
+        (f"events[{i}].reference", Reference(**ev.value))
+        for i, ev in enumerate(exp.events)
+        if ev.kind == "reference"
+    ]
+    for where, ref in refs:
+        if ref.peak_deg > theta_limit_deg:
+            raise ExperimentError(
+                f"{where}.amplitude_deg",
+                ref.amplitude_deg,
+                f"such that the peak ({ref.peak_deg:g} deg) is <= theta_limit_deg = "
+                f"{theta_limit_deg:g} deg",
+            )
+    if bool(plant.simulated):
+        return
+    cfg = exp.controller
+    configs = [cfg]
+    for ev in exp.events:
+        if ev.kind == "controller":
+            cfg = patch_config(cfg, ev.value)
+            configs.append(cfg)
+    if any(getattr(c, "mode", None) == "paper" for c in configs):
+        raise PaperModeError(paper_mode_message(plant.name))
+
+
+def _patcher(changes: Mapping[str, Any]) -> Callable[[ConfigBase], ConfigBase]:
+    """The configuration in force with ``changes`` (a scheduled controller event's patch)."""
+    return lambda cur: patch_config(cur, changes)
+
+
+def _check_blend(value: object) -> float:
+    """``reference_blend_s`` validated: a number in [0, 60] s."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not (math.isfinite(value) and 0.0 <= value <= 60.0)
+    ):
+        raise ValueError(f"reference_blend_s must be in [0, 60] s (got {value!r})")
+    return float(value)
 
 
 def _check_start_ramp(value: object) -> float:

@@ -1086,7 +1086,7 @@ class RemoteLoopService:
         st = dict(self._status)
         k = self.k
         st["k"] = k
-        st["t"] = k * self.Ts
+        st["t"] = (k - int(st.get("t_origin_k") or 0)) * self.Ts
         loop = dict(st.get("loop") or {})
         loop.update(self.timing_snapshot().to_dict())
         mem = self._mem

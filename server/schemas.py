@@ -362,6 +362,10 @@ class ReferenceOut(BaseModel):
     freq_end_hz: float
     chirp_duration_s: float
     k: int | None = None
+    changed: bool | None = Field(
+        None,
+        description="on a PUT: false when the reference was already in force (nothing changed)",
+    )
 
 
 class LoadIn(BaseModel):

@@ -144,6 +144,12 @@ class Settings(BaseSettings):
         le=60.0,
         description="a start ramps the reference in from the measured angle over this (s); 0: no",
     )
+    reference_blend_s: float = Field(
+        default=0.5,
+        ge=0.0,
+        le=60.0,
+        description="a reference changed during a run is blended in over this (s); 0: at once",
+    )
     autostart: bool = Field(default=False, description="start a run as soon as the server is up")
 
     # -- timing --------------------------------------------------------------------------------

@@ -268,7 +268,9 @@ def test_gain_patch_applies_exactly_at_the_replied_k(app_client: AppClient) -> N
     assert ac.client.get("/api/controller").json()["k_sw"] == 0.9
 
 
-def test_reference_put_restarts_the_trajectory_at_k(app_client: AppClient) -> None:
+def test_reference_put_follows_the_run_clock_from_k(app_client: AppClient) -> None:
+    """While stopped a new reference is the one in force from k at once, on the run clock (the
+    trace's t), so the next start ramps into it at its phase there; runs: tests/test_run_time.py."""
     ac = app_client
     ac.step(5)
     r = ac.client.put(
@@ -281,8 +283,9 @@ def test_reference_put_restarts_the_trajectory_at_k(app_client: AppClient) -> No
     ac.step(10)
     d = samples(ac, 10)
     ref = Reference("pure_sine", amplitude_deg=15, freq_hz=1.0, offset_deg=3)
-    for kk, rv in zip(d["k"], d["ref"], strict=True):
-        assert rv == pytest.approx(ref.value((kk - k) * 0.005), abs=1e-12)
+    assert d["k"][0] >= k
+    for tt, rv in zip(d["t"], d["ref"], strict=True):
+        assert rv == pytest.approx(ref.value(tt), abs=1e-12)
     assert ac.client.get("/api/reference").json()["amplitude_deg"] == 15
 
 

@@ -2,6 +2,7 @@
 
 from . import (
     controller,
+    experiments,
     health,
     load,
     metrics,
@@ -22,6 +23,7 @@ ROUTERS = (
     controller.router,
     reference.router,
     load.router,
+    experiments.router,
     safety.router,
     samples.router,
     metrics.router,

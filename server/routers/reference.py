@@ -13,8 +13,8 @@ from ..schemas import ReferenceIn, ReferenceOut
 router = APIRouter(prefix="/api", tags=["reference"])
 
 
-def _out(ref: Reference, k: int | None) -> ReferenceOut:
-    return ReferenceOut.model_validate({**ref.to_dict(), "k": k})
+def _out(ref: Reference, k: int | None, changed: bool | None = None) -> ReferenceOut:
+    return ReferenceOut.model_validate({**ref.to_dict(), "k": k, "changed": changed})
 
 
 @router.get("/reference")
@@ -25,7 +25,11 @@ async def get_reference(service: ServiceDep) -> ReferenceOut:
 
 @router.put("/reference")
 async def put_reference(body: ReferenceIn, service: ServiceDep) -> ReferenceOut:
-    """Switch the reference; it starts at its own t = 0 at the reply's ``k``.
+    """Switch the reference from the reply's ``k``, on the run's clock, bumpless.
+
+    The reference already in force again changes nothing (``changed: false``, no event, no
+    sample differs). During a run a new one is blended in over ``reference_blend_s`` (0.5 s by
+    default), so r, its rate and its acceleration never step.
 
     The peak (``|offset_deg| + amplitude_deg``, ``1.64 amplitude_deg`` for mixed_sine) must not
     exceed the server's ``theta_limit_deg`` (see ``/api/status``).
@@ -40,4 +44,5 @@ async def put_reference(body: ReferenceIn, service: ServiceDep) -> ReferenceOut:
             f"theta_limit_deg = {limit:g} deg",
         )
     applied = await service.set_reference(ref)
-    return _out(applied.value, applied.k)
+    value = applied.value
+    return _out(value["reference"], applied.k, bool(value["changed"]))

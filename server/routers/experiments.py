@@ -1,0 +1,102 @@
+"""``POST /api/experiments``, ``GET /api/experiments/current``: a declarative experiment live.
+
+The body is :class:`pam_control.scenario.Experiment`'s (the TOML file's tables as JSON; one parser
+for a file, this route and the offline runner). Everything is validated before anything is
+applied; the loop then sets the controller and the reference, starts a run at t = 0, applies each
+event at exactly its tick boundary (the loop itself, not this router, keeps the schedule) and
+stops the run at ``duration_s``. The run's start event, and so the run database's settings of
+the run, carry the experiment.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Body, Request
+
+from pam_control.scenario import Experiment, ExperimentError
+
+from ..deps import ServiceDep
+from ..errors import FieldError
+from ..loop_service import check_experiment
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/api", tags=["experiments"])
+
+_EXAMPLE = {
+    "name": "load-and-gain",
+    "controller": {"preset": "hardware"},
+    "reference": {"kind": "pure_sine", "amplitude_deg": 20.0, "freq_hz": 0.1},
+    "duration_s": 10.0,
+    "events": [
+        {"t": 5.0, "load": {"mass_kg": 5.0}},
+        {"t": 8.0, "controller": {"lam": 10.0}},
+    ],
+}
+
+
+def _db_run_id(request: Request, run_id: object) -> int | None:
+    """The run database's id of the service's run ``run_id``, once the recorder has it."""
+    ctx = getattr(request.app.state, "runs", None)
+    recorder = getattr(ctx, "recorder", None)
+    if recorder is None or not isinstance(run_id, int):
+        return None
+    fut = recorder.db_ids.get(run_id)
+    if fut is None or not fut.done() or fut.exception() is not None:
+        return None
+    value = fut.result()
+    return int(value) if value is not None else None
+
+
+def _view(request: Request, status: dict[str, Any] | None) -> dict[str, Any] | None:
+    if status is None:
+        return None
+    return {**status, "db_run_id": _db_run_id(request, status.get("run_id"))}
+
+
+@router.post(
+    "/experiments",
+    responses={
+        409: {"description": "a run or an experiment is in progress, another plant, a fault"},
+        422: {"description": "an entry out of bounds, named (events[1].t, controller.lam, ...)"},
+    },
+)
+async def post_experiment(
+    request: Request,
+    service: ServiceDep,
+    body: dict[str, Any] = Body(..., examples=[_EXAMPLE]),  # noqa: B008 - FastAPI's idiom
+) -> dict[str, Any]:
+    """Start an experiment: ``controller`` (``{"preset": NAME}`` or a whole controller body),
+    ``reference`` (as PUT /api/reference), ``duration_s``, ``events`` (each ``t`` (s) or ``k``
+    (run tick) and one of ``load``, ``controller`` (a patch), ``reference``, ``estop: true``),
+    and optionally ``plant`` (409 if the live plant differs), ``start_ramp_s``,
+    ``reference_blend_s``, ``name``, ``label``, ``notes``.
+
+    The reply: ``run_id``, ``k_start`` (the run's first tick: run tick 0), ``n_ticks``, each
+    event's run tick ``k`` and loop tick ``k_abs``, and ``db_run_id`` (the ``/api/runs`` id,
+    null until the recorder has opened the run).
+    """
+    try:
+        # Here first, so that a bad entry is named also when the loop runs in its own process
+        # (which checks again: errors cross as text).
+        check_experiment(
+            Experiment.from_dict(body, service.Ts), service.guard.theta_limit_deg, service.plant
+        )
+        applied = await service.start_experiment(body)
+    except ExperimentError as exc:
+        raise FieldError(exc.field, f"must be {exc.bound} (got {exc.value!r})") from None
+    except ValueError as exc:  # re-validated in the loop process: the same checks, as text
+        raise FieldError("body", str(exc)) from None
+    out = _view(request, applied.value)
+    assert out is not None
+    return out
+
+
+@router.get("/experiments/current")
+async def get_current_experiment(request: Request, service: ServiceDep) -> dict[str, Any]:
+    """The experiment in progress, or the last one (``state``: ``running`` or ``ended``;
+    ``ended``: ``done`` at its duration, else how its run ended), with each event's run tick
+    ``k`` and ``applied_k`` (null until applied); ``experiment`` null if none has run."""
+    status = service.status()
+    return {"k": status.get("k"), "experiment": _view(request, status.get("experiment"))}
