@@ -260,6 +260,7 @@ class _ExperimentRun:
                     "t": ev.k * Ts,
                     "k_abs": self.k_start + ev.k,
                     "kind": ev.kind,
+                    "value": dict(ev.value),
                     "applied_k": (
                         None if self.applied.get(i) is None else self.applied[i] - self.k_start
                     ),

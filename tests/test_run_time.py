@@ -223,7 +223,15 @@ def test_an_experiment_applies_its_events_at_exact_ticks_and_is_recorded(
         ({"duration_s": -1}, "duration_s", "0.005, 86400"),
         ({"controller": {"type": "asmc", "k_sw": 1.0}}, "controller.alpha", "given"),
         (
-            {"controller": {"type": "asmc", "k_sw": 500.0, "alpha": 0.1, "phi": 0.04, "mode": "safe"}},
+            {
+                "controller": {
+                    "type": "asmc",
+                    "k_sw": 500.0,
+                    "alpha": 0.1,
+                    "phi": 0.04,
+                    "mode": "safe",
+                }
+            },
             "controller.k_sw",
             r"\(0, 90\]",
         ),
@@ -270,3 +278,30 @@ def test_an_estop_event_ends_the_run_and_the_schedule(app_client: AppClient) -> 
     cur = _ok(ac.client.get("/api/experiments/current"))["experiment"]
     assert cur["ended"] == "estop" and cur["k_end"] == k0 + 10
     assert [e["applied_k"] for e in cur["events"]] == [10, None]
+
+
+def test_live_in_process_equals_offline_bit_for_bit_from_rest(
+    app_client_factory: Callable[..., AppClient],
+) -> None:
+    """The loop's run of an experiment is the offline run through the same tick: from a reset
+    (the twin at rest, its noise reseeded) with no idle tick between, every sample is equal."""
+    from pam_control.experiments import make_plant
+    from pam_control.scenario import Experiment, run_offline
+
+    body = {
+        "controller": {"preset": "hardware"},
+        "reference": {"kind": "pure_sine", "amplitude_deg": 20.0, "freq_hz": 0.1},
+        "duration_s": 3.0,
+        "events": [{"t": 1.5, "load": {"mass_kg": 5.0}}, {"t": 2.4, "controller": {"lam": 10.0}}],
+    }
+    ac = app_client_factory(plant="twin")
+    ac.step(77)
+    _ok(ac.client.post("/api/reset"))
+    rep = _ok(ac.client.post("/api/experiments", json=body))
+    assert [e["k"] for e in rep["events"]] == [300, 480]
+    ac.step(600)
+    d = _samples(ac, 600)
+    tr, applied = run_offline(Experiment.from_dict(body), make_plant("twin", seed=0))
+    assert [a["k"] for a in applied] == [300, 480]
+    for col in ("t", "ref", "theta", "u", "load_kg"):
+        assert np.array_equal(np.array(d[col], float), getattr(tr, col)), col
