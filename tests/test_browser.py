@@ -763,9 +763,10 @@ def test_download_csv_has_the_trace_columns(dash: Page) -> None:
     data = rows[1:]
     ks = [int(r[0]) for r in data]
     assert len(ks) > 900 and all(b - a == 1 for a, b in itertools.pairwise(ks))
+    ts = [float(r[1]) for r in data]
+    # t is run time: one tick's worth per row, back to 0 only at a run's start
+    assert all(b == 0.0 or b - a == pytest.approx(0.005) for a, b in itertools.pairwise(ts))
     for r in data:
-        k, t = int(r[0]), float(r[1])
-        assert t == pytest.approx(k * 0.005)
         e, ref, theta = float(r[4]), float(r[2]), float(r[3])
         assert e == pytest.approx(ref - theta, abs=1e-9)  # e_k = r_k - y_k (eq. 4)
         assert r[12] != ""  # the twin knows its true disturbance

@@ -165,7 +165,10 @@ def test_every_tick_arrives_in_order_at_200_per_second(
         stalled.close()
     ks = stream.cols["k"]
     assert ks == list(range(ks[0], ks[-1] + 1))  # contiguous: every tick, in order
-    assert all(t == pytest.approx(k * 0.005) for k, t in zip(ks, stream.cols["t"], strict=True))
+    # t is run time: s since the run's start (k0); before it, since the reset's tick
+    run = [(k, t) for k, t in zip(ks, stream.cols["t"], strict=True) if k >= k0]
+    assert run[0][0] == k0 and run[0][1] == 0.0
+    assert all(t == pytest.approx((k - k0) * 0.005) for k, t in run)
     assert stream.gaps == []
     st = ok(api.get("/api/status"))
     assert st["running"]

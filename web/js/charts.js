@@ -432,10 +432,12 @@ export class ChartGroup {
    */
   draw(cols, range) {
     for (const u of this.charts) {
-      const data = [cols.t];
+      // x: the loop's clock k·Ts (the ring's derived column), monotonic across runs; t is run time
+      const x = cols.x || cols.t;
+      const data = [x];
       // A column the ring does not hold (before the server's hello lists them) is unknown.
-      for (const s of u._spec.series) data.push(cols[s.col] || this._blank(cols.t.length));
-      if (u._ovIdx) data.push(cols[u._spec.overlay.col] || this._blank(cols.t.length));
+      for (const s of u._spec.series) data.push(cols[s.col] || this._blank(x.length));
+      if (u._ovIdx) data.push(cols[u._spec.overlay.col] || this._blank(x.length));
       u.batch(() => {
         u.setData(data);
         if (range) u.setScale("x", { min: range[0], max: range[1] });

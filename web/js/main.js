@@ -136,7 +136,7 @@ function addEvent(k, kind, text) {
   state.events.push({ k, t: k * state.ts, kind, text });
   state.events.sort((a, b) => a.k - b.k);
   // Markers older than the ring are never shown again.
-  const oldest = ring.length ? ring.views(ring.length).t[0] : -Infinity;
+  const oldest = ring.length ? ring.views(ring.length).x[0] : -Infinity;
   while (state.events.length && state.events[0].t < oldest - 1) state.events.shift();
   restartSince(k);
   state.viewDirty = true;
@@ -306,9 +306,9 @@ const fmt = (v, d = 3) => (v === null || v === undefined || v !== v ? "–" : Nu
 function visibleSlice() {
   const cols = viewCols();
   const [xmin, xmax] = charts.xRange();
-  const t = cols.t;
-  const i0 = lowerBound(t, xmin);
-  const i1 = lowerBound(t, xmax + 1e-9);
+  const x = cols.x || cols.t;
+  const i0 = lowerBound(x, xmin);
+  const i1 = lowerBound(x, xmax + 1e-9);
   return { cols, i0, i1 };
 }
 
@@ -325,7 +325,7 @@ function showMetrics() {
 // ---------------------------------------------------------------- view controls
 function pause() {
   state.live = false;
-  state.frozen = { cols: ring.snapshot(), end: ring.lastT, zoom: null };
+  state.frozen = { cols: ring.snapshot(), end: ring.lastX, zoom: null };
   if (!(state.frozen.end === state.frozen.end)) state.frozen.end = state.windowS;
   stats.pendingSent.length = 0;
   state.viewDirty = true;
@@ -389,7 +389,7 @@ function showStatus(st) {
   if (!st || typeof st !== "object") return;
   state.status = st;
   // The tick period the model (and so the loop) runs at; t = k Ts.
-  if (st.model && typeof st.model.Ts === "number") state.ts = st.model.Ts;
+  if (st.model && typeof st.model.Ts === "number") state.ts = ring.ts = st.model.Ts;
   if ("plant" in st) {
     const p = plantInfo(st);
     state.simulated = p.simulated;

@@ -11,6 +11,13 @@
 /** The columns the ring itself reads: tick index and time (s). Held until the hello says more. */
 export const AXIS_COLUMNS = ["k", "t"];
 
+/**
+ * The charts' x axis, derived by the ring and never exported: the loop's clock k·Ts (s). The
+ * trace's t is run time (0 at every run's start), so it steps back at a start; x does not, and a
+ * view spanning runs stays in order.
+ */
+export const X_COLUMN = "x";
+
 export class SampleRing {
   /**
    * @param {number} capacity samples kept (60 s at 200 Hz = 12,000)
@@ -21,6 +28,7 @@ export class SampleRing {
     this.columns = [];
     this.cols = {};
     this.total = 0; // samples ever pushed since the last clear
+    this.ts = 0.005; // s per tick, for the x axis (main.js sets the server's)
     this.setColumns(columns);
   }
 
@@ -38,6 +46,7 @@ export class SampleRing {
     this.columns = want;
     this.cols = {};
     for (const c of want) this.cols[c] = new Float64Array(2 * this.capacity);
+    this.cols[X_COLUMN] = new Float64Array(2 * this.capacity);
     this.total = 0;
     return true;
   }
@@ -55,6 +64,11 @@ export class SampleRing {
   /** t (s) of the newest sample, or NaN when empty. */
   get lastT() {
     return this.total === 0 ? NaN : this.cols.t[(this.total - 1) % this.capacity];
+  }
+
+  /** x (s, the loop's clock k·Ts) of the newest sample, or NaN when empty. */
+  get lastX() {
+    return this.total === 0 ? NaN : this.cols[X_COLUMN][(this.total - 1) % this.capacity];
   }
 
   clear() {
@@ -92,6 +106,15 @@ export class SampleRing {
         }
       }
     }
+    const ks = frame.k;
+    const xs = this.cols[X_COLUMN];
+    let w = this.total % cap;
+    for (let i = from; i < to; i++) {
+      const x = ks ? ks[i] * this.ts : NaN;
+      xs[w] = x;
+      xs[w + cap] = x;
+      if (++w === cap) w = 0;
+    }
     this.total += to - from;
   }
 
@@ -106,6 +129,7 @@ export class SampleRing {
     const start = (this.total - m) % this.capacity;
     const out = {};
     for (const c of this.columns) out[c] = this.cols[c].subarray(start, start + m);
+    out[X_COLUMN] = this.cols[X_COLUMN].subarray(start, start + m);
     return out;
   }
 
@@ -114,6 +138,7 @@ export class SampleRing {
     const v = this.views(n);
     const out = {};
     for (const c of this.columns) out[c] = v[c].slice();
+    out[X_COLUMN] = v[X_COLUMN].slice();
     return out;
   }
 }

@@ -497,6 +497,8 @@ export function initRuns(ctx) {
       return;
     }
     const ts = typeof detail.Ts === "number" ? detail.Ts : state.ts;
+    // The run's own axis is its t (run time, 0 at its start); its events sit at their k on it.
+    cols.x = cols.t;
     const events = [];
     for (const ev of detail.events || []) {
       if (typeof ev.k !== "number") continue;
@@ -504,7 +506,7 @@ export function initRuns(ctx) {
         .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
         .map(([key, v]) => `${key}=${v}`)
         .join(" ");
-      events.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
+      events.push({ k: ev.k, t: cols.t[0] + (ev.k - cols.k[0]) * ts, kind: ev.kind, text });
     }
     if (state.live) ctx.pause();
     const t0 = cols.t[0];
