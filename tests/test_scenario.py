@@ -141,3 +141,27 @@ def test_toml_file_and_the_example(tmp_path: Path) -> None:
     with pytest.raises(ExperimentError, match="valid TOML") as info:
         Experiment.from_toml(bad)
     assert info.value.field == "file"
+
+
+def test_a_json_file_offline_and_an_unreachable_server(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+    import socket
+
+    from pam_control.cli import main as cli_main
+
+    path = tmp_path / "exp.json"
+    path.write_text(json.dumps(BODY))
+    assert Experiment.from_file(path).events == Experiment.from_dict(BODY).events
+    assert cli_main(["experiment", str(path), "--plant", "arx"]) == 0
+    out = capsys.readouterr().out
+    assert "k=   1000  t=    5.000 s  load {'mass_kg': 5.0}" in out
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert cli_main(["experiment", str(path), "--server", f"http://127.0.0.1:{port}"]) == 1
+    assert "cannot reach the server" in capsys.readouterr().err
+    path.write_text("{not json")
+    assert cli_main(["experiment", str(path), "--plant", "arx"]) == 1
+    assert "readable JSON" in capsys.readouterr().err
