@@ -214,7 +214,8 @@ def test_download_link_returns_the_runs_trace_csv(
     assert len(ks) == run["ticks"] and ks[0] == run["k_first"] and ks[-1] == run["k_last"]
     assert all(b - a == 1 for a, b in itertools.pairwise(ks))
     for r in rows[1:]:
-        assert float(r[1]) == pytest.approx(int(r[0]) * TS)
+        # t is run time: 0 at the run's first tick
+        assert float(r[1]) == pytest.approx((int(r[0]) - run["k_first"]) * TS)
         assert float(r[4]) == pytest.approx(float(r[2]) - float(r[3]), abs=1e-9)  # e = r - θ
     assert dash.problems == []
 

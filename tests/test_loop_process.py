@@ -326,7 +326,7 @@ CONTRACT = [
     "test_start_stop_reset_and_run_events",
     "test_estop_holds_the_last_command_and_only_start_resumes",
     "test_gain_patch_applies_exactly_at_the_replied_k",
-    "test_reference_put_restarts_the_trajectory_at_k",
+    "test_reference_put_follows_the_run_clock_from_k",
     "test_load_post_steps_the_plant_at_k",
     "test_put_controller_replaces_the_whole_configuration",
     "test_open_loop_sequence_drives_u_then_holds",

@@ -10,6 +10,7 @@ is made relative to the k the server replied.
 
 from __future__ import annotations
 
+import itertools
 import json
 import socket
 import statistics
@@ -209,10 +210,14 @@ def test_reference_put_is_an_event_and_changes_ref_at_k(stream: Stream, api: htt
     k0 = setup_loop(api, SMC, ref_amp=0.0)
     stream.wait_k(k0 + 20)
     k = int(ok(api.put("/api/reference", json={"kind": "constant", "amplitude_deg": 5.0}))["k"])
-    stream.wait_k(k + 20)
+    stream.wait_k(k + 120)
     assert [e for e in stream.events if e["kind"] == "reference" and e["k"] == k]
     assert stream.col("ref", k - 10, k) == [0.0] * 10
-    assert stream.col("ref", k, k + 20) == [5.0] * 20
+    # blended in over reference_blend_s (0.5 s = 100 ticks), never a step
+    blend = stream.col("ref", k, k + 101)
+    assert blend[0] == 0.0 and blend[-1] == pytest.approx(5.0)
+    assert all(0.0 <= b - a <= 1.875 * 5.0 / 100 + 1e-9 for a, b in itertools.pairwise(blend))
+    assert stream.col("ref", k + 101, k + 120) == [5.0] * 19
 
 
 def test_load_step_moves_theta_under_smc(stream: Stream, api: httpx.Client) -> None:

@@ -497,8 +497,8 @@ export function initRuns(ctx) {
       return;
     }
     const ts = typeof detail.Ts === "number" ? detail.Ts : state.ts;
-    // The run's own axis is its t (run time, 0 at its start); its events sit at their k on it.
-    cols.x = cols.t;
+    // On the charts' axis, the loop's clock k·Ts, as the live view (the run's t is run time).
+    cols.x = Float64Array.from(cols.k, (k) => k * ts);
     const events = [];
     for (const ev of detail.events || []) {
       if (typeof ev.k !== "number") continue;
@@ -506,11 +506,11 @@ export function initRuns(ctx) {
         .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
         .map(([key, v]) => `${key}=${v}`)
         .join(" ");
-      events.push({ k: ev.k, t: cols.t[0] + (ev.k - cols.k[0]) * ts, kind: ev.kind, text });
+      events.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
     }
     if (state.live) ctx.pause();
-    const t0 = cols.t[0];
-    const t1 = cols.t[n - 1];
+    const t0 = cols.x[0];
+    const t1 = cols.x[n - 1];
     const k0 = typeof detail.k_first === "number" ? detail.k_first : cols.k[0];
     // Frozen like a pause, with the whole run in view and its own events as markers.
     const zoom = [t0, t1 > t0 ? t1 : t0 + 1];
