@@ -2,6 +2,7 @@
 
 from . import (
     controller,
+    experiments,
     health,
     identify,
     load,
@@ -25,6 +26,7 @@ ROUTERS = (
     controller.router,
     reference.router,
     load.router,
+    experiments.router,
     safety.router,
     samples.router,
     metrics.router,

@@ -190,6 +190,8 @@ export function initDetail(drawer) {
       return;
     }
     const ts = typeof detail.Ts === "number" ? detail.Ts : state.ts;
+    // On the charts' axis, the loop's clock k·Ts, as the live view (the run's t is run time).
+    cols.x = Float64Array.from(cols.k, (k) => k * ts);
     const events = [];
     for (const ev of detail.events || []) {
       if (typeof ev.k !== "number") continue;
@@ -200,8 +202,8 @@ export function initDetail(drawer) {
       events.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
     }
     if (state.live) ctx.pause();
-    const t0 = cols.t[0];
-    const t1 = cols.t[n - 1];
+    const t0 = cols.x[0];
+    const t1 = cols.x[n - 1];
     const k0 = typeof detail.k_first === "number" ? detail.k_first : cols.k[0];
     // Frozen like a pause, with the whole run in view and its own events as markers.
     const zoom = [t0, t1 > t0 ? t1 : t0 + 1];
