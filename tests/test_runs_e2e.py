@@ -59,12 +59,13 @@ class Server:
 
     def start(self) -> None:
         env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
+        env["PAM_ESTOP_PORT"] = "0"  # a free port: port + 1 may be another test server's
         env.update(self.env)
         cmd = [sys.executable, "-m", "pam_control.cli", "serve", "--host", "127.0.0.1"]
         cmd += ["--port", str(self.port), "--plant", self.plant, "--db", str(self.db)]
         with self.log.open("ab") as fh:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=fh)
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + 120.0  # a bound: a loaded machine imports slowly
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited ({self.proc.returncode}): {self.log_text()}")
