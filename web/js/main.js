@@ -2,6 +2,7 @@
 // controls. Ingest (stream.js) and drawing (charts.js) meet only here, through the ring and a
 // dirty flag: a WebSocket message never draws, a frame never parses.
 
+import { initAnalysis } from "./analysis.js";
 import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
 import { initControls } from "./controls.js";
@@ -103,7 +104,7 @@ const charts = new ChartGroup({
  * limits on the u chart. These are the only controller field names the page uses; the form, its
  * labels and checks come from /api/controller/kinds (ctlpanel.js).
  */
-const OVERLAY_FIELDS = { layer: "boundary_layer", switching: "k_sw", uMax: "u_max" };
+const OVERLAY_FIELDS = { layer: "boundary_layer", switching: "k_sw", uMax: "u_max", adaptation: "phi" };
 
 function commandLimit() {
   const c = state.controller;
@@ -123,6 +124,15 @@ function bandInfo() {
   if (typeof ksw === "number" && ksw > 0) return { half: ksw, label: `±K_sw ${ksw}` };
   return { half: 0, label: "" };
 }
+
+/** The ASMC's adaptation rate φ for the analysis panel's Lyapunov function (eq. 18); else NaN. */
+function adaptationRate() {
+  const c = state.controller;
+  const g = c && c.type === "asmc" ? c[OVERLAY_FIELDS.adaptation] : NaN;
+  return typeof g === "number" && g > 0 ? g : NaN;
+}
+
+const analysis = initAnalysis({ ring, state, band: () => bandInfo(), adaptationRate });
 
 function frozenRange() {
   const f = state.frozen;
@@ -298,6 +308,7 @@ function frame(ts) {
     lastMetrics = ts;
     showMetrics();
   }
+  analysis.frame(ts);
   requestAnimationFrame(frame);
 }
 
@@ -586,5 +597,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety };
+window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis };
 start();

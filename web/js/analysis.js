@@ -1,0 +1,127 @@
+// The analysis panel (issue 15): phase portraits (e, ė) and (s_k, Δs_k) with the boundary layer
+// ±Φ, and the Lyapunov view V_k, ΔV_k over time, of the last N seconds. It reads the ring that
+// main.js fills and draws at most ANALYSIS_HZ times a second, from main.js's animation frame,
+// only while open. The numbers come from analysis/compute.js; the last ones are `last` (the
+// browser test reads them through window.__pam.analysis).
+
+import { analyse } from "./analysis/compute.js";
+import { lines, scatter } from "./analysis/plot.js";
+import { lowerBound } from "./ring.js";
+
+const ANALYSIS_HZ = 10;
+const WINDOWS_S = [2, 5, 10, 20];
+const DEFAULT_WINDOW_S = 5;
+
+function el(tag, props = {}, children = []) {
+  const x = document.createElement(tag);
+  Object.assign(x, props);
+  x.append(...children);
+  return x;
+}
+
+/**
+ * @param {{ring: import("./ring.js").SampleRing, state: object,
+ *          band: () => {half: number, label: string},
+ *          adaptationRate: () => number}} deps the ring and main.js's state; the s band in
+ *   force (main.js's bandInfo: the boundary layer Φ, else ±K_sw); the ASMC's adaptation rate φ
+ *   of eq. (18), NaN when the law has none
+ */
+export function initAnalysis({ ring, state, band, adaptationRate }) {
+  const sel = el("select", { id: "sel-analysis-window", title: "How many seconds of samples the views show" },
+    WINDOWS_S.map((s) => el("option", { value: String(s), textContent: `${s} s`, selected: s === DEFAULT_WINDOW_S })));
+  const frac = el("span", { id: "analysis-frac", className: "analysis-frac" });
+  const close = el("button", { type: "button", textContent: "Close", title: "Back to the charts" });
+  const canvases = {
+    phaseE: el("canvas", { id: "cv-phase-e", ariaLabel: "Phase portrait: e against its rate" }),
+    phaseS: el("canvas", { id: "cv-phase-s", ariaLabel: "Phase portrait: s against its step" }),
+    V: el("canvas", { id: "cv-lyap-v", ariaLabel: "Lyapunov function V over time" }),
+    dV: el("canvas", { id: "cv-lyap-dv", ariaLabel: "Lyapunov difference dV over time" }),
+  };
+  const head = el("div", { className: "analysis-head" }, [
+    el("h2", { textContent: "Analysis" }),
+    el("label", { htmlFor: "sel-analysis-window", textContent: "last" }),
+    sel,
+    frac,
+    close,
+  ]);
+  const grid = el("div", { className: "analysis-grid" }, Object.values(canvases));
+  const panel = el("section", { id: "analysis", className: "analysis", hidden: true,
+    ariaLabel: "Analysis: phase portraits and Lyapunov function" }, [head, grid]);
+  document.body.append(panel);
+
+  const me = {
+    windowS: DEFAULT_WINDOW_S,
+    last: null, // the newest analyse() result, plus `window_s`
+    draws: 0,
+    vlines: [], // the s values of the ±Φ lines drawn on the (s, Δs) portrait
+    get isOpen() {
+      return !panel.hidden;
+    },
+    open() {
+      panel.hidden = false;
+      dirty = true;
+    },
+    close() {
+      panel.hidden = true;
+    },
+    frame,
+  };
+  let dirty = true;
+  let lastK = NaN;
+  let lastAt = -Infinity;
+
+  sel.addEventListener("change", () => {
+    me.windowS = Number(sel.value);
+    dirty = true;
+  });
+  close.addEventListener("click", () => me.close());
+  const btn = document.getElementById("btn-analysis");
+  if (btn) btn.addEventListener("click", () => (me.isOpen ? me.close() : me.open()));
+
+  /** From main.js's animation frame: recompute and redraw when open and new samples came. */
+  function frame(now) {
+    if (panel.hidden) return;
+    const cols = state.live || !state.frozen ? ring.views() : state.frozen.cols;
+    if (!cols.k || !cols.s || cols.k.length < 3) return;
+    const kNew = cols.k[cols.k.length - 1];
+    if (!dirty && (kNew === lastK || now - lastAt < 1000 / ANALYSIS_HZ)) return;
+    dirty = false;
+    lastK = kNew;
+    lastAt = now;
+    const i1 = cols.t.length;
+    const i0 = lowerBound(cols.t, cols.t[i1 - 1] - me.windowS + 1e-9);
+    const b = band();
+    const r = analyse(cols, i0, i1, { ts: state.ts, layer: b.half || 0, gamma: adaptationRate() });
+    me.last = { ...r, window_s: me.windowS, band_label: b.label };
+    draw(r, b);
+    me.draws += 1;
+  }
+
+  function draw(r, b) {
+    const vl = b.half > 0 ? [{ x: -b.half, label: `−${b.half}` }, { x: b.half, label: `+${b.half}` }] : [];
+    me.vlines = vl.map((l) => l.x);
+    scatter(canvases.phaseE, {
+      x: r.e, y: r.edot, title: "e against ė", xlabel: "e (deg)", ylabel: "ė (deg/s)", color: "#1f5fbf",
+    });
+    scatter(canvases.phaseS, {
+      x: r.s, y: r.ds, title: `s_k against Δs_k = s_{k+1} − s_k${b.label ? ` · ${b.label}` : ""}`,
+      xlabel: "s (deg)", ylabel: "Δs (deg)", color: "#7a3fb0", vlines: vl,
+    });
+    const vTitle = r.withP ? "V_k = s²/2 + p̃²/(2φ) (eq. 18)" : "V_k = s²/2";
+    lines(canvases.V, { t: r.t, title: vTitle, ylabel: "V (deg²)", series: [{ y: r.V, color: "#1c7c3a", label: "V" }] });
+    // ΔV split at |s_k| > Φ: outside the layer the proof says it is negative.
+    const outside = r.dV.map((v, j) => (Math.abs(r.s[j]) > r.layer ? v : NaN));
+    lines(canvases.dV, {
+      t: r.t, title: "ΔV_k = V_{k+1} − V_k", ylabel: "ΔV (deg²)",
+      series: [
+        { y: r.dV, color: "#9aa3ad", label: "ΔV" },
+        { y: outside, color: "#c0162b", label: "ΔV where |s| > Φ", dots: true },
+      ],
+    });
+    const pct = Number.isFinite(r.fracDecreasing) ? `${(100 * r.fracDecreasing).toFixed(1)} %` : "–";
+    frac.textContent = `ΔV < 0 on ${pct} of ${r.outside} ticks with |s| > ${b.half}`;
+    frac.title = "Share of the ticks outside the band (|s_k| > Φ) on which V decreased (ΔV_k < 0)";
+  }
+
+  return me;
+}
