@@ -10,13 +10,16 @@ at the controller's boundary layer. Screenshots go to artifacts/.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import ARTIFACTS, Page, browser, get, put_preset, serve
+from test_browser import ARTIFACTS, Page, browser, call, get, put_preset, serve
+
+from pam_control.stepmetrics import step_metrics
 
 __all__ = ["browser"]  # the fixture, imported for pytest
 
@@ -156,4 +159,54 @@ def test_window_choice_and_close(dash: Page) -> None:
     assert a["t"][-1] - a["t"][0] <= 2.0 + 1e-9
     dash.page.click("#analysis button:has-text('Close')")
     assert dash.page.is_hidden("#analysis")
+    assert dash.problems == []
+
+
+def test_step_metrics_match_pam_control(dash: Page, server: LiveServer) -> None:
+    base = server.base_url
+    put_preset(server, "safe")
+    st, body = call(
+        "PUT",
+        base + "/api/reference",
+        {"kind": "step", "amplitude_deg": 20.0, "offset_deg": 0.0, "step_time_s": 2.0},
+    )
+    assert st == 200, body
+    ts = float(get(base + "/api/status")["model"]["Ts"])
+    dash.page.click("#btn-analysis")
+    # 4 s of response after the step.
+    dash.wait(
+        "(n) => { const s = __pam.analysis.step;"
+        " return s && s.rFinal === 20 && s.kTo - s.kFrom >= n; }",
+        round(4.0 / ts),
+    )
+    a = dash.js(
+        """() => { const s = __pam.analysis.step;
+        const c = (v) => (Number.isFinite(v) ? v : String(v));
+        const m = Object.fromEntries(Object.entries(s.metrics).map(([k, v]) => [k, c(v)]));
+        return {...s, metrics: m, shown: document.getElementById("analysis-step").textContent}; }"""
+    )
+    samples = get(base + "/api/samples?last=12000")
+    at = {kk: i for i, kk in enumerate(samples["k"])}
+    i_from, i_to = at[a["kFrom"]], at[a["kTo"]]
+    assert samples["k"][i_from : i_to + 1] == list(range(a["kFrom"], a["kTo"] + 1))
+    # The page found the step the loop saw: r jumps at kFrom and holds to kTo.
+    ref = samples["ref"]
+    assert ref[i_from - 1] == a["rInitial"] != a["rFinal"] == ref[i_from]
+    assert set(ref[i_from : i_to + 1]) == {a["rFinal"]}
+    assert samples["t"][i_from] == a["tStep"]
+    want = step_metrics(
+        samples["t"][i_from : i_to + 1],
+        samples["theta"][i_from : i_to + 1],
+        r_final=a["rFinal"],
+        r_initial=a["rInitial"],
+        t_step=a["tStep"],
+    )
+    for name, w in dataclasses.asdict(want).items():
+        got = a["metrics"][name]
+        if isinstance(got, str):  # NaN, Infinity
+            assert str(w).lower().replace("inf", "infinity") == got.lower(), (name, got, w)
+        else:
+            assert abs(got - w) <= TOL, (name, got, w)
+    assert f"overshoot {want.overshoot_pct:.1f} %" in a["shown"]
+    dash.page.locator("#analysis").screenshot(path=str(ARTIFACTS / "dashboard-step-metrics.png"))
     assert dash.problems == []

@@ -6,6 +6,7 @@
 
 import { analyse } from "./analysis/compute.js";
 import { lines, scatter } from "./analysis/plot.js";
+import { findStep, stepMetrics } from "./analysis/step.js";
 import { lowerBound } from "./ring.js";
 
 const ANALYSIS_HZ = 10;
@@ -44,15 +45,17 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
     frac,
     close,
   ]);
+  const stepLine = el("div", { id: "analysis-step", className: "analysis-step", hidden: true });
   const grid = el("div", { className: "analysis-grid" }, Object.values(canvases));
   const panel = el("section", { id: "analysis", className: "analysis", hidden: true,
-    ariaLabel: "Analysis: phase portraits and Lyapunov function" }, [head, grid]);
+    ariaLabel: "Analysis: phase portraits and Lyapunov function" }, [head, stepLine, grid]);
   document.body.append(panel);
 
   const me = {
     windowS: DEFAULT_WINDOW_S,
     last: null, // the newest analyse() result, plus `window_s`
     draws: 0,
+    step: null, // the newest reference step in the ring and its metrics (theta), or null
     vlines: [], // the s values of the ±Φ lines drawn on the (s, Δs) portrait
     get isOpen() {
       return !panel.hidden;
@@ -94,7 +97,28 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
     const r = analyse(cols, i0, i1, { ts: state.ts, layer: b.half || 0, gamma: adaptationRate() });
     me.last = { ...r, window_s: me.windowS, band_label: b.label };
     draw(r, b);
+    showStep(cols);
     me.draws += 1;
+  }
+
+  /** Step metrics of theta for the newest step of ref in the ring (a step or square reference). */
+  function showStep(cols) {
+    const n = cols.t.length;
+    const st = cols.ref && cols.theta ? findStep(cols.t, cols.ref, 0, n) : null;
+    if (!st) {
+      me.step = null;
+      stepLine.hidden = true;
+      return;
+    }
+    const m = stepMetrics(cols.t, cols.theta, st.j, n, st.rFinal, st.rInitial, st.tStep);
+    me.step = { ...st, kFrom: cols.k[st.j], kTo: cols.k[n - 1], metrics: m };
+    const f = (v, d, unit = "") => (Number.isFinite(v) ? `${v.toFixed(d)}${unit}` : v === Infinity ? "not yet" : "–");
+    stepLine.hidden = false;
+    stepLine.textContent =
+      `step ${f(st.rInitial, 2, "°")} → ${f(st.rFinal, 2, "°")} at t = ${f(st.tStep, 2, " s")}: ` +
+      `rise (10–90 %) ${f(m.rise_time_s, 3, " s")} · overshoot ${f(m.overshoot_pct, 1, " %")} · ` +
+      `settling (2 %) ${f(m.settling_time_s, 3, " s")} · e_ss ${f(m.steady_state_error, 3, "°")} · ` +
+      `peak ${f(m.peak, 2, "°")} at ${f(m.peak_time_s, 3, " s")}`;
   }
 
   function draw(r, b) {

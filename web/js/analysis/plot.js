@@ -121,7 +121,10 @@ export function scatter(canvas, p) {
     c.moveTo(X, PAD.t);
     c.lineTo(X, h - PAD.b);
     c.stroke();
-    c.fillText(l.label, X + 3, PAD.t + 10);
+    // The negative line's label to its left, the positive's to its right: they never overlap.
+    c.textAlign = l.x < 0 ? "right" : "left";
+    c.fillText(l.label, l.x < 0 ? X - 3 : X + 3, PAD.t + 10);
+    c.textAlign = "left";
   }
   c.setLineDash([]);
 }
