@@ -101,8 +101,9 @@ const charts = new ChartGroup({
 
 /**
  * The two chart overlays that read a controller setting: the band on the s chart and the command
- * limits on the u chart. These are the only controller field names the page uses; the form, its
- * labels and checks come from /api/controller/kinds (ctlpanel.js).
+ * limits on the u chart; and the ASMC's adaptation rate for the analysis panel's Lyapunov function.
+ * These are the only controller field names the page uses; the form, its labels and checks come
+ * from /api/controller/kinds (ctlpanel.js).
  */
 const OVERLAY_FIELDS = { layer: "boundary_layer", switching: "k_sw", uMax: "u_max", adaptation: "phi" };
 
