@@ -28,8 +28,14 @@ function el(tag, props = {}, children = []) {
  *   of eq. (18), NaN when the law has none
  */
 export function initAnalysis({ ring, state, band, adaptationRate }) {
-  const sel = el("select", { id: "sel-analysis-window", title: "How many seconds of samples the views show" },
-    WINDOWS_S.map((s) => el("option", { value: String(s), textContent: `${s} s`, selected: s === DEFAULT_WINDOW_S })));
+  const options = WINDOWS_S.map((s) =>
+    el("option", { value: String(s), textContent: `${s} s`, selected: s === DEFAULT_WINDOW_S }),
+  );
+  const sel = el(
+    "select",
+    { id: "sel-analysis-window", title: "How many seconds of samples the views show" },
+    options,
+  );
   const frac = el("span", { id: "analysis-frac", className: "analysis-frac" });
   const close = el("button", { type: "button", textContent: "Close", title: "Back to the charts" });
   const canvases = {
@@ -112,7 +118,8 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
     }
     const m = stepMetrics(cols.t, cols.theta, st.j, n, st.rFinal, st.rInitial, st.tStep);
     me.step = { ...st, kFrom: cols.k[st.j], kTo: cols.k[n - 1], metrics: m };
-    const f = (v, d, unit = "") => (Number.isFinite(v) ? `${v.toFixed(d)}${unit}` : v === Infinity ? "not yet" : "–");
+    const f = (v, d, unit = "") =>
+      Number.isFinite(v) ? `${v.toFixed(d)}${unit}` : v === Infinity ? "not yet" : "–";
     stepLine.hidden = false;
     stepLine.textContent =
       `step ${f(st.rInitial, 2, "°")} → ${f(st.rFinal, 2, "°")} at t = ${f(st.tStep, 2, " s")}: ` +
@@ -132,7 +139,9 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
       xlabel: "s (deg)", ylabel: "Δs (deg)", color: "#7a3fb0", vlines: vl,
     });
     const vTitle = r.withP ? "V_k = s²/2 + p̃²/(2φ) (eq. 18)" : "V_k = s²/2";
-    lines(canvases.V, { t: r.t, title: vTitle, ylabel: "V (deg²)", series: [{ y: r.V, color: "#1c7c3a", label: "V" }] });
+    lines(canvases.V, {
+      t: r.t, title: vTitle, ylabel: "V (deg²)", series: [{ y: r.V, color: "#1c7c3a", label: "V" }],
+    });
     // ΔV split at |s_k| > Φ: outside the layer the proof says it is negative.
     const outside = r.dV.map((v, j) => (Math.abs(r.s[j]) > r.layer ? v : NaN));
     lines(canvases.dV, {
