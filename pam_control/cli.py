@@ -16,11 +16,11 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from importlib.metadata import entry_points
 from typing import Any, NoReturn
 
-__all__ = ["ArgError", "bounded_float", "bounded_int", "build_parser", "main"]
+__all__ = ["ArgError", "bounded_float", "bounded_int", "build_parser", "main", "refuse_inactive"]
 
 
 class ArgError(Exception):
@@ -191,11 +191,48 @@ def controller_from_args(args: argparse.Namespace) -> Any:
             v = getattr(args, name, None)
             if v is not None:
                 changes[name] = None if v is NULL else v
+        given = {n for n, v in changes.items() if v is not None}
         if base.kind in ("asmc", "smc") and "mode" not in changes and args.preset is None:
             changes["mode"] = "paper"
-        return patch_config(base, changes)
+        cfg = patch_config(base, changes)
     except GainError as exc:
         raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
+    refuse_inactive(cfg, given)
+    return cfg
+
+
+def refuse_inactive(cfg: Any, given: Iterable[str]) -> None:
+    """Refuse a controller field given on the command line that ``cfg`` would not use.
+
+    Raises
+    ------
+    ArgError
+        ``argument --FIELD: <why it would be ignored>`` for the first such field (in the kind's
+        field order), e.g. ``--boundary-layer`` in the paper's mode.
+    """
+    inactive = cfg.inactive_fields()
+    given = set(given)
+    for name in cfg.field_names():
+        if name in given and name in inactive:
+            raise ArgError(
+                f"argument --{name.replace('_', '-')}: {inactive[name]}; a {cfg.kind} "
+                "controller here would ignore it"
+            )
+
+
+def _add_noise_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plant-noise-deg",
+        type=bounded_float(0.0, 10.0),
+        default=None,
+        help="potentiometer noise of the simulated plant, deg (1 sigma) [0, 10] (default: the "
+        "plant's own, 0.05 for every plant)",
+    )
+
+
+def _check_load_at(args: argparse.Namespace) -> None:
+    if args.load_at is not None and args.load_kg == 0.0:
+        raise ArgError("argument --load-at: a load step needs --load-kg > 0 (the load is 0 kg)")
 
 
 def _add_common_run_args(p: argparse.ArgumentParser, plants: Sequence[str]) -> None:
@@ -212,15 +249,17 @@ def _add_common_run_args(p: argparse.ArgumentParser, plants: Sequence[str]) -> N
         help="time of the load step, s (default: load present from the start)",
     )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    _add_noise_arg(p)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from .controllers import make_controller
-    from .experiments import make_plant
+    from .experiments import make_plant, plant_noise_deg
     from .references import Reference, ReferenceError
     from .simulate import simulate
 
     cfg = controller_from_args(args)
+    _check_load_at(args)
     try:
         ref = Reference(args.reference, args.amplitude, args.freq)
     except ReferenceError as exc:
@@ -228,13 +267,19 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if ref.peak_deg > 90.0:
         raise ArgError(f"argument --amplitude: peak {ref.peak_deg:g} deg exceeds 90 deg")
     at_start = args.load_at is None
-    plant = make_plant(args.plant, load_kg=args.load_kg if at_start else 0.0, seed=args.seed)
+    plant = make_plant(
+        args.plant,
+        load_kg=args.load_kg if at_start else 0.0,
+        seed=args.seed,
+        noise_std_deg=args.plant_noise_deg,
+    )
     events = [] if at_start else [(args.load_at, args.load_kg)]
     tr = simulate(plant, make_controller(cfg), ref, args.duration, events)
     tr.to_csv(args.out)
     m = tr.metrics(min(ref.period_s, args.duration / 2), float(cfg.u_max))
     print(
-        f"wrote {len(tr)} ticks to {args.out}; {cfg.kind}"
+        f"wrote {len(tr)} ticks to {args.out}; plant {plant.name} "
+        f"(noise {plant_noise_deg(plant):g} deg); {cfg.kind}"
         f"{' (' + args.preset + ')' if args.preset else ''}: steady-state RMSE "
         f"{m['rmse_deg']:.3f} deg, max|e| {m['max_abs_e_deg']:.3f} deg (t >= "
         f"{m['window_start_s']:g} s); saturated {100 * m['saturated_fraction']:.1f} %, mean |du| "
@@ -257,6 +302,7 @@ def _cmd_table3(args: argparse.Namespace) -> int:
             seed=args.seed,
             controller=preset(args.preset).config,
             preset=args.preset,
+            noise_std_deg=args.plant_noise_deg,
         )
         print(format_preset_table3(recs))
     else:
@@ -269,6 +315,7 @@ def _cmd_table3(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             seed=args.seed,
             boundary_layer=args.boundary_layer,
+            noise_std_deg=args.plant_noise_deg,
         )
         print(format_table3(recs))
     if args.split:
@@ -309,9 +356,17 @@ def _json_default(o: Any) -> Any:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from .controllers import GainError, all_params, patch_config, preset, spec
-    from .experiments import sweep
+    from .experiments import SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG, sweep, sweep_edges
+    from .metrics import steady_state_start_s
+    from .plants.registry import default_noise_deg
     from .references import Reference, ReferenceError
 
+    _check_load_at(args)
+    if args.cost == "rmse" and (args.w_sat_deg is not None or args.w_du_deg_per_v is not None):
+        opt = "--w-sat-deg" if args.w_sat_deg is not None else "--w-du-deg-per-v"
+        raise ArgError(f"argument {opt}: a weight of the rmse+effort cost (add --cost rmse+effort)")
+    w_sat = SWEEP_W_SAT_DEG if args.w_sat_deg is None else args.w_sat_deg
+    w_du = SWEEP_W_DU_DEG_PER_V if args.w_du_deg_per_v is None else args.w_du_deg_per_v
     try:
         ref = Reference(args.reference, args.amplitude, args.freq)
     except ReferenceError as exc:
@@ -336,19 +391,20 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             fixed[name] = v[0]
         else:
             fixed[name] = v
+    given = set(axes) | set(fixed)
     if base.kind in ("asmc", "smc") and args.preset is None and "mode" not in fixed:
         fixed["mode"] = "paper"
-    if base.kind == "smc":
-        axes.pop("phi", None)
     try:
         base = patch_config(base, fixed)
         for name, vals in axes.items():  # every grid value in bounds before anything runs
             for v in vals:
-                patch_config(base, {name: v})
+                refuse_inactive(patch_config(base, {name: v}), given - {name} | {name})
     except GainError as exc:
         raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
+    refuse_inactive(base, set(fixed) & given)
     if not axes:
         raise ArgError("give at least one field as a grid LO:HI:N (e.g. --k-sw 0.1:1:10)")
+    noise = default_noise_deg(args.plant) if args.plant_noise_deg is None else args.plant_noise_deg
     recs = sweep(
         base.kind,
         ref,
@@ -356,25 +412,77 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         plant=args.plant,
         load_kg=args.load_kg,
         load_at_s=args.load_at,
+        noise_std_deg=noise,
         seed=args.seed,
         base=base,
         grid=axes,
+        cost=args.cost,
+        w_sat_deg=w_sat,
+        w_du_deg_per_v=w_du,
     )
     names = list(axes)
     print(
         "".join(f"{n:>10}" for n in names)
-        + f" {'rmse_deg':>9} {'max|e|':>8} {'sat %':>6} {'|du| V':>7}  diverged"
+        + f" {'rmse_deg':>9} {'max|e|':>8} {'sat %':>6} {'|du| V':>7} {'cost':>7}  diverged"
     )
+
+    def num(v: float | None, f: str) -> str:
+        return "nan" if v is None else format(v, f)
+
     for r in recs[: args.top]:
         row = "".join(f"{r[n]:>10.4g}" for n in names)
-        rm = "nan" if r["rmse_deg"] is None else f"{r['rmse_deg']:.3f}"
-        mx = "nan" if r["max_abs_e_deg"] is None else f"{r['max_abs_e_deg']:.3f}"
-        sat = "-" if r["saturated_fraction"] is None else f"{100 * r['saturated_fraction']:.1f}"
-        du = "-" if r["chattering_v"] is None else f"{r['chattering_v']:.4f}"
-        print(f"{row} {rm:>9} {mx:>8} {sat:>6} {du:>7}  {r['diverged']}")
+        sat = None if r["saturated_fraction"] is None else 100 * r["saturated_fraction"]
+        print(
+            f"{row} {num(r['rmse_deg'], '.3f'):>9} {num(r['max_abs_e_deg'], '.3f'):>8} "
+            f"{num(sat, '.1f'):>6} {num(r['chattering_v'], '.4f'):>7} "
+            f"{num(r['cost'], '.3f'):>7}  {r['diverged']}"
+        )
     how = "vectorised" if recs and recs[0]["batched"] else "one by one (not batched)"
-    print(f"{len(recs)} runs of {base.kind} on {args.plant}, {how}, best first")
-    _write_json(args.json, recs)
+    mode = getattr(base, "mode", None)
+    cost = (
+        args.cost
+        if args.cost == "rmse"
+        else f"{args.cost} (w_sat {w_sat:g} deg, w_du {w_du:g} deg/V)"
+    )
+    print(
+        f"{len(recs)} runs of {base.kind}{'' if mode is None else ' (' + mode + ' mode)'} on "
+        f"{args.plant} (noise {noise:g} deg), {how}, ranked by {cost}, best first"
+    )
+    edges = sweep_edges(recs, axes)
+    for name in edges:
+        vals = axes[name]
+        side = "LO" if recs[0][name] == min(vals) else "HI"
+        print(
+            f"warning: the best {name} = {recs[0][name]:g} is on the grid's edge ({side}); "
+            "the optimum may lie outside it: widen the grid",
+            file=sys.stderr,
+        )
+    if args.json:
+        _write_json(
+            args.json,
+            {
+                "command": "sweep",
+                "kind": base.kind,
+                "mode": mode,
+                "preset": args.preset,
+                "plant": args.plant,
+                "plant_noise_deg": noise,
+                "reference": ref.to_dict(),
+                "duration_s": args.duration,
+                "window_start_s": steady_state_start_s(args.duration, ref.period_s),
+                "load_kg": args.load_kg,
+                "load_at_s": args.load_at,
+                "seed": args.seed,
+                "cost": args.cost,
+                "w_sat_deg": w_sat if args.cost != "rmse" else None,
+                "w_du_deg_per_v": w_du if args.cost != "rmse" else None,
+                "base": base.to_dict(),
+                "grid": axes,
+                "batched": bool(recs and recs[0]["batched"]),
+                "best_on_edge": edges,
+                "runs": recs,
+            },
+        )
     return 0
 
 
@@ -382,9 +490,13 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from .experiments import format_robustness, robustness_study
 
     cfg = controller_from_args(args)
-    recs = robustness_study(cfg, duration_s=args.duration, seed=args.seed)
+    recs = robustness_study(
+        cfg, duration_s=args.duration, seed=args.seed, noise_std_deg=args.plant_noise_deg
+    )
+    nz = "the twin's own" if args.plant_noise_deg is None else f"{args.plant_noise_deg:g} deg"
     print(f"controller {cfg.kind}{' (' + args.preset + ')' if args.preset else ''}, design "
-          "model Table I, on variants of the twin")  # fmt: skip
+          f"model Table I, on variants of the twin (noise {nz} where the variant does not "
+          "set it)")  # fmt: skip
     print(format_robustness(recs))
     _write_json(args.json, recs)
     return 0
@@ -435,6 +547,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     """``pam-control identify``: excite a plant, or read a trace CSV or a recorded run, and fit."""
     import numpy as np
 
+    from .experiments import plant_noise_deg
     from .identify import identify_plant, identify_trace
     from .model import TABLE1_K_WN_ZETA
     from .plants.registry import make_plant
@@ -444,9 +557,25 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     na, nb = int(args.na), int(args.nb)
     method = getattr(args, "method", "oe") or "oe"
     holdout = getattr(args, "holdout", 0.25)
+    excitation_opts = {
+        "excitation": "--excitation",
+        "duration": "--duration",
+        "amplitude_v": "--amplitude-v",
+        "seed": "--seed",
+        "plant_noise_deg": "--plant-noise-deg",
+    }
+    if args.plant is None:
+        for name, opt in excitation_opts.items():
+            if getattr(args, name) is not None:
+                raise ArgError(f"argument {opt}: excites a plant (with --plant), not a recording")
+    if args.db is not None and args.run is None:
+        raise ArgError("argument --db: the run database of --run (give --run ID)")
     if args.plant is not None:
-        kw: dict[str, Any] = {"noise_std_deg": 0.05} if args.plant == "arx" else {}
-        plant = make_plant(args.plant, seed=args.seed, **kw)
+        args.excitation = args.excitation or "prbs"
+        args.duration = 60.0 if args.duration is None else args.duration
+        args.amplitude_v = 0.3 if args.amplitude_v is None else args.amplitude_v
+        args.seed = 0 if args.seed is None else args.seed
+        plant = make_plant(args.plant, seed=args.seed, noise_std_deg=args.plant_noise_deg)
         fit, _ = identify_plant(
             plant,
             args.excitation,
@@ -460,6 +589,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         )
         source = f"plant {args.plant}, {args.excitation} ±{args.amplitude_v:g} V, "
         source += f"{args.duration:g} s, seed {args.seed}"
+        fit.extra["plant_noise_deg"] = plant_noise_deg(plant)
     else:
         if args.from_csv is not None:
             trace = Trace.from_csv(args.from_csv)
@@ -532,6 +662,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="boundary layer Phi, deg (safe mode only), added to Table II's gains",
     )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    _add_noise_arg(p)
     p.add_argument(
         "--split",
         action="store_true",
@@ -557,12 +688,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the records to this JSON file")
     p.set_defaults(func=_cmd_trend)
 
+    from .experiments import SWEEP_COSTS, SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG
+
     p = sub.add_parser("sweep", help="a gain grid over any controller's fields, best first")
     _add_common_run_args(p, plants)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0)
     _add_controller_args(p, grids=True)
     p.add_argument("--duration", type=bounded_float(0.0, 3600.0, lo_open=True), required=True)
     p.add_argument("--top", type=bounded_int(1, 1_000_000), default=10, help="rows to print")
+    p.add_argument(
+        "--cost",
+        choices=SWEEP_COSTS,
+        default="rmse",
+        help="what the ranking minimises: rmse (deg), or rmse+effort = RMSE + w_sat x saturated "
+        "fraction + w_du x mean |du| per tick",
+    )
+    p.add_argument(
+        "--w-sat-deg",
+        type=bounded_float(0.0, 1000.0),
+        default=None,
+        help=f"rmse+effort: deg per saturated fraction [0, 1000] (default {SWEEP_W_SAT_DEG:g})",
+    )
+    p.add_argument(
+        "--w-du-deg-per-v",
+        type=bounded_float(0.0, 1000.0),
+        default=None,
+        help=f"rmse+effort: deg per V of mean |du| per tick [0, 1000] "
+        f"(default {SWEEP_W_DU_DEG_PER_V:g})",
+    )
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_sweep)
 
@@ -575,6 +728,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=bounded_float(0.0, 3600.0, lo_open=True), default=None, help="s/cell"
     )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    _add_noise_arg(p)
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_robustness)
 
@@ -599,10 +753,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", default=None, help="run database (with --run)")
     p.add_argument("--na", type=bounded_int(1, 8), default=2)
     p.add_argument("--nb", type=bounded_int(1, 8), default=2)
-    p.add_argument("--excitation", choices=("prbs", "multisine"), default="prbs")
-    p.add_argument("--duration", type=bounded_float(1.0, 3600.0), default=60.0, help="s")
-    p.add_argument("--amplitude-v", type=bounded_float(0.0, 2.0, lo_open=True), default=0.3)
-    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
+    p.add_argument(
+        "--excitation", choices=("prbs", "multisine"), default=None, help="with --plant (prbs)"
+    )
+    p.add_argument(
+        "--duration", type=bounded_float(1.0, 3600.0), default=None, help="s, with --plant (60)"
+    )
+    p.add_argument(
+        "--amplitude-v",
+        type=bounded_float(0.0, 2.0, lo_open=True),
+        default=None,
+        help="V, with --plant (0.3)",
+    )
+    p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=None, help="with --plant (0)")
+    _add_noise_arg(p)
     p.add_argument(
         "--method",
         choices=("oe", "ls"),

@@ -29,13 +29,14 @@ from .controllers import (
 from .metrics import error_split, steady_state_start_s, window_mask
 from .model import PAPER_MODEL, TABLE1_K_WN_ZETA
 from .plants.base import Plant
-from .plants.registry import PLANTS, make_plant
+from .plants.registry import PLANTS, default_noise_deg, make_plant
 from .references import Reference
 from .simulate import simulate, simulate_batch
 
 __all__ = [
     "PAPER_TABLE3",
     "PLANTS",
+    "SWEEP_COSTS",
     "TABLE3_CELLS",
     "TREND_VARIANTS",
     "ablation_study",
@@ -48,9 +49,12 @@ __all__ = [
     "format_trend_study",
     "make_plant",
     "paper_lag_fit",
+    "plant_noise_deg",
     "robustness_study",
     "run_table3",
     "sweep",
+    "sweep_cost",
+    "sweep_edges",
     "trend_study",
 ]
 
@@ -116,7 +120,9 @@ def run_table3(
     plant_factory : callable, optional
         ``load_kg -> Plant``, overriding ``plant``.
     noise_std_deg : float or None
-        Potentiometer noise for the ARX plant (deg); None: 0.05 deg, the twin's level.
+        Potentiometer noise (deg, 1 sigma) of the named ``plant``; None: the plant's default
+        (:data:`~pam_control.plants.registry.PLANT_NOISE_DEG`, 0.05 deg for every plant). Not
+        with ``plant_factory`` (the factory's plants have their own).
     boundary_layer : float or None
         Boundary-layer width (deg) added to Table II's gains; acts in safe mode only.
     cells : sequence of (signal, freq_hz)
@@ -131,7 +137,8 @@ def run_table3(
     Returns
     -------
     list of dict
-        Flat records ``signal, freq_hz, load_kg, controller, mode, plant, rmse_deg,
+        Flat records ``signal, freq_hz, load_kg, controller, mode, plant, plant_noise_deg,
+        rmse_deg,
         max_abs_e_deg, paper_rmse_deg, iae_deg_s, effort_v, chattering_v, du_sign_flips_per_s,
         saturated_fraction, window_start_s, duration_s, diverged``, ``settings`` (the controller's
         body) and ``preset``, and the error split of
@@ -141,6 +148,8 @@ def run_table3(
     """
     if controller is not None and (mode != "paper" or boundary_layer is not None):
         raise ValueError("mode and boundary_layer apply to Table II's gains, not to a controller")
+    if plant_factory is not None and noise_std_deg is not None:
+        raise ValueError("noise_std_deg applies to a named plant, not to a plant_factory")
     records: list[dict[str, Any]] = []
     for signal, f in cells:
         ref = Reference(signal, 20.0, f)
@@ -163,11 +172,8 @@ def run_table3(
                 kind = cfg.kind
                 if plant_factory is not None:
                     p = plant_factory(load)
-                elif plant == "arx":
-                    nz = 0.05 if noise_std_deg is None else noise_std_deg
-                    p = make_plant("arx", load_kg=load, seed=seed, noise_std_deg=nz)
                 else:
-                    p = make_plant(plant, load_kg=load, seed=seed)
+                    p = make_plant(plant, load_kg=load, seed=seed, noise_std_deg=noise_std_deg)
                 tr = simulate(p, make_controller(cfg), ref, dur)
                 u_max = float(cfg.u_max)  # type: ignore[attr-defined]
                 with np.errstate(all="ignore"):
@@ -186,6 +192,7 @@ def run_table3(
                         "boundary_layer": boundary_layer,
                         "preset": preset,
                         "plant": p.name,
+                        "plant_noise_deg": plant_noise_deg(p),
                         **m,
                         **split,
                         "paper_rmse_deg": PAPER_TABLE3[
@@ -197,6 +204,15 @@ def run_table3(
                     }
                 )
     return records
+
+
+def plant_noise_deg(plant: Plant) -> float | None:
+    """The potentiometer noise a simulated plant adds (deg, 1 sigma); None if it does not say."""
+    nz = getattr(plant, "noise_std_deg", None)
+    if nz is None:
+        inner = getattr(plant, "plant", None)  # a wrapper (InputGain) around a plant
+        return plant_noise_deg(inner) if inner is not None else None
+    return float(nz)
 
 
 def _split(
@@ -254,7 +270,8 @@ def format_error_split(records: Sequence[dict[str, Any]]) -> str:
     as a floor plus a lag (:func:`paper_lag_fit`).
     """
     by = {(r["signal"], r["freq_hz"], r["load_kg"], r["controller"]): r for r in records}
-    cols = ["ASMC 0kg", "SMC 0kg", "ASMC 5kg", "SMC 5kg"]
+    kinds = list(dict.fromkeys(r["controller"] for r in records)) or ["asmc", "smc"]
+    cols = [f"{k.upper()} {load:g}kg" for load in (0.0, 5.0) for k in kinds]
     lines = [
         "Error split: tracking part (at the reference's frequencies) / the rest, RMS deg; "
         "[equivalent lag ms]",
@@ -263,7 +280,7 @@ def format_error_split(records: Sequence[dict[str, Any]]) -> str:
     for signal, f in TABLE3_CELLS:
         cells = []
         for load in (0.0, 5.0):
-            for kind in ("asmc", "smc"):
+            for kind in kinds:
                 r = by.get((signal, f, load, kind))
                 if r is None or r.get("tracking_rms_deg") is None:
                     cells.append(f"{'-':>22}")
@@ -342,6 +359,81 @@ def format_table3(records: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+#: The costs :func:`sweep` ranks by.
+SWEEP_COSTS: tuple[str, ...] = ("rmse", "rmse+effort")
+
+#: Default weights of the ``rmse+effort`` cost: 1 deg for a command saturated on every tick, and
+#: 10 deg per V of mean |du| per tick (a relay between the +/-2 V limits, 4 V a tick, costs 40 deg).
+SWEEP_W_SAT_DEG: float = 1.0
+SWEEP_W_DU_DEG_PER_V: float = 10.0
+
+
+def sweep_cost(
+    rmse_deg: float | None,
+    saturated_fraction: float | None,
+    chattering_v: float | None,
+    cost: str = "rmse",
+    w_sat_deg: float = SWEEP_W_SAT_DEG,
+    w_du_deg_per_v: float = SWEEP_W_DU_DEG_PER_V,
+) -> float | None:
+    """One grid cell's cost (deg): the RMSE, or the RMSE plus a saturation and chatter penalty.
+
+    ``rmse+effort`` = RMSE + ``w_sat_deg`` x saturated fraction + ``w_du_deg_per_v`` x mean |du|.
+
+    Parameters
+    ----------
+    rmse_deg : float or None
+        Steady-state RMSE (deg); None for a diverged run.
+    saturated_fraction : float or None
+        Fraction of ticks with the unclipped command beyond u_max.
+    chattering_v : float or None
+        Mean |u_k - u_{k-1}| (V per tick).
+    cost : {"rmse", "rmse+effort"}
+        Which cost.
+    w_sat_deg, w_du_deg_per_v : float
+        The penalty weights (deg; deg/V), >= 0.
+
+    Returns
+    -------
+    float or None
+        The cost in deg; None when a figure it needs is missing (a diverged run).
+
+    Examples
+    --------
+    >>> sweep_cost(0.5, 0.2, 0.01, "rmse+effort", 1.0, 10.0)
+    0.8
+    """
+    if cost not in SWEEP_COSTS:
+        raise ValueError(f"cost must be one of {', '.join(SWEEP_COSTS)} (got {cost!r})")
+    if rmse_deg is None or not math.isfinite(rmse_deg):
+        return None
+    if cost == "rmse":
+        return float(rmse_deg)
+    if saturated_fraction is None or chattering_v is None or not math.isfinite(chattering_v):
+        return None
+    return float(rmse_deg + w_sat_deg * saturated_fraction + w_du_deg_per_v * chattering_v)
+
+
+def sweep_edges(
+    records: Sequence[dict[str, Any]], grid: Mapping[str, Sequence[float]]
+) -> list[str]:
+    """The grid's fields whose best value (``records[0]``) is the first or last of its axis.
+
+    A best on the grid's edge says the optimum may lie outside it: widen that axis.
+    """
+    if not records or records[0].get("cost") is None:
+        return []
+    best = records[0]
+    out = []
+    for name, vals in grid.items():
+        if len(vals) < 2:
+            continue
+        v = best.get(name)
+        if v is not None and (v == min(vals) or v == max(vals)):
+            out.append(name)
+    return out
+
+
 def sweep(
     kind: str,
     reference: Reference,
@@ -353,33 +445,52 @@ def sweep(
     plant: str = "arx",
     load_kg: float = 0.0,
     load_at_s: float | None = None,
-    noise_std_deg: float = 0.0,
+    noise_std_deg: float | None = None,
     seed: int | None = 0,
     window_start_s: float | None = None,
     base: ConfigBase | None = None,
     grid: Mapping[str, Sequence[float]] | None = None,
+    cost: str = "rmse",
+    w_sat_deg: float = SWEEP_W_SAT_DEG,
+    w_du_deg_per_v: float = SWEEP_W_DU_DEG_PER_V,
 ) -> list[dict[str, Any]]:
-    """A gain grid over any controller kind; records best first.
+    """A gain grid over any controller kind; records ranked by ``cost``, best first.
 
     The grid is every combination of ``k_sw x alpha x phi`` (the paper's kinds), or of the fields
     in ``grid`` (any kind's fields), applied to ``base`` (a preset's settings; Table II's gains in
     ``mode`` by default). Kinds the batch runner vectorises (``asmc``, ``smc``) advance together
     in :func:`~pam_control.simulate.simulate_batch` on the ARX plant; every other kind or plant
-    runs one by one through the tick function. Each record says which (``batched``).
+    runs one by one through the tick function. Each record says which (``batched``); both paths
+    give the same figures.
+
+    Parameters
+    ----------
+    noise_std_deg : float or None
+        The plant's potentiometer noise (deg, 1 sigma); None: the plant's default
+        (:data:`~pam_control.plants.registry.PLANT_NOISE_DEG`).
+    cost : {"rmse", "rmse+effort"}
+        What the ranking minimises (:func:`sweep_cost`).
+    w_sat_deg, w_du_deg_per_v : float
+        The ``rmse+effort`` weights (deg per saturated fraction; deg per V of mean |du|).
 
     Returns
     -------
     list of dict
         The settings' fields (``type``, ``k_sw``, ``alpha``, ``phi`` ... with ``phi`` None for
-        SMC), ``rmse_deg, max_abs_e_deg, saturated_fraction, chattering_v, diverged, batched``,
-        sorted by (diverged, rmse). ``saturated_fraction`` and ``chattering_v`` are None when
-        batched (the batch runner keeps only the error metrics).
+        SMC), ``rmse_deg, max_abs_e_deg, saturated_fraction, chattering_v`` (mean |du| per tick,
+        V), ``cost`` (deg), ``diverged, batched``, sorted by (diverged, cost).
 
     Raises
     ------
     GainError
         For a field that is not the kind's, or a value out of bounds.
+    ValueError
+        For an unknown ``cost`` or a negative weight.
     """
+    if cost not in SWEEP_COSTS:
+        raise ValueError(f"cost must be one of {', '.join(SWEEP_COSTS)} (got {cost!r})")
+    if not (w_sat_deg >= 0.0 and w_du_deg_per_v >= 0.0):
+        raise ValueError("the cost's weights must be >= 0")
     if base is None:
         base = patch_config(TABLE2_GAINS["asmc"], {"type": kind})
         if isinstance(base, ControllerConfig):
@@ -401,9 +512,8 @@ def sweep(
         if window_start_s is not None
         else steady_state_start_s(duration_s, reference.period_s)
     )
+    noise = default_noise_deg(plant) if noise_std_deg is None else float(noise_std_deg)
     batched = plant == "arx" and spec(kind).batched
-    sat: list[float | None]
-    chat: list[float | None]
     if batched:
         res = simulate_batch(
             configs,  # type: ignore[arg-type]
@@ -412,47 +522,51 @@ def sweep(
             plant_models=PAPER_MODEL,
             load_kg=load_kg,
             load_at_s=load_at_s,
-            noise_std_deg=noise_std_deg,
+            noise_std_deg=noise,
             seeds=[seed] * len(configs),
             window_start_s=start,
         )
         rm, mx, dv = res.rmse_deg, res.max_abs_e_deg, res.diverged
-        sat = [None] * len(configs)
-        chat = [None] * len(configs)
+        sat = res.saturated_fraction
+        chat = res.chattering_v
     else:
-        rm_l, mx_l, dv_l = [], [], []
-        sat, chat = [], []
+        rm_l, mx_l, dv_l, sat_l, chat_l = [], [], [], [], []
         events = [] if load_at_s is None else [(load_at_s, load_kg)]
         for c in configs:
-            kw: dict[str, Any] = {"noise_std_deg": noise_std_deg} if plant == "arx" else {}
-            p = make_plant(plant, load_kg=load_kg if load_at_s is None else 0.0, seed=seed, **kw)
+            p = make_plant(
+                plant, load_kg=load_kg if load_at_s is None else 0.0, seed=seed, noise_std_deg=noise
+            )
             tr = simulate(p, make_controller(c), reference, duration_s, events)
             with np.errstate(all="ignore"):
                 m = tr.metrics(start, float(c.u_max))  # type: ignore[attr-defined]
             rm_l.append(m["rmse_deg"])
             mx_l.append(m["max_abs_e_deg"])
-            sat.append(m["saturated_fraction"])
-            chat.append(m["chattering_v"])
+            sat_l.append(m["saturated_fraction"])
+            chat_l.append(m["chattering_v"])
             dv_l.append(not math.isfinite(m["rmse_deg"]) or bool(np.any(np.abs(tr.theta) > 180)))
         rm, mx, dv = np.array(rm_l), np.array(mx_l), np.array(dv_l)
+        sat, chat = np.array(sat_l), np.array(chat_l)
     out = []
     for i, c in enumerate(configs):
         rec: dict[str, Any] = dict(c.to_dict())
         if c.kind == "smc":
             rec["phi"] = None
-        ch_i = chat[i]
+        rmse_i = float(rm[i]) if math.isfinite(rm[i]) and not dv[i] else None
+        sat_i = float(sat[i]) if math.isfinite(sat[i]) else None
+        chat_i = float(chat[i]) if math.isfinite(chat[i]) else None
         rec.update(
             {
-                "rmse_deg": float(rm[i]) if math.isfinite(rm[i]) else None,
+                "rmse_deg": rmse_i,
                 "max_abs_e_deg": float(mx[i]) if math.isfinite(mx[i]) else None,
-                "saturated_fraction": sat[i],
-                "chattering_v": ch_i if ch_i is None or math.isfinite(ch_i) else None,
+                "saturated_fraction": sat_i,
+                "chattering_v": chat_i,
+                "cost": sweep_cost(rmse_i, sat_i, chat_i, cost, w_sat_deg, w_du_deg_per_v),
                 "diverged": bool(dv[i]),
                 "batched": batched,
             }
         )
         out.append(rec)
-    out.sort(key=lambda r: (r["diverged"], r["rmse_deg"] if r["rmse_deg"] is not None else 1e300))
+    out.sort(key=lambda r: (r["diverged"], r["cost"] if r["cost"] is not None else 1e300))
     return out
 
 
@@ -645,26 +759,31 @@ def robustness_study(
     cells: Sequence[tuple[str, float]] = ROBUST_CELLS,
     duration_s: float | None = None,
     seed: int | None = 0,
+    noise_std_deg: float | None = None,
 ) -> list[dict[str, Any]]:
     """One controller, its design model unchanged, on twins it was not designed on.
 
     Each variant changes the twin's parameters (noise, valve dead time), its actuator gain
     (:class:`~pam_control.plants.wrappers.InputGain`) and the load; each runs ``cells`` (20 deg
-    references, Table III's protocol). The design model stays Table I.
+    references, Table III's protocol). The design model stays Table I. ``noise_std_deg`` (deg)
+    replaces the twin's potentiometer noise in every variant that does not set its own (None:
+    the twin's default, :data:`~pam_control.plants.registry.PLANT_NOISE_DEG`); each record's
+    ``plant_noise_deg`` is the noise it ran with.
 
     Returns
     -------
     list of dict
-        Per variant: ``variant, worst_rmse_deg, worst_ratio`` (RMSE over the paper's ASMC value
-        for the cell, worst cell), ``max_saturated_fraction, max_chattering_v, mean_flips_per_s,
-        diverged`` and per-cell ``rmse_deg`` as ``cells``.
+        Per variant: ``variant, plant_noise_deg, worst_rmse_deg, worst_ratio`` (RMSE over the
+        paper's ASMC value for the cell, worst cell), ``max_saturated_fraction,
+        max_chattering_v, mean_flips_per_s, diverged`` and per-cell ``rmse_deg`` as ``cells``.
     """
     from .plants.twin import DEFAULT_PARAMS, TwinPlant
     from .plants.wrappers import InputGain
 
     out: list[dict[str, Any]] = []
     for label, changes, gain, load in variants:
-        params = dataclasses.replace(DEFAULT_PARAMS, **changes)
+        nz = {} if noise_std_deg is None else {"noise_std_deg": float(noise_std_deg)}
+        params = dataclasses.replace(DEFAULT_PARAMS, **{**nz, **changes})
 
         def factory(
             _load: float, params: Any = params, gain: float = gain, load: float = load
@@ -692,6 +811,7 @@ def robustness_study(
                 "load_kg": load,
                 "input_gain": gain,
                 **changes,
+                "plant_noise_deg": params.noise_std_deg,
                 "worst_rmse_deg": max(r["rmse_deg"] for r in recs),
                 "worst_ratio": max(ratios),
                 "max_saturated_fraction": max(r["saturated_fraction"] for r in recs),

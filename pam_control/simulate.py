@@ -247,6 +247,12 @@ class BatchResult:
         Over the window ``t >= window_start_s``.
     diverged : ndarray of bool
         A non-finite value or |theta| > 180 deg at some tick.
+    saturated_fraction : ndarray
+        Over the window: the fraction of ticks whose unclipped command exceeded the run's
+        ``u_max`` (as :func:`pam_control.metrics.saturated_fraction`).
+    chattering_v : ndarray
+        Over the window: mean |u_k - u_{k-1}| (V per tick, as
+        :func:`pam_control.metrics.chattering_index`).
     record : dict of str to ndarray
         ``(n_runs, n_ticks)`` arrays of theta, e, s, p_hat, u_raw, u when ``record=True``.
     """
@@ -257,6 +263,8 @@ class BatchResult:
     diverged: NDArray[np.bool_]
     window_start_s: float
     n_ticks: int
+    saturated_fraction: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    chattering_v: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     record: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
 
@@ -356,6 +364,8 @@ def simulate_batch(
     sum_e2 = np.zeros(n)
     max_e = np.zeros(n)
     count = 0
+    n_sat = np.zeros(n)
+    sum_du = np.zeros(n)
     bad = np.zeros(n, dtype=bool)
     rec: dict[str, NDArray[np.float64]] = {}
     if record:
@@ -381,6 +391,9 @@ def simulate_batch(
             if k >= k_win:
                 sum_e2 += e * e
                 np.maximum(max_e, np.abs(e), out=max_e)
+                n_sat += np.abs(u_raw) > g.u_max
+                if count:  # du within the window, as chattering_index over the window's u
+                    sum_du += np.abs(u - u_prev)
                 count += 1
             bad |= ~np.isfinite(ym) | (np.abs(ym) > 180.0)
             # plant: the per-tick plant's own equation, on arrays
@@ -404,5 +417,7 @@ def simulate_batch(
         diverged=bad,
         window_start_s=window_start_s,
         n_ticks=n_ticks,
+        saturated_fraction=n_sat / max(count, 1),
+        chattering_v=sum_du / max(count - 1, 1),
         record=rec,
     )

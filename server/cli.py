@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from pam_control.cli import ArgError
+from pam_control.cli import ArgError, bounded_float
 from pam_control.controllers import PRESETS
 from pam_control.loop import SAFE_MODES
 
@@ -31,6 +31,13 @@ def register_serve(sub: Any) -> None:
         "--plant", choices=("twin", "twin-itv", "arx", "udp"), default=None, help="default twin"
     )
     p.add_argument("--rig", default=None, help="HOST:PORT of the rig (with --plant udp)")
+    p.add_argument(
+        "--plant-noise-deg",
+        type=bounded_float(0.0, 10.0),
+        default=None,
+        help="potentiometer noise of the simulated plant, deg (1 sigma) [0, 10] (default: the "
+        "plant's own, 0.05; or PAM_PLANT_NOISE_DEG)",
+    )
     p.add_argument("--token", default=None, help="bearer token (or PAM_TOKEN)")
     p.add_argument("--db", default=None, help="run database path (or PAM_DB)")
     p.add_argument(
@@ -86,6 +93,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "port",
             "plant",
             "rig",
+            "plant_noise_deg",
             "token",
             "db",
             "record",

@@ -38,7 +38,8 @@ def make_live_plant(settings: Settings) -> Plant:
     Parameters
     ----------
     settings : Settings
-        Uses ``plant``, ``rig`` (``HOST:PORT``), ``rig_watchdog_ticks`` and ``seed``.
+        Uses ``plant``, ``rig`` (``HOST:PORT``), ``rig_watchdog_ticks``, ``seed`` and
+        ``plant_noise_deg``.
 
     Returns
     -------
@@ -59,6 +60,6 @@ def make_live_plant(settings: Settings) -> Plant:
         except (OSError, ValueError) as exc:
             raise PlantError(f"--plant udp --rig {settings.rig}: {exc}") from exc
     try:
-        return make_plant(name, seed=settings.seed)
+        return make_plant(name, seed=settings.seed, noise_std_deg=settings.plant_noise_deg)
     except ValueError as exc:
         raise PlantError(f"--plant {name}: {exc}") from exc

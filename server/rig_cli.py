@@ -61,10 +61,12 @@ def register_rig(sub: Any) -> None:
         "--load-kg", type=bounded_float(0.0, 20.0), default=0.0, help="load mass, kg [0, 20]"
     )
     p.add_argument(
-        "--noise-deg",
+        "--plant-noise-deg",
+        "--noise-deg",  # the older spelling; --noise-deg elsewhere is the observer's field
+        dest="noise_deg",
         type=bounded_float(0.0, 10.0),
         default=None,
-        help="potentiometer noise std, deg [0, 10] (default: the plant's own)",
+        help="potentiometer noise std, deg [0, 10] (default: the plant's own, 0.05)",
     )
     p.add_argument(
         "--catch-up",

@@ -105,6 +105,13 @@ class Settings(BaseSettings):
         default=3, ge=1, le=1000, description="plant=udp: ticks without a fresh measurement allowed"
     )
     seed: int | None = Field(default=0, description="seed of the simulated plant's noise")
+    plant_noise_deg: float | None = Field(
+        default=None,
+        ge=0.0,
+        le=10.0,
+        description="potentiometer noise of the simulated plant (deg, 1 sigma); None: the "
+        "plant's own (pam_control.plants.registry.PLANT_NOISE_DEG, 0.05)",
+    )
     theta_limit_deg: float = Field(
         default=60.0,
         gt=0.0,
@@ -255,6 +262,14 @@ class Settings(BaseSettings):
         if v not in PRESETS:
             raise ValueError(f"preset must be one of {', '.join(map(repr, PRESETS))} (got {v!r})")
         return v
+
+    @model_validator(mode="after")
+    def _noise_of_a_simulated_plant(self) -> Settings:
+        if self.plant == "udp" and self.plant_noise_deg is not None:
+            raise ValueError(
+                "plant_noise_deg is a simulated plant's noise; a real rig (plant udp) has its own"
+            )
+        return self
 
     @model_validator(mode="after")
     def _preset_or_paper_law(self) -> Settings:

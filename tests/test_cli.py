@@ -144,10 +144,12 @@ def test_sweep_best_first(tmp_path: Path) -> None:
         str(js),
     )
     assert proc.returncode == 0, proc.stderr
-    recs = json.loads(js.read_text())
+    out = json.loads(js.read_text())
+    recs = out["runs"]
     assert len(recs) == 12
     rm = [r["rmse_deg"] for r in recs if not r["diverged"]]
     assert rm == sorted(rm)
+    assert [r["cost"] for r in recs if not r["diverged"]] == rm  # the default cost is the RMSE
     assert {"k_sw", "alpha", "phi", "rmse_deg", "max_abs_e_deg", "diverged"} <= set(recs[0])
     assert recs[0]["type"] == "asmc" and recs[0]["batched"] is True
 
@@ -190,6 +192,6 @@ def test_simulate_preset_and_sweep_over_a_new_kinds_field(tmp_path: Path) -> Non
     )
     assert proc.returncode == 0, proc.stderr
     assert "not batched" in proc.stdout
-    recs = json.loads(js.read_text())
+    recs = json.loads(js.read_text())["runs"]
     assert sorted(r["lam"] for r in recs) == [8.0, 12.0]
     assert all(r["type"] == "asmc_hw" and r["batched"] is False for r in recs)

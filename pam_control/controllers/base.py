@@ -180,6 +180,15 @@ class ConfigBase:
         """The settings fields (without ``type``), in order."""
         return tuple(p.name for p in cls.PARAMS)
 
+    def inactive_fields(self) -> dict[str, str]:
+        """The fields these settings hold but do not use, each with why (``{}``: all act).
+
+        A field is inactive when another setting switches off the part of the law that reads it
+        (a boundary layer in the paper's mode, say); a command that is given one is refused
+        rather than ignored (``pam-control``'s options).
+        """
+        return {}
+
     def to_dict(self) -> dict[str, object]:
         """The contract's JSON form: ``type`` first, then every field."""
         return {"type": self.kind, **{p.name: getattr(self, p.name) for p in self.PARAMS}}

@@ -55,6 +55,12 @@ class PidConfig(ConfigBase):
     slew_v_per_s: float | None = 20.0
     u_max: float = U_MAX_V
 
+    def inactive_fields(self) -> dict[str, str]:
+        """``tau_d`` while ``kd`` is 0 (no derivative to filter)."""
+        if self.kd == 0.0:
+            return {"tau_d": "filters the derivative term, which is off (kd is 0)"}
+        return {}
+
 
 class TwoDofPID:
     """Feedforward inverse of the design model + filtered PID with anti-windup.

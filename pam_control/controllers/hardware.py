@@ -136,6 +136,12 @@ class HardwareConfig(ConfigBase):
     slew_v_per_s: float | None = 20.0
     u_max: float = U_MAX_V
 
+    def inactive_fields(self) -> dict[str, str]:
+        """``boundary_layer`` while ``eta`` is 0 (no switching term to smooth)."""
+        if self.eta == 0.0:
+            return {"boundary_layer": "smooths the switching term, which is off (eta is 0)"}
+        return {}
+
 
 @dataclass(frozen=True)
 class ObserverDesign:

@@ -162,6 +162,18 @@ class ControllerConfig(ConfigBase):
     p_max: float | None = None
     u_max: float = U_MAX_V
 
+    def inactive_fields(self) -> dict[str, str]:
+        """SMC: ``phi``, ``p_max`` (it has no p_hat); paper mode: ``boundary_layer``, ``p_max``."""
+        out: dict[str, str] = {}
+        if self.mode == "paper":
+            why = "acts in safe mode only (mode is 'paper')"
+            out["boundary_layer"] = why
+            out["p_max"] = why
+        if self.kind == "smc":
+            out["phi"] = "SMC has no adaptive estimate p_hat (phi is ASMC's adaptation gain)"
+            out["p_max"] = "SMC has no adaptive estimate p_hat to project"
+        return out
+
 
 #: Table II of the paper.
 TABLE2_GAINS: dict[str, ControllerConfig] = {

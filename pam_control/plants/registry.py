@@ -11,15 +11,50 @@ from typing import Any
 
 from .arx import ArxPlant
 from .base import Plant
-from .twin import ITV2030_PARAMS, TwinPlant
+from .twin import DEFAULT_PARAMS, ITV2030_PARAMS, TwinPlant
 
-__all__ = ["PLANTS", "make_plant"]
+__all__ = ["PLANTS", "PLANT_NOISE_DEG", "default_noise_deg", "make_plant"]
 
 #: Names of the simulated plants, in the order the commands list them.
 PLANTS: tuple[str, ...] = ("arx", "twin", "twin-itv")
 
+#: Each simulated plant's potentiometer noise by default (deg, 1 sigma): the one default every
+#: command and the server use (``--plant-noise-deg`` overrides it). The twin's is its parameter
+#: set's (0.05 deg, a 12-bit potentiometer reading); the ARX plant, Table I with a rig's
+#: disturbances, has the same, because Table III was measured on a rig with a real sensor: a run
+#: without noise is an idealisation to ask for (``--plant-noise-deg 0``), not the default.
+PLANT_NOISE_DEG: dict[str, float] = {
+    "arx": DEFAULT_PARAMS.noise_std_deg,
+    "twin": DEFAULT_PARAMS.noise_std_deg,
+    "twin-itv": ITV2030_PARAMS.noise_std_deg,
+}
 
-def make_plant(name: str, load_kg: float = 0.0, seed: int | None = None, **kwargs: Any) -> Plant:
+
+def default_noise_deg(name: str) -> float:
+    """The potentiometer noise (deg, 1 sigma) plant ``name`` has unless told otherwise.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name (the message lists :data:`PLANTS`).
+
+    Examples
+    --------
+    >>> default_noise_deg("arx")
+    0.05
+    """
+    if name not in PLANT_NOISE_DEG:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)} (got {name!r})")
+    return PLANT_NOISE_DEG[name]
+
+
+def make_plant(
+    name: str,
+    load_kg: float = 0.0,
+    seed: int | None = None,
+    noise_std_deg: float | None = None,
+    **kwargs: Any,
+) -> Plant:
     """A simulated plant by name: ``arx`` (Table I), ``twin`` (the physics rig) or ``twin-itv``.
 
     ``twin-itv`` is the twin with the ITV2030 datasheet's valve response
@@ -33,8 +68,11 @@ def make_plant(name: str, load_kg: float = 0.0, seed: int | None = None, **kwarg
         Load present from the start (kg).
     seed : int or None
         Seed for noise (and mismatch, for ``arx`` with ``mismatch`` > 0).
+    noise_std_deg : float or None
+        Potentiometer noise (deg, 1 sigma); None: the plant's default, :data:`PLANT_NOISE_DEG`
+        (for a twin given its own ``params``, those parameters' noise).
     **kwargs
-        Passed to the plant's constructor (e.g. ``noise_std_deg`` in deg).
+        Passed to the plant's constructor (e.g. ``params`` for a twin, ``mismatch`` for arx).
 
     Returns
     -------
@@ -52,10 +90,13 @@ def make_plant(name: str, load_kg: float = 0.0, seed: int | None = None, **kwarg
     'twin-itv'
     """
     if name == "arx":
-        return ArxPlant(load_kg=load_kg, seed=seed, **kwargs)
+        nz = PLANT_NOISE_DEG["arx"] if noise_std_deg is None else noise_std_deg
+        return ArxPlant(load_kg=load_kg, seed=seed, noise_std_deg=nz, **kwargs)
     if name == "twin":
-        return TwinPlant(load_kg=load_kg, seed=seed, **kwargs)
+        return TwinPlant(load_kg=load_kg, seed=seed, noise_std_deg=noise_std_deg, **kwargs)
     if name == "twin-itv":
         kwargs.setdefault("params", ITV2030_PARAMS)
-        return TwinPlant(load_kg=load_kg, seed=seed, name="twin-itv", **kwargs)
+        return TwinPlant(
+            load_kg=load_kg, seed=seed, name="twin-itv", noise_std_deg=noise_std_deg, **kwargs
+        )
     raise ValueError(f"plant must be one of {', '.join(PLANTS)} (got {name!r})")

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
+
+from pam_control.plants.registry import PLANT_NOISE_DEG
 
 from ..deps import HubDep
 from ..hub import jsonable
@@ -14,7 +16,25 @@ router = APIRouter(prefix="/api", tags=["status"])
 
 
 @router.get("/status")
-async def get_status(hub: HubDep) -> JSONResponse:
+async def get_status(hub: HubDep, request: Request) -> JSONResponse:
     """Everything the dashboard's header shows (see docs/server.md for the fields)."""
     body: dict[str, Any] = jsonable(hub.status())
+    body["plant_noise_deg"] = _plant_noise_deg(body.get("plant"), request)
     return JSONResponse(body)
+
+
+def _plant_noise_deg(plant: object, request: Request) -> float | None:
+    """The simulated plant's potentiometer noise (deg, 1 sigma); None for a real rig.
+
+    The plant object's own figure where this process holds it; else (the loop in its own
+    process) what the settings built it with.
+    """
+    service = getattr(request.app.state, "service", None)
+    own = getattr(getattr(service, "plant", None), "noise_std_deg", None)
+    if isinstance(own, int | float):
+        return float(own)
+    if not isinstance(plant, str) or plant not in PLANT_NOISE_DEG:
+        return None
+    settings = getattr(request.app.state, "settings", None)
+    given = getattr(settings, "plant_noise_deg", None)
+    return PLANT_NOISE_DEG[plant] if given is None else float(given)
