@@ -602,7 +602,11 @@ class LoopService:
         return await self.apply(lambda s: s._do_reference(reference))
 
     async def set_load(self, mass_kg: float) -> Applied:
-        """Load step to ``mass_kg`` (kg), effective at the next tick; ValueError if out of range."""
+        """Load step to ``mass_kg`` (kg), effective at the next tick; ValueError if out of range.
+
+        ``value`` is ``{"mass_kg": the load in force, "changed": bool}``; the mass already in
+        force changes nothing (no event, so no new segment of the run).
+        """
         return await self.apply(lambda s: s._do_load(mass_kg))
 
     async def set_model(self, model: ArxModel, source: str = "custom") -> Applied:
@@ -937,13 +941,15 @@ class LoopService:
         self._emit(ReferenceEvent(kind="reference", **self._stamp(), reference=reference.to_dict()))
         return reference
 
-    def _do_load(self, mass_kg: float) -> float:
+    def _do_load(self, mass_kg: float) -> dict[str, Any]:
         prev = self.plant.load_kg
+        if float(mass_kg) == prev:
+            return {"mass_kg": prev, "changed": False}
         self.plant.set_load(mass_kg)  # ValueError from check_load, nothing changed
         self._emit(
             LoadEvent(kind="load", **self._stamp(), mass_kg=self.plant.load_kg, previous_kg=prev)
         )
-        return self.plant.load_kg
+        return {"mass_kg": self.plant.load_kg, "changed": True}
 
     def _do_model(self, model: ArxModel, source: str) -> ArxModel:
         self.controller.set_model(model)

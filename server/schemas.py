@@ -377,6 +377,15 @@ class LoadOut(BaseModel):
 
     mass_kg: float
     k: int | None = None
+    changed: bool | None = Field(
+        default=None, description="POST: false when the mass was already in force (no event)"
+    )
+    simulated: bool = Field(
+        default=True, description="false on a real rig: the load is a label, not a mass"
+    )
+    note: str | None = Field(
+        default=None, description="what the load means on this plant, when it is not a mass"
+    )
 
 
 class CommandOut(BaseModel):

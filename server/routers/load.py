@@ -1,4 +1,9 @@
-"""``GET/POST /api/load``: the hanging load mass; a POST is a load step at the next tick."""
+"""``GET/POST /api/load``: the hanging load mass; a POST is a load step at the next tick.
+
+On a simulated plant the mass hangs from the pulley; on a real rig (``simulated`` false) the
+server cannot hang a mass, so a POST only records the label in the run, and the reply says so.
+A POST of the mass already in force changes nothing (``changed: false``: no event, no segment).
+"""
 
 from __future__ import annotations
 
@@ -11,17 +16,38 @@ from ..schemas import LoadIn, LoadOut
 router = APIRouter(prefix="/api", tags=["load"])
 
 
+#: The reply's ``note`` on a real rig.
+LABEL_ONLY_NOTE = (
+    "real rig: the server cannot hang a mass on it; the load is recorded as a label only "
+    "(hang the mass by hand)"
+)
+
+
+def _note(simulated: bool) -> str | None:
+    return None if simulated else LABEL_ONLY_NOTE
+
+
 @router.get("/load")
 async def get_load(service: ServiceDep) -> LoadOut:
-    """The load mass in force (kg)."""
-    return LoadOut(mass_kg=service.plant.load_kg)
+    """The load mass in force (kg); on a real rig, the label last recorded."""
+    sim = bool(service.plant.simulated)
+    return LoadOut(mass_kg=service.plant.load_kg, simulated=sim, note=_note(sim))
 
 
 @router.post("/load")
 async def post_load(body: LoadIn, service: ServiceDep) -> LoadOut:
-    """Load step to ``mass_kg``; the reply's ``k`` is the first tick with it."""
+    """Load step to ``mass_kg``; ``k`` is the first tick with it (None when nothing changed)."""
     try:
         applied = await service.set_load(body.mass_kg)
     except ValueError as exc:  # a plant with a narrower range than the API's
         raise FieldError("mass_kg", str(exc)) from exc
-    return LoadOut(mass_kg=applied.value, k=applied.k)
+    v = applied.value
+    sim = bool(service.plant.simulated)
+    changed = bool(v["changed"])
+    return LoadOut(
+        mass_kg=float(v["mass_kg"]),
+        k=applied.k if changed else None,
+        changed=changed,
+        simulated=sim,
+        note=_note(sim),
+    )

@@ -178,6 +178,14 @@ export function initControls(hooks) {
   });
 
   // --- load
+  /** On a real rig the load is a label only: say so under the form (the server's note). */
+  function showLoadNote(data) {
+    const note = $("load-note");
+    const text = data && data.simulated === false ? data.note || "real rig: the load is a label only" : "";
+    note.textContent = text;
+    note.hidden = !text;
+  }
+
   async function postLoad(mass) {
     clearErrors("load");
     const r = await send("load", () => api.postLoad(mass));
@@ -186,8 +194,15 @@ export function initControls(hooks) {
       showServerError("load", r);
       return;
     }
-    const k = appliedK(r.data);
-    setMsg("load", `${mass} kg${k === undefined ? "" : ` at k=${k}`}`);
+    const d = r.data || {};
+    showLoadNote(d);
+    if (d.changed === false) {
+      setMsg("load", `${mass} kg already in force: nothing changed`);
+      return;
+    }
+    const k = appliedK(d);
+    const label = d.simulated === false ? " recorded as a label (real rig)" : "";
+    setMsg("load", `${mass} kg${label}${k === undefined ? "" : ` at k=${k}`}`);
     hooks.onRun();
   }
 
@@ -237,6 +252,7 @@ export function initControls(hooks) {
     if (l.ok && l.data) {
       const m = l.data.mass_kg ?? l.data.load_kg;
       if (typeof m === "number") $("load-now").textContent = `${m.toFixed(2)} kg`;
+      showLoadNote(l.data);
     }
   }
 

@@ -8,7 +8,7 @@ import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { download, traceCsv } from "./csv.js";
 import { initSafety, showCommandHealth } from "./header.js";
-import { SinceStats, errorStats } from "./metrics.js";
+import { SinceStats, errorStats, runSpan } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
 import { initRuns } from "./runs.js";
 import { Stream } from "./stream.js";
@@ -36,6 +36,9 @@ const state = {
   simulated: true,
   status: null,
   loadKg: 0,
+  // The last run's ticks [from, to) (to null while it runs; from null: no run seen): the
+  // toolbar's RMSE and max |e| cover these only, never a stopped loop's hold ticks.
+  run: { from: null, to: null },
   events: [], // {k, t, kind, text}
   gaps: 0,
   connected: false,
@@ -147,14 +150,26 @@ function restartSince(k) {
   since.restart(k);
   const v = ring.views();
   if (!v.e) return; // before the hello: the ring holds no e yet
-  const i0 = lowerBound(v.k, k);
-  since.add(v.e, i0, v.e.length);
+  const [a, b] = runSpan(v.k, lowerBound(v.k, k), v.e.length, state.run);
+  since.add(v.e, a, b);
+}
+
+/** A run started at tick k (running) or ended there; from the stream's run events and status. */
+function setRunning(running, k) {
+  if (running && (state.run.from === null || state.run.to !== null)) {
+    state.run = { from: k, to: null };
+  } else if (running && k < state.run.from) {
+    state.run = { from: k, to: null }; // the history's start of the run the status found running
+  } else if (!running && state.run.from !== null && state.run.to === null) {
+    state.run = { from: state.run.from, to: k };
+  }
 }
 
 function clearData() {
   ring.clear();
   state.events = [];
   since.restart(null);
+  if (state.run.to !== null) state.run = { from: null, to: null };
 }
 
 /**
@@ -178,7 +193,10 @@ function ingest(m, sentAt, dedupe) {
     state.events.push({ k: k[0], t: k[0] * state.ts, kind: "run", text: "reset" });
   }
   ring.pushColumns(m, from, n, { load_kg: state.loadKg });
-  if (since.k === null || k[from] >= since.k) since.add(m.e, from, n);
+  if (since.k === null || k[from] >= since.k) {
+    const [a, b] = runSpan(k, from, n, state.run);
+    since.add(m.e, a, b);
+  }
   stats.framesIn += 1;
   stats.samplesIn += n - from;
   if (sentAt !== null && state.live) stats.pendingSent.push(sentAt * 1000);
@@ -249,6 +267,8 @@ function describeEvent(ev) {
 function onEvent(ev, fromHistory = false) {
   runs.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
+  if (ev.kind === "run" && ev.ends_run) setRunning(false, k);
+  if (ev.kind === "run" && ev.starts_run) setRunning(true, k);
   addEvent(k, ev.kind, describeEvent(ev));
   if (fromHistory) return;
   if (ev.kind === "controller") {
@@ -317,7 +337,8 @@ function showMetrics() {
   $("m-since-rmse").textContent = fmt(since.rmse);
   $("m-since-max").textContent = fmt(since.max);
   const { cols, i0, i1 } = visibleSlice();
-  const s = errorStats(cols.e, i0, i1);
+  const [a, b] = cols.k ? runSpan(cols.k, i0, i1, state.run) : [i0, i0];
+  const s = errorStats(cols.e, a, b);
   $("m-view-rmse").textContent = fmt(s.rmse);
   $("m-view-max").textContent = fmt(s.maxAbs);
 }
@@ -388,6 +409,12 @@ const pick = (obj, key) => {
 function showStatus(st) {
   if (!st || typeof st !== "object") return;
   state.status = st;
+  if (typeof st.running === "boolean" && typeof st.k === "number") {
+    // The status is authoritative at the hello and after a missed event; the run's own start
+    // tick comes with its event (the history's, at backfill), else from here.
+    const was = state.run.from !== null && state.run.to === null;
+    if (st.running !== was) setRunning(st.running, st.k);
+  }
   // The tick period the model (and so the loop) runs at; t = k Ts.
   if (st.model && typeof st.model.Ts === "number") state.ts = st.model.Ts;
   if ("plant" in st) {

@@ -25,6 +25,25 @@ export function errorStats(e, i0 = 0, i1 = e.length) {
   return { rmse: n ? Math.sqrt(sum2 / n) : NaN, maxAbs: n ? maxAbs : NaN, n };
 }
 
+/**
+ * The index span [a, b) of the ticks k[i0..i1) (ascending) that lie in a run [from, to).
+ * A stopped loop's hold ticks are no tracking: the toolbar's figures cover run ticks only.
+ * @param {ArrayLike<number>} k tick numbers, ascending
+ * @param {number} i0
+ * @param {number} i1
+ * @param {{from: number|null, to: number|null}} run first tick of the last run (null: none
+ *   seen) and the tick it ended at (null: still running)
+ * @returns {[number, number]} an empty span (a === b) when no run tick is in range
+ */
+export function runSpan(k, i0, i1, run) {
+  if (run.from === null || i1 <= i0) return [i0, i0];
+  let a = i0;
+  while (a < i1 && k[a] < run.from) a++;
+  let b = i1;
+  if (run.to !== null) while (b > a && k[b - 1] >= run.to) b--;
+  return [a, b];
+}
+
 /** Running RMSE / max |e| since a restart point (the last event). */
 export class SinceStats {
   constructor() {
