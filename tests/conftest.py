@@ -184,9 +184,14 @@ def live_server_factory(tmp_path: Path) -> Iterator[Callable[..., LiveServer]]:
 
 @pytest.fixture(scope="module")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    """A real server with ``--plant arx`` for the module (started once)."""
+    """A real server with ``--plant arx`` for the module (started once), without sensor noise.
+
+    The tests on it pin exact figures (a reference of 0 before a step, p_hat converging to
+    p_true), so they ask for the noise-free plant; the plant's default is 0.05 deg.
+    """
     db = tmp_path_factory.mktemp("live") / "runs.db"
-    srv = LiveServer(args=["--plant", "arx"], env={"PAM_DB": str(db)}).start()
+    args = ["--plant", "arx", "--plant-noise-deg", "0"]
+    srv = LiveServer(args=args, env={"PAM_DB": str(db)}).start()
     yield srv
     srv.stop()
     if srv.log_path is not None:
@@ -227,7 +232,9 @@ class AppClient:
 def app_client_factory(tmp_path: Path) -> Iterator[Callable[..., AppClient]]:
     """``factory(**settings) -> AppClient``: an in-process app, lifespan entered; closed after.
 
-    ``plant=`` may be a plant name or a plant object (injected instead of making one).
+    ``plant=`` may be a plant name or a plant object (injected instead of making one). The ARX
+    plant by name is noise-free unless ``plant_noise_deg`` is given: the tests pin exact figures
+    (the plant's default is 0.05 deg).
     """
     from fastapi.testclient import TestClient
 
@@ -250,6 +257,8 @@ def app_client_factory(tmp_path: Path) -> Iterator[Callable[..., AppClient]]:
             opts["plant"] = plant
             plant = None
         opts.update(overrides)
+        if opts["plant"] == "arx" and "plant_noise_deg" not in overrides:
+            opts["plant_noise_deg"] = 0.0
         app = create_app(Settings(**opts), plant=plant)
         client = stack.enter_context(TestClient(app, base_url="http://testserver"))
         return AppClient(client, app)

@@ -42,6 +42,7 @@ def test_the_same_mass_is_a_no_op_with_no_event_and_no_segment(app_client_factor
     ac.step(100)
     ok(c.post("/api/stop"))
     ac.step(5)
+    assert ac.app.state.runs.store.flush(10)  # the recorder's writes committed
     run_id = ok(c.get("/api/runs"))["runs"][0]["id"]
     d = ok(c.get(f"/api/runs/{run_id}"))
     loads = [e for e in d["events"] if e["kind"] == "load"]
@@ -74,6 +75,7 @@ def test_a_real_rig_says_the_load_is_a_label_only(app_client_factory: Any) -> No
 
 
 def test_status_reports_the_simulated_plants_noise(app_client_factory: Any) -> None:
-    assert ok(app_client_factory().client.get("/api/status"))["plant_noise_deg"] == 0.05
+    ac = app_client_factory(plant_noise_deg=None)  # the plant's own
+    assert ok(ac.client.get("/api/status"))["plant_noise_deg"] == 0.05
     ac = app_client_factory(plant_noise_deg=0.0)
     assert ok(ac.client.get("/api/status"))["plant_noise_deg"] == 0.0

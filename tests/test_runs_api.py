@@ -82,7 +82,8 @@ def _make(tmp_path: Path, **kw: Any) -> Iterator[Live]:
 @pytest.fixture
 def live(tmp_path: Path) -> Iterator[Live]:
     # The paper's law (Table II ASMC, safe mode), whose gains the runs below change by PATCH.
-    yield from _make(tmp_path, controller="asmc")
+    # The ARX plant without sensor noise: the fits below recover Table I exactly.
+    yield from _make(tmp_path, controller="asmc", plant_noise_deg=0.0)
 
 
 def _ok(r: Any, status: int = 200) -> Any:

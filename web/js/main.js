@@ -337,7 +337,9 @@ function showMetrics() {
   $("m-since-rmse").textContent = fmt(since.rmse);
   $("m-since-max").textContent = fmt(since.max);
   const { cols, i0, i1 } = visibleSlice();
-  const [a, b] = cols.k ? runSpan(cols.k, i0, i1, state.run) : [i0, i0];
+  // A recorded run on the charts is all run ticks; the live view, only the last run's.
+  const recorded = !!(state.frozen && state.frozen.run);
+  const [a, b] = recorded ? [i0, i1] : cols.k ? runSpan(cols.k, i0, i1, state.run) : [i0, i0];
   const s = errorStats(cols.e, a, b);
   $("m-view-rmse").textContent = fmt(s.rmse);
   $("m-view-max").textContent = fmt(s.maxAbs);
