@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from typing import Any
+
+from fastapi import APIRouter, Request
+
+from pam_control.plants.registry import PLANT_NOISE_DEG
 
 from ..deps import HubDep
 from ..jsonenc import JsonResponse
@@ -11,6 +15,25 @@ router = APIRouter(prefix="/api", tags=["status"])
 
 
 @router.get("/status")
-async def get_status(hub: HubDep) -> JsonResponse:
+async def get_status(hub: HubDep, request: Request) -> JsonResponse:
     """Everything the dashboard's header shows (see docs/server.md for the fields)."""
-    return JsonResponse(hub.status())
+    body: dict[str, Any] = dict(hub.status())
+    body["plant_noise_deg"] = _plant_noise_deg(body.get("plant"), request)
+    return JsonResponse(body)
+
+
+def _plant_noise_deg(plant: object, request: Request) -> float | None:
+    """The simulated plant's potentiometer noise (deg, 1 sigma); None for a real rig.
+
+    The plant object's own figure where this process holds it; else (the loop in its own
+    process) what the settings built it with.
+    """
+    service = getattr(request.app.state, "service", None)
+    own = getattr(getattr(service, "plant", None), "noise_std_deg", None)
+    if isinstance(own, int | float):
+        return float(own)
+    if not isinstance(plant, str) or plant not in PLANT_NOISE_DEG:
+        return None
+    settings = getattr(request.app.state, "settings", None)
+    given = getattr(settings, "plant_noise_deg", None)
+    return PLANT_NOISE_DEG[plant] if given is None else float(given)
