@@ -27,6 +27,7 @@ __all__ = [
     "all_params",
     "config_from_dict",
     "describe_kinds",
+    "key_gains",
     "kind_names",
     "make_controller",
     "patch_config",
@@ -54,6 +55,9 @@ class KindSpec:
         What the stream's ``s`` and ``p_hat`` carry for this kind (with units).
     batched : bool
         :func:`~pam_control.simulate.simulate_batch` runs it vectorised.
+    key : tuple of str
+        Its key gains: what a list of runs shows, beside the kind and the mode, to tell two
+        runs of this kind apart; each must be one of its fields.
     """
 
     kind: str
@@ -62,6 +66,13 @@ class KindSpec:
     factory: Callable[[Any, ArxModel], Controller]
     signals: Mapping[str, str]
     batched: bool
+    key: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        names = {p.name for p in self.params}
+        for name in self.key:
+            if name not in names:
+                raise ValueError(f"kind {self.kind!r}: key field {name!r} is not one of its fields")
 
     @property
     def params(self) -> tuple[Param, ...]:
@@ -89,6 +100,7 @@ KINDS: dict[str, KindSpec] = {
         SlidingModeController,
         _SMC_SIGNALS,
         batched=True,
+        key=("k_sw", "alpha", "phi", "boundary_layer"),
     ),
     "smc": KindSpec(
         "smc",
@@ -97,6 +109,7 @@ KINDS: dict[str, KindSpec] = {
         SlidingModeController,
         _SMC_SIGNALS,
         batched=True,
+        key=("k_sw", "alpha", "boundary_layer"),
     ),
     "asmc_hw": KindSpec(
         "asmc_hw",
@@ -108,6 +121,7 @@ KINDS: dict[str, KindSpec] = {
             "p_hat": "observer's disturbance estimate (b1 + b2) d_hat (deg)",
         },
         batched=False,
+        key=("lam", "k_s", "eta", "boundary_layer"),
     ),
     "pid2dof": KindSpec(
         "pid2dof",
@@ -116,6 +130,7 @@ KINDS: dict[str, KindSpec] = {
         TwoDofPID,
         {"s": "none (NaN)", "p_hat": "disturbance taken up by the integrator (deg)"},
         batched=False,
+        key=("kp", "ki", "kd"),
     ),
 }
 
@@ -136,6 +151,33 @@ def spec(kind: object) -> KindSpec:
     if not isinstance(kind, str) or kind not in KINDS:
         raise GainError("type", kind, "one of " + ", ".join(map(repr, KINDS)))
     return KINDS[kind]
+
+
+def key_gains(controller: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The key fields (:attr:`KindSpec.key`) of a stored controller body, in the kind's order.
+
+    Parameters
+    ----------
+    controller : mapping or None
+        ``{"type": ..., fields...}`` as a run's settings store it.
+
+    Returns
+    -------
+    dict
+        ``{field: value}`` for the key fields the body has; empty for no body or an unknown
+        kind (a database written by another version may hold one).
+
+    Examples
+    --------
+    >>> key_gains({"type": "pid2dof", "kp": 0.05, "ki": 0.2, "kd": 0.001, "tau_d": 0.01})
+    {'kp': 0.05, 'ki': 0.2, 'kd': 0.001}
+    """
+    if not isinstance(controller, Mapping):
+        return {}
+    s = KINDS.get(str(controller.get("type")))
+    if s is None:
+        return {}
+    return {name: controller[name] for name in s.key if name in controller}
 
 
 def all_params() -> dict[str, Param]:
