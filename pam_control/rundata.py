@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .controllers import key_gains
 from .loop import TRACE_COLUMNS
 from .metrics import command_metrics
 from .runschema import SAMPLE_SELECT_SQL, check_readable
@@ -137,13 +138,18 @@ def _run_row_to_dict(row: sqlite3.Row) -> dict[str, Any]:
     n = int(d.pop("sum_n", 0) or 0)
     sum_e2 = d.pop("sum_e2", None)
     d["rmse_deg"] = math.sqrt(sum_e2 / n) if n and sum_e2 is not None else None
+    # What the run started with, for telling runs apart in a list: the preset (None: custom
+    # settings, or a run recorded before presets were stored) and the kind's key gains.
+    ctrl = d["settings"].get("controller")
+    d["preset"] = d["settings"].get("preset")
+    d["key_gains"] = key_gains(ctrl if isinstance(ctrl, dict) else None)
     return d
 
 
 _RUN_FIELDS = (
     "id, kind, started_at, stopped_at, ended, incomplete, incomplete_reason, plant, "
     "controller_type, mode, Ts, k_first, k_last, ticks, samples_dropped, sum_n, sum_e2, "
-    "max_abs_e_deg, settings, summary"
+    "max_abs_e_deg, settings, summary, label, notes"
 )
 
 

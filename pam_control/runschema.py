@@ -19,14 +19,14 @@ writing (:func:`ensure_schema`) reads it first:
 
 A read-only connection (:func:`check_readable`) refuses a version other than
 :data:`SCHEMA_VERSION` with the same error (it cannot migrate). Version 1 is the schema the run
-store has written since it exists; no migration is defined yet.
+store wrote first; version 2 adds a run's ``label`` and ``notes``.
 
 Examples
 --------
 >>> import sqlite3
 >>> con = sqlite3.connect(":memory:", isolation_level=None)
 >>> ensure_schema(con, ":memory:").version
-1
+2
 >>> read_schema_version(con) == SCHEMA_VERSION
 True
 """
@@ -43,7 +43,9 @@ from .loop import TRACE_COLUMNS
 
 __all__ = [
     "INSERT_SAMPLE_SQL",
+    "LABEL_MAX_CHARS",
     "MIGRATIONS",
+    "NOTES_MAX_CHARS",
     "SAMPLE_SELECT_SQL",
     "SAMPLE_VALUE_COLUMNS",
     "SCHEMA_SQL",
@@ -120,7 +122,9 @@ SCHEMA_STATEMENTS: tuple[str, ...] = (
     sum_e2            REAL NOT NULL DEFAULT 0.0,         -- sum of e^2 (deg^2)
     max_abs_e_deg     REAL,
     settings          TEXT,                              -- JSON: everything in force at start
-    summary           TEXT                               -- JSON: results (e.g. an ARX fit)
+    summary           TEXT,                              -- JSON: results (e.g. an ARX fit)
+    label             TEXT,                              -- v2: a short name (LABEL_MAX_CHARS)
+    notes             TEXT                               -- v2: free text (NOTES_MAX_CHARS)
 )""",
     """CREATE TABLE IF NOT EXISTS events (
     seq     INTEGER PRIMARY KEY,
@@ -165,8 +169,22 @@ class Migration:
     apply: Callable[[sqlite3.Connection], None]
 
 
+def _v1_to_v2(con: sqlite3.Connection) -> None:
+    """Version 2: a run's ``label`` and ``notes`` (NULL for the runs recorded before)."""
+    cols = {r[1] for r in con.execute("PRAGMA table_info(runs)")}
+    for name in ("label", "notes"):
+        if name not in cols:
+            con.execute(f"ALTER TABLE runs ADD COLUMN {name} TEXT")
+
+
 #: The migrations, in order: ``MIGRATIONS[i]`` takes version ``i + 1`` to ``i + 2``.
-MIGRATIONS: tuple[Migration, ...] = ()
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration(1, "runs.label and runs.notes, set at start or edited later", _v1_to_v2),
+)
+
+#: The longest run label (characters; one line) and notes (characters) the database takes.
+LABEL_MAX_CHARS = 80
+NOTES_MAX_CHARS = 4000
 
 #: The schema version this code writes and reads.
 SCHEMA_VERSION: int = 1 + len(MIGRATIONS)

@@ -686,6 +686,9 @@ class LoopChild:
         if name == "set_summary":
             await asyncio.wrap_future(store.set_summary(int(args[0]), dict(args[1])))
             return None
+        if name == "set_meta":
+            self.hub.pump()  # a run just started is the writer's before its label
+            return await asyncio.wrap_future(store.set_meta(int(args[0]), dict(args[1])))
         raise ValueError(f"unknown store operation {name!r}")
 
     def _track(self, handle: OpenLoopHandle) -> dict[str, Any]:

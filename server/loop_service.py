@@ -42,7 +42,6 @@ from dataclasses import dataclass, replace
 from typing import Any, Literal, NamedTuple, Protocol, cast
 
 from pam_control.controllers import (
-    PRESETS,
     ConfigBase,
     Controller,
     GainError,
@@ -343,6 +342,7 @@ class LoopService:
         #: The preset the controller was last set from while its configuration still equals
         #: the preset's, else None.
         self.preset = preset
+        self._preset_config: ConfigBase | None = controller.config if preset is not None else None
         self.guard = guard if guard is not None else Guard()
         self.timing = timing
         self.Ts = float(plant.Ts)
@@ -890,7 +890,9 @@ class LoopService:
         ]
         if preset is not None:
             self.preset = preset
-        elif self.preset is not None and PRESETS[self.preset].config != new:
+            self._preset_config = new
+        elif self.preset is not None and self._preset_config != new:
+            # A user preset is not in PRESETS: compare with the body it was set from.
             self.preset = None
         self._emit(
             ControllerEvent(

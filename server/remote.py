@@ -242,6 +242,11 @@ class _RemoteStore:
     def set_summary(self, run_id: int, summary: dict[str, Any]) -> concurrent.futures.Future[Any]:
         return self._svc._store_request("set_summary", [int(run_id), summary])
 
+    def set_meta(
+        self, run_id: int, changes: dict[str, str | None]
+    ) -> concurrent.futures.Future[Any]:
+        return self._svc._store_request("set_meta", [int(run_id), dict(changes)])
+
     def flush(self, timeout_s: float = 5.0) -> bool:
         try:
             return bool(self._svc._store_request("flush", [timeout_s]).result(timeout_s + 5.0))

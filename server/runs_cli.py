@@ -59,6 +59,13 @@ def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
+def _gain(v: Any) -> str:
+    """A gain for the list: ``g`` format for numbers, ``-`` for none (null: off or derived)."""
+    if v is None:
+        return "-"
+    return format(v, "g") if isinstance(v, int | float) and not isinstance(v, bool) else str(v)
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     con = _open(args.db)
     try:
@@ -69,18 +76,21 @@ def _cmd_list(args: argparse.Namespace) -> int:
     print(f"{resolve_db_path(args.db)}: {total} runs")
     header = (
         f"{'id':>5}  {'started_at (UTC)':<24} {'dur_s':>8} {'ticks':>8}  {'ended':<11} "
-        f"{'kind':<8} {'plant':<5} {'ctrl':<4} {'mode':<5} {'rmse_deg':>8} {'max|e|':>8}"
+        f"{'kind':<8} {'plant':<5} {'ctrl':<7} {'mode':<5} {'rmse_deg':>8} {'max|e|':>8}  "
+        f"{'preset':<12} {'key gains':<36} label"
     )
     print(header)
     for r in runs:
         ended = r["ended"] or "recording"
         if r["incomplete"]:
             ended += "*"
+        gains = " ".join(f"{k}={_gain(v)}" for k, v in (r.get("key_gains") or {}).items())
         print(
             f"{r['id']:>5}  {r['started_at']:<24} {r['duration_s']:>8.2f} {r['ticks']:>8}  "
             f"{ended:<11} {r['kind'] or '-':<8} {r['plant'] or '-':<5} "
-            f"{r['controller_type'] or '-':<4} {r['mode'] or '-':<5} "
-            f"{_fmt(r['rmse_deg'], '8.3f'):>8} {_fmt(r['max_abs_e_deg'], '8.3f'):>8}"
+            f"{r['controller_type'] or '-':<7} {r['mode'] or '-':<5} "
+            f"{_fmt(r['rmse_deg'], '8.3f'):>8} {_fmt(r['max_abs_e_deg'], '8.3f'):>8}  "
+            f"{r.get('preset') or '-':<12} {gains or '-':<36} {r.get('label') or ''}".rstrip()
         )
     if any(r["incomplete"] for r in runs):
         print("* incomplete: samples are missing (see GET /api/runs/{id} for the reason)")

@@ -35,6 +35,9 @@ from pam_control.loop import SAFE_MODES
 from pam_control.plants.base import LOAD_MAX_KG
 from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ
 from pam_control.references import KINDS as REF_KINDS
+from pam_control.runschema import LABEL_MAX_CHARS, NOTES_MAX_CHARS
+
+from .user_presets import DESCRIPTION_MAX_CHARS, NAME_MAX_CHARS, NAME_PATTERN
 
 __all__ = [
     "CONTROLLER_OUT",
@@ -50,10 +53,15 @@ __all__ = [
     "LoadIn",
     "LoadOut",
     "PresetIn",
+    "PresetSaveIn",
     "ReferenceIn",
     "ReferenceOut",
+    "ResetOut",
+    "RunMetaIn",
     "SafetyIn",
     "SafetyOut",
+    "StartIn",
+    "StartOut",
     "controller_out_model",
     "controller_patch_model",
     "controller_put_model",
@@ -72,6 +80,10 @@ SafeModeName = Literal["hold", "ramp", "vent"]
 assert set(SafeModeName.__args__) == set(SAFE_MODES)  # type: ignore[attr-defined]
 
 _IN = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+#: One line of text: no control characters. Text: lines and tabs allowed, no other control chars.
+_ONE_LINE = r"^[^\x00-\x1f\x7f]*$"
+_TEXT = r"^[^\x00-\x08\x0b-\x1f\x7f]*$"
 
 
 # -- controller models, generated from the registry ---------------------------------------------
@@ -201,12 +213,90 @@ def controller_out_model(s: KindSpec) -> type[BaseModel]:
 
 
 class PresetIn(BaseModel):
-    """A built-in preset by name (PUT /api/controller)."""
+    """A preset by name, built-in or user-defined (PUT /api/controller)."""
 
     model_config = _IN
 
-    preset: Literal[tuple(PRESETS)] = Field(  # type: ignore[valid-type]
-        description="built-in preset: " + ", ".join(PRESETS)
+    preset: str = Field(
+        min_length=1,
+        max_length=NAME_MAX_CHARS,
+        description="a built-in preset ("
+        + ", ".join(PRESETS)
+        + ") or a user preset's name (GET /api/controller/presets)",
+    )
+
+
+class PresetSaveIn(BaseModel):
+    """Save a user preset (POST /api/controller/presets): a body, or the settings in force."""
+
+    model_config = _IN
+
+    name: str = Field(
+        min_length=1,
+        max_length=NAME_MAX_CHARS,
+        pattern=NAME_PATTERN,
+        description=f"1-{NAME_MAX_CHARS} characters: a letter or digit, then letters, digits, "
+        "'_', '-', '.'; not a built-in preset's name",
+    )
+    description: str = Field(
+        "", max_length=DESCRIPTION_MAX_CHARS, pattern=_ONE_LINE, description="what it is for"
+    )
+    controller: dict[str, Any] | None = Field(
+        None, description="a whole controller body of any kind (as PUT /api/controller takes)"
+    )
+    from_current: bool = Field(False, description="save the controller settings in force")
+    overwrite: bool = Field(False, description="replace a user preset of this name")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> PresetSaveIn:
+        if (self.controller is None) == (not self.from_current):
+            raise ValueError("give exactly one of 'controller' (a body) and 'from_current': true")
+        return self
+
+
+class RunMetaIn(BaseModel):
+    """A run's label and notes (PATCH /api/runs/{id}); null or "" clears one."""
+
+    model_config = _IN
+
+    label: str | None = Field(
+        None,
+        max_length=LABEL_MAX_CHARS,
+        pattern=_ONE_LINE,
+        description=f"a short name, one line, at most {LABEL_MAX_CHARS} characters",
+    )
+    notes: str | None = Field(
+        None,
+        max_length=NOTES_MAX_CHARS,
+        pattern=_TEXT,
+        description=f"free text (lines and tabs allowed), at most {NOTES_MAX_CHARS} characters",
+    )
+
+    @model_validator(mode="after")
+    def _something(self) -> RunMetaIn:
+        if not self.model_fields_set:
+            raise ValueError("give 'label' and/or 'notes'")
+        return self
+
+    def changes(self) -> dict[str, str | None]:
+        """The fields given, "" (or only blanks) as None."""
+        out: dict[str, str | None] = {}
+        for name in sorted(self.model_fields_set):
+            v = getattr(self, name)
+            out[name] = v if isinstance(v, str) and v.strip() else None
+        return out
+
+
+class StartIn(BaseModel):
+    """Optional body of POST /api/start."""
+
+    model_config = _IN
+
+    label: str | None = Field(
+        None,
+        max_length=LABEL_MAX_CHARS,
+        pattern=_ONE_LINE,
+        description=f"the run's label (one line, at most {LABEL_MAX_CHARS} characters)",
     )
 
 
@@ -386,3 +476,17 @@ class CommandOut(BaseModel):
     state: Literal["stopped", "running", "safe"]
     changed: bool = Field(description="false when the command found the loop already there")
     run_id: int | None = Field(description="run in progress after the command, if any")
+
+
+class StartOut(CommandOut):
+    """Reply to start: the command's, and the label the run got (if one was given)."""
+
+    label: str | None = Field(None, description="the run's label, as stored")
+    db_run_id: int | None = Field(None, description="the run's id in the run database")
+
+
+class ResetOut(CommandOut):
+    """Reply to reset: the command's, and what a reset keeps and clears."""
+
+    keeps: list[str] = Field(description="what a reset leaves as it was")
+    clears: list[str] = Field(description="what a reset puts back to rest or clears")

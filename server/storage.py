@@ -48,11 +48,13 @@ from .jsonenc import dumps_text
 
 __all__ = [
     "ENDINGS",
+    "META_FIELDS",
     "SCHEMA_VERSION",
     "Retention",
     "RunStore",
     "ServiceRecorder",
     "iso_utc",
+    "write_meta",
 ]
 
 log = logging.getLogger("pam_control.server.storage")
@@ -99,6 +101,38 @@ class Retention:
             math.isfinite(self.max_age_s) and self.max_age_s > 0
         ):
             raise ValueError(f"retention max_age_s must be > 0 s or None (got {self.max_age_s})")
+
+
+#: The run fields :meth:`RunStore.set_meta` (``PATCH /api/runs/{id}``) may change.
+META_FIELDS: tuple[str, ...] = ("label", "notes")
+
+
+def write_meta(
+    con: sqlite3.Connection, run_id: int, changes: Mapping[str, str | None]
+) -> dict[str, Any]:
+    """Set a run's ``label`` / ``notes`` on ``con`` (in the caller's transaction).
+
+    Returns
+    -------
+    dict
+        ``{"id", "label", "notes"}`` after the change.
+
+    Raises
+    ------
+    LookupError
+        No such run.
+    ValueError
+        A key that is not one of :data:`META_FIELDS`.
+    """
+    bad = [k for k in changes if k not in META_FIELDS]
+    if bad:
+        raise ValueError(f"{bad[0]!r} is not a run field one may set ({', '.join(META_FIELDS)})")
+    if con.execute("SELECT 1 FROM runs WHERE id=?", (run_id,)).fetchone() is None:
+        raise LookupError(f"run {run_id} not found")
+    for name, value in changes.items():  # names from META_FIELDS only
+        con.execute(f"UPDATE runs SET {name}=? WHERE id=?", (value, run_id))
+    label, notes = con.execute("SELECT label, notes FROM runs WHERE id=?", (run_id,)).fetchone()
+    return {"id": run_id, "label": label, "notes": notes}
 
 
 # Queue operations (tuples; the first element says what it is).
@@ -391,6 +425,14 @@ class RunStore:
             con.execute("UPDATE runs SET summary=? WHERE id=?", (dumps_text(cur), run_id))
 
         return self.call(_set)
+
+    def set_meta(self, run_id: int, changes: Mapping[str, str | None]) -> Future[dict[str, Any]]:
+        """Set a run's ``label`` and/or ``notes`` (None clears one); also the run being recorded.
+
+        Resolves to ``{"id", "label", "notes"}`` as stored; raises (through the future)
+        ``LookupError`` for a run that does not exist, ``ValueError`` for another key.
+        """
+        return self.call(lambda con: write_meta(con, run_id, changes))
 
     @property
     def current_run_id(self) -> int | None:

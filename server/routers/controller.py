@@ -12,27 +12,42 @@ generated from the registry's field records (:mod:`server.schemas`).
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Response
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
+from pam_control import rundata
 from pam_control.controllers import (
     KINDS,
     PRESETS,
+    ConfigBase,
+    GainError,
     config_from_dict,
     describe_kinds,
-    preset,
 )
 
 from ..deps import ServiceDep, SettingsDep
+from ..errors import FieldError
 from ..schemas import (
     CONTROLLER_PATCH,
     ControllerOutBody,
     ControllerPutBody,
     PresetIn,
+    PresetSaveIn,
     patch_body_schema,
+)
+from ..user_presets import (
+    NAME_MAX_CHARS,
+    NAME_PATTERN,
+    PresetsFileError,
+    UserPresets,
+    builtin_clash,
+    check_name,
+    presets_path,
 )
 
 __all__ = ["router"]
@@ -55,6 +70,49 @@ Confirm = Annotated[
 ]
 
 
+def get_user_presets(request: Request) -> UserPresets:
+    """The app's user presets: the file beside its run database (made on first use)."""
+    store: UserPresets | None = getattr(request.app.state, "user_presets", None)
+    if store is None:
+        runs = getattr(request.app.state, "runs", None)
+        settings = request.app.state.settings
+        db = runs.db_path if runs is not None else rundata.resolve_db_path(settings.db)
+        store = UserPresets(presets_path(db))
+        request.app.state.user_presets = store
+    return store
+
+
+UserPresetsDep = Annotated[UserPresets, Depends(get_user_presets)]
+
+
+def _file_error(exc: PresetsFileError) -> HTTPException:
+    return HTTPException(503, str(exc))
+
+
+def resolve_preset(name: str, users: UserPresets) -> ConfigBase:
+    """The configuration of preset ``name``: a built-in one, else a user one.
+
+    Raises
+    ------
+    GainError
+        Naming ``preset``: no such preset (listing them), or a user preset whose body no longer
+        validates (a 422).
+    """
+    if name in PRESETS:
+        return PRESETS[name].config
+    try:
+        mine = users.read_all()
+    except PresetsFileError as exc:
+        raise _file_error(exc) from None
+    found = next((p for p in mine if p.name == name), None)
+    if found is None:
+        names = [*PRESETS, *(p.name for p in mine)]
+        raise GainError("preset", name, "one of " + ", ".join(map(repr, names)))
+    if found.config is None:
+        raise GainError("preset", name, f"a preset whose body validates ({found.problem})")
+    return found.config
+
+
 def _out(service: Any, k: int | None) -> dict[str, Any]:
     return {**service.controller.config.to_dict(), "k": k, "preset": service.preset}
 
@@ -67,9 +125,10 @@ async def get_controller(service: ServiceDep) -> dict[str, Any]:
 
 @router.put("/controller", response_model=ControllerOutBody, responses=_PAPER_409)
 async def put_controller(
-    body: ControllerPutBody, service: ServiceDep, confirm: Confirm = None
+    body: ControllerPutBody, service: ServiceDep, users: UserPresetsDep, confirm: Confirm = None
 ) -> dict[str, Any]:
-    """Replace the whole configuration, of any kind, or apply ``{"preset": NAME}``.
+    """Replace the whole configuration, of any kind, or apply ``{"preset": NAME}`` (a built-in
+    or a user preset, alike).
 
     The reply's ``k`` is the first tick with it; a change of kind is bumpless (the new law
     starts from the command applied).
@@ -78,7 +137,7 @@ async def put_controller(
     name: str | None = None
     if isinstance(m, PresetIn):
         name = str(m.preset)
-        cfg = preset(name).config
+        cfg = resolve_preset(name, users)
     else:
         cfg = config_from_dict(m.model_dump(), whole=True)  # GainError -> 422
     applied = await service.set_controller(cfg, preset=name, confirm_paper=confirm == "paper")
@@ -133,19 +192,104 @@ async def patch_controller(
 
 
 @router.get("/controller/presets")
-async def get_presets(settings: SettingsDep) -> dict[str, Any]:
-    """The built-in presets: ``{"default", "presets": [{"name", "description", "body"}]}``.
+async def get_presets(settings: SettingsDep, users: UserPresetsDep) -> dict[str, Any]:
+    """The built-in and the user presets: ``{"default", "presets": [{"name", "description",
+    "body", "builtin"}], "file"}``; a user preset also has ``saved_at`` (and ``problem`` when
+    its body no longer validates: it cannot be applied).
 
     ``default`` is the server's start-up preset (``--preset``, ``hardware`` unless changed).
-    Every ``body`` is accepted unchanged by ``PUT /api/controller``.
+    Every ``body`` is accepted unchanged by ``PUT /api/controller``, and every ``name`` by
+    ``PUT /api/controller {"preset": name}``.
     """
-    return {
+    try:
+        mine = [p.view() for p in users.read_all()]
+        problem = None
+    except PresetsFileError as exc:  # the built-in ones are still there
+        mine, problem = [], str(exc)
+    out: dict[str, Any] = {
         "default": settings.preset,
         "presets": [
-            {"name": p.name, "description": p.description, "body": p.body()}
+            {"name": p.name, "description": p.description, "body": p.body(), "builtin": True}
             for p in PRESETS.values()
-        ],
+        ]
+        + mine,
+        "file": str(users.path),
     }
+    if problem is not None:
+        out["problem"] = problem
+    return out
+
+
+@router.post(
+    "/controller/presets",
+    status_code=201,
+    responses={
+        409: {"description": "the name is a built-in preset's, or a user preset's already"},
+        503: {"description": "the presets file cannot be read (it is left untouched)"},
+    },
+)
+async def save_preset(
+    body: PresetSaveIn, service: ServiceDep, users: UserPresetsDep
+) -> dict[str, Any]:
+    """Save a user preset: ``{"name", "controller": body}`` (a whole body of any kind,
+    validated as ``PUT /api/controller`` does) or ``{"name", "from_current": true}`` (the
+    settings in force); ``description`` optional; ``overwrite: true`` replaces one of the same
+    name. The reply is the preset as listed."""
+    if body.from_current:
+        cfg = service.controller.config
+    else:
+        assert body.controller is not None
+        try:
+            cfg = config_from_dict(body.controller, whole=True)
+        except GainError as exc:  # name the field inside the body
+            raise GainError(f"controller.{exc.field}", exc.value, exc.bound) from None
+    try:
+        saved = users.save(body.name, cfg, body.description, overwrite=body.overwrite)
+    except FileExistsError as exc:
+        raise HTTPException(409, str(exc)) from None
+    except PresetsFileError as exc:
+        raise _file_error(exc) from None
+    except OSError as exc:
+        raise HTTPException(503, f"presets file {users.path} cannot be written: {exc}") from None
+    return saved.view()
+
+
+PresetName = Annotated[
+    str,
+    PathParam(
+        min_length=1,
+        max_length=NAME_MAX_CHARS,
+        description="a user preset's name (built-in ones cannot be deleted)",
+    ),
+]
+
+
+@router.delete(
+    "/controller/presets/{name}",
+    status_code=204,
+    responses={
+        404: {"description": "no user preset of this name"},
+        409: {"description": "a built-in preset"},
+    },
+)
+async def delete_preset(name: PresetName, users: UserPresetsDep) -> Response:
+    """Delete a user preset (204). A controller set from it keeps running; only the name
+    goes."""
+    clash = builtin_clash(name)
+    if clash is not None:
+        raise HTTPException(409, f"preset {clash!r} is built in and cannot be deleted")
+    if not re.match(NAME_PATTERN, name):
+        try:
+            check_name(name)
+        except GainError as exc:  # 422 naming it and the rule
+            raise FieldError("name", f"must be {exc.bound}", "path") from None
+    try:
+        found = users.delete(name)
+    except PresetsFileError as exc:
+        raise _file_error(exc) from None
+    if not found:
+        raise HTTPException(404, f"no user preset {name!r}")
+    return Response(status_code=204)
 
 
 @router.get("/controller/kinds")

@@ -2,13 +2,38 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import asyncio
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, HTTPException, Request
 
 from ..deps import ServiceDep
 from ..loop_service import Applied, LoopService
-from ..schemas import CommandOut
+from ..schemas import CommandOut, ResetOut, StartIn, StartOut
+
+__all__ = ["RESET_CLEARS", "RESET_KEEPS", "router"]
 
 router = APIRouter(prefix="/api", tags=["run"])
+
+# What LoopService._do_reset does (server/loop_service.py), said once for the reply and the
+# dashboard; tests/test_presets_api.py checks each line against the server's own replies.
+#: What a reset leaves as it was.
+RESET_KEEPS: tuple[str, ...] = (
+    "controller settings (kind, mode, gains) and the preset they came from",
+    "the controller's design model",
+    "safety settings (e-stop safe state, ramp_s, start_ramp_s)",
+    "the reference (restarted at its own t = 0)",
+    "the load on a real rig (recorded, not applied)",
+    "the tick counter k and the recorded runs",
+)
+#: What a reset puts back to rest or clears.
+RESET_CLEARS: tuple[str, ...] = (
+    "the run in progress (ended: stopped, reason reset)",
+    "the controller's state (estimates, integrator, observer, last command)",
+    "the simulated plant's state (at rest) and its load (back to the start-up load)",
+    "alarms",
+    "the safe state: vent, u = 0 (both muscles at P0); the loop stays stopped",
+)
 
 
 def _reply(service: LoopService, applied: Applied) -> CommandOut:
@@ -16,11 +41,61 @@ def _reply(service: LoopService, applied: Applied) -> CommandOut:
     return CommandOut(k=applied.k, state=service.state, changed=changed, run_id=service.run_id)
 
 
-@router.post("/start", responses={409: {"description": "the plant has a fault"}})
-async def start(service: ServiceDep) -> CommandOut:
+def _recording(request: Request) -> tuple[Any, Any]:
+    ctx = getattr(request.app.state, "runs", None)
+    return (None, None) if ctx is None else (ctx.recorder, ctx.store)
+
+
+async def _label_run(request: Request, svc_run: int, label: str | None) -> int | None:
+    """Store ``label`` on the service's run ``svc_run`` through the recorder; its db id."""
+    rec, store = _recording(request)
+    if rec is None or store is None:
+        return None
+    # The recorder sees the run's start event when the hub next pumps (within a frame): pump
+    # now (in order with everything emitted so far) rather than wait for the frame.
+    hub = getattr(request.app.state, "hub", None)
+    if hub is not None:
+        hub.pump()
+    for _ in range(500):
+        if svc_run in rec.db_ids:
+            break
+        await asyncio.sleep(0.01)
+    fut = rec.db_ids.get(svc_run)
+    if fut is None:
+        raise HTTPException(503, "the run was started, but the recorder did not open it in 5 s")
+    db_id = int(await asyncio.wrap_future(fut))
+    if label is not None:
+        await asyncio.wrap_future(store.set_meta(db_id, {"label": label}))
+    return db_id
+
+
+@router.post(
+    "/start",
+    response_model=StartOut,
+    responses={409: {"description": "the plant has a fault"}},
+)
+async def start(
+    request: Request,
+    service: ServiceDep,
+    body: Annotated[StartIn | None, Body()] = None,
+) -> StartOut:
     """Start a run, bumpless: the law from the command applied, the reference from its t = 0
-    ramped in from the measured angle (``start_ramp_s``); clears alarms."""
-    return _reply(service, await service.start())
+    ramped in from the measured angle (``start_ramp_s``); clears alarms.
+
+    An optional body ``{"label": "..."}`` names the run in the run database (one line, at most
+    80 characters; editable later with ``PATCH /api/runs/{id}``); a start that finds a run in
+    progress labels that run.
+    """
+    label = None
+    if body is not None and body.label is not None and body.label.strip():
+        label = body.label
+        if None in _recording(request):  # refused before anything starts
+            raise HTTPException(409, "this server does not record runs: a label cannot be stored")
+    r = _reply(service, await service.start())
+    db_id = None
+    if r.run_id is not None and label is not None:
+        db_id = await _label_run(request, r.run_id, label)
+    return StartOut(**r.model_dump(), label=label, db_run_id=db_id)
 
 
 @router.post("/stop")
@@ -29,10 +104,15 @@ async def stop(service: ServiceDep) -> CommandOut:
     return _reply(service, await service.stop())
 
 
-@router.post("/reset")
-async def reset(service: ServiceDep) -> CommandOut:
-    """Stop, return plant and controller to rest, clear alarms (stays stopped)."""
-    return _reply(service, await service.reset())
+@router.post("/reset", response_model=ResetOut)
+async def reset(service: ServiceDep) -> dict[str, Any]:
+    """Stop, return plant and controller state to rest, clear alarms (stays stopped).
+
+    The reply lists what a reset ``keeps`` (the controller settings and preset, the model, the
+    safety settings, the reference) and what it ``clears``.
+    """
+    r = _reply(service, await service.reset())
+    return {**r.model_dump(), "keeps": list(RESET_KEEPS), "clears": list(RESET_CLEARS)}
 
 
 @router.post("/estop")

@@ -7,6 +7,7 @@ when this server records, and is refused for the run being recorded (409).
 
 from __future__ import annotations
 
+import asyncio
 import sqlite3
 from collections.abc import Iterator
 from typing import Annotated, Any
@@ -17,12 +18,13 @@ from fastapi.responses import StreamingResponse
 
 from pam_control import rundata
 from pam_control.loop import TRACE_COLUMNS
-from pam_control.runschema import SchemaError
+from pam_control.runschema import SchemaError, check_readable
 
 from ..errors import FieldError
 from ..jsonenc import clean
 from ..runs_context import RunsContext, RunsDep
-from ..storage import RunStore
+from ..schemas import RunMetaIn
+from ..storage import RunStore, write_meta
 
 __all__ = ["MAX_EVENTS", "MAX_SEGMENTS", "router"]
 
@@ -63,6 +65,12 @@ def _run_view(ctx: RunsContext, r: dict[str, Any], full: bool = False) -> dict[s
         "k_last": r["k_last"],
         "Ts": r["Ts"],
         "plant": r["plant"],
+        "label": r.get("label"),
+        "notes": r.get("notes"),
+        "controller_type": r.get("controller_type"),
+        "mode": r.get("mode"),
+        "preset": r.get("preset"),
+        "key_gains": r.get("key_gains") or {},
         "controller": settings.get("controller"),
         "reference": settings.get("reference"),
         "model": settings.get("model"),
@@ -208,3 +216,50 @@ def delete_run(ctx: RunsDep, run_id: RunId) -> Response:
     if not found:
         raise HTTPException(404, f"run {run_id} not found")
     return Response(status_code=204)
+
+
+@router.patch(
+    "/runs/{run_id}",
+    responses={404: {"description": "no such run"}, 503: {"description": "the writer is busy"}},
+)
+async def patch_run(ctx: RunsDep, run_id: RunId, body: RunMetaIn) -> dict[str, Any]:
+    """Set a run's ``label`` (one line, at most 80 characters) and/or ``notes`` (at most 4000);
+    null or "" clears one. Also the run being recorded. The reply: ``{"id", "label", "notes"}``
+    as stored. Nothing else of the run changes."""
+    changes = body.changes()
+    if ctx.store is not None:
+        try:
+            out = await asyncio.wait_for(
+                asyncio.wrap_future(ctx.store.set_meta(run_id, changes)), 60
+            )
+        except LookupError:
+            raise HTTPException(404, f"run {run_id} not found") from None
+        except TimeoutError:
+            raise HTTPException(503, "the run writer is busy; try again") from None
+        return dict(out)
+    # Not recording: nobody else writes the file; one short transaction of our own.
+    if not ctx.db_path.is_file():
+        raise HTTPException(404, f"run {run_id} not found")
+
+    def _write() -> dict[str, Any]:
+        con = sqlite3.connect(str(ctx.db_path), isolation_level=None)
+        try:
+            con.execute("PRAGMA busy_timeout=5000")
+            check_readable(con, ctx.db_path)
+            con.execute("BEGIN IMMEDIATE")
+            try:
+                res = write_meta(con, run_id, changes)
+                con.execute("COMMIT")
+            except BaseException:
+                con.execute("ROLLBACK")
+                raise
+            return res
+        finally:
+            con.close()
+
+    try:
+        return await asyncio.to_thread(_write)
+    except LookupError:
+        raise HTTPException(404, f"run {run_id} not found") from None
+    except SchemaError as exc:
+        raise HTTPException(503, str(exc)) from None

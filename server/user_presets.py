@@ -1,0 +1,294 @@
+"""User-defined controller presets: named controller bodies saved beside the built-in ones.
+
+A user preset is a name, a description and a whole controller body (any kind of
+:data:`pam_control.controllers.KINDS`, validated by :func:`pam_control.controllers.config_from_dict`
+when it is saved and again when it is read back). They live in one small JSON file next to the
+run database (:func:`presets_path`: ``runs.db`` -> ``runs.presets.json``), owned by the web
+process: the loop never reads or writes it, it only receives the configuration a preset names,
+exactly as for a built-in preset.
+
+Why a file and not a table of the run database: the run database has one writer, the loop
+process's recorder (``server/storage.py``), and a second writer in the web process would contend
+with its 25 ms commits; forwarding preset writes to the recorder would make the loop process own
+them. The file is also there with ``--no-record``, is read by nobody else, and is small (at most
+:data:`MAX_PRESETS` entries). Every write goes to a temporary file in the same directory, is
+flushed to disk and renamed over the old one (``os.replace``), so a crash leaves either the old
+file or the new one, never half of one. A file that cannot be read (not JSON, another format) is
+reported and never overwritten: saving answers 503 until it is fixed or moved away.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import tempfile
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from pam_control.controllers import PRESETS, ConfigBase, GainError, config_from_dict
+
+__all__ = [
+    "DESCRIPTION_MAX_CHARS",
+    "FILE_FORMAT",
+    "MAX_PRESETS",
+    "NAME_MAX_CHARS",
+    "NAME_PATTERN",
+    "PresetsFileError",
+    "UserPreset",
+    "UserPresets",
+    "check_name",
+    "presets_path",
+]
+
+#: A preset name: a letter or digit, then letters, digits, ``_``, ``-`` or ``.``.
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+NAME_MAX_CHARS = 40
+DESCRIPTION_MAX_CHARS = 200
+#: The most user presets one file holds.
+MAX_PRESETS = 100
+#: The ``format`` the file carries (a later layout would change it).
+FILE_FORMAT = "pam-control presets 1"
+
+_NAME_RE = re.compile(NAME_PATTERN)
+
+
+class PresetsFileError(RuntimeError):
+    """The presets file exists but cannot be read as one (it is left untouched)."""
+
+
+def presets_path(db_path: str | os.PathLike[str]) -> Path:
+    """The presets file beside the run database: ``<dir>/<db stem>.presets.json``."""
+    p = Path(db_path).expanduser()
+    return p.with_name(f"{p.stem}.presets.json")
+
+
+def check_name(name: object) -> str:
+    """``name`` if it is a valid user preset name.
+
+    Raises
+    ------
+    GainError
+        Naming ``name``: not a string, empty, longer than :data:`NAME_MAX_CHARS`, or not of
+        :data:`NAME_PATTERN`.
+    """
+    bound = f"1-{NAME_MAX_CHARS} characters: a letter or digit, then letters, digits, '_', '-', '.'"
+    if not isinstance(name, str) or not name or len(name) > NAME_MAX_CHARS:
+        raise GainError("name", name, bound)
+    if not _NAME_RE.match(name):
+        raise GainError("name", name, bound)
+    return name
+
+
+def builtin_clash(name: str) -> str | None:
+    """The built-in preset ``name`` would shadow (compared without case), or None."""
+    low = name.lower()
+    return next((b for b in PRESETS if b.lower() == low), None)
+
+
+@dataclass(frozen=True)
+class UserPreset:
+    """One saved preset.
+
+    Attributes
+    ----------
+    name : str
+        Its name.
+    description : str
+        What it is for (may be empty).
+    body : dict
+        The controller body as saved (``type`` and the kind's fields).
+    saved_at : str
+        When it was saved (ISO 8601, UTC).
+    config : ConfigBase or None
+        The body validated against today's bounds; None if it no longer validates.
+    problem : str or None
+        Why it does not validate (then it cannot be applied).
+    """
+
+    name: str
+    description: str
+    body: dict[str, Any]
+    saved_at: str
+    config: ConfigBase | None
+    problem: str | None = None
+
+    def view(self) -> dict[str, Any]:
+        """The ``GET /api/controller/presets`` entry."""
+        out: dict[str, Any] = {
+            "name": self.name,
+            "description": self.description,
+            "body": self.config.to_dict() if self.config is not None else self.body,
+            "builtin": False,
+            "saved_at": self.saved_at,
+        }
+        if self.problem is not None:
+            out["problem"] = self.problem
+        return out
+
+
+def _validate(body: Mapping[str, Any]) -> tuple[ConfigBase | None, str | None]:
+    try:
+        return config_from_dict(body, whole=True), None
+    except GainError as exc:
+        return None, f"{exc.field}: must be {exc.bound}"
+    except (TypeError, ValueError) as exc:
+        return None, str(exc)
+
+
+class UserPresets:
+    """The user presets of one file (read on every call: the file is small and may be edited).
+
+    Parameters
+    ----------
+    path : Path
+        The JSON file (created, with its directory, on the first save).
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+
+    # -- reading ---------------------------------------------------------------------------------
+    def _read_raw(self) -> list[dict[str, Any]]:
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            raise PresetsFileError(f"presets file {self.path} cannot be read: {exc}") from None
+        try:
+            data = json.loads(text)
+        except ValueError as exc:
+            raise PresetsFileError(
+                f"presets file {self.path} is not JSON ({exc}); it is left as it is: fix it or "
+                "move it away"
+            ) from None
+        if (
+            not isinstance(data, dict)
+            or data.get("format") != FILE_FORMAT
+            or not isinstance(data.get("presets"), list)
+        ):
+            raise PresetsFileError(
+                f"presets file {self.path} is not a {FILE_FORMAT!r} file; it is left as it is"
+            )
+        entries = data["presets"]
+        return [e for e in entries if isinstance(e, dict) and isinstance(e.get("name"), str)]
+
+    def read_all(self) -> list[UserPreset]:
+        """Every user preset, in the order saved.
+
+        Raises
+        ------
+        PresetsFileError
+            The file exists but is not a presets file.
+        """
+        out = []
+        for e in self._read_raw():
+            raw = e.get("body")
+            body: dict[str, Any] = raw if isinstance(raw, dict) else {}
+            cfg, problem = _validate(body)
+            out.append(
+                UserPreset(
+                    name=e["name"],
+                    description=str(e.get("description") or ""),
+                    body=dict(body),
+                    saved_at=str(e.get("saved_at") or ""),
+                    config=cfg,
+                    problem=problem,
+                )
+            )
+        return out
+
+    def get(self, name: str) -> UserPreset | None:
+        """The preset called ``name`` (exactly), or None."""
+        return next((p for p in self.read_all() if p.name == name), None)
+
+    # -- writing ---------------------------------------------------------------------------------
+    def _write(self, entries: list[dict[str, Any]]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps({"format": FILE_FORMAT, "presets": entries}, indent=2) + "\n"
+        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        # The rename itself reaches the disk with the directory's entry.
+        with contextlib.suppress(OSError):
+            dfd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+
+    def save(
+        self, name: str, config: ConfigBase, description: str = "", *, overwrite: bool = False
+    ) -> UserPreset:
+        """Save ``config`` as ``name``.
+
+        Raises
+        ------
+        GainError
+            A bad name (see :func:`check_name`).
+        FileExistsError
+            ``name`` is a built-in preset's (compared without case), or a user preset's and
+            not ``overwrite``; or the file holds :data:`MAX_PRESETS` already.
+        PresetsFileError
+            The file exists but cannot be read (it is not overwritten).
+        """
+        check_name(name)
+        clash = builtin_clash(name)
+        if clash is not None:
+            raise FileExistsError(
+                f"preset {name!r} would shadow the built-in preset {clash!r}; choose another name"
+            )
+        with self._lock:
+            entries = self._read_raw()
+            at = next((i for i, e in enumerate(entries) if e["name"] == name), None)
+            if at is not None and not overwrite:
+                raise FileExistsError(
+                    f"preset {name!r} exists already; give overwrite: true to replace it"
+                )
+            if at is None and len(entries) >= MAX_PRESETS:
+                raise FileExistsError(
+                    f"{MAX_PRESETS} user presets are saved already (the most); delete one first"
+                )
+            saved_at = datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+            entry = {
+                "name": name,
+                "description": description,
+                "body": config.to_dict(),
+                "saved_at": saved_at,
+            }
+            if at is None:
+                entries.append(entry)
+            else:
+                entries[at] = entry
+            self._write(entries)
+        return UserPreset(name, description, entry["body"], saved_at, config)  # type: ignore[arg-type]
+
+    def delete(self, name: str) -> bool:
+        """Delete ``name``; False if there is no such user preset.
+
+        Raises
+        ------
+        PresetsFileError
+            The file exists but cannot be read (it is not touched).
+        """
+        with self._lock:
+            entries = self._read_raw()
+            keep = [e for e in entries if e["name"] != name]
+            if len(keep) == len(entries):
+                return False
+            self._write(keep)
+        return True
