@@ -187,7 +187,13 @@ def install_error_handlers(app: FastAPI, bounds: dict[str, str]) -> None:
     async def _gain(_request: Request, exc: GainError) -> JsonResponse:
         field = "type" if exc.field == "kind" else exc.field
         msg = f"must be {exc.bound}"
-        entry = {"loc": ["body", field], "field": field, "msg": msg, "type": "value_error"}
+        entry = {
+            "loc": ["body", field],
+            "field": field,
+            "msg": msg,
+            "type": "value_error",
+            "allowed": exc.bound,
+        }
         return _error_response(422, f"{field}: {msg}", [entry])
 
     @app.exception_handler(ReferenceError)

@@ -258,7 +258,11 @@ def test_openapi_documents_every_kind_from_the_registry(app_client: AppClient) -
                 assert num["exclusiveMinimum" if p.lo_open else "minimum"] == p.lo
             if p.hi is not None:
                 assert num["exclusiveMaximum" if p.hi_open else "maximum"] == p.hi
-    assert set(schemas["PresetIn"]["properties"]["preset"]["enum"]) == set(PRESETS)
+    # A preset is a built-in name or a user preset's (saved at run time): a bounded string whose
+    # description lists the built-in ones.
+    prop = schemas["PresetIn"]["properties"]["preset"]
+    assert prop["type"] == "string" and prop["maxLength"] == 40
+    assert all(name in prop["description"] for name in PRESETS)
 
 
 BAD: list[tuple[str, Any, str, str]] = [

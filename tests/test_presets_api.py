@@ -220,7 +220,7 @@ def test_label_at_start_notes_after_and_the_list_shows_the_settings(
     }
     # A run started without a label, and a custom controller: no preset.
     ok(c.patch("/api/controller", json={"k_sw": 0.25}))
-    assert ok(c.post("/api/start"))["label"] is None
+    assert "label" not in ok(c.post("/api/start"))
     ac.step(10)
     ok(c.post("/api/stop"))
     ac.step(2)

@@ -249,9 +249,12 @@ def test_the_samples_table_and_its_sql_have_exactly_the_trace_columns(tmp_path: 
     assert frozen is not None and ("k", *frozen[1].split(", ")) == TRACE_COLUMNS
 
 
-def test_the_generated_schema_is_version_1s(tmp_path: Path) -> None:
-    old = sqlite3.connect(":memory:")
+def test_the_generated_schema_is_version_1s_migrated(tmp_path: Path) -> None:
+    # A new database and a version-1 file taken through MIGRATIONS have the same tables.
+    old = sqlite3.connect(":memory:", isolation_level=None)
     old.executescript(V1_DDL)
+    old.execute("INSERT INTO meta (key, value) VALUES ('schema_version', '1')")
+    assert ensure_schema(old, ":memory:").version == SCHEMA_VERSION == 2
     new = sqlite3.connect(":memory:", isolation_level=None)
     ensure_schema(new, ":memory:")
     assert _table_shapes(new) == _table_shapes(old)
@@ -274,15 +277,22 @@ def test_a_version_1_database_reads_back_identically_and_is_current(tmp_path: Pa
     make_v1_db(db)
     before = _dump(db)
     assert len(before["samples"]) == 49 and len(before["events"]) == 8
-    with RunStore(db) as store:  # the writer's open: reads the version, then records on
+    with RunStore(db) as store:  # the writer's open: migrates to version 2, then records on
         assert store.interrupted_on_open == []
         assert store.begin_run({"plant": "twin"}).result(5) == 3
+        assert store.set_meta(1, {"label": "old run"}).result(5)["label"] == "old run"
         store.end_run()
     after = _dump(db)
     assert after["samples"] == before["samples"]
     assert after["events"] == before["events"]
-    assert after["runs"][:2] == before["runs"]
-    assert not list(tmp_path.glob("*.bak*"))  # nothing to migrate: no backup
+    # Every version-1 column as it was; the two new ones NULL but for the label just set.
+    assert [r[:-2] for r in after["runs"][:2]] == before["runs"]
+    assert [tuple(v for _t, v in r[-2:]) for r in after["runs"][:2]] == [
+        ("old run", None),
+        (None, None),
+    ]
+    assert [p.name for p in tmp_path.glob("*.bak*")] == ["runs.db.v1.bak"]
+    assert _dump(tmp_path / "runs.db.v1.bak") == before
     con = connect_ro(db)
     try:
         assert read_schema_version(con) == SCHEMA_VERSION
@@ -295,6 +305,7 @@ def test_a_version_1_database_reads_back_identically_and_is_current(tmp_path: Pa
         ]
         assert get_run(con, 2)["summary"] == {"fit": {"a": [-1.9, 0.9]}}
         assert get_run(con, 1)["settings"]["controller"]["u_max"] == 4.0
+        assert (runs[1]["label"], runs[1]["notes"], runs[2]["label"]) == ("old run", None, None)
         evs = run_events(con, 1)
         assert [(e["k"], e["kind"]) for e in evs] == [
             (100, "run"),
@@ -315,14 +326,46 @@ def test_a_version_1_database_reads_back_identically_and_is_current(tmp_path: Pa
         con.close()
 
 
-def test_the_cli_lists_a_version_1_database(
+def test_the_cli_lists_a_version_1_database_once_the_server_migrated_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     db = tmp_path / "runs.db"
     make_v1_db(db)
+    digest = _sha(db)
+    # A reader cannot migrate: one line saying what to do, the file untouched.
+    assert main(["runs", "list", "--db", str(db)]) == 1
+    assert "version 1; this pam-control supports version 2: start the server" in (
+        capsys.readouterr().err
+    )
+    assert _sha(db) == digest
+    RunStore(db).open().close()  # what `pam-control serve` does when it opens the file
     assert main(["runs", "list", "--db", str(db)]) == 0
     out = capsys.readouterr().out
     assert f"{db}: 2 runs" in out and "estop" in out and "stopped" in out
+
+
+def test_the_v1_to_v2_migration_keeps_every_run_and_is_idempotent(tmp_path: Path) -> None:
+    db = tmp_path / "runs.db"
+    make_v1_db(db)
+    before = _dump(db)
+    con = sqlite3.connect(str(db), isolation_level=None)
+    opened = ensure_schema(con, db)
+    assert (opened.found, opened.version) == (1, 2)
+    cols = [r[1] for r in con.execute("PRAGMA table_info(runs)")]
+    assert cols[-2:] == ["label", "notes"]
+    assert con.execute("SELECT id, label, notes FROM runs").fetchall() == [
+        (1, None, None),
+        (2, None, None),
+    ]
+    # The step itself tolerates a half-migrated file (a column already there).
+    con.execute("BEGIN")
+    runschema.MIGRATIONS[0].apply(con)
+    con.execute("ROLLBACK")
+    assert ensure_schema(con, db) == runschema.SchemaOpen(2, 2, None)
+    con.close()
+    after = _dump(db)
+    assert after["samples"] == before["samples"] and after["events"] == before["events"]
+    assert [r[:-2] for r in after["runs"]] == before["runs"]
 
 
 # ------------------------------------------------------------------ a newer version
@@ -346,7 +389,8 @@ def test_a_newer_database_is_refused_by_name_and_left_untouched(
         connect_ro(db)
     with pytest.raises(HTTPException) as http:  # /api/runs on the web side
         _open(RunsContext(db))
-    assert http.value.status_code == 503 and "schema version 2" in str(http.value.detail)
+    assert http.value.status_code == 503
+    assert f"schema version {SCHEMA_VERSION + 1}" in str(http.value.detail)
     # The command lines: one line each, no traceback.
     assert main(["runs", "list", "--db", str(db)]) == 1
     assert main(["serve", "--db", str(db), "--port", "1"]) == 1

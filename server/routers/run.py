@@ -72,6 +72,7 @@ async def _label_run(request: Request, svc_run: int, label: str | None) -> int |
 @router.post(
     "/start",
     response_model=StartOut,
+    response_model_exclude_unset=True,
     responses={409: {"description": "the plant has a fault"}},
 )
 async def start(
@@ -92,9 +93,9 @@ async def start(
         if None in _recording(request):  # refused before anything starts
             raise HTTPException(409, "this server does not record runs: a label cannot be stored")
     r = _reply(service, await service.start())
-    db_id = None
-    if r.run_id is not None and label is not None:
-        db_id = await _label_run(request, r.run_id, label)
+    if label is None:  # the reply as before labels existed
+        return StartOut(**r.model_dump())
+    db_id = None if r.run_id is None else await _label_run(request, r.run_id, label)
     return StartOut(**r.model_dump(), label=label, db_run_id=db_id)
 
 
