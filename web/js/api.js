@@ -168,6 +168,9 @@ export const api = {
   patchController: (c, confirm = false) => request("PATCH", `/api/controller${confirmQuery(confirm)}`, c),
   kinds: () => request("GET", "/api/controller/kinds"),
   presets: () => request("GET", "/api/controller/presets"),
+  /** Save a user preset: {name, from_current: true} or {name, controller: body}; description. */
+  savePreset: (p) => request("POST", "/api/controller/presets", p),
+  deletePreset: (name) => request("DELETE", `/api/controller/presets/${encodeURIComponent(name)}`),
   safety: () => request("GET", "/api/safety"),
   putSafety: (s) => request("PUT", "/api/safety", s),
   reference: () => request("GET", "/api/reference"),
@@ -175,6 +178,7 @@ export const api = {
   load: () => request("GET", "/api/load"),
   postLoad: (m) => request("POST", "/api/load", { mass_kg: m }),
   samples: (n) => request("GET", `/api/samples?last=${n}`),
-  run: (action) => (action === "estop" ? api.estop() : request("POST", `/api/${action}`)),
+  /** A run command; start takes an optional body ({label}). */
+  run: (action, body) => (action === "estop" ? api.estop() : request("POST", `/api/${action}`, body)),
   openapi: () => request("GET", "/openapi.json"),
 };

@@ -47,7 +47,12 @@ function unwrap(data, key) {
 
 /**
  * Wire the run buttons, the reference and the load.
- * @param {{onApplied: (what: string, data: object) => void, onRun: () => void, onAuth: () => void}} hooks
+ * @param {{
+ *   onApplied: (what: string, data: object) => void,
+ *   onRun: () => void,
+ *   onAuth: () => void,
+ *   beforeStart?: () => Promise<boolean>,
+ * }} hooks `beforeStart` may refuse a Start (the paper-mode question on a real rig)
  */
 export function initControls(hooks) {
   const bounds = JSON.parse(JSON.stringify(DEFAULT_BOUNDS));
@@ -201,15 +206,35 @@ export function initControls(hooks) {
 
   // --- run
   async function run(action) {
-    const r = await send("run", () => api.run(action));
     const msg = $("run-msg");
+    let body;
+    if (action === "start") {
+      // A real rig with the paper's mode armed asks first (hooks.beforeStart, ctlpanel.js).
+      if (hooks.beforeStart && !(await hooks.beforeStart())) {
+        msg.textContent = "not started: paper mode was not confirmed";
+        msg.classList.add("bad");
+        return;
+      }
+      const label = $("run-label").value.trim();
+      if (label) body = { label };
+    }
+    const r = await send("run", () => api.run(action, body));
     if (!r) return;
     if (!r.ok) {
       msg.textContent = `${action}: ${r.message}`;
       msg.classList.add("bad");
     } else {
       const k = appliedK(r.data);
-      msg.textContent = `${action}${k === undefined ? "" : ` at k=${k}`}`;
+      let text = `${action}${k === undefined ? "" : ` at k=${k}`}`;
+      if (action === "start" && r.data && r.data.label) {
+        text += ` · run labelled “${r.data.label}”`;
+        $("run-label").value = "";
+      }
+      // A reset says what it kept and what it cleared (POST /api/reset's reply).
+      if (action === "reset" && r.data && Array.isArray(r.data.keeps)) {
+        text += ` · kept: ${r.data.keeps.join("; ")} · cleared: ${(r.data.clears || []).join("; ")}`;
+      }
+      msg.textContent = text;
       msg.classList.remove("bad");
     }
     hooks.onRun();

@@ -5,7 +5,9 @@
 // their labels and checks, and what Apply sends all come from those two answers.
 //
 // Apply sends PATCH with the fields that differ from the applied set (same kind) or PUT with
-// the whole body (another kind); a preset is PUT {"preset": name}. A configuration with a choice
+// the whole body (another kind); a preset, built-in or the user's own, is PUT {"preset": name}.
+// "Save preset" saves the settings the loop runs (POST /api/controller/presets {name,
+// from_current: true}); "Delete preset" deletes the selected user preset. A configuration with a choice
 // field set to "paper" (the paper's law as printed) is confirmed in the page first on a real rig
 // and then sent with ?confirm=paper, as the server requires. "Applied" is always what the
 // server last confirmed, never what was typed.
@@ -83,6 +85,11 @@ function el(tag, attrs = {}, ...children) {
   for (const c of children) if (c !== null && c !== undefined) e.append(c);
   return e;
 }
+
+const START_TEXT =
+  "This is a real rig and the controller is armed in PAPER MODE (the paper's law as printed: no " +
+  "anti-windup, no projection; under saturation it winds up and the command chatters between " +
+  "its limits). Start the run in paper mode?";
 
 const PAPER_TEXT =
   "This is a real rig. Paper mode runs the paper's law as printed: no anti-windup and no " +
@@ -264,9 +271,34 @@ export function initControllerPanel(hooks) {
   function showPresetDesc() {
     const p = presets.find((x) => x.name === presetSel.value);
     const d = $("ctl-preset-desc");
-    d.textContent = p ? p.description : "the settings the loop runs are not a preset";
+    let text = p ? p.description || (p.builtin ? "" : "your preset") : "the settings the loop runs are not a preset";
+    if (p && p.problem) text = `cannot be applied: ${p.problem}`;
+    d.textContent = text;
     d.title = d.textContent;
-    $("btn-preset").disabled = !p;
+    $("btn-preset").disabled = !p || !!p.problem;
+    $("btn-preset-delete").disabled = !p || p.builtin !== false;
+  }
+
+  /** The preset selector: the built-in presets, then the user's own in their group. */
+  function renderPresets() {
+    presetSel.replaceChildren(el("option", { value: "", text: "(custom)", disabled: true }));
+    const mine = el("optgroup", { label: "your presets" });
+    for (const x of presets) {
+      const text = x.name === defaultPreset ? `${x.name} (default)` : x.name;
+      const opt = el("option", { value: x.name, title: x.description || x.name, text });
+      if (x.builtin === false) mine.append(opt);
+      else presetSel.append(opt);
+    }
+    if (mine.childElementCount) presetSel.append(mine);
+  }
+
+  async function reloadPresets() {
+    const p = await api.presets();
+    if (p.ok && p.data && Array.isArray(p.data.presets)) {
+      presets = p.data.presets;
+      defaultPreset = p.data.default ?? null;
+      renderPresets();
+    }
   }
 
   function showPaper() {
@@ -316,11 +348,12 @@ export function initControllerPanel(hooks) {
   let confirmFrom = null; // the element that had the focus, given it back after the answer
   const dlg = $("dlg-paper");
 
-  /** Ask in the page (non-modal: E-STOP stays in reach); resolves true on "Apply paper mode". */
-  function confirmPaper(text) {
+  /** Ask in the page (non-modal: E-STOP stays in reach); resolves true on the OK button. */
+  function confirmPaper(text, okText = "Apply paper mode") {
     if (confirmResolve) confirmResolve(false);
     else confirmFrom = document.activeElement;
     $("dlg-paper-text").textContent = text;
+    $("btn-paper-ok").textContent = okText;
     return new Promise((resolve) => {
       confirmResolve = resolve;
       dlg.show();
@@ -447,6 +480,59 @@ export function initControllerPanel(hooks) {
     await send((c) => api.putController({ preset: p.name }, c), paper, `preset ${p.name} applied`);
   });
 
+  // ------------------------------------------------------------- user presets
+  $("btn-preset-save").addEventListener("click", async () => {
+    const name = $("ctl-preset-name").value.trim();
+    if (!name) {
+      setMsg("not saved: give the preset a name", true);
+      return;
+    }
+    try {
+      const r = await api.savePreset({ name, from_current: true });
+      if (!r.ok) {
+        setMsg(`not saved: ${r.message}`, true);
+        return;
+      }
+      await reloadPresets();
+      $("ctl-preset-name").value = "";
+      presetSel.value = appliedPreset || "";
+      showPresetDesc();
+      setMsg(`saved preset ${name} (the settings the loop runs)`);
+    } catch (err) {
+      if (err instanceof AuthError) hooks.onAuth();
+      else setMsg(String(err), true);
+    }
+  });
+
+  $("btn-preset-delete").addEventListener("click", async () => {
+    const p = presets.find((x) => x.name === presetSel.value);
+    if (!p || p.builtin !== false) return;
+    try {
+      const r = await api.deletePreset(p.name);
+      if (!r.ok) {
+        setMsg(`not deleted: ${r.message}`, true);
+        return;
+      }
+      presetTouched = false;
+      await reloadPresets();
+      showPreset();
+      setMsg(`deleted preset ${p.name}`);
+    } catch (err) {
+      if (err instanceof AuthError) hooks.onAuth();
+      else setMsg(String(err), true);
+    }
+  });
+
+  /**
+   * Before Start: on a real rig with the paper's mode armed, ask in the page first.
+   * @returns {Promise<boolean>} true to start
+   */
+  async function confirmStart() {
+    const paper = isPaper(kinds.get(applied && applied.type), applied);
+    if (!paper || hooks.simulated()) return true;
+    return confirmPaper(START_TEXT, "Start in paper mode");
+  }
+
   // ------------------------------------------------------------- loading
   /** Fetch the kinds and presets and build the selectors (once, before the stream starts). */
   async function load() {
@@ -462,15 +548,11 @@ export function initControllerPanel(hooks) {
       const text = `${kind.type} · ${kind.title}`;
       typeSel.append(el("option", { value: kind.type, title: kind.title, text }));
     }
-    presetSel.replaceChildren(el("option", { value: "", text: "(custom)", disabled: true }));
     if (p.ok && p.data && Array.isArray(p.data.presets)) {
       presets = p.data.presets;
       defaultPreset = p.data.default ?? null;
-      for (const x of presets) {
-        const text = x.name === defaultPreset ? `${x.name} (default)` : x.name;
-        presetSel.append(el("option", { value: x.name, title: x.description, text }));
-      }
     }
+    renderPresets();
     const first = k.data.kinds[0];
     if (!shownType && first) build(first.type, first.defaults);
     if (pending) {
@@ -487,5 +569,17 @@ export function initControllerPanel(hooks) {
     if (r.ok) setApplied(r.data);
   }
 
-  return { load, refresh, setApplied, setPreset, kindOf, isDirty, get applied() { return applied; } };
+  return {
+    load,
+    refresh,
+    reloadPresets,
+    setApplied,
+    setPreset,
+    kindOf,
+    isDirty,
+    confirmStart,
+    get applied() {
+      return applied;
+    },
+  };
 }

@@ -505,6 +505,7 @@ const controls = initControls({
   onApplied: () => {},
   onRun: () => pollStatus(),
   onAuth: () => askToken(),
+  beforeStart: () => ctl.confirmStart(),
 });
 
 const ctl = initControllerPanel({

@@ -3,6 +3,7 @@
 
 import { getToken } from "../api.js";
 import { $, LIST_LIMIT, RECORDING_REFRESH_MS, ctlName, el, endedText, fix, when } from "./format.js";
+import { metaBlock } from "./meta.js";
 
 /** The list; `drawer` is the runs drawer (runs.js): its state and the other parts' functions. */
 export function initList(drawer) {
@@ -42,6 +43,8 @@ export function initList(drawer) {
 
   function renderList() {
     const ul = $("runs-list");
+    // A label being edited is not thrown away by the 2 s refresh of a recording run.
+    if (ul.querySelector(".run-meta-form")) return;
     // The list is rebuilt: keep the keyboard focus on the same control.
     const active = document.activeElement;
     const focused = active && ul.contains(active) ? active.getAttribute("aria-label") : null;
@@ -83,7 +86,8 @@ export function initList(drawer) {
           text: "Download CSV",
         }),
       );
-      ul.append(el("li", { class: "run-row", "data-run": id }, line1, line2, actions));
+      const meta = metaBlock(run, { ...drawer, refresh });
+      ul.append(el("li", { class: "run-row", "data-run": id }, line1, line2, ...meta, actions));
     }
     if (focused) {
       const labelled = Array.from(ul.querySelectorAll("[aria-label]"));
