@@ -65,8 +65,8 @@ export function metaBlock(run, drawer) {
       run.label = r.data.label;
       run.notes = r.data.notes;
       form.replaceWith(box);
+      await drawer.refresh(); // the list as stored; then say so (refresh writes runs-msg too)
       drawer.setMsg("runs-msg", `run ${id}: label and notes saved`);
-      drawer.refresh();
     });
     box.replaceWith(form);
     lab.focus();
