@@ -17,22 +17,22 @@ router = APIRouter(prefix="/api", tags=["run"])
 
 # What LoopService._do_reset does (server/loop_service.py), said once for the reply and the
 # dashboard; tests/test_presets_api.py checks each line against the server's own replies.
-#: What a reset leaves as it was.
+#: What a reset leaves as it was. Each line: a short name, then details in brackets.
 RESET_KEEPS: tuple[str, ...] = (
-    "controller settings (kind, mode, gains) and the preset they came from",
-    "the controller's design model",
+    "controller settings and preset (kind, mode, gains; the preset they came from)",
+    "design model (the controller's ARX model)",
     "safety settings (e-stop safe state, ramp_s, start_ramp_s)",
-    "the reference (restarted at its own t = 0)",
-    "the load on a real rig (recorded, not applied)",
-    "the tick counter k and the recorded runs",
+    "reference (restarted at its own t = 0)",
+    "load on a real rig (recorded, not applied)",
+    "tick counter and recorded runs (k goes on; no run is deleted)",
 )
-#: What a reset puts back to rest or clears.
+#: What a reset puts back to rest or clears. Each line: a short name, then details in brackets.
 RESET_CLEARS: tuple[str, ...] = (
-    "the run in progress (ended: stopped, reason reset)",
-    "the controller's state (estimates, integrator, observer, last command)",
-    "the simulated plant's state (at rest) and its load (back to the start-up load)",
+    "run in progress (ended: stopped, reason reset)",
+    "controller state (estimates, integrator, observer, last command)",
+    "simulated plant's state and load (at rest; the start-up load)",
     "alarms",
-    "the safe state: vent, u = 0 (both muscles at P0); the loop stays stopped",
+    "safe state (vent: u = 0, both muscles at P0; the loop stays stopped)",
 )
 
 

@@ -231,10 +231,16 @@ export function initControls(hooks) {
         $("run-label").value = "";
       }
       // A reset says what it kept and what it cleared (POST /api/reset's reply).
+      let title = "";
       if (action === "reset" && r.data && Array.isArray(r.data.keeps)) {
-        text += ` · kept: ${r.data.keeps.join("; ")} · cleared: ${(r.data.clears || []).join("; ")}`;
+        // Each line is "short name (details)": the short names here, the whole lines on hover.
+        const short = (xs) => xs.map((x) => String(x).split(" (")[0]).join(", ");
+        const clears = r.data.clears || [];
+        text += ` · kept: ${short(r.data.keeps)} · cleared: ${short(clears)}`;
+        title = `A reset kept:\n- ${r.data.keeps.join("\n- ")}\nand cleared:\n- ${clears.join("\n- ")}`;
       }
       msg.textContent = text;
+      msg.title = title;
       msg.classList.remove("bad");
     }
     hooks.onRun();

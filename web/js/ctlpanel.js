@@ -272,6 +272,9 @@ export function initControllerPanel(hooks) {
     const p = presets.find((x) => x.name === presetSel.value);
     const d = $("ctl-preset-desc");
     let text = p ? p.description || (p.builtin ? "" : "your preset") : "the settings the loop runs are not a preset";
+    if (!p && appliedPreset && !presetSel.value) {
+      text = `preset ${appliedPreset} is no longer saved; the loop still runs its settings`;
+    }
     if (p && p.problem) text = `cannot be applied: ${p.problem}`;
     d.textContent = text;
     d.title = d.textContent;
