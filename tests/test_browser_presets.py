@@ -38,6 +38,7 @@ def test_save_apply_delete_a_user_preset_and_label_a_run(
         dash.open()
         page = dash.page
         # Save the settings the loop runs now.
+        page.get_by_role("button", name="Save as preset…", exact=True).click()
         page.get_by_label("Save as", exact=True).fill("k_s-9.5")
         page.get_by_role("button", name="Save preset", exact=True).click()
         dash.wait("() => document.getElementById('ctl-msg').textContent.startsWith('saved preset')")
@@ -47,9 +48,15 @@ def test_save_apply_delete_a_user_preset_and_label_a_run(
         group = page.locator("#ctl-preset optgroup[label='your presets'] option")
         assert group.evaluate_all("os => os.map(o => o.value)") == ["k_s-9.5"]
         # A clash with a built-in name: the server's message, nothing saved.
+        page.get_by_role("button", name="Save as preset…", exact=True).click()
         page.get_by_label("Save as", exact=True).fill("paper")
         page.get_by_role("button", name="Save preset", exact=True).click()
-        dash.wait("() => document.getElementById('ctl-msg').textContent.includes('built-in')")
+        dash.wait(
+            "() => document.getElementById('preset-save-msg').textContent.includes('built-in')"
+        )
+        assert page.get_by_role("button", name="E-STOP", exact=True).is_enabled()
+        page.get_by_role("button", name="Cancel", exact=True).click()
+        dash.wait("() => !document.getElementById('dlg-preset').open")
         # Apply it after another preset: exactly as a built-in one.
         code, _ = call("PUT", srv.base_url + "/api/controller", {"preset": "baseline"})
         assert code == 200
@@ -142,7 +149,8 @@ def test_paper_mode_set_by_a_script_is_flagged_and_start_asks_on_a_real_rig(brow
         dash.wait("() => document.getElementById('dlg-paper').open")
         page.get_by_role("button", name="Start in paper mode", exact=True).click()
         dash.wait("() => document.getElementById('run-msg').textContent.startsWith('start at k=')")
-        assert status(srv)["state"] == "running"
+        # Started (the paper's law may trip the rig within seconds: that is the point of asking).
+        assert status(srv)["state"] in ("running", "safe")
         code, _ = call("POST", srv.base_url + "/api/stop")
         assert code == 200
         # Leaving paper mode clears the flag.

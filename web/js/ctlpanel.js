@@ -6,8 +6,8 @@
 //
 // Apply sends PATCH with the fields that differ from the applied set (same kind) or PUT with
 // the whole body (another kind); a preset, built-in or the user's own, is PUT {"preset": name}.
-// "Save preset" saves the settings the loop runs (POST /api/controller/presets {name,
-// from_current: true}); "Delete preset" deletes the selected user preset. A configuration with a choice
+// "Save as preset…" saves the settings the loop runs (POST /api/controller/presets {name,
+// from_current: true}); "Delete" deletes the selected user preset. A configuration with a choice
 // field set to "paper" (the paper's law as printed) is confirmed in the page first on a real rig
 // and then sent with ?confirm=paper, as the server requires. "Applied" is always what the
 // server last confirmed, never what was typed.
@@ -484,26 +484,43 @@ export function initControllerPanel(hooks) {
   });
 
   // ------------------------------------------------------------- user presets
-  $("btn-preset-save").addEventListener("click", async () => {
+  // "Save as preset…" opens a small non-modal dialog (E-STOP stays in reach) for the name.
+  const dlgPreset = $("dlg-preset");
+  const saveMsg = (text, bad = false) => {
+    $("preset-save-msg").textContent = text;
+    $("preset-save-msg").classList.toggle("bad", bad);
+  };
+  $("btn-preset-new").addEventListener("click", () => {
+    saveMsg("");
+    dlgPreset.show();
+    $("ctl-preset-name").focus();
+  });
+  $("btn-preset-save-cancel").addEventListener("click", () => dlgPreset.close());
+  dlgPreset.addEventListener("keydown", (e) => {
+    if (e.key === "Escape") dlgPreset.close();
+  });
+  $("form-preset").addEventListener("submit", async (e) => {
+    e.preventDefault();
     const name = $("ctl-preset-name").value.trim();
     if (!name) {
-      setMsg("not saved: give the preset a name", true);
+      saveMsg("give the preset a name", true);
       return;
     }
     try {
       const r = await api.savePreset({ name, from_current: true });
       if (!r.ok) {
-        setMsg(`not saved: ${r.message}`, true);
+        saveMsg(`not saved: ${r.message}`, true);
         return;
       }
       await reloadPresets();
       $("ctl-preset-name").value = "";
+      dlgPreset.close();
       presetSel.value = appliedPreset || "";
       showPresetDesc();
       setMsg(`saved preset ${name} (the settings the loop runs)`);
     } catch (err) {
       if (err instanceof AuthError) hooks.onAuth();
-      else setMsg(String(err), true);
+      else saveMsg(String(err), true);
     }
   });
 
