@@ -65,7 +65,14 @@ async def _label_run(request: Request, svc_run: int, label: str | None) -> int |
         raise HTTPException(503, "the run was started, but the recorder did not open it in 5 s")
     db_id = int(await asyncio.wrap_future(fut))
     if label is not None:
-        await asyncio.wrap_future(store.set_meta(db_id, {"label": label}))
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(store.set_meta(db_id, {"label": label})), 30)
+        except Exception as exc:  # the run goes on and is recorded; only its label is missing
+            raise HTTPException(
+                503,
+                f"run {db_id} started, but its label could not be stored ({exc}); "
+                f"set it with PATCH /api/runs/{db_id}",
+            ) from None
     return db_id
 
 
