@@ -2,13 +2,38 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import asyncio
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, HTTPException, Request
 
 from ..deps import ServiceDep
 from ..loop_service import Applied, LoopService
-from ..schemas import CommandOut
+from ..schemas import CommandOut, ResetOut, StartIn, StartOut
+
+__all__ = ["RESET_CLEARS", "RESET_KEEPS", "router"]
 
 router = APIRouter(prefix="/api", tags=["run"])
+
+# What LoopService._do_reset does (server/loop_service.py), said once for the reply and the
+# dashboard; tests/test_presets_api.py checks each line against the server's own replies.
+#: What a reset leaves as it was. Each line: a short name, then details in brackets.
+RESET_KEEPS: tuple[str, ...] = (
+    "controller settings and preset (kind, mode, gains; the preset they came from)",
+    "design model (the controller's ARX model)",
+    "safety settings (e-stop safe state, ramp_s, start_ramp_s)",
+    "reference (restarted at its own t = 0)",
+    "load on a real rig (recorded, not applied)",
+    "tick counter and recorded runs (k goes on; no run is deleted)",
+)
+#: What a reset puts back to rest or clears. Each line: a short name, then details in brackets.
+RESET_CLEARS: tuple[str, ...] = (
+    "run in progress (ended: stopped, reason reset)",
+    "controller state (estimates, integrator, observer, last command)",
+    "simulated plant's state and load (at rest; the start-up load)",
+    "alarms",
+    "safe state (vent: u = 0, both muscles at P0; the loop stays stopped)",
+)
 
 
 def _reply(service: LoopService, applied: Applied) -> CommandOut:
@@ -16,11 +41,69 @@ def _reply(service: LoopService, applied: Applied) -> CommandOut:
     return CommandOut(k=applied.k, state=service.state, changed=changed, run_id=service.run_id)
 
 
-@router.post("/start", responses={409: {"description": "the plant has a fault"}})
-async def start(service: ServiceDep) -> CommandOut:
+def _recording(request: Request) -> tuple[Any, Any]:
+    ctx = getattr(request.app.state, "runs", None)
+    return (None, None) if ctx is None else (ctx.recorder, ctx.store)
+
+
+async def _label_run(request: Request, svc_run: int, label: str | None) -> int | None:
+    """Store ``label`` on the service's run ``svc_run`` through the recorder; its db id."""
+    rec, store = _recording(request)
+    if rec is None or store is None:
+        return None
+    # The recorder sees the run's start event when the hub next pumps (within a frame): pump
+    # now (in order with everything emitted so far) rather than wait for the frame.
+    hub = getattr(request.app.state, "hub", None)
+    if hub is not None:
+        hub.pump()
+    for _ in range(500):
+        if svc_run in rec.db_ids:
+            break
+        await asyncio.sleep(0.01)
+    fut = rec.db_ids.get(svc_run)
+    if fut is None:
+        raise HTTPException(503, "the run was started, but the recorder did not open it in 5 s")
+    db_id = int(await asyncio.wrap_future(fut))
+    if label is not None:
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(store.set_meta(db_id, {"label": label})), 30)
+        except Exception as exc:  # the run goes on and is recorded; only its label is missing
+            raise HTTPException(
+                503,
+                f"run {db_id} started, but its label could not be stored ({exc}); "
+                f"set it with PATCH /api/runs/{db_id}",
+            ) from None
+    return db_id
+
+
+@router.post(
+    "/start",
+    response_model=StartOut,
+    response_model_exclude_unset=True,
+    responses={409: {"description": "the plant has a fault"}},
+)
+async def start(
+    request: Request,
+    service: ServiceDep,
+    body: Annotated[StartIn | None, Body()] = None,
+) -> StartOut:
     """Start a run, bumpless: the law from the command applied, the reference from its t = 0
-    ramped in from the measured angle (``start_ramp_s``); clears alarms."""
-    return _reply(service, await service.start())
+    ramped in from the measured angle (``start_ramp_s``); clears alarms.
+
+    An optional body ``{"label": "..."}`` names the run in the run database (one line, at most
+    80 characters; editable later with ``PATCH /api/runs/{id}``); a start that finds a run in
+    progress labels that run.
+    """
+    label = None
+    if body is not None and body.label is not None and body.label.strip():
+        label = body.label
+        if None in _recording(request):  # refused before anything starts
+            raise HTTPException(409, "this server does not record runs: a label cannot be stored")
+    r = _reply(service, await service.start())
+    if label is None:  # the reply as before labels existed
+        return StartOut(**r.model_dump())
+    db_id = None if r.run_id is None else await _label_run(request, r.run_id, label)
+    return StartOut(**r.model_dump(), label=label, db_run_id=db_id)
 
 
 @router.post("/stop")
@@ -29,10 +112,15 @@ async def stop(service: ServiceDep) -> CommandOut:
     return _reply(service, await service.stop())
 
 
-@router.post("/reset")
-async def reset(service: ServiceDep) -> CommandOut:
-    """Stop, return plant and controller to rest, clear alarms (stays stopped)."""
-    return _reply(service, await service.reset())
+@router.post("/reset", response_model=ResetOut)
+async def reset(service: ServiceDep) -> dict[str, Any]:
+    """Stop, return plant and controller state to rest, clear alarms (stays stopped).
+
+    The reply lists what a reset ``keeps`` (the controller settings and preset, the model, the
+    safety settings, the reference) and what it ``clears``.
+    """
+    r = _reply(service, await service.reset())
+    return {**r.model_dump(), "keeps": list(RESET_KEEPS), "clears": list(RESET_CLEARS)}
 
 
 @router.post("/estop")

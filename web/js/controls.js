@@ -47,7 +47,12 @@ function unwrap(data, key) {
 
 /**
  * Wire the run buttons, the reference and the load.
- * @param {{onApplied: (what: string, data: object) => void, onRun: () => void, onAuth: () => void}} hooks
+ * @param {{
+ *   onApplied: (what: string, data: object) => void,
+ *   onRun: () => void,
+ *   onAuth: () => void,
+ *   beforeStart?: () => Promise<boolean>,
+ * }} hooks `beforeStart` may refuse a Start (the paper-mode question on a real rig)
  */
 export function initControls(hooks) {
   const bounds = JSON.parse(JSON.stringify(DEFAULT_BOUNDS));
@@ -216,15 +221,41 @@ export function initControls(hooks) {
 
   // --- run
   async function run(action) {
-    const r = await send("run", () => api.run(action));
     const msg = $("run-msg");
+    let body;
+    if (action === "start") {
+      // A real rig with the paper's mode armed asks first (hooks.beforeStart, ctlpanel.js).
+      if (hooks.beforeStart && !(await hooks.beforeStart())) {
+        msg.textContent = "not started: paper mode was not confirmed";
+        msg.classList.add("bad");
+        return;
+      }
+      const label = $("run-label").value.trim();
+      if (label) body = { label };
+    }
+    const r = await send("run", () => api.run(action, body));
     if (!r) return;
     if (!r.ok) {
       msg.textContent = `${action}: ${r.message}`;
       msg.classList.add("bad");
     } else {
       const k = appliedK(r.data);
-      msg.textContent = `${action}${k === undefined ? "" : ` at k=${k}`}`;
+      let text = `${action}${k === undefined ? "" : ` at k=${k}`}`;
+      if (action === "start" && r.data && r.data.label) {
+        text += ` · run labelled “${r.data.label}”`;
+        $("run-label").value = "";
+      }
+      // A reset says what it kept and what it cleared (POST /api/reset's reply).
+      let title = "";
+      if (action === "reset" && r.data && Array.isArray(r.data.keeps)) {
+        // Each line is "short name (details)": the short names here, the whole lines on hover.
+        const short = (xs) => xs.map((x) => String(x).split(" (")[0]).join(", ");
+        const clears = r.data.clears || [];
+        text += ` · kept: ${short(r.data.keeps)} · cleared: ${short(clears)}`;
+        title = `A reset kept:\n- ${r.data.keeps.join("\n- ")}\nand cleared:\n- ${clears.join("\n- ")}`;
+      }
+      msg.textContent = text;
+      msg.title = title;
       msg.classList.remove("bad");
     }
     hooks.onRun();

@@ -546,6 +546,7 @@ const controls = initControls({
   onApplied: () => {},
   onRun: () => pollStatus(),
   onAuth: () => askToken(),
+  beforeStart: () => ctl.confirmStart(),
 });
 
 const ctl = initControllerPanel({
