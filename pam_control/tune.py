@@ -665,9 +665,9 @@ def tune(
         for vals in batch:
             if vals not in cache and vals not in todo:
                 todo.append(vals)
-        room = budget - len(evaluations)
-        if len(todo) > room:
-            todo = todo[: max(room, 0)]
+        left = budget - len(evaluations)
+        if len(todo) > left:
+            todo = todo[: max(left, 0)]
         if todo:
             figs = candidate_figures(
                 [body_of(v) for v in todo], plant, variants, cells, ex, duration_s
