@@ -103,18 +103,25 @@ class IdentifyJob:
     task: asyncio.Task[dict[str, Any]] | None = None
 
     def view(self) -> dict[str, Any]:
-        """The reply body: state, request, k_start, n, run_id, error, result."""
-        out: dict[str, Any] = clean(
-            {
-                "state": self.state,
-                "request": self.request,
-                "k_start": self.k_start,
-                "n": self.n,
-                "run_id": self.run_id,
-                "error": self.error,
-                "result": self.result,
-            }
-        )
+        """The reply body: state, request, k_start, n, run_id, error, result.
+
+        Once done, the result's ``fit``, ``models``, ``recommended`` and ``applied`` are also at
+        the top level, as docs/runs.md gives the reply (``result`` keeps them for older clients).
+        """
+        body: dict[str, Any] = {
+            "state": self.state,
+            "request": self.request,
+            "k_start": self.k_start,
+            "n": self.n,
+            "run_id": self.run_id,
+            "error": self.error,
+            "result": self.result,
+        }
+        if isinstance(self.result, dict):
+            for key in ("fit", "models", "recommended", "applied"):
+                if key in self.result:
+                    body[key] = self.result[key]
+        out: dict[str, Any] = clean(body)
         return out
 
 

@@ -387,6 +387,9 @@ def _identify(live: Live, req: dict[str, Any]) -> dict[str, Any]:
         time.sleep(0.02)
     assert job["state"] == "done", job
     assert job["result"]["k_start"] == rep["k_start"]
+    # the reply as docs/runs.md gives it: fit, models, recommended at the top level too
+    for key in ("fit", "models", "recommended"):
+        assert job[key] == job["result"][key], key
     assert job["result"]["k_end"] == rep["k_start"] + rep["n"]
     return job["result"]  # type: ignore[no-any-return]
 
