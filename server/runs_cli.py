@@ -1,4 +1,4 @@
-"""``pam-control runs``: list recorded runs and export one as a trace CSV.
+"""``pam-control runs``: list recorded runs and export one (trace CSV, Parquet, .mat, MCAP).
 
 Registered into the ``pam-control`` command through the ``pam_control.commands`` entry-point
 group. It only reads the database (:mod:`pam_control.rundata`), so it is safe to run while the
@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pam_control.cli import ArgError, bounded_int
+from pam_control.export import FORMATS, ExportUnavailableError, export_run, suffix
 from pam_control.rundata import (
     RunNotFoundError,
     connect_ro,
@@ -41,9 +42,15 @@ def register_runs(sub: Any) -> None:
     q.add_argument("--offset", type=bounded_int(0, 2**62), default=0, help="skip this many")
     q.set_defaults(func=_cmd_list)
 
-    q = inner.add_parser("export", help="one run as a trace CSV")
+    q = inner.add_parser("export", help="one run as trace CSV, Parquet, MATLAB .mat or MCAP")
     q.add_argument("run_id", metavar="ID", type=bounded_int(1, 2**62), help="run id (runs list)")
-    q.add_argument("--out", required=True, help="CSV path to write ('-' for stdout)")
+    q.add_argument("-o", "--out", required=True, help="file to write ('-' for stdout, CSV only)")
+    q.add_argument(
+        "--format",
+        choices=FORMATS,
+        default=None,
+        help="file format (default: from the file's suffix, else csv)",
+    )
     q.add_argument("--db", default=None, help=_DB_HELP)
     q.set_defaults(func=_cmd_export)
 
@@ -87,7 +94,28 @@ def _cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _format_of(args: argparse.Namespace) -> str:
+    if args.format is not None:
+        return str(args.format)
+    ext = Path(args.out).suffix.lower()
+    return next((f for f in FORMATS if suffix(f) == ext), "csv")
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
+    fmt = _format_of(args)
+    if fmt != "csv":
+        if args.out == "-":
+            raise ArgError(f"argument --out: '-' (stdout) is for csv only, not {fmt}")
+        try:
+            res = export_run(args.db, args.run_id, fmt, args.out)
+        except FileNotFoundError as exc:
+            raise ArgError(f"argument --db: {exc}") from None
+        except RunNotFoundError as exc:
+            raise ArgError(f"argument ID: {exc}") from None
+        except ExportUnavailableError as exc:
+            raise ArgError(f"argument --format: {exc}") from None
+        print(f"wrote run {args.run_id}: {res.ticks} ticks to {res.path} ({fmt})")
+        return 0
     try:
         chunks = iter_csv_chunks(args.db, args.run_id)
     except FileNotFoundError as exc:

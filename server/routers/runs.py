@@ -1,4 +1,4 @@
-"""``/api/runs``: list, show, export (CSV) and delete recorded runs.
+"""``/api/runs``: list, show, export (CSV, Parquet, MATLAB .mat, MCAP) and delete recorded runs.
 
 The reads go straight to the database through :mod:`pam_control.rundata`, read-only, so they
 never wait on the writer; a delete goes through the writer (:class:`~server.storage.RunStore`)
@@ -7,15 +7,19 @@ when this server records, and is refused for the run being recorded (409).
 
 from __future__ import annotations
 
+import os
 import sqlite3
+import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Response
 from fastapi import Path as PathParam
-from fastapi.responses import StreamingResponse
+from fastapi.responses import FileResponse, StreamingResponse
+from starlette.background import BackgroundTask
 
-from pam_control import rundata
+from pam_control import export, rundata
 from pam_control.loop import TRACE_COLUMNS
 from pam_control.runschema import SchemaError
 
@@ -151,6 +155,54 @@ def get_run_csv(ctx: RunsDep, run_id: RunId) -> StreamingResponse:
         chunks,
         media_type="text/csv; charset=utf-8",
         headers={"Content-Disposition": f'attachment; filename="run-{run_id}.csv"'},
+    )
+
+
+@router.get("/runs/{run_id}/export", response_class=FileResponse)
+def export_run(
+    ctx: RunsDep,
+    run_id: RunId,
+    format: Annotated[
+        str, Query(max_length=20, description="one of " + ", ".join(export.FORMATS))
+    ] = "csv",
+) -> Response:
+    """The run as a file: ``csv`` (streamed), ``parquet``, ``mat`` or ``mcap``, with the units
+    and the run's settings as metadata (``pam_control.export``). A sync route: FastAPI runs it
+    in its thread pool, so writing the file never blocks the event loop."""
+    fmt = format.strip().lower()
+    if fmt not in export.FORMATS:
+        raise FieldError(
+            "format",
+            f"format {format!r} is not an export format (one of {', '.join(export.FORMATS)})",
+            "query",
+        )
+    if fmt == "csv":
+        return get_run_csv(ctx, run_id)
+    fd, name = tempfile.mkstemp(prefix=f"pam-run-{run_id}-", suffix=export.suffix(fmt))
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        export.export_run(ctx.db_path, run_id, fmt, tmp)
+    except FileNotFoundError:
+        tmp.unlink(missing_ok=True)
+        raise HTTPException(404, f"no run database at {ctx.db_path}") from None
+    except rundata.RunNotFoundError:
+        tmp.unlink(missing_ok=True)
+        raise HTTPException(404, f"run {run_id} not found") from None
+    except SchemaError as exc:
+        tmp.unlink(missing_ok=True)
+        raise HTTPException(503, str(exc)) from None
+    except export.ExportUnavailableError as exc:
+        tmp.unlink(missing_ok=True)
+        raise HTTPException(501, str(exc)) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return FileResponse(
+        tmp,
+        media_type=export.media_type(fmt),
+        filename=f"run-{run_id}{export.suffix(fmt)}",
+        background=BackgroundTask(tmp.unlink, missing_ok=True),
     )
 
 
