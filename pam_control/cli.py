@@ -215,6 +215,8 @@ def _add_common_run_args(p: argparse.ArgumentParser, plants: Sequence[str]) -> N
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    if getattr(args, "from_run", None) is not None:
+        return _cmd_simulate_from_run(args)
     from .controllers import make_controller
     from .experiments import make_plant
     from .references import Reference, ReferenceError
@@ -491,6 +493,58 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_from_run_args(p: argparse.ArgumentParser) -> None:
+    """``simulate --from-run ID [--db PATH]``: replay a recorded run (:mod:`.replay`)."""
+    p.add_argument(
+        "--from-run",
+        metavar="ID",
+        type=bounded_int(1, 2**62),
+        default=None,
+        help="replay recorded run ID on --plant (its controller, reference, load and events); "
+        "the reference, controller and load options are then ignored",
+    )
+    p.add_argument(
+        "--db",
+        default=None,
+        help="run database for --from-run (default: $PAM_DB, else "
+        "$XDG_DATA_HOME/pam-control/runs.db)",
+    )
+
+
+def _cmd_simulate_from_run(args: argparse.Namespace) -> int:
+    """Replay ``--from-run``: a trace CSV (JSON for a ``.json`` path), RMSE vs the run."""
+    import json
+
+    from .replay import ReplayError, replay_run
+    from .rundata import RunNotFoundError
+
+    try:
+        res = replay_run(args.db, args.from_run, plant=args.plant, seed=args.seed)
+    except FileNotFoundError as exc:
+        raise ArgError(f"argument --db: {exc}") from None
+    except RunNotFoundError as exc:
+        raise ArgError(f"argument --from-run: {exc}") from None
+    except ReplayError as exc:
+        raise ArgError(f"argument --from-run: {exc}") from None
+    if str(args.out).lower().endswith(".json"):
+        with open(args.out, "w") as fh:
+            json.dump(res.to_dict(), fh)
+    else:
+        res.trace.to_csv(args.out)
+    c = res.comparison
+
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    print(
+        f"replayed run {args.from_run} ({c['ticks']} ticks, {len(res.applied)} events) on "
+        f"{args.plant} to {args.out}: theta RMSE vs the recorded run {f(c['theta_rmse_deg'])} deg "
+        f"(max {f(c['theta_max_abs_deg'])} deg), u {f(c['u_rmse_v'])} V; tracking RMSE "
+        f"{f(c['rmse_deg'])} deg (recorded {f(c['recorded_rmse_deg'])} deg)"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full parser, with plugin commands from the ``pam_control.commands`` entry points."""
     parser = _Parser(prog="pam-control", description=__doc__.splitlines()[0] if __doc__ else None)
@@ -506,6 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=bounded_float(0.0, 3600.0, lo_open=True), default=30.0)
     _add_controller_args(p)
     p.add_argument("--out", required=True, help="trace CSV path")
+    _add_from_run_args(p)
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("table3", help="the paper's Table III grid beside the paper's numbers")
