@@ -467,3 +467,79 @@ def test_align_overlay_against_a_plain_lookup(dash: Page) -> None:
         " return [m.decimationStep(1000, 120000), m.decimationStep(120001, 120000),"
         " m.plusMinus(-1.957445963, 0.000254), m.plusMinus(0.0100834, 0.0015266)]; }"
     ) == [1, 2, "-1.95745 ± 0.00025", "0.0101 ± 0.0015"]
+
+
+def chart_series(dash: Page, chart: int) -> dict[str, Any]:
+    """x (s), every series' label and values (NaN as None), as the chart holds them now."""
+    return dash.js(
+        "(i) => { const u = __pam.charts.charts[i], nan = (v) => (v === v ? v : null);"
+        " return {labels: u.series.map(s => s.label), x: Array.from(u.data[0]),"
+        " data: u.data.slice(1).map(d => Array.from(d, nan))}; }",
+        chart,
+    )
+
+
+def test_compare_two_runs_side_by_side_and_on_the_charts(
+    dash: Page, server: LiveServer, runs: dict[str, int]
+) -> None:
+    page = dash.page
+    a, b = runs["a"], runs["b"]
+    open_drawer(dash, b)
+    page.get_by_label(f"Compare run {a}", exact=True).check()
+    page.get_by_label(f"Compare run {b}", exact=True).check()
+    dash.wait("() => document.querySelectorAll('#compare-table thead th').length === 3")
+    assert dash.js("() => __pam.runs.compare") == [a, b]
+    # The table: one column per run, in the order chosen, the server's figures as shown.
+    table = dash.js(
+        "() => Array.from(document.querySelectorAll('#compare-table tr'),"
+        " tr => Array.from(tr.cells, c => c.textContent))"
+    )
+    assert table[0] == ["", f"#{a}", f"#{b}"]
+    rows = {r[0]: r[1:] for r in table[1:]}
+    for i, rid in enumerate((a, b)):
+        d = get(server.base_url + f"/api/runs/{rid}")
+        assert rows["RMSE (°)"][i] == f"{d['rmse_deg']:.3f}"
+        assert rows["max |e| (°)"][i] == f"{d['max_abs_e_deg']:.3f}"
+        assert rows["saturated (%)"][i] == f"{100 * d['saturated_fraction']:.1f}"
+        assert rows["mean |Δu| (V/tick)"][i] == f"{d['chattering_v']:.4f}"
+        assert rows["controller"][i].split()[0] == d["controller"]["type"]
+        shown = dict(g.split("=") for g in rows["gains"][i].split())
+        want = {
+            k: v
+            for k, v in d["controller"].items()
+            if isinstance(v, int | float) and not isinstance(v, bool) and k != "k"
+        }
+        assert {k: float(v) for k, v in shown.items()} == want
+        assert rows["plant"][i] == d["plant"] == "twin"
+    # On the charts: A's own columns, B's θ, e and u aligned at the runs' starts.
+    page.get_by_role("button", name="Compare on the charts", exact=True).click()
+    dash.wait("() => __pam.state.frozen && __pam.state.frozen.compare")
+    dash.wait("() => !__pam.state.viewDirty")
+    assert page.locator("#view-state").inner_text() == f"COMPARE {a}, {b}"
+    cols = "theta,e,u"
+    rec = {
+        rid: get(server.base_url + f"/api/runs/{rid}/samples?limit=100000&columns={cols}")
+        for rid in (a, b)
+    }
+    n = max(len(rec[a]["k"]), len(rec[b]["k"]))
+    k0 = rec[a]["k"][0]
+
+    def padded(rid: int, col: str) -> list[Any]:
+        v = rec[rid][col]
+        return v + [None] * (n - len(v))
+
+    # chart: (index, the run's own series index, the quantity, unit)
+    for chart, own, col, unit, name in ((0, 1, "theta", "deg", "θ"), (1, 0, "e", "deg", "e"),
+                                        (4, 0, "u", "V", "u")):  # fmt: skip
+        got = chart_series(dash, chart)
+        assert [round(x / TS) for x in got["x"]] == list(range(k0, k0 + n))
+        assert got["data"][own] == padded(a, col), col
+        assert got["labels"][-1] == f"{name} run {b} ({unit})"
+        assert got["data"][-1] == padded(b, col), col
+    dash.shot("dashboard-runs-compare.png")
+    page.get_by_role("button", name="Resume live", exact=True).click()
+    dash.wait("() => __pam.charts.charts[0].series.length === 3")
+    assert dash.js("() => __pam.charts.charts.map(u => u.series.length)") == [3, 2, 2, 3, 4]
+    page.get_by_role("button", name="Clear comparison", exact=True).click()
+    dash.wait("() => document.getElementById('run-compare').hidden")
+    assert dash.problems == []

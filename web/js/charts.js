@@ -25,6 +25,12 @@ export const EVENT_STYLE = {
 /** A past run drawn over the charts (runs.js): its θ on chart 1, its e on chart 2. */
 export const OVERLAY_STROKE = "#ae3ec9";
 
+/** The runs compared on the charts (runs/compare.js), one colour each, at most four. */
+export const COMPARE_STROKES = ["#e8590c", "#2b8a3e", "#1098ad", "#c2255c"];
+
+/** The column of compared run `i`'s quantity `col` (θ, e, u) in the columns drawn. */
+export const compareCol = (i, col) => `cmp${i}_${col}`;
+
 /**
  * What each chart shows: columns of the ring, with labels naming the quantity and unit. A series
  * with a `symbol` is a controller signal: what it means depends on the controller's kind, and
@@ -39,12 +45,14 @@ export const CHART_SPECS = [
       { col: "theta", label: "θ (deg)", stroke: "#1f5fbf", width: 1.25 },
     ],
     overlay: { col: "ov_theta", label: "θ" },
+    compare: { col: "theta", label: "θ", unit: "deg" },
   },
   {
     id: "chart-e",
     yLabel: "deg",
     series: [{ col: "e", label: "e (deg)", stroke: "#c0162b", width: 1 }],
     overlay: { col: "ov_e", label: "e" },
+    compare: { col: "e", label: "e", unit: "deg" },
   },
   {
     id: "chart-s",
@@ -65,6 +73,7 @@ export const CHART_SPECS = [
     yLabel: "V",
     limits: true,
     xLabel: "t (s)",
+    compare: { col: "u", label: "u", unit: "V" },
     series: [
       { col: "u", label: "u (V)", stroke: "#1b1f24", width: 1 },
       { col: "u1", label: "u1 (V)", stroke: "#0e8a8a", width: 1 },
@@ -382,6 +391,7 @@ export class ChartGroup {
    * @param {{label: string} | null} ov e.g. {label: "run 12"}
    */
   setOverlay(ov) {
+    this._ov = ov;
     for (const u of this.charts) {
       const slot = u._spec.overlay;
       if (!slot) continue;
@@ -404,6 +414,39 @@ export class ChartGroup {
         u.setData([...u.data, this._blank(u.data[0].length)]);
       }
     }
+    this.resize();
+  }
+
+  /**
+   * Draw compared runs on the charts with a compare slot (θ, e, u), or none ([]): one series per
+   * run and chart, read from the columns `compareCol(i, col)`. They come before a single-run
+   * overlay, which stays the last series (it is taken off and put back around the change).
+   * @param {{label: string}[]} runs e.g. [{label: "run 12"}, {label: "run 14"}]
+   */
+  setCompare(runs) {
+    const ov = this._ov || null;
+    if (ov) this.setOverlay(null);
+    for (const u of this.charts) {
+      const slot = u._spec.compare;
+      if (!slot) continue;
+      const base = 1 + u._spec.series.length;
+      while (u.series.length > base) u.delSeries(u.series.length - 1);
+      u._cmpCols = [];
+      runs.forEach((r, i) => {
+        u.addSeries({
+          label: `${slot.label} ${r.label} (${slot.unit})`,
+          stroke: COMPARE_STROKES[i % COMPARE_STROKES.length],
+          width: 1.25,
+          value: fmtVal,
+          points: { show: false },
+          paths: envelopePaths,
+        });
+        u._cmpCols.push(compareCol(i, slot.col));
+      });
+      const n = u.data[0].length;
+      u.setData([...u.data.slice(0, base), ...u._cmpCols.map(() => this._blank(n))]);
+    }
+    if (ov) this.setOverlay(ov);
     this.resize();
   }
 
@@ -435,6 +478,7 @@ export class ChartGroup {
       const data = [cols.t];
       // A column the ring does not hold (before the server's hello lists them) is unknown.
       for (const s of u._spec.series) data.push(cols[s.col] || this._blank(cols.t.length));
+      for (const c of u._cmpCols || []) data.push(cols[c] || this._blank(cols.t.length));
       if (u._ovIdx) data.push(cols[u._spec.overlay.col] || this._blank(cols.t.length));
       u.batch(() => {
         u.setData(data);

@@ -11,10 +11,11 @@
 // drawing, one min/max bar per pixel column. Importing this module does nothing by itself.
 //
 // The parts: runs/list.js (the list), runs/detail.js (a run's details, overlay and view on the
-// charts), runs/identify.js (identification), runs/model.js (the design model), runs/format.js
-// (what they share). This entry holds the drawer's state and wires them.
+// charts), runs/compare.js (up to four runs side by side and on the charts), runs/identify.js
+// (identification), runs/model.js (the design model), runs/format.js (what they share). This entry holds the drawer's state and wires them.
 
 import { AuthError, request } from "./api.js";
+import { initCompare } from "./runs/compare.js";
 import { initDetail } from "./runs/detail.js";
 import { $, IDENTIFY_BOUNDS, PAGE_ROWS, decimationStep, joinPages } from "./runs/format.js";
 import { initIdentify } from "./runs/identify.js";
@@ -94,6 +95,7 @@ export function initRuns(ctx) {
   // Each part gets this object and finds the others' functions on it (bound when called).
   const drawer = { ctx, state, charts, rs, live, call, setMsg, loadSamples };
   Object.assign(drawer, initList(drawer), initDetail(drawer), initIdentify(drawer), initModel(drawer));
+  Object.assign(drawer, initCompare(drawer));
 
   // ------------------------------------------------------------------ drawer
   function setOpen(open) {
@@ -146,6 +148,7 @@ export function initRuns(ctx) {
 
   /** The view changed (pause / resume): the drawer's words follow. */
   function viewChanged() {
+    drawer.compareViewChanged();
     if (rs.open) {
       drawer.renderView();
       drawer.renderList();
@@ -169,6 +172,9 @@ export function initRuns(ctx) {
     },
     get open() {
       return rs.open;
+    },
+    get compare() {
+      return rs.compare.slice();
     },
   };
 }

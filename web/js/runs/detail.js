@@ -206,6 +206,7 @@ export function initDetail(drawer) {
     // Frozen like a pause, with the whole run in view and its own events as markers.
     const zoom = [t0, t1 > t0 ? t1 : t0 + 1];
     state.frozen = { cols, end: t1, zoom, events, run: { id, k_first: k0, step } };
+    drawer.compareViewChanged(); // a compare view's extra series leave the charts
     state.viewDirty = true;
     const v = $("view-state");
     v.textContent = `RUN ${id}`;

@@ -72,6 +72,7 @@ export function initList(drawer) {
       const actions = el(
         "div",
         { class: "run-actions" },
+        drawer.compareBox ? drawer.compareBox(run) : null, // runs/compare.js
         button("Details", `Show details of run ${id}`, () => drawer.showDetail(id), rs.detailId === id),
         button("View", `View run ${id} on the charts`, () => drawer.viewRun(id), isShown),
         button("Overlay", `Overlay run ${id} on the charts`, () => drawer.toggleOverlay(id), !!isOv),
