@@ -78,6 +78,13 @@ def test_a_scripted_run(live_server_factory: Any) -> None:
         with pytest.raises(ClientError, match="run 999999 not found") as exc:
             c.run(999_999)
         assert exc.value.status == 404
+        # POST /api/experiments is another change's route: without it the call is refused in words.
+        paths = c.request("GET", "/openapi.json")["paths"]
+        if "/api/experiments" not in paths:
+            body = {"controller": {"preset": "hardware"}, "duration_s": 1.0, "events": []}
+            with pytest.raises(ClientError) as exc:
+                c.experiment({**body, "reference": {"kind": "pure_sine"}})
+            assert exc.value.status in (404, 405) and exc.value.message
         with pytest.raises(ValueError, match="either preset or a controller body"):
             c.set_controller({"type": "smc"}, preset="hardware")
 
