@@ -295,9 +295,9 @@ def test_reset_lists_what_it_keeps_and_clears_and_does_exactly_that(ac: AppClien
     assert {k: got[k] for k in ("estop", "ramp_s", "start_ramp_s")} == {
         k: safety[k] for k in ("estop", "ramp_s", "start_ramp_s")
     }
-    assert {k: v for k, v in ok(c.get("/api/reference")).items() if k != "k"} == {
-        k: v for k, v in ref.items() if k != "k"
-    }
+    # (k and changed say when and whether a PUT applied; a GET has neither to say)
+    same = {k: v for k, v in ok(c.get("/api/reference")).items() if k not in ("k", "changed")}
+    assert same == {k: v for k, v in ref.items() if k not in ("k", "changed")}
     assert after["k"] > before["k"]  # the tick counter goes on
     # Cleared: alarms, the run, the simulated plant's load (to its start-up load), u = 0.
     assert after["alarms"] == [] and after["state"] == "stopped" and after["run_id"] is None
