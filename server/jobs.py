@@ -23,7 +23,7 @@ from .events import AnyEvent
 from .jsonenc import clean
 from .loop_service import OpenLoopHandle
 from .loop_wire import LoopCall
-from .runs_context import IdentifyJob, RunsContext, require_service
+from .runs_context import IdentifyJob, RunsContext, require_service, wait_db_run_id
 
 __all__ = ["SampleCollector", "db_run_id", "finish_identify"]
 
@@ -153,15 +153,9 @@ async def db_run_id(ctx: RunsContext, svc_run: int | None) -> int | None:
     rec, store = ctx.recorder, ctx.store
     if rec is None or store is None or svc_run is None:
         return None
-    # The recorder sees the run's start event when the hub next pumps (within a frame).
-    for _ in range(500):
-        if svc_run in rec.db_ids:
-            break
-        await asyncio.sleep(0.01)
-    fut = rec.db_ids.get(svc_run)
-    if fut is None:
+    rid = await wait_db_run_id(rec, svc_run)
+    if rid is None:
         return None
-    rid = await asyncio.wrap_future(fut)
     for _ in range(500):  # ... and its end event after the last sample
         if store.current_run_id != rid:
             break

@@ -197,6 +197,20 @@ def _runs(request: Request) -> RunsContext:
 RunsDep = Annotated[RunsContext, Depends(_runs)]
 
 
+async def wait_db_run_id(recorder: Any, svc_run: int, timeout_s: float = 5.0) -> int | None:
+    """The database id of the service's run ``svc_run`` once the recorder has opened it.
+
+    The recorder sees a run's start event when the hub next pumps (within a frame), so this
+    polls its ``db_ids`` every 10 ms for up to ``timeout_s``; None if the run was not opened.
+    """
+    for _ in range(max(1, round(timeout_s / 0.01))):
+        if svc_run in recorder.db_ids:
+            break
+        await asyncio.sleep(0.01)
+    fut = recorder.db_ids.get(svc_run)
+    return None if fut is None else int(await asyncio.wrap_future(fut))
+
+
 def require_service(ctx: RunsContext) -> RunsService:
     """``ctx.service``, or 503 when this server has no control loop."""
     if ctx.service is None:

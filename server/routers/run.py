@@ -9,6 +9,7 @@ from fastapi import APIRouter, Body, HTTPException, Request
 
 from ..deps import ServiceDep
 from ..loop_service import Applied, LoopService
+from ..runs_context import wait_db_run_id
 from ..schemas import CommandOut, ResetOut, StartIn, StartOut
 
 __all__ = ["RESET_CLEARS", "RESET_KEEPS", "router"]
@@ -56,14 +57,9 @@ async def _label_run(request: Request, svc_run: int, label: str | None) -> int |
     hub = getattr(request.app.state, "hub", None)
     if hub is not None:
         hub.pump()
-    for _ in range(500):
-        if svc_run in rec.db_ids:
-            break
-        await asyncio.sleep(0.01)
-    fut = rec.db_ids.get(svc_run)
-    if fut is None:
+    db_id = await wait_db_run_id(rec, svc_run)
+    if db_id is None:
         raise HTTPException(503, "the run was started, but the recorder did not open it in 5 s")
-    db_id = int(await asyncio.wrap_future(fut))
     if label is not None:
         try:
             await asyncio.wait_for(asyncio.wrap_future(store.set_meta(db_id, {"label": label})), 30)
