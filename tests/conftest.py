@@ -48,6 +48,28 @@ ROOT = Path(__file__).resolve().parent.parent
 SERVE_MAIN = "import sys; from pam_control.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
+def pid_alive(pid: int) -> bool:
+    """True while process ``pid`` runs (a zombie has ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(") ", 1)[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float = 20.0) -> bool:
+    """Poll ``cond`` every 20 ms until it holds or ``timeout_s`` passes; its last value.
+
+    A bound on waiting for a state, not a timed assertion.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -21,7 +21,7 @@ from typing import Any
 
 import httpx
 import pytest
-from conftest import LiveServer
+from conftest import LiveServer, wait_until
 
 from server import estop_port
 from server.estop_port import EstopListener
@@ -193,15 +193,6 @@ def test_a_port_that_is_taken_falls_back_to_a_free_one() -> None:
 # -- against a real server, the loop in its own process ---------------------------------------
 
 
-def _wait(cond: Callable[[], bool], timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)  # polling for a state, not a timed assertion
-    return cond()
-
-
 @pytest.fixture
 def proc_server(live_server_factory: Callable[..., LiveServer]) -> LiveServer:
     return live_server_factory("--plant", "arx", env={"PAM_LOOP_PROCESS": "1"})
@@ -216,7 +207,7 @@ def test_an_estop_through_the_port_is_applied_within_two_ticks_of_reaching_the_l
         port = info["estop_port"]["port"]
         assert info["mode"] == "process" and port not in (0, srv.port)
         k0 = c.post("/api/start").json()["k"]
-        assert _wait(lambda: c.get("/api/status").json()["k"] > k0 + 40)
+        assert wait_until(lambda: c.get("/api/status").json()["k"] > k0 + 40)
         r = httpx.post(
             f"http://127.0.0.1:{port}/api/estop",
             headers={"Origin": srv.base_url},
@@ -225,7 +216,7 @@ def test_an_estop_through_the_port_is_applied_within_two_ticks_of_reaching_the_l
         assert r.status_code == 200, r.text
         assert r.headers["access-control-allow-origin"] == srv.base_url
         # the reply came from the shared counter; the status snapshot follows within 0.2 s
-        assert _wait(lambda: c.get("/api/status").json()["state"] == "safe")
+        assert wait_until(lambda: c.get("/api/status").json()["state"] == "safe")
         st = c.get("/api/status").json()
         es = st["loop"]["process"]["estop"]
         assert st["alarms"][0]["source"] == "estop"
@@ -248,7 +239,7 @@ def test_a_stopped_web_process_leaves_the_loop_safe_and_the_run_recorded(
     assert srv.proc is not None
     with srv.client() as c:
         k0 = c.post("/api/start").json()["k"]
-        assert _wait(lambda: c.get("/api/status").json()["k"] > k0 + 40)
+        assert wait_until(lambda: c.get("/api/status").json()["k"] > k0 + 40)
         os.kill(srv.proc.pid, signal.SIGSTOP)
         try:
             # the loop's own heartbeat check (1 s by default) fires while this process is
@@ -261,7 +252,7 @@ def test_a_stopped_web_process_leaves_the_loop_safe_and_the_run_recorded(
         alarm = st["alarms"][-1]
         assert alarm["source"] == "supervisor" and "unresponsive" in alarm["reason"]
         assert st["safe_state"] is True and st["loop"]["alive"] is True
-        assert _wait(lambda: c.get("/api/runs").json()["runs"][0]["ended"] is not None)
+        assert wait_until(lambda: c.get("/api/runs").json()["runs"][0]["ended"] is not None)
         run = c.get("/api/runs").json()["runs"][0]
     assert run["ended"] == "trip"
     with sqlite3.connect(db) as con:

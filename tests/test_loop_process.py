@@ -30,6 +30,7 @@ import httpx
 import numpy as np
 import pytest
 import test_server_api as api_tests
+from conftest import pid_alive, wait_until
 from websockets.sync.client import connect
 
 from pam_control.controllers import ControllerConfig
@@ -396,23 +397,6 @@ def test_estop_is_applied_within_two_ticks_of_reaching_the_loop(remote_client: A
 # -- a real server: the loop process with its deadline thread --------------------------------
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(") ", 1)[1][0] != "Z"  # a zombie has ended
-    except (FileNotFoundError, IndexError):
-        return False
-
-
-def _wait(cond: Callable[[], bool], timeout_s: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)  # polling for a state, not a timed assertion
-    return cond()
-
-
 @pytest.fixture
 def proc_server(live_server_factory: Callable[..., LiveServer]) -> Iterator[LiveServer]:
     srv = live_server_factory("--plant", "arx", env={"PAM_LOOP_PROCESS": "1"})
@@ -424,7 +408,7 @@ def proc_server(live_server_factory: Callable[..., LiveServer]) -> Iterator[Live
     finally:
         srv.stop()
         for pid in pids:  # a loop process this test started, if it outlived its server
-            if _pid_alive(pid):
+            if pid_alive(pid):
                 os.kill(pid, signal.SIGKILL)
 
 
@@ -463,9 +447,9 @@ def test_kill_9_of_the_loop_is_503_with_the_reason_then_a_restart_recovers_safe(
     with srv.client() as c, connect(srv.ws_url, open_timeout=10) as ws:
         assert json.loads(ws.recv(timeout=10))["type"] == "hello"
         k0 = c.post("/api/start").json()["k"]
-        assert _wait(lambda: c.get("/api/status").json()["k"] > k0 + 100)
+        assert wait_until(lambda: c.get("/api/status").json()["k"] > k0 + 100)
         os.kill(pids[0], signal.SIGKILL)
-        assert _wait(lambda: c.get("/api/status").status_code == 503)
+        assert wait_until(lambda: c.get("/api/status").status_code == 503)
         r = c.get("/api/status")
         body = r.json()
         assert body["loop"]["alive"] is False and "SIGKILL" in body["loop"]["reason"]
@@ -516,13 +500,13 @@ def test_kill_9_of_the_loop_is_503_with_the_reason_then_a_restart_recovers_safe(
             if m["type"] == "samples":
                 got.extend(m["k"])
         assert got[0] >= last_k + 1 and got == list(range(got[0], got[0] + len(got)))
-    assert not _wait(lambda: not _pid_alive(pids[1]), 0.5)  # the new loop process runs on
+    assert not wait_until(lambda: not pid_alive(pids[1]), 0.5)  # the new loop process runs on
 
 
 def test_trace_columns_cross_unchanged(proc_server: LiveServer) -> None:
     with proc_server.client() as c:
         c.post("/api/start")
-        assert _wait(lambda: c.get("/api/samples", params={"last": 50}).json()["n"] == 50)
+        assert wait_until(lambda: c.get("/api/samples", params={"last": 50}).json()["n"] == 50)
         d = c.get("/api/samples", params={"last": 50}).json()
     assert set(TRACE_COLUMNS) <= set(d) and d["k"] == list(range(d["k"][0], d["k"][0] + 50))
 
@@ -564,5 +548,5 @@ def test_sigterm_stops_the_loop_process_in_order_and_leaves_nothing(
     log = srv.log()
     for bad in ("Traceback", "did not stop", "leaked", "Exception ignored"):
         assert bad not in log, log
-    assert _wait(lambda: not _pid_alive(loop_pid), 10.0)
+    assert wait_until(lambda: not pid_alive(loop_pid), 10.0)
     assert not list(Path("/dev/shm").glob(f"pam-loop-{web_pid}-*"))

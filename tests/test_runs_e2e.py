@@ -27,6 +27,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from conftest import pid_alive
 from websockets.sync.client import connect
 
 from pam_control import rundata
@@ -274,14 +275,6 @@ def test_kill_9_mid_run_loses_at_most_100_ms(tmp_path: Path) -> None:
         srv.stop()
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(") ", 1)[1][0] != "Z"  # a zombie has ended
-    except (FileNotFoundError, IndexError):
-        return False
-
-
 def test_kill_9_of_the_web_process_the_loop_ends_the_run_safe_and_records_it(
     tmp_path: Path,
 ) -> None:
@@ -300,9 +293,9 @@ def test_kill_9_of_the_web_process_the_loop_ends_the_run_safe_and_records_it(
         ws.thread.join(10)  # the stream ends with the web process
         streamed_last = ws.last_k
         deadline = time.monotonic() + 20.0
-        while _pid_alive(loop_pid) and time.monotonic() < deadline:
+        while pid_alive(loop_pid) and time.monotonic() < deadline:
             time.sleep(0.02)  # the loop process ends the run, commits it, and exits
-        assert not _pid_alive(loop_pid), "the loop process outlived its web process"
+        assert not pid_alive(loop_pid), "the loop process outlived its web process"
         loop_pid = None
         assert not list(Path("/dev/shm").glob(f"pam-loop-{web_pid}-*"))  # it unlinked the block
         con = sqlite3.connect(f"file:{srv.db}?mode=ro", uri=True)
@@ -354,7 +347,7 @@ def test_kill_9_of_the_web_process_the_loop_ends_the_run_safe_and_records_it(
         if ws is not None:
             ws.close()
         srv.stop()
-        if loop_pid is not None and _pid_alive(loop_pid):
+        if loop_pid is not None and pid_alive(loop_pid):
             os.kill(loop_pid, signal.SIGKILL)  # the loop process this test started
 
 
