@@ -898,7 +898,10 @@ def start_rig_emulator() -> tuple[subprocess.Popen[str], int]:
     raise RuntimeError(f"rig emulator exited ({proc.returncode}) before printing its address")
 
 
-def test_real_rig_is_unmistakable(browser: Any) -> None:
+@contextlib.contextmanager
+def real_rig_server(browser: Any) -> Iterator[tuple[Any, LiveServer, int]]:
+    """A server on the UDP plant against the rig emulator, a fresh browser context, and the
+    rig's port; all three stopped afterwards."""
     rig, rig_port = start_rig_emulator()
     srv = None
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
@@ -906,6 +909,17 @@ def test_real_rig_is_unmistakable(browser: Any) -> None:
         args = ["--plant", "udp", "--rig", f"127.0.0.1:{rig_port}", "--no-record"]
         srv = LiveServer(args=args).start()
         assert status(srv)["simulated"] is False
+        yield ctx, srv, rig_port
+    finally:
+        ctx.close()
+        if srv is not None:
+            srv.stop()
+        rig.terminate()
+        rig.wait(10)
+
+
+def test_real_rig_is_unmistakable(browser: Any) -> None:
+    with real_rig_server(browser) as (ctx, srv, rig_port):
         dash = Page(ctx.new_page(), srv.base_url)
         dash.open()
         badge = dash.page.locator("#plant-badge")
@@ -917,22 +931,10 @@ def test_real_rig_is_unmistakable(browser: Any) -> None:
         assert shown == [True, True, False]
         dash.shot("dashboard-real-rig.png")
         assert dash.problems == []
-    finally:
-        ctx.close()
-        if srv is not None:
-            srv.stop()
-        rig.terminate()
-        rig.wait(10)
 
 
 def test_real_rig_asks_before_paper_mode(browser: Any) -> None:
-    rig, rig_port = start_rig_emulator()
-    srv = None
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    try:
-        args = ["--plant", "udp", "--rig", f"127.0.0.1:{rig_port}", "--no-record"]
-        srv = LiveServer(args=args).start()
-        assert status(srv)["simulated"] is False
+    with real_rig_server(browser) as (ctx, srv, _rig_port):
         # The server itself refuses the paper's law on a real rig without the confirmation.
         code, body = call("PUT", srv.base_url + "/api/controller", {"preset": "paper"})
         assert code == 409, body
@@ -974,12 +976,6 @@ def test_real_rig_asks_before_paper_mode(browser: Any) -> None:
         dash.wait("() => document.getElementById('paper-warning').hidden")
         assert len(sent) == 2 and "confirm" not in sent[1].url
         assert dash.problems == []
-    finally:
-        ctx.close()
-        if srv is not None:
-            srv.stop()
-        rig.terminate()
-        rig.wait(10)
 
 
 def test_apply_reference_and_the_servers_peak_check(dash: Page, server: LiveServer) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 from conftest import CHROMIUM, LiveServer
-from test_browser import Page, browser, call, start_rig_emulator  # noqa: F401 - the fixture
+from test_browser import Page, browser, call, real_rig_server  # noqa: F401 - the fixture
 
 __all__: list[str] = []
 
@@ -95,12 +95,7 @@ def test_toolbar_rmse_is_blank_while_stopped_and_covers_the_run_only(
 
 
 def test_add_load_on_a_real_rig_says_it_is_a_label_only(browser: Any) -> None:  # noqa: F811
-    rig, rig_port = start_rig_emulator()
-    srv = None
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    try:
-        args = ["--plant", "udp", "--rig", f"127.0.0.1:{rig_port}", "--no-record"]
-        srv = LiveServer(args=args).start()
+    with real_rig_server(browser) as (ctx, srv, _rig_port):
         dash = Page(ctx.new_page(), srv.base_url)
         dash.open()
         note = dash.page.locator("#load-note")
@@ -113,12 +108,6 @@ def test_add_load_on_a_real_rig_says_it_is_a_label_only(browser: Any) -> None:  
         st, body = call("POST", srv.base_url + "/api/load", {"mass_kg": 2.0})
         assert st == 200 and body["changed"] is False and body["simulated"] is False
         assert dash.problems == []
-    finally:
-        ctx.close()
-        if srv is not None:
-            srv.stop()
-        rig.terminate()
-        rig.wait(10)
 
 
 def test_a_simulated_plant_shows_no_label_note(stopped: tuple[Page, LiveServer]) -> None:

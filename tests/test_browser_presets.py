@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import Page, browser, call, get, start_rig_emulator, status
+from test_browser import Page, browser, call, get, real_rig_server, status
 
 __all__ = ["browser"]  # the fixture, imported for pytest
 
@@ -115,13 +115,7 @@ def test_save_apply_delete_a_user_preset_and_label_a_run(
 
 
 def test_paper_mode_set_by_a_script_is_flagged_and_start_asks_on_a_real_rig(browser: Any) -> None:
-    rig, rig_port = start_rig_emulator()
-    srv = None
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    try:
-        args = ["--plant", "udp", "--rig", f"127.0.0.1:{rig_port}", "--no-record"]
-        srv = LiveServer(args=args).start()
-        assert status(srv)["simulated"] is False
+    with real_rig_server(browser) as (ctx, srv, _rig_port):
         dash = Page(ctx.new_page(), srv.base_url)
         dash.open()
         page = dash.page
@@ -158,9 +152,3 @@ def test_paper_mode_set_by_a_script_is_flagged_and_start_asks_on_a_real_rig(brow
         assert code == 200
         dash.wait("() => document.getElementById('paper-flag').hidden")
         assert dash.problems == []
-    finally:
-        ctx.close()
-        if srv is not None:
-            srv.stop()
-        rig.terminate()
-        rig.wait(10)
