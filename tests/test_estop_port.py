@@ -10,12 +10,12 @@ web process that stops answering (SIGSTOP) leaves the loop in the safe state wit
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import socket
 import sqlite3
-import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -231,6 +231,16 @@ def test_an_estop_through_the_port_is_applied_within_two_ticks_of_reaching_the_l
         assert c.get("/api/loop").json()["estop_port"]["applied"] == 1
 
 
+def _run_ended(db: Any) -> str | None:
+    """How the last run in ``db`` ended (None while recording or before the file exists)."""
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
+            row = con.execute("SELECT ended FROM runs ORDER BY id DESC LIMIT 1").fetchone()
+    except sqlite3.Error:
+        return None
+    return None if row is None else row[0]
+
+
 def test_a_stopped_web_process_leaves_the_loop_safe_and_the_run_recorded(
     live_server_factory: Callable[..., LiveServer], tmp_path: Any
 ) -> None:
@@ -243,10 +253,13 @@ def test_a_stopped_web_process_leaves_the_loop_safe_and_the_run_recorded(
         os.kill(srv.proc.pid, signal.SIGSTOP)
         try:
             # the loop's own heartbeat check (1 s by default) fires while this process is
-            # stopped; this wait is the stop's length, not an assertion on time
-            time.sleep(1.6)
+            # stopped: the loop process's recorder writes the run's end into the database,
+            # which this test reads without the web process (a bound on waiting, not a timing)
+            assert wait_until(lambda: _run_ended(db) == "trip", timeout_s=60.0)
         finally:
             os.kill(srv.proc.pid, signal.SIGCONT)
+        # the web side's status snapshot catches up with the loop once it runs again
+        assert wait_until(lambda: c.get("/api/status").json()["state"] == "safe")
         st = c.get("/api/status").json()
         assert st["state"] == "safe" and st["run_id"] is None
         alarm = st["alarms"][-1]
