@@ -27,7 +27,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from conftest import pid_alive
+from conftest import pid_alive, wait_until
 from websockets.sync.client import connect
 
 from pam_control import rundata
@@ -265,7 +265,12 @@ def test_kill_9_mid_run_loses_at_most_100_ms(tmp_path: Path) -> None:
         k2 = srv.call("POST", "/api/start")["k"]
         time.sleep(0.3)
         k3 = srv.call("POST", "/api/stop")["k"]
-        time.sleep(0.3)  # one commit interval and a frame
+
+        def _recorded() -> bool:  # the recorder commits the run's end (at most a second)
+            top = srv.call("GET", "/api/runs")["runs"][0]
+            return bool(top["id"] == run["id"] + 1 and top["ended"] is not None)
+
+        assert wait_until(_recorded)
         new = srv.call("GET", "/api/runs")["runs"][0]
         assert new["id"] == run["id"] + 1 and new["ended"] == "stopped"
         assert new["ticks"] == k3 - k2
@@ -399,7 +404,7 @@ def test_identification_through_the_server_matches_the_cli(server: Server, tmp_p
         rep = server.call("PUT", "/api/model", {**body, "source": m["source"]})
         k1 = server.call("POST", "/api/stop")["k"]
         ws.wait_k(k1)
-        time.sleep(0.2)  # the last commit
+        assert wait_until(lambda: server.call("GET", "/api/runs")["runs"][0]["ended"] is not None)
         got = [e for e in ws.events if e["kind"] == "model"]
         fit_m = res["result"]["models"][0]
         print(
