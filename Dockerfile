@@ -50,7 +50,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PAM_PORT=8000 PAM_DB=/data/runs.sqlite
 COPY --from=build /wheels /wheels
-RUN pip install /wheels/*.whl && rm -rf /wheels \
+# With the `export` extra (pyarrow, mcap): the run exports in Parquet and MCAP work here too
+# (without it they answer 501). The glob names the one wheel; the extra follows its path.
+RUN pip install "$(echo /wheels/pam_control-*.whl)[export]" && rm -rf /wheels \
  && groupadd --system --gid 10001 pam \
  && useradd --system --uid 10001 --gid pam --home-dir /home/pam --create-home pam \
  && mkdir -p /data && chown pam:pam /data

@@ -8,8 +8,10 @@ stage in its own temporary root (the container's absolute paths mapped under it)
 2. ``build``: its COPYs (``--from=web`` from stage 1), then its RUN (``pip wheel``) with a pip of
    a fresh venv, and ``npm``/``node`` replaced by stubs that record any call: the wheel must
    build without Node;
-3. the runtime: the wheel installed into a fresh venv (uv, from the registry; ``useradd`` and
-   ``chown`` are not run on this machine), the entrypoint script copied where the image has it,
+3. the runtime: the wheel installed with its ``export`` extra into a fresh venv (uv, from the
+   registry; ``useradd`` and ``chown`` are not run on this machine), a short run written by it
+   in every export format (Parquet and MCAP need the extra), the entrypoint script copied where
+   the image has it,
    then the ENTRYPOINT without PAM_TOKEN (refused, exit 2) and with it (serves; bound to
    127.0.0.1 through the script's PAM_HOST), and the HEALTHCHECK command against it.
 
@@ -201,6 +203,32 @@ def _get(url: str, timeout: float = 2.0) -> tuple[int, bytes]:
         return resp.status, resp.read()
 
 
+def pyproject_extras() -> dict[str, list[str]]:
+    """The optional dependency groups of pyproject.toml."""
+    import tomllib
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    extras: dict[str, list[str]] = data["project"]["optional-dependencies"]
+    return extras
+
+
+#: Run by the runtime venv's Python: a short simulated run exported in every format.
+_EXPORT_CHECK = """
+import sys
+from pathlib import Path
+from pam_control import export
+from pam_control.controllers import PRESETS, make_controller
+from pam_control.plants.registry import make_plant
+from pam_control.references import Reference
+from pam_control.simulate import simulate
+tr = simulate(make_plant("arx"), make_controller(PRESETS["hardware"].config),
+              Reference("pure-sine", 10.0, 0.5), 0.5, [])
+tr.params = {"plant": "arx"}
+for fmt in export.FORMATS:
+    export.export_trace(tr, fmt, Path(sys.argv[1]) / f"run.{fmt}")
+"""
+
+
 @pytest.mark.skipif(
     shutil.which("npm") is None,
     reason="npm is not on PATH: the Dockerfile's web stage runs `npm ci`",
@@ -269,20 +297,25 @@ def test_dry_build_runs_every_stage_outside_a_container(tmp_path: Path) -> None:
 
     # 3. runtime: the wheel in a fresh venv, the entrypoint where the image has it
     (run,) = runtime.all("RUN")
-    assert run.startswith("pip install /wheels/*.whl && rm -rf /wheels")
+    # the one wheel with the `export` extra (pyarrow, mcap), so Parquet and MCAP exports work
+    m = re.match(
+        r'pip install "\$\(echo /wheels/pam_control-\*\.whl\)\[(\w+)\]" && rm -rf /wheels', run
+    )
+    assert m is not None, f"the runtime's install line changed: {run}"
+    extra = m.group(1)
+    assert extra == "export"
+    assert extra in pyproject_extras()
     rt = tmp_path / "runtime"
     _run([uv, "venv", "--quiet", "--python", sys.executable, str(rt / "venv")])
-    _run(
-        [
-            uv,
-            "pip",
-            "install",
-            "--quiet",
-            "--python",
-            str(rt / "venv" / "bin" / "python"),
-            str(wheel),
-        ]
-    )
+    rt_python = str(rt / "venv" / "bin" / "python")
+    _run([uv, "pip", "install", "--quiet", "--python", rt_python, f"{wheel}[{extra}]"])
+    # the image's Python writes a run in every export format, Parquet and MCAP included
+    out_dir = tmp_path / "exports"
+    out_dir.mkdir()
+    _run([rt_python, "-c", _EXPORT_CHECK, str(out_dir)], cwd=tmp_path)
+    magic = {"parquet": b"PAR1", "mcap": b"\x89MCAP", "mat": b"MATLAB", "csv": b"k,t,"}
+    for fmt, head in magic.items():
+        assert (out_dir / f"run.{fmt}").read_bytes().startswith(head), fmt
     site = next((rt / "venv" / "lib").glob("python*/site-packages"))
     assert (site / "server" / "web" / "index.html").is_file()  # the page is in the wheel
     assert (site / "server" / "web" / "vendor" / "uPlot.esm.js").is_file()
