@@ -182,6 +182,7 @@ def replay_run(
     plant: str = "twin",
     seed: int | None = 0,
     settle_s: float = 2.0,
+    noise_std_deg: float | None = None,
 ) -> ReplayResult:
     """Replay recorded run ``run_id`` on the simulated ``plant`` (see the module docstring).
 
@@ -197,6 +198,8 @@ def replay_run(
         The plant's noise seed.
     settle_s : float
         Hold at u = 0 before the run's first tick (s), in [0, 60].
+    noise_std_deg : float or None
+        The plant's potentiometer noise (deg, 1 sigma), in [0, 10]; None: the plant's own.
 
     Returns
     -------
@@ -218,6 +221,10 @@ def replay_run(
         raise ReplayError(f"plant must be one of {', '.join(PLANTS)} (got {plant!r})")
     if not (math.isfinite(settle_s) and 0.0 <= settle_s <= 60.0):
         raise ReplayError(f"settle_s must be in [0, 60] s (got {settle_s!r})")
+    if noise_std_deg is not None and not (
+        math.isfinite(noise_std_deg) and 0.0 <= noise_std_deg <= 10.0
+    ):
+        raise ReplayError(f"noise_std_deg must be in [0, 10] deg (got {noise_std_deg!r})")
     rec = load_run_trace(None if db_path is None else str(db_path), run_id)
     p = rec.params
     if len(rec) == 0:
@@ -236,7 +243,7 @@ def replay_run(
         ) from None
     Ts = rec.Ts
     load0 = settings.get("load_kg") or 0.0
-    sim = make_plant(plant, load_kg=float(load0), seed=seed)
+    sim = make_plant(plant, load_kg=float(load0), seed=seed, noise_std_deg=noise_std_deg)
     policy = SafePolicy(Ts=Ts)
     k = rec.k
     k_first = int(k[0])
@@ -293,6 +300,7 @@ def replay_run(
         "recorded_plant": p.get("plant"),
         "seed": seed,
         "settle_s": settle_s,
+        "noise_std_deg": noise_std_deg,
         "controller": settings.get("controller"),
         "model": settings.get("model"),
         "reference": settings.get("reference"),
