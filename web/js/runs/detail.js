@@ -15,10 +15,12 @@ import {
   referenceText,
   when,
 } from "./format.js";
+import { initReplay } from "./replay.js";
 
 /** Details, overlay and view of a run; `drawer` is the runs drawer (runs.js). */
 export function initDetail(drawer) {
   const { rs, state, charts, live, ctx } = drawer;
+  const replay = initReplay(drawer);
 
   async function showDetail(id) {
     const box = $("run-detail");
@@ -55,6 +57,7 @@ export function initDetail(drawer) {
       lines.push(`incomplete: ${run.incomplete_reason || "?"} (${run.samples_dropped || 0} samples lost)`);
     }
     for (const t of lines) if (t) body.append(el("p", { class: "detail-line", text: t }));
+    if (run.kind !== "identify" && run.ticks) body.append(replay.replayBox(run));
     const segs = Array.isArray(run.segments) ? run.segments : [];
     if (segs.length && run.kind !== "identify") {
       const table = el("table", { class: "seg-table" });
