@@ -111,6 +111,63 @@ def _presets() -> tuple[str, ...]:
     return tuple(PRESETS)
 
 
+_PRESET_HELP = (
+    "a named controller: a built-in preset ({}) or a user preset of the presets file "
+    "(--presets-file)"
+)
+
+
+def _add_preset_args(p: argparse.ArgumentParser, help_text: str | None = None) -> None:
+    """``--preset NAME`` (built-in, then the user presets file) and ``--presets-file PATH``."""
+    p.add_argument(
+        "--preset",
+        metavar="NAME",
+        default=None,
+        help=help_text or _PRESET_HELP.format(", ".join(_presets())),
+    )
+    p.add_argument(
+        "--presets-file",
+        metavar="PATH",
+        default=None,
+        help="the user presets file (default: the server's, beside the run database: "
+        "$PAM_DB's or the default database's <name>.presets.json)",
+    )
+
+
+def preset_from_args(args: argparse.Namespace) -> Any:
+    """The settings of ``--preset``: a built-in preset, else a user preset of the presets file.
+
+    The file is ``--presets-file``, else the one the server uses with the same environment
+    (:func:`pam_control.userpresets.default_presets_path`). A given ``--presets-file`` must
+    exist; the default one may be absent (no user presets).
+
+    Raises
+    ------
+    ArgError
+        An unknown name (the message lists every preset there is), a user preset that no longer
+        validates, or a ``--presets-file`` that does not exist.
+    OSError
+        The presets file exists but is not one (exit status 1, as for any file error).
+    """
+    from pathlib import Path
+
+    from .controllers import GainError
+    from .userpresets import PresetsFileError, default_presets_path, resolve_preset
+
+    path = args.presets_file
+    if path is not None and not Path(path).is_file():
+        raise ArgError(f"argument --presets-file: no presets file at {path}")
+    if path is None:
+        path = default_presets_path()
+    try:
+        cfg, _source = resolve_preset(args.preset, path)
+    except GainError as exc:
+        raise ArgError(f"argument --preset: {exc}") from None
+    except PresetsFileError as exc:
+        raise OSError(str(exc)) from None
+    return cfg
+
+
 class _Null:
     """``none`` on the command line: set a nullable field to null (off / derived)."""
 
@@ -146,12 +203,7 @@ def _add_controller_args(p: argparse.ArgumentParser, grids: bool = False) -> Non
         default=None,
         help="controller kind (default asmc, or the preset's)",
     )
-    p.add_argument(
-        "--preset",
-        choices=_presets(),
-        default=None,
-        help="a named controller (hardware, baseline, paper, paper_smc, safe)",
-    )
+    _add_preset_args(p)
     for prm in all_params().values():
         opt = "--" + prm.name.replace("_", "-")
         unit = f" ({prm.unit})" if prm.unit else ""
@@ -174,11 +226,11 @@ def controller_from_args(args: argparse.Namespace) -> Any:
         Naming the option and its bounds, for a value out of bounds, a field the kind does not
         have, or ``--controller`` contradicting ``--preset``.
     """
-    from .controllers import GainError, all_params, patch_config, preset, spec
+    from .controllers import GainError, all_params, patch_config, spec
 
     try:
         if args.preset is not None:
-            base = preset(args.preset).config
+            base = preset_from_args(args)
             if args.controller is not None and args.controller != base.kind:
                 raise ArgError(
                     f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
@@ -296,13 +348,11 @@ def _cmd_table3(args: argparse.Namespace) -> int:
     if args.preset is not None:
         if args.mode is not None or args.boundary_layer is not None:
             raise ArgError("argument --preset: give either a preset or --mode/--boundary-layer")
-        from .controllers import preset
-
         recs = run_table3(
             plant=args.plant,
             duration_s=args.duration,
             seed=args.seed,
-            controller=preset(args.preset).config,
+            controller=preset_from_args(args),
             preset=args.preset,
             noise_std_deg=args.plant_noise_deg,
         )
@@ -357,7 +407,7 @@ def _json_default(o: Any) -> Any:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .controllers import GainError, all_params, patch_config, preset, spec
+    from .controllers import GainError, all_params, patch_config, spec
     from .experiments import SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG, sweep, sweep_edges
     from .metrics import steady_state_start_s
     from .plants.registry import default_noise_deg
@@ -374,7 +424,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     except ReferenceError as exc:
         raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
     if args.preset is not None:
-        base = preset(args.preset).config
+        base = preset_from_args(args)
         if args.controller is not None and args.controller != base.kind:
             raise ArgError(
                 f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
@@ -515,10 +565,22 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
     """``pam-control experiment FILE``: offline with ``--plant``, else on the live server."""
-    from .scenario import Experiment, ExperimentError
+    from pathlib import Path
 
+    from .scenario import Experiment, ExperimentError
+    from .userpresets import PresetsFileError, default_presets_path
+
+    presets_file = args.presets_file
+    if presets_file is not None and args.plant is None:
+        raise ArgError("argument --presets-file: offline only (with --plant)")
+    if presets_file is not None and not Path(presets_file).is_file():
+        raise ArgError(f"argument --presets-file: no presets file at {presets_file}")
+    if args.plant is not None and presets_file is None:
+        presets_file = default_presets_path()  # offline: the server's user presets too
     try:
-        exp = Experiment.from_file(args.file)
+        exp = Experiment.from_file(args.file, presets_file=presets_file)
+    except PresetsFileError as exc:
+        raise OSError(str(exc)) from None
     except ExperimentError as exc:
         if exc.field == "file":
             raise OSError(str(exc)) from None
@@ -782,11 +844,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--mode", choices=("paper", "safe"), default=None, help="Table II's gains in this mode"
     )
-    p.add_argument(
-        "--preset",
-        choices=_presets(),
-        default=None,
-        help="run this named controller on the 12 signal x load cells instead",
+    _add_preset_args(
+        p,
+        "run this named controller on the 12 signal x load cells instead: a built-in preset "
+        f"({', '.join(_presets())}) or a user preset of the presets file",
     )
     p.add_argument(
         "--duration",
@@ -889,6 +950,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the live server's URL (default http://127.0.0.1:8000)",
     )
     p.add_argument("--token", default=None, help="the live server's token")
+    p.add_argument(
+        "--presets-file",
+        metavar="PATH",
+        default=None,
+        help="offline: the user presets file a {preset = NAME} controller may name (default: "
+        "the server's, beside $PAM_DB's or the default database)",
+    )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
     p.add_argument("--out", default=None, help="trace CSV path (live: the recorded run's)")
     p.add_argument("--json", default=None, help="events as applied (and metrics offline)")
@@ -973,8 +1041,8 @@ def _add_tune(sub: Any) -> None:
         help="gains of one controller kind for the worst of seeded plant variants (Table III cost)",
     )
     p.add_argument("--plant", choices=tuple(TUNE_PLANTS), default="twin-itv")
-    p.add_argument(
-        "--preset", choices=_presets(), default=None, help="start from it (default hardware)"
+    _add_preset_args(
+        p, "start from it (default hardware): a built-in preset or a user preset of the file"
     )
     p.add_argument(
         "--kind", choices=tuple(TUNE_SPACE), default=None, help="the kind (default the preset's)"
@@ -1030,12 +1098,13 @@ def _add_tune(sub: Any) -> None:
 def _cmd_tune(args: argparse.Namespace) -> int:
     from contextlib import ExitStack
 
-    from .controllers import preset
     from .tune import TUNE_SPACE, CostWeights, DaskExecutor, format_tune, table3_summary, tune
 
     kind = args.kind
+    start = None
     if args.preset is not None:
-        pk = preset(args.preset).config.kind
+        start = preset_from_args(args)
+        pk = start.kind
         if kind is not None and kind != pk:
             raise ArgError(f"argument --kind: preset {args.preset!r} is a {pk!r} controller")
         if pk not in TUNE_SPACE:
@@ -1043,7 +1112,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     fields = None
     if args.fields:
         fields = [f.strip() for f in args.fields.split(",") if f.strip()]
-        k = kind or (preset(args.preset).config.kind if args.preset else "asmc_hw")
+        k = kind or (start.kind if start is not None else "asmc_hw")
         names = [f.name for f in TUNE_SPACE[k]]
         bad = [f for f in fields if f not in names]
         if bad or not fields:
@@ -1073,6 +1142,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         result = tune(
             kind=kind,
             preset_name=args.preset,
+            start=start,
             plant=args.plant,
             seed=args.seed,
             budget=args.budget,

@@ -58,6 +58,7 @@ from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
 from .references import Blend, RampIn, Reference, ReferenceError, Trajectory
 from .simulate import Trace
+from .userpresets import resolve_preset
 
 __all__ = [
     "EVENT_KINDS",
@@ -132,7 +133,9 @@ def _reference(path: str, body: object) -> Reference:
         raise ExperimentError(f"{path}.{exc.field}", exc.value, exc.bound) from None
 
 
-def _controller(path: str, body: object) -> tuple[ConfigBase, str | None]:
+def _controller(
+    path: str, body: object, presets_file: str | Path | None = None
+) -> tuple[ConfigBase, str | None]:
     if not isinstance(body, Mapping):
         raise ExperimentError(path, body, "a table: {preset = NAME} or a controller body")
     try:
@@ -140,8 +143,10 @@ def _controller(path: str, body: object) -> tuple[ConfigBase, str | None]:
             if len(body) != 1:
                 other = next(n for n in body if n != "preset")
                 raise ExperimentError(f"{path}.{other}", body[other], "absent beside preset")
-            name = body["preset"]
-            return preset(str(name)).config, str(name)
+            name = str(body["preset"])
+            if presets_file is None:
+                return preset(name).config, name
+            return resolve_preset(name, presets_file)[0], name
         return config_from_dict(body, whole=True), None
     except GainError as exc:
         raise ExperimentError(f"{path}.{exc.field}", exc.value, exc.bound) from None
@@ -196,8 +201,13 @@ class Experiment:
         return round(self.duration_s / self.Ts)
 
     @classmethod
-    def from_dict(cls, body: Mapping[str, Any], Ts: float = 0.005) -> Experiment:
+    def from_dict(
+        cls, body: Mapping[str, Any], Ts: float = 0.005, presets_file: str | Path | None = None
+    ) -> Experiment:
         """Validate a body (a parsed TOML file or a JSON request).
+
+        ``controller = {preset = NAME}`` names a built-in preset, or with ``presets_file`` also a
+        user preset of that file (:func:`pam_control.userpresets.resolve_preset`).
 
         Raises
         ------
@@ -225,7 +235,7 @@ class Experiment:
             if name not in body:
                 raise ExperimentError(name, None, "given")
         duration = _num("duration_s", body["duration_s"], Ts, DURATION_MAX_S)
-        cfg, preset_name = _controller("controller", body["controller"])
+        cfg, preset_name = _controller("controller", body["controller"], presets_file)
         ref = _reference("reference", body["reference"])
         ramp = _num("start_ramp_s", body.get("start_ramp_s", 1.0), 0.0, 60.0)
         blend = _num("reference_blend_s", body.get("reference_blend_s", 0.5), 0.0, 60.0)
@@ -273,7 +283,9 @@ class Experiment:
         )
 
     @classmethod
-    def from_file(cls, path: str | Path, Ts: float = 0.005) -> Experiment:
+    def from_file(
+        cls, path: str | Path, Ts: float = 0.005, presets_file: str | Path | None = None
+    ) -> Experiment:
         """Read and validate an experiment file: JSON for a ``.json`` name, else TOML.
 
         Raises
@@ -288,11 +300,13 @@ class Experiment:
                     body = json.load(fh)
             except (OSError, ValueError) as exc:
                 raise ExperimentError("file", str(path), f"a readable JSON file ({exc})") from None
-            return cls.from_dict(body, Ts)
-        return cls.from_toml(path, Ts)
+            return cls.from_dict(body, Ts, presets_file)
+        return cls.from_toml(path, Ts, presets_file)
 
     @classmethod
-    def from_toml(cls, path: str | Path, Ts: float = 0.005) -> Experiment:
+    def from_toml(
+        cls, path: str | Path, Ts: float = 0.005, presets_file: str | Path | None = None
+    ) -> Experiment:
         """Read and validate a TOML experiment file.
 
         Raises
@@ -307,7 +321,7 @@ class Experiment:
             raise ExperimentError("file", str(path), f"valid TOML ({exc})") from None
         except OSError as exc:
             raise ExperimentError("file", str(path), f"a readable file ({exc})") from None
-        return cls.from_dict(body, Ts)
+        return cls.from_dict(body, Ts, presets_file)
 
     def to_dict(self) -> dict[str, Any]:
         """The experiment as a body (events with their ticks)."""

@@ -571,6 +571,7 @@ def tune(
     duration_s: float | None = None,
     executor: Executor | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    start: ConfigBase | None = None,
 ) -> TuneResult:
     """Tune one controller kind's gains for the worst (or a high quantile) of plant variants.
 
@@ -606,6 +607,9 @@ def tune(
         Where tasks run; in process by default.
     progress : callable, optional
         Called with each evaluation's record.
+    start : ConfigBase, optional
+        Start from these settings instead of the built-in preset ``preset_name`` (a user
+        preset's, :mod:`pam_control.userpresets`); ``preset_name`` then only names them.
 
     Returns
     -------
@@ -619,9 +623,12 @@ def tune(
     """
     import scipy.optimize
 
-    if preset_name is None and kind is None:
+    if preset_name is None and kind is None and start is None:
         preset_name = "hardware"
-    start_cfg = preset(preset_name).config if preset_name is not None else None
+    if start is not None:
+        start_cfg: ConfigBase | None = start
+    else:
+        start_cfg = preset(preset_name).config if preset_name is not None else None
     if kind is None:
         assert start_cfg is not None
         kind = start_cfg.kind

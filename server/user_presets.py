@@ -4,8 +4,9 @@ A user preset is a name, a description and a whole controller body (any kind of
 :data:`pam_control.controllers.KINDS`, validated by :func:`pam_control.controllers.config_from_dict`
 when it is saved and again when it is read back). They live in one small JSON file next to the
 run database (:func:`presets_path`: ``runs.db`` -> ``runs.presets.json``), owned by the web
-process: the loop never reads or writes it, it only receives the configuration a preset names,
-exactly as for a built-in preset.
+process (which writes it here and reads it through :mod:`pam_control.userpresets`, the reader
+the offline commands' ``--preset`` uses too): the loop never reads or writes it, it only
+receives the configuration a preset names, exactly as for a built-in preset.
 
 Why a file and not a table of the run database: the run database has one writer, the loop
 process's recorder (``server/storage.py``), and a second writer in the web process would contend
@@ -25,13 +26,19 @@ import os
 import re
 import tempfile
 import threading
-from collections.abc import Mapping
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from pam_control.controllers import PRESETS, ConfigBase, GainError, config_from_dict
+from pam_control.controllers import PRESETS, ConfigBase, GainError
+from pam_control.userpresets import (
+    FILE_FORMAT,
+    PresetsFileError,
+    UserPreset,
+    presets_path,
+    read_entries,
+    read_user_presets,
+)
 
 __all__ = [
     "DESCRIPTION_MAX_CHARS",
@@ -52,20 +59,7 @@ NAME_MAX_CHARS = 40
 DESCRIPTION_MAX_CHARS = 200
 #: The most user presets one file holds.
 MAX_PRESETS = 100
-#: The ``format`` the file carries (a later layout would change it).
-FILE_FORMAT = "pam-control presets 1"
-
 _NAME_RE = re.compile(NAME_PATTERN)
-
-
-class PresetsFileError(RuntimeError):
-    """The presets file exists but cannot be read as one (it is left untouched)."""
-
-
-def presets_path(db_path: str | os.PathLike[str]) -> Path:
-    """The presets file beside the run database: ``<dir>/<db stem>.presets.json``."""
-    p = Path(db_path).expanduser()
-    return p.with_name(f"{p.stem}.presets.json")
 
 
 def check_name(name: object) -> str:
@@ -91,56 +85,6 @@ def builtin_clash(name: str) -> str | None:
     return next((b for b in PRESETS if b.lower() == low), None)
 
 
-@dataclass(frozen=True)
-class UserPreset:
-    """One saved preset.
-
-    Attributes
-    ----------
-    name : str
-        Its name.
-    description : str
-        What it is for (may be empty).
-    body : dict
-        The controller body as saved (``type`` and the kind's fields).
-    saved_at : str
-        When it was saved (ISO 8601, UTC).
-    config : ConfigBase or None
-        The body validated against today's bounds; None if it no longer validates.
-    problem : str or None
-        Why it does not validate (then it cannot be applied).
-    """
-
-    name: str
-    description: str
-    body: dict[str, Any]
-    saved_at: str
-    config: ConfigBase | None
-    problem: str | None = None
-
-    def view(self) -> dict[str, Any]:
-        """The ``GET /api/controller/presets`` entry."""
-        out: dict[str, Any] = {
-            "name": self.name,
-            "description": self.description,
-            "body": self.config.to_dict() if self.config is not None else self.body,
-            "builtin": False,
-            "saved_at": self.saved_at,
-        }
-        if self.problem is not None:
-            out["problem"] = self.problem
-        return out
-
-
-def _validate(body: Mapping[str, Any]) -> tuple[ConfigBase | None, str | None]:
-    try:
-        return config_from_dict(body, whole=True), None
-    except GainError as exc:
-        return None, f"{exc.field}: must be {exc.bound}"
-    except (TypeError, ValueError) as exc:
-        return None, str(exc)
-
-
 class UserPresets:
     """The user presets of one file (read on every call: the file is small and may be edited).
 
@@ -156,54 +100,17 @@ class UserPresets:
 
     # -- reading ---------------------------------------------------------------------------------
     def _read_raw(self) -> list[dict[str, Any]]:
-        try:
-            text = self.path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            return []
-        except OSError as exc:
-            raise PresetsFileError(f"presets file {self.path} cannot be read: {exc}") from None
-        try:
-            data = json.loads(text)
-        except ValueError as exc:
-            raise PresetsFileError(
-                f"presets file {self.path} is not JSON ({exc}); it is left as it is: fix it or "
-                "move it away"
-            ) from None
-        if (
-            not isinstance(data, dict)
-            or data.get("format") != FILE_FORMAT
-            or not isinstance(data.get("presets"), list)
-        ):
-            raise PresetsFileError(
-                f"presets file {self.path} is not a {FILE_FORMAT!r} file; it is left as it is"
-            )
-        entries = data["presets"]
-        return [e for e in entries if isinstance(e, dict) and isinstance(e.get("name"), str)]
+        return read_entries(self.path)
 
     def read_all(self) -> list[UserPreset]:
-        """Every user preset, in the order saved.
+        """Every user preset, in the order saved (``pam_control.userpresets.read_user_presets``).
 
         Raises
         ------
         PresetsFileError
             The file exists but is not a presets file.
         """
-        out = []
-        for e in self._read_raw():
-            raw = e.get("body")
-            body: dict[str, Any] = raw if isinstance(raw, dict) else {}
-            cfg, problem = _validate(body)
-            out.append(
-                UserPreset(
-                    name=e["name"],
-                    description=str(e.get("description") or ""),
-                    body=dict(body),
-                    saved_at=str(e.get("saved_at") or ""),
-                    config=cfg,
-                    problem=problem,
-                )
-            )
-        return out
+        return read_user_presets(self.path)
 
     def get(self, name: str) -> UserPreset | None:
         """The preset called ``name`` (exactly), or None."""

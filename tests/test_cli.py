@@ -54,7 +54,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
             "argument --controller: preset 'hardware' is a 'asmc_hw' controller",
         ),
         (["table3", "--preset", "hardware", "--mode", "safe"], "argument --preset"),
-        (["table3", "--preset", "nope"], "argument --preset: invalid choice"),
+        (["table3", "--preset", "nope"], "argument --preset: preset must be one of 'hardware'"),
         (["sweep", "--preset", "hardware", "--duration", "1"], "at least one field as a grid"),
     ],
 )
