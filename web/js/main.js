@@ -7,6 +7,7 @@ import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from 
 import { ChartGroup } from "./charts.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
+import { initExperiment } from "./experiment.js";
 import { download, traceCsv } from "./csv.js";
 import { initSafety, showCommandHealth } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
@@ -277,6 +278,7 @@ function describeEvent(ev) {
 /** An event: a marker on every chart, and the panel and header follow the change. */
 function onEvent(ev, fromHistory = false) {
   runs.onEvent(ev);
+  if (!fromHistory) experiment.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
   if (ev.kind === "run" && ev.ends_run) setRunning(false, k);
   if (ev.kind === "run" && ev.starts_run) setRunning(true, k);
@@ -600,6 +602,8 @@ $("btn-loop-restart").addEventListener("click", async () => {
   }
 });
 
+const experiment = initExperiment({ onAuth: () => askToken() });
+
 const runs = initRuns({
   state,
   charts,
@@ -628,5 +632,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis };
+window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis, experiment };
 start();
