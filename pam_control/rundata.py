@@ -30,6 +30,7 @@ from .loop import TRACE_COLUMNS
 from .metrics import command_metrics
 from .runschema import SAMPLE_SELECT_SQL, check_readable
 from .simulate import Trace
+from .stepmetrics import run_steps
 from .valves import U_MAX_V
 
 __all__ = [
@@ -51,6 +52,7 @@ __all__ = [
     "run_command_metrics",
     "run_events",
     "run_segments",
+    "run_step_metrics",
 ]
 
 #: Environment variable naming the run database (the server's ``PAM_DB`` setting).
@@ -481,6 +483,40 @@ def run_segments(
             }
         )
     return out
+
+
+def run_step_metrics(
+    con: sqlite3.Connection, run_id: int, events: list[dict[str, Any]] | None = None
+) -> list[dict[str, Any]]:
+    """The step metrics of a run's reference steps and load steps
+    (:func:`pam_control.stepmetrics.run_steps`), t from the run's first tick (s).
+
+    Raises
+    ------
+    RunNotFoundError
+        No such run.
+    """
+    row = con.execute("SELECT Ts FROM runs WHERE id=?", (run_id,)).fetchone()
+    if row is None:
+        raise RunNotFoundError(run_id, "the database")
+    Ts = float(row[0] or 0.005)
+    evs = run_events(con, run_id) if events is None else events
+    rows = con.execute(
+        "SELECT k, ref, theta, e FROM samples WHERE run_id=? ORDER BY k", (run_id,)
+    ).fetchall()
+    if len(rows) < 3:
+        return []
+    data = np.array(rows, dtype=np.float64).reshape(-1, 4)
+    k = data[:, 0].astype(np.int64)
+    t = (k - k[0]) * Ts
+    loads: list[tuple[int, float, float]] = []
+    for ev in evs:
+        if ev.get("kind") == "load" and isinstance(ev.get("k"), int):
+            try:
+                loads.append((int(ev["k"]), float(ev["previous_kg"]), float(ev["mass_kg"])))
+            except (KeyError, TypeError, ValueError):
+                continue
+    return [dict(m) for m in run_steps(t, data[:, 1], data[:, 2], data[:, 3], k, loads, Ts)]
 
 
 def read_samples(

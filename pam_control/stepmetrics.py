@@ -21,7 +21,9 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "LoadRecovery",
     "StepMetrics",
+    "find_ref_steps",
     "load_recovery",
+    "run_steps",
     "step_metrics",
 ]
 
@@ -210,3 +212,143 @@ def load_recovery(t: ArrayLike, e: ArrayLike, t_step: float, band_deg: float) ->
         recovery_time_s=_last_entry(ts, dev, float(band_deg)),
         peak_dev_deg=float(np.max(dev)),
     )
+
+
+#: A reference step must hold its new value this long to be judged (s).
+STEP_MIN_HOLD_S = 0.2
+#: A load step's band: this many times the RMS of e over :data:`LOAD_BAND_WINDOW_S` before it,
+#: but at least :data:`LOAD_BAND_MIN_DEG`.
+LOAD_BAND_FACTOR = 3.0
+LOAD_BAND_WINDOW_S = 1.0
+LOAD_BAND_MIN_DEG = 0.1
+#: Most steps :func:`run_steps` reports (the first ones).
+MAX_STEPS = 100
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def find_ref_steps(ref: ArrayLike, min_hold: int, min_before: int = 2) -> list[int]:
+    """Indices j at which ``ref`` jumps to a new value it then holds.
+
+    A step at j: ``ref[j] != ref[j - 1]``, ``ref`` equal to ``ref[j]`` on ``[j, j + min_hold)``
+    and equal to ``ref[j - 1]`` on the ``min_before`` samples before j (a piecewise constant
+    reference: a step, a square wave, a table; a sine or a ramp has none).
+
+    Parameters
+    ----------
+    ref : array_like
+        The reference, one per sample (deg).
+    min_hold : int
+        Samples the new value must hold (>= 1).
+    min_before : int
+        Samples the old value must have held (>= 1).
+
+    Returns
+    -------
+    list of int
+    """
+    r = np.asarray(ref, dtype=float)
+    n = r.size
+    if n < 2:
+        return []
+    change = np.nonzero(np.diff(r) != 0.0)[0] + 1  # r[j] != r[j-1]
+    out: list[int] = []
+    bounds = np.concatenate([change, [n]])
+    for i, jj in enumerate(change):
+        j = int(jj)
+        nxt = int(bounds[i + 1])
+        prev = int(change[i - 1]) if i > 0 else 0
+        if nxt - j >= min_hold and j - prev >= min_before and np.isfinite(r[j - 1 : j + 1]).all():
+            out.append(j)
+    return out
+
+
+def run_steps(
+    t: ArrayLike,
+    ref: ArrayLike,
+    theta: ArrayLike,
+    e: ArrayLike,
+    k: ArrayLike,
+    loads: list[tuple[int, float, float]],
+    Ts: float,
+) -> list[dict[str, object]]:
+    """The step metrics of every reference step and load step of a run, in time order.
+
+    A reference step (:func:`find_ref_steps`, held :data:`STEP_MIN_HOLD_S`) is judged by
+    :func:`step_metrics` of theta over the samples from the step to the next step or load step
+    (or the run's end). A load step is judged by :func:`load_recovery` of e up to the next step,
+    in a band of :data:`LOAD_BAND_FACTOR` times the RMS of e over the
+    :data:`LOAD_BAND_WINDOW_S` before it (at least :data:`LOAD_BAND_MIN_DEG`): back to the
+    tracking it had.
+
+    Parameters
+    ----------
+    t, ref, theta, e : array_like
+        The run's samples: time (s), reference, angle and error (deg).
+    k : array_like
+        Their ticks.
+    loads : list of (int, float, float)
+        The load events: ``(k, previous_kg, mass_kg)``.
+    Ts : float
+        The sample time (s).
+
+    Returns
+    -------
+    list of dict
+        Each with ``kind`` ("reference" or "load"), ``k``, ``t_s`` (run time), ``window_s`` and
+        the figures (None where not finite: never reached), at most :data:`MAX_STEPS`.
+    """
+    ta = np.asarray(t, dtype=float)
+    ra, tha, ea = (np.asarray(x, dtype=float) for x in (ref, theta, e))
+    ka = np.asarray(k, dtype=np.int64)
+    n = ta.size
+    if n < 3:
+        return []
+    hold = max(1, round(STEP_MIN_HOLD_S / Ts))
+    marks: list[tuple[int, str, tuple[float, float]]] = [
+        (j, "reference", (float(ra[j - 1]), float(ra[j]))) for j in find_ref_steps(ra, hold)
+    ]
+    for kl, before, after in loads:
+        j = int(np.searchsorted(ka, kl, "left"))
+        if 0 < j < n - 1 and before != after:
+            marks.append((j, "load", (float(before), float(after))))
+    marks.sort(key=lambda m: m[0])
+    out: list[dict[str, object]] = []
+    for i, (j, kind, (a, b)) in enumerate(marks[:MAX_STEPS]):
+        end = marks[i + 1][0] if i + 1 < len(marks) else n
+        if end - j < 2:
+            continue
+        tt = ta[j:end]
+        entry: dict[str, object] = {
+            "kind": kind,
+            "k": int(ka[j]),
+            "t_s": float(ta[j]),
+            "window_s": float(tt[-1] - tt[0]),
+        }
+        if kind == "reference":
+            m = step_metrics(tt, tha[j:end], r_final=b, r_initial=a, t_step=float(ta[j]))
+            entry.update(r_initial=a, r_final=b)
+            entry.update(
+                {f: _finite_or_none(getattr(m, f)) for f in StepMetrics.__dataclass_fields__}
+            )
+        else:
+            w = max(1, round(LOAD_BAND_WINDOW_S / Ts))
+            pre = ea[max(0, j - w) : j]
+            pre = pre[np.isfinite(pre)]
+            rms = float(np.sqrt(np.mean(pre**2))) if pre.size else 0.0
+            band = max(LOAD_BAND_MIN_DEG, LOAD_BAND_FACTOR * rms)
+            ee = ea[j:end]
+            ok = np.isfinite(ee)
+            if int(np.count_nonzero(ok)) < 2:
+                continue
+            lr = load_recovery(tt[ok], ee[ok], float(ta[j]), band)
+            entry.update(previous_kg=a, mass_kg=b, band_deg=band, pre_rms_deg=rms)
+            entry.update(
+                recovery_time_s=_finite_or_none(lr.recovery_time_s),
+                recovered=math.isfinite(lr.recovery_time_s),
+                peak_dev_deg=lr.peak_dev_deg,
+            )
+        out.append(entry)
+    return out

@@ -135,9 +135,19 @@ def get_run(ctx: RunsDep, run_id: RunId) -> dict[str, Any]:
             con, run_id, events if n_events <= MAX_EVENTS else None
         )
         segments = rundata.run_segments(con, run_id, events, MAX_SEGMENTS, commands)
+        summary = r.get("summary") or {}
+        steps = summary.get("step_metrics")
+        if not isinstance(steps, list):
+            steps = rundata.run_step_metrics(
+                con, run_id, events if n_events <= MAX_EVENTS else None
+            )
     finally:
         con.close()
     out = _run_view(ctx, r, full=True)
+    if "step_metrics" not in summary and r["ended"] is not None and ctx.store is not None:
+        # computed once from the ended run's samples, then stored with it (the writer's queue)
+        ctx.store.set_summary(run_id, {"step_metrics": steps})
+    out["step_metrics"] = steps
     # What the valves saw over the whole run (mean |du| per tick, reversals per second).
     out.update(commands.metrics())
     out["events"] = events
