@@ -79,6 +79,22 @@ def _estop_listener(settings: Settings, service: Any, in_process: bool) -> Estop
     return listener
 
 
+def _foxglove_bridge(settings: Settings, service: Any) -> Any:
+    """The Foxglove live stream (server/foxglove_bridge.py) as a hub listener; None when off."""
+    if settings.foxglove_port is None:
+        return None
+    from .foxglove_bridge import FoxgloveBridge
+
+    try:
+        bridge = FoxgloveBridge(settings.host, settings.foxglove_port, float(service.Ts))
+    except (OSError, RuntimeError) as exc:  # asked for, so said loudly; the loop runs on
+        log.error("foxglove stream not started: %s", exc)
+        return None
+    service.add_listener(bridge)
+    log.info("foxglove stream on ws://%s:%d", settings.host, bridge.port)
+    return bridge
+
+
 def create_app(settings: Settings | None = None, *, plant: Plant | None = None) -> FastAPI:
     """Make the app.
 
@@ -113,6 +129,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         app.state.service = service
         app.state.hub = hub
         app.state.estop_listener = listener = _estop_listener(settings, service, in_process)
+        app.state.foxglove = foxglove = _foxglove_bridge(settings, service)
         old_switch = sys.getswitchinterval()
         await _call_optional(the_plant.start if the_plant is not None else None)
         try:
@@ -149,6 +166,9 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         finally:
             if listener is not None:
                 listener.close()
+            if foxglove is not None:
+                service.remove_listener(foxglove)
+                foxglove.close()
             sys.setswitchinterval(old_switch)
             if not in_process:
                 await service.shutdown()  # idempotent; stops the loop process on a failed start

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from pam_control.cli import ArgError, bounded_float
+from pam_control.cli import ArgError, bounded_float, bounded_int
 from pam_control.controllers import PRESETS
 from pam_control.loop import SAFE_MODES
 from pam_control.plants.registry import PLANTS
@@ -50,6 +50,13 @@ def register_serve(sub: Any) -> None:
         "--timing", choices=("thread", "asyncio"), default=None, help="loop timing (thread)"
     )
     p.add_argument("--autostart", action="store_true", default=None, help="start a run at once")
+    p.add_argument(
+        "--foxglove-port",
+        type=bounded_int(0, 65535),
+        default=None,
+        help="also stream live on the Foxglove WebSocket protocol on this port [0, 65535] "
+        "(0: a free port; loopback only; needs the foxglove extra; or PAM_FOXGLOVE_PORT)",
+    )
     p.add_argument(
         "--preset",
         choices=tuple(PRESETS),
@@ -98,6 +105,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "record",
             "timing",
             "autostart",
+            "foxglove_port",
             "preset",
             "estop_safe",
             "confirm_paper",
@@ -138,6 +146,14 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if settings.port == 0:
         raise ArgError("--port must be in 1..65535 (0 would hide the URL)")
+    if settings.foxglove_port is not None:
+        import importlib.util
+
+        if importlib.util.find_spec("foxglove") is None:
+            raise ArgError(
+                "--foxglove-port needs the foxglove-sdk package: pip install "
+                "'pam-control[foxglove]'"
+            )
     if settings.record:
         # A database from a newer pam-control is refused here, in one line, not by a traceback
         # from the lifespan (the run store refuses it too, and never overwrites it).

@@ -41,11 +41,18 @@ async def get_loop(request: Request) -> dict[str, Any]:
             "timing": request.app.state.settings.timing,
             "restart": None,
             "estop_port": None,
+            "foxglove": _foxglove(request),
         }
     info: dict[str, Any] = svc.info()
     listener = getattr(request.app.state, "estop_listener", None)
     info["estop_port"] = None if listener is None else listener.info()
+    info["foxglove"] = _foxglove(request)
     return info
+
+
+def _foxglove(request: Request) -> dict[str, Any] | None:
+    bridge = getattr(request.app.state, "foxglove", None)
+    return None if bridge is None else dict(bridge.status())
 
 
 @router.post(

@@ -244,6 +244,14 @@ class Settings(BaseSettings):
         "when port is 0); 0: a free port",
     )
 
+    foxglove_port: int | None = Field(
+        default=None,
+        ge=0,
+        le=65535,
+        description="TCP port of a Foxglove WebSocket server streaming the loop live (the "
+        "foxglove extra); None: none; 0: a free port; loopback hosts only",
+    )
+
     # -- streaming and history -------------------------------------------------------------------
     ws_frame_hz: float = Field(
         default=40.0, ge=20.0, le=50.0, description="samples frames per second"
@@ -294,6 +302,15 @@ class Settings(BaseSettings):
         if self.plant == "udp" and self.plant_noise_deg is not None:
             raise ValueError(
                 "plant_noise_deg is a simulated plant's noise; a real rig (plant udp) has its own"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _foxglove_on_loopback(self) -> Settings:
+        if self.foxglove_port is not None and not is_loopback_host(self.host):
+            raise ValueError(
+                f"foxglove_port on host {self.host!r}: the Foxglove protocol has no "
+                "authentication, so it serves loopback only (tunnel it, e.g. ssh -L)"
             )
         return self
 
