@@ -187,7 +187,8 @@ def estimate(
         :data:`EXCITED_FRACTION` of the largest.
     taper_s : float
         Fade both signals out over the record's last ``taper_s`` seconds, ``(1 + cos) / 2``
-        (0: none), which takes most of the end-of-record transient away.
+        (0: none), which takes most of the end-of-record transient away. Each signal's
+        first value is subtracted first (module docstring).
 
     Returns
     -------
@@ -222,6 +223,12 @@ def estimate(
         raise FrequencyResponseError(
             "taper_s", f"taper_s must be in [0, {n * Ts:.6g}) s, the record (got {taper_s})"
         )
+    # The operating point the record starts at (an offset of the angle, the command holding it)
+    # goes first: a constant touches only the 0 Hz bin, never kept, but under the fade it would
+    # leak into the low bins. The first values, not the means: a record that starts at rest
+    # then starts from zero, with no step put in (the mean would add one, and its transient).
+    xa = xa - xa[0]
+    ya = ya - ya[0]
     nt = round(taper_s / Ts)
     if nt > 0:
         fade = np.ones(n)
@@ -230,6 +237,7 @@ def estimate(
         ya = ya * fade
     X = np.fft.rfft(xa)
     Y = np.fft.rfft(ya)
+    X[0] = Y[0] = 0.0  # the offsets: out of the coherence's sums as well
     f = np.fft.rfftfreq(n, Ts)
     pxx = np.abs(X) ** 2
     if band_hz is not None:

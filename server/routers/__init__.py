@@ -3,6 +3,7 @@
 from . import (
     controller,
     experiments,
+    freqresp,
     health,
     identify,
     load,
@@ -36,6 +37,6 @@ ROUTERS = (
 
 #: The run storage's routers (recorded runs, the design model, identification); they need
 #: ``app.state.runs`` (:mod:`server.runs_context`) and come after the loop API.
-RUNS_ROUTERS = (runs.router, model.router, identify.router)
+RUNS_ROUTERS = (runs.router, freqresp.router, model.router, identify.router)
 
 __all__ = ["ROUTERS", "RUNS_ROUTERS"]
