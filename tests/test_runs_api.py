@@ -485,6 +485,7 @@ def test_the_runs_routes_are_behind_the_token(tmp_path: Path) -> None:
             ("GET", "/api/runs"),
             ("GET", "/api/runs/1"),
             ("GET", "/api/runs/1/samples.csv"),
+            ("GET", "/api/runs/1/frequency-response"),
             ("DELETE", "/api/runs/1"),
             ("GET", "/api/model"),
             ("PUT", "/api/model"),

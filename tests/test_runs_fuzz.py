@@ -24,6 +24,7 @@ OURS = (
     "/api/runs/{run_id}",
     "/api/runs/{run_id}/samples.csv",
     "/api/runs/{run_id}/samples",
+    "/api/runs/{run_id}/frequency-response",
     "/api/model",
     "/api/identify",
 )

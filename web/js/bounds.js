@@ -19,6 +19,9 @@ export const DEFAULT_BOUNDS = {
     amplitude_deg: { min: 0 },
     freq_hz: { min: 0.01, max: 5 },
     offset_deg: {},
+    step_time_s: { min: 0 },
+    freq_end_hz: { min: 0.01, max: 5 },
+    chirp_duration_s: { min: 0, exclusiveMin: true },
   },
   load: {
     mass_kg: { min: 0, max: 20 },

@@ -16,6 +16,9 @@ const LABELS = {
   amplitude_deg: "Amplitude",
   freq_hz: "Frequency",
   offset_deg: "Offset",
+  step_time_s: "Step time",
+  freq_end_hz: "End frequency",
+  chirp_duration_s: "Sweep time",
   mass_kg: "Load mass",
 };
 
@@ -23,13 +26,34 @@ const FORMS = {
   reference: {
     prefix: "ref-",
     selects: ["kind"],
-    numbers: ["amplitude_deg", "freq_hz", "offset_deg"],
+    numbers: ["amplitude_deg", "freq_hz", "offset_deg", "step_time_s", "freq_end_hz", "chirp_duration_s"],
     msg: "ref-msg",
   },
   load: { prefix: "load-", selects: [], numbers: ["mass_kg"], msg: "load-msg" },
 };
 
 const input = (form, f) => $(FORMS[form].prefix + f);
+
+/** Reference fields of one kind only: shown, checked and sent for that kind alone. */
+const KIND_FIELDS = { step: ["step_time_s"], chirp: ["freq_end_hz", "chirp_duration_s"] };
+const KIND_ONLY = Object.values(KIND_FIELDS).flat();
+
+/** Whether a field of `form` is in use for the kind chosen now. */
+function inUse(form, f) {
+  if (form !== "reference" || !KIND_ONLY.includes(f)) return true;
+  return (KIND_FIELDS[input("reference", "kind").value] || []).includes(f);
+}
+
+/** Show the kind's own fields (and their row only when there are any). */
+function showKindFields() {
+  let any = false;
+  for (const f of KIND_ONLY) {
+    const box = input("reference", f).closest(".field");
+    box.hidden = !inUse("reference", f);
+    any = any || !box.hidden;
+  }
+  $("ref-kind-fields").hidden = !any;
+}
 
 /** The tick at which a change takes effect, from a reply of any of the server's shapes. */
 export function appliedK(data) {
@@ -87,6 +111,10 @@ export function initControls(hooks) {
     let ok = true;
     for (const f of spec.selects) out[f] = input(form, f).value;
     for (const f of spec.numbers) {
+      if (!inUse(form, f)) {
+        setError(form, f, "");
+        continue;
+      }
       const { value, error } = checkNumber(LABELS[f], input(form, f).value, bounds[form][f] || {});
       setError(form, f, error);
       if (error) ok = false;
@@ -103,6 +131,7 @@ export function initControls(hooks) {
     for (const f of spec.numbers) {
       if (f in data) input(form, f).value = data[f] === null || data[f] === undefined ? "" : String(data[f]);
     }
+    if (form === "reference") showKindFields();
     markDirty(form);
   }
 
@@ -163,11 +192,11 @@ export function initControls(hooks) {
       setMsg("reference", "not sent: fix the marked fields", true);
       return;
     }
-    // PUT replaces the whole reference: keep what the form does not show (step time, chirp
-    // end and duration) from the applied one.
+    // PUT replaces the whole reference: keep the other kinds' fields (not shown, not checked)
+    // from the applied one.
     const keepFields = {};
-    for (const f of ["step_time_s", "freq_end_hz", "chirp_duration_s"]) {
-      if (applied.reference && typeof applied.reference[f] === "number") keepFields[f] = applied.reference[f];
+    for (const f of KIND_ONLY) {
+      if (!(f in body) && applied.reference && typeof applied.reference[f] === "number") keepFields[f] = applied.reference[f];
     }
     const r = await send("reference", () => api.putReference({ ...keepFields, ...body }));
     if (!r) return;
@@ -269,12 +298,21 @@ export function initControls(hooks) {
     const spec = FORMS[form];
     for (const f of spec.numbers) {
       input(form, f).addEventListener("input", () => {
+        if (!inUse(form, f)) return;
         const { error } = checkNumber(LABELS[f], input(form, f).value, bounds[form][f] || {});
         setError(form, f, error);
         markDirty(form);
       });
     }
-    for (const f of spec.selects) input(form, f).addEventListener("change", () => markDirty(form));
+    for (const f of spec.selects) {
+      input(form, f).addEventListener("change", () => {
+        if (form === "reference") {
+          showKindFields();
+          for (const g of KIND_ONLY) if (!inUse(form, g)) setError(form, g, "");
+        }
+        markDirty(form);
+      });
+    }
   }
 
   async function refresh() {

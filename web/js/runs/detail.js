@@ -1,6 +1,7 @@
 // One run: its details (GET /api/runs/{id}: metrics per segment, the fit of an identification),
 // its θ and e overlaid on the live or frozen charts, or the whole run viewed on the charts.
 
+import { bodeBlock } from "./bode.js";
 import {
   $,
   OVERLAY_MAX_POINTS,
@@ -86,6 +87,9 @@ export function initDetail(drawer) {
     if (summary.identify) {
       body.append(drawer.renderFit({ fit: summary.identify, models: summary.models || [] }, "detail"));
     }
+    // The Bode view (runs/bode.js), for a chirp or identification run.
+    const bode = bodeBlock(drawer, run);
+    if (bode) body.append(bode);
   }
 
   // ------------------------------------------------------------------ overlay
