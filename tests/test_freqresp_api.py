@@ -153,3 +153,32 @@ def test_refusals_name_the_run_and_the_reason(server: LiveServer) -> None:
 
     r = call(server, "GET", "/api/runs/0/frequency-response")
     assert r.status_code == 422  # the path's own bound: run id >= 1
+
+
+def test_identification_run_gives_the_plant_at_the_multisine_bins(server: LiveServer) -> None:
+    body = {"excitation": "multisine", "duration_s": 8.0, "amplitude_v": 0.3, "seed": 2}
+    res = ok(server, "POST", "/api/identify", body)
+    assert res["state"] == "done", res
+    run = newest_ended(server)
+    assert run["kind"] == "identify"
+    got = ok(server, "GET", f"/api/runs/{run['id']}/frequency-response")
+    assert got["kind"] == "open_loop" and got["closed_loop"] is None and got["reference"] is None
+
+    detail = ok(server, "GET", f"/api/runs/{run['id']}")
+    ol = {e.get("action"): e["k"] for e in detail["events"] if e["kind"] == "open_loop"}
+    csv = httpx.get(f"{server.base_url}/api/runs/{run['id']}/samples.csv", timeout=30).text
+    tr = Trace.from_csv(io.StringIO(csv))
+    i0, i1 = (int(np.searchsorted(tr.k, ol[a])) for a in ("start", "end"))
+    n = i1 - i0
+    assert (got["n"], got["k_first"], got["k_last"]) == (n, ol["start"], ol["end"] - 1)
+    taper = round(freqresp.TAPER_FRACTION * n) * TS
+    want = freqresp.estimate(tr.u[i0:i1], tr.theta[i0:i1], TS, None, taper)
+    keep = want.freq_hz <= 5.0
+    # The multisine's own lines: the harmonics of 1/(8 s) in its 0.05-4 Hz band.
+    f0 = 1.0 / (n * TS)
+    harmonics = np.arange(math.ceil(0.05 / f0), math.floor(4.0 / f0) + 1) * f0
+    np.testing.assert_allclose(got["plant"]["freq_hz"], harmonics, atol=1e-9)
+    d = want.to_dict()
+    for key in ("freq_hz", "magnitude_db", "phase_deg", "coherence"):
+        np.testing.assert_allclose(got["plant"][key], np.asarray(d[key])[keep], atol=1e-12)
+    assert got["model"] is not None and len(got["model"]["magnitude_db"]) == len(harmonics)
