@@ -12,6 +12,7 @@ import { initSafety, showCommandHealth } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
 import { initRuns } from "./runs.js";
+import { initScope } from "./scope.js";
 import { Stream } from "./stream.js";
 
 const RATE_HZ = 200;
@@ -137,6 +138,7 @@ function adaptationRate() {
 }
 
 const analysis = initAnalysis({ ring, state, band: () => bandInfo(), adaptationRate });
+const scope = initScope({ ring, state });
 
 function frozenRange() {
   const f = state.frozen;
@@ -277,6 +279,7 @@ function describeEvent(ev) {
 /** An event: a marker on every chart, and the panel and header follow the change. */
 function onEvent(ev, fromHistory = false) {
   runs.onEvent(ev);
+  scope.onEvent(ev, fromHistory);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
   if (ev.kind === "run" && ev.ends_run) setRunning(false, k);
   if (ev.kind === "run" && ev.starts_run) setRunning(true, k);
@@ -330,6 +333,7 @@ function frame(ts) {
     showMetrics();
   }
   analysis.frame(ts);
+  scope.frame(ts);
   requestAnimationFrame(frame);
 }
 
@@ -628,5 +632,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis };
+window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis, scope };
 start();

@@ -81,3 +81,26 @@ export function stepMetrics(t, y, i0, i1, rFinal, rInitial, tStep) {
     peak_time_s: ts[ip],
   };
 }
+
+/**
+ * How far the error e strays after a load step at tStep and how soon it is back in |e| <= band:
+ * pam_control/stepmetrics.py's load_recovery over the samples [i0, i1) (times from the step, s).
+ * @param {ArrayLike<number>} t sample times (s), increasing
+ * @param {ArrayLike<number>} e tracking error (deg)
+ * @param {number} band half-width of the band (deg, > 0)
+ * @returns {{recovery_time_s: number, peak_dev_deg: number}} recovery 0 when |e| never leaves
+ *   the band, Infinity when the samples end outside it
+ */
+export function loadRecovery(t, e, i0, i1, tStep, band) {
+  const ts = [];
+  const dev = [];
+  for (let i = i0; i < i1; i++) {
+    if (t[i] >= tStep - 1e-12) {
+      ts.push(t[i] - tStep);
+      dev.push(Math.abs(e[i]));
+    }
+  }
+  let peak = -Infinity;
+  for (const d of dev) if (d > peak || d !== d) peak = d; // NaN wins, as in np.max
+  return { recovery_time_s: lastEntry(ts, dev, band), peak_dev_deg: peak };
+}
