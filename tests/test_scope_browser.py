@@ -300,3 +300,33 @@ def test_trigger_rules_and_bad_settings(dash: Page) -> None:
     assert r["ok"] is False and r["message"].startswith("signal must be one of ")
     assert "theta" in r["message"]
     assert dash.problems == []
+
+
+def test_an_estop_triggers_at_its_tick_and_the_stream_goes_on(
+    dash: Page, server: LiveServer
+) -> None:
+    ts = ts_of(server)
+    dash.page.click("#btn-scope")
+    r = dash.js("() => __pam.scope.arm({source: 'event', event: 'estop', pre_s: 0.3, post_s: 1})")
+    assert r["ok"] is True
+    st, reply = call("POST", server.base_url + "/api/estop")
+    assert st == 200, reply
+    try:
+        dash.wait("() => __pam.scope.captures === 1")
+        got = capture(dash)
+        cap = got["cap"]
+        alarms = dash.js(
+            "() => __pam.state.events.filter(e => e.kind === 'alarm').map(e => [e.k, e.text])"
+        )
+        k_alarm = [k for k, text in alarms if "source=estop" in text]
+        assert cap["trigger"]["k"] == reply["k"] == k_alarm[-1]
+        assert cap["trigger"]["event"]["kind"] in ("alarm", "run")
+        k = cap["cols"]["k"]
+        assert k == list(range(reply["k"] - round(0.3 / ts), reply["k"] + round(1.0 / ts) + 1))
+        assert got["metrics"] is None  # neither a load step nor a reference step
+        # The loop, stopped, ticks on and the page keeps receiving its samples.
+        dash.wait("(k) => __pam.ring.lastK > k", k[-1] + round(0.5 / ts))
+    finally:
+        st, body = call("POST", server.base_url + "/api/start", {})
+        assert st == 200, body
+    assert dash.problems == []
