@@ -259,8 +259,9 @@ def test_normal_mode_re_arms_after_each_capture_at_the_next_tick(
     dash.page.fill("#scope-level", "5")
     dash.page.fill("#scope-pre", "0.1")
     dash.page.fill("#scope-post", "0.2")
+    k_before = dash.js("() => __pam.ring.lastK")
     dash.page.click("#btn-scope-arm")
-    arm_k = dash.js("() => __pam.scope.armK")
+    k_after = dash.js("() => __pam.ring.lastK")
     dash.wait("() => __pam.scope.captures >= 3")
     dash.page.click("#btn-scope-stop")
     got = capture(dash)
@@ -269,9 +270,12 @@ def test_normal_mode_re_arms_after_each_capture_at_the_next_tick(
     assert len(hist) >= 3
     srv = server_samples(server)
     n_post = round(0.2 / ts)
+    # Armed at the sample after the newest one the page held at the click.
+    assert k_before + 1 <= hist[0]["armK"] <= k_after + 1
     for j, h in enumerate(hist):
         # Each capture re-arms at the tick after the previous one's end: no dead time.
-        assert h["armK"] == (arm_k if j == 0 else hist[j - 1]["kTo"] + 1)
+        if j:
+            assert h["armK"] == hist[j - 1]["kTo"] + 1
         assert h["k"] == first_crossing(srv["k"], srv["theta"], 5.0, "either", h["armK"])
         assert h["kTo"] == h["k"] + n_post == h["last"]
         assert h["first"] == h["k"] - round(0.1 / ts)

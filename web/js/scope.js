@@ -431,6 +431,7 @@ export function initScope({ ring, state }) {
       dt: x[ib] - x[ia],
       dy: y[ib] - y[ia],
     };
+    showSide(); // the numbers at once; the plot at the next frame
     dirty = true;
     return me.cursors;
   }
