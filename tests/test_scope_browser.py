@@ -334,3 +334,28 @@ def test_an_estop_triggers_at_its_tick_and_the_stream_goes_on(
         st, body = call("POST", server.base_url + "/api/start", {})
         assert st == 200, body
     assert dash.problems == []
+
+
+def test_the_pages_load_recovery_is_pam_controls_on_hand_made_errors(dash: Page) -> None:
+    # Never out of the band (0), out at the end (inf), a decaying error (a crossing between
+    # samples), samples before the step (ignored), a step between samples.
+    t = [0.1 * i for i in range(40)]
+    cases = [
+        (t, [0.01 * (-1) ** i for i in range(40)], 0.0, 0.1),
+        (t, [0.0] * 20 + [1.0] * 20, 0.0, 0.5),
+        (t, [0.0] * 10 + [3.0 * math.exp(-(ti - 1.0)) for ti in t[10:]], 1.0, 0.2),
+        (t, [5.0] * 5 + [-2.0 * math.exp(-2.0 * (ti - 0.5)) for ti in t[5:]], 0.45, 0.3),
+    ]
+    got = dash.js(
+        """async (cases) => { const m = await import("/js/analysis/step.js");
+        return cases.map(([t, e, ts, band]) => {
+          const r = m.loadRecovery(t, e, 0, t.length, ts, band);
+          const rec = r.recovery_time_s;
+          return [Number.isFinite(rec) ? rec : String(rec), r.peak_dev_deg]; }); }""",
+        cases,
+    )
+    for (tc, e, t_step, band), (rec, peak) in zip(cases, got, strict=True):
+        want = load_recovery(tc, e, t_step=t_step, band_deg=band)
+        assert same(rec, want.recovery_time_s), (rec, want)
+        assert same(peak, want.peak_dev_deg), (peak, want)
+    assert [g[0] for g in got[:2]] == [0.0, "Infinity"]
