@@ -13,6 +13,7 @@ import { initSafety, showCommandHealth } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
 import { initRuns } from "./runs.js";
+import { initScope } from "./scope.js";
 import { Stream } from "./stream.js";
 
 const RATE_HZ = 200;
@@ -138,6 +139,7 @@ function adaptationRate() {
 }
 
 const analysis = initAnalysis({ ring, state, band: () => bandInfo(), adaptationRate });
+const scope = initScope({ ring, state });
 
 function frozenRange() {
   const f = state.frozen;
@@ -278,6 +280,7 @@ function describeEvent(ev) {
 /** An event: a marker on every chart, and the panel and header follow the change. */
 function onEvent(ev, fromHistory = false) {
   runs.onEvent(ev);
+  scope.onEvent(ev, fromHistory);
   if (!fromHistory) experiment.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
   if (ev.kind === "run" && ev.ends_run) setRunning(false, k);
@@ -332,6 +335,7 @@ function frame(ts) {
     showMetrics();
   }
   analysis.frame(ts);
+  scope.frame(ts);
   requestAnimationFrame(frame);
 }
 
@@ -632,5 +636,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis, experiment };
+window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis, scope, experiment };
 start();
