@@ -58,7 +58,7 @@ from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
 from .references import Blend, RampIn, Reference, ReferenceError, Trajectory
 from .simulate import Trace
-from .userpresets import resolve_preset
+from .userpresets import PresetsFileError, resolve_preset
 
 __all__ = [
     "EVENT_KINDS",
@@ -146,7 +146,12 @@ def _controller(
             name = str(body["preset"])
             if presets_file is None:
                 return preset(name).config, name
-            return resolve_preset(name, presets_file)[0], name
+            try:
+                return resolve_preset(name, presets_file)[0], name
+            except PresetsFileError as exc:
+                raise ExperimentError(
+                    f"{path}.preset", name, f"in a readable presets file ({exc})"
+                ) from None
         return config_from_dict(body, whole=True), None
     except GainError as exc:
         raise ExperimentError(f"{path}.{exc.field}", exc.value, exc.bound) from None

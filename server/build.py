@@ -17,6 +17,8 @@ from pam_control.controllers import (
 from pam_control.loop import Guard
 from pam_control.plants.base import Plant
 from pam_control.references import Reference
+from pam_control.rundata import resolve_db_path
+from pam_control.userpresets import presets_path
 
 from .loop_service import LoopService, paper_mode_message
 from .settings import Settings
@@ -87,7 +89,7 @@ def build_service(
     controller = make_controller(config)
     reference = Reference("pure_sine", amplitude_deg=20.0, freq_hz=0.1)
     guard = Guard(theta_limit_deg=settings.theta_limit_deg, u_raw_limit_v=settings.u_raw_limit_v)
-    return service_cls(
+    service = service_cls(
         plant,
         controller,
         reference,
@@ -101,3 +103,6 @@ def build_service(
         start_ramp_s=settings.start_ramp_s,
         reference_blend_s=settings.reference_blend_s,
     )
+    # an experiment's {"preset": NAME} may name a user preset: the file beside the run database
+    service.presets_file = presets_path(resolve_db_path(settings.db))
+    return service

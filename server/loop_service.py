@@ -39,6 +39,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Literal, NamedTuple, Protocol, cast
 
 from pam_control.controllers import (
@@ -421,6 +422,9 @@ class LoopService:
         #: The preset the controller was last set from while its configuration still equals
         #: the preset's, else None.
         self.preset = preset
+        #: The user presets file an experiment's ``{"preset": NAME}`` may name (None: built-in
+        #: presets only); ``build_service`` sets the one beside the run database.
+        self.presets_file: Path | None = None
         self._preset_config: ConfigBase | None = controller.config if preset is not None else None
         self.guard = guard if guard is not None else Guard()
         self.timing = timing
@@ -717,7 +721,7 @@ class LoopService:
             A controller in the paper's mode on a plant that is not simulated.
         """
         data = dict(body)
-        exp = Experiment.from_dict(data, self.Ts)
+        exp = Experiment.from_dict(data, self.Ts, self.presets_file)
         check_experiment(exp, self.guard.theta_limit_deg, self.plant)
         return await self.apply(lambda s: s._do_experiment(exp, data))
 

@@ -359,3 +359,27 @@ def test_presets_survive_a_restart_and_labels_go_through_the_loop_process(
         "through the loop",
     )
     con.close()
+
+
+def test_a_live_experiment_may_name_a_user_preset(ac: AppClient, tmp_path: Path) -> None:
+    c = ac.client
+    ok(c.post("/api/controller/presets", json={"name": "mine", "controller": MINE}), 201)
+    body = {
+        "controller": {"preset": "mine"},
+        "reference": {"kind": "constant", "amplitude_deg": 5.0},
+        "duration_s": 0.5,
+        "events": [],
+    }
+    ok(c.post("/api/experiments", json=body))
+    ac.step(3)
+    ctl = ok(c.get("/api/controller"))
+    assert {k: ctl[k] for k in ("k_sw", "alpha", "phi", "mode")} == {
+        k: MINE[k] for k in ("k_sw", "alpha", "phi", "mode")
+    }
+    ac.step(200)
+    bad = {**body, "controller": {"preset": "nobody"}}
+    e = err(c.post("/api/experiments", json=bad), 422)
+    assert "controller.preset" in e["message"] and "mine" in e["message"]
+    (tmp_path / "runs.presets.json").write_text("not json")
+    e = err(c.post("/api/experiments", json=body), 422)
+    assert "controller.preset" in e["message"] and "presets file" in e["message"]

@@ -19,6 +19,7 @@ from pam_control.scenario import Experiment, ExperimentError
 from ..deps import ServiceDep
 from ..errors import FieldError
 from ..loop_service import check_experiment
+from .controller import get_user_presets
 
 __all__ = ["router"]
 
@@ -81,7 +82,9 @@ async def post_experiment(
         # Here first, so that a bad entry is named also when the loop runs in its own process
         # (which checks again: errors cross as text).
         check_experiment(
-            Experiment.from_dict(body, service.Ts), service.guard.theta_limit_deg, service.plant
+            Experiment.from_dict(body, service.Ts, get_user_presets(request).path),
+            service.guard.theta_limit_deg,
+            service.plant,
         )
         applied = await service.start_experiment(body)
     except ExperimentError as exc:
