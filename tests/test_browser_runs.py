@@ -172,6 +172,17 @@ def test_drawer_lists_runs_with_their_metrics_and_fits_1280x800(
         assert row[1] == ", ".join(s["opened_by"])
         assert row[2] == f"{s['rmse_deg']:.3f}" and row[3] == f"{s['max_abs_e_deg']:.3f}"
     assert "load" in rows[1][1]
+    # and the step metrics stored with the run: A's load step, its recovery as the server has it
+    steps = dash.js(
+        "() => Array.from(document.querySelectorAll('.steps-table tbody tr'),"
+        " tr => [tr.dataset.kind, Number(tr.dataset.k), Array.from(tr.cells, c => c.textContent)])"
+    )
+    stored = [s for s in detail["step_metrics"] if s["kind"] == "load"]
+    assert stored and [s[:2] for s in steps if s[0] == "load"] == [["load", stored[0]["k"]]]
+    cells = next(s[2] for s in steps if s[0] == "load")
+    rec = stored[0]["recovery_time_s"]
+    assert cells[5].startswith("never" if rec is None else f"{rec:.3f}"), cells
+    assert cells[6] == f"{stored[0]['peak_dev_deg']:.2f}" and cells[1] == "load 0.0→2.0 kg"
     # At 1280 x 800 nothing scrolls: the charts and the drawer's controls are on screen, the
     # charts are not covered by the drawer, every control is labelled.
     size = dash.js(

@@ -17,6 +17,7 @@ import {
   when,
 } from "./format.js";
 import { initReplay } from "./replay.js";
+import { stepsTable } from "./steps.js";
 
 /** Details, overlay and view of a run; `drawer` is the runs drawer (runs.js). */
 export function initDetail(drawer) {
@@ -86,6 +87,8 @@ export function initDetail(drawer) {
       table.append(tb);
       body.append(table);
     }
+    const steps = run.kind !== "identify" ? stepsTable(run) : null;
+    if (steps) body.append(steps);
     const summary = run.summary || {};
     if (summary.identify) {
       body.append(drawer.renderFit({ fit: summary.identify, models: summary.models || [] }, "detail"));
