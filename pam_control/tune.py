@@ -605,7 +605,11 @@ def tune(
     executor : Executor, optional
         Where tasks run; in process by default.
     progress : callable, optional
-        Called with each evaluation's record.
+        Called after each evaluation with its record (``n``, ``params``, ``cost``) plus
+        ``budget``, ``best_cost`` (the lowest cost so far, the start's included) and
+        ``iteration`` (the optimiser's iterations completed: Nelder-Mead steps, or differential
+        evolution's generations after the first population). Observes only: the search and
+        the result are the same with or without it.
 
     Returns
     -------
@@ -653,6 +657,12 @@ def tune(
 
     cache: dict[tuple[float, ...], tuple[float, Any, list[float]]] = {}
     evaluations: list[dict[str, Any]] = []
+    best = [math.inf]  # the lowest cost so far, for progress
+    it = [0]  # the optimiser's completed iterations, for progress
+
+    def step(*_: Any, **__: Any) -> None:
+        """scipy's per-iteration callback: counts, returns None (never stops the search)."""
+        it[0] += 1
 
     def body_of(values: Sequence[float]) -> dict[str, Any]:
         return start_cfg.with_changes(
@@ -681,8 +691,9 @@ def tune(
                     "cost": cost,
                 }
                 evaluations.append(rec)
+                best[0] = min(best[0], cost)
                 if progress is not None:
-                    progress(rec)
+                    progress({**rec, "budget": budget, "best_cost": best[0], "iteration": it[0]})
         if any(v not in cache for v in batch):
             raise _BudgetSpentError
         return [cache[v][0] for v in batch]
@@ -713,6 +724,7 @@ def tune(
                     "xatol": 1e-3,
                     "fatol": 1e-4,
                 },
+                callback=step,
             )
         else:
             popsize = 5
@@ -727,6 +739,7 @@ def tune(
                 polish=False,
                 updating="deferred",
                 workers=lambda fn, zs: run([decode(z) for z in zs]),
+                callback=step,
             )
     except _BudgetSpentError:
         pass

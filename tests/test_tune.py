@@ -70,6 +70,19 @@ def test_same_result_in_process_and_on_a_dask_local_cluster(small_result: Any) -
     assert on_dask.settings["executor"].startswith("tcp://127.0.0.1:")
 
 
+def test_progress_observes_without_changing_the_result(small_result: Any) -> None:
+    recs: list[dict[str, Any]] = []
+    watched = tune(**SMALL, progress=recs.append)
+    assert watched.to_dict() == small_result.to_dict()
+    # one call per evaluation, in order, carrying the evaluation's own record
+    assert [{k: r[k] for k in ("n", "params", "cost")} for r in recs] == watched.evaluations
+    assert all(r["budget"] == SMALL["budget"] for r in recs)
+    # best so far: the running minimum of the costs, recomputed here
+    assert [r["best_cost"] for r in recs] == list(np.minimum.accumulate([r["cost"] for r in recs]))
+    its = [r["iteration"] for r in recs]
+    assert its == sorted(its) and its[0] == 0
+
+
 def test_cost_not_above_the_start_and_the_start_is_the_preset(small_result: Any) -> None:
     r = small_result
     assert r.cost <= r.start_cost
