@@ -147,6 +147,9 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
                     for q in list(hub.clients):
                         hub.disconnect(q)
         finally:
+            tune_jobs = getattr(app.state, "tune", None)  # a running tune's process, stopped
+            if tune_jobs is not None:
+                await asyncio.to_thread(tune_jobs.close)
             if listener is not None:
                 listener.close()
             sys.setswitchinterval(old_switch)

@@ -15,6 +15,7 @@ from . import (
     samples,
     status,
     stream,
+    tune,
     web,
 )
 
@@ -27,6 +28,7 @@ ROUTERS = (
     reference.router,
     load.router,
     experiments.router,
+    tune.router,
     safety.router,
     samples.router,
     metrics.router,

@@ -1,0 +1,186 @@
+"""``/api/tune``: the auto-tuner (:func:`pam_control.tune.tune`) as a job, with its progress.
+
+``POST /api/tune`` takes what ``pam-control tune`` takes (a kind or a built-in preset to start
+from, the plant and its variants, the seed, the budget, the cost's weights), starts the tuner in
+a process of its own (:mod:`server.tune_job`) and answers 202 with the job. ``GET
+/api/tune/current`` and ``GET /api/tune/{id}`` give its state and progress (evaluations out of
+the budget, best cost so far, the optimiser's iteration) and, once done, the result: the CLI's
+``--json``, whose ``controller`` ``PUT /api/controller`` accepts unchanged. ``DELETE
+/api/tune/{id}`` (or ``POST /api/tune/{id}/cancel``) stops it. One tune at a time: 409 while
+one runs. The tune runs offline, on the twins' variants; it never touches the live loop (the
+dashboard's Apply is a separate ``PUT /api/controller``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import Path as PathParam
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from pam_control.controllers import PRESETS
+from pam_control.tune import DEFAULT_BUDGET, DEFAULT_VARIANTS, TUNE_PLANTS, TUNE_SPACE, parse_cells
+
+from ..errors import FieldError
+from ..tune_job import TuneBusyError, TuneJob, TuneJobs
+
+__all__ = ["MAX_BUDGET", "MAX_VARIANTS", "TuneRequest", "get_tune_jobs", "router"]
+
+router = APIRouter(prefix="/api", tags=["tune"])
+
+#: Candidates at most per tune over REST (the CLI allows 100000; 2000 is hours already).
+MAX_BUDGET = 2000
+
+#: Drawn variants at most over REST.
+MAX_VARIANTS = 100
+
+#: The built-in presets a tune can start from: those of a kind with a tuning space.
+TUNABLE_PRESETS = tuple(n for n, p in PRESETS.items() if p.config.kind in TUNE_SPACE)
+
+
+class TuneRequest(BaseModel):
+    """A tune, as ``pam-control tune`` takes it (docs/tuning.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str | None = Field(
+        None,
+        description=f"controller kind, one of {', '.join(TUNE_SPACE)} (default the preset's)",
+    )
+    preset: str | None = Field(
+        None,
+        description="built-in preset to start from, one of "
+        f"{', '.join(TUNABLE_PRESETS)} (default hardware; with kind alone, the kind's defaults)",
+    )
+    plant: Literal["twin", "twin-itv"] = Field("twin-itv", description="the twin of the variants")
+    seed: int = Field(1, ge=0, le=2**32 - 1, description="seeds the variants and DE")
+    budget: int = Field(
+        DEFAULT_BUDGET, ge=1, le=MAX_BUDGET, description="candidates scored at most"
+    )
+    variants: int = Field(
+        DEFAULT_VARIANTS,
+        ge=0,
+        le=MAX_VARIANTS,
+        description="drawn variants beside the nominal 0 and 5 kg",
+    )
+    quantile: float = Field(
+        1.0, gt=0.0, le=1.0, allow_inf_nan=False, description="of the variants' scores (1: worst)"
+    )
+    method: Literal["nelder-mead", "de"] = Field("nelder-mead", description="the optimiser")
+    cells: str | None = Field(
+        None, max_length=200, description="Table III rows, e.g. 'pure:0.8,mixed:0.4' (all six)"
+    )
+    fields: list[str] | None = Field(
+        None, max_length=16, description="the kind's tuned fields (all by default)"
+    )
+    w_sat: float | None = Field(
+        None, ge=0.0, le=1000.0, allow_inf_nan=False, description="per saturated fraction (5)"
+    )
+    w_du: float | None = Field(
+        None, ge=0.0, le=1000.0, allow_inf_nan=False, description="per V/tick of mean |du| (2)"
+    )
+    duration_s: float | None = Field(
+        None,
+        gt=0.0,
+        le=3600.0,
+        allow_inf_nan=False,
+        description="s per cell (Table III's: 3 periods, at least 20 s)",
+    )
+    table3: bool = Field(False, description="add Table III's 12 cells of start and result")
+
+
+def get_tune_jobs(request: Request) -> TuneJobs:
+    """The app's tune jobs (``app.state.tune``, made on first use)."""
+    jobs: TuneJobs | None = getattr(request.app.state, "tune", None)
+    if jobs is None:
+        jobs = request.app.state.tune = TuneJobs()
+    return jobs
+
+
+TuneDep = Annotated[TuneJobs, Depends(get_tune_jobs)]
+JobId = Annotated[int, PathParam(ge=1, le=2**62, description="the job's id")]
+
+
+def _check(body: TuneRequest) -> dict[str, Any]:
+    """The body's cross-field rules (as the CLI's); its dict, or a 422 naming the field."""
+    kind = body.kind
+    if kind is not None and kind not in TUNE_SPACE:
+        raise FieldError("kind", f"must be one of {', '.join(TUNE_SPACE)} (got {kind!r})")
+    if body.preset is not None:
+        if body.preset not in TUNABLE_PRESETS:
+            raise FieldError(
+                "preset", f"must be one of {', '.join(TUNABLE_PRESETS)} (got {body.preset!r})"
+            )
+        pk = PRESETS[body.preset].config.kind
+        if kind is not None and kind != pk:
+            raise FieldError(
+                "kind", f"preset {body.preset!r} is a {pk!r} controller (got {kind!r})"
+            )
+        kind = pk
+    if body.cells is not None:
+        try:
+            parse_cells(body.cells)
+        except ValueError as exc:
+            raise FieldError("cells", str(exc)) from None
+    if body.fields is not None:
+        names = [f.name for f in TUNE_SPACE[kind or "asmc_hw"]]
+        bad = [f for f in body.fields if f not in names]
+        if bad or not body.fields:
+            raise FieldError("fields", f"must be among {', '.join(names)} (got {body.fields})")
+    assert body.plant in TUNE_PLANTS
+    return body.model_dump()
+
+
+def _job(jobs: TuneJobs, job_id: int) -> TuneJob:
+    job = jobs.get(job_id)
+    if job is None:
+        raise HTTPException(404, f"no tune job {job_id} (kept: the last few)")
+    return job
+
+
+@router.post("/tune", status_code=202)
+async def post_tune(jobs: TuneDep, body: TuneRequest) -> JSONResponse:
+    """Start a tune (202 and the job); 409 while another runs. Poll ``GET /api/tune/{id}``."""
+    request = _check(body)
+    try:
+        job = await asyncio.to_thread(jobs.start, request)
+    except TuneBusyError as exc:
+        raise HTTPException(409, str(exc)) from None
+    return JSONResponse(jobs.view(job), status_code=202)
+
+
+@router.get("/tune/current")
+def get_tune_current(jobs: TuneDep) -> dict[str, Any]:
+    """The running tune, else the newest; ``{"state": "idle", "id": null}`` before any."""
+    job = jobs.current
+    if job is None:
+        return {"id": None, "state": "idle"}
+    return jobs.view(job)
+
+
+@router.get("/tune/{job_id}")
+def get_tune(jobs: TuneDep, job_id: JobId) -> dict[str, Any]:
+    """Tune ``job_id``: state, progress, and the result once done (404 when not kept)."""
+    return jobs.view(_job(jobs, job_id))
+
+
+async def _cancel(jobs: TuneJobs, job_id: int) -> dict[str, Any]:
+    job = _job(jobs, job_id)
+    if not await asyncio.to_thread(jobs.cancel, job):
+        raise HTTPException(409, f"tune {job_id} is {job.state}: nothing to cancel")
+    return jobs.view(job)
+
+
+@router.delete("/tune/{job_id}")
+async def delete_tune(jobs: TuneDep, job_id: JobId) -> dict[str, Any]:
+    """Cancel tune ``job_id`` (its process is stopped); the job, ``cancelled``."""
+    return await _cancel(jobs, job_id)
+
+
+@router.post("/tune/{job_id}/cancel")
+async def cancel_tune(jobs: TuneDep, job_id: JobId) -> dict[str, Any]:
+    """The same as ``DELETE /api/tune/{id}``."""
+    return await _cancel(jobs, job_id)
