@@ -196,3 +196,17 @@ def test_one_at_a_time_and_cancel_leaves_the_server_well(client: httpx.Client) -
     r = client.post("/api/tune", json={**SMALL, "budget": 2})
     assert r.status_code == 202
     assert poll_to_end(client, r.json()["id"])[-1]["state"] == "done"
+
+
+def test_options_list_the_tuning_space_and_presets(client: httpx.Client) -> None:
+    from pam_control.controllers import PRESETS
+    from pam_control.tune import TUNE_SPACE
+
+    opts = client.get("/api/tune/options").json()
+    assert opts["kinds"] == {
+        k: [{"name": f.name, "lo": f.lo, "hi": f.hi, "log": f.log} for f in s]
+        for k, s in TUNE_SPACE.items()
+    }
+    assert opts["presets"] == {
+        n: p.config.kind for n, p in PRESETS.items() if p.config.kind in TUNE_SPACE
+    }

@@ -6,9 +6,10 @@ a process of its own (:mod:`server.tune_job`) and answers 202 with the job. ``GE
 /api/tune/current`` and ``GET /api/tune/{id}`` give its state and progress (evaluations out of
 the budget, best cost so far, the optimiser's iteration) and, once done, the result: the CLI's
 ``--json``, whose ``controller`` ``PUT /api/controller`` accepts unchanged. ``DELETE
-/api/tune/{id}`` (or ``POST /api/tune/{id}/cancel``) stops it. One tune at a time: 409 while
-one runs. The tune runs offline, on the twins' variants; it never touches the live loop (the
-dashboard's Apply is a separate ``PUT /api/controller``).
+/api/tune/{id}`` (or ``POST /api/tune/{id}/cancel``) stops it. ``GET /api/tune/options``
+lists the kinds with their tuned fields and ranges, the presets and the bounds. One tune at a
+time: 409 while one runs. The tune runs offline, on the twins' variants; it never touches the
+live loop (the dashboard's Apply is a separate ``PUT /api/controller``).
 """
 
 from __future__ import annotations
@@ -150,6 +151,32 @@ async def post_tune(jobs: TuneDep, body: TuneRequest) -> JSONResponse:
     except TuneBusyError as exc:
         raise HTTPException(409, str(exc)) from None
     return JSONResponse(jobs.view(job), status_code=202)
+
+
+@router.get("/tune/options")
+def get_tune_options() -> dict[str, Any]:
+    """What a tune can be given: per kind its tuned fields and search ranges
+    (:data:`pam_control.tune.TUNE_SPACE`), the presets to start from and their kinds, the
+    plants, the defaults and the bounds (the dashboard's Tune dialog is built from it)."""
+    return {
+        "kinds": {
+            k: [{"name": f.name, "lo": f.lo, "hi": f.hi, "log": f.log} for f in space]
+            for k, space in TUNE_SPACE.items()
+        },
+        "presets": {n: PRESETS[n].config.kind for n in TUNABLE_PRESETS},
+        "plants": list(TUNE_PLANTS),
+        "methods": ["nelder-mead", "de"],
+        "defaults": {
+            "preset": "hardware",
+            "plant": "twin-itv",
+            "seed": 1,
+            "budget": DEFAULT_BUDGET,
+            "variants": DEFAULT_VARIANTS,
+            "method": "nelder-mead",
+        },
+        "max_budget": MAX_BUDGET,
+        "max_variants": MAX_VARIANTS,
+    }
 
 
 @router.get("/tune/current")
