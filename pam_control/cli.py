@@ -357,6 +357,8 @@ def _json_default(o: Any) -> Any:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    import contextlib
+
     from .controllers import GainError, all_params, patch_config, preset, spec
     from .experiments import SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG, sweep, sweep_edges
     from .metrics import steady_state_start_s
@@ -407,21 +409,35 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if not axes:
         raise ArgError("give at least one field as a grid LO:HI:N (e.g. --k-sw 0.1:1:10)")
     noise = default_noise_deg(args.plant) if args.plant_noise_deg is None else args.plant_noise_deg
-    recs = sweep(
-        base.kind,
-        ref,
-        duration_s=args.duration,
-        plant=args.plant,
-        load_kg=args.load_kg,
-        load_at_s=args.load_at,
-        noise_std_deg=noise,
-        seed=args.seed,
-        base=base,
-        grid=axes,
-        cost=args.cost,
-        w_sat_deg=w_sat,
-        w_du_deg_per_v=w_du,
-    )
+    with contextlib.ExitStack() as stack:
+        ex: Any = None
+        chunk: int | None = None
+        if args.dask is not None:
+            from .executors import DaskExecutor
+
+            ex = stack.enter_context(DaskExecutor(args.dask, args.workers))
+            print(f"dask: scheduler {ex.address}, {ex.n_workers} workers", file=sys.stderr)
+            n = math.prod(len(v) for v in axes.values())
+            # Batched kinds: one vectorised chunk per worker; the others: one run per task.
+            batched = args.plant == "arx" and spec(base.kind).batched
+            chunk = -(-n // ex.n_workers) if batched else 1
+        recs = sweep(
+            base.kind,
+            ref,
+            duration_s=args.duration,
+            plant=args.plant,
+            load_kg=args.load_kg,
+            load_at_s=args.load_at,
+            noise_std_deg=noise,
+            seed=args.seed,
+            base=base,
+            grid=axes,
+            cost=args.cost,
+            w_sat_deg=w_sat,
+            w_du_deg_per_v=w_du,
+            executor=ex,
+            chunk_size=chunk,
+        )
     names = list(axes)
     print(
         "".join(f"{n:>10}" for n in names)
@@ -482,6 +498,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                 "grid": axes,
                 "batched": bool(recs and recs[0]["batched"]),
                 "best_on_edge": edges,
+                "executor": "in-process" if args.dask is None else ex.address,
                 "runs": recs,
             },
         )
@@ -854,6 +871,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"rmse+effort: deg per V of mean |du| per tick [0, 1000] "
         f"(default {SWEEP_W_DU_DEG_PER_V:g})",
+    )
+    p.add_argument(
+        "--dask",
+        type=_dask_address,
+        default=None,
+        help="run the grid on Dask: local (a LocalCluster), or tcp://HOST:PORT of a scheduler",
+    )
+    p.add_argument(
+        "--workers", type=bounded_int(1, 256), default=2, help="with --dask local [1, 256]"
     )
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_sweep)

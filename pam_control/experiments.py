@@ -26,6 +26,7 @@ from .controllers import (
     patch_config,
     spec,
 )
+from .executors import Executor, LocalExecutor
 from .metrics import error_split, steady_state_start_s, window_mask
 from .model import PAPER_MODEL, TABLE1_K_WN_ZETA
 from .plants.base import Plant
@@ -55,6 +56,7 @@ __all__ = [
     "sweep",
     "sweep_cost",
     "sweep_edges",
+    "sweep_figures",
     "trend_study",
 ]
 
@@ -453,6 +455,8 @@ def sweep(
     cost: str = "rmse",
     w_sat_deg: float = SWEEP_W_SAT_DEG,
     w_du_deg_per_v: float = SWEEP_W_DU_DEG_PER_V,
+    executor: Executor | None = None,
+    chunk_size: int | None = None,
 ) -> list[dict[str, Any]]:
     """A gain grid over any controller kind; records ranked by ``cost``, best first.
 
@@ -472,6 +476,11 @@ def sweep(
         What the ranking minimises (:func:`sweep_cost`).
     w_sat_deg, w_du_deg_per_v : float
         The ``rmse+effort`` weights (deg per saturated fraction; deg per V of mean |du|).
+    executor : Executor, optional
+        Where the grid's chunks run (:mod:`pam_control.executors`: in process by default, or a
+        Dask cluster); the records are the same wherever they run.
+    chunk_size : int, optional
+        Grid points per task (>= 1); None: the whole grid in one task (one batch).
 
     Returns
     -------
@@ -514,38 +523,26 @@ def sweep(
     )
     noise = default_noise_deg(plant) if noise_std_deg is None else float(noise_std_deg)
     batched = plant == "arx" and spec(kind).batched
-    if batched:
-        res = simulate_batch(
-            configs,  # type: ignore[arg-type]
+    # One task per chunk of the grid, gathered in order: the figures do not depend on how the
+    # grid was cut (a batched run's arithmetic is per run) nor on where the chunks ran.
+    n = len(configs)
+    size = max(1, n) if chunk_size is None else max(1, int(chunk_size))
+    tasks = [
+        (
+            configs[i : i + size],
             reference,
             duration_s,
-            plant_models=PAPER_MODEL,
-            load_kg=load_kg,
-            load_at_s=load_at_s,
-            noise_std_deg=noise,
-            seeds=[seed] * len(configs),
-            window_start_s=start,
+            plant,
+            load_kg,
+            load_at_s,
+            noise,
+            seed,
+            start,
         )
-        rm, mx, dv = res.rmse_deg, res.max_abs_e_deg, res.diverged
-        sat = res.saturated_fraction
-        chat = res.chattering_v
-    else:
-        rm_l, mx_l, dv_l, sat_l, chat_l = [], [], [], [], []
-        events = [] if load_at_s is None else [(load_at_s, load_kg)]
-        for c in configs:
-            p = make_plant(
-                plant, load_kg=load_kg if load_at_s is None else 0.0, seed=seed, noise_std_deg=noise
-            )
-            tr = simulate(p, make_controller(c), reference, duration_s, events)
-            with np.errstate(all="ignore"):
-                m = tr.metrics(start, float(c.u_max))  # type: ignore[attr-defined]
-            rm_l.append(m["rmse_deg"])
-            mx_l.append(m["max_abs_e_deg"])
-            sat_l.append(m["saturated_fraction"])
-            chat_l.append(m["chattering_v"])
-            dv_l.append(not math.isfinite(m["rmse_deg"]) or bool(np.any(np.abs(tr.theta) > 180)))
-        rm, mx, dv = np.array(rm_l), np.array(mx_l), np.array(dv_l)
-        sat, chat = np.array(sat_l), np.array(chat_l)
+        for i in range(0, n, size)
+    ]
+    parts = (executor if executor is not None else LocalExecutor()).map(sweep_figures, tasks)
+    rm, mx, dv, sat, chat = (np.concatenate([p[j] for p in parts]) for j in range(5))
     out = []
     for i, c in enumerate(configs):
         rec: dict[str, Any] = dict(c.to_dict())
@@ -568,6 +565,77 @@ def sweep(
         out.append(rec)
     out.sort(key=lambda r: (r["diverged"], r["cost"] if r["cost"] is not None else 1e300))
     return out
+
+
+def sweep_figures(
+    configs: Sequence[ConfigBase],
+    reference: Reference,
+    duration_s: float,
+    plant: str,
+    load_kg: float,
+    load_at_s: float | None,
+    noise_std_deg: float,
+    seed: int | None,
+    window_start_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One task of :func:`sweep`: a chunk of its grid, run batched or one by one.
+
+    Kinds the batch runner vectorises, on the ARX plant, advance together in
+    :func:`~pam_control.simulate.simulate_batch`; any other kind or plant runs one by one
+    through the tick function. A pure function of its arguments (a Dask task).
+
+    Returns
+    -------
+    tuple of ndarray
+        Per config: ``rmse_deg, max_abs_e_deg, diverged, saturated_fraction, chattering_v``
+        (mean |du| per tick, V).
+    """
+    if not configs:
+        e = np.zeros(0)
+        return e, e, np.zeros(0, dtype=bool), e, e
+    if plant == "arx" and spec(configs[0].kind).batched:
+        res = simulate_batch(
+            configs,  # type: ignore[arg-type]
+            reference,
+            duration_s,
+            plant_models=PAPER_MODEL,
+            load_kg=load_kg,
+            load_at_s=load_at_s,
+            noise_std_deg=noise_std_deg,
+            seeds=[seed] * len(configs),
+            window_start_s=window_start_s,
+        )
+        return (
+            np.asarray(res.rmse_deg),
+            np.asarray(res.max_abs_e_deg),
+            np.asarray(res.diverged),
+            np.asarray(res.saturated_fraction),
+            np.asarray(res.chattering_v),
+        )
+    rm_l, mx_l, dv_l, sat_l, chat_l = [], [], [], [], []
+    events = [] if load_at_s is None else [(load_at_s, load_kg)]
+    for c in configs:
+        p = make_plant(
+            plant,
+            load_kg=load_kg if load_at_s is None else 0.0,
+            seed=seed,
+            noise_std_deg=noise_std_deg,
+        )
+        tr = simulate(p, make_controller(c), reference, duration_s, events)
+        with np.errstate(all="ignore"):
+            m = tr.metrics(window_start_s, float(c.u_max))  # type: ignore[attr-defined]
+        rm_l.append(m["rmse_deg"])
+        mx_l.append(m["max_abs_e_deg"])
+        sat_l.append(m["saturated_fraction"])
+        chat_l.append(m["chattering_v"])
+        dv_l.append(not math.isfinite(m["rmse_deg"]) or bool(np.any(np.abs(tr.theta) > 180)))
+    return (
+        np.array(rm_l, dtype=float),
+        np.array(mx_l, dtype=float),
+        np.array(dv_l, dtype=bool),
+        np.array(sat_l, dtype=float),
+        np.array(chat_l, dtype=float),
+    )
 
 
 #: Variants of the rig for :func:`trend_study`: ``(label, plant, twin parameter changes, boundary

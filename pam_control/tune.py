@@ -39,11 +39,12 @@ import dataclasses
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from .controllers import ConfigBase, config_from_dict, make_controller, preset, spec
+from .executors import DaskExecutor, Executor, LocalExecutor
 from .experiments import PAPER_TABLE3, TABLE3_CELLS, default_duration_s, run_table3
 from .metrics import steady_state_start_s
 from .plants.base import Plant
@@ -366,91 +367,6 @@ def aggregate(variant_scores: Sequence[float], quantile: float = 1.0) -> float:
     (``numpy.quantile``, ``method="higher"``), always one variant's score, never a mean.
     """
     return float(np.quantile(np.asarray(variant_scores, dtype=float), quantile, method="higher"))
-
-
-class Executor(Protocol):
-    """Runs tasks and returns their results in the order given."""
-
-    def map(self, fn: Callable[..., Any], args: Sequence[tuple[Any, ...]]) -> list[Any]:
-        """``[fn(*a) for a in args]``, however it is spread."""
-        ...
-
-
-class LocalExecutor:
-    """Tasks one after another in this process."""
-
-    def map(self, fn: Callable[..., Any], args: Sequence[tuple[Any, ...]]) -> list[Any]:
-        """``[fn(*a) for a in args]``."""
-        return [fn(*a) for a in args]
-
-    def close(self) -> None:
-        """Nothing to close."""
-
-    def __enter__(self) -> LocalExecutor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class DaskExecutor:
-    """Tasks on a Dask cluster: a new ``LocalCluster`` or an existing scheduler.
-
-    Parameters
-    ----------
-    address : str
-        ``"local"``: start a :class:`dask.distributed.LocalCluster` of ``workers`` processes
-        (one thread each) on 127.0.0.1, closed with this executor; ``"tcp://HOST:PORT"``: connect
-        to that scheduler (its workers need this version of pam-control installed).
-    workers : int
-        Worker processes of a local cluster (>= 1); ignored for an address.
-
-    Notes
-    -----
-    Needs the optional dependencies ``dask`` and ``distributed`` (the ``cluster`` extra).
-    """
-
-    def __init__(self, address: str = "local", workers: int = 2) -> None:
-        try:
-            from dask.distributed import Client, LocalCluster
-        except ImportError as exc:  # pragma: no cover - the extra is in the dev group
-            raise ValueError(
-                "--dask needs dask and distributed (pip install 'pam-control[cluster]')"
-            ) from exc
-        self._cluster: Any = None
-        if address == "local":
-            if workers < 1:
-                raise ValueError(f"workers must be >= 1 (got {workers})")
-            self._cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",
-                dashboard_address=None,
-            )
-            self.client: Any = Client(self._cluster)
-        elif address.startswith("tcp://"):
-            self.client = Client(address)
-        else:
-            raise ValueError(f"dask must be 'local' or tcp://HOST:PORT (got {address!r})")
-        self.address = str(self.client.scheduler.address)
-
-    def map(self, fn: Callable[..., Any], args: Sequence[tuple[Any, ...]]) -> list[Any]:
-        """Submit every task, then gather the results in submission order."""
-        futures = [self.client.submit(fn, *a, pure=False) for a in args]
-        return list(self.client.gather(futures))
-
-    def close(self) -> None:
-        """Close the client and, for ``local``, the cluster."""
-        self.client.close()
-        if self._cluster is not None:
-            self._cluster.close()
-
-    def __enter__(self) -> DaskExecutor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def candidate_figures(
