@@ -124,27 +124,27 @@ def test_a_small_tune_finishes_with_the_in_process_result(client: httpx.Client) 
 
 
 @pytest.mark.parametrize(
-    ("change", "field"),
+    ("change", "field", "says"),
     [
-        ({"budget": 0}, "budget"),
-        ({"budget": 2001}, "budget"),
-        ({"quantile": 0}, "quantile"),
-        ({"seed": -1}, "seed"),
-        ({"variants": 101}, "variants"),
-        ({"duration_s": 0}, "duration_s"),
-        ({"plant": "arx"}, "plant"),
-        ({"method": "bfgs"}, "method"),
-        ({"kind": "nope", "preset": None}, "kind"),
-        ({"preset": "nope"}, "preset"),
-        ({"preset": "paper", "kind": "asmc_hw"}, "kind"),
-        ({"cells": "pure:0.3"}, "cells"),
-        ({"fields": ["lam", "nope"]}, "fields"),
-        ({"w_sat": -1}, "w_sat"),
-        ({"extra": 1}, "extra"),
+        ({"budget": 0}, "budget", "(allowed: an integer >= 1 and <= 2000)"),
+        ({"budget": 2001}, "budget", "(allowed: an integer >= 1 and <= 2000)"),
+        ({"quantile": 0}, "quantile", "(allowed: a finite number > 0 and <= 1)"),
+        ({"seed": -1}, "seed", "(allowed: an integer >= 0 and <= "),
+        ({"variants": 101}, "variants", "(allowed: an integer >= 0 and <= 100)"),
+        ({"duration_s": 0}, "duration_s", "(allowed: a finite number > 0 and <= 3600 (or null))"),
+        ({"plant": "arx"}, "plant", "'twin' or 'twin-itv'"),
+        ({"method": "bfgs"}, "method", "'nelder-mead' or 'de'"),
+        ({"kind": "nope", "preset": None}, "kind", "asmc_hw, pid2dof, asmc, smc"),
+        ({"preset": "nope"}, "preset", "hardware, baseline, paper, paper_smc, safe"),
+        ({"preset": "paper", "kind": "asmc_hw"}, "kind", "preset 'paper' is a 'asmc' controller"),
+        ({"cells": "pure:0.3"}, "cells", "not a Table III row (one of pure:0.1,"),
+        ({"fields": ["lam", "nope"]}, "fields", "among lam, k_s, dist_rate, model_rate"),
+        ({"w_sat": -1}, "w_sat", "(allowed: a finite number >= 0 and <= 1000 (or null))"),
+        ({"extra": 1}, "extra", "unknown field"),
     ],
 )
 def test_bad_fields_answer_422_naming_the_field(
-    client: httpx.Client, change: dict[str, Any], field: str
+    client: httpx.Client, change: dict[str, Any], field: str, says: str
 ) -> None:
     wait_idle(client)
     before = client.get("/api/tune/current").json()["id"]
@@ -152,6 +152,7 @@ def test_bad_fields_answer_422_naming_the_field(
     assert r.status_code == 422, r.text
     body = r.json()
     assert body["message"].startswith(f"{field}:"), body
+    assert says in body["message"], body
     assert body["detail"][0]["field"] == field
     assert client.get("/api/tune/current").json()["id"] == before  # nothing started
 

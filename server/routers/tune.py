@@ -17,15 +17,16 @@ from __future__ import annotations
 import asyncio
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import APIRouter, Body, Depends, HTTPException, Request
 from fastapi import Path as PathParam
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pam_control.controllers import PRESETS
 from pam_control.tune import DEFAULT_BUDGET, DEFAULT_VARIANTS, TUNE_PLANTS, TUNE_SPACE, parse_cells
 
-from ..errors import FieldError
+from ..errors import FieldError, field_bounds
 from ..tune_job import TuneBusyError, TuneJob, TuneJobs
 
 __all__ = ["MAX_BUDGET", "MAX_VARIANTS", "TuneRequest", "get_tune_jobs", "router"]
@@ -142,10 +143,45 @@ def _job(jobs: TuneJobs, job_id: int) -> TuneJob:
     return job
 
 
-@router.post("/tune", status_code=202)
-async def post_tune(jobs: TuneDep, body: TuneRequest) -> JSONResponse:
-    """Start a tune (202 and the job); 409 while another runs. Poll ``GET /api/tune/{id}``."""
-    request = _check(body)
+#: ``field -> "allowed: ..."`` of the body, for the 422's message (the app-wide table names
+#: ``seed`` and ``duration_s`` with other routes' bounds).
+_BOUNDS = field_bounds([TuneRequest])
+
+
+def _validate(raw: dict[str, Any]) -> TuneRequest:
+    """The body as a :class:`TuneRequest`; a 422 whose messages carry this body's bounds."""
+    try:
+        return TuneRequest.model_validate(raw)
+    except ValidationError as exc:
+        errors = []
+        for err in exc.errors():
+            e: dict[str, Any] = dict(err)
+            loc = tuple(err.get("loc", ()))
+            name = next((p for p in reversed(loc) if isinstance(p, str)), "")
+            bound = _BOUNDS.get(name)
+            if bound and err.get("type") != "extra_forbidden":
+                e["msg"] = f"{err.get('msg', 'invalid')} (allowed: {bound})"
+            e["loc"] = ("body", *loc)
+            errors.append(e)
+        raise RequestValidationError(errors) from None
+
+
+@router.post(
+    "/tune",
+    status_code=202,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": TuneRequest.model_json_schema()}},
+        }
+    },
+)
+async def post_tune(jobs: TuneDep, raw: Annotated[dict[str, Any], Body()]) -> JSONResponse:
+    """Start a tune (202 and the job); 409 while another runs. Poll ``GET /api/tune/{id}``.
+
+    The body is a :class:`TuneRequest`; a bad field answers 422 naming it and its bounds.
+    """
+    request = _check(_validate(raw))
     try:
         job = await asyncio.to_thread(jobs.start, request)
     except TuneBusyError as exc:
