@@ -7,7 +7,9 @@
 - its ``controller`` is accepted unchanged by ``PUT /api/controller``, and the loop then runs it;
 - bad fields answer 422 naming the field, and start nothing;
 - a second tune while one runs answers 409; cancelling ends the job ``cancelled``, its process
-  gone, and the server then runs the next tune as before.
+  gone, and the server then runs the next tune as before;
+- the tuner's process ends with the server: stopped (SIGTERM, the shutdown cancels it) or killed
+  (SIGKILL: the worker's stdin closes).
 """
 
 from __future__ import annotations
@@ -211,3 +213,17 @@ def test_options_list_the_tuning_space_and_presets(client: httpx.Client) -> None
     assert opts["presets"] == {
         n: p.config.kind for n, p in PRESETS.items() if p.config.kind in TUNE_SPACE
     }
+
+
+def test_the_tuner_process_ends_with_the_server(live_server_factory: Any) -> None:
+    srv = live_server_factory("--plant", "arx", "--plant-noise-deg", "0")
+    for end in ("stop", "kill"):  # SIGTERM: the shutdown cancels it; SIGKILL: its stdin closes
+        with srv.client() as c:
+            r = c.post("/api/tune", json=LONG)
+            assert r.status_code == 202, r.text
+            pid = r.json()["pid"]
+        assert pid_alive(pid)
+        getattr(srv, end)()
+        assert wait_until(lambda p=pid: not pid_alive(p), WAIT_S), end
+        if end == "stop":
+            srv.start()
