@@ -23,7 +23,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
-from conftest import LiveServer  # noqa: E402
+from conftest import LiveServer
 
 
 def _window(c: Any, seconds: float) -> dict[str, float]:
