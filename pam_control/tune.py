@@ -487,6 +487,7 @@ def tune(
     duration_s: float | None = None,
     executor: Executor | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    start: ConfigBase | None = None,
 ) -> TuneResult:
     """Tune one controller kind's gains for the worst (or a high quantile) of plant variants.
 
@@ -526,6 +527,9 @@ def tune(
         ``iteration`` (the optimiser's iterations completed: Nelder-Mead steps, or differential
         evolution's generations after the first population). Observes only: the search and
         the result are the same with or without it.
+    start : ConfigBase, optional
+        Start from these settings instead of the built-in preset ``preset_name`` (a user
+        preset's, :mod:`pam_control.userpresets`); ``preset_name`` then only names them.
 
     Returns
     -------
@@ -539,9 +543,12 @@ def tune(
     """
     import scipy.optimize
 
-    if preset_name is None and kind is None:
+    if preset_name is None and kind is None and start is None:
         preset_name = "hardware"
-    start_cfg = preset(preset_name).config if preset_name is not None else None
+    if start is not None:
+        start_cfg: ConfigBase | None = start
+    else:
+        start_cfg = preset(preset_name).config if preset_name is not None else None
     if kind is None:
         assert start_cfg is not None
         kind = start_cfg.kind

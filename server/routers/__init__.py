@@ -3,12 +3,14 @@
 from . import (
     controller,
     experiments,
+    freqresp,
     health,
     identify,
     load,
     metrics,
     model,
     reference,
+    replay,
     run,
     runs,
     safety,
@@ -38,6 +40,6 @@ ROUTERS = (
 
 #: The run storage's routers (recorded runs, the design model, identification); they need
 #: ``app.state.runs`` (:mod:`server.runs_context`) and come after the loop API.
-RUNS_ROUTERS = (runs.router, model.router, identify.router)
+RUNS_ROUTERS = (runs.router, freqresp.router, replay.router, model.router, identify.router)
 
 __all__ = ["ROUTERS", "RUNS_ROUTERS"]

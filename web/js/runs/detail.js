@@ -1,6 +1,7 @@
 // One run: its details (GET /api/runs/{id}: metrics per segment, the fit of an identification),
 // its θ and e overlaid on the live or frozen charts, or the whole run viewed on the charts.
 
+import { bodeBlock } from "./bode.js";
 import {
   $,
   OVERLAY_MAX_POINTS,
@@ -15,10 +16,12 @@ import {
   referenceText,
   when,
 } from "./format.js";
+import { initReplay } from "./replay.js";
 
 /** Details, overlay and view of a run; `drawer` is the runs drawer (runs.js). */
 export function initDetail(drawer) {
   const { rs, state, charts, live, ctx } = drawer;
+  const replay = initReplay(drawer);
 
   async function showDetail(id) {
     const box = $("run-detail");
@@ -55,6 +58,7 @@ export function initDetail(drawer) {
       lines.push(`incomplete: ${run.incomplete_reason || "?"} (${run.samples_dropped || 0} samples lost)`);
     }
     for (const t of lines) if (t) body.append(el("p", { class: "detail-line", text: t }));
+    if (run.kind !== "identify" && run.ticks) body.append(replay.replayBox(run));
     const segs = Array.isArray(run.segments) ? run.segments : [];
     if (segs.length && run.kind !== "identify") {
       const table = el("table", { class: "seg-table" });
@@ -86,6 +90,9 @@ export function initDetail(drawer) {
     if (summary.identify) {
       body.append(drawer.renderFit({ fit: summary.identify, models: summary.models || [] }, "detail"));
     }
+    // The Bode view (runs/bode.js), for a chirp or identification run.
+    const bode = bodeBlock(drawer, run);
+    if (bode) body.append(bode);
   }
 
   // ------------------------------------------------------------------ overlay
