@@ -40,7 +40,7 @@ def tune_kwargs(request: Mapping[str, Any]) -> dict[str, Any]:
         The validated body (:class:`server.routers.tune.TuneRequest` as a dict): ``kind``,
         ``preset``, ``plant``, ``seed``, ``budget``, ``quantile``, ``variants``, ``cells`` (a
         ``"pure:0.8,mixed:0.4"`` text or None), ``fields``, ``method``, ``w_sat``, ``w_du``,
-        ``duration_s``.
+        ``duration_s``, and ``start`` (a user preset's settings as JSON, or absent).
 
     Returns
     -------
@@ -48,6 +48,7 @@ def tune_kwargs(request: Mapping[str, Any]) -> dict[str, Any]:
         As the CLI passes them (``pam-control tune``): unset weights take
         :class:`~pam_control.tune.CostWeights`' defaults, unset cells all six rows.
     """
+    from pam_control.controllers import config_from_dict
     from pam_control.tune import CostWeights, parse_cells
 
     w = CostWeights()
@@ -69,6 +70,8 @@ def tune_kwargs(request: Mapping[str, Any]) -> dict[str, Any]:
     }
     if request.get("cells"):
         kw["cells"] = parse_cells(str(request["cells"]))
+    if request.get("start"):  # a user preset's settings, resolved by the route
+        kw["start"] = config_from_dict(request["start"], whole=True)
     return kw
 
 

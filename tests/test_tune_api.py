@@ -5,7 +5,9 @@
 - the result is the one :func:`pam_control.tune.tune` gives in this process for the same
   arguments and seed, number for number (the whole JSON: controller, costs, every evaluation);
 - its ``controller`` is accepted unchanged by ``PUT /api/controller``, and the loop then runs it;
-- bad fields answer 422 naming the field, and start nothing;
+- bad fields answer 422 naming the field and its bounds, and start nothing;
+- a tune from a user preset starts from its settings (the in-process ``tune(start=...)``'s
+  result, number for number);
 - a second tune while one runs answers 409; cancelling ends the job ``cancelled``, its process
   gone, and the server then runs the next tune as before;
 - the tuner's process ends with the server: stopped (SIGTERM, the shutdown cancels it) or killed
@@ -227,3 +229,42 @@ def test_the_tuner_process_ends_with_the_server(live_server_factory: Any) -> Non
         assert wait_until(lambda p=pid: not pid_alive(p), WAIT_S), end
         if end == "stop":
             srv.start()
+
+
+def test_a_tune_starts_from_a_user_preset(client: httpx.Client) -> None:
+    from pam_control.controllers import PRESETS, config_from_dict
+
+    body = {**PRESETS["hardware"].config.to_dict(), "lam": 10.0, "model_rate": 80.0}
+    saved = client.post(
+        "/api/controller/presets", json={"name": "tune-me", "controller": body, "overwrite": True}
+    )
+    assert saved.status_code == 201, saved.text
+    try:
+        opts = client.get("/api/tune/options").json()
+        assert opts["presets"]["tune-me"] == "asmc_hw" and "tune-me" in opts["user_presets"]
+        wait_idle(client)
+        small = {**SMALL, "preset": "tune-me", "budget": 3}
+        r = client.post("/api/tune", json=small)
+        assert r.status_code == 202, r.text
+        end = poll_to_end(client, r.json()["id"])[-1]
+        assert end["state"] == "done", end["error"]
+        res = end["result"]
+        assert res["start_controller"] == saved.json()["body"] and res["preset"] == "tune-me"
+        mine = tune(
+            preset_name="tune-me",
+            start=config_from_dict(saved.json()["body"], whole=True),
+            plant="twin",
+            seed=2,
+            budget=3,
+            n_variants=1,
+            cells=parse_cells("pure:0.8"),
+            duration_s=3.0,
+            weights=CostWeights(sat=5.0, du=1.5),
+        ).to_dict()
+        assert res == no_nan(mine)
+    finally:
+        client.delete("/api/controller/presets/tune-me")
+    # once deleted, the name is refused, naming what there is
+    r = client.post("/api/tune", json={**SMALL, "preset": "tune-me"})
+    assert r.status_code == 422
+    assert r.json()["message"].startswith("preset: must be one of hardware, baseline")

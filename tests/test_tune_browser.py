@@ -15,14 +15,15 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import ARTIFACTS, Page, browser, controller, get, put_preset, serve
+from test_browser import ARTIFACTS, Page, browser, call, controller, get, put_preset, serve
 
 __all__ = ["browser"]  # the fixture, imported for pytest
 
 
 @pytest.fixture(scope="module")
-def server() -> Iterator[LiveServer]:
-    srv = serve()
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    # its own run database, so the user preset saved below lands in a file of this test's
+    srv = serve(PAM_DB=str(tmp_path_factory.mktemp("tune") / "runs.db"))
     yield srv
     srv.stop()
 
@@ -126,8 +127,18 @@ def test_tune_shows_progress_then_apply_puts_the_result(dash: Page, server: Live
 
 
 def test_cancel_ends_a_long_tune(dash: Page, server: LiveServer) -> None:
+    # a user preset saved before the dialog opens is offered as a start, marked as the user's
+    presets = server.base_url + "/api/controller/presets"
+    hw = next(p["body"] for p in get(presets)["presets"] if p["name"] == "hardware")
+    st, saved = call("POST", presets, {"name": "mine-hw", "controller": hw})
+    assert st == 201, saved
     dash.page.get_by_role("button", name="Tune…").click()
     dash.wait("() => document.querySelectorAll('#tune-preset option').length > 1")
+    label = dash.js(
+        "() => document.querySelector('#tune-preset option[value=mine-hw]')?.textContent"
+    )
+    assert label == "mine-hw (asmc_hw, yours)"
+    call("DELETE", presets + "/mine-hw")
     fill(dash, {"#tune-plant": "twin", "#tune-budget": "2000", "#tune-variants": "0",
                 "#tune-cells": "pure:0.8", "#tune-duration": "20"})  # fmt: skip
     dash.page.locator("#tune-start").click()

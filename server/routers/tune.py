@@ -23,11 +23,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pam_control.controllers import PRESETS
+from pam_control.controllers import PRESETS, ConfigBase
 from pam_control.tune import DEFAULT_BUDGET, DEFAULT_VARIANTS, TUNE_PLANTS, TUNE_SPACE, parse_cells
 
 from ..errors import FieldError, field_bounds
 from ..tune_job import TuneBusyError, TuneJob, TuneJobs
+from ..user_presets import PresetsFileError, UserPresets
+from .controller import UserPresetsDep
 
 __all__ = ["MAX_BUDGET", "MAX_VARIANTS", "TuneRequest", "get_tune_jobs", "router"]
 
@@ -54,8 +56,10 @@ class TuneRequest(BaseModel):
     )
     preset: str | None = Field(
         None,
-        description="built-in preset to start from, one of "
-        f"{', '.join(TUNABLE_PRESETS)} (default hardware; with kind alone, the kind's defaults)",
+        max_length=80,
+        description="preset to start from: a built-in one ("
+        f"{', '.join(TUNABLE_PRESETS)}) or a user preset of a tunable kind (default hardware; "
+        "with kind alone, the kind's defaults)",
     )
     plant: Literal["twin", "twin-itv"] = Field("twin-itv", description="the twin of the variants")
     seed: int = Field(1, ge=0, le=2**32 - 1, description="seeds the variants and DE")
@@ -106,17 +110,51 @@ TuneDep = Annotated[TuneJobs, Depends(get_tune_jobs)]
 JobId = Annotated[int, PathParam(ge=1, le=2**62, description="the job's id")]
 
 
-def _check(body: TuneRequest) -> dict[str, Any]:
-    """The body's cross-field rules (as the CLI's); its dict, or a 422 naming the field."""
+def _user_starts(users: UserPresets) -> dict[str, ConfigBase]:
+    """The user presets a tune can start from (valid, of a tunable kind, not a built-in name)."""
+    try:
+        saved = users.read_all()
+    except PresetsFileError:
+        return {}
+    return {
+        u.name: u.config
+        for u in saved
+        if u.config is not None and u.config.kind in TUNE_SPACE and u.name not in PRESETS
+    }
+
+
+def _check(body: TuneRequest, users: UserPresets) -> dict[str, Any]:
+    """The body's cross-field rules (as the CLI's); its dict, or a 422 naming the field.
+
+    A user preset (the server's presets file) is resolved here: its settings go to the tuner as
+    ``start`` (:func:`pam_control.tune.tune`'s), its name as ``preset``.
+    """
     kind = body.kind
+    request = body.model_dump()
     if kind is not None and kind not in TUNE_SPACE:
         raise FieldError("kind", f"must be one of {', '.join(TUNE_SPACE)} (got {kind!r})")
     if body.preset is not None:
-        if body.preset not in TUNABLE_PRESETS:
-            raise FieldError(
-                "preset", f"must be one of {', '.join(TUNABLE_PRESETS)} (got {body.preset!r})"
-            )
-        pk = PRESETS[body.preset].config.kind
+        if body.preset in TUNABLE_PRESETS:
+            pk = PRESETS[body.preset].config.kind
+        else:
+            try:
+                user = users.get(body.preset) if body.preset not in PRESETS else None
+            except PresetsFileError as exc:
+                raise FieldError("preset", f"the user presets cannot be read: {exc}") from None
+            if user is not None and user.config is None:
+                raise FieldError(
+                    "preset", f"user preset {body.preset!r} no longer validates: {user.problem}"
+                )
+            starts = _user_starts(users)
+            if body.preset not in starts:
+                names = [*TUNABLE_PRESETS, *starts]
+                raise FieldError(
+                    "preset",
+                    f"must be one of {', '.join(names)} (built-in, then the user presets of a "
+                    f"kind in {', '.join(TUNE_SPACE)}; got {body.preset!r})",
+                )
+            request["start"] = starts[body.preset].to_dict()
+            pk = starts[body.preset].kind
         if kind is not None and kind != pk:
             raise FieldError(
                 "kind", f"preset {body.preset!r} is a {pk!r} controller (got {kind!r})"
@@ -133,7 +171,7 @@ def _check(body: TuneRequest) -> dict[str, Any]:
         if bad or not body.fields:
             raise FieldError("fields", f"must be among {', '.join(names)} (got {body.fields})")
     assert body.plant in TUNE_PLANTS
-    return body.model_dump()
+    return request
 
 
 def _job(jobs: TuneJobs, job_id: int) -> TuneJob:
@@ -176,12 +214,15 @@ def _validate(raw: dict[str, Any]) -> TuneRequest:
         }
     },
 )
-async def post_tune(jobs: TuneDep, raw: Annotated[dict[str, Any], Body()]) -> JSONResponse:
+async def post_tune(
+    jobs: TuneDep, users: UserPresetsDep, raw: Annotated[dict[str, Any], Body()]
+) -> JSONResponse:
     """Start a tune (202 and the job); 409 while another runs. Poll ``GET /api/tune/{id}``.
 
     The body is a :class:`TuneRequest`; a bad field answers 422 naming it and its bounds.
+    ``preset`` may name a user preset (``POST /api/controller/presets``) of a tunable kind.
     """
-    request = _check(_validate(raw))
+    request = await asyncio.to_thread(_check, _validate(raw), users)  # reads the presets file
     try:
         job = await asyncio.to_thread(jobs.start, request)
     except TuneBusyError as exc:
@@ -190,16 +231,22 @@ async def post_tune(jobs: TuneDep, raw: Annotated[dict[str, Any], Body()]) -> JS
 
 
 @router.get("/tune/options")
-def get_tune_options() -> dict[str, Any]:
+def get_tune_options(users: UserPresetsDep) -> dict[str, Any]:
     """What a tune can be given: per kind its tuned fields and search ranges
-    (:data:`pam_control.tune.TUNE_SPACE`), the presets to start from and their kinds, the
-    plants, the defaults and the bounds (the dashboard's Tune dialog is built from it)."""
+    (:data:`pam_control.tune.TUNE_SPACE`), the presets to start from and their kinds (the
+    built-in ones, then the user presets of a tunable kind, also listed in ``user_presets``),
+    the plants, the defaults and the bounds (the dashboard's Tune dialog is built from it)."""
+    starts = _user_starts(users)
     return {
         "kinds": {
             k: [{"name": f.name, "lo": f.lo, "hi": f.hi, "log": f.log} for f in space]
             for k, space in TUNE_SPACE.items()
         },
-        "presets": {n: PRESETS[n].config.kind for n in TUNABLE_PRESETS},
+        "presets": {
+            **{n: PRESETS[n].config.kind for n in TUNABLE_PRESETS},
+            **{n: c.kind for n, c in starts.items()},
+        },
+        "user_presets": list(starts),
         "plants": list(TUNE_PLANTS),
         "methods": ["nelder-mead", "de"],
         "defaults": {

@@ -1,11 +1,12 @@
-// The Tune dialog (issue 15): the auto-tuner over REST. Start sends POST /api/tune (a preset or
-// a kind, plant, seed, budget, variants, optional rows and run length); the dialog then polls
-// GET /api/tune/{id} and shows the evaluations out of the budget as a progress bar, the
-// optimiser's iteration and the best cost so far; Cancel is DELETE /api/tune/{id}. Once done it
-// shows the tuned gains beside the start's and both costs, and Apply sends the result's
+// The Tune dialog (issue 15): the auto-tuner over REST. Start sends POST /api/tune (a built-in
+// or user preset, or a kind; plant, seed, budget, variants, optional rows and run length); the
+// dialog then polls GET /api/tune/{id} and shows the evaluations out of the budget as a progress
+// bar, the optimiser's iteration and the best cost so far; Cancel is DELETE /api/tune/{id}. Once
+// done it shows the tuned gains beside the start's and both costs, and Apply sends the result's
 // `controller` unchanged with PUT /api/controller and shows the loop's reply (the tick it took
 // effect at and the settings in force). The tune itself runs offline on the twin's variants, in
-// a process of the server's own; only Apply touches the loop.
+// a process of the server's own; only Apply touches the loop. The dialog reads the presets each
+// time it opens (a user preset saved meanwhile is offered).
 //
 // Self-contained: the button #btn-tune sits in the controller panel's button row; the dialog is
 // built here (its elements' ids start with "tune-"). window.__pamTune exposes the last job view
@@ -92,12 +93,18 @@ function build() {
     close, bar, status, result, apply, applyMsg };
 }
 
-function fillOptions(ui, opts) {
+/** The dialog's choices from GET /api/tune/options; on a later open only the presets are
+ * refreshed (`keep`: the preset chosen before), the other inputs keep what the user typed. */
+function fillOptions(ui, opts, keep = null) {
   const option = (value, text, selected) => el("option", { value, textContent: text, selected });
+  const want = keep !== null && (keep === "" || keep in opts.presets) ? keep : opts.defaults.preset;
+  const users = new Set(opts.user_presets || []);
   ui.preset.replaceChildren(
-    option("", "(the kind's defaults)", false),
-    ...Object.entries(opts.presets).map(([n, k]) => option(n, `${n} (${k})`, n === opts.defaults.preset)),
+    option("", "(the kind's defaults)", want === ""),
+    ...Object.entries(opts.presets).map(([n, k]) =>
+      option(n, `${n} (${k}${users.has(n) ? ", yours" : ""})`, n === want)),
   );
+  if (keep !== null) return;
   ui.kind.replaceChildren(option("", "(the preset's)", true), ...Object.keys(opts.kinds).map((k) => option(k, k, false)));
   ui.plant.replaceChildren(...opts.plants.map((p) => option(p, p, p === opts.defaults.plant)));
   ui.method.replaceChildren(...opts.methods.map((m) => option(m, m, m === opts.defaults.method)));
@@ -219,11 +226,12 @@ export function initTune() {
 
   const open = async () => {
     if (!ui.dlg.open) ui.dlg.showModal();
-    if (me.options === null) {
+    if (!ui.start.disabled || me.options === null) {
       const r = await call("GET", "/api/tune/options");
       if (r.ok) {
+        const keep = me.options === null ? null : ui.preset.value;
         me.options = r.data;
-        fillOptions(ui, r.data);
+        fillOptions(ui, r.data, keep);
       }
     }
     // A tune may be running already (started before a reload, or by another client): follow it.
