@@ -17,6 +17,7 @@ from . import (
     samples,
     status,
     stream,
+    tune,
     web,
 )
 
@@ -29,6 +30,7 @@ ROUTERS = (
     reference.router,
     load.router,
     experiments.router,
+    tune.router,
     safety.router,
     samples.router,
     metrics.router,
