@@ -58,6 +58,10 @@ def test_an_experiment_runs_and_shows_its_events_at_their_ticks(
 ) -> None:
     page = dash.page
     page.get_by_role("button", name="Experiment", exact=True).click()
+    # the starting point is the server's example (the page names no controller field)
+    example = get(server.base_url + "/api/experiments/example")
+    dash.wait("() => document.getElementById('exp-text').value !== ''")
+    assert json.loads(page.get_by_label("Experiment JSON", exact=True).input_value()) == example
     page.get_by_label("Experiment JSON", exact=True).fill(json.dumps(EXPERIMENT))
     page.get_by_role("button", name="Run experiment", exact=True).click()
     dash.wait(

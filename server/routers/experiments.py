@@ -10,6 +10,7 @@ the run, carry the experiment.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 from fastapi import APIRouter, Body, Request
@@ -35,6 +36,25 @@ _EXAMPLE = {
         {"t": 8.0, "controller": {"lam": 10.0}},
     ],
 }
+
+
+#: The dashboard's starting point (its experiment panel): a load at 1 s, a gain change at 2 s.
+_SHORT_EXAMPLE = {
+    "name": "load-and-gain",
+    "controller": {"preset": "hardware"},
+    "reference": {"kind": "pure_sine", "amplitude_deg": 15.0, "freq_hz": 0.5},
+    "duration_s": 3.0,
+    "events": [
+        {"t": 1.0, "load": {"mass_kg": 2.0}},
+        {"t": 2.0, "controller": {"lam": 10.0}},
+    ],
+}
+
+
+@router.get("/experiments/example")
+async def get_experiment_example() -> dict[str, Any]:
+    """A short experiment body to start from (the dashboard's experiment panel shows it)."""
+    return copy.deepcopy(_SHORT_EXAMPLE)
 
 
 def _db_run_id(request: Request, run_id: object) -> int | None:

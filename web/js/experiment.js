@@ -13,17 +13,9 @@ import { AuthError, request } from "./api.js";
 /** How often the panel asks for the experiment's progress while it runs (ms). */
 export const EXPERIMENT_POLL_MS = 200;
 
-/** A starting point for the text area: a load at 1 s and a gain change at 2 s on the twin. */
-export const EXPERIMENT_EXAMPLE = {
-  name: "load-and-gain",
-  controller: { preset: "hardware" },
-  reference: { kind: "pure_sine", amplitude_deg: 15.0, freq_hz: 0.5 },
-  duration_s: 3.0,
-  events: [
-    { t: 1.0, load: { mass_kg: 2.0 } },
-    { t: 2.0, controller: { lam: 10.0 } },
-  ],
-};
+/** Where the text area's starting point comes from: a load at 1 s and a gain change at 2 s (the
+ * server's example, so the page names no controller field). */
+export const EXPERIMENT_EXAMPLE_PATH = "/api/experiments/example";
 
 const fix = (v, d = 3) => (typeof v === "number" && Number.isFinite(v) ? v.toFixed(d) : "–");
 
@@ -60,7 +52,17 @@ export function initExperiment(ctx) {
     "aria-label": "Experiment JSON",
     title: "The experiment as JSON: controller, reference, duration_s, events (each t in s or k in run ticks, and one of load, controller, reference, estop)",
   });
-  text.value = JSON.stringify(EXPERIMENT_EXAMPLE, null, 2);
+  let exampleAsked = false;
+  async function loadExample() {
+    if (exampleAsked || text.value) return;
+    exampleAsked = true;
+    try {
+      const r = await request("GET", EXPERIMENT_EXAMPLE_PATH);
+      if (r.ok && !text.value) text.value = JSON.stringify(r.data, null, 2);
+    } catch (err) {
+      if (err instanceof AuthError) ctx.onAuth();
+    }
+  }
   const file = el("input", { id: "exp-file", type: "file", accept: ".json,application/json", "aria-label": "Load an experiment file (JSON)" });
   const runBtn = el("button", { id: "btn-exp-run", type: "button", text: "Run experiment" });
   const closeBtn = el("button", { id: "btn-exp-close", type: "button", text: "Close" });
@@ -86,7 +88,10 @@ export function initExperiment(ctx) {
   const btn = document.getElementById("btn-experiment");
   btn.addEventListener("click", () => {
     if (dlg.open) dlg.close();
-    else dlg.show();
+    else {
+      dlg.show();
+      loadExample();
+    }
     btn.setAttribute("aria-expanded", String(dlg.open));
   });
   closeBtn.addEventListener("click", () => {
