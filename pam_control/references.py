@@ -13,6 +13,11 @@ triangle    (2/pi) asin(sin(2 pi f t)): peak 1, in phase with the sine
 chirp       sin(phase), frequency rising linearly from f to ``freq_end_hz`` over
             ``chirp_duration_s``, then held
 constant    1
+table       ``table(t)`` (deg): the points ``((t0, r0), (t1, r1), ...)`` of ``table``, linearly
+            interpolated, held before the first and after the last (a recorded or designed
+            trajectory, e.g. from a CSV file: :func:`read_table_csv`); ``r = offset_deg +
+            table(t)``: the table is in degrees, ``amplitude_deg`` is not used (as ``freq_hz``
+            is not by a step)
 =========== ===================================================================================
 
 Names with a hyphen (``pure-sine``, the CLI's spelling) are accepted as well.
@@ -20,8 +25,12 @@ Names with a hyphen (``pure-sine``, the CLI's spelling) are accepted as well.
 
 from __future__ import annotations
 
+import bisect
+import csv
+import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
@@ -31,14 +40,18 @@ __all__ = [
     "FREQ_MAX_HZ",
     "FREQ_MIN_HZ",
     "KINDS",
+    "TABLE_MAX_POINTS",
     "Blend",
     "RampIn",
     "Reference",
     "ReferenceError",
     "Trajectory",
+    "read_table_csv",
 ]
 
-RefKind = Literal["pure_sine", "mixed_sine", "step", "square", "triangle", "chirp", "constant"]
+RefKind = Literal[
+    "pure_sine", "mixed_sine", "step", "square", "triangle", "chirp", "constant", "table"
+]
 KINDS: tuple[str, ...] = (
     "pure_sine",
     "mixed_sine",
@@ -47,7 +60,10 @@ KINDS: tuple[str, ...] = (
     "triangle",
     "chirp",
     "constant",
+    "table",
 )
+#: Most points a ``table`` reference holds (an hour at 200 Hz would be 720,000).
+TABLE_MAX_POINTS = 100_000
 FREQ_MIN_HZ = 0.01
 FREQ_MAX_HZ = 5.0
 _TWO_PI = 2.0 * math.pi
@@ -89,6 +105,9 @@ class Reference:
         Final frequency of a ``chirp`` (Hz, within [0.01, 5]).
     chirp_duration_s : float
         Sweep time of a ``chirp`` (s, > 0).
+    table : tuple of (float, float)
+        The points ``(t (s), r (deg))`` of a ``table``, t strictly increasing, at most
+        :data:`TABLE_MAX_POINTS`; empty for every other kind.
 
     Examples
     --------
@@ -103,6 +122,9 @@ class Reference:
     step_time_s: float = 1.0
     freq_end_hz: float = 1.0
     chirp_duration_s: float = 20.0
+    table: tuple[tuple[float, float], ...] = ()
+    _tt: tuple[float, ...] = field(default=(), init=False, repr=False, compare=False)
+    _ty: tuple[float, ...] = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         kind = str(self.kind).replace("-", "_")
@@ -127,10 +149,52 @@ class Reference:
         if cd <= 0.0:
             raise ReferenceError("chirp_duration_s", cd, "> 0 s")
         object.__setattr__(self, "chirp_duration_s", cd)
+        self._check_table()
+
+    def _check_table(self) -> None:
+        pts = self.table
+        if pts is None:  # a JSON null: none
+            pts = ()
+            object.__setattr__(self, "table", ())
+        if self.kind != "table":
+            if pts:
+                raise ReferenceError("table", "(points)", f"absent for a {self.kind} reference")
+            return
+        if isinstance(pts, str | bytes) or not hasattr(pts, "__len__"):
+            raise ReferenceError("table", pts, "a list of [t_s, deg] points")
+        if not 1 <= len(pts) <= TABLE_MAX_POINTS:
+            raise ReferenceError("table", f"{len(pts)} points", f"1 to {TABLE_MAX_POINTS} points")
+        tt: list[float] = []
+        ty: list[float] = []
+        for i, p in enumerate(pts):
+            if isinstance(p, str | bytes) or not hasattr(p, "__len__") or len(p) != 2:
+                raise ReferenceError(f"table[{i}]", p, "a point [t_s, deg]")
+            t = _finite(f"table[{i}][0]", p[0])
+            r = _finite(f"table[{i}][1]", p[1])
+            if t < 0.0 or (tt and t <= tt[-1]):
+                bound = ">= 0 s" if not tt else f"> the previous point's t ({tt[-1]:g} s)"
+                raise ReferenceError(f"table[{i}][0]", t, bound)
+            tt.append(t)
+            ty.append(r)
+        object.__setattr__(self, "table", tuple(zip(tt, ty, strict=True)))
+        object.__setattr__(self, "_tt", tuple(tt))
+        object.__setattr__(self, "_ty", tuple(ty))
+
+    def _table_value(self, t: float) -> float:
+        tt, ty = self._tt, self._ty
+        if t <= tt[0]:
+            return ty[0]
+        if t >= tt[-1]:
+            return ty[-1]
+        i = bisect.bisect_right(tt, t)  # tt[i - 1] <= t < tt[i]
+        t0, t1 = tt[i - 1], tt[i]
+        return ty[i - 1] + (ty[i] - ty[i - 1]) * (t - t0) / (t1 - t0)
 
     @property
     def peak_deg(self) -> float:
         """The largest |r(t)| the trajectory reaches (deg)."""
+        if self.kind == "table":
+            return max(abs(self.offset_deg + r) for r in self._ty)
         scale = 1.64 if self.kind == "mixed_sine" else 1.0
         return abs(self.offset_deg) + scale * self.amplitude_deg
 
@@ -139,6 +203,8 @@ class Reference:
         """Period of the trajectory's fundamental (s); for mixed sine that of sin(pi f t)."""
         if self.kind == "mixed_sine":
             return 2.0 / self.freq_hz
+        if self.kind == "table":  # the table's span (one sample time for a single point)
+            return max(self._tt[-1] - self._tt[0], 0.005)
         return 1.0 / self.freq_hz
 
     def value(self, t: float) -> float:
@@ -158,6 +224,8 @@ class Reference:
         elif k == "triangle":
             x = math.sin(_TWO_PI * f * t)
             shape = (2.0 / math.pi) * math.asin(max(-1.0, min(1.0, x)))
+        elif k == "table":
+            return self.offset_deg + self._table_value(t)
         else:  # chirp
             shape = math.sin(self._chirp_phase(t))
         return self.offset_deg + self.amplitude_deg * shape
@@ -185,6 +253,8 @@ class Reference:
             shape = np.where(np.mod(t * f, 1.0) < 0.5, 1.0, -1.0)
         elif k == "triangle":
             shape = (2.0 / math.pi) * np.arcsin(np.clip(np.sin(_TWO_PI * f * t), -1.0, 1.0))
+        elif k == "table":
+            return self.offset_deg + np.interp(t, np.asarray(self._tt), np.asarray(self._ty))
         else:
             shape = np.sin(np.array([self._chirp_phase(float(x)) for x in t.ravel()])).reshape(
                 t.shape
@@ -192,8 +262,8 @@ class Reference:
         return self.offset_deg + self.amplitude_deg * shape
 
     def to_dict(self) -> dict[str, object]:
-        """The contract's JSON form."""
-        return {
+        """The contract's JSON form (``table`` only for a table reference)."""
+        out: dict[str, object] = {
             "kind": self.kind,
             "amplitude_deg": self.amplitude_deg,
             "freq_hz": self.freq_hz,
@@ -202,6 +272,65 @@ class Reference:
             "freq_end_hz": self.freq_end_hz,
             "chirp_duration_s": self.chirp_duration_s,
         }
+        if self.kind == "table":
+            out["table"] = [list(p) for p in self.table]
+        return out
+
+
+def read_table_csv(source: str | Path) -> tuple[tuple[float, float], ...]:
+    """The points of a ``table`` reference from a CSV file: two columns, t (s) and r (deg).
+
+    A first row that is not numbers is a header: its columns may be named ``t`` / ``t_s`` and
+    ``ref`` / ``deg`` / ``r`` (then any column order, others ignored, e.g. a trace CSV of ours);
+    without names the first two columns are used. Blank lines and lines starting with ``#`` are
+    skipped.
+
+    Parameters
+    ----------
+    source : str or Path
+        The file.
+
+    Returns
+    -------
+    tuple of (float, float)
+
+    Raises
+    ------
+    ReferenceError
+        A cell that is not a number (named by its line), or no points; the points' order and
+        count are checked by :class:`Reference`.
+    OSError
+        The file cannot be read.
+    """
+    text = Path(source).read_text(encoding="utf-8")
+    rows = [
+        r
+        for r in csv.reader(io.StringIO(text))
+        if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")
+    ]
+    if not rows:
+        raise ReferenceError("table", str(source), "a CSV file with t_s, deg rows")
+    it, ir, start = 0, 1, 0
+    head = [c.strip().lower() for c in rows[0]]
+    try:
+        float(head[0])
+    except ValueError:
+        start = 1
+        names_t = [i for i, c in enumerate(head) if c in ("t", "t_s", "time", "time_s")]
+        names_r = [i for i, c in enumerate(head) if c in ("ref", "deg", "r", "ref_deg", "r_deg")]
+        if names_t and names_r:
+            it, ir = names_t[0], names_r[0]
+    pts: list[tuple[float, float]] = []
+    for n, row in enumerate(rows[start:], start + 1):
+        try:
+            pts.append((float(row[it]), float(row[ir])))
+        except (ValueError, IndexError):
+            raise ReferenceError(
+                "table", f"{source} row {n}: {','.join(row)}", "numbers t_s, deg"
+            ) from None
+    if not pts:
+        raise ReferenceError("table", str(source), "at least one t_s, deg row")
+    return tuple(pts)
 
 
 class Trajectory(Protocol):

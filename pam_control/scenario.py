@@ -11,8 +11,8 @@ An experiment is data (a TOML file, a JSON file, or the same as JSON over REST: 
     [controller]                    # a preset, or a whole controller body ({"type": ..., ...})
     preset = "hardware"
 
-    [reference]                     # as PUT /api/reference
-    kind = "pure_sine"
+    [reference]                     # as PUT /api/reference; or csv = "r.csv" (columns t, ref:
+    kind = "pure_sine"              # a table reference, the file's path from this file's folder)
     amplitude_deg = 20.0
     freq_hz = 0.1
 
@@ -37,6 +37,7 @@ server runs -- so the same file gives the same ticks offline and live.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tomllib
@@ -56,7 +57,7 @@ from .controllers import (
 )
 from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
-from .references import Blend, RampIn, Reference, ReferenceError, Trajectory
+from .references import Blend, RampIn, Reference, ReferenceError, Trajectory, read_table_csv
 from .simulate import Trace
 from .userpresets import PresetsFileError, resolve_preset
 
@@ -123,8 +124,12 @@ def _num(path: str, v: object, lo: float, hi: float) -> float:
 def _reference(path: str, body: object) -> Reference:
     if not isinstance(body, Mapping):
         raise ExperimentError(path, body, "a table (kind, amplitude_deg, freq_hz, ...)")
-    known = set(Reference.__dataclass_fields__)
+    known = {f.name for f in dataclasses.fields(Reference) if f.init}
     for name in body:
+        if name == "csv":
+            raise ExperimentError(
+                f"{path}.csv", body[name], "in an experiment file (over REST: table = [[t_s, deg]])"
+            )
         if name not in known:
             raise ExperimentError(f"{path}.{name}", body[name], "a reference field")
     try:
@@ -155,6 +160,44 @@ def _controller(
         return config_from_dict(body, whole=True), None
     except GainError as exc:
         raise ExperimentError(f"{path}.{exc.field}", exc.value, exc.bound) from None
+
+
+def _inline_csv_tables(body: object, base: Path) -> Any:
+    """A file's ``reference = {csv = "r.csv"}`` (and its events' references) as a ``table``
+    reference with the CSV's points (:func:`pam_control.references.read_table_csv`; a relative
+    path is from the experiment file's folder). Nothing else changes."""
+    if not isinstance(body, Mapping):
+        return body
+
+    def inline(path: str, ref: object) -> object:
+        if not isinstance(ref, Mapping) or "csv" not in ref:
+            return ref
+        out = {k: v for k, v in ref.items() if k != "csv"}
+        src = ref["csv"]
+        if not isinstance(src, str):
+            raise ExperimentError(f"{path}.csv", src, "a CSV file's path")
+        f = Path(src) if Path(src).is_absolute() else base / src
+        try:
+            out["table"] = [list(p) for p in read_table_csv(f)]
+        except OSError as exc:
+            raise ExperimentError(f"{path}.csv", src, f"a readable CSV file ({exc})") from None
+        except ReferenceError as exc:
+            raise ExperimentError(f"{path}.csv", exc.value, exc.bound) from None
+        out.setdefault("kind", "table")
+        return out
+
+    new = dict(body)
+    if "reference" in new:
+        new["reference"] = inline("reference", new["reference"])
+    evs = new.get("events")
+    if isinstance(evs, list):
+        new["events"] = [
+            {**ev, "reference": inline(f"events[{i}].reference", ev["reference"])}
+            if isinstance(ev, Mapping) and "reference" in ev
+            else ev
+            for i, ev in enumerate(evs)
+        ]
+    return new
 
 
 @dataclass(frozen=True)
@@ -305,7 +348,7 @@ class Experiment:
                     body = json.load(fh)
             except (OSError, ValueError) as exc:
                 raise ExperimentError("file", str(path), f"a readable JSON file ({exc})") from None
-            return cls.from_dict(body, Ts, presets_file)
+            return cls.from_dict(_inline_csv_tables(body, Path(path).parent), Ts, presets_file)
         return cls.from_toml(path, Ts, presets_file)
 
     @classmethod
@@ -326,7 +369,7 @@ class Experiment:
             raise ExperimentError("file", str(path), f"valid TOML ({exc})") from None
         except OSError as exc:
             raise ExperimentError("file", str(path), f"a readable file ({exc})") from None
-        return cls.from_dict(body, Ts, presets_file)
+        return cls.from_dict(_inline_csv_tables(body, Path(path).parent), Ts, presets_file)
 
     def to_dict(self) -> dict[str, Any]:
         """The experiment as a body (events with their ticks)."""

@@ -33,7 +33,7 @@ from pydantic_core import PydanticUndefined
 from pam_control.controllers import KINDS, PRESETS, KindSpec, Param
 from pam_control.loop import SAFE_MODES
 from pam_control.plants.base import LOAD_MAX_KG
-from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ
+from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ, TABLE_MAX_POINTS
 from pam_control.references import KINDS as REF_KINDS
 from pam_control.runschema import LABEL_MAX_CHARS, NOTES_MAX_CHARS
 
@@ -74,7 +74,9 @@ SAMPLES_LAST_MAX = 120_000
 #: Longest safe-state ramp to P0 and start ramp (s).
 RAMP_S_MAX = 60.0
 
-RefKind = Literal["pure_sine", "mixed_sine", "step", "square", "triangle", "chirp", "constant"]
+RefKind = Literal[
+    "pure_sine", "mixed_sine", "step", "square", "triangle", "chirp", "constant", "table"
+]
 assert set(RefKind.__args__) == set(REF_KINDS)  # type: ignore[attr-defined]
 SafeModeName = Literal["hold", "ramp", "vent"]
 assert set(SafeModeName.__args__) == set(SAFE_MODES)  # type: ignore[attr-defined]
@@ -418,7 +420,9 @@ class ReferenceIn(BaseModel):
     model_config = _IN
 
     kind: RefKind = Field(description="trajectory kind (hyphens accepted: pure-sine)")
-    amplitude_deg: float = Field(ge=0.0, le=ANGLE_MAX_DEG, description="amplitude A (deg)")
+    amplitude_deg: float = Field(
+        default=20.0, ge=0.0, le=ANGLE_MAX_DEG, description="amplitude A (deg); not a table's"
+    )
     freq_hz: float = Field(
         default=0.1, ge=FREQ_MIN_HZ, le=FREQ_MAX_HZ, description="frequency f (Hz)"
     )
@@ -433,6 +437,13 @@ class ReferenceIn(BaseModel):
     )
     chirp_duration_s: float = Field(
         default=20.0, gt=0.0, le=TIME_MAX_S, description="sweep duration (s), chirp"
+    )
+    table: list[Annotated[list[float], Field(min_length=2, max_length=2)]] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=TABLE_MAX_POINTS,
+        description="table: the points [t (s), r (deg)], t increasing, linearly interpolated "
+        f"and held at the ends; r = offset_deg + table(t); 1 to {TABLE_MAX_POINTS} points",
     )
 
     @field_validator("kind", mode="before")
@@ -451,6 +462,7 @@ class ReferenceOut(BaseModel):
     step_time_s: float
     freq_end_hz: float
     chirp_duration_s: float
+    table: list[list[float]] | None = Field(default=None, description="table: its points")
     k: int | None = None
     changed: bool | None = Field(
         None,

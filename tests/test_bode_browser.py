@@ -172,3 +172,25 @@ def test_chirp_fields_then_a_bode_plot_of_the_run(dash: Page, server: LiveServer
     page.click("#btn-bode-close")
     dash.wait("() => document.getElementById('bode').hidden")
     assert dash.problems == []
+
+
+def test_a_table_reference_shows_in_the_panel_and_is_kept_on_apply(
+    dash: Page, server: LiveServer
+) -> None:
+    from test_browser import call
+
+    page = dash.page
+    pts = [[0.0, 0.0], [1.0, 8.0], [2.0, -4.0]]
+    status, body = call("PUT", server.base_url + "/api/reference", {"kind": "table", "table": pts})
+    assert status == 200, body
+    dash.wait("() => document.getElementById('ref-kind').value === 'table'")
+    page.get_by_role("button", name="Apply reference", exact=True).click()
+    dash.wait("() => document.getElementById('ref-msg').textContent !== ''")
+    assert page.inner_text("#ref-msg").startswith("applied"), page.inner_text("#ref-msg")
+    errs = dash.js(
+        "() => Array.from(document.querySelectorAll('#form-reference .err'), e => e.textContent)"
+    )
+    assert not any(errs), errs
+    assert get(server.base_url + "/api/reference")["table"] == pts
+    status, body = call("PUT", server.base_url + "/api/reference", {"kind": "pure_sine"})
+    assert status == 200, body

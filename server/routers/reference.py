@@ -36,6 +36,12 @@ async def put_reference(body: ReferenceIn, service: ServiceDep) -> ReferenceOut:
     """
     ref = Reference(**body.model_dump())  # ReferenceError -> 422
     limit = service.guard.theta_limit_deg
+    if ref.peak_deg > limit and ref.kind == "table":
+        raise FieldError(
+            "table",
+            f"the table's peak |offset_deg + r| = {ref.peak_deg:g} deg must be <= "
+            f"theta_limit_deg = {limit:g} deg",
+        )
     if ref.peak_deg > limit:
         raise FieldError(
             "amplitude_deg",

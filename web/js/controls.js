@@ -198,6 +198,10 @@ export function initControls(hooks) {
     for (const f of KIND_ONLY) {
       if (!(f in body) && applied.reference && typeof applied.reference[f] === "number") keepFields[f] = applied.reference[f];
     }
+    // A table reference (set over REST or by an experiment file) keeps its points.
+    if (body.kind === "table" && applied.reference && Array.isArray(applied.reference.table)) {
+      keepFields.table = applied.reference.table;
+    }
     const r = await send("reference", () => api.putReference({ ...keepFields, ...body }));
     if (!r) return;
     if (!r.ok) {

@@ -145,6 +145,10 @@ export function controllerText(c) {
 export function referenceText(r) {
   if (!r || typeof r !== "object") return "";
   const kind = String(r.kind || "?").replace("_", " ");
+  if (r.kind === "table" && Array.isArray(r.table)) {
+    const n = r.table.length;
+    return `table of ${n} points over ${fix(n ? r.table[n - 1][0] - r.table[0][0] : 0, 2)} s offset ${fix(r.offset_deg, 1)}°`;
+  }
   return `${kind} ${fix(r.amplitude_deg, 1)}° ${fix(r.freq_hz, 2)} Hz offset ${fix(r.offset_deg, 1)}°`;
 }
 
