@@ -1116,9 +1116,62 @@ def _add_tune(sub: Any) -> None:
     p.add_argument(
         "--workers", type=bounded_int(1, 256), default=2, help="with --dask local [1, 256]"
     )
+    m = p.add_mutually_exclusive_group()
+    m.add_argument(
+        "--model-run",
+        type=bounded_int(1, 2**62),
+        default=None,
+        help="design model: the ARX fit of this identification run (default Table I)",
+    )
+    m.add_argument(
+        "--model-json",
+        default=None,
+        help="design model: a JSON file with a and b (identify --json's output)",
+    )
+    p.add_argument("--db", default=None, help="run database (with --model-run)")
     p.add_argument("--no-table3", action="store_true", help="skip Table III of both at the end")
     p.add_argument("--json", default=None, help="write the result to this JSON file")
     p.set_defaults(func=_cmd_tune)
+
+
+def _tune_model(args: argparse.Namespace) -> Any:
+    """``--model-run`` / ``--model-json``: the design model to tune on, or None (Table I)."""
+    from .model import ArxModel
+
+    if args.model_json is not None:
+        try:
+            with open(args.model_json, encoding="utf-8") as fh:
+                d = json.load(fh)
+        except (OSError, ValueError) as exc:
+            raise ArgError(f"argument --model-json: not a readable JSON file ({exc})") from None
+        where = "argument --model-json"
+    elif args.model_run is not None:
+        from . import rundata
+
+        try:
+            con = rundata.connect_ro(rundata.resolve_db_path(args.db))
+        except (FileNotFoundError, ValueError) as exc:
+            raise ArgError(f"argument --db: {exc}") from None
+        try:
+            run = rundata.get_run(con, args.model_run)
+        finally:
+            con.close()
+        if run is None:
+            raise ArgError(f"argument --model-run: no run {args.model_run}")
+        d = (run.get("summary") or {}).get("identify")
+        if not isinstance(d, dict):
+            raise ArgError(f"argument --model-run: run {args.model_run} has no identification fit")
+        where = "argument --model-run"
+    else:
+        return None
+    try:
+        return ArxModel(
+            a=tuple(float(x) for x in d["a"]),
+            b=tuple(float(x) for x in d["b"]),
+            Ts=float(d.get("Ts", 0.005)),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArgError(f"{where}: a model with a, b (and Ts) ({exc})") from None
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
@@ -1149,6 +1202,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         du=w.du if args.w_du is None else args.w_du,
     )
     extra: dict[str, Any] = {} if args.cells is None else {"cells": args.cells}
+    model = _tune_model(args)
     with ExitStack() as stack:
         ex = None
         if args.dask is not None:
@@ -1180,6 +1234,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             executor=ex,
             progress=progress,
+            model=model,
             **extra,
         )
     if not args.no_table3:

@@ -47,6 +47,7 @@ from .controllers import ConfigBase, config_from_dict, make_controller, preset, 
 from .executors import DaskExecutor, Executor, LocalExecutor
 from .experiments import PAPER_TABLE3, TABLE3_CELLS, default_duration_s, run_table3
 from .metrics import steady_state_start_s
+from .model import PAPER_MODEL, ArxModel
 from .plants.base import Plant
 from .plants.twin import DEFAULT_PARAMS, ITV2030_PARAMS, TwinParams, TwinPlant
 from .plants.wrappers import InputGain
@@ -72,6 +73,7 @@ __all__ = [
     "draw_variants",
     "evaluate_cell",
     "format_tune",
+    "model_from_dict",
     "parse_cells",
     "table3_summary",
     "tune",
@@ -300,12 +302,24 @@ def parse_cells(text: str) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
+def model_from_dict(d: Mapping[str, Any] | None) -> ArxModel:
+    """A design model from its JSON form (``a``, ``b``, ``Ts``); None: Table I."""
+    if d is None:
+        return PAPER_MODEL
+    return ArxModel(
+        a=tuple(float(x) for x in d["a"]),
+        b=tuple(float(x) for x in d["b"]),
+        Ts=float(d.get("Ts", PAPER_MODEL.Ts)),
+    )
+
+
 def evaluate_cell(
     body: Mapping[str, Any],
     plant: str,
     variant: Variant,
     cell: tuple[str, float],
     duration_s: float | None = None,
+    model: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """One task: the controller ``body`` on one variant and one Table III row.
 
@@ -325,6 +339,8 @@ def evaluate_cell(
         A Table III row.
     duration_s : float or None
         Run length (s); None for Table III's.
+    model : mapping or None
+        The controller's design model as JSON (``a``, ``b``, ``Ts``); None: Table I.
 
     Returns
     -------
@@ -338,7 +354,7 @@ def evaluate_cell(
     ref = Reference(signal, 20.0, f)
     dur = duration_s if duration_s is not None else default_duration_s(ref)
     start = steady_state_start_s(dur, ref.period_s)
-    tr = simulate(variant.make_plant(plant), make_controller(cfg), ref, dur)
+    tr = simulate(variant.make_plant(plant), make_controller(cfg, model_from_dict(model)), ref, dur)
     with np.errstate(all="ignore"):
         m = tr.metrics(start, float(cfg.u_max))  # type: ignore[attr-defined]
     diverged = not math.isfinite(m["rmse_deg"]) or bool(np.any(np.abs(tr.theta) > 180.0))
@@ -376,12 +392,17 @@ def candidate_figures(
     cells: Sequence[tuple[str, float]],
     executor: Executor,
     duration_s: float | None = None,
+    model: Mapping[str, Any] | None = None,
 ) -> list[list[list[dict[str, Any]]]]:
     """Figures of every body on every variant and cell, as ``[body][variant][cell]``.
 
-    All ``len(bodies) x len(variants) x len(cells)`` tasks go to ``executor`` as one batch.
+    All ``len(bodies) x len(variants) x len(cells)`` tasks go to ``executor`` as one batch;
+    ``model`` is the design model's JSON (:func:`evaluate_cell`).
     """
-    tasks = [(dict(b), plant, v, c, duration_s) for b in bodies for v in variants for c in cells]
+    md = None if model is None else dict(model)
+    tasks = [
+        (dict(b), plant, v, c, duration_s, md) for b in bodies for v in variants for c in cells
+    ]
     flat = executor.map(evaluate_cell, tasks)
     nv, nc = len(variants), len(cells)
     return [
@@ -488,6 +509,7 @@ def tune(
     executor: Executor | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
     start: ConfigBase | None = None,
+    model: ArxModel | None = None,
 ) -> TuneResult:
     """Tune one controller kind's gains for the worst (or a high quantile) of plant variants.
 
@@ -530,6 +552,9 @@ def tune(
     start : ConfigBase, optional
         Start from these settings instead of the built-in preset ``preset_name`` (a user
         preset's, :mod:`pam_control.userpresets`); ``preset_name`` then only names them.
+    model : ArxModel, optional
+        The design model every candidate is built on (default Table I): the one in force on the
+        rig, or one identified from a run (``pam-control tune --model-run ID``).
 
     Returns
     -------
@@ -575,6 +600,8 @@ def tune(
     if not cells:
         raise ValueError("cells must name at least one Table III row")
     ex: Executor = executor if executor is not None else LocalExecutor()
+    # The design model every candidate is built on (Table I unless given: an identified one).
+    model_d = None if model is None else {"a": list(model.a), "b": list(model.b), "Ts": model.Ts}
     variants = draw_variants(plant, n_variants, seed)
     cells = tuple(cells)
 
@@ -603,7 +630,7 @@ def tune(
             todo = todo[: max(left, 0)]
         if todo:
             figs = candidate_figures(
-                [body_of(v) for v in todo], plant, variants, cells, ex, duration_s
+                [body_of(v) for v in todo], plant, variants, cells, ex, duration_s, model_d
             )
             for vals, fg in zip(todo, figs, strict=True):
                 cost, per_v = _score(fg, weights, quantile)
@@ -685,6 +712,7 @@ def tune(
         "cells": [list(c) for c in cells],
         "fields": [dataclasses.asdict(f) for f in space],
         "duration_s": duration_s,
+        "model": model_d if model_d is not None else "paper",
         "executor": getattr(ex, "address", "in-process"),
         "n_evaluations": len(evaluations),
     }

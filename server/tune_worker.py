@@ -40,7 +40,8 @@ def tune_kwargs(request: Mapping[str, Any]) -> dict[str, Any]:
         The validated body (:class:`server.routers.tune.TuneRequest` as a dict): ``kind``,
         ``preset``, ``plant``, ``seed``, ``budget``, ``quantile``, ``variants``, ``cells`` (a
         ``"pure:0.8,mixed:0.4"`` text or None), ``fields``, ``method``, ``w_sat``, ``w_du``,
-        ``duration_s``, and ``start`` (a user preset's settings as JSON, or absent).
+        ``duration_s``, ``start`` (a user preset's settings as JSON, or absent) and
+        ``design_model`` (the design model's JSON, or None for Table I).
 
     Returns
     -------
@@ -49,7 +50,7 @@ def tune_kwargs(request: Mapping[str, Any]) -> dict[str, Any]:
         :class:`~pam_control.tune.CostWeights`' defaults, unset cells all six rows.
     """
     from pam_control.controllers import config_from_dict
-    from pam_control.tune import CostWeights, parse_cells
+    from pam_control.tune import CostWeights, model_from_dict, parse_cells
 
     w = CostWeights()
     kw: dict[str, Any] = {
@@ -72,6 +73,8 @@ def tune_kwargs(request: Mapping[str, Any]) -> dict[str, Any]:
         kw["cells"] = parse_cells(str(request["cells"]))
     if request.get("start"):  # a user preset's settings, resolved by the route
         kw["start"] = config_from_dict(request["start"], whole=True)
+    if request.get("design_model"):  # the current or an identified model, resolved by the route
+        kw["model"] = model_from_dict(request["design_model"])
     return kw
 
 

@@ -212,6 +212,7 @@ def test_differential_evolution_is_reproducible() -> None:
         (["--fields", "kp"], "argument --fields: among lam, k_s, dist_rate, model_rate"),
         (["--preset", "baseline", "--kind", "asmc_hw"], "argument --kind: preset 'baseline'"),
         (["--plant", "arx"], "argument --plant: invalid choice"),
+        (["--model-json", "/nonexistent.json"], "argument --model-json: not a readable JSON"),
     ],
 )
 def test_bad_cli_input_exits_2_naming_the_option(
@@ -224,3 +225,26 @@ def test_bad_cli_input_exits_2_naming_the_option(
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert match in err
+
+
+def test_the_cli_tunes_on_an_identified_model_from_identify_json(tmp_path: Any) -> None:
+    """``--model-json`` (identify --json's output): the candidates are built on that model."""
+    from pam_control.model import ArxModel
+
+    fit = {"a": [-1.9567, 0.9576], "b": [0.0140, 0.0137], "Ts": 0.005, "K": 30.0}
+    (tmp_path / "fit.json").write_text(json.dumps(fit))
+    out = tmp_path / "tuned.json"
+    argv = ["tune", "--plant", "twin", "--budget", "2", "--variants", "0", "--cells", "pure:0.8"]
+    argv += ["--duration", "2", "--no-table3", "--model-json", str(tmp_path / "fit.json")]
+    assert main([*argv, "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["model"] == {"a": fit["a"], "b": fit["b"], "Ts": 0.005}
+    mine = tune(
+        plant="twin",
+        budget=2,
+        n_variants=0,
+        cells=parse_cells("pure:0.8"),
+        duration_s=2.0,
+        model=ArxModel(a=tuple(fit["a"]), b=tuple(fit["b"])),
+    )
+    assert got["start_cost"] == mine.start_cost and got["cost"] == mine.cost

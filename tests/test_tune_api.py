@@ -268,3 +268,52 @@ def test_a_tune_starts_from_a_user_preset(client: httpx.Client) -> None:
     r = client.post("/api/tune", json={**SMALL, "preset": "tune-me"})
     assert r.status_code == 422
     assert r.json()["message"].startswith("preset: must be one of hardware, baseline")
+
+
+def test_a_tune_on_the_current_design_model(client: httpx.Client) -> None:
+    """``model: current``: the candidates are built on the model the law uses now (here one
+    PUT over REST, as after an identification) -- the same numbers as in this process."""
+    from pam_control.model import ArxModel
+
+    wait_idle(client)
+    before = client.get("/api/model").json()
+    mine_m = {"a": [-1.9567, 0.9576], "b": [0.0140, 0.0137], "source": "test"}
+    assert client.put("/api/model", json=mine_m).status_code == 200
+    try:
+        body = {**SMALL, "budget": 3, "model": "current"}
+        r = client.post("/api/tune", json=body)
+        assert r.status_code == 202, r.text
+        end = poll_to_end(client, r.json()["id"])[-1]
+        assert end["state"] == "done", end["error"]
+        res = end["result"]
+        assert res["model"] == {"a": mine_m["a"], "b": mine_m["b"], "Ts": 0.005}
+        mine = tune(
+            preset_name="hardware",
+            plant="twin",
+            seed=2,
+            budget=3,
+            n_variants=1,
+            cells=parse_cells("pure:0.8"),
+            duration_s=3.0,
+            weights=CostWeights(sat=5.0, du=1.5),
+            model=ArxModel(a=tuple(mine_m["a"]), b=tuple(mine_m["b"])),
+        ).to_dict()
+        assert res == no_nan(mine)
+        paper = tune(
+            preset_name="hardware",
+            plant="twin",
+            seed=2,
+            budget=1,
+            n_variants=1,
+            cells=parse_cells("pure:0.8"),
+            duration_s=3.0,
+            weights=CostWeights(sat=5.0, du=1.5),
+        )
+        assert paper.start_cost != res["start_cost"]  # the model is what the candidates ran on
+    finally:
+        back = {"a": before["a"], "b": before["b"], "source": before.get("source") or "paper"}
+        assert client.put("/api/model", json=back).status_code == 200
+    r = client.post("/api/tune", json={**SMALL, "model_run": 999999})
+    assert r.status_code == 422 and "model_run" in r.text, r.text
+    r = client.post("/api/tune", json={**SMALL, "model": "identified"})
+    assert r.status_code == 422 and "model" in r.text, r.text

@@ -23,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from pam_control import rundata
 from pam_control.controllers import PRESETS, ConfigBase
 from pam_control.tune import DEFAULT_BUDGET, DEFAULT_VARIANTS, TUNE_PLANTS, TUNE_SPACE, parse_cells
 
@@ -96,6 +97,17 @@ class TuneRequest(BaseModel):
         description="s per cell (Table III's: 3 periods, at least 20 s)",
     )
     table3: bool = Field(False, description="add Table III's 12 cells of start and result")
+    model: Literal["paper", "current"] = Field(
+        "paper",
+        description="the design model the candidates are built on: Table I, or the one the "
+        "law uses now (GET /api/model: e.g. identified and switched to)",
+    )
+    model_run: int | None = Field(
+        None,
+        ge=1,
+        le=2**62,
+        description="instead: the ARX fit of this recorded identification run (/api/runs)",
+    )
 
 
 def get_tune_jobs(request: Request) -> TuneJobs:
@@ -174,6 +186,34 @@ def _check(body: TuneRequest, users: UserPresets) -> dict[str, Any]:
     return request
 
 
+def _design_model(http: Request, body: TuneRequest) -> dict[str, Any] | None:
+    """The design model's JSON (``a``, ``b``, ``Ts``) for the tuner; None: Table I."""
+    if body.model_run is not None:
+        if body.model != "paper":
+            raise FieldError("model_run", "give either model or model_run, not both")
+        ctx = getattr(http.app.state, "runs", None)
+        db = ctx.db_path if ctx is not None else rundata.resolve_db_path(None)
+        try:
+            con = rundata.connect_ro(db)
+        except (FileNotFoundError, ValueError) as exc:
+            raise FieldError("model_run", f"no run database ({exc})") from None
+        try:
+            run = rundata.get_run(con, body.model_run)
+        finally:
+            con.close()
+        fit = None if run is None else (run.get("summary") or {}).get("identify")
+        if not isinstance(fit, dict) or "a" not in fit or "b" not in fit:
+            raise FieldError(
+                "model_run",
+                f"must be a recorded identification run with a fit (got {body.model_run})",
+            )
+        return {"a": list(fit["a"]), "b": list(fit["b"]), "Ts": fit.get("Ts", 0.005)}
+    if body.model == "current":
+        m = http.app.state.service.controller.model
+        return {"a": list(m.a), "b": list(m.b), "Ts": m.Ts}
+    return None
+
+
 def _job(jobs: TuneJobs, job_id: int) -> TuneJob:
     job = jobs.get(job_id)
     if job is None:
@@ -215,14 +255,19 @@ def _validate(raw: dict[str, Any]) -> TuneRequest:
     },
 )
 async def post_tune(
-    jobs: TuneDep, users: UserPresetsDep, raw: Annotated[dict[str, Any], Body()]
+    http: Request,
+    jobs: TuneDep,
+    users: UserPresetsDep,
+    raw: Annotated[dict[str, Any], Body()],
 ) -> JSONResponse:
     """Start a tune (202 and the job); 409 while another runs. Poll ``GET /api/tune/{id}``.
 
     The body is a :class:`TuneRequest`; a bad field answers 422 naming it and its bounds.
     ``preset`` may name a user preset (``POST /api/controller/presets``) of a tunable kind.
     """
-    request = await asyncio.to_thread(_check, _validate(raw), users)  # reads the presets file
+    body = _validate(raw)
+    request = await asyncio.to_thread(_check, body, users)  # reads the presets file
+    request["design_model"] = await asyncio.to_thread(_design_model, http, body)
     try:
         job = await asyncio.to_thread(jobs.start, request)
     except TuneBusyError as exc:

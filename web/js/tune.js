@@ -54,6 +54,10 @@ function build() {
     title: "Table III rows, e.g. pure:0.8,mixed:0.4 (empty: all six)" });
   const duration = el("input", { type: "number", step: "any", min: "0", placeholder: "Table III's", inputMode: "decimal",
     title: "Run length per cell in s (empty: Table III's, 3 periods and at least 20 s)" });
+  const model = el("select", { title: "The design model every candidate is built on: Table I, or the one the law uses now (GET /api/model, e.g. identified)" }, [
+    el("option", { value: "paper", textContent: "Table I (paper)", selected: true }),
+    el("option", { value: "current", textContent: "the law's now" }),
+  ]);
   const start = el("button", { id: "tune-start", type: "submit", textContent: "Start tune" });
   const cancel = el("button", { id: "tune-cancel", type: "button", textContent: "Cancel tune", disabled: true });
   const close = el("button", { id: "tune-close", type: "button", textContent: "Close" });
@@ -79,6 +83,7 @@ function build() {
       field("tune-cells", "Rows", cells),
       field("tune-duration", "Run (s)", duration),
       field("tune-method", "Method", method),
+      field("tune-model", "Design model", model),
     ]),
     el("div", { className: "btnrow" }, [start, cancel, close]),
     el("div", { className: "tune-bar" }, [bar]),
@@ -89,7 +94,7 @@ function build() {
   const dlg = el("dialog", { id: "dlg-tune", className: "dlg-tune" }, [form]);
   dlg.setAttribute("aria-labelledby", "tune-title");
   document.body.append(dlg);
-  return { dlg, form, preset, kind, plant, method, seed, budget, variants, cells, duration, start, cancel,
+  return { dlg, form, preset, kind, plant, method, model, seed, budget, variants, cells, duration, start, cancel,
     close, bar, status, result, apply, applyMsg };
 }
 
@@ -117,7 +122,7 @@ function fillOptions(ui, opts, keep = null) {
 
 /** The POST body from the form; empty optional inputs are left out (the server's defaults). */
 function bodyOf(ui) {
-  const b = { plant: ui.plant.value, method: ui.method.value };
+  const b = { plant: ui.plant.value, method: ui.method.value, model: ui.model.value };
   b.preset = ui.preset.value || null;
   if (ui.kind.value) b.kind = ui.kind.value;
   const int = (s) => (s.trim() === "" ? undefined : Number(s));
