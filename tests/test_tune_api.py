@@ -44,6 +44,21 @@ SMALL: dict[str, Any] = {
 LONG: dict[str, Any] = {**SMALL, "budget": 2000, "duration_s": 20.0}
 
 
+def small_in_process(budget: int, **kw: Any) -> Any:
+    """:data:`SMALL` run in this process (``tune`` with the same settings), ``budget`` as given."""
+    kw.setdefault("preset_name", "hardware")
+    return tune(
+        plant="twin",
+        seed=2,
+        budget=budget,
+        n_variants=1,
+        cells=parse_cells("pure:0.8"),
+        duration_s=3.0,
+        weights=CostWeights(sat=5.0, du=1.5),
+        **kw,
+    )
+
+
 @pytest.fixture(scope="module")
 def client(live_server: LiveServer) -> Iterator[httpx.Client]:
     with live_server.client() as c:
@@ -105,16 +120,7 @@ def test_a_small_tune_finishes_with_the_in_process_result(client: httpx.Client) 
     assert end["controller"] == res["controller"] and end["cost"] == res["cost"]
 
     # The same tune in this process: the same numbers, all of them.
-    mine = tune(
-        preset_name="hardware",
-        plant="twin",
-        seed=2,
-        budget=6,
-        n_variants=1,
-        cells=parse_cells("pure:0.8"),
-        duration_s=3.0,
-        weights=CostWeights(sat=5.0, du=1.5),
-    ).to_dict()
+    mine = small_in_process(6).to_dict()
     assert res == no_nan(mine)
     assert res["cost"] <= res["start_cost"]
 
@@ -250,16 +256,8 @@ def test_a_tune_starts_from_a_user_preset(client: httpx.Client) -> None:
         assert end["state"] == "done", end["error"]
         res = end["result"]
         assert res["start_controller"] == saved.json()["body"] and res["preset"] == "tune-me"
-        mine = tune(
-            preset_name="tune-me",
-            start=config_from_dict(saved.json()["body"], whole=True),
-            plant="twin",
-            seed=2,
-            budget=3,
-            n_variants=1,
-            cells=parse_cells("pure:0.8"),
-            duration_s=3.0,
-            weights=CostWeights(sat=5.0, du=1.5),
+        mine = small_in_process(
+            3, preset_name="tune-me", start=config_from_dict(saved.json()["body"], whole=True)
         ).to_dict()
         assert res == no_nan(mine)
     finally:
@@ -287,28 +285,11 @@ def test_a_tune_on_the_current_design_model(client: httpx.Client) -> None:
         assert end["state"] == "done", end["error"]
         res = end["result"]
         assert res["model"] == {"a": mine_m["a"], "b": mine_m["b"], "Ts": 0.005}
-        mine = tune(
-            preset_name="hardware",
-            plant="twin",
-            seed=2,
-            budget=3,
-            n_variants=1,
-            cells=parse_cells("pure:0.8"),
-            duration_s=3.0,
-            weights=CostWeights(sat=5.0, du=1.5),
-            model=ArxModel(a=tuple(mine_m["a"]), b=tuple(mine_m["b"])),
+        mine = small_in_process(
+            3, model=ArxModel(a=tuple(mine_m["a"]), b=tuple(mine_m["b"]))
         ).to_dict()
         assert res == no_nan(mine)
-        paper = tune(
-            preset_name="hardware",
-            plant="twin",
-            seed=2,
-            budget=1,
-            n_variants=1,
-            cells=parse_cells("pure:0.8"),
-            duration_s=3.0,
-            weights=CostWeights(sat=5.0, du=1.5),
-        )
+        paper = small_in_process(1)
         assert paper.start_cost != res["start_cost"]  # the model is what the candidates ran on
     finally:
         back = {"a": before["a"], "b": before["b"], "source": before.get("source") or "paper"}

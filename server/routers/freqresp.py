@@ -16,18 +16,18 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter
 from fastapi import Path as PathParam
 
 from pam_control import freqresp, rundata
 from pam_control.model import ArxModel
 from pam_control.references import FREQ_MAX_HZ, Reference, ReferenceError
-from pam_control.runschema import SchemaError
 from pam_control.simulate import Trace
 
 from ..errors import FieldError
 from ..jsonenc import clean
 from ..runs_context import RunsContext, RunsDep
+from .runs import run_read_errors
 
 __all__ = ["router"]
 
@@ -37,14 +37,8 @@ RunId = Annotated[int, PathParam(ge=1, le=2**62, description="run id, >= 1")]
 
 
 def _load(ctx: RunsContext, run_id: int) -> Trace:
-    try:
+    with run_read_errors(ctx.db_path, run_id):
         return rundata.load_run_trace(str(ctx.db_path), run_id)
-    except FileNotFoundError:
-        raise HTTPException(404, f"no run database at {ctx.db_path}") from None
-    except rundata.RunNotFoundError:
-        raise HTTPException(404, f"run {run_id} not found") from None
-    except SchemaError as exc:
-        raise HTTPException(503, str(exc)) from None
 
 
 def _refuse(run_id: int, why: str) -> FieldError:

@@ -8,6 +8,7 @@ when this server records, and is refused for the run being recorded (409).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import sqlite3
 import tempfile
@@ -30,7 +31,7 @@ from ..runs_context import RunsContext, RunsDep
 from ..schemas import RunMetaIn
 from ..storage import RunStore, write_meta
 
-__all__ = ["MAX_EVENTS", "MAX_SEGMENTS", "router"]
+__all__ = ["MAX_EVENTS", "MAX_SEGMENTS", "router", "run_read_errors"]
 
 router = APIRouter(prefix="/api", tags=["runs"])
 
@@ -39,6 +40,19 @@ MAX_EVENTS = 10_000
 MAX_SEGMENTS = 1000
 
 RunId = Annotated[int, PathParam(ge=1, le=2**62, description="run id, >= 1")]
+
+
+@contextlib.contextmanager
+def run_read_errors(db_path: object, run_id: int) -> Iterator[None]:
+    """Reading run ``run_id``: a missing database or run is a 404, a newer schema a 503."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise HTTPException(404, f"no run database at {db_path}") from None
+    except rundata.RunNotFoundError:
+        raise HTTPException(404, f"run {run_id} not found") from None
+    except SchemaError as exc:
+        raise HTTPException(503, str(exc)) from None
 
 
 def _open(ctx: RunsContext) -> sqlite3.Connection:
@@ -161,14 +175,8 @@ def get_run(ctx: RunsDep, run_id: RunId) -> dict[str, Any]:
 @router.get("/runs/{run_id}/samples.csv", response_class=StreamingResponse)
 def get_run_csv(ctx: RunsDep, run_id: RunId) -> StreamingResponse:
     """The run's samples as a trace CSV (``k,t,ref,theta,...,p_true``), streamed in chunks."""
-    try:
+    with run_read_errors(ctx.db_path, run_id):
         chunks: Iterator[str] = rundata.iter_csv_chunks(ctx.db_path, run_id)
-    except FileNotFoundError:
-        raise HTTPException(404, f"no run database at {ctx.db_path}") from None
-    except rundata.RunNotFoundError:
-        raise HTTPException(404, f"run {run_id} not found") from None
-    except SchemaError as exc:
-        raise HTTPException(503, str(exc)) from None
     return StreamingResponse(
         chunks,
         media_type="text/csv; charset=utf-8",
@@ -200,16 +208,11 @@ def export_run(
     os.close(fd)
     tmp = Path(name)
     try:
-        export.export_run(ctx.db_path, run_id, fmt, tmp)
-    except FileNotFoundError:
+        with run_read_errors(ctx.db_path, run_id):
+            export.export_run(ctx.db_path, run_id, fmt, tmp)
+    except HTTPException:
         tmp.unlink(missing_ok=True)
-        raise HTTPException(404, f"no run database at {ctx.db_path}") from None
-    except rundata.RunNotFoundError:
-        tmp.unlink(missing_ok=True)
-        raise HTTPException(404, f"run {run_id} not found") from None
-    except SchemaError as exc:
-        tmp.unlink(missing_ok=True)
-        raise HTTPException(503, str(exc)) from None
+        raise
     except export.ExportUnavailableError as exc:
         tmp.unlink(missing_ok=True)
         raise HTTPException(501, str(exc)) from None

@@ -9,6 +9,7 @@
 // the charts stay in view while the experiment runs.
 
 import { AuthError, request } from "./api.js";
+import { el, fix } from "./runs/format.js";
 
 /** How often the panel asks for the experiment's progress while it runs (ms). */
 export const EXPERIMENT_POLL_MS = 200;
@@ -16,20 +17,6 @@ export const EXPERIMENT_POLL_MS = 200;
 /** Where the text area's starting point comes from: a load at 1 s and a gain change at 2 s (the
  * server's example, so the page names no controller field). */
 export const EXPERIMENT_EXAMPLE_PATH = "/api/experiments/example";
-
-const fix = (v, d = 3) => (typeof v === "number" && Number.isFinite(v) ? v.toFixed(d) : "–");
-
-function el(tag, attrs = {}, ...children) {
-  const e = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs)) {
-    if (v === undefined || v === null || v === false) continue;
-    if (k === "class") e.className = v;
-    else if (k === "text") e.textContent = v;
-    else e.setAttribute(k, v === true ? "" : String(v));
-  }
-  for (const c of children) if (c !== null && c !== undefined) e.append(c);
-  return e;
-}
 
 /** "load mass_kg=2" from an event of GET /api/experiments/current. */
 export function eventText(ev) {

@@ -156,22 +156,27 @@ export function lines(canvas, p) {
     }
     c.strokeStyle = s.color;
     c.lineWidth = 1;
-    c.beginPath();
-    let pen = false;
-    for (let j = 0; j < p.t.length; j++) {
-      const y = s.y[j];
-      if (!Number.isFinite(y)) {
-        pen = false;
-        continue;
-      }
-      if (pen) c.lineTo(sx(p.t[j]), sy(y));
-      else c.moveTo(sx(p.t[j]), sy(y));
-      pen = true;
-    }
-    c.stroke();
+    polyline(c, p.t, s.y, sx, sy);
     c.fillStyle = s.color;
     c.fillText(s.label, lx, 12);
     lx -= c.measureText(s.label).width + 10;
   }
   c.textAlign = "left";
+}
+
+/** Stroke y against t as one path, broken where y is not finite (the caller sets the style). */
+export function polyline(c, t, y, toX, toY) {
+  c.beginPath();
+  let pen = false;
+  for (let j = 0; j < t.length; j++) {
+    const v = y[j];
+    if (!Number.isFinite(v)) {
+      pen = false;
+      continue;
+    }
+    if (pen) c.lineTo(toX(t[j]), toY(v));
+    else c.moveTo(toX(t[j]), toY(v));
+    pen = true;
+  }
+  c.stroke();
 }

@@ -6,9 +6,9 @@ import {
   $,
   OVERLAY_MAX_POINTS,
   SEGMENT_HEADS,
-  SKIP_EVENT_KEYS,
   VIEW_MAX_POINTS,
   alignOverlay,
+  chartEvents,
   controllerText,
   el,
   endedText,
@@ -202,15 +202,7 @@ export function initDetail(drawer) {
     const ts = typeof detail.Ts === "number" ? detail.Ts : state.ts;
     // On the charts' axis, the loop's clock k·Ts, as the live view (the run's t is run time).
     cols.x = Float64Array.from(cols.k, (k) => k * ts);
-    const events = [];
-    for (const ev of detail.events || []) {
-      if (typeof ev.k !== "number") continue;
-      const text = Object.entries(ev)
-        .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
-        .map(([key, v]) => `${key}=${v}`)
-        .join(" ");
-      events.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
-    }
+    const events = chartEvents(detail.events, ts);
     if (state.live) ctx.pause();
     const t0 = cols.x[0];
     const t1 = cols.x[n - 1];

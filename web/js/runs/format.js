@@ -166,3 +166,17 @@ export function endedText(run) {
 }
 
 export const $ = (id) => document.getElementById(id);
+
+/** A run's events as chart markers on the loop's clock (k·ts): {k, t, kind, text}. */
+export function chartEvents(events, ts) {
+  const out = [];
+  for (const ev of events || []) {
+    if (typeof ev.k !== "number") continue;
+    const text = Object.entries(ev)
+      .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
+      .map(([key, v]) => `${key}=${v}`)
+      .join(" ");
+    out.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
+  }
+  return out;
+}

@@ -7,7 +7,7 @@
 
 import { CHART_SPECS, COMPARE_STROKES, compareCol } from "../charts.js";
 import { alignRun } from "./compare.js";
-import { $, SKIP_EVENT_KEYS, VIEW_MAX_POINTS, decimationStep, el, fix } from "./format.js";
+import { $, VIEW_MAX_POINTS, chartEvents, decimationStep, el, fix } from "./format.js";
 
 /** The plant a replay runs on, and the legend's name for it. */
 export const REPLAY_PLANT = "twin";
@@ -94,15 +94,7 @@ export function initReplay(drawer) {
       cols.k[j] = k0 + j * step;
       cols.x[j] = cols.k[j] * ts;
     }
-    const events = [];
-    for (const ev of run.events || []) {
-      if (typeof ev.k !== "number") continue;
-      const text = Object.entries(ev)
-        .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
-        .map(([key, v]) => `${key}=${v}`)
-        .join(" ");
-      events.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
-    }
+    const events = chartEvents(run.events, ts);
     if (state.live) ctx.pause();
     charts.setCompare([{ label: SIM_LABEL }]);
     rs.compareShown = true; // compare.js takes the series off once the charts show something else

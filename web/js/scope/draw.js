@@ -3,7 +3,7 @@
 // analysis plots: the capture is a frozen copy redrawn only when it or a cursor changes, and the
 // cursors are the scope's own (uPlot's cursor is synced with the live charts' time axis).
 
-import { extent } from "../analysis/plot.js";
+import { extent, polyline } from "../analysis/plot.js";
 
 const PAD = { l: 52, r: 10, t: 20, b: 26 };
 const FONT = "11px system-ui, sans-serif";
@@ -105,19 +105,7 @@ export function drawCapture(canvas, p) {
     c.strokeStyle = s.color;
     c.lineWidth = 1.25;
     c.setLineDash(s.dash || []);
-    c.beginPath();
-    let pen = false;
-    for (let j = 0; j < p.t.length; j++) {
-      const v = s.y[j];
-      if (!Number.isFinite(v)) {
-        pen = false;
-        continue;
-      }
-      if (pen) c.lineTo(tToPx(p.t[j]), sy(v));
-      else c.moveTo(tToPx(p.t[j]), sy(v));
-      pen = true;
-    }
-    c.stroke();
+    polyline(c, p.t, s.y, tToPx, sy);
   }
   c.setLineDash([]);
   c.font = `bold ${FONT}`;
