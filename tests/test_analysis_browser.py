@@ -12,34 +12,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import ARTIFACTS, Page, browser, call, get, put_preset, serve
+from test_browser import ARTIFACTS, Page, browser, call, dash, get, put_preset, server
 
 from pam_control.stepmetrics import step_metrics
 
-__all__ = ["browser"]  # the fixture, imported for pytest
+__all__ = ["browser", "dash", "server"]  # the fixtures, imported for pytest
 
 TOL = 1e-9
-
-
-@pytest.fixture(scope="module")
-def server() -> Iterator[LiveServer]:
-    srv = serve()
-    yield srv
-    srv.stop()
-
-
-@pytest.fixture
-def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    p = Page(ctx.new_page(), server.base_url)
-    p.open()
-    yield p
-    ctx.close()
 
 
 # NaN is not JSON: the page hands null for it.

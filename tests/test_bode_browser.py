@@ -13,40 +13,25 @@ from __future__ import annotations
 import io
 import urllib.request
 from collections.abc import Iterator
-from typing import Any
 
 import numpy as np
 import pytest
 from conftest import LiveServer
-from test_browser import ARTIFACTS, Page, browser, get
+from test_browser import ARTIFACTS, Page, browser, dash, get, recording_twin
 
 from pam_control import freqresp
 from pam_control.model import ArxModel
 from pam_control.references import Reference
 from pam_control.simulate import Trace
 
-__all__ = ["browser"]  # the fixture, imported for pytest
+__all__ = ["browser", "dash"]  # the fixtures, imported for pytest
 
 TS = 0.005
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    db = tmp_path_factory.mktemp("bode-ui") / "runs.db"
-    srv = LiveServer(args=["--plant", "twin"], env={"PAM_DB": str(db)}).start()
-    yield srv
-    srv.stop()
-    if srv.log_path is not None:
-        srv.log_path.unlink(missing_ok=True)
-
-
-@pytest.fixture
-def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    p = Page(ctx.new_page(), server.base_url)
-    p.open()
-    yield p
-    ctx.close()
+    yield from recording_twin(tmp_path_factory, "bode-ui")
 
 
 def visible(dash: Page, sel: str) -> bool:

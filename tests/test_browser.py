@@ -52,6 +52,17 @@ def serve(**env: str) -> LiveServer:
     return LiveServer(args=["--autostart", "--no-record"], env=dict(env)).start()
 
 
+def recording_twin(tmp_path_factory: pytest.TempPathFactory, name: str) -> Iterator[LiveServer]:
+    """A module's ``pam-control serve --plant twin`` recording to its own temporary database
+    (the body of a module-scoped ``server`` fixture: ``yield from recording_twin(...)``)."""
+    db = tmp_path_factory.mktemp(name) / "runs.db"
+    srv = LiveServer(args=["--plant", "twin"], env={"PAM_DB": str(db)}).start()
+    yield srv
+    srv.stop()
+    if srv.log_path is not None:
+        srv.log_path.unlink(missing_ok=True)
+
+
 def call(method: str, url: str, body: Any = None) -> tuple[int, Any]:
     """One REST call from the test (stdlib only): (status, parsed JSON)."""
     data = None if body is None else json.dumps(body).encode()

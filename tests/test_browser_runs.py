@@ -25,11 +25,11 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import WAIT_MS, Page, browser, call, get
+from test_browser import WAIT_MS, Page, browser, call, dash, get, recording_twin
 
 from pam_control.loop import TRACE_COLUMNS
 
-__all__ = ["browser"]  # the fixture, imported for pytest
+__all__ = ["browser", "dash"]  # the fixtures, imported for pytest
 
 TS = 0.005
 
@@ -86,12 +86,7 @@ def run_csv(srv: LiveServer, run_id: int) -> list[list[str]]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    db = tmp_path_factory.mktemp("runs-ui") / "runs.db"
-    srv = LiveServer(args=["--plant", "twin"], env={"PAM_DB": str(db)}).start()
-    yield srv
-    srv.stop()
-    if srv.log_path is not None:
-        srv.log_path.unlink(missing_ok=True)
+    yield from recording_twin(tmp_path_factory, "runs-ui")
 
 
 @pytest.fixture(scope="module")
@@ -103,15 +98,6 @@ def runs(server: LiveServer) -> dict[str, int]:
     status, body = call("PUT", server.base_url + "/api/controller", {"preset": "hardware"})
     assert status == 200, body
     return {"a": a, "b": b}
-
-
-@pytest.fixture
-def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
-    p = Page(ctx.new_page(), server.base_url)
-    p.open()
-    yield p
-    ctx.close()
 
 
 def open_drawer(dash: Page, newest: int) -> None:

@@ -18,9 +18,9 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import Page, browser, call, get
+from test_browser import Page, browser, call, dash, get, recording_twin
 
-__all__ = ["browser"]  # the fixture, imported for pytest
+__all__ = ["browser", "dash"]  # the fixtures, imported for pytest
 
 TS = 0.005
 
@@ -38,19 +38,7 @@ EXPERIMENT: dict[str, Any] = {
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    db: Path = tmp_path_factory.mktemp("experiment-browser") / "runs.db"
-    srv = LiveServer(args=["--plant", "twin"], env={"PAM_DB": str(db)}).start()
-    yield srv
-    srv.stop()
-
-
-@pytest.fixture
-def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    p = Page(ctx.new_page(), server.base_url)
-    p.open()
-    yield p
-    ctx.close()
+    yield from recording_twin(tmp_path_factory, "experiment-browser")
 
 
 def test_an_experiment_runs_and_shows_its_events_at_their_ticks(

@@ -11,14 +11,13 @@ sim) and the reply's figures. Screenshot: artifacts/dashboard-replay-overlay.png
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
 from conftest import LiveServer, wait_until
-from test_browser import Page, browser, call, get
+from test_browser import Page, browser, call, dash, get, recording_twin
 
-__all__ = ["browser"]  # the fixture, imported for pytest
+__all__ = ["browser", "dash"]  # the fixtures, imported for pytest
 
 TS = 0.005
 
@@ -36,10 +35,7 @@ def wait_ticks(srv: LiveServer, n: int) -> None:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    db: Path = tmp_path_factory.mktemp("replay-browser") / "runs.db"
-    srv = LiveServer(args=["--plant", "twin"], env={"PAM_DB": str(db)}).start()
-    yield srv
-    srv.stop()
+    yield from recording_twin(tmp_path_factory, "replay-browser")
 
 
 @pytest.fixture(scope="module")
@@ -63,15 +59,6 @@ def run_id(server: LiveServer) -> int:
 
     assert wait_until(stored, 30.0)
     return int(box["run"]["id"])
-
-
-@pytest.fixture
-def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    p = Page(ctx.new_page(), server.base_url)
-    p.open()
-    yield p
-    ctx.close()
 
 
 def chart_series(dash: Page, chart: int) -> dict[str, Any]:

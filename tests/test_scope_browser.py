@@ -15,35 +15,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-import pytest
 from conftest import LiveServer
-from test_browser import ARTIFACTS, Page, browser, call, get, serve
+from test_browser import ARTIFACTS, Page, browser, call, dash, get, server
 
 from pam_control.stepmetrics import load_recovery, step_metrics
 
-__all__ = ["browser"]  # the fixture, imported for pytest
+__all__ = ["browser", "dash", "server"]  # the fixtures, imported for pytest
 
 REL = 1e-9
-
-
-@pytest.fixture(scope="module")
-def server() -> Iterator[LiveServer]:
-    srv = serve()
-    yield srv
-    srv.stop()
-
-
-@pytest.fixture
-def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    p = Page(ctx.new_page(), server.base_url)
-    p.open()
-    yield p
-    ctx.close()
 
 
 def ts_of(server: LiveServer) -> float:

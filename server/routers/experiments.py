@@ -26,29 +26,25 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/api", tags=["experiments"])
 
-_EXAMPLE = {
-    "name": "load-and-gain",
-    "controller": {"preset": "hardware"},
-    "reference": {"kind": "pure_sine", "amplitude_deg": 20.0, "freq_hz": 0.1},
-    "duration_s": 10.0,
-    "events": [
-        {"t": 5.0, "load": {"mass_kg": 5.0}},
-        {"t": 8.0, "controller": {"lam": 10.0}},
-    ],
-}
+
+def _example(duration_s: float, freq_hz: float, t_load: float, mass_kg: float) -> dict[str, Any]:
+    """A load-and-gain experiment: a load step at ``t_load``, a gain change 3 s later (s)."""
+    return {
+        "name": "load-and-gain",
+        "controller": {"preset": "hardware"},
+        "reference": {"kind": "pure_sine", "amplitude_deg": 20.0, "freq_hz": freq_hz},
+        "duration_s": duration_s,
+        "events": [
+            {"t": t_load, "load": {"mass_kg": mass_kg}},
+            {"t": t_load + 3.0, "controller": {"lam": 10.0}},
+        ],
+    }
 
 
-#: The dashboard's starting point (its experiment panel): a load at 1 s, a gain change at 2 s.
-_SHORT_EXAMPLE = {
-    "name": "load-and-gain",
-    "controller": {"preset": "hardware"},
-    "reference": {"kind": "pure_sine", "amplitude_deg": 15.0, "freq_hz": 0.5},
-    "duration_s": 3.0,
-    "events": [
-        {"t": 1.0, "load": {"mass_kg": 2.0}},
-        {"t": 2.0, "controller": {"lam": 10.0}},
-    ],
-}
+#: The OpenAPI example (the issue's: 5 kg at 5 s, a gain change at 8 s).
+_EXAMPLE = _example(10.0, 0.1, 5.0, 5.0)
+#: The dashboard's starting point (its experiment panel): 2 kg at 1 s, a gain change at 4 s.
+_SHORT_EXAMPLE = _example(5.0, 0.5, 1.0, 2.0)
 
 
 @router.get("/experiments/example")

@@ -182,3 +182,19 @@ export const api = {
   run: (action, body) => (action === "estop" ? api.estop() : request("POST", `/api/${action}`, body)),
   openapi: () => request("GET", "/openapi.json"),
 };
+
+/**
+ * `request` for a panel: a missing or wrong token calls `onAuth` (the page asks for one) and
+ * answers like a refused call (status 401), so the panel shows it like any other refusal.
+ */
+export function authedRequest(onAuth) {
+  return async (method, path, body) => {
+    try {
+      return await request(method, path, body);
+    } catch (err) {
+      if (!(err instanceof AuthError)) throw err;
+      if (onAuth) onAuth();
+      return { ok: false, status: 401, data: null, fields: {}, message: "token required" };
+    }
+  };
+}

@@ -8,7 +8,7 @@
 // The panel is a non-modal dialog made here (the page holds only its button, #btn-experiment), so
 // the charts stay in view while the experiment runs.
 
-import { AuthError, request } from "./api.js";
+import { authedRequest } from "./api.js";
 import { el, fix } from "./runs/format.js";
 
 /** How often the panel asks for the experiment's progress while it runs (ms). */
@@ -43,12 +43,8 @@ export function initExperiment(ctx) {
   async function loadExample() {
     if (exampleAsked || text.value) return;
     exampleAsked = true;
-    try {
-      const r = await request("GET", EXPERIMENT_EXAMPLE_PATH);
-      if (r.ok && !text.value) text.value = JSON.stringify(r.data, null, 2);
-    } catch (err) {
-      if (err instanceof AuthError) ctx.onAuth();
-    }
+    const r = await call("GET", EXPERIMENT_EXAMPLE_PATH);
+    if (r.ok && !text.value) text.value = JSON.stringify(r.data, null, 2);
   }
   const file = el("input", { id: "exp-file", type: "file", accept: ".json,application/json", "aria-label": "Load an experiment file (JSON)" });
   const runBtn = el("button", { id: "btn-exp-run", type: "button", text: "Run experiment" });
@@ -98,14 +94,7 @@ export function initExperiment(ctx) {
     msg.classList.toggle("bad", bad);
   }
 
-  async function call(method, path, body) {
-    try {
-      return await request(method, path, body);
-    } catch (err) {
-      if (err instanceof AuthError) ctx.onAuth();
-      return { ok: false, status: 401, data: null, fields: {}, message: "token required" };
-    }
-  }
+  const call = authedRequest(() => ctx.onAuth());
 
   async function run() {
     let body;

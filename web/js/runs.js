@@ -14,7 +14,7 @@
 // charts), runs/compare.js (up to four runs side by side and on the charts), runs/identify.js
 // (identification), runs/model.js (the design model), runs/format.js (what they share). This entry holds the drawer's state and wires them.
 
-import { AuthError, request } from "./api.js";
+import { authedRequest } from "./api.js";
 import { initCompare } from "./runs/compare.js";
 import { initDetail } from "./runs/detail.js";
 import { $, IDENTIFY_BOUNDS, PAGE_ROWS, decimationStep, joinPages } from "./runs/format.js";
@@ -61,14 +61,7 @@ export function initRuns(ctx) {
   const live = { theta: new Float64Array(0), e: new Float64Array(0) };
 
   // ------------------------------------------------------------------ calls
-  async function call(method, path, body) {
-    try {
-      return await request(method, path, body);
-    } catch (err) {
-      if (err instanceof AuthError) ctx.onAuth();
-      return { ok: false, status: 401, data: null, fields: {}, message: "token required" };
-    }
-  }
+  const call = authedRequest(() => ctx.onAuth());
 
   function setMsg(id, text, bad = false) {
     const m = $(id);

@@ -12,7 +12,7 @@
 // built here (its elements' ids start with "tune-"). window.__pamTune exposes the last job view
 // and the last Apply reply for the browser test.
 
-import { AuthError, request } from "./api.js";
+import { authedRequest } from "./api.js";
 
 const POLL_MS = 400;
 
@@ -30,14 +30,7 @@ function field(id, label, input) {
 
 const num = (v, digits = 4) => (typeof v === "number" && Number.isFinite(v) ? v.toPrecision(digits) : "–");
 
-async function call(method, path, body) {
-  try {
-    return await request(method, path, body);
-  } catch (err) {
-    if (err instanceof AuthError) return { ok: false, status: 401, data: null, fields: {}, message: "token required" };
-    throw err;
-  }
-}
+const call = authedRequest(null);
 
 function build() {
   const preset = el("select", { title: "The built-in preset the search starts from" });

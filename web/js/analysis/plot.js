@@ -9,11 +9,12 @@ const FONT = "10px system-ui, sans-serif";
 /** Oldest to newest: the older a point, the lighter it is drawn. */
 export const ALPHA_BANDS = [0.12, 0.25, 0.5, 1.0];
 
-/** Size the canvas' backing store to its CSS box; returns the 2D context and the box (CSS px). */
-function fit(canvas) {
+/** Size the canvas' backing store to its CSS box (at least min_w x min_h CSS px), cleared;
+ * returns the 2D context and the box (CSS px). */
+export function fit(canvas, minW = 50, minH = 50) {
   const r = window.devicePixelRatio || 1;
-  const w = Math.max(50, canvas.clientWidth);
-  const h = Math.max(50, canvas.clientHeight);
+  const w = Math.max(minW, canvas.clientWidth);
+  const h = Math.max(minH, canvas.clientHeight);
   if (canvas.width !== Math.round(w * r) || canvas.height !== Math.round(h * r)) {
     canvas.width = Math.round(w * r);
     canvas.height = Math.round(h * r);

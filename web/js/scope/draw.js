@@ -3,7 +3,7 @@
 // analysis plots: the capture is a frozen copy redrawn only when it or a cursor changes, and the
 // cursors are the scope's own (uPlot's cursor is synced with the live charts' time axis).
 
-import { extent, polyline } from "../analysis/plot.js";
+import { extent, fit, polyline } from "../analysis/plot.js";
 
 const PAD = { l: 52, r: 10, t: 20, b: 26 };
 const FONT = "11px system-ui, sans-serif";
@@ -22,16 +22,7 @@ const fmtv = (v) => (Math.abs(v) >= 100 || v === 0 ? v.toFixed(0) : v.toPrecisio
  *   CSS pixels from the canvas' left edge
  */
 export function drawCapture(canvas, p) {
-  const r = window.devicePixelRatio || 1;
-  const w = Math.max(80, canvas.clientWidth);
-  const h = Math.max(60, canvas.clientHeight);
-  if (canvas.width !== Math.round(w * r) || canvas.height !== Math.round(h * r)) {
-    canvas.width = Math.round(w * r);
-    canvas.height = Math.round(h * r);
-  }
-  const c = canvas.getContext("2d");
-  c.setTransform(r, 0, 0, r, 0, 0);
-  c.clearRect(0, 0, w, h);
+  const { c, w, h } = fit(canvas, 80, 60);
   const xr = extent(p.t);
   if (p.t.length) [xr[0], xr[1]] = [p.t[0], p.t[p.t.length - 1] > p.t[0] ? p.t[p.t.length - 1] : p.t[0] + 1];
   const ys = [];
