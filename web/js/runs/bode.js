@@ -47,7 +47,7 @@ export function logSplits(_u, _axis, lo, hi) {
 
 function chart(box, title, unit, data) {
   const width = Math.max(240, box.clientWidth || 600);
-  const height = Math.max(140, (box.clientHeight || 300) - 50); // room for title and legend
+  const height = Math.max(140, (box.clientHeight || 300) - 50); // less the title and the legend
   const opts = {
     title,
     width,
