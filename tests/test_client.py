@@ -78,16 +78,56 @@ def test_a_scripted_run(live_server_factory: Any) -> None:
         with pytest.raises(ClientError, match="run 999999 not found") as exc:
             c.run(999_999)
         assert exc.value.status == 404
-        # POST /api/experiments is another change's route: without it the call is refused in words.
-        paths = c.request("GET", "/openapi.json")["paths"]
-        if "/api/experiments" not in paths:
-            body = {"controller": {"preset": "hardware"}, "duration_s": 1.0, "events": []}
-            with pytest.raises(ClientError) as exc:
-                c.experiment({**body, "reference": {"kind": "pure_sine"}})
-            assert exc.value.status in (404, 405) and exc.value.message
+        bad = {"controller": {"preset": "hardware"}, "duration_s": 1.0, "events": [{"t": 3.0}]}
+        with pytest.raises(ClientError, match=r"events\[0\]") as exc:
+            c.experiment({**bad, "reference": {"kind": "pure_sine"}})
+        assert exc.value.status == 422
         with pytest.raises(ValueError, match="either preset or a controller body"):
             c.set_controller({"type": "smc"}, preset="hardware")
 
     with Client(srv.base_url) as anon, pytest.raises(ClientError) as exc:
         anon.status()
     assert exc.value.status == 401
+
+
+def test_the_client_drives_a_10_s_experiment(live_server_factory: Any) -> None:
+    """Acceptance 3 of issue 14: a 10 s experiment from a script -- a 5 kg load at t = 5 s and a
+    gain change at t = 8 s -- lands at run ticks 1000 and 1600 and is recorded whole."""
+    srv = live_server_factory("--plant", "twin")
+    body = {
+        "name": "client-10s",
+        "controller": {"preset": "hardware"},
+        "reference": {"kind": "pure_sine", "amplitude_deg": 15.0, "freq_hz": 0.2},
+        "duration_s": 10.0,
+        "events": [{"t": 5.0, "load": {"mass_kg": 5.0}}, {"t": 8.0, "controller": {"lam": 10.0}}],
+    }
+    with Client(srv.base_url) as c:
+        rep = c.experiment(body)
+        k0 = rep["k_start"]
+        assert [e["k"] for e in rep["events"]] == [1000, 1600]
+        events: list[dict[str, Any]] = []
+        part = c.stream(10.2, events=events)  # the whole run, tick by tick, into numpy
+        deadline = time.monotonic() + 60.0  # a bound on waiting for the end, not a timing
+        while c.request("GET", "/api/experiments/current")["experiment"]["state"] == "running":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        got = [(e["kind"], e["k"] - k0) for e in events if e.get("kind") in ("load", "controller")]
+        # the preset at run tick 0, then the schedule at exactly its ticks
+        assert got == [("controller", 0), ("load", 1000), ("controller", 1600)]
+        run_id = c.runs()[0]["id"]
+        run = _wait_recorded_end(c, run_id)
+        assert run["ticks"] == 2000 and run["k_first"] == k0
+        s = c.samples(run_id)
+        np.testing.assert_array_equal(s["k"], np.arange(k0, k0 + 2000))
+        assert np.flatnonzero(np.diff(s["load_kg"])).tolist() == [999]  # 5 kg from run tick 1000
+        inside = (part["k"] >= k0) & (part["k"] < k0 + 2000)
+        np.testing.assert_array_equal(part["theta"][inside], s["theta"][part["k"][inside] - k0])
+
+
+def _wait_recorded_end(c: Client, run_id: int) -> dict[str, Any]:
+    deadline = time.monotonic() + 30.0  # a bound, not a timing
+    while True:
+        run = c.run(run_id)
+        if run["ended"] not in (None, "recording") or time.monotonic() > deadline:
+            return run
+        time.sleep(0.05)
