@@ -63,6 +63,16 @@ def recording_twin(tmp_path_factory: pytest.TempPathFactory, name: str) -> Itera
         srv.log_path.unlink(missing_ok=True)
 
 
+def chart_series(dash: Page, chart: int) -> dict[str, Any]:
+    """x (s), every series' label and values (NaN as None), as the chart holds them now."""
+    return dash.js(
+        "(i) => { const u = __pam.charts.charts[i], nan = (v) => (v === v ? v : null);"
+        " return {labels: u.series.map(s => s.label), x: Array.from(u.data[0]),"
+        " data: u.data.slice(1).map(d => Array.from(d, nan))}; }",
+        chart,
+    )
+
+
 def call(method: str, url: str, body: Any = None) -> tuple[int, Any]:
     """One REST call from the test (stdlib only): (status, parsed JSON)."""
     data = None if body is None else json.dumps(body).encode()

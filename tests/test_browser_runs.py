@@ -25,7 +25,7 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import WAIT_MS, Page, browser, call, dash, get, recording_twin
+from test_browser import WAIT_MS, Page, browser, call, chart_series, dash, get, recording_twin
 
 from pam_control.loop import TRACE_COLUMNS
 
@@ -465,16 +465,6 @@ def test_align_overlay_against_a_plain_lookup(dash: Page) -> None:
         " return [m.decimationStep(1000, 120000), m.decimationStep(120001, 120000),"
         " m.plusMinus(-1.957445963, 0.000254), m.plusMinus(0.0100834, 0.0015266)]; }"
     ) == [1, 2, "-1.95745 ± 0.00025", "0.0101 ± 0.0015"]
-
-
-def chart_series(dash: Page, chart: int) -> dict[str, Any]:
-    """x (s), every series' label and values (NaN as None), as the chart holds them now."""
-    return dash.js(
-        "(i) => { const u = __pam.charts.charts[i], nan = (v) => (v === v ? v : null);"
-        " return {labels: u.series.map(s => s.label), x: Array.from(u.data[0]),"
-        " data: u.data.slice(1).map(d => Array.from(d, nan))}; }",
-        chart,
-    )
 
 
 def test_compare_two_runs_side_by_side_and_on_the_charts(

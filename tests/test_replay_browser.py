@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer, wait_until
-from test_browser import Page, browser, call, dash, get, recording_twin
+from test_browser import Page, browser, call, chart_series, dash, get, recording_twin
 
 __all__ = ["browser", "dash"]  # the fixtures, imported for pytest
 
@@ -59,16 +59,6 @@ def run_id(server: LiveServer) -> int:
 
     assert wait_until(stored, 30.0)
     return int(box["run"]["id"])
-
-
-def chart_series(dash: Page, chart: int) -> dict[str, Any]:
-    """x (s), every series' label and values (NaN as None), as the chart holds them now."""
-    return dash.js(
-        "(i) => { const u = __pam.charts.charts[i], nan = (v) => (v === v ? v : null);"
-        " return {labels: u.series.map(s => s.label), x: Array.from(u.data[0]),"
-        " data: u.data.slice(1).map(d => Array.from(d, nan))}; }",
-        chart,
-    )
 
 
 def test_replay_on_twin_overlays_sim_on_rig(dash: Page, server: LiveServer, run_id: int) -> None:
