@@ -62,8 +62,11 @@ KINDS: tuple[str, ...] = (
     "constant",
     "table",
 )
-#: Most points a ``table`` reference holds (an hour at 200 Hz would be 720,000).
-TABLE_MAX_POINTS = 100_000
+#: Most points a ``table`` reference holds: its JSON (about 25 bytes a point) fits the server's
+#: 64 KB request bodies, and the loop process takes it in well under a tick (measured: 100,000
+#: points stalled the loop ~50 ms and skipped 156 ticks). Linear interpolation between them:
+#: 2000 points are 200 s at 10 points a second.
+TABLE_MAX_POINTS = 2000
 FREQ_MIN_HZ = 0.01
 FREQ_MAX_HZ = 5.0
 _TWO_PI = 2.0 * math.pi

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pam_control.plants.registry import make_plant
-from pam_control.references import Reference, ReferenceError, read_table_csv
+from pam_control.references import TABLE_MAX_POINTS, Reference, ReferenceError, read_table_csv
 from pam_control.scenario import Experiment, ExperimentError, run_offline
 from pam_control.simulate import Trace
 
@@ -107,6 +107,11 @@ def test_rest_takes_a_table_and_names_what_is_wrong(app_client: Any) -> None:
     assert r.status_code == 422 and "table[1][0]" in r.text
     r = c.put("/api/reference", json={"kind": "table"})
     assert r.status_code == 422 and "table" in r.text
+    big = [[0.1 * i, 1.0] for i in range(TABLE_MAX_POINTS + 1)]  # within 64 KB, over the cap
+    r = c.put("/api/reference", json={"kind": "table", "table": big})
+    assert r.status_code == 422 and "table" in r.text and str(TABLE_MAX_POINTS) in r.text
+    with pytest.raises(ReferenceError, match=str(TABLE_MAX_POINTS)):
+        Reference("table", table=big)
     body = {
         "controller": {"preset": "hardware"},
         "reference": {"csv": "/etc/passwd"},
