@@ -389,7 +389,7 @@ def run_one(name: str, window_s: float) -> dict[str, Any]:
         "PAM_RECORD": "true" if record else "false",
         "PAM_TIMING_WINDOW_S": str(max(1.0, window_s - 0.5)),
     }
-    srv = Server(env, ["--plant", "twin"])
+    srv = Server(env, ["--plant", "twin"], start_timeout_s=120.0)  # a busy machine starts slowly
     row: dict[str, Any] = {"attack": name}
     try:
         with httpx.Client(base_url=srv.base, timeout=30) as c:

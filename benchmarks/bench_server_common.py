@@ -37,7 +37,11 @@ class Server:
     """``pam-control serve`` (``python -c``) with ``PAM_*`` settings, on a free loopback port."""
 
     def __init__(
-        self, env: dict[str, str], args: list[str] | None = None, prefix: list[str] | None = None
+        self,
+        env: dict[str, str],
+        args: list[str] | None = None,
+        prefix: list[str] | None = None,
+        start_timeout_s: float = 30.0,
     ) -> None:
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
@@ -53,7 +57,7 @@ class Server:
         cmd += args or []
         self.log = open(Path(self.tmp.name) / "server.log", "wb")  # noqa: SIM115
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=full, stdout=self.log, stderr=self.log)
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + start_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError("server exited: " + self.read_log())
