@@ -53,7 +53,6 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal
 
 import numpy as np
-import scipy.linalg
 
 from ..model import PAPER_MODEL, ArxModel, continuous
 from ..valves import U_MAX_V
@@ -198,6 +197,8 @@ def design_observer(
     M[1, 0] = -wn * wn
     M[1, 1] = -2.0 * zeta * wn
     M[1, 2] = K * wn * wn
+    import scipy.linalg  # here, not at import: 0.75 s that `pam-control --help` need not pay
+
     E = scipy.linalg.expm(M * Ts)
     F = np.eye(3)
     F[:2, :] = E[:2, :]
