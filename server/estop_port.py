@@ -25,8 +25,27 @@ Origin check. A browser's page is served by the main port, so its ``Origin`` nam
 an origin is accepted when its host is one the main port accepts and its port is the main
 port's (any port when the main port was chosen by the system), or when it is in
 ``allowed_origins``; the reply then carries ``Access-Control-Allow-Origin`` for it, so the
-dashboard can read it. Bounded: at most :data:`MAX_CONNECTIONS` open connections (beyond:
-closed at once), :data:`READ_TIMEOUT_S` to send a request, heads up to :data:`MAX_HEAD` bytes.
+dashboard can read it. Bounded: at most :data:`MAX_CONNECTIONS` open connections,
+:data:`READ_TIMEOUT_S` to send a request, heads up to :data:`MAX_HEAD` bytes.
+
+Nothing a client sends can take the port away (issue 19):
+
+- **Contained to its connection**: a malformed request line, header, ``Origin`` (``http://x:1x``
+  made ``urlsplit().port`` raise and ended the thread), a duplicated ``Host``, ``Origin``,
+  ``Content-Length`` or ``Authorization`` is a 400 on that connection; any other exception
+  while reading or answering one request is logged (rate-limited) and answered 400 / 503 there.
+- **Slow or idle connections cannot keep a quick e-stop out**: a full table does not refuse
+  the new connection but closes the oldest incomplete one, those that have sent part of a head
+  first (a client that sends its request in one piece, as ``fetch`` and curl do, is never among
+  them). A new connection is read at once, readable connections are served before new ones are
+  accepted, and at most :data:`ACCEPT_BURST` are accepted per round, so a connection has rounds
+  to deliver its request before newer ones can push it out.
+- **The thread survives its own failures**: an exception in a round of the select loop is
+  logged (at most every :data:`LOG_EVERY_S`), the connections are dropped and the loop starts
+  again on a new selector. Only :data:`MAX_FAILURES` failed rounds in a row (or a
+  ``BaseException``) end it, and then the listening socket is closed at once, so a client's
+  connect is refused instead of hanging, and :attr:`EstopListener.alive` turns False
+  (``GET /api/loop``'s ``estop_port.alive``, an alarm in ``/api/status``).
 """
 
 from __future__ import annotations
@@ -34,8 +53,10 @@ from __future__ import annotations
 import contextlib
 import errno
 import logging
+import re
 import selectors
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -50,9 +71,12 @@ from .security import FRAME_HEADERS, SecurityMiddleware
 from .settings import Settings
 
 __all__ = [
+    "ACCEPT_BURST",
     "APPLY_TIMEOUT_S",
+    "LOG_EVERY_S",
     "MAX_BODY",
     "MAX_CONNECTIONS",
+    "MAX_FAILURES",
     "MAX_HEAD",
     "READ_TIMEOUT_S",
     "EstopListener",
@@ -60,9 +84,13 @@ __all__ = [
 
 log = logging.getLogger("pam_control.server.estop")
 
-#: Open connections at most; a further one is closed at once.
-MAX_CONNECTIONS = 32
-#: A request (head and body) must arrive within this (s).
+#: Open connections at most; on a full table the oldest incomplete one is closed for a new one.
+MAX_CONNECTIONS = 256
+#: Connections accepted per round of the select loop at most (the rest wait in the backlog).
+ACCEPT_BURST = 32
+#: The listening socket's backlog (connections the kernel completes before we accept them).
+BACKLOG = 512
+#: A request (head and body) must arrive within this (s) of the connection's accept.
 READ_TIMEOUT_S = 2.0
 #: Request head (request line and headers) at most (bytes).
 MAX_HEAD = 8192
@@ -70,6 +98,15 @@ MAX_HEAD = 8192
 MAX_BODY = 1024
 #: How long a request waits for the loop to apply the e-stop (s).
 APPLY_TIMEOUT_S = 0.5
+#: Failed rounds of the select loop in a row after which the thread gives up and closes the port.
+MAX_FAILURES = 20
+#: The same kind of failure is logged at most once per this (s); the others are counted.
+LOG_EVERY_S = 10.0
+
+#: Headers a request may carry once: a second value is a 400, never "the last one wins".
+_SINGLE_HEADERS = frozenset({"host", "origin", "content-length", "authorization"})
+
+_CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f]")
 
 _REASONS = {
     200: "OK",
@@ -85,9 +122,14 @@ _REASONS = {
 }
 
 
-@dataclass
+class _BadRequestError(Exception):
+    """A request this port cannot read: answered 400 with the message."""
+
+
+@dataclass(eq=False)
 class _Conn:
     sock: socket.socket
+    fd: int
     since: float
     buf: bytearray = field(default_factory=bytearray)
 
@@ -98,6 +140,15 @@ class _Request:
     path: str
     query: bytes
     headers: dict[str, str]
+
+
+@dataclass
+class _Table:
+    """The open connections: all in accept order, and those with part of a head sent."""
+
+    sel: selectors.BaseSelector
+    conns: dict[int, _Conn] = field(default_factory=dict)
+    partial: dict[int, _Conn] = field(default_factory=dict)
 
 
 class EstopListener:
@@ -127,6 +178,13 @@ class EstopListener:
         self.requests = 0
         self.applied = 0
         self.refused = 0
+        #: Exceptions contained (in one connection or one round of the loop).
+        self.errors = 0
+        #: Why the thread ended (None while it runs, or before it started).
+        self.failure: str | None = None
+        self._ended = False
+        self._last_log: dict[str, float] = {}
+        self._unlogged: dict[str, int] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sock = self._bind(settings)
@@ -150,7 +208,7 @@ class EstopListener:
                     raise
                 log.warning("e-stop port %d is taken; using a free port", port)
                 continue
-            sock.listen(64)
+            sock.listen(BACKLOG)
             sock.setblocking(False)
             return sock
         raise OSError("no port for the e-stop listener")  # pragma: no cover - unreachable
@@ -169,66 +227,146 @@ class EstopListener:
         with contextlib.suppress(OSError):
             self._sock.close()
 
+    @property
+    def alive(self) -> bool:
+        """True while the thread serves the port (False before :meth:`start` and once it ended)."""
+        t = self._thread
+        return t is not None and t.is_alive() and not self._ended
+
     def info(self) -> dict[str, Any]:
-        """``estop_port`` of ``GET /api/loop``: where it listens and what it did."""
+        """``estop_port`` of ``GET /api/loop``: where it listens, whether it does, what it did."""
         return {
             "port": self.port,
             "path": "/api/estop",
+            "alive": self.alive,
+            "failure": self.failure,
             "requests": self.requests,
             "applied": self.applied,
             "refused": self.refused,
+            "errors": self.errors,
         }
 
     def _run(self) -> None:
-        sel = selectors.DefaultSelector()
-        sel.register(self._sock, selectors.EVENT_READ, None)
-        conns: dict[int, _Conn] = {}
+        try:
+            self._serve()
+        except BaseException as exc:  # the last resort: said loudly, and the port closed below
+            self.failure = f"{type(exc).__name__}: {exc}"
+            log.critical("the e-stop listener stopped: %s", self.failure, exc_info=True)
+        finally:
+            self._ended = True
+            # Closed at once: a connect is refused (the dashboard falls back to the main port)
+            # instead of waiting in a backlog nobody accepts from.
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            if self.failure is None and not self._stop.is_set():  # pragma: no cover - defensive
+                self.failure = "the listener's thread ended"
+
+    def _serve(self) -> None:
+        """Rounds of the select loop until :meth:`close`; a failed round starts afresh."""
+        failures = 0
+        table = self._new_table()
         try:
             while not self._stop.is_set():
-                for key, _ in sel.select(timeout=0.2):
-                    if key.data is None:
-                        self._accept(sel, conns)
-                    else:
-                        self._readable(sel, conns, key.data)
-                now = time.monotonic()
-                for c in [c for c in conns.values() if now - c.since > READ_TIMEOUT_S]:
-                    self._reply(c.sock, 408, {"message": "request not complete in time"})
-                    self._drop(sel, conns, c)
-        except Exception:  # pragma: no cover - a bug here must not pass silently
-            log.exception("the e-stop listener failed")
+                try:
+                    self._round(table)
+                    failures = 0
+                except Exception as exc:
+                    failures += 1
+                    self.errors += 1
+                    self._log_failure("round", "a round of the e-stop listener failed")
+                    if failures >= MAX_FAILURES:
+                        raise RuntimeError(
+                            f"{failures} rounds of the select loop failed in a row; "
+                            f"the last: {type(exc).__name__}: {exc}"
+                        ) from exc
+                    # Whatever state broke the round goes with it: a new selector, no conns.
+                    self._close_table(table)
+                    table = self._new_table()
+                    self._stop.wait(min(0.5, 0.01 * 2**failures))
         finally:
-            for c in list(conns.values()):
-                self._drop(sel, conns, c)
-            sel.close()
+            self._close_table(table)
 
-    def _accept(self, sel: selectors.BaseSelector, conns: dict[int, _Conn]) -> None:
-        for _ in range(16):
+    def _new_table(self) -> _Table:
+        sel = selectors.DefaultSelector()
+        sel.register(self._sock, selectors.EVENT_READ, None)
+        return _Table(sel)
+
+    def _close_table(self, table: _Table) -> None:
+        for c in list(table.conns.values()):
+            self._drop(table, c)
+        with contextlib.suppress(Exception):
+            table.sel.close()
+
+    def _round(self, table: _Table) -> None:
+        """One select: serve the readable connections, then accept, then expire."""
+        events = table.sel.select(timeout=0.2)
+        listening = False
+        for key, _ in events:
+            if key.data is None:
+                listening = True
+            elif key.data.fd in table.conns:
+                self._readable(table, key.data)
+        if listening:
+            self._accept(table)
+        now = time.monotonic()
+        while table.conns:
+            oldest = next(iter(table.conns.values()))
+            if now - oldest.since <= READ_TIMEOUT_S:
+                break
+            self._send(oldest.sock, 408, {"message": "request not complete in time"})
+            self._drop(table, oldest)
+
+    def _log_failure(self, kind: str, message: str) -> None:
+        """``log.exception(message)`` at most every :data:`LOG_EVERY_S` for ``kind``."""
+        now = time.monotonic()
+        if now - self._last_log.get(kind, -LOG_EVERY_S) < LOG_EVERY_S:
+            self._unlogged[kind] = self._unlogged.get(kind, 0) + 1
+            return
+        self._last_log[kind] = now
+        n = self._unlogged.pop(kind, 0)
+        log.exception("%s (%d more not logged since the last report)", message, n)
+
+    def _accept(self, table: _Table) -> None:
+        for _ in range(ACCEPT_BURST):
             try:
                 sock, _addr = self._sock.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # EMFILE and friends: try again at the next wake-up
                 return
-            if len(conns) >= MAX_CONNECTIONS:
+            if len(table.conns) >= MAX_CONNECTIONS:
+                self._evict(table)
+            try:
+                sock.setblocking(False)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                c = _Conn(sock, sock.fileno(), time.monotonic())
+                table.sel.register(sock, selectors.EVENT_READ, c)
+            except (OSError, ValueError):  # reset before we got to it
                 with contextlib.suppress(OSError):
                     sock.close()
-                self.refused += 1
                 continue
-            sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            c = _Conn(sock, time.monotonic())
-            conns[sock.fileno()] = c
-            sel.register(sock, selectors.EVENT_READ, c)
+            table.conns[c.fd] = c
+            self._readable(table, c)  # a request sent with the connect is served at once
+
+    def _evict(self, table: _Table) -> None:
+        """Close the connection that least looks like a quick e-stop to make room."""
+        pool = table.partial or table.conns
+        victim = next(iter(pool.values()))
+        self.refused += 1
+        with contextlib.suppress(OSError):  # a reset: no TIME_WAIT left behind for an attacker
+            victim.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        self._drop(table, victim)
 
     @staticmethod
-    def _drop(sel: selectors.BaseSelector, conns: dict[int, _Conn], c: _Conn) -> None:
-        conns.pop(c.sock.fileno(), None)
+    def _drop(table: _Table, c: _Conn) -> None:
+        table.conns.pop(c.fd, None)
+        table.partial.pop(c.fd, None)
         with contextlib.suppress(KeyError, ValueError, OSError):
-            sel.unregister(c.sock)
+            table.sel.unregister(c.sock)
         with contextlib.suppress(OSError):
             c.sock.close()
 
-    def _readable(self, sel: selectors.BaseSelector, conns: dict[int, _Conn], c: _Conn) -> None:
+    def _readable(self, table: _Table, c: _Conn) -> None:
         try:
             data = c.sock.recv(4096)
         except (BlockingIOError, InterruptedError):
@@ -236,32 +374,38 @@ class EstopListener:
         except OSError:
             data = b""
         if not data:
-            self._drop(sel, conns, c)
+            self._drop(table, c)
             return
         c.buf += data
-        done = self._complete(c)
-        if done is None:
-            return
-        self._drop_after(sel, conns, c, done)
-
-    def _drop_after(
-        self,
-        sel: selectors.BaseSelector,
-        conns: dict[int, _Conn],
-        c: _Conn,
-        done: tuple[int, dict[str, Any]] | _Request,
-    ) -> None:
-        if isinstance(done, _Request):
-            status, body, headers = self._handle(done)
-        else:
-            status, body = done
-            headers = []
-        self._reply(c.sock, status, body, headers)
-        self._drop(sel, conns, c)
+        headers: list[tuple[str, str]] = []
+        try:
+            done = self._complete(c)
+            if done is None:
+                if c.fd not in table.partial:
+                    table.partial[c.fd] = c
+                return
+            if isinstance(done, _Request):
+                status, body, headers = self._handle(done)
+            else:
+                status, body = done
+        except _BadRequestError as exc:
+            status, body = 400, {"message": str(exc)}
+        except Exception:  # a bug in reading one request: that request's problem only
+            self.errors += 1
+            self._log_failure("request", "an e-stop port request failed")
+            status, body = 400, {"message": "malformed request"}
+        self._send(c.sock, status, body, headers)
+        self._drop(table, c)
 
     @staticmethod
     def _complete(c: _Conn) -> tuple[int, dict[str, Any]] | _Request | None:
-        """The request once it is all here; an error reply; None: wait for more."""
+        """The request once it is all here; an error reply; None: wait for more.
+
+        Raises
+        ------
+        _BadRequestError
+            For a request line or header this port does not accept.
+        """
         end = c.buf.find(b"\r\n\r\n")
         if end < 0:
             if len(c.buf) > MAX_HEAD:
@@ -270,37 +414,56 @@ class EstopListener:
         head = bytes(c.buf[:end]).decode("latin-1")
         lines = head.split("\r\n")
         parts = lines[0].split(" ")
-        if len(parts) != 3 or not parts[2].startswith("HTTP/1."):
-            return 400, {"message": "not an HTTP/1.x request line"}
+        if len(parts) != 3 or not parts[2].startswith("HTTP/1.") or not parts[0].isalpha():
+            raise _BadRequestError("not an HTTP/1.x request line")
         headers: dict[str, str] = {}
         for line in lines[1:]:
             name, sep, value = line.partition(":")
-            if not sep:
-                return 400, {"message": "malformed header line"}
-            headers[name.strip().lower()] = value.strip()
+            if not sep or not name or name != name.strip() or " " in name or "\t" in name:
+                raise _BadRequestError("malformed header line")
+            if _CONTROL.search(value):  # never echoed back into a reply's headers
+                raise _BadRequestError(f"control character in the {name} header")
+            key = name.lower()
+            if key in headers and key in _SINGLE_HEADERS:
+                raise _BadRequestError(f"duplicated {name} header")
+            headers[key] = value.strip()
         if "transfer-encoding" in headers:
-            return 400, {"message": "chunked bodies are not accepted here"}
+            raise _BadRequestError("chunked bodies are not accepted here")
         try:
             length = int(headers.get("content-length", "0"))
         except ValueError:
-            return 400, {"message": "Content-Length must be an integer"}
+            raise _BadRequestError("Content-Length must be an integer") from None
         if not 0 <= length <= MAX_BODY:
             return 413, {"message": f"body over {MAX_BODY} bytes (an e-stop needs none)"}
         if len(c.buf) < end + 4 + length:
             return None
-        target = urlsplit(parts[1])
+        try:
+            target = urlsplit(parts[1])
+        except ValueError:
+            raise _BadRequestError("malformed request target") from None
         return _Request(parts[0].upper(), target.path, target.query.encode("latin-1"), headers)
 
     # -- the request -------------------------------------------------------------------------
     def _origin_ok(self, origin: str) -> bool:
+        """Origin accepted (see the module docstring).
+
+        Raises
+        ------
+        _BadRequestError
+            For an ``Origin`` that is not a URL (a bad port such as ``http://x:1x``, a bracket).
+        """
         chk = self._checks
         o = origin.strip().rstrip("/").lower()
         if o in chk.allowed_origins:
             return True
-        u = urlsplit(o)
-        if u.scheme not in ("http", "https") or not u.hostname:
+        try:
+            u = urlsplit(o)
+            hostname, port = u.hostname, u.port
+        except ValueError:
+            raise _BadRequestError(f"malformed Origin header {origin[:100]!r}") from None
+        if u.scheme not in ("http", "https") or not hostname:
             return False
-        if self.main_port is not None and u.port != self.main_port:
+        if self.main_port is not None and port != self.main_port:
             return False
         return chk.host_ok(u.netloc)
 
@@ -311,10 +474,10 @@ class EstopListener:
         cors: list[tuple[str, str]] = []
         if origin is not None:
             if not self._origin_ok(origin):
-                return 403, {"message": f"origin {origin!r} not allowed"}, []
+                return 403, {"message": f"origin {origin[:100]!r} not allowed"}, []
             cors = [("Access-Control-Allow-Origin", origin.strip()), ("Vary", "Origin")]
         if not chk.host_ok(h.get("host")):
-            return 403, {"message": f"host {h.get('host')!r} not allowed"}, []
+            return 403, {"message": f"host {h.get('host', '')[:100]!r} not allowed"}, []
         if req.path == "/healthz" and req.method in ("GET", "HEAD"):
             return 200, {"ok": True}, cors
         if req.path != "/api/estop":
@@ -337,16 +500,26 @@ class EstopListener:
             return 503, {"message": str(exc), "detail": exc.reason}, cors
         except TimeoutError as exc:
             return 503, {"message": str(exc), "detail": str(exc)}, cors
+        except Exception as exc:  # not applied, said so; the listener serves on
+            self.errors += 1
+            self._log_failure("estop", "the e-stop port's request to the loop failed")
+            msg = f"the e-stop was not applied: {type(exc).__name__}: {exc}"
+            return 503, {"message": msg, "detail": msg}, cors
         self.applied += 1
         return 200, {**reply, "path": "estop-port"}, cors
 
     @staticmethod
-    def _reply(
+    def _send(
         sock: socket.socket,
         status: int,
         body: dict[str, Any],
         headers: list[tuple[str, str]] | None = None,
     ) -> None:
+        """The reply, then the connection is closed by the caller.
+
+        Non-blocking first: a reply (under 1 KB) fits a new socket's send buffer, so a client
+        that does not read cannot hold the thread; only a remainder waits, at most 0.2 s.
+        """
         payload = b"" if status == 204 else orjson.dumps(body)
         lines = [f"HTTP/1.1 {status} {_REASONS.get(status, 'Error')}"]
         if status != 204:
@@ -356,8 +529,9 @@ class EstopListener:
         lines.append("Cache-Control: no-store")
         lines += [f"{k.decode()}: {v.decode()}" for k, v in FRAME_HEADERS]
         lines += [f"{k}: {v}" for k, v in headers or []]
-        data = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + payload
+        data = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1", "replace") + payload
         with contextlib.suppress(OSError):
-            sock.setblocking(True)
-            sock.settimeout(0.5)
-            sock.sendall(data)
+            sent = sock.send(data)
+            if sent < len(data):
+                sock.settimeout(0.2)
+                sock.sendall(data[sent:])

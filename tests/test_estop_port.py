@@ -29,6 +29,18 @@ from server.loop_wire import LoopUnavailableError
 from server.settings import Settings
 
 MAIN_PORT = 8000  # the port the page would be served from (nothing listens there)
+ESTOP_REQUEST = b"POST /api/estop HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 0\r\n\r\n"
+
+
+def raw_request(port: int, data: bytes, timeout_s: float = 5.0) -> bytes:
+    """Send ``data`` on a new connection to 127.0.0.1:``port``; all that is read until close."""
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as s:
+        s.sendall(data)
+        out = bytearray()
+        with contextlib.suppress(ConnectionResetError):
+            while chunk := s.recv(4096):
+                out += chunk
+        return bytes(out)
 
 
 class FakeLoop:
@@ -153,24 +165,25 @@ def test_a_dead_or_stuck_loop_is_a_503_with_the_reason(
     assert r.status_code == 503 and "did not apply" in r.json()["message"]
 
 
-def test_idle_connections_are_capped_and_timed_out(
+def test_a_full_table_makes_room_for_a_new_connection_and_idle_ones_time_out(
     listener_factory: Callable[..., tuple[EstopListener, FakeLoop]],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.setattr(estop_port, "MAX_CONNECTIONS", 3)
-    monkeypatch.setattr(estop_port, "READ_TIMEOUT_S", 0.3)
     lst, fake = listener_factory()
     idle = [socket.create_connection(("127.0.0.1", lst.port), timeout=5) for _ in range(3)]
     try:
         idle[0].sendall(b"POST /api/estop HTTP/1.1\r\n")  # a head that never ends
-        extra = socket.create_connection(("127.0.0.1", lst.port), timeout=5)
-        assert extra.recv(100) == b""  # over the cap: closed at once, unanswered
-        extra.close()
+        # a full table: the new connection is served, the oldest incomplete one is closed
+        reply = raw_request(lst.port, ESTOP_REQUEST)
+        assert reply.startswith(b"HTTP/1.1 200 "), reply[:80]
+        with contextlib.suppress(ConnectionResetError):
+            assert idle[0].recv(100) == b""  # closed unanswered (a reset, or an EOF)
         # each silent connection gets 408 once its time is up, and then a POST goes through
-        for s in idle:
+        for s in idle[1:]:
             assert s.recv(4096).startswith(b"HTTP/1.1 408 ")
-        assert httpx.post(_url(lst)).status_code == 200 and len(fake.calls) == 1
-        assert lst.info()["refused"] >= 1
+        assert httpx.post(_url(lst)).status_code == 200 and len(fake.calls) == 2
+        assert lst.info()["refused"] == 1
     finally:
         for s in idle:
             s.close()
