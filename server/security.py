@@ -14,11 +14,13 @@
   server's own (``http(s)://`` + an accepted ``Host``) or listed in ``allowed_origins``;
   otherwise 403. A request without ``Origin`` (a script) is let in, behind the token. No CORS
   headers are sent, so other sites cannot read the API either.
-- **Cross-site reads**: a GET or HEAD of ``/api/*`` or ``/metrics`` whose ``Origin`` is not the
-  server's own, or that a browser marks ``Sec-Fetch-Site: cross-site`` / ``same-site`` (another
-  origin) without an accepted ``Origin``, gets 403: the same rule as the WebSocket's, so no
+- **Cross-site reads**: a GET or HEAD of ``/api/*`` or ``/metrics``, and a ``/ws`` handshake,
+  whose ``Origin`` is not the server's own, or that a browser marks ``Sec-Fetch-Site:
+  cross-site`` / ``same-site`` (another origin) without an accepted ``Origin``, gets 403, so no
   other page can pull data in with ``<script src>`` or ``<img>`` either. Scripts send neither
   header and stay allowed; the dashboard's own fetches are ``same-origin``.
+- **Duplicated headers**: a second ``Host``, ``Origin`` or ``Sec-Fetch-Site`` is a 400 (h11
+  refuses a second ``Host`` itself); a request is never judged on one of two values.
 - **Framing**: every HTTP response carries ``Content-Security-Policy: frame-ancestors 'none'``
   and ``X-Frame-Options: DENY`` (no clickjacking of the e-stop), unhandled errors' 500 included.
   A route that sets its own CSP keeps it, with ``frame-ancestors 'none'`` added if missing.
@@ -66,6 +68,8 @@ __all__ = [
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 _LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+#: Headers a request may carry once: a second value is a 400, never "the last one wins".
+_SINGLE_HEADERS = frozenset({"host", "origin", "sec-fetch-site"})
 
 #: Sent on every HTTP response: the pages must not be framed by another site (clickjacking).
 FRAME_HEADERS: tuple[tuple[bytes, bytes], ...] = (
@@ -217,7 +221,16 @@ class SecurityMiddleware:
         if kind not in ("http", "websocket"):
             await self.app(scope, receive, send)
             return
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        headers: dict[str, str] = {}
+        duplicated: str | None = None
+        for k, v in scope["headers"]:
+            name = k.decode("latin-1").lower()
+            if name in headers and name in _SINGLE_HEADERS:
+                duplicated = name
+            headers[name] = v.decode("latin-1")
+        if duplicated is not None:  # judged on neither value: "the last one wins" let evil in
+            await self._deny(scope, send, 400, f"duplicated {duplicated} header", True)
+            return
         host = headers.get("host")
         path: str = scope.get("path", "")
         method: str = scope.get("method", "GET")
@@ -236,14 +249,14 @@ class SecurityMiddleware:
         if origin is not None and needs_origin and not self.origin_ok(origin, host):
             await self._deny(scope, send, 403, f"origin {origin!r} not allowed", has_body)
             return
-        if kind == "websocket":
-            await self.app(scope, receive, send)
-            return
-        if protected and method in ("GET", "HEAD"):
-            why = self.cross_site_read(headers)
+        if kind == "websocket" or (protected and method in ("GET", "HEAD")):
+            why = self.cross_site_read(headers)  # a WebSocket is a read: the same rule
             if why is not None:
                 await self._deny(scope, send, 403, why, has_body)
                 return
+        if kind == "websocket":
+            await self.app(scope, receive, send)
+            return
         if has_body:
             replay = await self._read_body(scope, headers, receive, send)
             if replay is None:

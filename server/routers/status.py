@@ -19,7 +19,23 @@ async def get_status(hub: HubDep, request: Request) -> JsonResponse:
     """Everything the dashboard's header shows (see docs/server.md for the fields)."""
     body: dict[str, Any] = dict(hub.status())
     body["plant_noise_deg"] = _plant_noise_deg(body.get("plant"), request)
+    listener = getattr(request.app.state, "estop_listener", None)
+    if listener is not None and not listener.alive:
+        body["alarms"] = [*(body.get("alarms") or []), _estop_port_alarm(listener, body)]
     return JsonResponse(body)
+
+
+def _estop_port_alarm(listener: Any, body: dict[str, Any]) -> dict[str, Any]:
+    """The alarm for an e-stop port whose thread ended (its socket is closed: connects fail)."""
+    why = listener.failure or "its thread ended"
+    return {
+        "id": 0,
+        "source": "estop-port",
+        "reason": f"the e-stop port {listener.port} is down ({why}); "
+        "E-STOP goes through the main port only",
+        "k": body.get("k"),
+        "t": body.get("t"),
+    }
 
 
 def _plant_noise_deg(plant: object, request: Request) -> float | None:
