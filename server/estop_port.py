@@ -46,12 +46,23 @@ Nothing a client sends can take the port away (issue 19):
   ``BaseException``) end it, and then the listening socket is closed at once, so a client's
   connect is refused instead of hanging, and :attr:`EstopListener.alive` turns False
   (``GET /api/loop``'s ``estop_port.alive``, an alarm in ``/api/status``).
+
+**The UDP e-stop** (a second stop path with no connection at all): the same port number over
+UDP, a thread of its own. One datagram ``ESTOP`` (``ESTOP <token>`` when the server has a
+token) is one e-stop; the answer is one datagram, the JSON of the TCP reply with ``"status":
+200`` and ``"path": "estop-udp"`` (or ``"status": 503`` and the reason). Anything else gets no
+answer at all (counted as ``dropped``): no reply to a forged source, no probe of the token.
+Nothing is held per sender, so no number of idle or slow clients can keep one out, and it
+needs no new file descriptor, so it works while the process has run out of them. The
+datagram may be lost (a flooded buffer): a client sends again until it has a reply; an
+e-stop applied twice is still one safe state.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import hmac
 import logging
 import re
 import selectors
@@ -79,6 +90,7 @@ __all__ = [
     "MAX_FAILURES",
     "MAX_HEAD",
     "READ_TIMEOUT_S",
+    "UDP_MAX",
     "EstopListener",
 ]
 
@@ -98,6 +110,8 @@ MAX_HEAD = 8192
 MAX_BODY = 1024
 #: How long a request waits for the loop to apply the e-stop (s).
 APPLY_TIMEOUT_S = 0.5
+#: A UDP e-stop datagram at most (bytes): ``ESTOP`` or ``ESTOP <token>``.
+UDP_MAX = 512
 #: Failed rounds of the select loop in a row after which the thread gives up and closes the port.
 MAX_FAILURES = 20
 #: The same kind of failure is logged at most once per this (s); the others are counted.
@@ -134,6 +148,14 @@ class _Conn:
     buf: bytearray = field(default_factory=bytearray)
 
 
+@dataclass
+class _UdpCounters:
+    requests: int = 0
+    applied: int = 0
+    dropped: int = 0
+    ended: bool = False
+
+
 @dataclass(frozen=True)
 class _Request:
     method: str
@@ -164,6 +186,9 @@ class EstopListener:
         (:meth:`server.remote.RemoteLoopService.estop_direct`).
     main_port : int or None
         The port the dashboard is served on (for the Origin check); None: any.
+    udp : bool
+        Also listen for one-datagram e-stops on the same port number over UDP (see the module
+        docstring); a UDP port that cannot be had is logged and skipped.
     """
 
     def __init__(
@@ -171,6 +196,7 @@ class EstopListener:
         settings: Settings,
         estop: Callable[[float], dict[str, Any]],
         main_port: int | None = None,
+        udp: bool = True,
     ) -> None:
         self._estop = estop
         self._checks = SecurityMiddleware(None, settings)
@@ -189,6 +215,14 @@ class EstopListener:
         self._thread: threading.Thread | None = None
         self._sock = self._bind(settings)
         self.port: int = int(self._sock.getsockname()[1])
+        self.udp = _UdpCounters()
+        self._udp_thread: threading.Thread | None = None
+        self._udp: socket.socket | None = None
+        if udp:
+            try:
+                self._udp = self._bind_udp(settings.host, self.port)
+            except OSError as exc:
+                log.warning("no UDP e-stop on port %d (%s): TCP only", self.port, exc)
 
     @staticmethod
     def _bind(settings: Settings) -> socket.socket:
@@ -213,19 +247,39 @@ class EstopListener:
             return sock
         raise OSError("no port for the e-stop listener")  # pragma: no cover - unreachable
 
+    @staticmethod
+    def _bind_udp(host: str, port: int) -> socket.socket:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.bind((host, port))
+        except OSError:
+            sock.close()
+            raise
+        sock.settimeout(0.2)  # the thread looks at its stop flag this often
+        return sock
+
     # -- the thread --------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the listener's thread (a daemon: it never keeps the process alive)."""
+        """Start the listener's threads (daemons: they never keep the process alive)."""
         self._thread = threading.Thread(target=self._run, name="pam-estop", daemon=True)
         self._thread.start()
+        if self._udp is not None:
+            self._udp_thread = threading.Thread(
+                target=self._udp_run, name="pam-estop-udp", daemon=True
+            )
+            self._udp_thread.start()
 
     def close(self) -> None:
-        """Stop the thread and close the socket."""
+        """Stop the threads and close the sockets."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        with contextlib.suppress(OSError):
-            self._sock.close()
+        for t in (self._thread, self._udp_thread):
+            if t is not None:
+                t.join(timeout=2.0)
+        for sock in (self._sock, self._udp):
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.close()
 
     @property
     def alive(self) -> bool:
@@ -244,6 +298,17 @@ class EstopListener:
             "applied": self.applied,
             "refused": self.refused,
             "errors": self.errors,
+            "udp": None if self._udp is None else self._udp_info(),
+        }
+
+    def _udp_info(self) -> dict[str, Any]:
+        t = self._udp_thread
+        return {
+            "port": self.port,
+            "alive": t is not None and t.is_alive() and not self.udp.ended,
+            "requests": self.udp.requests,
+            "applied": self.udp.applied,
+            "dropped": self.udp.dropped,
         }
 
     def _run(self) -> None:
@@ -332,7 +397,9 @@ class EstopListener:
                 sock, _addr = self._sock.accept()
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError:  # EMFILE and friends: try again at the next wake-up
+            except OSError:  # EMFILE and friends: try again soon (not at once: no busy loop)
+                self.errors += 1
+                self._stop.wait(0.01)
                 return
             if len(table.conns) >= MAX_CONNECTIONS:
                 self._evict(table)
@@ -442,6 +509,63 @@ class EstopListener:
         except ValueError:
             raise _BadRequestError("malformed request target") from None
         return _Request(parts[0].upper(), target.path, target.query.encode("latin-1"), headers)
+
+    # -- the UDP e-stop ------------------------------------------------------------------------
+    def _udp_run(self) -> None:
+        sock = self._udp
+        assert sock is not None
+        failures = 0
+        try:
+            while not self._stop.is_set():
+                try:
+                    data, addr = sock.recvfrom(UDP_MAX)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    if self._stop.is_set():
+                        break
+                    failures += 1
+                    self.errors += 1
+                    self._log_failure("udp", "the UDP e-stop socket failed")
+                    if failures >= MAX_FAILURES:
+                        raise
+                    self._stop.wait(min(0.5, 0.01 * 2**failures))
+                    continue
+                failures = 0
+                try:
+                    reply = self._udp_handle(data)
+                    if reply is not None:
+                        sock.sendto(reply, addr)
+                except Exception:  # one datagram's problem only
+                    self.errors += 1
+                    self._log_failure("udp", "a UDP e-stop datagram failed")
+        except BaseException:
+            log.critical("the UDP e-stop stopped", exc_info=True)
+        finally:
+            self.udp.ended = True
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    def _udp_handle(self, data: bytes) -> bytes | None:
+        """The reply to one datagram; None (no reply at all) unless it is a valid e-stop.
+
+        Silence for everything else: a datagram can be sent with a forged source address, and
+        a reply to it would make this port a reflector.
+        """
+        word, _, cred = data.strip().partition(b" ")
+        token = self._checks.token
+        if word != b"ESTOP" or (token is not None and not hmac.compare_digest(cred, token)):
+            self.udp.dropped += 1
+            return None
+        self.udp.requests += 1
+        try:
+            reply = self._estop(APPLY_TIMEOUT_S)
+        except LoopUnavailableError as exc:
+            return orjson.dumps({"status": 503, "message": str(exc)})
+        except Exception as exc:  # TimeoutError and any other: not applied, said so
+            return orjson.dumps({"status": 503, "message": f"{type(exc).__name__}: {exc}"})
+        self.udp.applied += 1
+        return orjson.dumps({"status": 200, **reply, "path": "estop-udp"})
 
     # -- the request -------------------------------------------------------------------------
     def _origin_ok(self, origin: str) -> bool:

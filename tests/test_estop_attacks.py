@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import selectors
 import socket
 import threading
@@ -302,6 +303,61 @@ def test_a_cross_site_websocket_without_origin_is_refused(server: LiveServer, si
     assert _status(_ws_handshake(server, b"")) == 101
     own = b"Origin: %s\r\nSec-Fetch-Site: same-origin\r\n" % server.base_url.encode()
     assert _status(_ws_handshake(server, own)) == 101
+
+
+def estop_udp(port: int, datagram: bytes = b"ESTOP", tries: int = 5) -> dict[str, Any] | None:
+    """Send a UDP e-stop to 127.0.0.1:``port`` until a reply comes (``tries`` x 1 s at most)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(1.0)
+        for _ in range(tries):
+            s.sendto(datagram, ("127.0.0.1", port))
+            try:
+                data, _ = s.recvfrom(4096)
+            except TimeoutError:
+                continue
+            reply: dict[str, Any] = json.loads(data)
+            return reply
+    return None
+
+
+def _udp_info(srv: LiveServer) -> dict[str, Any]:
+    loop = httpx.get(srv.base_url + "/api/loop", headers=srv.headers(), timeout=10).json()
+    info: dict[str, Any] = loop["estop_port"]["udp"]
+    return info
+
+
+def test_a_one_datagram_udp_estop_is_applied_and_anything_else_is_dropped(
+    server: LiveServer,
+) -> None:
+    port = _estop_port(server)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for junk in (b"GET / HTTP/1.1\r\n\r\n", b"estop", b"\x00" * 600):
+            s.sendto(junk, ("127.0.0.1", port))
+    reply = estop_udp(port)
+    assert reply is not None and reply["status"] == 200, reply
+    assert reply["state"] == "safe" and reply["path"] == "estop-udp"
+    info = _udp_info(server)
+    assert info["alive"] is True and info["applied"] >= 1 and info["dropped"] >= 3
+    with Slowloris(port, n=300) as attack:  # the TCP side under attack: the datagram is not
+        assert wait_until(lambda: attack.opened >= 300, timeout_s=30.0)
+        replies = [estop_udp(port) for _ in range(5)]
+    assert [r and r["status"] for r in replies] == [200] * 5
+
+
+def test_the_udp_estop_needs_the_token_when_there_is_one(
+    live_server_factory: Callable[..., LiveServer],
+) -> None:
+    srv = live_server_factory(
+        "--plant", "arx", "--token", "udp-s3cret", env={"PAM_LOOP_PROCESS": "1"}
+    )
+    port = int(_udp_info(srv)["port"])
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for wrong in (b"ESTOP", b"ESTOP udp-wrong", b"ESTOP udp-s3cret-and-more"):
+            s.sendto(wrong, ("127.0.0.1", port))
+    reply = estop_udp(port, b"ESTOP udp-s3cret")  # the first reply is this one's: no other has one
+    assert reply is not None and reply["status"] == 200 and reply["path"] == "estop-udp"
+    info = _udp_info(srv)
+    assert info["dropped"] == 3 and info["requests"] >= 1 and info["applied"] >= 1
 
 
 # -- a listener whose select loop fails (injected in process) ---------------------------------
