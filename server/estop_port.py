@@ -369,7 +369,7 @@ class EstopListener:
         for key, _ in events:
             if key.data is None:
                 listening = True
-            elif key.data.fd in table.conns:
+            elif table.conns.get(key.data.fd) is key.data:  # not dropped earlier this round
                 self._readable(table, key.data)
         if listening:
             self._accept(table)
