@@ -369,8 +369,10 @@ class EstopListener:
         for key, _ in events:
             if key.data is None:
                 listening = True
-            elif table.conns.get(key.data.fd) is key.data:  # not dropped earlier this round
-                self._readable(table, key.data)
+            else:
+                c = table.conns.get(key.data.fd)
+                if c is not None and c is key.data:  # not dropped earlier in this round
+                    self._readable(table, c)
         if listening:
             self._accept(table)
         now = time.monotonic()
