@@ -5,8 +5,10 @@ unauthenticated packet with a malformed ``Origin`` (it used to end the e-stop li
 for good), a slowloris attack on the e-stop port (it used to keep every e-stop out), duplicated
 ``Host`` / ``Origin`` headers (judged on the last value) and a cross-site WebSocket handshake
 without ``Origin`` (let in); after each, a legitimate quick e-stop must get through. The
-listener whose thread ends anyway is made in process (a selector that fails, injected): its
-port must close and it must say so (``alive``, an alarm in ``/api/status``).
+one-datagram UDP e-stop is answered (also while the TCP side is under attack) and needs the
+token when there is one; anything else gets no answer. The listener whose thread ends anyway
+is made in process (a selector that fails, injected): its port must close and it must say so
+(``alive``, an alarm in ``/api/status``).
 
 Bounded: every socket has a timeout, every attack runs in a ``with`` block that stops its
 thread, and nothing is asserted on the wall clock; the attacks' figures are printed (``-s``).
