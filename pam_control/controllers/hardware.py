@@ -47,6 +47,7 @@ is sigma (deg/s) and ``p_hat`` is ``(b1 + b2) d_hat`` (deg).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -216,6 +217,20 @@ def design_observer(
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _cached_design(
+    model: ArxModel, noise_deg: float, dist_rate: float, model_rate: float
+) -> ObserverDesign:
+    """:func:`design_observer`, kept by its inputs (a pure function of them, so the same result).
+
+    A design costs 0.85-4 ms (``expm`` and a discrete Riccati equation); a gain change that
+    does not touch the observer (``lam``, ``k_s``, ...) or a switch back to settings seen
+    before then costs a dictionary look-up instead, at the loop's tick boundary
+    (docs/server.md, "Bounded work at a tick boundary").
+    """
+    return design_observer(model, noise_deg, dist_rate, model_rate)
+
+
 class HardwareASMC:
     """ASMC for hardware: observer, delay predictor, sliding surface, smooth reaching law, limits.
 
@@ -275,7 +290,7 @@ class HardwareASMC:
 
     @staticmethod
     def _design(cfg: HardwareConfig, model: ArxModel) -> ObserverDesign:
-        return design_observer(model, cfg.noise_deg, cfg.dist_rate, cfg.model_rate)
+        return _cached_design(model, cfg.noise_deg, cfg.dist_rate, cfg.model_rate)
 
     @property
     def config(self) -> HardwareConfig:
