@@ -92,6 +92,9 @@ class ControllerEvent(EventStamp):
     controller: dict[str, object]
     changed: list[str]
     preset: str | None
+    #: An experiment's change applied after its tick (carried over a boundary's bound): the
+    #: tick it was scheduled for (``k`` is the tick it applied at).
+    scheduled_k: NotRequired[int]
 
 
 class SafetyEvent(EventStamp):
@@ -110,6 +113,9 @@ class ReferenceEvent(EventStamp):
 
     kind: Literal["reference"]
     reference: dict[str, object]
+    #: An experiment's change applied after its tick (carried over a boundary's bound): the
+    #: tick it was scheduled for (``k`` is the tick it applied at).
+    scheduled_k: NotRequired[int]
 
 
 class LoadEvent(EventStamp):
@@ -120,6 +126,9 @@ class LoadEvent(EventStamp):
     mass_kg: float
     previous_kg: float
     reason: NotRequired[str]
+    #: An experiment's change applied after its tick (carried over a boundary's bound): the
+    #: tick it was scheduled for (``k`` is the tick it applied at).
+    scheduled_k: NotRequired[int]
 
 
 class ModelEvent(EventStamp):

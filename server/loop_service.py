@@ -66,8 +66,8 @@ from pam_control.metrics import CommandHealth
 from pam_control.model import ArxModel
 from pam_control.plants.base import Plant
 from pam_control.references import Blend, RampIn, Reference, Trajectory
+from pam_control.scenario import EVENTS_PER_TICK_MAX, Experiment, ExperimentError
 from pam_control.scenario import Event as ScheduledEvent
-from pam_control.scenario import Experiment, ExperimentError
 from pam_control.valves import U_MAX_V
 
 from .events import (
@@ -89,6 +89,9 @@ from .events import (
 from .timing import DeadlineScheduler, TimingSnapshot, TimingStats
 
 __all__ = [
+    "BOUNDARY_BUDGET_NS",
+    "BOUNDARY_MAX_COMMANDS",
+    "BOUNDARY_MAX_EVENTS",
     "Applied",
     "CommandError",
     "Listener",
@@ -106,6 +109,18 @@ log = logging.getLogger("pam_control.server")
 State = Literal["stopped", "running", "safe"]
 #: The reason of the stop that ends an experiment's run at its duration.
 EXPERIMENT_DONE = "experiment done"
+#: Work begun at one tick boundary (queued commands, then an experiment's due events) stops
+#: once this much time has passed since the boundary began (ns, ``time.perf_counter_ns``); the
+#: rest is carried to the following boundaries, in order. Each queue still makes progress (one
+#: item) at every boundary, and e-stops are outside the bound (always applied, first). Chosen
+#: from the measured cost of one command (25-160 us; docs/server.md, "Bounded work at a tick
+#: boundary"): a fifth of the 5 ms period.
+BOUNDARY_BUDGET_NS = 1_000_000
+#: Ordinary commands executed at one boundary, at most (e-stops not counted).
+BOUNDARY_MAX_COMMANDS = 16
+#: An experiment's events applied at one boundary, at most: as many as one tick may hold
+#: (:data:`pam_control.scenario.EVENTS_PER_TICK_MAX`), so a valid schedule is on time by count.
+BOUNDARY_MAX_EVENTS = EVENTS_PER_TICK_MAX
 
 
 class Listener(Protocol):
@@ -204,7 +219,10 @@ class _ExperimentRun:
     """An experiment's schedule and progress, loop side.
 
     ``pending`` holds the events not applied yet, by absolute tick (``k_start`` + the run tick);
-    the loop applies each at exactly its boundary and stops the run at ``k_start + n_ticks``.
+    the loop applies each at its boundary and stops the run at ``k_start + n_ticks``. Events
+    beyond one boundary's bound (:data:`BOUNDARY_MAX_EVENTS`, :data:`BOUNDARY_BUDGET_NS`) stay
+    at the head of ``pending`` and are applied, in order, at the following boundaries: their
+    ``applied`` tick is then later than their scheduled one (``late`` counts them).
     """
 
     __slots__ = (
@@ -214,6 +232,7 @@ class _ExperimentRun:
         "exp",
         "k_end",
         "k_start",
+        "late",
         "pending",
         "reason",
         "run_id",
@@ -229,6 +248,8 @@ class _ExperimentRun:
         )
         #: Index of each event -> the absolute tick it was applied at.
         self.applied: dict[int, int] = {}
+        #: Events applied after their scheduled tick (carried over a boundary's bound).
+        self.late = 0
         self.ended: str | None = None
         self.reason: str | None = None
         self.k_end: int | None = None
@@ -254,6 +275,7 @@ class _ExperimentRun:
             "duration_s": exp.duration_s,
             "run_ticks_done": min(exp.n_ticks, last - self.k_start),
             "t": min(exp.n_ticks, last - self.k_start) * Ts,
+            "events_late": self.late,
             "events": [
                 {
                     "k": ev.k,
@@ -263,6 +285,12 @@ class _ExperimentRun:
                     "value": dict(ev.value),
                     "applied_k": (
                         None if self.applied.get(i) is None else self.applied[i] - self.k_start
+                    ),
+                    # Ticks after its own that it was applied at (0: on time; None: not yet).
+                    "late_ticks": (
+                        None
+                        if self.applied.get(i) is None
+                        else self.applied[i] - self.k_start - ev.k
                     ),
                 }
                 for i, ev in enumerate(exp.events)
@@ -462,6 +490,22 @@ class LoopService:
         self._exp: _ExperimentRun | None = None
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
+        #: E-stops (``apply(..., urgent=True)``): executed first at every boundary, unbounded.
+        self._urgent: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
+        #: The clock of the boundary's time budget (ns); a test may put a fake one here.
+        self._clock_ns: Callable[[], int] = time.perf_counter_ns
+        #: While a carried experiment event is applied: its scheduled (absolute) tick, which
+        #: the event it emits records as ``scheduled_k``.
+        self._scheduled_k: int | None = None
+        #: Boundary work figures (``status()["loop"]["boundary"]``): the most items (commands
+        #: and events, e-stops not counted) and the longest time (ns) of one boundary, the
+        #: boundaries that left work for the next one, and the experiment events applied late.
+        self.boundary_items_max = 0
+        self.boundary_ns_max = 0
+        self.boundaries_cut = 0
+        self.events_late = 0
+        #: Set at a boundary that left work for the next one (bound reached).
+        self._cut = False
         self._outbox_max = max(16, round(outbox_s / self.Ts))
         self._outbox: deque[Sample | AnyEvent] = deque(maxlen=self._outbox_max)
         self.outbox_dropped = 0
@@ -521,17 +565,20 @@ class LoopService:
         """Run ``fn(service)`` on the loop at the next tick boundary; returns ``Applied(k, value)``.
 
         ``fn`` runs on the loop's thread before tick k (so tick k is the first with the change),
-        must be quick (microseconds) and must not block. Inside it, use the service's attributes
-        (``plant``, ``controller``, ``reference``, ``k``) and :meth:`emit`. An exception raised by
-        ``fn`` is raised here; what ``fn`` changed before raising stays changed, so validate
-        first.
+        must be quick (microseconds) and must not block. A boundary executes every urgent
+        command first, then the others in order while its budget lasts
+        (:data:`BOUNDARY_MAX_COMMANDS`, :data:`BOUNDARY_BUDGET_NS`); the rest wait for the
+        next boundary, so ``k`` may be a later tick than the next one. Inside it, use the
+        service's attributes (``plant``, ``controller``, ``reference``, ``k``) and
+        :meth:`emit`. An exception raised by ``fn`` is raised here; what ``fn`` changed before
+        raising stays changed, so validate first.
 
         Parameters
         ----------
         fn : callable
             The change.
         urgent : bool
-            Put it at the head of the queue (e-stop).
+            An e-stop: executed ahead of every other command, outside the boundary's bound.
 
         Raises
         ------
@@ -543,30 +590,50 @@ class LoopService:
         fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         item = (fn, fut)
         if urgent:
-            self._cmds.appendleft(item)
+            self._urgent.append(item)
         else:
             self._cmds.append(item)
         if self.timing == "manual" or not self._ticking:
-            with self._lock:
-                self._boundary()
+            with self._lock:  # one command queued per call, and at least one executed
+                self._boundary(self._clock_ns())
         value = await fut
         return cast(Applied, value)
 
-    def _boundary(self) -> None:
-        """Execute queued commands (loop thread, before tick k)."""
-        cmds = self._cmds
-        while cmds:
-            try:
-                fn, fut = cmds.popleft()
-            except IndexError:  # pragma: no cover - emptied concurrently
-                break
-            k = self._k
-            try:
-                value = fn(self)
-            except Exception as exc:
-                _settle(fut, exc=exc)
-            else:
-                _settle(fut, Applied(k, value))
+    def _boundary(self, t0_ns: int) -> int:
+        """Execute queued commands (loop thread, before tick k); returns how many ordinary ones.
+
+        Every urgent command (e-stop) first, also one queued meanwhile; then the ordinary ones
+        in order, at least one, until :data:`BOUNDARY_MAX_COMMANDS` have run or
+        :data:`BOUNDARY_BUDGET_NS` has passed since ``t0_ns`` (the boundary's start, on
+        ``_clock_ns``); the rest wait for the next boundary.
+        """
+        urgent, cmds, clock = self._urgent, self._cmds, self._clock_ns
+        n = 0
+        while True:
+            if urgent:
+                self._execute(urgent)
+                continue
+            if not cmds:
+                return n
+            if n >= BOUNDARY_MAX_COMMANDS or (n and clock() - t0_ns >= BOUNDARY_BUDGET_NS):
+                self._cut = True
+                return n
+            self._execute(cmds)
+            n += 1
+
+    def _execute(self, q: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]]) -> None:
+        """Run the command at the head of ``q`` and settle its future with k or its error."""
+        try:
+            fn, fut = q.popleft()
+        except IndexError:  # pragma: no cover - emptied concurrently
+            return
+        k = self._k
+        try:
+            value = fn(self)
+        except Exception as exc:
+            _settle(fut, exc=exc)
+        else:
+            _settle(fut, Applied(k, value))
 
     def emit(self, kind: str, **fields: Any) -> OtherEvent:
         """Emit an event of any kind at the current tick into the outbox (loop side only).
@@ -588,7 +655,14 @@ class LoopService:
         return {"k": k, "t": (k - self._k_ref) * self.Ts, "wall_time": time.time()}
 
     def _emit(self, ev: Event) -> None:
-        """Push one of the server's own events (built on :meth:`_stamp`) into the outbox."""
+        """Push one of the server's own events (built on :meth:`_stamp`) into the outbox.
+
+        A change an experiment scheduled for an earlier tick (carried over a boundary's bound)
+        carries ``scheduled_k``, the tick it was due at; its ``k`` is the tick it applied at.
+        """
+        sk = self._scheduled_k
+        if sk is not None and ev["kind"] in _SCHEDULED_KINDS:
+            cast(dict[str, Any], ev)["scheduled_k"] = sk
         self._push(ev)
 
     def _push(self, item: Sample | AnyEvent) -> None:
@@ -968,16 +1042,33 @@ class LoopService:
         exp = self._exp
         return None if exp is None else exp.to_dict(self._k, self.Ts)
 
-    def _run_schedule(self, exp: _ExperimentRun) -> None:
-        """Apply the experiment's events due at this boundary; stop its run at its end."""
+    def _run_schedule(self, exp: _ExperimentRun, t0_ns: int) -> int:
+        """Apply the experiment's events due at this boundary, within its bound; stop its run at
+        its end. Returns how many were applied.
+
+        In order, at least one, until :data:`BOUNDARY_MAX_EVENTS` are applied or
+        :data:`BOUNDARY_BUDGET_NS` has passed since ``t0_ns`` (the boundary's start, commands
+        included); the rest stay first in line for the next boundary, and each is recorded with
+        the tick it applied at (its event's ``k``, ``scheduled_k`` its due tick).
+        """
         k = self._k
         if k >= exp.k_start + exp.exp.n_ticks:
             self._do_stop("stop", EXPERIMENT_DONE)
-            return
+            return 0
         pending = exp.pending
+        clock = self._clock_ns
+        n = 0
         while pending and pending[0][0] <= k:
-            _k_abs, i, ev = pending.popleft()
+            if n >= BOUNDARY_MAX_EVENTS or (n and clock() - t0_ns >= BOUNDARY_BUDGET_NS):
+                self._cut = True
+                break
+            k_due, i, ev = pending.popleft()
+            n += 1
             exp.applied[i] = k
+            if k > k_due:
+                exp.late += 1
+                self.events_late += 1
+                self._scheduled_k = k_due
             try:
                 if ev.kind == "load":
                     self._do_load(float(ev.value["mass_kg"]))
@@ -987,11 +1078,14 @@ class LoopService:
                     self._do_reference(Reference(**ev.value), exp.exp.reference_blend_s)
                 else:  # estop: the run ends, the schedule with it
                     self._do_estop()
-                    return
+                    break
             except Exception as exc:  # validated beforehand: not expected; say so, go on
                 self._raise_alarm(
                     "experiment", f"event {i} ({ev.kind}) at run tick {ev.k} failed: {exc}"
                 )
+            finally:
+                self._scheduled_k = None
+        return n
 
     def _do_stop(self, action: RunAction, reason: str) -> dict[str, Any]:
         if self._state != "running":
@@ -1196,12 +1290,25 @@ class LoopService:
 
     # -- the tick -------------------------------------------------------------------------------
     def _tick(self) -> None:
-        """Boundary commands, then tick k (loop thread)."""
-        if self._cmds:
-            self._boundary()
+        """Boundary work (bounded: commands, an experiment's due events), then tick k (loop
+        thread)."""
+        clock = self._clock_ns
+        t0 = clock()
+        n = 0
+        self._cut = False
+        if self._urgent or self._cmds:
+            n = self._boundary(t0)
         exp = self._exp
         if exp is not None and exp.ended is None and self._state == "running":
-            self._run_schedule(exp)
+            n += self._run_schedule(exp, t0)
+        if n:
+            dt = clock() - t0
+            if dt > self.boundary_ns_max:
+                self.boundary_ns_max = dt
+            if n > self.boundary_items_max:
+                self.boundary_items_max = n
+            if self._cut:
+                self.boundaries_cut += 1
         k = self._k
         plant = self.plant
         plant.arm(self._state == "running")
@@ -1346,9 +1453,10 @@ class LoopService:
                 self.plant.hold()
             except Exception:  # pragma: no cover
                 log.exception("plant.hold() failed at shutdown")
-            while self._cmds:
-                _fn, fut = self._cmds.popleft()
-                _settle(fut, exc=ServiceStoppedError("the control loop is shutting down"))
+            for q in (self._urgent, self._cmds):
+                while q:
+                    _fn, fut = q.popleft()
+                    _settle(fut, exc=ServiceStoppedError("the control loop is shutting down"))
 
     # -- status ---------------------------------------------------------------------------------
     def timing_snapshot(self, max_age_s: float = 0.2) -> TimingSnapshot:
@@ -1358,6 +1466,25 @@ class LoopService:
             self._snap = self.stats.snapshot()
             self._snap_at = now
         return self._snap
+
+    def boundary_figures(self) -> dict[str, Any]:
+        """The bounds of the work at one tick boundary and what the loop did within them.
+
+        ``budget_ms``, ``max_commands``, ``max_events``: the bounds; ``items_max``: the most
+        commands and events (e-stops not counted) executed at one boundary; ``work_max_ms``:
+        the longest boundary (ms); ``cut``: boundaries that carried work to the next one;
+        ``events_late``: experiment events applied after their scheduled tick.
+        """
+        return {
+            "budget_ms": BOUNDARY_BUDGET_NS / 1e6,
+            "max_commands": BOUNDARY_MAX_COMMANDS,
+            "max_events": BOUNDARY_MAX_EVENTS,
+            "items_max": self.boundary_items_max,
+            "work_max_ms": self.boundary_ns_max / 1e6,
+            "cut": self.boundaries_cut,
+            "events_late": self.events_late,
+            "commands_waiting": len(self._cmds),
+        }
 
     def status(self) -> dict[str, Any]:
         """The ``/api/status`` body except the hub's fields (clients)."""
@@ -1389,6 +1516,7 @@ class LoopService:
                 **snap.to_dict(),
                 "tick_errors": self.tick_errors,
                 "outbox_dropped": self.outbox_dropped,
+                "boundary": self.boundary_figures(),
             },
             "alarms": list(self._alarms),
             "command_health": self.command_health.snapshot(),
@@ -1448,6 +1576,10 @@ def check_experiment(exp: Experiment, theta_limit_deg: float, plant: Plant) -> N
             configs.append(cfg)
     if any(getattr(c, "mode", None) == "paper" for c in configs):
         raise PaperModeError(paper_mode_message(plant.name))
+
+
+#: The event kinds an experiment's schedule makes that record their ``scheduled_k`` when late.
+_SCHEDULED_KINDS = frozenset({"controller", "load", "reference"})
 
 
 def _patcher(changes: Mapping[str, Any]) -> Callable[[ConfigBase], ConfigBase]:
