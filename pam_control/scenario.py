@@ -27,9 +27,11 @@ An experiment is data (a TOML file, a JSON file, or the same as JSON over REST: 
 An event has exactly one of ``load``, ``controller`` (a patch; with ``type``, another kind),
 ``reference`` (a whole reference) or ``estop`` (``true``). It applies at the boundary before its
 tick ``k = round(t / Ts)``, so tick k is the first with it; events at the same tick apply in the
-file's order. A new reference is blended in over ``reference_blend_s`` on the run's clock
-(:class:`Blend`), so a change of frequency or amplitude does not step. An e-stop ends control at
-its tick: the rest of the run is the safe state of :class:`pam_control.loop.SafePolicy`.
+file's order, at most :data:`EVENTS_PER_TICK_MAX` of them (what the live loop applies at one
+tick boundary; docs/server.md, "Bounded work at a tick boundary"). A new reference is blended
+in over ``reference_blend_s`` on the run's clock (:class:`Blend`), so a change of frequency or
+amplitude does not step. An e-stop ends control at its tick: the rest of the run is the safe
+state of :class:`pam_control.loop.SafePolicy`.
 
 :func:`run_offline` runs an experiment through :func:`pam_control.loop.tick` -- the tick the live
 server runs -- so the same file gives the same ticks offline and live.
@@ -41,6 +43,7 @@ import dataclasses
 import json
 import math
 import tomllib
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,10 +61,12 @@ from .controllers import (
 from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
 from .references import Blend, RampIn, Reference, ReferenceError, Trajectory, read_table_csv
+from .runschema import LABEL_MAX_CHARS
 from .simulate import Trace
 from .userpresets import PresetsFileError, resolve_preset
 
 __all__ = [
+    "EVENTS_PER_TICK_MAX",
     "EVENT_KINDS",
     "Blend",
     "Event",
@@ -76,8 +81,14 @@ EVENT_KINDS: tuple[str, ...] = ("load", "controller", "reference", "estop")
 DURATION_MAX_S = 86400.0
 #: Most events in one experiment.
 EVENTS_MAX = 10_000
-#: Longest name, label or notes (characters).
+#: Most events at one tick: the live loop applies at most this many at one tick boundary (its
+#: work there is bounded so that an e-stop is never held up; one change costs 25-160 us).
+EVENTS_PER_TICK_MAX = 16
+#: Longest name or notes (characters); a label is one line of at most
+#: :data:`pam_control.runschema.LABEL_MAX_CHARS`, as ``POST /api/start``'s.
 TEXT_MAX = 1000
+#: Control characters a one-line label may not hold (``POST /api/start``'s rule).
+_CONTROL = frozenset(map(chr, [*range(0x20), 0x7F]))
 
 
 class ExperimentError(ValueError):
@@ -111,6 +122,55 @@ class Event:
     def to_dict(self) -> dict[str, Any]:
         """The event as given in a file, with its tick."""
         return {"k": self.k, self.kind: True if self.kind == "estop" else dict(self.value)}
+
+
+def _printable(s: str) -> str:
+    """``s`` with what cannot be UTF-8 (a lone surrogate) escaped: safe in a message."""
+    return s.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _check_unicode(body: Mapping[str, Any]) -> None:
+    """Refuse a lone surrogate (``"\\ud800"`` in JSON) in any key or string of ``body``.
+
+    Python reads one from JSON, but it is not text: the loop's event ring, the run database and
+    the JSON replies would each fail to encode it, deep inside, with "'utf-8' codec can't
+    encode". Iterative, so a deeply nested body cannot exhaust the stack.
+
+    Raises
+    ------
+    ExperimentError
+        Naming the entry (``label``, ``events[3].controller``; a key's surrogate escaped).
+    """
+    stack: list[tuple[str, object]] = [("", body)]
+    while stack:
+        path, v = stack.pop()
+        if isinstance(v, str):
+            if not _is_text(v):
+                raise ExperimentError(path or "experiment", v, _TEXT_BOUND)
+        elif isinstance(v, Mapping):
+            for key, x in v.items():
+                name = str(key)
+                where = f"{path}.{_printable(name)}" if path else _printable(name)
+                if not _is_text(name):
+                    raise ExperimentError(where, name, _TEXT_BOUND + " (a key)")
+                stack.append((where, x))
+        elif isinstance(v, list | tuple):
+            stack.extend((f"{path}[{i}]", x) for i, x in enumerate(v))
+
+
+#: The bound a string with a lone surrogate breaks.
+_TEXT_BOUND = "valid Unicode text (no lone surrogate such as \\ud800)"
+
+
+def _is_text(s: str) -> bool:
+    """True if ``s`` encodes as UTF-8 (no lone surrogate)."""
+    if s.isascii():
+        return True
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def _num(path: str, v: object, lo: float, hi: float) -> float:
@@ -264,6 +324,7 @@ class Experiment:
         """
         if not isinstance(body, Mapping):
             raise ExperimentError("experiment", body, "a table")
+        _check_unicode(body)
         known = {
             "controller",
             "reference",
@@ -296,6 +357,14 @@ class Experiment:
             if v is not None and (not isinstance(v, str) or len(v) > TEXT_MAX):
                 raise ExperimentError(name, v, f"a string of at most {TEXT_MAX} characters")
             texts[name] = v
+        label = texts["label"]
+        if label is not None and (len(label) > LABEL_MAX_CHARS or not _CONTROL.isdisjoint(label)):
+            raise ExperimentError(
+                "label",
+                label if len(label) <= LABEL_MAX_CHARS else label[: LABEL_MAX_CHARS - 3] + "...",
+                f"one line of at most {LABEL_MAX_CHARS} characters (no control characters), "
+                "as POST /api/start's label",
+            )
         n = round(duration / Ts)
         raw = body.get("events", [])
         if not isinstance(raw, Sequence) or isinstance(raw, str | bytes):
@@ -307,6 +376,16 @@ class Experiment:
         for i, ev in enumerate(raw):
             events.append(_event(f"events[{i}]", ev, n, Ts))
         events.sort(key=lambda e: e.k)  # stable: file order within a tick
+        if len(events) > EVENTS_PER_TICK_MAX:
+            k_busy, n_busy = Counter(e.k for e in events).most_common(1)[0]
+            if n_busy > EVENTS_PER_TICK_MAX:
+                raise ExperimentError(
+                    "events",
+                    f"{n_busy} events at run tick {k_busy}",
+                    f"at most {EVENTS_PER_TICK_MAX} at one tick (the loop applies at most "
+                    f"{EVENTS_PER_TICK_MAX} changes at one tick boundary, so that nothing holds "
+                    "up an e-stop; spread them over ticks)",
+                )
         for i, ev in enumerate(events):  # controller patches must apply in sequence
             if ev.kind == "controller":
                 try:

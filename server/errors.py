@@ -110,6 +110,8 @@ def _safe_input(v: Any) -> Any:
     if isinstance(v, float):
         return v  # NaN/inf: null in the reply (server.jsonenc)
     if isinstance(v, str):
+        # A lone surrogate ("\ud800" in JSON) cannot be encoded in the reply: escaped.
+        v = v.encode("utf-8", "backslashreplace").decode("utf-8")
         return v if len(v) <= 80 else v[:77] + "..."
     return None
 

@@ -31,6 +31,7 @@ __all__ = [
     "decode_error",
     "encode",
     "encode_error",
+    "unicode_message",
 ]
 
 #: Loop-side methods a :class:`LoopCall` may name (run at a tick boundary, microseconds each).
@@ -174,9 +175,28 @@ def _plain_value(x: Any) -> Any:
     return out
 
 
+def unicode_message(exc: UnicodeError) -> str:
+    """What a client is told of text that cannot be encoded (a lone surrogate, ``\\ud800``).
+
+    Parameters
+    ----------
+    exc : UnicodeError
+        The codec's error (its own text names a codec and a byte position, not a field).
+    """
+    bad = ""
+    if isinstance(exc, UnicodeEncodeError):
+        bad = f" ({exc.object[exc.start : exc.end]!r})"
+    return (
+        f"a string holds a lone surrogate{bad}, which is not valid Unicode text; "
+        "send text without one"
+    )
+
+
 def encode_error(exc: BaseException) -> dict[str, Any]:
     """An exception as plain data (type name, message, and the fields of the known ones)."""
     d: dict[str, Any] = {"type": type(exc).__name__, "message": str(exc)}
+    if isinstance(exc, UnicodeError):  # not the codec's text ("'utf-8' codec can't encode ...")
+        return {"type": "ValueError", "message": unicode_message(exc), "family": "value"}
     if isinstance(exc, GainError | ReferenceError):
         d["family"] = "gain" if isinstance(exc, GainError) else "reference"
         d["field"] = exc.field

@@ -20,6 +20,7 @@ from pam_control.scenario import Experiment, ExperimentError
 from ..deps import ServiceDep
 from ..errors import FieldError
 from ..loop_service import check_experiment
+from ..loop_wire import unicode_message
 from .controller import get_user_presets
 
 __all__ = ["router"]
@@ -105,6 +106,8 @@ async def post_experiment(
         applied = await service.start_experiment(body)
     except ExperimentError as exc:
         raise FieldError(exc.field, f"must be {exc.bound} (got {exc.value!r})") from None
+    except UnicodeError as exc:  # checked by the parser; never the codec's own text
+        raise FieldError("body", unicode_message(exc)) from None
     except ValueError as exc:  # re-validated in the loop process: the same checks, as text
         raise FieldError("body", str(exc)) from None
     out = _view(request, applied.value)
