@@ -226,6 +226,7 @@ class _ExperimentRun:
     """
 
     __slots__ = (
+        "_view",
         "applied",
         "body",
         "ended",
@@ -250,6 +251,7 @@ class _ExperimentRun:
         self.applied: dict[int, int] = {}
         #: Events applied after their scheduled tick (carried over a boundary's bound).
         self.late = 0
+        self._view: tuple[tuple[int, float], list[dict[str, Any]]] | None = None
         self.ended: str | None = None
         self.reason: str | None = None
         self.k_end: int | None = None
@@ -276,26 +278,34 @@ class _ExperimentRun:
             "run_ticks_done": min(exp.n_ticks, last - self.k_start),
             "t": min(exp.n_ticks, last - self.k_start) * Ts,
             "events_late": self.late,
-            "events": [
+            "events": self._events_view(Ts),
+        }
+
+    def _events_view(self, Ts: float) -> list[dict[str, Any]]:
+        """Each event with its ticks, rebuilt only when one more was applied (a status carries
+        it several times a second, and an experiment may hold 10,000 events)."""
+        key = (len(self.applied), Ts)
+        if self._view is not None and self._view[0] == key:
+            return self._view[1]
+        k_start = self.k_start
+        applied = self.applied
+        view = []
+        for i, ev in enumerate(self.exp.events):
+            at = applied.get(i)
+            view.append(
                 {
                     "k": ev.k,
                     "t": ev.k * Ts,
-                    "k_abs": self.k_start + ev.k,
+                    "k_abs": k_start + ev.k,
                     "kind": ev.kind,
                     "value": dict(ev.value),
-                    "applied_k": (
-                        None if self.applied.get(i) is None else self.applied[i] - self.k_start
-                    ),
+                    "applied_k": None if at is None else at - k_start,
                     # Ticks after its own that it was applied at (0: on time; None: not yet).
-                    "late_ticks": (
-                        None
-                        if self.applied.get(i) is None
-                        else self.applied[i] - self.k_start - ev.k
-                    ),
+                    "late_ticks": None if at is None else at - k_start - ev.k,
                 }
-                for i, ev in enumerate(exp.events)
-            ],
-        }
+            )
+        self._view = (key, view)
+        return view
 
 
 class OpenLoopAbortedError(Exception):
@@ -797,7 +807,11 @@ class LoopService:
         data = dict(body)
         exp = Experiment.from_dict(data, self.Ts, self.presets_file)
         check_experiment(exp, self.guard.theta_limit_deg, self.plant)
-        return await self.apply(lambda s: s._do_experiment(exp, data))
+        # The record and the reply are built here, not at the boundary: for 10,000 events each
+        # is milliseconds of work the tick would wait for.
+        record = {**data, "events": [e.to_dict() for e in exp.events], "Ts": self.Ts}
+        applied = await self.apply(lambda s: s._do_experiment(exp, record))
+        return Applied(applied.k, self.experiment_status() or {})
 
     async def set_load(self, mass_kg: float) -> Applied:
         """Load step to ``mass_kg`` (kg), effective at the next tick; ValueError if out of range.
@@ -1011,8 +1025,12 @@ class LoopService:
         self._begin_run(experiment=experiment)
         return {"changed": True}
 
-    def _do_experiment(self, exp: Experiment, body: dict[str, Any]) -> dict[str, Any]:
-        """Set the controller and reference and start the experiment's run (one boundary)."""
+    def _do_experiment(self, exp: Experiment, record: dict[str, Any]) -> dict[str, Any]:
+        """Set the controller and reference and start the experiment's run (one boundary).
+
+        ``record`` is what the run's start event carries (the body, its events with their
+        ticks, ``Ts``); returns the run's id and first tick.
+        """
         cur = self._exp
         if cur is not None and cur.running:
             raise CommandError(
@@ -1030,12 +1048,11 @@ class LoopService:
         self._check_can_run()
         self._do_controller(lambda _cur: exp.controller, exp.preset)
         self._do_reference(exp.reference)
-        record = {**body, "events": [e.to_dict() for e in exp.events], "Ts": self.Ts}
         self._do_start(exp.start_ramp_s, experiment=record)
         run_id = self._run_active
         assert run_id is not None
         self._exp = _ExperimentRun(exp, record, self._k, run_id)
-        return self.experiment_status() or {}
+        return {"run_id": run_id, "k_start": self._k}
 
     def experiment_status(self) -> dict[str, Any] | None:
         """The experiment in progress, or the last one (plain data), or None."""

@@ -99,10 +99,25 @@ class LoopCall:
         return f"LoopCall({self.name!r}, ...)"
 
 
+#: Types :func:`encode` passes unchanged (exactly these, not subclasses).
+_SCALARS: frozenset[type] = frozenset({bool, int, float, str, type(None)})
+
+
 def encode(v: Any) -> Any:
     """``v`` as plain data: contract objects tagged, tuples as lists, numpy as Python numbers."""
-    if v is None or type(v) in (bool, int, float, str):
+    t = type(v)
+    if t in _SCALARS:
         return v
+    # Plain dicts and lists first, their scalars inline: a status carries an experiment's
+    # events (up to 10,000 dicts), pushed to the web side several times a second from the loop
+    # process, holding the GIL the timing thread needs.
+    if t is dict:
+        return {
+            (k if type(k) is str else str(k)): (x if type(x) in _SCALARS else encode(x))
+            for k, x in v.items()
+        }
+    if t is list:
+        return [x if type(x) in _SCALARS else encode(x) for x in v]
     # Subclasses as their base types (a trip reason is a str carrying its safe state; numpy's
     # float64 is a float): what crosses is the value, never the class.
     if isinstance(v, bool):
