@@ -165,3 +165,58 @@ def test_a_json_file_offline_and_an_unreachable_server(
     path.write_text("{not json")
     assert cli_main(["experiment", str(path), "--plant", "arx"]) == 1
     assert "readable JSON" in capsys.readouterr().err
+
+
+def test_more_events_at_one_tick_than_a_boundary_applies_are_refused_naming_events() -> None:
+    ok = {**BODY, "events": [{"k": 10, "controller": {"lam": 10.0}}] * 16}
+    assert len(Experiment.from_dict(ok).events) == 16
+    # The body: 1900 gain changes at run tick 10 (valid otherwise, under 64 KB).
+    bad = {**BODY, "events": [{"k": 10, "controller": {"lam": 10}}] * 1900}
+    with pytest.raises(ExperimentError, match=r"at most 16 at one tick") as err:
+        Experiment.from_dict(bad)
+    assert err.value.field == "events" and err.value.value == "1900 events at run tick 10"
+    spread = {
+        **BODY,
+        "events": [{"k": 10 + i // 16, "load": {"mass_kg": 1.0}} for i in range(1900)],
+    }
+    assert len(Experiment.from_dict(spread).events) == 1900  # 16 a tick is fine
+    seventeen = {**BODY, "events": [*BODY["events"], *[{"t": 2.0, "estop": True}] * 17]}
+    with pytest.raises(ExperimentError, match=r"events must be at most 16 at one tick"):
+        Experiment.from_dict(seventeen)
+
+
+@pytest.mark.parametrize(
+    "label",
+    ["x" * 81, "two\nlines", "tab\there", "nul\x00", "del\x7f"],
+)
+def test_a_label_follows_the_one_line_80_character_rule_of_start(label: str) -> None:
+    with pytest.raises(ExperimentError, match=r"one line of at most 80 characters") as err:
+        Experiment.from_dict({**BODY, "label": label})
+    assert err.value.field == "label"
+
+
+def test_a_label_of_80_characters_on_one_line_is_kept() -> None:
+    assert Experiment.from_dict({**BODY, "label": "é" * 80}).label == "é" * 80
+    assert Experiment.from_dict({**BODY, "notes": "line 1\nline 2"}).source["notes"]
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"label": "a\ud800"}, "label"),
+        ({"name": "\udfff"}, "name"),
+        ({"notes": "n\ud800n"}, "notes"),
+        ({"controller": {"preset": "x\ud800"}}, "controller.preset"),
+        ({"reference": {"kind": "pure_sine\ud800"}}, "reference.kind"),
+        (
+            {"events": [{"t": 1.0, "controller": {"lam\ud800": 1.0}}]},
+            "events[0].controller.lam\\ud800",
+        ),
+        ({"plant": "twin\ud800"}, "plant"),
+    ],
+)
+def test_a_lone_surrogate_is_refused_naming_its_entry(change: dict[str, Any], field: str) -> None:
+    with pytest.raises(ExperimentError, match=r"valid Unicode text") as err:
+        Experiment.from_dict({**BODY, **change})
+    assert err.value.field == field
+    str(err.value).encode("utf-8")  # the message itself is text
