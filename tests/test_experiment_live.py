@@ -179,7 +179,9 @@ def test_1900_gain_changes_16_a_tick_keep_the_loop_ticking_in_order(
         assert wait_until(lambda: _status(c)["experiment"]["ended"] is not None, 60.0)
         after = _status(c)
         skipped = after["loop"]["ticks_skipped"] - before["loop"]["ticks_skipped"]
-        print(f"ticks skipped over the schedule: {skipped}; boundary {after['loop'].get('boundary')}")
+        print(
+            f"ticks skipped over the schedule: {skipped}; boundary {after['loop'].get('boundary')}"
+        )
         assert skipped < 119, skipped
         fig = after["loop"]["boundary"]
         assert 16 <= fig["items_max"] <= BOUNDARY_ITEMS_MAX
