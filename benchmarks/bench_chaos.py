@@ -21,7 +21,7 @@ The attacks (docs/server.md, "safety under attack"):
     status of the first one is reported (it must not be 200);
 ``experiment``
     one valid experiment of 1900 gain changes at run tick 10 (refused with 422 since the fix:
-    then the densest one the server accepts, 1900 changes at consecutive ticks);
+    then the densest one the server accepts: 1900 changes, 16 at each tick);
 ``fsize``
     the loop process's file-size limit set to the database's size (``prlimit``): every write of
     the recorder fails with EFBIG; the run is started under it; after the window the limit is
@@ -239,7 +239,10 @@ def _dup_headers(
 
 
 def _experiment_body(spread: bool) -> dict[str, Any]:
-    events = [{"k": 10 + (i if spread else 0), "controller": {"lam": 10}} for i in range(1900)]
+    # spread: the densest the server accepts, 16 at each tick (the boundary's bound) from tick 10
+    events = [
+        {"k": 10 + (i // 16 if spread else 0), "controller": {"lam": 10}} for i in range(1900)
+    ]
     return {
         "controller": {"preset": "hardware"},
         "reference": {"kind": "pure_sine", "amplitude_deg": 20.0, "freq_hz": 0.5},
