@@ -15,11 +15,17 @@ The file::
 A body is validated against today's bounds when read
 (:func:`pam_control.controllers.config_from_dict`); one that no longer validates is listed with
 its ``problem`` and cannot be used.
+
+The file is read through :mod:`pam_control.safeio`: a regular file only (a FIFO or a device in
+its place is refused at once, never waited on), at most :data:`MAX_FILE_BYTES` and
+:data:`MAX_FILE_DEPTH` levels of nesting; anything else is a :class:`PresetsFileError` naming
+the file and the bound. A caller that already holds the presets it needs (the loop process, to
+which the web side sends the configuration it resolved) passes them as a mapping instead of a
+path (:data:`PresetsSource`): nothing is read then.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -28,10 +34,14 @@ from typing import Any
 
 from .controllers import PRESETS, ConfigBase, GainError, config_from_dict
 from .rundata import resolve_db_path
+from .safeio import MAX_BYTES, MAX_DEPTH, FileRefusedError, read_json
 
 __all__ = [
     "FILE_FORMAT",
+    "MAX_FILE_BYTES",
+    "MAX_FILE_DEPTH",
     "PresetsFileError",
+    "PresetsSource",
     "UserPreset",
     "default_presets_path",
     "preset_names",
@@ -44,6 +54,14 @@ __all__ = [
 
 #: The ``format`` the file carries (a later layout would change it).
 FILE_FORMAT = "pam-control presets 1"
+#: The largest presets file read (bytes; 100 presets take about 30 KB).
+MAX_FILE_BYTES = MAX_BYTES
+#: The deepest nesting read (the file nests 4 deep: the file, its list, an entry, a body).
+MAX_FILE_DEPTH = MAX_DEPTH
+
+#: Where user presets come from: the presets file, the presets already read (name ->
+#: configuration: nothing is read), or None (built-in presets only).
+PresetsSource = str | os.PathLike[str] | Mapping[str, ConfigBase] | None
 
 
 class PresetsFileError(RuntimeError):
@@ -118,18 +136,22 @@ def read_entries(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     Raises
     ------
     PresetsFileError
-        The file exists but cannot be read, is not JSON, or is not a :data:`FILE_FORMAT` file.
+        The file exists but cannot be read, is not a regular file, is larger than
+        :data:`MAX_FILE_BYTES` or nests deeper than :data:`MAX_FILE_DEPTH`, is not JSON, or is
+        not a :data:`FILE_FORMAT` file.
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        data, _st = read_json(
+            p, max_bytes=MAX_FILE_BYTES, max_depth=MAX_FILE_DEPTH, what="presets file"
+        )
     except FileNotFoundError:
         return []
+    except FileRefusedError as exc:
+        raise PresetsFileError(f"{exc}; it is left as it is: fix it or move it away") from None
     except OSError as exc:
         raise PresetsFileError(f"presets file {p} cannot be read: {exc}") from None
-    try:
-        data = json.loads(text)
-    except ValueError as exc:
+    except ValueError as exc:  # not JSON, or not UTF-8
         raise PresetsFileError(
             f"presets file {p} is not JSON ({exc}); it is left as it is: fix it or move it away"
         ) from None
@@ -176,15 +198,16 @@ def preset_names(path: str | os.PathLike[str] | None) -> list[str]:
     return [*PRESETS, *(n for n in users if n not in PRESETS)]
 
 
-def resolve_preset(name: str, path: str | os.PathLike[str] | None) -> tuple[ConfigBase, str]:
+def resolve_preset(name: str, path: PresetsSource) -> tuple[ConfigBase, str]:
     """The configuration of preset ``name``: a built-in one, else the user preset of ``path``.
 
     Parameters
     ----------
     name : str
         The preset.
-    path : path-like or None
-        The user presets file (None: built-in presets only). A missing file holds none.
+    path : path-like, mapping or None
+        The user presets file (None: built-in presets only). A missing file holds none. A
+        mapping (name -> configuration) holds user presets already read: no file is read.
 
     Returns
     -------
@@ -201,6 +224,12 @@ def resolve_preset(name: str, path: str | os.PathLike[str] | None) -> tuple[Conf
     """
     if name in PRESETS:
         return PRESETS[name].config, "built-in"
+    if isinstance(path, Mapping):
+        if name in path:
+            return path[name], "user"
+        names = [*PRESETS, *path]
+        bound = f"one of {', '.join(map(repr, names))} (built-in and the user presets given)"
+        raise GainError("preset", name, bound)
     users = [] if path is None else read_user_presets(path)
     found = next((u for u in users if u.name == name), None)
     if found is None:

@@ -6,7 +6,16 @@ when it is saved and again when it is read back). They live in one small JSON fi
 run database (:func:`presets_path`: ``runs.db`` -> ``runs.presets.json``), owned by the web
 process (which writes it here and reads it through :mod:`pam_control.userpresets`, the reader
 the offline commands' ``--preset`` uses too): the loop never reads or writes it, it only
-receives the configuration a preset names, exactly as for a built-in preset.
+receives the configuration a preset names, exactly as for a built-in preset (an experiment's
+``{"preset": NAME}`` is resolved by the web side, which sends the loop the configuration).
+
+The routes read and write it off the event loop (:meth:`UserPresets.read_all_async`,
+:meth:`UserPresets.save_async`, :meth:`UserPresets.delete_async`, on the file-reading threads of
+:func:`pam_control.safeio.read_off_loop`, with a timeout), and only a regular file of at most
+:data:`~pam_control.userpresets.MAX_FILE_BYTES` nesting at most
+:data:`~pam_control.userpresets.MAX_FILE_DEPTH` deep is read: a FIFO, a device, a huge or a
+deeply nested file in its place is a :class:`PresetsFileError` naming the file and the bound
+(the routes' 503, or the list's ``problem``), never a hang of the server.
 
 Why a file and not a table of the run database: the run database has one writer, the loop
 process's recorder (``server/storage.py``), and a second writer in the web process would contend
@@ -21,6 +30,7 @@ reported and never overwritten: saving answers 503 until it is fixed or moved aw
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import re
@@ -31,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from pam_control.controllers import PRESETS, ConfigBase, GainError
+from pam_control.safeio import READ_TIMEOUT_S, FileRefusedError, read_off_loop
 from pam_control.userpresets import (
     FILE_FORMAT,
     PresetsFileError,
@@ -92,10 +103,13 @@ class UserPresets:
     ----------
     path : Path
         The JSON file (created, with its directory, on the first save).
+    timeout_s : float
+        How long the ``async`` methods wait for the file (s).
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], timeout_s: float = READ_TIMEOUT_S) -> None:
         self.path = Path(path)
+        self.timeout_s = timeout_s
         self._lock = threading.Lock()
 
     # -- reading ---------------------------------------------------------------------------------
@@ -115,6 +129,44 @@ class UserPresets:
     def get(self, name: str) -> UserPreset | None:
         """The preset called ``name`` (exactly), or None."""
         return next((p for p in self.read_all() if p.name == name), None)
+
+    async def _off_loop(self, fn: Any, *args: Any, doing: str = "read", **kw: Any) -> Any:
+        try:
+            return await read_off_loop(
+                functools.partial(fn, *args, **kw),
+                path=self.path,
+                what="presets file",
+                timeout_s=self.timeout_s,
+                doing=doing,
+            )
+        except FileRefusedError as exc:  # the timeout: the routes' PresetsFileError, a 503
+            raise PresetsFileError(str(exc)) from None
+
+    async def read_all_async(self) -> list[UserPreset]:
+        """:meth:`read_all` on a file-reading thread: the event loop never waits on the file.
+
+        Raises
+        ------
+        PresetsFileError
+            As :meth:`read_all`, or the file was not read within :attr:`timeout_s`.
+        """
+        result: list[UserPreset] = await self._off_loop(self.read_all)
+        return result
+
+    async def save_async(
+        self, name: str, config: ConfigBase, description: str = "", *, overwrite: bool = False
+    ) -> UserPreset:
+        """:meth:`save` on a file-reading thread (the same errors, and PresetsFileError for a
+        save that did not end within :attr:`timeout_s`: it may still end)."""
+        saved: UserPreset = await self._off_loop(
+            self.save, name, config, description, overwrite=overwrite, doing="written"
+        )
+        return saved
+
+    async def delete_async(self, name: str) -> bool:
+        """:meth:`delete` on a file-reading thread (as :meth:`save_async`)."""
+        found: bool = await self._off_loop(self.delete, name, doing="written")
+        return found
 
     # -- writing ---------------------------------------------------------------------------------
     def _write(self, entries: list[dict[str, Any]]) -> None:

@@ -7,7 +7,9 @@ another family, that kind's defaults plus the given fields). Switching kind goes
 applied, on the same design model). On a plant that is not simulated, a configuration in the
 paper's mode needs ``?confirm=paper`` (409 otherwise). ``GET /api/controller/presets`` and
 ``GET /api/controller/kinds`` describe what can be set; every request and reply model is
-generated from the registry's field records (:mod:`server.schemas`).
+generated from the registry's field records (:mod:`server.schemas`). The user presets file is
+read and written off the event loop, bounded (:mod:`server.user_presets`): a file that is not a
+presets file is a 503 naming it, or the list's ``problem``.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from ..user_presets import (
     NAME_MAX_CHARS,
     NAME_PATTERN,
     PresetsFileError,
+    UserPreset,
     UserPresets,
     builtin_clash,
     check_name,
@@ -89,21 +92,7 @@ def _file_error(exc: PresetsFileError) -> HTTPException:
     return HTTPException(503, str(exc))
 
 
-def resolve_preset(name: str, users: UserPresets) -> ConfigBase:
-    """The configuration of preset ``name``: a built-in one, else a user one.
-
-    Raises
-    ------
-    GainError
-        Naming ``preset``: no such preset (listing them), or a user preset whose body no longer
-        validates (a 422).
-    """
-    if name in PRESETS:
-        return PRESETS[name].config
-    try:
-        mine = users.read_all()
-    except PresetsFileError as exc:
-        raise _file_error(exc) from None
+def _pick(name: str, mine: list[UserPreset]) -> ConfigBase:
     found = next((p for p in mine if p.name == name), None)
     if found is None:
         names = [*PRESETS, *(p.name for p in mine)]
@@ -111,6 +100,39 @@ def resolve_preset(name: str, users: UserPresets) -> ConfigBase:
     if found.config is None:
         raise GainError("preset", name, f"a preset whose body validates ({found.problem})")
     return found.config
+
+
+def resolve_preset(name: str, users: UserPresets) -> ConfigBase:
+    """The configuration of preset ``name``: a built-in one, else a user one.
+
+    Reads the file on the calling thread: a route awaits :func:`resolve_preset_async`.
+
+    Raises
+    ------
+    GainError
+        Naming ``preset``: no such preset (listing them), or a user preset whose body no longer
+        validates (a 422).
+    HTTPException
+        503: the presets file cannot be read (naming it and why).
+    """
+    if name in PRESETS:
+        return PRESETS[name].config
+    try:
+        mine = users.read_all()
+    except PresetsFileError as exc:
+        raise _file_error(exc) from None
+    return _pick(name, mine)
+
+
+async def resolve_preset_async(name: str, users: UserPresets) -> ConfigBase:
+    """:func:`resolve_preset` with the file read off the event loop (the same errors)."""
+    if name in PRESETS:
+        return PRESETS[name].config
+    try:
+        mine = await users.read_all_async()
+    except PresetsFileError as exc:
+        raise _file_error(exc) from None
+    return _pick(name, mine)
 
 
 def _out(service: Any, k: int | None) -> dict[str, Any]:
@@ -137,7 +159,7 @@ async def put_controller(
     name: str | None = None
     if isinstance(m, PresetIn):
         name = str(m.preset)
-        cfg = resolve_preset(name, users)
+        cfg = await resolve_preset_async(name, users)
     else:
         cfg = config_from_dict(m.model_dump(), whole=True)  # GainError -> 422
     applied = await service.set_controller(cfg, preset=name, confirm_paper=confirm == "paper")
@@ -202,7 +224,7 @@ async def get_presets(settings: SettingsDep, users: UserPresetsDep) -> dict[str,
     ``PUT /api/controller {"preset": name}``.
     """
     try:
-        mine = [p.view() for p in users.read_all()]
+        mine = [p.view() for p in await users.read_all_async()]
         problem = None
     except PresetsFileError as exc:  # the built-in ones are still there
         mine, problem = [], str(exc)
@@ -244,7 +266,7 @@ async def save_preset(
         except GainError as exc:  # name the field inside the body
             raise GainError(f"controller.{exc.field}", exc.value, exc.bound) from None
     try:
-        saved = users.save(body.name, cfg, body.description, overwrite=body.overwrite)
+        saved = await users.save_async(body.name, cfg, body.description, overwrite=body.overwrite)
     except FileExistsError as exc:
         raise HTTPException(409, str(exc)) from None
     except PresetsFileError as exc:
@@ -284,7 +306,7 @@ async def delete_preset(name: PresetName, users: UserPresetsDep) -> Response:
         except GainError as exc:  # 422 naming it and the rule
             raise FieldError("name", f"must be {exc.bound}", "path") from None
     try:
-        found = users.delete(name)
+        found = await users.delete_async(name)
     except PresetsFileError as exc:
         raise _file_error(exc) from None
     if not found:
