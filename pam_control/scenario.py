@@ -59,7 +59,7 @@ from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
 from .references import Blend, RampIn, Reference, ReferenceError, Trajectory, read_table_csv
 from .simulate import Trace
-from .userpresets import PresetsFileError, resolve_preset
+from .userpresets import PresetsFileError, PresetsSource, resolve_preset
 
 __all__ = [
     "EVENT_KINDS",
@@ -139,7 +139,7 @@ def _reference(path: str, body: object) -> Reference:
 
 
 def _controller(
-    path: str, body: object, presets_file: str | Path | None = None
+    path: str, body: object, presets_file: PresetsSource = None
 ) -> tuple[ConfigBase, str | None]:
     if not isinstance(body, Mapping):
         raise ExperimentError(path, body, "a table: {preset = NAME} or a controller body")
@@ -250,12 +250,13 @@ class Experiment:
 
     @classmethod
     def from_dict(
-        cls, body: Mapping[str, Any], Ts: float = 0.005, presets_file: str | Path | None = None
+        cls, body: Mapping[str, Any], Ts: float = 0.005, presets_file: PresetsSource = None
     ) -> Experiment:
         """Validate a body (a parsed TOML file or a JSON request).
 
         ``controller = {preset = NAME}`` names a built-in preset, or with ``presets_file`` also a
-        user preset of that file (:func:`pam_control.userpresets.resolve_preset`).
+        user preset of that file, or of that mapping of presets already read (name ->
+        configuration; nothing is read then: :func:`pam_control.userpresets.resolve_preset`).
 
         Raises
         ------
@@ -332,7 +333,7 @@ class Experiment:
 
     @classmethod
     def from_file(
-        cls, path: str | Path, Ts: float = 0.005, presets_file: str | Path | None = None
+        cls, path: str | Path, Ts: float = 0.005, presets_file: PresetsSource = None
     ) -> Experiment:
         """Read and validate an experiment file: JSON for a ``.json`` name, else TOML.
 
@@ -353,7 +354,7 @@ class Experiment:
 
     @classmethod
     def from_toml(
-        cls, path: str | Path, Ts: float = 0.005, presets_file: str | Path | None = None
+        cls, path: str | Path, Ts: float = 0.005, presets_file: PresetsSource = None
     ) -> Experiment:
         """Read and validate a TOML experiment file.
 

@@ -422,8 +422,8 @@ class LoopService:
         #: The preset the controller was last set from while its configuration still equals
         #: the preset's, else None.
         self.preset = preset
-        #: The user presets file an experiment's ``{"preset": NAME}`` may name (None: built-in
-        #: presets only); ``build_service`` sets the one beside the run database.
+        #: The user presets file beside the run database (``build_service`` sets it). Never read
+        #: here: an experiment's user preset arrives resolved (``start_experiment``).
         self.presets_file: Path | None = None
         self._preset_config: ConfigBase | None = controller.config if preset is not None else None
         self.guard = guard if guard is not None else Guard()
@@ -701,7 +701,9 @@ class LoopService:
         """
         return await self.apply(lambda s: s._do_reference(reference))
 
-    async def start_experiment(self, body: Mapping[str, Any]) -> Applied:
+    async def start_experiment(
+        self, body: Mapping[str, Any], user_presets: Mapping[str, ConfigBase] | None = None
+    ) -> Applied:
         """Start an experiment (:class:`pam_control.scenario.Experiment`'s body) as a new run.
 
         Validated here (before anything is applied), then at one tick boundary: the
@@ -709,6 +711,9 @@ class LoopService:
         experiment), and the loop applies each scheduled event at exactly its boundary,
         ``k_start`` + its run tick, and stops the run at ``k_start + n_ticks``. ``value`` is
         :meth:`experiment_status` (``run_id``, ``k_start``, each event's ``k`` and ``k_abs``).
+        ``user_presets`` (name -> configuration) holds the user preset ``controller.preset``
+        names, resolved by the caller (``POST /api/experiments`` reads the presets file off its
+        event loop); without it only a built-in preset can be named.
 
         Raises
         ------
@@ -721,7 +726,9 @@ class LoopService:
             A controller in the paper's mode on a plant that is not simulated.
         """
         data = dict(body)
-        exp = Experiment.from_dict(data, self.Ts, self.presets_file)
+        # No file is read here (the loop process's boundaries, the web side's event loop): the
+        # caller resolved a user preset and hands over its configuration.
+        exp = Experiment.from_dict(data, self.Ts, user_presets or {})
         check_experiment(exp, self.guard.theta_limit_deg, self.plant)
         return await self.apply(lambda s: s._do_experiment(exp, data))
 

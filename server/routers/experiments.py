@@ -15,6 +15,8 @@ from typing import Any
 
 from fastapi import APIRouter, Body, Request
 
+from pam_control.controllers import PRESETS
+from pam_control.safeio import FileRefusedError, read_off_loop
 from pam_control.scenario import Experiment, ExperimentError
 
 from ..deps import ServiceDep
@@ -94,15 +96,29 @@ async def post_experiment(
     event's run tick ``k`` and loop tick ``k_abs``, and ``db_run_id`` (the ``/api/runs`` id,
     null until the recorder has opened the run).
     """
+    users = get_user_presets(request)
     try:
         # Here first, so that a bad entry is named also when the loop runs in its own process
-        # (which checks again: errors cross as text).
-        check_experiment(
-            Experiment.from_dict(body, service.Ts, get_user_presets(request).path),
-            service.guard.theta_limit_deg,
-            service.plant,
+        # (which checks again: errors cross as text). A user preset is resolved here, its file
+        # read off the event loop, and the loop gets its configuration: the loop reads no file.
+        exp = await read_off_loop(
+            Experiment.from_dict,
+            body,
+            service.Ts,
+            users.path,
+            path=users.path,
+            what="presets file",
+            timeout_s=users.timeout_s,
         )
-        applied = await service.start_experiment(body)
+        check_experiment(exp, service.guard.theta_limit_deg, service.plant)
+        resolved = (
+            {} if exp.preset is None or exp.preset in PRESETS else {exp.preset: exp.controller}
+        )
+        applied = await service.start_experiment(body, user_presets=resolved)
+    except FileRefusedError as exc:  # the file was not read in time
+        raise FieldError(
+            "controller.preset", f"must be in a readable presets file ({exc})"
+        ) from None
     except ExperimentError as exc:
         raise FieldError(exc.field, f"must be {exc.bound} (got {exc.value!r})") from None
     except ValueError as exc:  # re-validated in the loop process: the same checks, as text
