@@ -174,7 +174,7 @@ def json_depth(value: Any, limit: int | None = None) -> int:
     Examples
     --------
     >>> json_depth({"a": [1, {"b": []}]})
-    3
+    4
     """
     deepest = 0
     stack: list[tuple[Any, int]] = [(value, 1)]
