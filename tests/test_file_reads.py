@@ -54,6 +54,35 @@ def presets_doc(**extra: Any) -> dict[str, Any]:
     return {"format": FILE_FORMAT, "presets": [entry], **extra}
 
 
+def _release(fifo: Path) -> None:
+    """Unblock a reader stuck on ``fifo`` (the code before the fix): a writer comes and goes."""
+    with contextlib.suppress(OSError):
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+
+
+def _bounded(fn: Callable[[], Any], fifo: Path) -> Any:
+    """``fn()`` on a thread, waited for at most :data:`WAIT_S`: a read blocked on ``fifo`` fails
+    the test (and is released) instead of hanging it."""
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as exc:
+            box["error"] = exc
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(WAIT_S)
+    if t.is_alive():
+        _release(fifo)
+        t.join(WAIT_S)
+        pytest.fail(f"the read blocked on {fifo} for {WAIT_S} s")
+    if "error" in box:
+        raise box["error"]
+    return box.get("value")
+
+
 # -- the reader --------------------------------------------------------------------------------
 
 
@@ -186,15 +215,13 @@ def test_a_bad_presets_file_is_a_presets_file_error_naming_it(
         os.mkfifo(f)
     else:
         f.write_text(content)
+    body = {"controller": {"preset": "mine"}, "reference": {"kind": "constant"}, "duration_s": 1}
     for read in (lambda: read_entries(f), UserPresets(f).read_all):
         with pytest.raises(PresetsFileError, match=text) as e:
-            read()
+            _bounded(read, f)
         assert str(f) in str(e.value) and "left as it is" in str(e.value)
     with pytest.raises(ExperimentError, match="readable presets file"):
-        Experiment.from_dict(
-            {"controller": {"preset": "mine"}, "reference": {"kind": "constant"}, "duration_s": 1},
-            presets_file=f,
-        )
+        _bounded(lambda: Experiment.from_dict(body, presets_file=f), f)
 
 
 def test_the_presets_file_bounds_are_the_readers() -> None:
@@ -227,19 +254,13 @@ def test_the_async_store_reads_and_writes_off_the_loop(tmp_path: Path) -> None:
     store.path.unlink()
     os.mkfifo(store.path)
     with pytest.raises(PresetsFileError, match="is a FIFO"):
-        asyncio.run(store.read_all_async())
+        _bounded(lambda: asyncio.run(store.read_all_async()), store.path)
     with pytest.raises(PresetsFileError, match="is a FIFO"):
-        asyncio.run(store.save_async("x", PRESETS["safe"].config))
+        _bounded(lambda: asyncio.run(store.save_async("x", PRESETS["safe"].config)), store.path)
     assert store.path.is_fifo()  # never overwritten
 
 
 # -- a real server ---------------------------------------------------------------------------------
-
-
-def _release(fifo: Path) -> None:
-    """Unblock a reader stuck on ``fifo`` (the server before the fix): a writer comes and goes."""
-    with contextlib.suppress(OSError):
-        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
 
 
 def _presets_file(srv: LiveServer) -> Path:
