@@ -19,10 +19,10 @@ import sys
 import urllib.error
 import urllib.parse
 import urllib.request
-from pathlib import Path
 from typing import Any
 
 from pam_control.cli import ArgError
+from pam_control.safeio import MAX_BYTES, MAX_DEPTH, FileRefusedError, json_depth, read_json
 
 __all__ = ["register_presets"]
 
@@ -114,6 +114,24 @@ def _cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_body(name: str) -> Any:
+    """The JSON of ``--body``: stdin for ``-``, else a regular file; both bounded as the server
+    bounds what it reads (:mod:`pam_control.safeio`: 1 MiB, 32 levels of nesting)."""
+    if name != "-":
+        return read_json(name, what="--body file")[0]
+    text = sys.stdin.read(MAX_BYTES + 1)
+    if len(text) > MAX_BYTES:
+        raise FileRefusedError("-", f"holds more than {MAX_BYTES} characters", "--body stdin")
+    deep = FileRefusedError("-", f"nests deeper than {MAX_DEPTH} levels", "--body stdin")
+    try:
+        value = json.loads(text)
+    except RecursionError:
+        raise deep from None
+    if json_depth(value, MAX_DEPTH) > MAX_DEPTH:
+        raise deep
+    return value
+
+
 def _cmd_save(args: argparse.Namespace) -> int:
     body: dict[str, Any] = {"name": args.name, "description": args.description}
     if args.overwrite:
@@ -122,8 +140,9 @@ def _cmd_save(args: argparse.Namespace) -> int:
         body["from_current"] = True
     else:
         try:
-            text = sys.stdin.read() if args.body == "-" else Path(args.body).read_text("utf-8")
-            ctrl = json.loads(text)
+            ctrl = _read_body(args.body)
+        except FileRefusedError as exc:  # a FIFO, a device, too large, too deep
+            raise ArgError(f"argument --body: {exc}") from None
         except ValueError as exc:
             raise ArgError(f"argument --body: not JSON ({exc})") from None
         if not isinstance(ctrl, dict):
