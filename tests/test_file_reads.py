@@ -352,9 +352,6 @@ def test_a_normal_presets_file_still_works_and_the_loop_process_reads_no_file(
 ) -> None:
     srv = live_server_factory("--plant", "arx")
     path = _presets_file(srv)
-    pad = "x" * (MAX_BYTES - 4096)  # near the cap: a read of it would show in rchar
-    path.write_text(json.dumps(presets_doc(pad=pad)))
-    assert path.stat().st_size <= MAX_BYTES
     exp: dict[str, Any] = {
         "controller": {"preset": "hardware"},
         "reference": {"kind": "constant", "amplitude_deg": 0.0},
@@ -362,13 +359,18 @@ def test_a_normal_presets_file_still_works_and_the_loop_process_reads_no_file(
         "events": [],
     }
     with httpx.Client(base_url=srv.base_url, timeout=WAIT_S) as c:
+        saved = c.post("/api/controller/presets", json={"name": "two", "from_current": True})
+        assert saved.status_code == 201, saved.text
+        assert c.delete("/api/controller/presets/two").status_code == 204
+        # The server's writer keeps only format and presets: a file near the cap is written
+        # by hand (a reader ignores other keys), so that a read of it shows in a read count.
+        pad = "x" * (MAX_BYTES - 4096)
+        path.write_text(json.dumps(presets_doc(pad=pad)))
+        assert path.stat().st_size <= MAX_BYTES
         names = [p["name"] for p in c.get("/api/controller/presets").json()["presets"]]
         assert names == [*PRESETS, "mine"]
         out = c.put("/api/controller", json={"preset": "mine"})
         assert out.status_code == 200 and out.json()["k_sw"] == 0.3, out.text
-        saved = c.post("/api/controller/presets", json={"name": "two", "from_current": True})
-        assert saved.status_code == 201, saved.text
-        assert c.delete("/api/controller/presets/two").status_code == 204
 
         def ended() -> bool:
             cur = c.get("/api/experiments/current").json()["experiment"]
