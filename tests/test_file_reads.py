@@ -60,7 +60,7 @@ def _release(fifo: Path) -> None:
         os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
 
 
-def _bounded(fn: Callable[[], Any], fifo: Path) -> Any:
+def bounded(fn: Callable[[], Any], fifo: Path) -> Any:
     """``fn()`` on a thread, waited for at most :data:`WAIT_S`: a read blocked on ``fifo`` fails
     the test (and is released) instead of hanging it."""
     box: dict[str, Any] = {}
@@ -218,10 +218,10 @@ def test_a_bad_presets_file_is_a_presets_file_error_naming_it(
     body = {"controller": {"preset": "mine"}, "reference": {"kind": "constant"}, "duration_s": 1}
     for read in (lambda: read_entries(f), UserPresets(f).read_all):
         with pytest.raises(PresetsFileError, match=text) as e:
-            _bounded(read, f)
+            bounded(read, f)
         assert str(f) in str(e.value) and "left as it is" in str(e.value)
     with pytest.raises(ExperimentError, match="readable presets file"):
-        _bounded(lambda: Experiment.from_dict(body, presets_file=f), f)
+        bounded(lambda: Experiment.from_dict(body, presets_file=f), f)
 
 
 def test_the_presets_file_bounds_are_the_readers() -> None:
@@ -254,9 +254,9 @@ def test_the_async_store_reads_and_writes_off_the_loop(tmp_path: Path) -> None:
     store.path.unlink()
     os.mkfifo(store.path)
     with pytest.raises(PresetsFileError, match="is a FIFO"):
-        _bounded(lambda: asyncio.run(store.read_all_async()), store.path)
+        bounded(lambda: asyncio.run(store.read_all_async()), store.path)
     with pytest.raises(PresetsFileError, match="is a FIFO"):
-        _bounded(lambda: asyncio.run(store.save_async("x", PRESETS["safe"].config)), store.path)
+        bounded(lambda: asyncio.run(store.save_async("x", PRESETS["safe"].config)), store.path)
     assert store.path.is_fifo()  # never overwritten
 
 

@@ -383,3 +383,27 @@ def test_a_live_experiment_may_name_a_user_preset(ac: AppClient, tmp_path: Path)
     (tmp_path / "runs.presets.json").write_text("not json")
     e = err(c.post("/api/experiments", json=body), 422)
     assert "controller.preset" in e["message"] and "presets file" in e["message"]
+
+
+def test_presets_save_reads_its_body_file_with_the_servers_bounds(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import os
+
+    from test_file_reads import DEEP, bounded
+
+    url = ["--url", "http://127.0.0.1:9"]  # refused before any request
+    fifo = tmp_path / "body.json"
+    os.mkfifo(fifo)
+    save = ["presets", "save", "x", "--body", str(fifo), *url]
+    assert bounded(lambda: cli_main(save), fifo) == 2
+    err_out = capsys.readouterr().err
+    assert f"argument --body: --body file {fifo} is a FIFO" in err_out
+    deep = tmp_path / "deep.json"
+    deep.write_text(DEEP)
+    assert cli_main(["presets", "save", "x", "--body", str(deep), *url]) == 2
+    assert "nests deeper than 32 levels" in capsys.readouterr().err
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps({**MINE, "pad": "x" * (1 << 20)}))
+    assert cli_main(["presets", "save", "x", "--body", str(big), *url]) == 2
+    assert "at most 1048576 bytes are read" in capsys.readouterr().err

@@ -11,6 +11,7 @@ exits 2 listing every preset there is; a file that is not a presets file exits 1
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -233,3 +234,28 @@ def test_an_offline_experiment_names_a_user_preset(
     # live, the server resolves the experiment's presets: the option is refused
     status, _, err = _run(capsys, "experiment", str(exp), "--presets-file", pf)
     assert status == 2 and "argument --presets-file: offline only (with --plant)" in err
+
+
+@pytest.mark.parametrize(
+    ("kind", "text"),
+    [("fifo", "is a FIFO: only regular files are read"), ("deep", "nests deeper than 32 levels")],
+)
+def test_a_fifo_or_a_nesting_bomb_as_the_default_file_exits_1_naming_it(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    kind: str,
+    text: str,
+) -> None:
+    from test_file_reads import DEEP, bounded
+
+    db = tmp_path / "runs.db"
+    pf = presets_path(db)
+    if kind == "fifo":
+        os.mkfifo(pf)  # an open() of it without O_NONBLOCK waits for a writer for ever
+    else:
+        pf.write_text(DEEP)
+    monkeypatch.setenv("PAM_DB", str(db))
+    argv = ["simulate", "--plant", "arx", "--duration", "0.5", "--preset", "soft-hw"]
+    status, _, err = bounded(lambda: _run(capsys, *argv, "--out", str(tmp_path / "x.csv")), pf)
+    assert status == 1 and str(pf) in err and text in err
