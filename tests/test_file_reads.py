@@ -397,3 +397,24 @@ def _wait(cond: Callable[[], bool]) -> bool:
     from conftest import wait_until
 
     return wait_until(cond, WAIT_S)
+
+
+def test_the_store_reads_a_changed_file_again_and_an_unchanged_one_from_memory(
+    tmp_path: Path,
+) -> None:
+    store = UserPresets(tmp_path / "runs.presets.json")
+    store.save("mine", config_from_dict(MINE, whole=True))
+    first = store.read_all()
+    again = store.read_all()
+    assert again == first and again[0] is first[0]  # the same objects: not read again
+    store.save("two", PRESETS["safe"].config)  # a save replaces the file
+    assert [p.name for p in store.read_all()] == ["mine", "two"]
+    doc = json.loads(store.path.read_text())
+    doc["presets"][0]["description"] = "edited in place, by hand"
+    store.path.write_text(json.dumps(doc))  # same inode, another size
+    assert store.read_all()[0].description == "edited in place, by hand"
+    store.path.unlink()
+    assert store.read_all() == []
+    os.mkfifo(store.path)
+    with pytest.raises(PresetsFileError, match="is a FIFO"):
+        bounded(store.read_all, store.path)
