@@ -63,7 +63,7 @@ from .plants.base import Plant, check_load
 from .references import Blend, RampIn, Reference, ReferenceError, Trajectory, read_table_csv
 from .runschema import LABEL_MAX_CHARS
 from .simulate import Trace
-from .userpresets import PresetsFileError, resolve_preset
+from .userpresets import PresetsFileError, PresetsSource, resolve_preset
 
 __all__ = [
     "EVENTS_PER_TICK_MAX",
@@ -199,7 +199,7 @@ def _reference(path: str, body: object) -> Reference:
 
 
 def _controller(
-    path: str, body: object, presets_file: str | Path | None = None
+    path: str, body: object, presets_file: PresetsSource = None
 ) -> tuple[ConfigBase, str | None]:
     if not isinstance(body, Mapping):
         raise ExperimentError(path, body, "a table: {preset = NAME} or a controller body")
@@ -310,12 +310,13 @@ class Experiment:
 
     @classmethod
     def from_dict(
-        cls, body: Mapping[str, Any], Ts: float = 0.005, presets_file: str | Path | None = None
+        cls, body: Mapping[str, Any], Ts: float = 0.005, presets_file: PresetsSource = None
     ) -> Experiment:
         """Validate a body (a parsed TOML file or a JSON request).
 
         ``controller = {preset = NAME}`` names a built-in preset, or with ``presets_file`` also a
-        user preset of that file (:func:`pam_control.userpresets.resolve_preset`).
+        user preset of that file, or of that mapping of presets already read (name ->
+        configuration; nothing is read then: :func:`pam_control.userpresets.resolve_preset`).
 
         Raises
         ------
@@ -411,7 +412,7 @@ class Experiment:
 
     @classmethod
     def from_file(
-        cls, path: str | Path, Ts: float = 0.005, presets_file: str | Path | None = None
+        cls, path: str | Path, Ts: float = 0.005, presets_file: PresetsSource = None
     ) -> Experiment:
         """Read and validate an experiment file: JSON for a ``.json`` name, else TOML.
 
@@ -432,7 +433,7 @@ class Experiment:
 
     @classmethod
     def from_toml(
-        cls, path: str | Path, Ts: float = 0.005, presets_file: str | Path | None = None
+        cls, path: str | Path, Ts: float = 0.005, presets_file: PresetsSource = None
     ) -> Experiment:
         """Read and validate a TOML experiment file.
 
