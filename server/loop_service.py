@@ -813,6 +813,8 @@ class LoopService:
         self._run_id += 1
         self._run_active = self._run_id
         self._run_start_k = self._k
+        # The deadlines skipped so far: the run's own count at its end is the difference.
+        self._run_skipped0 = int(self.stats.ticks_skipped)
         self._state = "running"
         ev = RunEvent(
             kind="run",
@@ -853,18 +855,21 @@ class LoopService:
             exp.pending.clear()
         if self._run_active is not None:
             start_k = self._run_start_k if self._run_start_k is not None else self._k
-            self._emit(
-                RunEvent(
-                    kind="run",
-                    **self._stamp(),
-                    action=action,
-                    run_id=self._run_active,
-                    starts_run=False,
-                    ends_run=True,
-                    reason=reason,
-                    ticks=self._k - start_k,
-                )
+            end = RunEvent(
+                kind="run",
+                **self._stamp(),
+                action=action,
+                run_id=self._run_active,
+                starts_run=False,
+                ends_run=True,
+                reason=reason,
+                ticks=self._k - start_k,
             )
+            # Deadlines skipped during the run (a stalled or stopped loop): ticks missing from
+            # its time, which the recorder flags. Additive; RunEvent's fields live elsewhere.
+            skipped = int(self.stats.ticks_skipped) - getattr(self, "_run_skipped0", 0)
+            cast("dict[str, Any]", end)["ticks_skipped"] = max(0, skipped)
+            self._emit(end)
             self._run_active = None
             self._run_start_k = None
 

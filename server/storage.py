@@ -29,13 +29,16 @@ import contextlib
 import json
 import logging
 import math
+import os
 import queue
+import resource
+import shutil
 import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -147,9 +150,20 @@ _STOP = 6  # (_STOP,)
 
 @dataclass
 class _Run:
-    """The writer thread's view of the run being recorded."""
+    """The writer thread's view of the run being recorded.
 
-    id: int
+    ``id`` is None while the run has no row yet (the database refused it at the start): its
+    samples are counted as lost and the row is tried again at most every
+    :data:`RETRY_CREATE_S`, so a store that recovers records the rest of the run with the count.
+    """
+
+    id: int | None
+    meta: dict[str, Any] = field(default_factory=dict)
+    unix_s: float = 0.0
+    fut: Any = None
+    on_id: Callable[[int], None] | None = None
+    retry_at: float = 0.0
+    pending_meta: dict[str, str | None] = field(default_factory=dict)
     k_first: int | None = None
     k_last: int | None = None
     ticks: int = 0
@@ -157,9 +171,36 @@ class _Run:
     sum_e2: float = 0.0
     max_e: float | None = None
     dropped: int = 0
+    #: The loop's skipped-deadline counter when the run started (``skipped_fn``), and the run's
+    #: skipped deadlines so far (ticks missing from its time: a stalled or stopped loop).
+    skipped0: int = 0
+    skipped: int = 0
     incomplete_reason: str | None = None
     alarmed: bool = False
     dirty: bool = False
+    #: What the last loss report said (samples lost, skipped ticks) and when (monotonic s).
+    reported: tuple[int, int] = (0, 0)
+    reported_at: float = 0.0
+    failing: bool = False
+
+    def lost_view(self) -> dict[str, Any]:
+        """The run's losses for ``status()``: db id, ticks stored, samples lost, ticks skipped."""
+        return {
+            "db_run_id": self.id,
+            "ticks_recorded": self.ticks,
+            "samples_lost": self.dropped,
+            "ticks_skipped": self.skipped,
+            "incomplete_reason": self.incomplete_reason,
+            "stored": self.id is not None and not self.failing,
+        }
+
+
+#: Seconds between attempts to create a run's row the database refused at the run's start.
+RETRY_CREATE_S = 1.0
+#: Seconds between updates of the recording alarm while losses continue.
+LOSS_REPORT_S = 0.5
+#: A database call in the writer running longer than this (s) raises the "stalled" alarm.
+STALL_ALARM_S = 1.0
 
 
 class RunStore:
@@ -183,6 +224,13 @@ class RunStore:
     meta_fn : callable, optional
         ``meta_fn() -> dict`` returning the settings in force (plant, controller, reference,
         model, load_kg, Ts); called on the loop side when a run starts, so it must be cheap.
+    on_loss : callable, optional
+        ``on_loss(message)`` from the writer thread when the count of a run's lost samples or
+        skipped ticks changed after its alarm (at most every :data:`LOSS_REPORT_S`, and once
+        more when the store recovers or the run ends); the sink updates the alarm in place.
+    skipped_fn : callable, optional
+        ``skipped_fn() -> int``: the loop's count of skipped deadlines since it started (read by
+        the writer at a run's start and at every commit; a plain integer read).
 
     Notes
     -----
@@ -200,6 +248,8 @@ class RunStore:
         max_backlog_s: float = 60.0,
         Ts: float = 0.005,
         meta_fn: Callable[[], Mapping[str, Any]] | None = None,
+        on_loss: Callable[[str], None] | None = None,
+        skipped_fn: Callable[[], int] | None = None,
     ) -> None:
         if not (math.isfinite(commit_interval_s) and 0.0 < commit_interval_s <= 0.1):
             raise ValueError(f"commit_interval_s must be in (0, 0.1] s (got {commit_interval_s})")
@@ -209,6 +259,8 @@ class RunStore:
         self.commit_interval_s = float(commit_interval_s)
         self.retention = retention if retention is not None else Retention()
         self.on_alarm = on_alarm
+        self.on_loss = on_loss
+        self.skipped_fn = skipped_fn
         self.meta_fn = meta_fn
         self._max_backlog = max(1, int(max_backlog_s / Ts))
         self._q: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
@@ -232,6 +284,14 @@ class RunStore:
         self.last_commit_ms = 0.0
         self.max_commit_ms = 0.0
         self.interrupted_on_open: list[int] = []
+        #: The losses of the last run that ended (visible even if its row could not be written).
+        self.last_run: dict[str, Any] | None = None
+        # When the writer entered the database call it is in (monotonic s; 0: none), and
+        # whether that stall was alarmed (the loop process's pump checks: check_stall()).
+        self._busy_since = 0.0
+        self._stall_alarmed = False
+        self._ino: tuple[int, int] | None = None
+        self._ino_checked = 0.0
         self._last_retention = 0.0
         self._closed = False
         #: Test hook: raise this from the next commit (simulates an I/O error).
@@ -255,6 +315,21 @@ class RunStore:
         """
         if self._thread is not None:
             return self
+        con = self._connect()
+        try:
+            self.interrupted_on_open = self._mark_interrupted(con)
+            self._apply_retention(con)
+        except BaseException:
+            con.close()
+            raise
+        self._con = con
+        self._ino = self._file_id()
+        self._thread = threading.Thread(target=self._writer, name="pam-run-writer", daemon=True)
+        self._thread.start()
+        return self
+
+    def _connect(self) -> sqlite3.Connection:
+        """Open (or create, or migrate) the file: a connection in WAL mode, for the writer."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         con = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
         try:
@@ -276,15 +351,10 @@ class RunStore:
                     opened.version,
                     opened.backup,
                 )
-            self.interrupted_on_open = self._mark_interrupted(con)
-            self._apply_retention(con)
         except BaseException:
             con.close()
             raise
-        self._con = con
-        self._thread = threading.Thread(target=self._writer, name="pam-run-writer", daemon=True)
-        self._thread.start()
-        return self
+        return con
 
     def close(self, ended: str = "shutdown", timeout_s: float = 10.0) -> None:
         """End the open run (as ``ended``), commit everything queued and stop the writer."""
@@ -322,8 +392,11 @@ class RunStore:
         return self._enqueued - self._taken
 
     def begin_run(
-        self, meta: Mapping[str, Any] | None = None, kind: str = "control"
-    ) -> Future[int]:
+        self,
+        meta: Mapping[str, Any] | None = None,
+        kind: str = "control",
+        on_id: Callable[[int], None] | None = None,
+    ) -> Future[int | None]:
         """Open a new run (ending the one open, if any, as ``stopped``).
 
         Parameters
@@ -333,30 +406,55 @@ class RunStore:
             ``model``, ``load_kg``, ``Ts``, ... (default: ``meta_fn()``).
         kind : str
             ``"control"`` or ``"identify"``.
+        on_id : callable, optional
+            ``on_id(run_id)`` from the writer thread if the run's row is created only later
+            (the database refused it at the start and recovered during the run).
 
         Returns
         -------
-        Future of int
-            Resolves to the run id once the writer has created it (None on a write error).
+        Future of int or None
+            Resolves to the run id once the writer has created it, or to None at once when the
+            database refused it (the alarm says why; the row is tried again during the run).
         """
         if self._recording:
             self.end_run("stopped")
         m = dict(meta) if meta is not None else dict(self.meta_fn() if self.meta_fn else {})
         m.setdefault("kind", kind)
-        fut: Future[int] = Future()
+        fut: Future[int | None] = Future()
         self._recording = True
         self._dropping = False
-        self._q.put((_BEGIN, m, time.time(), fut))
+        self._q.put((_BEGIN, m, time.time(), fut, on_id))
         return fut
 
-    def end_run(self, ended: str = "stopped", reason: str | None = None) -> None:
-        """Close the open run; ``ended`` is one of :data:`ENDINGS`."""
+    def end_run(
+        self,
+        ended: str = "stopped",
+        reason: str | None = None,
+        *,
+        ticks: int | None = None,
+        ticks_skipped: int | None = None,
+    ) -> None:
+        """Close the open run; ``ended`` is one of :data:`ENDINGS`.
+
+        Parameters
+        ----------
+        ended : str
+            How it ended.
+        reason : str, optional
+            Why (stored as ``summary.end_reason``).
+        ticks : int, optional
+            The ticks the loop ran in the run (its end event's count): what the store has not
+            got of them (lost before reaching it) is counted in ``samples_dropped``.
+        ticks_skipped : int, optional
+            The deadlines the loop skipped during the run (its end event's count); default:
+            what ``skipped_fn`` says.
+        """
         if ended not in ENDINGS:
             raise ValueError(f"ended must be one of {', '.join(ENDINGS)} (got {ended!r})")
         if not self._recording:
             return
         self._recording = False
-        self._q.put((_END, ended, time.time(), reason))
+        self._q.put((_END, ended, time.time(), reason, ticks, ticks_skipped))
 
     def on_samples(self, samples: Sequence[Sequence[Any]]) -> None:
         """Queue tick samples (:class:`~pam_control.loop.Sample` or tuples in trace order)."""
@@ -434,14 +532,47 @@ class RunStore:
         """
         return self.call(lambda con: write_meta(con, run_id, changes))
 
+    def set_meta_of(
+        self, begin: Future[int | None], changes: Mapping[str, str | None]
+    ) -> Future[dict[str, Any] | None]:
+        """Set ``label`` / ``notes`` of the run :meth:`begin_run` returned ``begin`` for.
+
+        Queued in order after that run's start, so it never waits for the run's id: resolves to
+        ``{"id", "label", "notes"}`` once written, or to None when the run has no row yet (the
+        database refused it): the changes are then written with the row, if it is ever created.
+        """
+
+        def _set(con: sqlite3.Connection) -> dict[str, Any] | None:
+            rid = begin.result(0) if begin.done() else None
+            run = self._run
+            if rid is None and run is not None and run.fut is begin:
+                if run.id is None:
+                    run.pending_meta.update(changes)
+                    return None
+                rid = run.id  # created after the start was answered
+            if rid is None:
+                return None
+            return write_meta(con, int(rid), changes)
+
+        return self.call(_set)
+
     @property
     def current_run_id(self) -> int | None:
-        """Id of the run the writer is recording (None between runs)."""
+        """Id of the run the writer is recording (None between runs, or while it has no row)."""
         r = self._run
         return None if r is None else r.id
 
     def status(self) -> dict[str, Any]:
-        """Figures for ``/api/status`` and ``/metrics``."""
+        """Figures for ``/api/status`` and ``/metrics``.
+
+        ``run`` has the losses of the run being recorded and ``last_run`` those of the last
+        one that ended (:meth:`_Run.lost_view`: ``db_run_id``, ``ticks_recorded``,
+        ``samples_lost``, ``ticks_skipped``, ``incomplete_reason``, ``stored``), so a count is
+        visible even when the database never took it; ``stalled_s`` is how long the writer has
+        been in one database call (0 when it is not).
+        """
+        run = self._run
+        busy = self._busy_since
         return {
             "db": str(self.path),
             "recording": self._recording,
@@ -451,13 +582,36 @@ class RunStore:
             "commit_errors": self.commit_errors,
             "last_commit_ms": round(self.last_commit_ms, 3),
             "max_commit_ms": round(self.max_commit_ms, 3),
+            "stalled_s": round(time.monotonic() - busy, 3) if busy else 0.0,
+            "run": None if run is None else run.lost_view(),
+            "last_run": self.last_run,
             "alarms": list(self.alarms[-10:]),
         }
 
+    def check_stall(self) -> float:
+        """Raise the recording alarm once when a database call has run :data:`STALL_ALARM_S`.
+
+        Called from outside the writer (the loop process's pump, every 10 ms): a locked file
+        or a stalled disk holds the writer inside SQLite, where it cannot say so itself.
+        Samples meanwhile wait in memory (up to ``max_backlog_s``, then they are dropped and
+        counted). Returns the stall so far (s; 0: none).
+        """
+        busy = self._busy_since
+        if not busy:
+            return 0.0
+        stalled = time.monotonic() - busy
+        if stalled >= STALL_ALARM_S and not self._stall_alarmed:
+            self._stall_alarmed = True
+            self._raise_alarm(
+                f"recording: the run writer has been stuck for {stalled:.1f} s in a database "
+                f"call on {self.path} (locked by another process, or a stalled disk); ticks "
+                "wait in memory and are counted as lost past "
+                f"{self._max_backlog} ticks; control continues"
+            )
+        return stalled
+
     # ------------------------------------------------------------------ writer thread
     def _writer(self) -> None:
-        con = self._con
-        assert con is not None
         q = self._q
         while True:
             now = time.monotonic()
@@ -465,18 +619,38 @@ class RunStore:
             try:
                 op = q.get(timeout=timeout) if timeout is None or timeout > 0 else q.get_nowait()
             except queue.Empty:
-                self._commit(con)
+                self._guarded_commit()
                 continue
             code = op[0]
             if code == _STOP:
-                self._commit(con)
+                self._guarded_commit()
                 return
+            con = self._con
+            assert con is not None
+            self._busy_since = time.monotonic()
             try:
                 self._handle(con, op)
             except Exception:  # never let the writer die: the loop would silently lose data
                 log.exception("run writer: unexpected error")
+            finally:
+                self._idle()
             if time.monotonic() >= self._deadline:
-                self._commit(con)
+                self._guarded_commit()
+
+    def _idle(self) -> None:
+        self._busy_since = 0.0
+        self._stall_alarmed = False
+
+    def _guarded_commit(self) -> None:
+        con = self._con
+        assert con is not None
+        self._busy_since = time.monotonic()
+        try:
+            self._commit(con)
+        except Exception:  # pragma: no cover - never let the writer die
+            log.exception("run writer: unexpected error")
+        finally:
+            self._idle()
 
     def _arm(self) -> None:
         if self._deadline == math.inf:
@@ -495,9 +669,9 @@ class RunStore:
                 self._pending_event(op[1])
                 self._arm()
         elif code == _BEGIN:
-            self._begin(con, op[1], op[2], op[3])
+            self._begin(con, op[1], op[2], op[3], op[4])
         elif code == _END:
-            self._end(con, op[1], op[2], op[3])
+            self._end(con, op[1], op[2], op[3], op[4], op[5])
         elif code == _DROPPED:
             if self._run is not None:
                 self._lose(op[1], op[2])
@@ -523,25 +697,64 @@ class RunStore:
     def _pending_event(self, ev: dict[str, Any]) -> None:
         self._pending.append(("__event__", ev))
 
+    def _skipped_now(self) -> int:
+        fn = self.skipped_fn
+        if fn is None:
+            return 0
+        try:
+            return int(fn())
+        except Exception:  # pragma: no cover - a counter that cannot be read counts nothing
+            return 0
+
     def _begin(
-        self, con: sqlite3.Connection, meta: dict[str, Any], unix_s: float, fut: Any
+        self,
+        con: sqlite3.Connection,
+        meta: dict[str, Any],
+        unix_s: float,
+        fut: Any,
+        on_id: Callable[[int], None] | None,
     ) -> None:
         self._commit(con)
         if self._run is not None:  # an END was lost: close the old run first
-            self._finish(con, "stopped", unix_s, None)
+            self._finish(con, "stopped", unix_s, None, None, None)
+        run = _Run(None, meta=meta, unix_s=unix_s, fut=fut, on_id=on_id)
+        run.skipped0 = self._skipped_now()
+        self._run = run
+        try:
+            self._create_row(con, run)
+        except (sqlite3.Error, OSError) as exc:
+            self.commit_errors += 1
+            run.retry_at = time.monotonic() + RETRY_CREATE_S
+            run.failing = True
+            run.incomplete_reason = self._write_error(exc)
+            run.alarmed = True
+            self._raise_alarm(
+                f"recording: cannot create the run in {self.path} ({self._write_error(exc)}); "
+                "its ticks are "
+                "counted as lost until the database takes them; control continues"
+            )
+        if not fut.done():
+            fut.set_result(run.id)
+
+    def _create_row(self, con: sqlite3.Connection, run: _Run) -> None:
+        """INSERT the run's row (raises the database's error); ``run.id`` once it is stored."""
+        meta = run.meta
         ctrl = meta.get("controller") or {}
         gains = {k: v for k, v in ctrl.items() if k not in ("type", "mode")}
         settings = {k: v for k, v in meta.items() if k not in ("kind",)}
+        now = time.time()
+        con.execute("BEGIN")
         try:
             cur = con.execute(
                 "INSERT INTO runs (kind, started_at, started_unix, updated_at, plant,"
-                " controller_type, mode, gains, reference, Ts, settings)"
-                " VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                " controller_type, mode, gains, reference, Ts, settings, incomplete,"
+                " incomplete_reason, samples_dropped, summary)"
+                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                 (
                     str(meta.get("kind", "control")),
-                    iso_utc(unix_s),
-                    unix_s,
-                    iso_utc(unix_s),
+                    iso_utc(run.unix_s),
+                    run.unix_s,
+                    iso_utc(now),
                     meta.get("plant"),
                     ctrl.get("type"),
                     ctrl.get("mode"),
@@ -549,25 +762,42 @@ class RunStore:
                     dumps_text(meta.get("reference") or {}),
                     float(meta.get("Ts") or 0.005),
                     dumps_text(settings),
+                    1 if run.incomplete_reason else 0,
+                    run.incomplete_reason,
+                    run.dropped,
+                    dumps_text({"ticks_skipped": run.skipped}),
                 ),
             )
             run_id = int(cur.lastrowid or 0)
-        except (sqlite3.Error, OSError) as exc:
-            self.commit_errors += 1
-            self._raise_alarm(f"recording failed: cannot create the run ({exc}); not recorded")
-            self._run = None
-            if not fut.done():
-                fut.set_result(None)
-            return
-        self._run = _Run(run_id)
-        if not fut.done():
-            fut.set_result(run_id)
+            if run.pending_meta:
+                write_meta(con, run_id, run.pending_meta)
+            con.execute("COMMIT")
+        except BaseException:
+            with contextlib.suppress(sqlite3.Error):
+                con.execute("ROLLBACK")
+            raise
+        run.id = run_id
+        run.pending_meta = {}
+        self.commits += 1
+        if run.fut is not None and run.fut.done() and run.on_id is not None:
+            try:  # created late: the start was answered with None
+                run.on_id(run_id)
+            except Exception:  # pragma: no cover
+                log.exception("on_id failed")
 
-    def _end(self, con: sqlite3.Connection, ended: str, unix_s: float, reason: str | None) -> None:
+    def _end(
+        self,
+        con: sqlite3.Connection,
+        ended: str,
+        unix_s: float,
+        reason: str | None,
+        ticks: int | None,
+        skipped: int | None,
+    ) -> None:
         self._commit(con)
         if self._run is None:
             return
-        self._finish(con, ended, unix_s, reason)
+        self._finish(con, ended, unix_s, reason, ticks, skipped)
         if time.monotonic() - self._last_retention > 60.0:
             try:
                 self._apply_retention(con)
@@ -575,19 +805,46 @@ class RunStore:
                 log.warning("retention failed: %s", exc)
 
     def _finish(
-        self, con: sqlite3.Connection, ended: str, unix_s: float, reason: str | None
+        self,
+        con: sqlite3.Connection,
+        ended: str,
+        unix_s: float,
+        reason: str | None,
+        ticks: int | None,
+        skipped: int | None,
     ) -> None:
         run = self._run
         assert run is not None
         self._run = None
+        # The loop's own counts settle what the store saw: ticks it never got (lost on the way)
+        # are lost samples; deadlines skipped are ticks missing from the run's time.
+        if ticks is not None:
+            missing = int(ticks) - run.ticks - run.dropped - len(self._pending_rows())
+            if missing > 0:
+                run.dropped += missing
+                if run.incomplete_reason is None:
+                    run.incomplete_reason = f"{missing} ticks never reached the recorder"
+        run.skipped = int(skipped) if skipped is not None else self._skipped_now() - run.skipped0
+        self._note_skipped(run)
+        if run.id is None:  # refused at the start: one more try, so the count is stored
+            try:
+                self._create_row(con, run)
+            except (sqlite3.Error, OSError) as exc:
+                self.commit_errors += 1
+                self._report_loss(run, force=True)
+                log.error("run not stored (%s): %s", exc, run.lost_view())
+                self.last_run = {**run.lost_view(), "ended": ended}
+                return
         for attempt in range(2):
             try:
                 con.execute(
                     "UPDATE runs SET ended=?, stopped_at=?, updated_at=?,"
                     " incomplete=MAX(incomplete, ?),"
-                    " incomplete_reason=COALESCE(?, incomplete_reason),"
+                    " incomplete_reason=COALESCE(incomplete_reason, ?),"
                     " ticks=?, k_first=?, k_last=?, sum_n=?, sum_e2=?, max_abs_e_deg=?,"
-                    " samples_dropped=? WHERE id=?",
+                    " samples_dropped=?,"
+                    " summary=json_set(COALESCE(summary, '{}'), '$.ticks_skipped', ?)"
+                    " WHERE id=?",
                     (
                         ended,
                         iso_utc(unix_s),
@@ -601,6 +858,7 @@ class RunStore:
                         run.sum_e2,
                         run.max_e,
                         run.dropped,
+                        run.skipped,
                         run.id,
                     ),
                 )
@@ -611,18 +869,58 @@ class RunStore:
                         (reason, run.id),
                     )
                 self.commits += 1
-                return
+                run.failing = False
+                break
             except (sqlite3.Error, OSError) as exc:
                 self.commit_errors += 1
                 if attempt == 1:
-                    self._raise_alarm(f"run {run.id}: cannot store its end ({exc})")
+                    run.failing = True
+                    self._raise_alarm(
+                        f"run {run.id}: cannot store its end ({exc}); "
+                        f"{run.dropped} samples lost, {run.skipped} ticks skipped"
+                    )
+        self._report_loss(run, force=True)
+        self.last_run = {**run.lost_view(), "ended": ended}
+
+    def _pending_rows(self) -> list[Any]:
+        return [p for p in self._pending if p[0] != "__event__"]
+
+    def _note_skipped(self, run: _Run) -> None:
+        """Mark the run incomplete once the loop has skipped deadlines in it."""
+        if run.skipped > 0 and run.incomplete_reason is None:
+            run.incomplete_reason = (
+                f"the loop skipped deadlines: ticks missing from the run's time "
+                f"(a stalled or stopped loop process; {run.skipped} at first count)"
+            )
+            run.dirty = True
 
     def _commit(self, con: sqlite3.Connection) -> None:
         """Write the pending samples and events of the open run in one transaction."""
         self._deadline = math.inf
-        pending, self._pending = self._pending, []
         run = self._run
-        if run is None or (not pending and not run.dirty):
+        if run is None:
+            self._pending = []
+            return
+        skipped = self._skipped_now() - run.skipped0
+        if skipped > run.skipped:
+            run.skipped = skipped
+            run.dirty = True
+            self._note_skipped(run)
+        self._check_file(run)
+        con = self._con or con  # a new file if the old one vanished
+        if run.id is None:
+            if time.monotonic() < run.retry_at:
+                self._drop_pending(run, "the database refused the run at its start")
+                return
+            try:
+                self._create_row(con, run)
+            except (sqlite3.Error, OSError) as exc:
+                self.commit_errors += 1
+                run.retry_at = time.monotonic() + RETRY_CREATE_S
+                self._drop_pending(run, self._write_error(exc))
+                return
+        pending, self._pending = self._pending, []
+        if not pending and not run.dirty:
             return
         t0 = time.perf_counter()
         # Stats are computed on a copy so a failed transaction leaves them as stored.
@@ -655,8 +953,8 @@ class RunStore:
             rows.append((rid, k, *map(float, item[1:])))
         try:
             if self.fail_next_commit is not None:
-                exc, self.fail_next_commit = self.fail_next_commit, None
-                raise exc
+                injected, self.fail_next_commit = self.fail_next_commit, None
+                raise injected
             con.execute("BEGIN")
             try:
                 if rows:
@@ -669,7 +967,9 @@ class RunStore:
                     "UPDATE runs SET updated_at=?, ticks=?, k_first=?, k_last=?, sum_n=?,"
                     " sum_e2=?, max_abs_e_deg=?, samples_dropped=?,"
                     " incomplete=MAX(incomplete, ?),"
-                    " incomplete_reason=COALESCE(incomplete_reason, ?) WHERE id=?",
+                    " incomplete_reason=COALESCE(incomplete_reason, ?),"
+                    " summary=CASE WHEN ? > 0 THEN json_set(COALESCE(summary, '{}'),"
+                    " '$.ticks_skipped', ?) ELSE summary END WHERE id=?",
                     (
                         iso_utc(time.time()),
                         ticks,
@@ -681,6 +981,8 @@ class RunStore:
                         run.dropped,
                         1 if run.incomplete_reason else 0,
                         run.incomplete_reason,
+                        run.skipped,
+                        run.skipped,
                         rid,
                     ),
                 )
@@ -691,17 +993,105 @@ class RunStore:
                 raise
         except (sqlite3.Error, OSError) as exc:
             self.commit_errors += 1
-            self._lose(len(rows), f"write error: {exc}")
+            run.failing = True
+            self._lose(len(rows), self._write_error(exc))
             if events:
                 log.warning("run %d: %d events lost to a write error", rid, len(events))
             return
         run.k_first, run.k_last, run.ticks = k_first, k_last, ticks
         run.sum_n, run.sum_e2, run.max_e = sum_n, sum_e2, max_e
         run.dirty = False
+        if run.failing:  # the store took data again: say so, with the final count
+            run.failing = False
+            self._report_loss(run, force=True, recovered=True)
+        elif run.skipped != run.reported[1]:
+            self._report_loss(run)
         self.commits += 1
         ms = (time.perf_counter() - t0) * 1e3
         self.last_commit_ms = ms
         self.max_commit_ms = max(self.max_commit_ms, ms)
+
+    def _drop_pending(self, run: _Run, reason: str) -> None:
+        """The run has no row: its pending samples are lost (counted), its events logged."""
+        pending, self._pending = self._pending, []
+        n = sum(1 for p in pending if p[0] != "__event__")
+        if len(pending) > n:
+            log.warning("run without a row: %d events lost", len(pending) - n)
+        if n:
+            self._lose(n, reason)
+
+    def _check_file(self, run: _Run) -> None:
+        """Once a second: is the file we write still the one at the path (not deleted)?"""
+        now = time.monotonic()
+        if now - self._ino_checked < 1.0:
+            return
+        self._ino_checked = now
+        ino = self._file_id()
+        if ino == self._ino:
+            return
+        # Deleted or replaced: what is written now goes to a file nobody can open again. The
+        # run's stored part is gone with it; reopen at the path and record the rest there.
+        con = self._con
+        self.commit_errors += 1
+        gone = run.ticks
+        try:
+            new = self._connect()
+        except Exception as exc:
+            self._raise_alarm(
+                f"recording: the run database {self.path} was removed or replaced and cannot "
+                f"be created again ({exc}); what is recorded now is lost; control continues"
+            )
+            self._ino = ino
+            return
+        if con is not None:
+            with contextlib.suppress(sqlite3.Error):
+                con.close()
+        self._con = new
+        self._ino = self._file_id()
+        run.id = None
+        run.retry_at = 0.0
+        run.dropped += gone
+        run.k_first = run.k_last = None
+        run.ticks, run.sum_n, run.sum_e2, run.max_e = 0, 0, 0.0, None
+        run.failing = True
+        reason = f"the run database {self.path} was removed or replaced while recording"
+        run.incomplete_reason = run.incomplete_reason or reason
+        self._lose(0, reason)
+        self._raise_alarm(
+            f"recording: {reason}: {gone} ticks lost with it; a new database is created there "
+            "and the run goes on in it; control continues"
+        )
+
+    def _write_error(self, exc: BaseException) -> str:
+        """``write error: ...`` with SQLite's error name and, where it can be told, the cause.
+
+        SQLite reports a failed ``write()`` as a plain "disk I/O error"; the two usual causes
+        are checked here (cheap, and only after an error): the process's file-size limit
+        (EFBIG) and a full file system (ENOSPC).
+        """
+        text = f"write error: {exc}"
+        name = getattr(exc, "sqlite_errorname", None)
+        causes: list[str] = [str(name)] if name else []
+        try:
+            soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+            if soft != resource.RLIM_INFINITY:
+                causes.append(f"file-size limit of {soft} bytes on this process: EFBIG")
+        except (OSError, ValueError):  # pragma: no cover
+            pass
+        try:
+            free = shutil.disk_usage(self.path.parent).free
+            if free < 1024 * 1024:
+                causes.append(f"file system full, {free} bytes free: ENOSPC")
+        except OSError:  # pragma: no cover
+            pass
+        return f"{text} ({'; '.join(causes)})" if causes else text
+
+    def _file_id(self) -> tuple[int, int] | None:
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return None
+        return (st.st_dev, st.st_ino)
 
     def _lose(self, n: int, reason: str) -> None:
         run = self._run
@@ -713,10 +1103,42 @@ class RunStore:
             run.incomplete_reason = reason
         if not run.alarmed:
             run.alarmed = True
+            run.reported = (run.dropped, run.skipped)
+            run.reported_at = time.monotonic()
             self._raise_alarm(
                 f"recording: run {run.id} is incomplete, {n} samples lost ({reason}); "
                 "control continues"
             )
+        else:
+            self._report_loss(run)
+
+    def _report_loss(self, run: _Run, force: bool = False, recovered: bool = False) -> None:
+        """Tell ``on_loss`` the run's counts (at most every :data:`LOSS_REPORT_S` unless forced)."""
+        counts = (run.dropped, run.skipped)
+        if counts == (0, 0) or (counts == run.reported and not recovered):
+            return
+        now = time.monotonic()
+        if not force and now - run.reported_at < LOSS_REPORT_S:
+            return
+        run.reported, run.reported_at = counts, now
+        name = f"run {run.id}" if run.id is not None else "the run (not in the database)"
+        state = (
+            "recording again"
+            if recovered
+            else ("still failing" if run.failing else "ended" if self._run is not run else "")
+        )
+        msg = (
+            f"recording: {name} is incomplete, {run.dropped} samples lost, "
+            f"{run.skipped} ticks skipped ({run.incomplete_reason})"
+            + (f"; {state}" if state else "")
+            + "; control continues"
+        )
+        log.warning("%s", msg)
+        if self.on_loss is not None:
+            try:
+                self.on_loss(msg)
+            except Exception:  # pragma: no cover - the sink must not kill the writer
+                log.exception("on_loss failed")
 
     def _raise_alarm(self, message: str) -> None:
         log.error("%s", message)
@@ -842,8 +1264,9 @@ class ServiceRecorder:
     def __init__(self, store: RunStore, Ts: float = 0.005) -> None:
         self.store = store
         self.Ts = float(Ts)
-        #: The service's run counter -> the database run id (a future, resolved by the writer).
-        self.db_ids: dict[int, Future[int]] = {}
+        #: The service's run counter -> the database run id (a future, resolved by the writer;
+        #: None when the database refused the run, replaced by the id if it is created later).
+        self.db_ids: dict[int, Future[int | None]] = {}
 
     def on_samples(self, samples: list[Sample]) -> None:
         """Queue ticks (only while a run is open)."""
@@ -860,8 +1283,9 @@ class ServiceRecorder:
             meta["Ts"] = self.Ts
             meta["k_start"] = event.get("k")
             kind = "identify" if event.get("label") == "identify" else "control"
-            fut = self.store.begin_run(meta, kind=kind)
             rid = event.get("run_id")
+            on_id = self._late_id(rid) if isinstance(rid, int) else None
+            fut = self.store.begin_run(meta, kind=kind, on_id=on_id)
             if isinstance(rid, int):
                 self.db_ids[rid] = fut
                 if len(self.db_ids) > 1000:  # a long-lived server: forget the oldest
@@ -870,8 +1294,39 @@ class ServiceRecorder:
             return
         self.store.on_event(event)
         if event.get("kind") == "run" and event.get("ends_run"):
-            action = str(event.get("action", "stop"))
-            reason = event.get("reason")
+            ev: Mapping[str, Any] = event
+            action = str(ev.get("action", "stop"))
+            reason = ev.get("reason")
+            ticks = ev.get("ticks")
+            skipped = ev.get("ticks_skipped")
             self.store.end_run(
-                _ENDED_BY_ACTION.get(action, "stopped"), str(reason) if reason else None
+                _ENDED_BY_ACTION.get(action, "stopped"),
+                str(reason) if reason else None,
+                ticks=ticks if isinstance(ticks, int) else None,
+                ticks_skipped=skipped if isinstance(skipped, int) else None,
             )
+
+    def _late_id(self, svc_run: int) -> Callable[[int], None]:
+        def _set(db_id: int) -> None:  # writer thread; a dict item assignment is atomic
+            fut: Future[int | None] = Future()
+            fut.set_result(int(db_id))
+            self.db_ids[svc_run] = fut
+
+        return _set
+
+    def set_meta_of_run(
+        self, svc_run: int, changes: Mapping[str, str | None]
+    ) -> Future[dict[str, Any] | None]:
+        """Set ``label`` / ``notes`` of the service's run ``svc_run`` without waiting for its id.
+
+        Call after the run's start event has reached this listener (the hub pumped). Resolves
+        to ``{"id", "label", "notes"}``, or to None when the run has no row yet (the changes go
+        with the row if the database takes it later); raises ``LookupError`` for a run this
+        recorder never saw.
+        """
+        begin = self.db_ids.get(svc_run)
+        if begin is None:
+            fut: Future[dict[str, Any] | None] = Future()
+            fut.set_exception(LookupError(f"run {svc_run} was not seen by the recorder"))
+            return fut
+        return self.store.set_meta_of(begin, changes)
