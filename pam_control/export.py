@@ -147,9 +147,12 @@ def run_metadata(trace: Trace, schema_version: int | None = None) -> dict[str, A
     -------
     dict
         ``run_id``, ``kind``, ``plant``, ``started_at`` (UTC, ISO 8601), ``ended``,
-        ``incomplete``, ``Ts`` (s), ``k_first``, ``ticks``, ``controller``, ``preset``,
-        ``model``, ``reference``, ``load_kg`` (kg), ``settings`` (all of them),
-        ``schema_version``, ``units`` (:data:`TRACE_UNITS`) and ``exported_by``.
+        ``incomplete``, ``incomplete_reason``, ``samples_dropped`` (ticks lost before the
+        file), ``ticks_skipped`` (deadlines the loop skipped in the run: ticks missing from its
+        time; None for a run recorded before they were counted), ``Ts`` (s), ``k_first``,
+        ``ticks``, ``controller``, ``preset``, ``model``, ``reference``, ``load_kg`` (kg),
+        ``settings`` (all of them), ``schema_version``, ``units`` (:data:`TRACE_UNITS`) and
+        ``exported_by``.
     """
     p = trace.params
     settings = p.get("settings") or {}
@@ -161,6 +164,9 @@ def run_metadata(trace: Trace, schema_version: int | None = None) -> dict[str, A
         "started_at": p.get("started_at"),
         "ended": p.get("ended"),
         "incomplete": p.get("incomplete"),
+        "incomplete_reason": p.get("incomplete_reason"),
+        "samples_dropped": p.get("samples_dropped"),
+        "ticks_skipped": p.get("ticks_skipped"),
         "Ts": trace.Ts,
         "k_first": int(k[0]) if len(k) else None,
         "ticks": len(trace),

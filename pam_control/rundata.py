@@ -134,6 +134,10 @@ def _run_row_to_dict(row: sqlite3.Row) -> dict[str, Any]:
         raw = d.get(key)
         d[key] = json.loads(raw) if raw else {}
     d["incomplete"] = bool(d.get("incomplete"))
+    # Deadlines the loop skipped during the run (ticks missing from its time: a stalled or
+    # stopped loop); counted since issue 19, None for a run recorded before.
+    skipped = d["summary"].get("ticks_skipped") if isinstance(d["summary"], dict) else None
+    d["ticks_skipped"] = int(skipped) if isinstance(skipped, int | float) else None
     ticks = int(d.get("ticks") or 0)
     d["ticks"] = ticks
     d["duration_s"] = ticks * float(d.get("Ts") or 0.0)
@@ -257,7 +261,8 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
     Trace
         Columns in the trace order (``k`` int64, the rest float64, NULL read as NaN),
         ``Ts`` of the run, and ``params`` holding the run's metadata (``run_id``, ``kind``,
-        ``plant``, ``settings``, ``ended``, ``incomplete``, ``events``).
+        ``plant``, ``settings``, ``ended``, ``incomplete``, ``incomplete_reason``,
+        ``samples_dropped``, ``ticks_skipped``, ``events``).
 
     Raises
     ------
@@ -304,6 +309,9 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
         "settings": meta.get("settings", {}),
         "ended": meta.get("ended"),
         "incomplete": meta.get("incomplete"),
+        "incomplete_reason": meta.get("incomplete_reason"),
+        "samples_dropped": meta.get("samples_dropped"),
+        "ticks_skipped": meta.get("ticks_skipped"),
         "started_at": meta.get("started_at"),
         "events": events,
     }

@@ -77,6 +77,7 @@ def _run_view(ctx: RunsContext, r: dict[str, Any], full: bool = False) -> dict[s
         "incomplete": r["incomplete"],
         "incomplete_reason": r["incomplete_reason"],
         "samples_dropped": r["samples_dropped"],
+        "ticks_skipped": r.get("ticks_skipped"),
         "ticks": r["ticks"],
         "duration_s": r["duration_s"],
         "k_first": r["k_first"],
