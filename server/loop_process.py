@@ -441,7 +441,8 @@ class LoopChild:
         self._sem: asyncio.Semaphore | None = None
         self._handles: dict[int, OpenLoopHandle] = {}
         self._next_handle = 0
-        self._db_ids_sent: set[int] = set()
+        #: The database ids of runs last sent to the web side (None: the database refused it).
+        self._db_ids_sent: dict[int, int | None] = {}
         self._plant: Plant | None = None
 
     # -- life cycle ------------------------------------------------------------------------------
@@ -526,7 +527,7 @@ class LoopChild:
         return 0
 
     def _open_store(self, settings: Any, svc: LoopService) -> Any:
-        from .runs_context import make_runs_context
+        from .runs_context import make_runs_context, recording_alarm
         from .storage import Retention
 
         loop = self.loop
@@ -548,7 +549,19 @@ class LoopChild:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(_submit)
 
-        return make_runs_context(settings.db, svc, True, retention=retention, on_alarm=on_alarm)
+        def on_loss(message: str) -> None:
+            # The lost count grew (writer thread): the active recording alarm follows it.
+            def _submit() -> None:
+                if svc._accepting:
+                    task = loop.create_task(svc.apply(lambda s: recording_alarm(s, message)))
+                    task.add_done_callback(lambda t: t.cancelled() or t.exception())
+
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(_submit)
+
+        return make_runs_context(
+            settings.db, svc, True, retention=retention, on_alarm=on_alarm, on_loss=on_loss
+        )
 
     def _begin_stop(self, reason: str, reply_id: int | None = None) -> None:
         if self._stop_reason is None:
@@ -689,6 +702,10 @@ class LoopChild:
         if name == "set_meta":
             self.hub.pump()  # a run just started is the writer's before its label
             return await asyncio.wrap_future(store.set_meta(int(args[0]), dict(args[1])))
+        if name == "set_meta_of_run":  # by the service's run counter: never waits for the id
+            self.hub.pump()  # the run's start reaches the recorder first
+            fut = self.runs.recorder.set_meta_of_run(int(args[0]), dict(args[1]))
+            return await asyncio.wrap_future(fut)
         raise ValueError(f"unknown store operation {name!r}")
 
     def _track(self, handle: OpenLoopHandle) -> dict[str, Any]:
@@ -721,14 +738,27 @@ class LoopChild:
         }
         runs = self.runs
         if runs is not None and runs.store is not None:
-            extra["recorder"] = runs.store.status()
-            ids: dict[str, int] = {}
-            for rid, fut in list(runs.recorder.db_ids.items()):
-                if rid not in self._db_ids_sent and fut.done() and fut.exception() is None:
-                    ids[str(rid)] = int(fut.result())
-                    self._db_ids_sent.add(rid)
-            if ids:
-                extra["db_ids"] = ids
+            # Whatever the recorder's state, the reply and the status go out: a failure here
+            # would hold every command's answer (a refused run's id is None, not an int).
+            try:
+                extra["recorder"] = runs.store.status()
+                ids: dict[str, int | None] = {}
+                sent = self._db_ids_sent
+                for rid, fut in list(runs.recorder.db_ids.items()):
+                    if not fut.done() or fut.exception() is not None:
+                        continue
+                    value = fut.result()
+                    dbid = None if value is None else int(value)
+                    if rid not in sent or sent[rid] != dbid:
+                        ids[str(rid)] = dbid
+                        sent[rid] = dbid
+                if len(sent) > 1000:
+                    for rid in sorted(sent)[:-1000]:
+                        del sent[rid]
+                if ids:
+                    extra["db_ids"] = ids
+            except Exception:  # pragma: no cover - a bug here must not hold the replies
+                log.exception("recorder status failed")
         return {"seq": self._status_seq, "status": encode(svc.status()), "extra": extra}
 
     def _push_status(self, force: bool = False) -> None:
@@ -751,6 +781,11 @@ class LoopChild:
         error: BaseException | None = None,
     ) -> None:
         msg: dict[str, Any] = {"type": "reply", "id": mid}
+        try:
+            status = self._status_msg()
+        except Exception:  # pragma: no cover - the answer goes out without a fresh status
+            log.exception("status snapshot failed")
+            status = {}
         if error is not None:
             msg["error"] = encode_error(error)
         else:
@@ -762,7 +797,7 @@ class LoopChild:
                 msg["error"] = encode_error(exc)
             if handle is not None:
                 msg["handle"] = handle
-        msg.update(self._status_msg())
+        msg.update(status)
         self.out.send(msg)
 
     async def _pump_loop(self) -> None:
@@ -772,6 +807,9 @@ class LoopChild:
             await asyncio.sleep(period)
             try:
                 hub.pump()
+                runs = self.runs
+                if runs is not None and runs.store is not None:
+                    runs.store.check_stall()  # a writer stuck in SQLite cannot say so itself
                 self._push_status()
             except Exception:  # pragma: no cover - a bug here must not stop the pump
                 log.exception("loop process pump failed")

@@ -261,7 +261,15 @@ class _RemoteRecorder:
     """``RunsContext.recorder`` when the loop process records: the run ids it reported."""
 
     def __init__(self, svc: RemoteLoopService) -> None:
+        self._svc = svc
         self.db_ids = svc._db_ids
+
+    def set_meta_of_run(
+        self, svc_run: int, changes: dict[str, str | None]
+    ) -> concurrent.futures.Future[Any]:
+        """``label`` / ``notes`` of the service's run ``svc_run``, in order after its start:
+        the loop process's recorder writes them without waiting for the run's id."""
+        return self._svc._store_request("set_meta_of_run", [int(svc_run), dict(changes)])
 
 
 class RemoteLoopService:
@@ -295,7 +303,7 @@ class RemoteLoopService:
         self._status_seq = 0
         self._extra: dict[str, Any] = {}
         self._decoded_cache: dict[str, tuple[int, Any]] = {}
-        self._db_ids: dict[int, concurrent.futures.Future[int]] = {}
+        self._db_ids: dict[int, concurrent.futures.Future[int | None]] = {}
         self._pending: dict[int, tuple[concurrent.futures.Future[Any], Callable[..., Any]]] = {}
         self._next_id = 0
         self._lock = threading.Lock()
@@ -626,8 +634,10 @@ class RemoteLoopService:
         if isinstance(extra, dict):
             self._extra = extra
             for rid, dbid in (extra.get("db_ids") or {}).items():
-                fut: concurrent.futures.Future[int] = concurrent.futures.Future()
-                fut.set_result(int(dbid))
+                # None: the database refused the run (the recorder's alarm says why); an id may
+                # follow if it recovers during the run
+                fut: concurrent.futures.Future[int | None] = concurrent.futures.Future()
+                fut.set_result(None if dbid is None else int(dbid))
                 self._db_ids[int(rid)] = fut
                 if len(self._db_ids) > 1000:
                     del self._db_ids[min(self._db_ids)]
@@ -1117,6 +1127,10 @@ class RemoteLoopService:
             }
         )
         st["loop"] = loop
+        rec = self._extra.get("recorder")
+        if isinstance(rec, dict):
+            # the run recorder's figures (its losses too: visible even if the file takes none)
+            st["recorder"] = rec
         st["uptime_s"] = time.time() - self._started_wall
         return st
 

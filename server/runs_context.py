@@ -36,6 +36,7 @@ __all__ = [
     "RunsService",
     "lifespan",
     "make_runs_context",
+    "recording_alarm",
     "require_service",
 ]
 
@@ -178,6 +179,10 @@ def make_runs_context(
     if record:
         Ts = float(service.Ts) if service is not None else 0.005
         alarm = store_kw.pop("on_alarm", None)
+        stats = getattr(service, "stats", None)
+        if stats is not None and "skipped_fn" not in store_kw:
+            # the loop's skipped deadlines (an int read): the recorder flags them in the run
+            store_kw["skipped_fn"] = lambda: int(stats.ticks_skipped)
         store = RunStore(path, Ts=Ts, on_alarm=alarm, **store_kw).open()
         ctx.store = store
         ctx.recorder = ServiceRecorder(store, Ts)
@@ -201,14 +206,39 @@ async def wait_db_run_id(recorder: Any, svc_run: int, timeout_s: float = 5.0) ->
     """The database id of the service's run ``svc_run`` once the recorder has opened it.
 
     The recorder sees a run's start event when the hub next pumps (within a frame), so this
-    polls its ``db_ids`` every 10 ms for up to ``timeout_s``; None if the run was not opened.
+    polls its ``db_ids`` every 10 ms for up to ``timeout_s``; None if the run was not opened in
+    that time or the database refused it (the recorder's alarm says why; at once, then).
     """
     for _ in range(max(1, round(timeout_s / 0.01))):
-        if svc_run in recorder.db_ids:
+        fut = recorder.db_ids.get(svc_run)
+        if fut is not None and fut.done():
             break
         await asyncio.sleep(0.01)
     fut = recorder.db_ids.get(svc_run)
-    return None if fut is None else int(await asyncio.wrap_future(fut))
+    if fut is None or not fut.done() or fut.exception() is not None:
+        return None
+    value = fut.result()
+    return None if value is None else int(value)
+
+
+def recording_alarm(service: Any, message: str) -> None:
+    """Raise the recorder's alarm, or update the one still active in place (a tick boundary).
+
+    The recorder reports a run's losses as they grow (``RunStore.on_loss``): the count in the
+    active ``recording`` alarm follows them (its ``reason``, ``updates`` and ``updated_k``)
+    instead of piling up one alarm per report, which would push other alarms out of the list.
+    Runs on the loop (``service.apply``); reads and writes the service's alarm list there.
+    """
+    alarms: list[dict[str, Any]] = getattr(service, "_alarms", [])
+    for alarm in reversed(alarms):
+        if alarm.get("source") == "recording":
+            alarm["reason"] = message
+            alarm["updates"] = int(alarm.get("updates", 0)) + 1
+            alarm["updated_k"] = int(getattr(service, "k", 0))
+            if hasattr(service, "changed"):
+                service.changed = True  # the loop process pushes its status on a change
+            return
+    service.raise_alarm("recording", message)
 
 
 def require_service(ctx: RunsContext) -> RunsService:
@@ -249,6 +279,18 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with contextlib.suppress(RuntimeError):  # the event loop has closed
             loop.call_soon_threadsafe(_submit)
 
+    def on_loss(message: str) -> None:
+        # The count grew (writer thread): the active recording alarm follows it.
+        def _submit() -> None:
+            if getattr(service, "_accepting", True):
+                # in this process the service takes a function (the remote one records itself)
+                inproc: Any = service
+                task = loop.create_task(inproc.apply(lambda s: recording_alarm(s, message)))
+                task.add_done_callback(lambda t: t.cancelled() or t.exception())
+
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(_submit)
+
     max_mb = settings.retention_max_mb
     days = settings.retention_days
     retention = Retention(
@@ -262,6 +304,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         settings.record,
         retention=retention,
         on_alarm=on_alarm,
+        on_loss=on_loss,
     )
     app.state.runs = ctx
     if ctx.store is not None:

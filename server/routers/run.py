@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, HTTPException, Request
 
 from ..deps import ServiceDep
 from ..loop_service import Applied, LoopService
-from ..runs_context import wait_db_run_id
 from ..schemas import CommandOut, ResetOut, StartIn, StartOut
 
 __all__ = ["RESET_CLEARS", "RESET_KEEPS", "router"]
 
 router = APIRouter(prefix="/api", tags=["run"])
+log = logging.getLogger("pam_control.server.run")
 
 # What LoopService._do_reset does (server/loop_service.py), said once for the reply and the
 # dashboard; tests/test_presets_api.py checks each line against the server's own replies.
@@ -47,8 +48,27 @@ def _recording(request: Request) -> tuple[Any, Any]:
     return (None, None) if ctx is None else (ctx.recorder, ctx.store)
 
 
+#: How long a start with a label waits for the recorder to have stored it (s). The reply never
+#: waits longer on the disk: the label is written in order with the run when the writer gets to
+#: it, and ``db_run_id`` is then null (``GET /api/status``'s ``run_id`` and the runs list have it).
+LABEL_WAIT_S = 0.25
+
+
+def _known_db_id(rec: Any, svc_run: int) -> int | None:
+    fut = rec.db_ids.get(svc_run)
+    if fut is None or not fut.done() or fut.exception() is not None:
+        return None
+    value = fut.result()
+    return None if value is None else int(value)
+
+
 async def _label_run(request: Request, svc_run: int, label: str | None) -> int | None:
-    """Store ``label`` on the service's run ``svc_run`` through the recorder; its db id."""
+    """Store ``label`` on the service's run ``svc_run`` through the recorder; its db id or None.
+
+    Never waits on the database more than :data:`LABEL_WAIT_S`: a recorder that cannot write
+    (a full disk, a locked file) must not hold the start's answer. The run is started and
+    controlled either way; a refused run's alarm says why its id is null.
+    """
     rec, store = _recording(request)
     if rec is None or store is None:
         return None
@@ -57,19 +77,24 @@ async def _label_run(request: Request, svc_run: int, label: str | None) -> int |
     hub = getattr(request.app.state, "hub", None)
     if hub is not None:
         hub.pump()
-    db_id = await wait_db_run_id(rec, svc_run)
-    if db_id is None:
-        raise HTTPException(503, "the run was started, but the recorder did not open it in 5 s")
-    if label is not None:
-        try:
-            await asyncio.wait_for(asyncio.wrap_future(store.set_meta(db_id, {"label": label})), 30)
-        except Exception as exc:  # the run goes on and is recorded; only its label is missing
-            raise HTTPException(
-                503,
-                f"run {db_id} started, but its label could not be stored ({exc}); "
-                f"set it with PATCH /api/runs/{db_id}",
-            ) from None
-    return db_id
+    if label is None:
+        return _known_db_id(rec, svc_run)
+    try:
+        fut = asyncio.wrap_future(rec.set_meta_of_run(svc_run, {"label": label}))
+    except Exception as exc:  # the channel is full: the run goes on; only its label is missing
+        log.warning("run %s: its label could not be queued (%s)", svc_run, exc)
+        return _known_db_id(rec, svc_run)
+    fut.add_done_callback(lambda f: f.cancelled() or f.exception())
+    try:
+        stored = await asyncio.wait_for(asyncio.shield(fut), LABEL_WAIT_S)
+    except TimeoutError:  # queued in order: written when the writer gets there
+        return _known_db_id(rec, svc_run)
+    except Exception as exc:
+        log.warning("run %s: its label could not be stored (%s)", svc_run, exc)
+        return _known_db_id(rec, svc_run)
+    if isinstance(stored, dict) and stored.get("id") is not None:
+        return int(stored["id"])
+    return _known_db_id(rec, svc_run)
 
 
 @router.post(
