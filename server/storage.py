@@ -14,9 +14,14 @@ process being killed (it is in the OS page cache); only a power cut can lose the
 
 A write error (a full disk, an I/O error, a read-only file) never reaches the loop: the writer
 drops the batch, marks the run ``incomplete`` with the reason and the number of samples lost,
-and raises an alarm once per run through ``on_alarm``; control carries on. If the writer falls
-more than ``max_backlog_s`` behind, the listener drops new samples the same way rather than grow
-memory without bound.
+and raises an alarm once per run through ``on_alarm``, then reports the growing count through
+``on_loss``; control carries on. A run the database refuses at its start keeps its count and
+gets its row when the file takes writes again; a run that ends meanwhile is stored then. If the
+writer falls more than ``max_backlog_s`` behind, the listener drops new samples the same way
+rather than grow memory without bound; a writer stuck in one database call (a locked file) is
+alarmed by :meth:`RunStore.check_stall`, and a file removed while recording is replaced.
+Deadlines the loop skipped during a run (``skipped_fn``, the end event's ``ticks_skipped``) are
+stored as ``summary.ticks_skipped`` and make the run incomplete: every hole is flagged.
 
 Retention: finished runs are deleted oldest first when the database outgrows
 ``Retention.max_bytes`` or a run is older than ``Retention.max_age_s``; the run being recorded is
@@ -182,6 +187,7 @@ class _Run:
     reported: tuple[int, int] = (0, 0)
     reported_at: float = 0.0
     failing: bool = False
+    end_error: str | None = None
 
     def lost_view(self) -> dict[str, Any]:
         """The run's losses for ``status()``: db id, ticks stored, samples lost, ticks skipped."""
@@ -286,6 +292,10 @@ class RunStore:
         self.interrupted_on_open: list[int] = []
         #: The losses of the last run that ended (visible even if its row could not be written).
         self.last_run: dict[str, Any] | None = None
+        self._last_obj: _Run | None = None
+        #: Runs that ended while the file refused writes: (run, ended, unix_s, reason).
+        self._unstored: list[tuple[_Run, str, float, str | None]] = []
+        self._unstored_retry = 0.0
         # When the writer entered the database call it is in (monotonic s; 0: none), and
         # whether that stall was alarmed (the loop process's pump checks: check_stall()).
         self._busy_since = 0.0
@@ -481,13 +491,19 @@ class RunStore:
         self.on_event(event)
 
     # ------------------------------------------------------------------ any thread
-    def call(self, fn: Callable[[sqlite3.Connection], Any]) -> Future[Any]:
-        """Run ``fn(connection)`` in the writer thread, in order with queued data, then commit."""
+    def call(
+        self, fn: Callable[[sqlite3.Connection], Any], *, transaction: bool = True
+    ) -> Future[Any]:
+        """Run ``fn(connection)`` in the writer thread, in order with queued data, then commit.
+
+        With ``transaction=False`` ``fn`` runs outside a transaction (it opens its own if it
+        writes), so it runs even while the file refuses writes.
+        """
         fut: Future[Any] = Future()
         if self._thread is None or self._closed:
             fut.set_exception(RuntimeError("the run store is not open"))
             return fut
-        self._q.put((_CALL, fn, fut))
+        self._q.put((_CALL, fn, fut, transaction))
         return fut
 
     def flush(self, timeout_s: float = 5.0) -> bool:
@@ -552,9 +568,17 @@ class RunStore:
                 rid = run.id  # created after the start was answered
             if rid is None:
                 return None
-            return write_meta(con, int(rid), changes)
+            con.execute("BEGIN IMMEDIATE")
+            try:
+                out = write_meta(con, int(rid), changes)
+                con.execute("COMMIT")
+            except BaseException:
+                with contextlib.suppress(sqlite3.Error):
+                    con.execute("ROLLBACK")
+                raise
+            return out
 
-        return self.call(_set)
+        return self.call(_set, transaction=False)
 
     @property
     def current_run_id(self) -> int | None:
@@ -615,7 +639,10 @@ class RunStore:
         q = self._q
         while True:
             now = time.monotonic()
-            timeout = None if self._deadline == math.inf else max(0.0, self._deadline - now)
+            due = self._deadline
+            if self._unstored:  # wake up to store them even if nothing arrives
+                due = min(due, self._unstored_retry)
+            timeout = None if due == math.inf else max(0.0, due - now)
             try:
                 op = q.get(timeout=timeout) if timeout is None or timeout > 0 else q.get_nowait()
             except queue.Empty:
@@ -624,6 +651,8 @@ class RunStore:
             code = op[0]
             if code == _STOP:
                 self._guarded_commit()
+                if self._con is not None:
+                    self._retry_unstored(self._con, force=True)
                 return
             con = self._con
             assert con is not None
@@ -679,6 +708,12 @@ class RunStore:
             fn, fut = op[1], op[2]
             self._commit(con)
             if not fut.set_running_or_notify_cancel():
+                return
+            if not op[3]:
+                try:
+                    fut.set_result(fn(con))
+                except Exception as exc:
+                    fut.set_exception(exc)
                 return
             try:
                 con.execute("BEGIN IMMEDIATE")
@@ -826,16 +861,27 @@ class RunStore:
                     run.incomplete_reason = f"{missing} ticks never reached the recorder"
         run.skipped = int(skipped) if skipped is not None else self._skipped_now() - run.skipped0
         self._note_skipped(run)
-        if run.id is None:  # refused at the start: one more try, so the count is stored
-            try:
+        self._last_obj = run
+        if not self._store_end(con, run, ended, unix_s, reason):
+            # Kept in memory and tried again (every RETRY_CREATE_S) until the file takes it.
+            self._unstored.append((run, ended, unix_s, reason))
+            self._unstored_retry = time.monotonic() + RETRY_CREATE_S
+            self._raise_alarm(
+                f"recording: run {run.id if run.id is not None else '(not in the database)'}"
+                f" ended but cannot be stored ({run.end_error}); {run.dropped} samples lost, "
+                f"{run.skipped} ticks skipped; stored when the database takes writes again"
+            )
+        self._report_loss(run, force=True)
+        self.last_run = {**run.lost_view(), "ended": ended}
+
+    def _store_end(
+        self, con: sqlite3.Connection, run: _Run, ended: str, unix_s: float, reason: str | None
+    ) -> bool:
+        """Write a finished run's end (creating its row if it has none); False on an error."""
+        try:
+            if run.id is None:  # refused at the start: one more try, so the count is stored
                 self._create_row(con, run)
-            except (sqlite3.Error, OSError) as exc:
-                self.commit_errors += 1
-                self._report_loss(run, force=True)
-                log.error("run not stored (%s): %s", exc, run.lost_view())
-                self.last_run = {**run.lost_view(), "ended": ended}
-                return
-        for attempt in range(2):
+            con.execute("BEGIN")
             try:
                 con.execute(
                     "UPDATE runs SET ended=?, stopped_at=?, updated_at=?,"
@@ -868,19 +914,35 @@ class RunStore:
                         " '$.end_reason', ?) WHERE id=?",
                         (reason, run.id),
                     )
-                self.commits += 1
-                run.failing = False
-                break
-            except (sqlite3.Error, OSError) as exc:
-                self.commit_errors += 1
-                if attempt == 1:
-                    run.failing = True
-                    self._raise_alarm(
-                        f"run {run.id}: cannot store its end ({exc}); "
-                        f"{run.dropped} samples lost, {run.skipped} ticks skipped"
-                    )
-        self._report_loss(run, force=True)
-        self.last_run = {**run.lost_view(), "ended": ended}
+                con.execute("COMMIT")
+            except BaseException:
+                with contextlib.suppress(sqlite3.Error):
+                    con.execute("ROLLBACK")
+                raise
+        except (sqlite3.Error, OSError) as exc:
+            self.commit_errors += 1
+            run.failing = True
+            run.end_error = self._write_error(exc)
+            return False
+        self.commits += 1
+        run.failing = False
+        return True
+
+    def _retry_unstored(self, con: sqlite3.Connection, force: bool = False) -> None:
+        """Store the ends of runs the file refused, once it takes writes again."""
+        if not self._unstored or (not force and time.monotonic() < self._unstored_retry):
+            return
+        self._unstored_retry = time.monotonic() + RETRY_CREATE_S
+        keep = []
+        for item in self._unstored:
+            run, ended = item[0], item[1]
+            if not self._store_end(con, *item):
+                keep.append(item)
+                continue
+            self._report_loss(run, force=True, recovered=True)
+            if self._last_obj is run:
+                self.last_run = {**run.lost_view(), "ended": ended}
+        self._unstored = keep
 
     def _pending_rows(self) -> list[Any]:
         return [p for p in self._pending if p[0] != "__event__"]
@@ -897,6 +959,7 @@ class RunStore:
     def _commit(self, con: sqlite3.Connection) -> None:
         """Write the pending samples and events of the open run in one transaction."""
         self._deadline = math.inf
+        self._retry_unstored(con)
         run = self._run
         if run is None:
             self._pending = []
@@ -1163,8 +1226,9 @@ class RunStore:
             ).fetchone()
             con.execute(
                 "UPDATE runs SET ended='interrupted', stopped_at=COALESCE(updated_at, started_at),"
-                " incomplete=1, incomplete_reason=COALESCE(incomplete_reason,"
-                " 'the server stopped without ending the run (crash or kill)'),"
+                " incomplete=1, incomplete_reason="
+                "'the server stopped without ending the run (crash or kill)'"
+                " || COALESCE('; before: ' || incomplete_reason, ''),"
                 " ticks=?, k_first=?, k_last=?, sum_n=?, sum_e2=?, max_abs_e_deg=? WHERE id=?",
                 (n, k0, k1, sn, se2, mx, rid),
             )

@@ -11,6 +11,7 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -400,3 +401,99 @@ def test_segments_are_cut_at_events_and_bounded(db: Path) -> None:
     assert segs[0]["opened_by"] == ["run:start"] and segs[1]["opened_by"] == ["reference"]
     assert few == segs[:3]
     assert [ev["k"] for ev in first_two] == [10, 40]
+
+
+def _read_only(store: RunStore, on: bool) -> None:
+    """Make the writer's connection refuse (or take again) every write: SQLITE_READONLY."""
+    assert store._con is not None
+    store._con.execute(f"PRAGMA query_only={1 if on else 0}")
+
+
+def test_a_run_refused_at_start_keeps_its_count_and_is_created_when_the_file_recovers(
+    db: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("server.storage.RETRY_CREATE_S", 0.0)  # retry at every commit
+    alarms: list[str] = []
+    losses: list[str] = []
+    late: list[int] = []
+    samples = _samples(300)
+    with RunStore(db, on_alarm=alarms.append, on_loss=losses.append) as store:
+        _read_only(store, True)
+        fut = store.begin_run(META, on_id=late.append)
+        assert fut.result(5) is None  # answered at once: no id, the alarm says why
+        assert len(alarms) == 1 and "cannot create the run" in alarms[0]
+        _feed(store, samples[:100])
+        store.flush()
+        assert store.status()["run"]["samples_lost"] == 100
+        assert store.status()["run"]["db_run_id"] is None
+        label = store.set_meta_of(fut, {"label": "late"}).result(5)
+        assert label is None  # kept for the row
+        _read_only(store, False)
+        _feed(store, samples[100:])
+        store.flush()
+        store.end_run("stopped", ticks=300)
+    assert len(late) == 1
+    con = connect_ro(db)
+    meta = get_run(con, late[0])
+    con.close()
+    assert meta is not None and meta["incomplete"] and meta["label"] == "late"
+    assert "readonly" in meta["incomplete_reason"]
+    assert meta["ticks"] + meta["samples_dropped"] == 300 and meta["ticks"] == 200
+    assert meta["k_first"] == 100 and meta["k_last"] == 299
+    assert any("recording again" in m or "ended" in m for m in losses)
+
+
+def test_a_run_that_ends_while_the_file_refuses_writes_is_stored_when_it_recovers(
+    db: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("server.storage.RETRY_CREATE_S", 0.05)
+    samples = _samples(200)
+    with RunStore(db) as store:
+        rid = store.begin_run(META).result(5)
+        _feed(store, samples[:100])
+        store.flush()
+        _read_only(store, True)
+        _feed(store, samples[100:])
+        store.end_run("estop", "e-stop", ticks=200)
+        store.flush()
+        assert store.status()["last_run"]["stored"] is False
+        assert store.status()["last_run"]["samples_lost"] == 100
+        _read_only(store, False)
+        assert _wait(lambda: store.status()["last_run"]["stored"] is True, 10.0)
+    con = connect_ro(db)
+    meta = get_run(con, rid)
+    con.close()
+    assert meta is not None and meta["ended"] == "estop" and meta["incomplete"]
+    assert meta["ticks"] == 100 and meta["samples_dropped"] == 100
+
+
+def test_skipped_deadlines_and_ticks_that_never_arrived_are_counted_in_the_run(db: Path) -> None:
+    skipped = [7]
+    samples = _samples(200)
+    with RunStore(db, skipped_fn=lambda: skipped[0]) as store:
+        rid = store.begin_run(META).result(5)
+        _feed(store, samples[:100])
+        store.flush()
+        skipped[0] += 40  # the loop stalled: 40 deadlines passed without a tick
+        _feed(store, samples[100:190])  # and 10 ticks never reached the recorder
+        store.flush()
+        con = connect_ro(db)
+        live = get_run(con, rid)
+        con.close()
+        assert live is not None and live["ticks_skipped"] == 40 and live["incomplete"]
+        store.end_run("stopped", ticks=200, ticks_skipped=41)  # the loop's own count wins
+    con = connect_ro(db)
+    meta = get_run(con, rid)
+    con.close()
+    assert meta is not None and meta["ticks_skipped"] == 41 and meta["incomplete"]
+    assert "skipped" in meta["incomplete_reason"]
+    assert meta["ticks"] == 190 and meta["samples_dropped"] == 10
+
+
+def _wait(cond: Any, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
