@@ -124,11 +124,24 @@ def test_an_unwritable_database_at_start_never_holds_a_command(twin: LiveServer)
     assert wait_until(lambda: last_run() is not None, 20.0), _status(twin).get("recorder")
     lr = last_run()
     assert lr is not None and lr["stored"] is False and lr["db_run_id"] is None
-    assert abs(int(lr["samples_lost"]) - (k_stop - k_start)) <= 1, (lr, k_start, k_stop)
+    assert lr["samples_lost"] == k_stop - k_start, (lr, k_start, k_stop)
     assert _status(twin)["loop"]["process"]["restarts"] == 0
 
-    # A second run on the same unwritable file, and the file comes back mid-run: the run's row
-    # is created then, with the ticks lost before, and the rest of the run is recorded.
+    # The disk comes back after the run: the run is stored then, with its count.
+    _fsize(pid, resource.RLIM_INFINITY)
+    assert wait_until(lambda: (last_run() or {}).get("stored") is True, 20.0), last_run()
+    lr = last_run()
+    assert lr is not None and lr["db_run_id"] is not None
+    run = _run_db_view(twin, int(lr["db_run_id"]))
+    assert run["ended"] == "stopped" and run["incomplete"] is True
+    assert "EFBIG" in run["incomplete_reason"]
+    assert run["ticks"] == 0 and run["samples_dropped"] == k_stop - k_start
+    assert run["label"] == "on a full disk"
+
+    # A second run on the unwritable file, and the file comes back mid-run: the run's row is
+    # created then, with the ticks lost before, and the rest of the run is recorded.
+    _post(twin, "/api/reset")
+    _fsize(pid, 0)
     started = _post(twin, "/api/start", {"label": "the disk comes back"})
     assert started.get("db_run_id") is None
     k_start = int(started["k"])
@@ -161,8 +174,12 @@ def test_write_errors_mid_run_are_counted_as_they_grow(twin: LiveServer) -> None
     def run_status() -> dict[str, Any]:
         return dict((_status(twin).get("recorder") or {}).get("run") or {})
 
-    assert wait_until(lambda: run_status().get("ticks_recorded", 0) > 100, 20.0)
-    rid = int(run_status()["db_run_id"])
+    def recorded() -> dict[str, Any]:
+        runs = httpx.get(twin.base_url + "/api/runs", timeout=10.0).json()["runs"]
+        return dict(runs[0]) if runs else {}
+
+    assert wait_until(lambda: recorded().get("ticks", 0) > 100, 20.0)
+    rid = int(recorded()["id"])
     _fsize(pid, 0)
     assert wait_until(lambda: _lost_in(_recording_alarm(_status(twin))) > 0, 20.0)
     first = _lost_in(_recording_alarm(_status(twin)))
