@@ -301,6 +301,7 @@ class RunStore:
         self._busy_since = 0.0
         self._stall_alarmed = False
         self._ino: tuple[int, int] | None = None
+        self._detached = False  # the file vanished and no new one could be created yet
         self._ino_checked = 0.0
         self._last_retention = 0.0
         self._closed = False
@@ -1084,46 +1085,54 @@ class RunStore:
             self._lose(n, reason)
 
     def _check_file(self, run: _Run) -> None:
-        """Once a second: is the file we write still the one at the path (not deleted)?"""
+        """Once a second: is the file we write still the one at the path (not deleted)?
+
+        Deleted or replaced, what would be written goes to a file nobody can open again, and
+        the run's stored part is gone with it. The writer lets go of it (closing it removes its
+        WAL, which must not meet a new file), writes nowhere meanwhile (every write fails and is
+        counted) and creates a database at the path again, trying once a second; the run goes on
+        in it, the ticks stored before counted as lost.
+        """
         now = time.monotonic()
         if now - self._ino_checked < 1.0:
             return
         self._ino_checked = now
-        ino = self._file_id()
-        if ino == self._ino:
-            return
-        # Deleted or replaced: what is written now goes to a file nobody can open again. The
-        # run's stored part is gone with it; reopen at the path and record the rest there.
-        con = self._con
-        self.commit_errors += 1
-        gone = run.ticks
+        if not self._detached:
+            if self._file_id() == self._ino:
+                return
+            gone = run.ticks
+            self.commit_errors += 1
+            old = self._con
+            if old is not None:
+                with contextlib.suppress(sqlite3.Error):
+                    old.close()
+            # no tables: every write fails (counted as lost) until a file is there again
+            self._con = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
+            self._detached = True
+            run.id = None
+            run.retry_at = 0.0
+            run.dropped += gone
+            run.k_first = run.k_last = None
+            run.ticks, run.sum_n, run.sum_e2, run.max_e = 0, 0, 0.0, None
+            run.failing = True
+            reason = f"the run database {self.path} was removed or replaced while recording"
+            run.incomplete_reason = run.incomplete_reason or reason
+            run.alarmed = True
+            self._raise_alarm(
+                f"recording: {reason}: {gone} ticks lost with it; a new database is created "
+                "there and the run goes on in it; control continues"
+            )
         try:
             new = self._connect()
-        except Exception as exc:
-            self._raise_alarm(
-                f"recording: the run database {self.path} was removed or replaced and cannot "
-                f"be created again ({exc}); what is recorded now is lost; control continues"
-            )
-            self._ino = ino
+        except Exception as exc:  # tried again in a second; the alarm stands
+            log.warning("run database %s cannot be created again: %s", self.path, exc)
             return
-        if con is not None:
-            with contextlib.suppress(sqlite3.Error):
-                con.close()
+        mem = self._con
         self._con = new
         self._ino = self._file_id()
-        run.id = None
-        run.retry_at = 0.0
-        run.dropped += gone
-        run.k_first = run.k_last = None
-        run.ticks, run.sum_n, run.sum_e2, run.max_e = 0, 0, 0.0, None
-        run.failing = True
-        reason = f"the run database {self.path} was removed or replaced while recording"
-        run.incomplete_reason = run.incomplete_reason or reason
-        self._lose(0, reason)
-        self._raise_alarm(
-            f"recording: {reason}: {gone} ticks lost with it; a new database is created there "
-            "and the run goes on in it; control continues"
-        )
+        self._detached = False
+        if mem is not None:
+            mem.close()
 
     def _write_error(self, exc: BaseException) -> str:
         """``write error: ...`` with SQLite's error name and, where it can be told, the cause.

@@ -497,3 +497,30 @@ def _wait(cond: Any, timeout_s: float) -> bool:
             return True
         time.sleep(0.02)
     return bool(cond())
+
+
+def test_a_database_file_removed_while_recording_is_alarmed_and_recreated(db: Path) -> None:
+    alarms: list[str] = []
+    samples = _samples(300)
+    with RunStore(db, on_alarm=alarms.append) as store:
+        store.begin_run(META).result(5)
+        _feed(store, samples[:100])
+        store.flush()
+        for p in (db, Path(f"{db}-wal"), Path(f"{db}-shm")):
+            p.unlink(missing_ok=True)
+        store._ino_checked = 0.0  # the once-a-second check is due now
+        _feed(store, samples[100:200])
+        store.flush()
+        assert any("removed or replaced" in a for a in alarms)
+        assert db.exists()
+        _feed(store, samples[200:])
+        store.flush()
+        rid = store.current_run_id
+        assert rid is not None
+        store.end_run("stopped", ticks=300)
+    con = connect_ro(db)
+    meta = get_run(con, rid)
+    con.close()
+    assert meta is not None and meta["incomplete"] and "removed" in meta["incomplete_reason"]
+    # the 100 stored before went with the old file; the rest is in the new one
+    assert meta["ticks"] + meta["samples_dropped"] == 300 and meta["samples_dropped"] >= 100
