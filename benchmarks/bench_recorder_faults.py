@@ -46,6 +46,40 @@ from bench_server_common import Server
 Ts = 0.005
 
 
+class _SlowStartServer(Server):
+    """:class:`Server` that waits up to 180 s for start-up (a loaded machine imports slowly)
+    and ends its process if it never comes up."""
+
+    def __init__(self, env: dict[str, str], args: list[str]) -> None:
+        import contextlib
+        import subprocess
+        import tempfile
+
+        from bench_server_common import free_port
+
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.ws = f"ws://127.0.0.1:{self.port}/ws"
+        self.tmp = tempfile.TemporaryDirectory(prefix="pam-bench-")
+        full = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
+        full.update({"PAM_DB": str(Path(self.tmp.name) / "runs.db"), "PAM_ESTOP_PORT": "0"})
+        full.update(env)
+        main = "import sys; from pam_control.cli import main; sys.exit(main(sys.argv[1:]))"
+        cmd = [sys.executable, "-c", main, "serve", "--port", str(self.port), *args]
+        self.log = open(Path(self.tmp.name) / "server.log", "wb")  # noqa: SIM115
+        root = Path(__file__).resolve().parent.parent
+        self.proc = subprocess.Popen(cmd, cwd=root, env=full, stdout=self.log, stderr=self.log)
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(self.base + "/healthz", timeout=1).status_code == 200:
+                    return
+            time.sleep(0.1)
+        text = self.read_log()
+        self.stop()
+        raise RuntimeError("server did not start: " + text)
+
+
 def _fsize(pid: int, soft: int) -> None:
     resource.prlimit(pid, resource.RLIMIT_FSIZE, (soft, resource.RLIM_INFINITY))
 
@@ -141,6 +175,11 @@ def full_disk_during_a_run(srv: Server, settle: float, fault: float) -> None:
     lr = (srv.status().get("recorder") or {}).get("last_run") or {}
     truth = (k_stop - k_start) - int(lr.get("ticks_recorded", 0))
     _fsize(pid, resource.RLIM_INFINITY)
+    t1 = time.perf_counter()
+    _wait(lambda: ((srv.status().get("recorder") or {}).get("last_run") or {}).get("stored"))
+    stored_ms = (time.perf_counter() - t1) * 1e3
+    lr2 = (srv.status().get("recorder") or {}).get("last_run") or {}
+    row = _run(srv, int(lr2["db_run_id"])) if lr2.get("db_run_id") is not None else {}
     print("1. full disk (RLIMIT_FSIZE = 0) during a run")
     print(f"   alarm in /api/status after      {alarm_ms:8.1f} ms")
     print(f"   loop rate before / during fault {rate0:8.1f} / {rate1:.1f} ticks/s")
@@ -152,6 +191,11 @@ def full_disk_during_a_run(srv: Server, settle: float, fault: float) -> None:
         f"   lost ticks: recorder {lr.get('samples_lost')}  truth {truth}  "
         f"(run {k_stop - k_start} ticks, stored {lr.get('ticks_recorded')}, "
         f"row's end stored: {lr.get('stored')})"
+    )
+    print(
+        f"   disk back after the stop: run {row.get('id')} stored in {stored_ms:.0f} ms: "
+        f"ended {row.get('ended')}, ticks {row.get('ticks')}, samples_dropped "
+        f"{row.get('samples_dropped')} (truth {truth}), incomplete {row.get('incomplete')}"
     )
     _post(srv, "/api/reset")
 
@@ -220,7 +264,7 @@ def main() -> int:
     ap.add_argument("--fault", type=float, default=5.0)
     ap.add_argument("--stop-s", type=float, default=3.0)
     args = ap.parse_args()
-    srv = Server({"PAM_RECORD": "true"}, ["--plant", "twin"])
+    srv = _SlowStartServer({"PAM_RECORD": "true"}, ["--plant", "twin"])
     try:
         _wait(lambda: srv.status()["k"] > 100)
         healthy(srv, args.settle)
