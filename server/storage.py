@@ -205,6 +205,9 @@ class _Run:
 RETRY_CREATE_S = 1.0
 #: Seconds between updates of the recording alarm while losses continue.
 LOSS_REPORT_S = 0.5
+#: Skipped deadlines in a run that raise the recording alarm (20: 0.1 s, a stalled loop); fewer
+#: (an overrun or two on a loaded machine) are counted in the run without an alarm.
+SKIP_ALARM_TICKS = 20
 #: A database call in the writer running longer than this (s) raises the "stalled" alarm.
 STALL_ALARM_S = 1.0
 
@@ -1187,8 +1190,10 @@ class RunStore:
     def _report_loss(self, run: _Run, force: bool = False, recovered: bool = False) -> None:
         """Tell ``on_loss`` the run's counts (at most every :data:`LOSS_REPORT_S` unless forced)."""
         counts = (run.dropped, run.skipped)
-        if counts == (0, 0) or (counts == run.reported and not recovered):
+        if counts == run.reported and not recovered:
             return
+        if run.dropped == 0 and run.skipped < SKIP_ALARM_TICKS:
+            return  # a few overruns: counted in the run and in the loop's figures, no alarm
         now = time.monotonic()
         if not force and now - run.reported_at < LOSS_REPORT_S:
             return
