@@ -524,3 +524,20 @@ def test_a_database_file_removed_while_recording_is_alarmed_and_recreated(db: Pa
     assert meta is not None and meta["incomplete"] and "removed" in meta["incomplete_reason"]
     # the 100 stored before went with the old file; the rest is in the new one
     assert meta["ticks"] + meta["samples_dropped"] == 300 and meta["samples_dropped"] >= 100
+
+
+def test_a_writer_stuck_in_the_database_is_alarmed_by_check_stall(db: Path) -> None:
+    alarms: list[str] = []
+    gate = threading.Event()
+    with RunStore(db, on_alarm=alarms.append) as store:
+        store.begin_run(META).result(5)
+        held = store.call(lambda _c: gate.wait(20))  # a lock held elsewhere, a stalled disk
+        assert store.check_stall() < 1.0 and not alarms
+        assert _wait(lambda: store.check_stall() >= 1.0, 10.0)
+        store.check_stall()  # once per stall
+        assert len(alarms) == 1 and "stuck" in alarms[0]
+        assert store.status()["stalled_s"] >= 1.0
+        gate.set()
+        held.result(10)
+        assert _wait(lambda: store.status()["stalled_s"] == 0.0, 10.0)
+        store.end_run("stopped")
