@@ -187,11 +187,13 @@ def test_a_clean_5_s_run_is_stored_tick_for_tick(server: Server) -> None:
         ref = {"kind": "pure_sine", "amplitude_deg": 10.0, "freq_hz": 0.5, "offset_deg": 0.0}
         server.call("PUT", "/api/reference", ref)
         ctrl = server.call("GET", "/api/controller")
+        t0 = time.monotonic()
         k0 = server.call("POST", "/api/start")["k"]
         time.sleep(2.5)  # the loop runs in real time
         kl = server.call("POST", "/api/load", {"mass_kg": 2.0})["k"]
         time.sleep(2.5)
         k1 = server.call("POST", "/api/stop")["k"]
+        wall_s = time.monotonic() - t0  # from before the start's request to after the stop's
         ws.wait_k(k1 + 10)
         runs = server.call("GET", "/api/runs")
         assert runs["total"] == 1
@@ -202,8 +204,14 @@ def test_a_clean_5_s_run_is_stored_tick_for_tick(server: Server) -> None:
             f"ended {run['ended']}, incomplete {run['incomplete']}, gaps streamed {len(ws.gaps)}"
         )
         assert (run["k_first"], run["k_last"], run["ticks"]) == (k0, k1 - 1, k1 - k0)
-        assert 200 < k1 - k0 <= 1100  # about 5 s at 200 Hz (fewer if the machine is overloaded)
-        assert run["ended"] == "stopped" and not run["incomplete"]
+        # About 5 s at 200 Hz: never more ticks than the wall time between the two requests holds
+        # (a loaded machine makes the requests slower, so that is the bound, not 5 s).
+        assert 200 < k1 - k0 <= wall_s / 0.005 + 1
+        assert run["ended"] == "stopped"
+        # Every tick is stored; a deadline the loop skipped on a loaded machine is a hole in
+        # the run's time, flagged and counted (never silently "complete").
+        assert run["samples_dropped"] == 0
+        assert run["incomplete"] == (run["ticks_skipped"] > 0)
         assert run["plant"] == "twin"
         assert run["reference"]["amplitude_deg"] == 10.0 and run["reference"]["freq_hz"] == 0.5
         # the configuration in force at the start, whatever its kind
