@@ -81,6 +81,15 @@ export function initExperiment(ctx) {
     dlg.close();
     btn.setAttribute("aria-expanded", "false");
   });
+  // Non-modal, so the browser does not close it on Esc: the panel does (and only it, not the
+  // runs drawer under it), and gives the focus back to its button.
+  dlg.addEventListener("keydown", (e) => {
+    if (e.key !== "Escape") return;
+    e.stopPropagation();
+    dlg.close();
+    btn.setAttribute("aria-expanded", "false");
+    btn.focus();
+  });
   file.addEventListener("change", async () => {
     const f = file.files && file.files[0];
     if (!f) return;

@@ -3,10 +3,12 @@
 // dirty flag: a WebSocket message never draws, a frame never parses.
 
 import { initAnalysis } from "./analysis.js";
+import { askInPage } from "./ask.js";
 import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
+import { initEstopKey } from "./estop.js";
 import { initExperiment } from "./experiment.js";
 import { download, traceCsv } from "./csv.js";
 import { initSafety, showCommandHealth } from "./header.js";
@@ -540,7 +542,9 @@ function askToken() {
   const dlg = $("dlg-token");
   if (dlg.open) return;
   stream.stop();
-  dlg.showModal();
+  // Not modal: a modal dialog would make the rest of the page, E-STOP with it, inert.
+  dlg.show();
+  $("token-input").focus();
 }
 
 $("form-token").addEventListener("submit", () => {
@@ -578,6 +582,8 @@ async function refreshSettings() {
 }
 
 $("btn-estop").addEventListener("click", () => controls.run("estop"));
+// Ctrl+Shift+S from anywhere on the page, whatever has the focus (estop.js).
+initEstopKey(() => controls.run("estop"));
 
 /** Where the loop runs; its e-stop port (used by E-STOP when there is one). */
 async function refreshLoop() {
@@ -586,9 +592,12 @@ async function refreshLoop() {
 }
 
 $("btn-loop-restart").addEventListener("click", async () => {
-  const ok = window.confirm(
-    "Start a new control loop process? It starts in the safe state (valves at P0); only Start drives the valves again.",
-  );
+  // Asked in the page, not with window.confirm (which blocks the page, E-STOP included).
+  const ok = await askInPage({
+    title: "Restart the control loop",
+    text: "Start a new control loop process? It starts in the safe state (valves at P0); only Start drives the valves again.",
+    okText: "Restart loop",
+  });
   if (!ok) return;
   const btn = $("btn-loop-restart");
   btn.disabled = true;

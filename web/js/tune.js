@@ -9,7 +9,9 @@
 // time it opens (a user preset saved meanwhile is offered).
 //
 // Self-contained: the button #btn-tune sits in the controller panel's button row; the dialog is
-// built here (its elements' ids start with "tune-"). window.__pamTune exposes the last job view
+// built here (its elements' ids start with "tune-"). It is non-modal (show(), not showModal():
+// a modal dialog makes the rest of the page inert, E-STOP with it), placed by dashboard.css under
+// the header, and closed by Close or Esc, which give the focus back to Tune…. window.__pamTune exposes the last job view
 // and the last Apply reply for the browser test.
 
 import { authedRequest } from "./api.js";
@@ -223,7 +225,11 @@ export function initTune() {
   };
 
   const open = async () => {
-    if (!ui.dlg.open) ui.dlg.showModal();
+    if (!ui.dlg.open) {
+      ui.dlg.show();
+      btn.setAttribute("aria-expanded", "true");
+      ui.preset.focus();
+    }
     if (!ui.start.disabled || me.options === null) {
       const r = await call("GET", "/api/tune/options");
       if (r.ok) {
@@ -287,8 +293,21 @@ export function initTune() {
     ui.apply.disabled = false;
   });
 
-  ui.close.addEventListener("click", () => ui.dlg.close());
-  ui.dlg.addEventListener("close", stop);
+  const close = () => {
+    if (!ui.dlg.open) return;
+    ui.dlg.close();
+    if (ui.dlg.contains(document.activeElement) || document.activeElement === document.body) btn.focus();
+  };
+  ui.close.addEventListener("click", close);
+  ui.dlg.addEventListener("keydown", (e) => {
+    if (e.key !== "Escape") return;
+    e.stopPropagation(); // Esc closes this dialog only (not the runs drawer under it)
+    close();
+  });
+  ui.dlg.addEventListener("close", () => {
+    stop();
+    btn.setAttribute("aria-expanded", "false");
+  });
   btn.addEventListener("click", open);
 
   window.__pamTune = me; // not window.__pam: main.js sets that object whole, maybe after this
