@@ -839,16 +839,18 @@ def test_a_dead_loop_process_is_shown_and_a_restart_recovers_in_the_safe_state(
         restart = dash.page.get_by_role("button", name="Restart loop", exact=True)
         assert restart.is_visible()
         dash.shot("dashboard-loop-down.png")
-        dialogs: list[str] = []
-
-        def accept(d: Any) -> None:
-            dialogs.append(d.message)
-            d.accept()
-
-        dash.page.on("dialog", accept)
-        restart.click()  # the operator's decision, confirmed
+        dialogs: list[str] = []  # a browser dialog (window.confirm) would block E-STOP too
+        dash.page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        restart.click()
+        # The question is asked in the page, not modal: E-STOP stays in reach.
+        dash.wait("() => document.getElementById('dlg-ask').open")
+        assert "safe state" in dash.page.locator("#dlg-ask-text").inner_text()
+        assert dash.js("() => !document.querySelector('dialog:modal')")
+        assert dash.page.get_by_role("button", name="E-STOP", exact=True).is_enabled()
+        dash.page.locator("#btn-ask-ok").click()  # the operator's decision, confirmed
         dash.wait("() => document.getElementById('run-state').textContent === 'SAFE STATE'")
-        assert len(dialogs) == 1 and "safe state" in dialogs[0]
+        assert dialogs == []
+        assert not dash.js("() => document.getElementById('dlg-ask').open")
         info = get(srv.base_url + "/api/loop")
         assert info["alive"] is True and info["restarts"] == 1
         pids.append(int(info["pid"]))
