@@ -379,7 +379,9 @@ export function initControllerPanel(hooks) {
     answer(false);
   });
   dlg.addEventListener("keydown", (e) => {
-    if (e.key === "Escape") answer(false);
+    if (e.key !== "Escape") return;
+    e.stopPropagation(); // Esc answers this question only (not the runs drawer under it)
+    answer(false);
   });
 
   // ------------------------------------------------------------- sending
@@ -497,7 +499,9 @@ export function initControllerPanel(hooks) {
   });
   $("btn-preset-save-cancel").addEventListener("click", () => dlgPreset.close());
   dlgPreset.addEventListener("keydown", (e) => {
-    if (e.key === "Escape") dlgPreset.close();
+    if (e.key !== "Escape") return;
+    e.stopPropagation(); // Esc closes this dialog only (not the runs drawer under it)
+    dlgPreset.close();
   });
   $("form-preset").addEventListener("submit", async (e) => {
     e.preventDefault();
