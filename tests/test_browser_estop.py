@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 from conftest import LiveServer
-from test_browser import ARTIFACTS, Page, browser, call, get, recording_twin
+from test_browser import ARTIFACTS, Page, browser, call, get, recording_twin, sync_api
 from test_browser_runs import record_run
 
 __all__ = ["browser"]  # the fixture, imported for pytest
@@ -43,6 +43,9 @@ def chirp_run(server: LiveServer) -> int:
     for run in newest:
         if run["reference"]["kind"] == "chirp" and run["ended"] == "stopped":
             return int(run["id"])
+    # a run left going (a failed test's) would hold the sine it started with
+    st, body = call("POST", server.base_url + "/api/stop")
+    assert st == 200, body
     ref = {"kind": "chirp", "amplitude_deg": 10.0, "freq_hz": 0.5, "offset_deg": 0.0}
     ref |= {"freq_end_hz": 3.0, "chirp_duration_s": 4.0}
     st, body = call("PUT", server.base_url + "/api/reference", ref)
@@ -229,8 +232,8 @@ def test_estop_in_reach_and_clicked_with_every_layer_open(
             start_run(server)
             try:
                 do_open(dash, chirp)
-            except AssertionError as err:
-                misses.append(f"{name}: {err}")
+            except (AssertionError, sync_api.TimeoutError) as err:
+                misses.append(f"{name}: did not open: {str(err).splitlines()[0]}")
                 continue
             found, x, y = in_reach(dash, w, h)
             misses += [f"{name}: {m}" for m in found]
@@ -251,8 +254,8 @@ def test_estop_in_reach_and_clicked_with_every_layer_open(
                 try:
                     do_open(dash, chirp)
                     opened.append(name)
-                except AssertionError as err:
-                    misses.append(f"all at once: {name}: {err}")
+                except (AssertionError, sync_api.TimeoutError) as err:
+                    misses.append(f"all at once: {name}: did not open: {str(err).splitlines()[0]}")
         found, x, y = in_reach(dash, w, h)
         misses += [f"all at once: {m}" for m in found]
         if not found and (bad := click_estop_and_check(dash, server, x, y)):
@@ -267,7 +270,7 @@ def test_estop_in_reach_and_clicked_with_every_layer_open(
         misses += [f"token dialog: {m}" for m in found]
         if not found and (bad := click_estop_and_check(dash, server, x, y)):
             misses.append(f"token dialog: the click left the server in {bad}")
-        assert misses == []
+        assert not misses, "E-STOP out of reach:\n" + "\n".join(misses)
         # the 401 above is the only refusal the page met
         assert [p for p in dash.problems if "401" not in p] == []
     finally:
@@ -280,9 +283,6 @@ def test_estop_chord_while_a_dialog_field_has_focus(
 ) -> None:
     ctx, dash = open_page(browser, server, w, h)
     try:
-        btn = dash.page.locator("#btn-estop")
-        assert btn.get_attribute("aria-keyshortcuts") == CHORD
-        assert "Ctrl+Shift+S" in (btn.get_attribute("title") or "")
         fields = [
             ("#btn-tune", "#tune-seed", "dlg-tune"),
             ("#btn-experiment", "#exp-text", "dlg-experiment"),
@@ -306,6 +306,10 @@ def test_estop_chord_while_a_dialog_field_has_focus(
             assert dash.js("(s) => document.activeElement === document.querySelector(s)", field)
             dash.page.keyboard.press("Escape")  # each dialog closes on Esc
             dash.wait("(id) => !document.getElementById(id).open", dialog)
+        # the button says so, to the eye and to assistive technology
+        btn = dash.page.locator("#btn-estop")
+        assert btn.get_attribute("aria-keyshortcuts") == CHORD
+        assert "Ctrl+Shift+S" in (btn.get_attribute("title") or "")
         assert dash.problems == []
     finally:
         ctx.close()
