@@ -65,7 +65,9 @@ class Server:
                 if httpx.get(self.base + "/healthz", timeout=1).status_code == 200:
                     return
             time.sleep(0.05)
-        raise RuntimeError("server did not start: " + self.read_log())
+        log = self.read_log()
+        self.stop()  # never leave a server behind that did not come up in time
+        raise RuntimeError("server did not start: " + log)
 
     def read_log(self) -> str:
         self.log.flush()
