@@ -106,6 +106,8 @@ ORPHAN_HOLD_TICKS = 20
 MAX_COMMANDS_PER_BOUNDARY = 4
 #: Status snapshots pushed to the web side at least this often (s).
 STATUS_EVERY_S = 0.2
+#: Pushes for a change, at most this often (s): 50 a second.
+STATUS_MIN_S = 0.02
 #: SCHED_FIFO priority of the timing thread by default, where the process may have it
 #: (benchmarks/bench_clock.py, docs/server.md): the tails of plain sleep under CPU load, gone.
 AUTO_RT_PRIORITY = 10
@@ -764,7 +766,10 @@ class LoopChild:
     def _push_status(self, force: bool = False) -> None:
         svc = self.svc
         now = time.monotonic()
-        changed = svc is not None and svc.changed
+        # A change is pushed at once, but not more often than STATUS_MIN_S: an experiment's
+        # events (16 a tick at most) each set ``changed``, and a status costs ~1 ms to encode.
+        # A command's reply carries its own status, so no reply waits for this.
+        changed = svc is not None and svc.changed and now - self._last_push >= STATUS_MIN_S
         if force or changed or now - self._last_push >= STATUS_EVERY_S:
             if svc is not None:
                 svc.changed = False

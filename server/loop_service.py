@@ -92,6 +92,7 @@ __all__ = [
     "BOUNDARY_BUDGET_NS",
     "BOUNDARY_MAX_COMMANDS",
     "BOUNDARY_MAX_EVENTS",
+    "EVENTS_IN_STATUS",
     "Applied",
     "CommandError",
     "Listener",
@@ -121,6 +122,9 @@ BOUNDARY_MAX_COMMANDS = 16
 #: An experiment's events applied at one boundary, at most: as many as one tick may hold
 #: (:data:`pam_control.scenario.EVENTS_PER_TICK_MAX`), so a valid schedule is on time by count.
 BOUNDARY_MAX_EVENTS = EVENTS_PER_TICK_MAX
+#: An experiment's events in the status (``experiment.events``), at most: a window around the
+#: first pending one (``events_from`` is the first one's index, ``events_total`` all of them).
+EVENTS_IN_STATUS = 64
 
 
 class Listener(Protocol):
@@ -251,7 +255,7 @@ class _ExperimentRun:
         self.applied: dict[int, int] = {}
         #: Events applied after their scheduled tick (carried over a boundary's bound).
         self.late = 0
-        self._view: tuple[tuple[int, float], list[dict[str, Any]]] | None = None
+        self._view: tuple[tuple[int, float], tuple[int, list[dict[str, Any]]]] | None = None
         self.ended: str | None = None
         self.reason: str | None = None
         self.k_end: int | None = None
@@ -264,6 +268,7 @@ class _ExperimentRun:
         """Plain data: what ``GET /api/experiments/current`` shows."""
         exp = self.exp
         last = self.k_end if self.k_end is not None else k_now
+        lo, events = self._events_view(Ts)
         return {
             "name": exp.name,
             "label": exp.label,
@@ -278,22 +283,37 @@ class _ExperimentRun:
             "run_ticks_done": min(exp.n_ticks, last - self.k_start),
             "t": min(exp.n_ticks, last - self.k_start) * Ts,
             "events_late": self.late,
-            "events": self._events_view(Ts),
+            "events_total": len(exp.events),
+            "events_applied": len(self.applied),
+            "events_from": lo,
+            "events": events,
         }
 
-    def _events_view(self, Ts: float) -> list[dict[str, Any]]:
-        """Each event with its ticks, rebuilt only when one more was applied (a status carries
-        it several times a second, and an experiment may hold 10,000 events)."""
+    def _events_view(self, Ts: float) -> tuple[int, list[dict[str, Any]]]:
+        """The index of the first event shown and the events shown, each with its ticks.
+
+        At most :data:`EVENTS_IN_STATUS` of them: the window from a few before the first
+        pending one (events are applied in order) on. A status carries this several times a
+        second and an experiment may hold 10,000 events: 1900 of them made a 195 KB status
+        that took 11 ms to encode (up to 195 ms on a loaded machine), at every push. Every
+        event, with the tick it was applied at, is in the run's record. Rebuilt only when one
+        more was applied.
+        """
         key = (len(self.applied), Ts)
         if self._view is not None and self._view[0] == key:
             return self._view[1]
+        events = self.exp.events
+        n = len(events)
+        lo = max(0, min(len(self.applied) - EVENTS_IN_STATUS // 4, n - EVENTS_IN_STATUS))
         k_start = self.k_start
         applied = self.applied
         view = []
-        for i, ev in enumerate(self.exp.events):
+        for i in range(lo, min(n, lo + EVENTS_IN_STATUS)):
+            ev = events[i]
             at = applied.get(i)
             view.append(
                 {
+                    "index": i,
                     "k": ev.k,
                     "t": ev.k * Ts,
                     "k_abs": k_start + ev.k,
@@ -304,8 +324,8 @@ class _ExperimentRun:
                     "late_ticks": None if at is None else at - k_start - ev.k,
                 }
             )
-        self._view = (key, view)
-        return view
+        self._view = (key, (lo, view))
+        return lo, view
 
 
 class OpenLoopAbortedError(Exception):

@@ -20,6 +20,7 @@ from conftest import wait_until
 from pam_control.cli import main as cli_main
 from pam_control.experiments import make_plant
 from pam_control.scenario import Experiment, run_offline
+from server.loop_service import EVENTS_IN_STATUS
 
 if TYPE_CHECKING:
     from conftest import LiveServer
@@ -187,10 +188,13 @@ def test_1900_gain_changes_16_a_tick_keep_the_loop_ticking_in_order(
         assert 16 <= fig["items_max"] <= BOUNDARY_ITEMS_MAX
         done = after["experiment"]
         assert done["ended"] == "done"
-        applied = [e["applied_k"] for e in done["events"]]
-        assert None not in applied and applied == sorted(applied)
-        assert all(e["applied_k"] >= e["k"] for e in done["events"])
-        assert sum(e["late_ticks"] > 0 for e in done["events"]) == done["events_late"]
+        assert done["events_total"] == done["events_applied"] == 1900
+        # The status shows a window of the events (the last ones here); the record has all.
+        shown = done["events"]
+        assert len(shown) == EVENTS_IN_STATUS
+        assert [e["index"] for e in shown] == list(range(1900 - EVENTS_IN_STATUS, 1900))
+        assert done["events_from"] == 1900 - EVENTS_IN_STATUS
+        assert all(e["applied_k"] >= e["k"] for e in shown)
         assert wait_until(
             lambda: _ok(c.get("/api/experiments/current"))["experiment"]["db_run_id"] is not None
         )
@@ -206,9 +210,12 @@ def test_1900_gain_changes_16_a_tick_keep_the_loop_ticking_in_order(
         assert [e["controller"]["lam"] for e in evs] == [
             float(ev["controller"]["lam"]) for ev in events
         ]
-        assert [e["k"] - k0 for e in evs] == applied
+        applied = [e["k"] - k0 for e in evs]
+        assert applied == sorted(applied)
+        assert applied[-EVENTS_IN_STATUS:] == [e["applied_k"] for e in shown]
         for e, ev in zip(evs, events, strict=True):  # a late one says when it was due
-            assert e.get("scheduled_k", e["k"]) == k0 + ev["k"]
+            assert e.get("scheduled_k", e["k"]) == k0 + ev["k"] <= e["k"]
+        assert sum(e["k"] > e.get("scheduled_k", e["k"]) for e in evs) == done["events_late"]
 
 
 def test_an_estop_during_a_dense_experiment_is_applied_at_once(
@@ -229,11 +236,16 @@ def test_an_estop_during_a_dense_experiment_is_applied_at_once(
         assert st["state"] == "safe" and st["safe_state"]
         ran = st["experiment"]
         assert ran["ended"] == "estop"
-        applied = [e["applied_k"] for e in ran["events"]]
-        n_applied = sum(a is not None for a in applied)
+        n_applied = ran["events_applied"]
         assert 16 <= n_applied < 1900  # it landed during the schedule
-        assert all(a is not None for a in applied[:n_applied])  # in order, none skipped
-        assert all(a is None for a in applied[n_applied:])
+        # The window shown starts a few before the first pending event: in order, none skipped.
+        shown = ran["events"]
+        lo = ran["events_from"]
+        assert [e["index"] for e in shown] == list(range(lo, lo + len(shown)))
+        assert lo < n_applied < lo + len(shown)
+        applied = [e["applied_k"] for e in shown]
+        assert all(a is not None for a in applied[: n_applied - lo])
+        assert all(a is None for a in applied[n_applied - lo :])
         assert stop["k"] - k0 <= max(a for a in applied if a is not None) + 8 + 1
         fig = st["loop"]["boundary"]
         assert fig["items_max"] <= BOUNDARY_ITEMS_MAX

@@ -175,12 +175,20 @@ export function initExperiment(ctx) {
       : events.length
         ? "next event: none (all applied)"
         : "no events";
+    // The server shows a window of a long schedule (events_from.., of events_total).
+    const from = typeof cur.events_from === "number" ? cur.events_from : 0;
+    const total = typeof cur.events_total === "number" ? cur.events_total : events.length;
+    if (total > events.length) {
+      next.textContent +=
+        ` · events ${from + 1}-${from + events.length} of ${total} shown` +
+        ` (${cur.events_applied ?? 0} applied)`;
+    }
     list.replaceChildren(
       ...events.map((e, i) => {
         const applied = e.applied_k !== null && e.applied_k !== undefined;
         return el("li", {
           class: applied ? "exp-ev applied" : "exp-ev",
-          "data-index": i,
+          "data-index": typeof e.index === "number" ? e.index : from + i,
           "data-applied-k": applied ? e.applied_k : null,
           text:
             `${eventText(e)} · due at run tick ${e.k} (t=${fix(e.t)} s) · ` +
