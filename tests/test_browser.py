@@ -834,7 +834,9 @@ def test_a_dead_loop_process_is_shown_and_a_restart_recovers_in_the_safe_state(
         os.kill(pids[0], signal.SIGKILL)  # the loop process this test's server started
         # The stream stays up (the web process is fine) and says why the loop is gone.
         dash.wait("() => document.getElementById('run-state').textContent === 'LOOP DOWN'")
-        assert "SIGKILL" in dash.js("() => document.getElementById('alarms').textContent")
+        # The alarm's text, with the signal: waited for, since a status poll answered just
+        # before the kill may land after the stream's loop event (the next poll brings it).
+        dash.wait("() => document.getElementById('alarms').textContent.includes('SIGKILL')")
         assert dash.js("() => document.getElementById('conn-state').textContent") == "connected"
         restart = dash.page.get_by_role("button", name="Restart loop", exact=True)
         assert restart.is_visible()
