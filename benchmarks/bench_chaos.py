@@ -5,9 +5,10 @@ For each attack a fresh server (the twin, the loop in its own process) starts a 
 1. an **idle window** (``--window`` s): the loop's ticks/s (from ``k`` in ``/api/status``) and
    its lateness p99 (the server's own percentile window, ``PAM_TIMING_WINDOW_S`` = the window);
 2. the **attack** starts and, after a second, an **attack window** of the same length: the same
-   figures; then E-STOP on the e-stop port (a new TCP connection, as a browser's fetch) and, after
-   a restart of the run, E-STOP on the main port (a kept-alive connection, as the dashboard's):
-   each reply's status and time (ms), and whether the loop then says ``safe``.
+   figures; then, the attack still going, ``--presses`` times each (a run started before each):
+   E-STOP on the e-stop port (a new TCP connection, as a browser's fetch) and on the main port (a
+   kept-alive connection, as the dashboard's): how many left the loop ``safe`` with a 200, the
+   median and the slowest reply (ms).
 
 The attacks (docs/server.md, "safety under attack"):
 
@@ -154,6 +155,32 @@ def _press_main(c: httpx.Client) -> dict[str, Any]:
         return {"status": r.status_code, "ms": (time.perf_counter() - t0) * 1e3}
     except httpx.HTTPError as exc:
         return {"status": type(exc).__name__, "ms": (time.perf_counter() - t0) * 1e3}
+
+
+def _presses(c: httpx.Client, press: Callable[[], dict[str, Any]], n: int) -> dict[str, Any]:
+    """``n`` e-stops, each after a start of a run: how many put the loop in the safe state with
+    a 200, the slowest reply and the median (ms); ``status`` is the first failure's, else 200."""
+    times: list[float] = []
+    ok = 0
+    status: Any = 200
+    for _ in range(n):
+        with contextlib.suppress(httpx.HTTPError):
+            c.post("/api/start", timeout=10)
+        r = press()
+        if r.get("ms") is not None:
+            times.append(float(r["ms"]))
+        if r.get("status") == 200 and _state(c) == "safe":
+            ok += 1
+        elif status == 200:
+            status = r.get("status")
+    times.sort()
+    return {
+        "status": status,
+        "ok": ok,
+        "n": n,
+        "ms": times[-1] if times else None,
+        "p50_ms": times[len(times) // 2] if times else None,
+    }
 
 
 def _state(c: httpx.Client, want: str = "safe", within_s: float = 1.0) -> str:
@@ -384,7 +411,7 @@ def _experiment_run(
     return row
 
 
-def run_one(name: str, window_s: float) -> dict[str, Any]:
+def run_one(name: str, window_s: float, presses: int = 12) -> dict[str, Any]:
     # Recorded where the run's record is the finding, or the main port may hang (the k then).
     record = name in ("fsize", "sigstop", "presets-fifo")
     env = {
@@ -416,11 +443,9 @@ def run_one(name: str, window_s: float) -> dict[str, Any]:
             row["ticks_per_s"], row["p99_ms"] = att.ticks_per_s, att.p99_ms
             row["rate_from"] = att.source
             run_id = note.get("run_id") or att.status.get("run_id") or run0
-            row["estop_port"] = _press_port(port)
+            row["estop_port"] = _presses(c, lambda: _press_port(port), presses)
             row["state_after_port"] = _state(c)
-            with contextlib.suppress(httpx.HTTPError):
-                c.post("/api/start", timeout=10)
-            row["estop_main"] = _press_main(c)
+            row["estop_main"] = _presses(c, lambda: _press_main(c), presses)
             row["state_after_main"] = _state(c)
             stop.set()
             th.join(timeout=30)
@@ -458,6 +483,8 @@ def _f(v: Any, d: int = 1) -> str:
 
 
 def _press(p: dict[str, Any]) -> str:
+    if "n" in p:  # repeated: safe after each / tried, the median and the slowest reply
+        return f"{p['ok']}/{p['n']}, p50 {_f(p.get('p50_ms'))} max {_f(p.get('ms'))} ms"
     return f"{p.get('status')} in {_f(p.get('ms'))} ms"
 
 
@@ -466,6 +493,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--window", type=float, default=3.0, help="idle and attack windows (s)")
     ap.add_argument("--only", default="", help="comma-separated attack names")
     ap.add_argument("--json", default="", help="write the rows here")
+    ap.add_argument("--presses", type=int, default=12, help="e-stops on each port per attack")
     args = ap.parse_args(argv)
     names = [n for n in args.only.split(",") if n] or list(ATTACKS)
     for n in names:
@@ -478,13 +506,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for n in names:
-        r = run_one(n, args.window)
+        r = run_one(n, args.window, args.presses)
         rows.append(r)
         ok = (
             isinstance(r["ticks_per_s"], float)
             and (r["ticks_per_s"] >= GOAL_TICKS_PER_S or n == "sigstop")
             and all(
-                r[p].get("status") == 200 and (r[p].get("ms") or 1e9) <= GOAL_REPLY_MS
+                r[p].get("status") == 200
+                and r[p].get("ok", 1) == r[p].get("n", 1)
+                and (r[p].get("ms") or 1e9) <= GOAL_REPLY_MS
                 for p in ("estop_port", "estop_main")
             )
         )
