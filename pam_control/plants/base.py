@@ -40,7 +40,11 @@ class LinkStats(TypedDict, total=False):
     """A rig link's figures (``/api/status`` ``link``, ``/metrics`` ``pam_link_*``).
 
     Every key is optional: a link reports what it measures. ``server.udp_plant.UdpPlant``
-    reports them all (its ``link_stats`` says what each means).
+    reports all but the serial ones (its ``link_stats`` says what each means);
+    ``server.serial_plant.SerialPlant`` adds the serial line's: ``transport`` (``"udp"`` or
+    ``"serial"``), ``baud``, ``rx_bytes``, ``tx_bytes``, ``frames`` (valid frames), and the frames
+    rejected by :class:`pam_control.serialframe.Deframer`: ``frame_errors`` (all of them),
+    ``crc_errors``, ``cobs_errors``, ``short_frames``, ``overflows``, ``discarded_bytes``.
     """
 
     sent: int
@@ -69,6 +73,17 @@ class LinkStats(TypedDict, total=False):
     rig_status: list[str]
     watchdog_ticks: int
     rtt_clock: str
+    transport: str
+    baud: int
+    rx_bytes: int
+    tx_bytes: int
+    frames: int
+    frame_errors: int
+    crc_errors: int
+    cobs_errors: int
+    short_frames: int
+    overflows: int
+    discarded_bytes: int
 
 
 #: Largest load mass the API and the plants accept (kg).
