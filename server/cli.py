@@ -28,8 +28,18 @@ def register_serve(sub: Any) -> None:
     )
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
-    p.add_argument("--plant", choices=(*PLANTS, "udp"), default=None, help="default twin")
-    p.add_argument("--rig", default=None, help="HOST:PORT of the rig (with --plant udp)")
+    p.add_argument("--plant", choices=(*PLANTS, "udp", "serial"), default=None, help="default twin")
+    p.add_argument(
+        "--rig",
+        default=None,
+        help="the rig: HOST:PORT with --plant udp, a device (/dev/ttyACM0) with --plant serial",
+    )
+    p.add_argument(
+        "--baud",
+        type=int,
+        default=None,
+        help="line rate of --plant serial, bit/s (default 1000000; or PAM_BAUD)",
+    )
     p.add_argument(
         "--plant-noise-deg",
         type=bounded_float(0.0, 10.0),
@@ -75,7 +85,7 @@ def register_serve(sub: Any) -> None:
         dest="confirm_paper",
         action="store_true",
         default=None,
-        help="allow an initial controller in the paper's mode on a real rig (--plant udp)",
+        help="allow an initial controller in the paper's mode on a real rig (udp, serial)",
     )
     p.add_argument(
         "--log-level",
@@ -99,6 +109,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "port",
             "plant",
             "rig",
+            "baud",
             "plant_noise_deg",
             "token",
             "db",

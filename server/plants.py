@@ -1,9 +1,10 @@
-"""The live plant factory: which rig the server drives (``arx``, ``twin``, ``twin-itv`` or ``udp``).
+"""The live plant factory: which rig the server drives (a simulated plant, ``udp``, ``serial``).
 
 ``make_live_plant(settings)`` is the one place that turns ``settings.plant`` into an object with
 the :class:`pam_control.plants.base.Plant` interface. Simulated plants come from the plant
 registry, :func:`pam_control.plants.registry.make_plant` (whose ``PLANTS`` lists their names);
-``udp`` is the link to a real rig, :class:`server.udp_plant.UdpPlant`.
+``udp`` is the link to a real rig, :class:`server.udp_plant.UdpPlant`, and ``serial`` the same
+link on a serial line, :class:`server.serial_plant.SerialPlant`.
 
 A plant also has the optional abilities :data:`pam_control.plants.base.ABILITIES`, with their
 defaults in :class:`pam_control.plants.base.PlantBase`; the server uses:
@@ -38,7 +39,8 @@ def make_live_plant(settings: Settings) -> Plant:
     Parameters
     ----------
     settings : Settings
-        Uses ``plant``, ``rig`` (``HOST:PORT``), ``rig_watchdog_ticks``, ``seed`` and
+        Uses ``plant``, ``rig`` (``HOST:PORT``, or a device for ``serial``), ``baud``,
+        ``rig_watchdog_ticks``, ``seed`` and
         ``plant_noise_deg``.
 
     Returns
@@ -52,6 +54,17 @@ def make_live_plant(settings: Settings) -> Plant:
         For ``udp`` without ``rig``, or any construction error (the message names the setting).
     """
     name = settings.plant
+    if name == "serial":
+        if not settings.rig:
+            raise PlantError("--rig DEVICE (PAM_RIG) is required with --plant serial")
+        from .serial_plant import SerialPlant
+
+        try:
+            return SerialPlant(
+                settings.rig, baud=settings.baud, watchdog_ticks=settings.rig_watchdog_ticks
+            )
+        except (OSError, ValueError) as exc:
+            raise PlantError(f"--plant serial --rig {settings.rig}: {exc}") from exc
     if name == "udp":
         if not settings.rig:
             raise PlantError("--rig HOST:PORT (PAM_RIG) is required with --plant udp")

@@ -1,8 +1,9 @@
 """``pam-control rig``: the rig emulator on the command line (registered by entry point).
 
-Runs a simulated plant behind the UDP rig protocol until SIGINT / SIGTERM. SIGUSR1 pauses the link
-(silent both ways), SIGUSR2 resumes it. The first line printed names the bound address, so a
-script can start it with ``--port 0`` and read the port back.
+Runs a simulated plant behind the UDP rig protocol (or, with ``--serial``, its serial transport on
+a pty or a device) until SIGINT / SIGTERM. SIGUSR1 pauses the link (silent both ways), SIGUSR2
+resumes it. The first line printed names the bound address (with ``--serial`` the device, then
+``control udp://HOST:PORT``), so a script can start it with ``--port 0`` and read them back.
 """
 
 from __future__ import annotations
@@ -24,13 +25,33 @@ def register_rig(sub: Any) -> None:
     """Add the ``rig`` sub-command to the ``pam-control`` parser."""
     p: argparse.ArgumentParser = sub.add_parser(
         "rig",
-        help="a rig emulator speaking the UDP rig protocol (for serve --plant udp)",
-        description="A simulated rig behind the UDP rig protocol (docs/rig-protocol.md), on "
-        "its own 5 ms clock, with fault injection. SIGUSR1 pauses the link, SIGUSR2 resumes.",
+        help="a rig emulator speaking the rig protocol over UDP or serial (for serve --plant "
+        "udp / serial)",
+        description="A simulated rig behind the rig protocol (docs/rig-protocol.md), over UDP or "
+        "(--serial) in COBS frames on a pty or a serial device, on its own 5 ms clock, with fault "
+        "injection. SIGUSR1 pauses the link, SIGUSR2 resumes.",
+    )
+    p.add_argument(
+        "--serial",
+        nargs="?",
+        const="pty",
+        default=None,
+        metavar="DEVICE",
+        help="speak the serial transport: on a new pty (no DEVICE; its path is printed) or on "
+        "DEVICE; --host/--port are then the loopback control socket (--port default 0)",
+    )
+    p.add_argument(
+        "--baud",
+        type=bounded_int(300, 4_000_000),
+        default=1_000_000,
+        help="line rate with --serial DEVICE, bit/s (default 1000000; a pty has none)",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument(
-        "--port", type=bounded_int(0, 65535), default=9870, help="UDP port [0, 65535]; 0: any"
+        "--port",
+        type=bounded_int(0, 65535),
+        default=None,
+        help="UDP port [0, 65535]; 0: any (default 9870; with --serial 0)",
     )
     p.add_argument("--plant", choices=PLANTS, default="twin", help="simulated rig")
     p.add_argument(
@@ -98,28 +119,53 @@ def _rig(args: argparse.Namespace) -> int:
     def log(msg: str) -> None:
         print(f"[rig {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
-    try:
-        emu = RigEmulator(
-            plant,
-            args.host,
-            args.port,
-            drop=args.drop,
-            delay_ms=args.delay_ms,
-            garbage=args.garbage,
-            timeout_ms=args.timeout_ms,
-            seed=args.seed,
-            catch_up=args.catch_up,
-            log=log,
+    faults: dict[str, Any] = {
+        "drop": args.drop,
+        "delay_ms": args.delay_ms,
+        "garbage": args.garbage,
+        "timeout_ms": args.timeout_ms,
+        "seed": args.seed,
+        "catch_up": args.catch_up,
+        "log": log,
+    }
+    emu: RigEmulator
+    if args.serial is not None:
+        from .rig_serial import SerialRigEmulator
+
+        if args.host not in ("127.0.0.1", "localhost"):
+            raise ArgError("--host: with --serial the control socket is on 127.0.0.1 only")
+        device = None if args.serial == "pty" else args.serial
+        try:
+            emu = SerialRigEmulator(
+                plant,
+                device,
+                baud=args.baud,
+                control_port=args.port if args.port is not None else 0,
+                **faults,
+            )
+        except Exception as exc:  # no pty, a device that cannot be opened
+            raise ArgError(f"--serial {args.serial}: {exc}") from None
+        dev = emu.device
+        host, port = emu.address[0], emu.address[1]
+        print(
+            f"rig emulator ({args.plant} plant) on serial {dev} (control udp://{host}:{port}): "
+            f"Ts {emu.Ts * 1e3:g} ms, command timeout {args.timeout_ms:g} ms, COBS + CRC-16 "
+            f"frames -- serve with: pam-control serve --plant serial --rig {dev}",
+            flush=True,
         )
-    except OSError as exc:
-        raise ArgError(f"--host/--port: cannot bind udp {args.host}:{args.port}: {exc}") from None
-    host, port = emu.address[0], emu.address[1]
-    print(
-        f"rig emulator ({args.plant} plant) on udp://{host}:{port}: Ts {emu.Ts * 1e3:g} ms, "
-        f"command timeout {args.timeout_ms:g} ms, drop {args.drop:g}, delay {args.delay_ms:g} ms"
-        f" -- serve with: pam-control serve --plant udp --rig {host}:{port}",
-        flush=True,
-    )
+    else:
+        port = args.port if args.port is not None else 9870
+        try:
+            emu = RigEmulator(plant, args.host, port, **faults)
+        except OSError as exc:
+            raise ArgError(f"--host/--port: cannot bind udp {args.host}:{port}: {exc}") from None
+        host, port = emu.address[0], emu.address[1]
+        print(
+            f"rig emulator ({args.plant} plant) on udp://{host}:{port}: Ts {emu.Ts * 1e3:g} ms, "
+            f"command timeout {args.timeout_ms:g} ms, drop {args.drop:g}, delay {args.delay_ms:g}"
+            f" ms -- serve with: pam-control serve --plant udp --rig {host}:{port}",
+            flush=True,
+        )
     done = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -26,7 +26,7 @@ __all__ = [
 ]
 
 #: The plants the server can drive: the simulated ones of the registry, and the real rig over UDP.
-LIVE_PLANTS: tuple[str, ...] = (*PLANTS, "udp")
+LIVE_PLANTS: tuple[str, ...] = (*PLANTS, "udp", "serial")
 
 #: The settings that choose the paper's law as the initial controller instead of the preset.
 LEGACY_CONTROLLER_FIELDS = frozenset({"controller", "mode", "boundary_layer_deg"})
@@ -111,7 +111,15 @@ class Settings(BaseSettings):
         default="twin",
         description="which plant to drive: a simulated one (pam_control.plants.PLANTS) or udp",
     )
-    rig: str | None = Field(default=None, description="HOST:PORT of the rig for plant=udp")
+    rig: str | None = Field(
+        default=None,
+        description="the rig: HOST:PORT for plant=udp, a device path (/dev/ttyACM0) for "
+        "plant=serial",
+    )
+    baud: int = Field(
+        default=1_000_000,
+        description="plant=serial: the line rate, bit/s (server.serial_plant.BAUD_RATES)",
+    )
     rig_watchdog_ticks: int = Field(
         default=3, ge=1, le=1000, description="plant=udp: ticks without a fresh measurement allowed"
     )
@@ -299,10 +307,24 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _noise_of_a_simulated_plant(self) -> Settings:
-        if self.plant == "udp" and self.plant_noise_deg is not None:
+        if self.plant in ("udp", "serial") and self.plant_noise_deg is not None:
             raise ValueError(
-                "plant_noise_deg is a simulated plant's noise; a real rig (plant udp) has its own"
+                "plant_noise_deg is a simulated plant's noise; a real rig "
+                f"(plant {self.plant}) has its own"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _rig_matches_plant(self) -> Settings:
+        rig = self.rig
+        if rig is None:
+            return self
+        if self.plant == "serial" and not rig.startswith("/"):
+            raise ValueError(
+                f"rig must be a device path such as /dev/ttyACM0 with plant serial (got {rig!r})"
+            )
+        if self.plant == "udp" and rig.startswith("/"):
+            raise ValueError(f"rig must be HOST:PORT with plant udp (got {rig!r})")
         return self
 
     @model_validator(mode="after")
@@ -330,14 +352,29 @@ class Settings(BaseSettings):
         given), not the preset."""
         return bool(LEGACY_CONTROLLER_FIELDS & self.model_fields_set)
 
+    @field_validator("baud")
+    @classmethod
+    def _check_baud(cls, v: int) -> int:
+        from .serial_plant import BAUD_RATES
+
+        if v not in BAUD_RATES:
+            raise ValueError(f"baud must be one of {', '.join(map(str, BAUD_RATES))} (got {v!r})")
+        return v
+
     @field_validator("rig")
     @classmethod
     def _check_rig(cls, v: str | None) -> str | None:
         if v is None or v == "":
             return None
+        if v.startswith("/"):  # a serial device (plant serial)
+            if "\x00" in v or len(v) > 4096:
+                raise ValueError("rig: a device path must be a plain path")
+            return v
         host, sep, port = v.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"rig must be HOST:PORT with PORT in 1..65535 (got {v!r})")
+            raise ValueError(
+                f"rig must be HOST:PORT with PORT in 1..65535, or a serial device path (got {v!r})"
+            )
         return v
 
     @field_validator("token")
