@@ -1,0 +1,150 @@
+#include "pam_wire.h"
+
+#include <string.h>
+
+void pam_put_be16(uint8_t *p, uint16_t v)
+{
+    p[0] = (uint8_t)(v >> 8);
+    p[1] = (uint8_t)v;
+}
+
+void pam_put_be32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)(v >> 24);
+    p[1] = (uint8_t)(v >> 16);
+    p[2] = (uint8_t)(v >> 8);
+    p[3] = (uint8_t)v;
+}
+
+void pam_put_be64(uint8_t *p, uint64_t v)
+{
+    pam_put_be32(p, (uint32_t)(v >> 32));
+    pam_put_be32(p + 4, (uint32_t)v);
+}
+
+uint32_t pam_get_be32(const uint8_t *p)
+{
+    return ((uint32_t)p[0] << 24) | ((uint32_t)p[1] << 16) | ((uint32_t)p[2] << 8) | p[3];
+}
+
+uint64_t pam_get_be64(const uint8_t *p)
+{
+    return ((uint64_t)pam_get_be32(p) << 32) | pam_get_be32(p + 4);
+}
+
+uint64_t pam_f32_to_f64_bits(float f)
+{
+    uint32_t b;
+    memcpy(&b, &f, sizeof b);
+    uint64_t sign = (uint64_t)(b >> 31) << 63;
+    uint32_t exp = (b >> 23) & 0xFFu;
+    uint32_t man = b & 0x7FFFFFu;
+    if (exp == 0xFFu) {
+        return man ? UINT64_C(0x7FF8000000000000) : (sign | UINT64_C(0x7FF0000000000000));
+    }
+    if (exp == 0u) {
+        if (man == 0u) {
+            return sign;
+        }
+        int32_t e = -126; /* a subnormal float is a normal double: normalise it */
+        while (!(man & 0x800000u)) {
+            man <<= 1;
+            e--;
+        }
+        man &= 0x7FFFFFu;
+        return sign | ((uint64_t)(uint32_t)(e + 1023) << 52) | ((uint64_t)man << 29);
+    }
+    return sign | ((uint64_t)(exp - 127u + 1023u) << 52) | ((uint64_t)man << 29);
+}
+
+float pam_f64_bits_to_f32(uint64_t d)
+{
+    uint32_t sign = (uint32_t)(d >> 63) << 31;
+    uint32_t exp = (uint32_t)(d >> 52) & 0x7FFu;
+    uint64_t man = d & UINT64_C(0xFFFFFFFFFFFFF);
+    uint32_t out;
+    if (exp == 0x7FFu) {
+        out = sign | 0x7F800000u | (man ? 0x400000u : 0u);
+    } else if (exp == 0u) {
+        out = sign;
+    } else {
+        int32_t e = (int32_t)exp - 1023 + 127;
+        if (e >= 0xFF) {
+            out = sign | 0x7F800000u;
+        } else if (e <= 0) {
+            out = sign; /* below float's normal range: flush to zero */
+        } else {
+            uint32_t m = (uint32_t)(man >> 29);
+            uint32_t rest = (uint32_t)(man & 0x1FFFFFFFu);
+            out = sign | ((uint32_t)e << 23) | m;
+            if (rest > 0x10000000u || (rest == 0x10000000u && (m & 1u))) {
+                out += 1u; /* a carry out of the mantissa bumps the exponent: still correct */
+            }
+        }
+    }
+    float f;
+    memcpy(&f, &out, sizeof f);
+    return f;
+}
+
+/* A binary64 in [0, 5] (as Python's 0 <= v <= 5: -0.0 passes, NaN does not). */
+static int volts_ok(uint64_t d)
+{
+    if ((d & UINT64_C(0x7FFFFFFFFFFFFFFF)) == 0u) {
+        return 1;
+    }
+    return (d >> 63) == 0u && d <= UINT64_C(0x4014000000000000);
+}
+
+enum pam_cmd_result pam_decode_command(const uint8_t *buf, size_t len, struct pam_command *out)
+{
+    if (buf == NULL || len != PAM_COMMAND_SIZE) {
+        return PAM_CMD_LENGTH;
+    }
+    if (buf[0] != 'P' || buf[1] != 'A' || buf[2] != 'M' || buf[3] != 'C') {
+        return PAM_CMD_MAGIC;
+    }
+    if (buf[4] != PAM_VERSION) {
+        return PAM_CMD_VERSION;
+    }
+    uint64_t u1 = pam_get_be64(buf + 16);
+    uint64_t u2 = pam_get_be64(buf + 24);
+    if (!volts_ok(u1) || !volts_ok(u2)) {
+        return PAM_CMD_RANGE;
+    }
+    out->flags = buf[5];
+    out->seq = pam_get_be32(buf + 8);
+    out->u1_v = pam_f64_bits_to_f32(u1);
+    out->u2_v = pam_f64_bits_to_f32(u2);
+    return PAM_CMD_OK;
+}
+
+size_t pam_encode_measurement(const struct pam_measurement *m, uint8_t *buf, size_t cap)
+{
+    if (m == NULL || buf == NULL || cap < PAM_MEASUREMENT_SIZE) {
+        return 0u;
+    }
+    buf[0] = 'P';
+    buf[1] = 'A';
+    buf[2] = 'M';
+    buf[3] = 'M';
+    buf[4] = PAM_VERSION;
+    buf[5] = m->status;
+    pam_put_be16(buf + 6, 0u);
+    pam_put_be32(buf + 8, m->seq);
+    pam_put_be32(buf + 12, m->echo_seq);
+    pam_put_be32(buf + 16, m->echo_age_us);
+    pam_put_be32(buf + 20, 0u);
+    pam_put_be64(buf + 24, m->t_us);
+    pam_put_be64(buf + 32, pam_f32_to_f64_bits(m->theta_deg));
+    return PAM_MEASUREMENT_SIZE;
+}
+
+int32_t pam_seq_delta(uint32_t a, uint32_t b)
+{
+    uint32_t d = a - b; /* wraps: defined for unsigned */
+    if (d >= 0x80000000u) {
+        return -(int32_t)(0xFFFFFFFFu - d) - 1;
+    }
+    return (int32_t)d;
+}
