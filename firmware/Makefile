@@ -39,7 +39,7 @@ $(BUILD)/test_core: test/test_core.c $(CORE) $(CORE_H) | $(BUILD)
 sim: $(BUILD)/pam_sim
 
 $(BUILD)/pam_sim: sim/pam_sim.c | $(BUILD)
-	$(CC) -O2 $(WARN) -D_DEFAULT_SOURCE -I/usr/include/simavr -o $@ sim/pam_sim.c -lsimavr -lelf -lm
+	$(CC) -O2 $(WARN) -D_DEFAULT_SOURCE -I/usr/include/simavr -o $@ sim/pam_sim.c -lsimavr -lutil -lm
 
 $(BUILD):
 	mkdir -p $(BUILD)

@@ -76,7 +76,7 @@ def _read_frames(master: int, d: Deframer, n: int) -> tuple[bytes, list[bytes]]:
 
 def test_scripted_frames_faults_of_the_line_and_commands(pty_pair: tuple[int, str]) -> None:
     master, path = pty_pair
-    plant = SerialPlant(path, baud=1_000_000, watchdog_ticks=3)
+    plant = SerialPlant(path, baud=1_000_000, watchdog_ticks=3, threaded=False)
     d = Deframer()
     try:
         # Commands: framed, sequence numbers from 1, the first frame led by a 0x00.

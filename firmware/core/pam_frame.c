@@ -4,13 +4,13 @@
 
 uint16_t pam_crc16(const uint8_t *data, size_t len)
 {
+    /* Byte-wise 0x1021 without a table (the xmodem update): a few shifts per byte. */
     uint16_t crc = 0xFFFFu;
     for (size_t i = 0; i < len; i++) {
-        crc ^= (uint16_t)((uint16_t)data[i] << 8);
-        for (uint8_t bit = 0; bit < 8u; bit++) {
-            uint16_t shifted = (uint16_t)(crc << 1);
-            crc = (crc & 0x8000u) ? (uint16_t)(shifted ^ 0x1021u) : shifted;
-        }
+        uint8_t x = (uint8_t)((crc >> 8) ^ data[i]);
+        x ^= (uint8_t)(x >> 4);
+        crc = (uint16_t)((uint16_t)(crc << 8) ^ (uint16_t)((uint16_t)x << 12) ^
+                         (uint16_t)((uint16_t)x << 5) ^ x);
     }
     return crc;
 }

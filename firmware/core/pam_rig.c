@@ -21,10 +21,18 @@ void pam_rig_init(struct pam_rig *rig, const struct pam_rig_config *cfg)
     go_safe(rig);
 }
 
+/* Microseconds from then to now on the wrapping clock; 0 if then is (just) after now: a command
+ * taken while the tick sampled its ADC is newer than the tick's time stamp, not 71 min old. */
+static uint32_t age_us(uint32_t now_us, uint32_t then_us)
+{
+    uint32_t d = now_us - then_us;
+    return d >= 0x80000000u ? 0u : d;
+}
+
 static int live(const struct pam_rig *rig, uint32_t now_us)
 {
     return rig->have_cmd && !rig->timed_out &&
-           (uint32_t)(now_us - rig->cmd_rx_us) <= rig->cfg.timeout_us;
+           age_us(now_us, rig->cmd_rx_us) <= rig->cfg.timeout_us;
 }
 
 int pam_rig_rx_byte(struct pam_rig *rig, uint8_t byte, uint32_t now_us)
@@ -71,7 +79,7 @@ uint8_t pam_rig_status(const struct pam_rig *rig, uint32_t now_us)
 {
     uint8_t st = 0u;
     if (rig->boot_left || !rig->have_cmd || rig->timed_out ||
-        (uint32_t)(now_us - rig->cmd_rx_us) > rig->cfg.timeout_us) {
+        age_us(now_us, rig->cmd_rx_us) > rig->cfg.timeout_us) {
         st |= PAM_STATUS_HOLDING | PAM_STATUS_CMD_TIMEOUT;
     }
     return st;
@@ -92,7 +100,7 @@ size_t pam_rig_tick(struct pam_rig *rig, uint16_t adc, uint32_t now_us, uint8_t 
     rig->last_now_us = now_us;
     /* The command timeout (the software watchdog), checked here, on the timer's tick. */
     if (rig->have_cmd && !rig->timed_out &&
-        (uint32_t)(now_us - rig->cmd_rx_us) > rig->cfg.timeout_us) {
+        age_us(now_us, rig->cmd_rx_us) > rig->cfg.timeout_us) {
         rig->timed_out = 1u;
         rig->timeouts++;
         float u1 = rig->u1_v;
@@ -115,7 +123,7 @@ size_t pam_rig_tick(struct pam_rig *rig, uint16_t adc, uint32_t now_us, uint8_t 
     rig->meas_seq = rig->meas_seq + 1u ? rig->meas_seq + 1u : 1u; /* 0 means "none": skip it */
     m.seq = rig->meas_seq;
     if (rig->have_cmd) {
-        uint32_t age = now_us - rig->cmd_rx_us;
+        uint32_t age = age_us(now_us, rig->cmd_rx_us);
         m.echo_seq = rig->cmd_seq;
         m.echo_age_us = age > 0xFFFFFFFEu ? 0xFFFFFFFEu : age;
     } else {

@@ -32,39 +32,51 @@ uint64_t pam_get_be64(const uint8_t *p)
     return ((uint64_t)pam_get_be32(p) << 32) | pam_get_be32(p + 4);
 }
 
+/* The conversions work on 32-bit halves: 64-bit shifts are loops on an 8-bit MCU. */
 uint64_t pam_f32_to_f64_bits(float f)
 {
     uint32_t b;
     memcpy(&b, &f, sizeof b);
-    uint64_t sign = (uint64_t)(b >> 31) << 63;
+    uint32_t sign = b & 0x80000000u;
     uint32_t exp = (b >> 23) & 0xFFu;
     uint32_t man = b & 0x7FFFFFu;
+    uint32_t hi;
+    uint32_t lo;
     if (exp == 0xFFu) {
-        return man ? UINT64_C(0x7FF8000000000000) : (sign | UINT64_C(0x7FF0000000000000));
-    }
-    if (exp == 0u) {
-        if (man == 0u) {
-            return sign;
+        if (man) {
+            return UINT64_C(0x7FF8000000000000);
         }
-        int32_t e = -126; /* a subnormal float is a normal double: normalise it */
-        while (!(man & 0x800000u)) {
-            man <<= 1;
-            e--;
+        hi = sign | 0x7FF00000u;
+        lo = 0u;
+    } else if (exp == 0u && man == 0u) {
+        hi = sign;
+        lo = 0u;
+    } else {
+        uint32_t e = exp + (1023u - 127u);
+        if (exp == 0u) { /* a subnormal float is a normal double: normalise it */
+            e = 1023u - 126u;
+            while (!(man & 0x800000u)) {
+                man <<= 1;
+                e--;
+            }
+            man &= 0x7FFFFFu;
         }
-        man &= 0x7FFFFFu;
-        return sign | ((uint64_t)(uint32_t)(e + 1023) << 52) | ((uint64_t)man << 29);
+        hi = sign | (e << 20) | (man >> 3);
+        lo = man << 29;
     }
-    return sign | ((uint64_t)(exp - 127u + 1023u) << 52) | ((uint64_t)man << 29);
+    return ((uint64_t)hi << 32) | lo;
 }
 
 float pam_f64_bits_to_f32(uint64_t d)
 {
-    uint32_t sign = (uint32_t)(d >> 63) << 31;
-    uint32_t exp = (uint32_t)(d >> 52) & 0x7FFu;
-    uint64_t man = d & UINT64_C(0xFFFFFFFFFFFFF);
+    uint32_t hi = (uint32_t)(d >> 32);
+    uint32_t lo = (uint32_t)d;
+    uint32_t sign = hi & 0x80000000u;
+    uint32_t exp = (hi >> 20) & 0x7FFu;
+    uint32_t man_hi = hi & 0xFFFFFu; /* the top 20 of the 52 mantissa bits */
     uint32_t out;
     if (exp == 0x7FFu) {
-        out = sign | 0x7F800000u | (man ? 0x400000u : 0u);
+        out = sign | 0x7F800000u | ((man_hi | lo) ? 0x400000u : 0u);
     } else if (exp == 0u) {
         out = sign;
     } else {
@@ -74,8 +86,8 @@ float pam_f64_bits_to_f32(uint64_t d)
         } else if (e <= 0) {
             out = sign; /* below float's normal range: flush to zero */
         } else {
-            uint32_t m = (uint32_t)(man >> 29);
-            uint32_t rest = (uint32_t)(man & 0x1FFFFFFFu);
+            uint32_t m = (man_hi << 3) | (lo >> 29);
+            uint32_t rest = lo & 0x1FFFFFFFu;
             out = sign | ((uint32_t)e << 23) | m;
             if (rest > 0x10000000u || (rest == 0x10000000u && (m & 1u))) {
                 out += 1u; /* a carry out of the mantissa bumps the exponent: still correct */

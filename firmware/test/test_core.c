@@ -253,6 +253,9 @@ static void rig_rules(void)
     /* after a timeout any seq is accepted (a restarted server starts at 1) */
     CHECK(send_cmd(&rig, 1u, 0u, 3.5, 0.5, t_last + 60000u) == 1);
     CHECK(tick_status(&rig, 2048u, t_last + 61000u, &th, &ch) == 0u);
+    /* a command taken after the tick's time stamp (while its ADC sampled) is not 71 min old */
+    CHECK(send_cmd(&rig, 2u, 0u, 3.5, 0.5, t_last + 61500u) == 0);
+    CHECK(tick_status(&rig, 2048u, t_last + 61400u, &th, &ch) == 0u && ch == 0);
     /* sensor fault, sign, overrun, clock wrap */
     CHECK(tick_status(&rig, 3u, t_last + 62000u, &th, &ch) & PAM_STATUS_SENSOR_FAULT);
     rig.cfg.theta_sign = -1;

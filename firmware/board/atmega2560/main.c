@@ -30,6 +30,7 @@
 #define ADC_SAMPLES 4u
 #define RX_SIZE 128u /* powers of two */
 #define TX_SIZE 128u
+#define RX_BATCH 48u
 
 /* The potentiometer: 0..5 V over -90..+90 deg; four 10-bit samples summed (0..4092). */
 #define THETA_ZERO 2048.0f
@@ -57,6 +58,11 @@ static volatile uint8_t adc_n;
 static volatile uint8_t adc_ready;
 
 static struct pam_rig rig;
+
+/* D13 (PB7, the board's LED) is high while the core works on a command or a tick: a scope (or
+ * the simavr harness) sees the busy time per tick on it. */
+#define BUSY_ON() (PORTB |= _BV(PB7))
+#define BUSY_OFF() (PORTB &= (uint8_t)~_BV(PB7))
 
 ISR(TIMER1_OVF_vect)
 {
@@ -152,7 +158,7 @@ static void uart_write(const uint8_t *p, size_t n)
 static void board_init(void)
 {
     /* The valves first: safe state (2 V both) before anything else runs. */
-    DDRB |= _BV(PB5) | _BV(PB6);
+    DDRB |= _BV(PB5) | _BV(PB6) | _BV(PB7);
     TCCR1A = _BV(COM1A1) | _BV(COM1B1) | _BV(WGM11);  /* fast PWM, TOP = ICR1 (mode 14) */
     TCCR1B = _BV(WGM13) | _BV(WGM12) | _BV(CS10);     /* no prescaler */
     ICR1 = PWM_TOP;
@@ -187,12 +193,19 @@ int main(void)
     uint32_t t_sample = 0u;
     for (;;) {
         wdt_reset();
-        while (rx_tail != rx_head) {
-            uint8_t b = rx_buf[rx_tail];
-            rx_tail = (uint8_t)((rx_tail + 1u) & (RX_SIZE - 1u));
-            if (pam_rig_rx_byte(&rig, b, micros())) {
-                valves_write(rig.u1_v, rig.u2_v);
+        /* At most RX_BATCH bytes per pass, so a flood on the line cannot starve the tick (or
+         * the watchdog); one time stamp per batch (a byte at 1 Mbaud takes 10 us). */
+        if (rx_tail != rx_head) {
+            BUSY_ON();
+            uint32_t now = micros();
+            for (uint8_t i = 0; i < RX_BATCH && rx_tail != rx_head; i++) {
+                uint8_t b = rx_buf[rx_tail];
+                rx_tail = (uint8_t)((rx_tail + 1u) & (RX_SIZE - 1u));
+                if (pam_rig_rx_byte(&rig, b, now)) {
+                    valves_write(rig.u1_v, rig.u2_v);
+                }
             }
+            BUSY_OFF();
         }
         if (tick_due && !sampling) {
             tick_due = 0u;
@@ -208,6 +221,7 @@ int main(void)
             ADCSRA |= _BV(ADSC);
         }
         if (sampling && adc_ready) {
+            BUSY_ON();
             sampling = 0u;
             int changed = 0;
             size_t n = pam_rig_tick(&rig, adc_sum, t_sample, frame, sizeof frame, &changed);
@@ -215,6 +229,7 @@ int main(void)
                 valves_write(rig.u1_v, rig.u2_v);
             }
             uart_write(frame, n);
+            BUSY_OFF();
         }
         cli();
         if (rx_tail == rx_head && !(tick_due && !sampling) && !(sampling && adc_ready)) {
