@@ -124,17 +124,15 @@ static double valve_v(int channel)
     return 5.0 * (d > 1.0 ? 1.0 : d);
 }
 
+static void note_safe(void);
+
 static avr_cycle_count_t plant_tick(avr_t *a, avr_cycle_count_t when, void *param)
 {
     (void)a;
     (void)param;
     last_u1_v = valve_v(0);
     last_u2_v = valve_v(1);
-    int safe = fabs(last_u1_v - 2.0) < 1e-3 && fabs(last_u2_v - 2.0) < 1e-3;
-    if (safe && !was_safe) {
-        safe_since_cycle = avr->cycle;
-    }
-    was_safe = safe;
+    note_safe();
     double u = 0.5 * (last_u1_v - last_u2_v);
     double y = -a1 * y0_deg - a2 * y1_deg + b1 * u + b2 * u_prev;
     y1_deg = y0_deg;
@@ -144,10 +142,22 @@ static avr_cycle_count_t plant_tick(avr_t *a, avr_cycle_count_t when, void *para
     return when + (avr_cycle_count_t)(F_CPU_HZ / 1000000u * PLANT_PERIOD_US);
 }
 
+/* Both valves at the safe 2 V, now? Kept with the cycle it became true, from the PWM writes
+ * (exact) and the plant's steps (which also see the pins being released by a reset). */
+static void note_safe(void)
+{
+    int safe = fabs(valve_v(0) - 2.0) < 1e-3 && fabs(valve_v(1) - 2.0) < 1e-3;
+    if (safe && !was_safe) {
+        safe_since_cycle = avr->cycle;
+    }
+    was_safe = safe;
+}
+
 static void on_pwm(avr_irq_t *irq, uint32_t value, void *param)
 {
     (void)irq;
     *(uint32_t *)param = value;
+    note_safe();
 }
 
 static void on_adc_trigger(avr_irq_t *irq, uint32_t value, void *param)
