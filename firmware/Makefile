@@ -1,7 +1,8 @@
 # The reference firmware: `make` builds the ATmega2560 image and prints avr-size;
 # `make host-test` runs the portable core's tests on the host against golden/packets.txt;
 # `make sim` builds the simavr harness (sim/pam_sim.c) that runs the ELF in an emulated MCU.
-# Everything is built under build/ (never committed).
+# Everything is built under build/ (never committed). The AVR image is built with -O2, not -Os:
+# at -Os avr-gcc shifts one bit per loop turn, which tripled the time of the framing.
 
 BUILD ?= build
 CORE := core/pam_wire.c core/pam_frame.c core/pam_rig.c
@@ -16,7 +17,7 @@ AVR_OBJCOPY ?= avr-objcopy
 AVR_SIZE ?= avr-size
 MCU ?= atmega2560
 F_CPU ?= 16000000UL
-AVR_CFLAGS ?= -Os $(WARN) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -ffunction-sections -fdata-sections
+AVR_CFLAGS ?= -O2 $(WARN) -mmcu=$(MCU) -DF_CPU=$(F_CPU) -ffunction-sections -fdata-sections
 
 .PHONY: all avr host-test sim clean
 all: avr

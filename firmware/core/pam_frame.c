@@ -2,17 +2,19 @@
 
 #include <string.h>
 
+/* Byte-wise CRC-16/CCITT-FALSE in 8-bit operations only (the xmodem update, split into its high
+ * and low bytes): no table, no 16-bit shifts, which an 8-bit MCU does one bit at a time. */
 uint16_t pam_crc16(const uint8_t *data, size_t len)
 {
-    /* Byte-wise 0x1021 without a table (the xmodem update): a few shifts per byte. */
-    uint16_t crc = 0xFFFFu;
+    uint8_t hi = 0xFFu;
+    uint8_t lo = 0xFFu;
     for (size_t i = 0; i < len; i++) {
-        uint8_t x = (uint8_t)((crc >> 8) ^ data[i]);
+        uint8_t x = (uint8_t)(hi ^ data[i]);
         x ^= (uint8_t)(x >> 4);
-        crc = (uint16_t)((uint16_t)(crc << 8) ^ (uint16_t)((uint16_t)x << 12) ^
-                         (uint16_t)((uint16_t)x << 5) ^ x);
+        hi = (uint8_t)(lo ^ (uint8_t)(x >> 3) ^ (uint8_t)(x << 4));
+        lo = (uint8_t)((uint8_t)(x << 5) ^ x);
     }
-    return crc;
+    return (uint16_t)(((uint16_t)hi << 8) | lo);
 }
 
 size_t pam_cobs_encode(const uint8_t *in, size_t len, uint8_t *out, size_t cap)

@@ -37,9 +37,16 @@ static int live(const struct pam_rig *rig, uint32_t now_us)
 
 int pam_rig_rx_byte(struct pam_rig *rig, uint8_t byte, uint32_t now_us)
 {
+    /* The per-byte path stays small; the packet's handling is a call of its own, so its register
+     * saves are paid once per frame, not once per byte. */
     if (pam_deframer_feed(&rig->rx, byte) != PAM_FRAME_OK) {
         return 0;
     }
+    return pam_rig_on_packet(rig, now_us);
+}
+
+int pam_rig_on_packet(struct pam_rig *rig, uint32_t now_us)
+{
     struct pam_command cmd;
     if (pam_decode_command(rig->rx.pkt, rig->rx.pkt_len, &cmd) != PAM_CMD_OK) {
         rig->cmd_bad++;

@@ -62,6 +62,13 @@ void pam_rig_init(struct pam_rig *rig, const struct pam_rig_config *cfg);
 /* One byte from the line at now_us. Returns 1 when the valve voltages changed: write them now. */
 int pam_rig_rx_byte(struct pam_rig *rig, uint8_t byte, uint32_t now_us);
 
+/* The packet the deframer (rig->rx) just completed, at now_us: what pam_rig_rx_byte does with a
+ * frame. Returns 1 when the valve voltages changed. */
+#if defined(__GNUC__)
+__attribute__((noinline))
+#endif
+int pam_rig_on_packet(struct pam_rig *rig, uint32_t now_us);
+
 /* The tick at now_us with the ADC reading adc: checks the command timeout (*changed = 1 when
  * that moved the valves to the safe state), builds the measurement frame into out (cap bytes,
  * at least PAM_MEAS_FRAME_MAX) and returns its length (0 if cap is too short). */

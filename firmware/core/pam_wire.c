@@ -67,10 +67,8 @@ uint64_t pam_f32_to_f64_bits(float f)
     return ((uint64_t)hi << 32) | lo;
 }
 
-float pam_f64_bits_to_f32(uint64_t d)
+static float f64_hilo_to_f32(uint32_t hi, uint32_t lo)
 {
-    uint32_t hi = (uint32_t)(d >> 32);
-    uint32_t lo = (uint32_t)d;
     uint32_t sign = hi & 0x80000000u;
     uint32_t exp = (hi >> 20) & 0x7FFu;
     uint32_t man_hi = hi & 0xFFFFFu; /* the top 20 of the 52 mantissa bits */
@@ -99,13 +97,19 @@ float pam_f64_bits_to_f32(uint64_t d)
     return f;
 }
 
-/* A binary64 in [0, 5] (as Python's 0 <= v <= 5: -0.0 passes, NaN does not). */
-static int volts_ok(uint64_t d)
+float pam_f64_bits_to_f32(uint64_t d)
 {
-    if ((d & UINT64_C(0x7FFFFFFFFFFFFFFF)) == 0u) {
+    return f64_hilo_to_f32((uint32_t)(d >> 32), (uint32_t)d);
+}
+
+/* A binary64 (as its high and low words) in [0, 5], as Python's 0 <= v <= 5: -0.0 passes, NaN
+ * does not. 32-bit words throughout: 64-bit arithmetic is slow on an 8-bit MCU. */
+static int volts_ok(uint32_t hi, uint32_t lo)
+{
+    if ((hi & 0x7FFFFFFFu) == 0u && lo == 0u) {
         return 1;
     }
-    return (d >> 63) == 0u && d <= UINT64_C(0x4014000000000000);
+    return (hi & 0x80000000u) == 0u && (hi < 0x40140000u || (hi == 0x40140000u && lo == 0u));
 }
 
 enum pam_cmd_result pam_decode_command(const uint8_t *buf, size_t len, struct pam_command *out)
@@ -119,15 +123,17 @@ enum pam_cmd_result pam_decode_command(const uint8_t *buf, size_t len, struct pa
     if (buf[4] != PAM_VERSION) {
         return PAM_CMD_VERSION;
     }
-    uint64_t u1 = pam_get_be64(buf + 16);
-    uint64_t u2 = pam_get_be64(buf + 24);
-    if (!volts_ok(u1) || !volts_ok(u2)) {
+    uint32_t u1_hi = pam_get_be32(buf + 16);
+    uint32_t u1_lo = pam_get_be32(buf + 20);
+    uint32_t u2_hi = pam_get_be32(buf + 24);
+    uint32_t u2_lo = pam_get_be32(buf + 28);
+    if (!volts_ok(u1_hi, u1_lo) || !volts_ok(u2_hi, u2_lo)) {
         return PAM_CMD_RANGE;
     }
     out->flags = buf[5];
     out->seq = pam_get_be32(buf + 8);
-    out->u1_v = pam_f64_bits_to_f32(u1);
-    out->u2_v = pam_f64_bits_to_f32(u2);
+    out->u1_v = f64_hilo_to_f32(u1_hi, u1_lo);
+    out->u2_v = f64_hilo_to_f32(u2_hi, u2_lo);
     return PAM_CMD_OK;
 }
 

@@ -90,6 +90,8 @@ static int was_safe;
 static avr_cycle_count_t busy_pin_cycles, busy_pin_since;
 static int busy_pin;
 static uint64_t busy_pin_pulses;
+/* a sampling profile of the program counter while the MCU runs (byte addresses / 2) */
+static uint32_t pc_hist[131072];
 
 static double uniform(void)
 {
@@ -363,6 +365,17 @@ static void poll_stdin(void)
             if (rxq_head - rxq_tail < RXQ) {
                 rxq[rxq_head++ % RXQ] = 0u;
             }
+        } else if (strcmp(line, "profile") == 0) {
+            printf("{\"profile\": [");
+            int first = 1;
+            for (uint32_t w = 0; w < 131072u; w++) {
+                if (pc_hist[w]) {
+                    printf("%s[%u, %u]", first ? "" : ", ", (unsigned)(w * 2u), pc_hist[w]);
+                    first = 0;
+                }
+            }
+            printf("]}\n");
+            fflush(stdout);
         } else if (strcmp(line, "quit") == 0) {
             stop_flag = 1;
         }
@@ -486,6 +499,9 @@ int main(int argc, char **argv)
         }
         if (avr->cycle >= next_poll) {
             next_poll = avr->cycle + POLL_CYCLES;
+            if (avr->state == cpu_Running) {
+                pc_hist[(avr->pc >> 1) & 131071u]++;
+            }
             poll_line();
             if (++stdin_every >= 20u) { /* every 2 ms */
                 stdin_every = 0;

@@ -49,6 +49,7 @@ static volatile uint8_t rx_buf[RX_SIZE];
 static volatile uint8_t rx_head;
 static volatile uint8_t rx_tail;
 static volatile uint8_t rx_overflow;
+static volatile uint8_t rx_delims; /* 0x00 bytes received: frames ended, counted in the ISR */
 static volatile uint8_t tx_buf[TX_SIZE];
 static volatile uint8_t tx_head;
 static volatile uint8_t tx_tail;
@@ -86,6 +87,9 @@ ISR(USART0_RX_vect)
     }
     rx_buf[rx_head] = b;
     rx_head = next;
+    if (b == 0u) {
+        rx_delims++;
+    }
 }
 
 ISR(USART0_UDRE_vect)
@@ -120,6 +124,16 @@ static uint32_t micros(void)
     }
     SREG = sreg;
     return ovf * OVF_US + (uint32_t)(tcnt >> 4); /* 16 counts per us */
+}
+
+static uint8_t rx_fill(void)
+{
+    return (uint8_t)((rx_head - rx_tail) & (RX_SIZE - 1u));
+}
+
+static int rx_ready(uint8_t delims_seen)
+{
+    return rx_tail != rx_head && (rx_delims != delims_seen || rx_fill() >= RX_SIZE / 2u);
 }
 
 static uint16_t duty(float v)
@@ -190,17 +204,22 @@ int main(void)
     sei();
     uint8_t frame[PAM_MEAS_FRAME_MAX];
     uint8_t sampling = 0u;
+    uint8_t delims_seen = 0u;
     uint32_t t_sample = 0u;
     for (;;) {
         wdt_reset();
-        /* At most RX_BATCH bytes per pass, so a flood on the line cannot starve the tick (or
-         * the watchdog); one time stamp per batch (a byte at 1 Mbaud takes 10 us). */
-        if (rx_tail != rx_head) {
+        /* Bytes are handed to the core once a frame has ended (or the buffer is half full), not
+         * one wake-up per byte; at most RX_BATCH bytes per pass, so a flood on the line cannot
+         * starve the tick (or the watchdog); one time stamp per batch. */
+        if (rx_ready(delims_seen)) {
             BUSY_ON();
             uint32_t now = micros();
             for (uint8_t i = 0; i < RX_BATCH && rx_tail != rx_head; i++) {
                 uint8_t b = rx_buf[rx_tail];
                 rx_tail = (uint8_t)((rx_tail + 1u) & (RX_SIZE - 1u));
+                if (b == 0u) {
+                    delims_seen++; /* a delimiter the ISR counted, now taken */
+                }
                 if (pam_rig_rx_byte(&rig, b, now)) {
                     valves_write(rig.u1_v, rig.u2_v);
                 }
@@ -232,7 +251,7 @@ int main(void)
             BUSY_OFF();
         }
         cli();
-        if (rx_tail == rx_head && !(tick_due && !sampling) && !(sampling && adc_ready)) {
+        if (!rx_ready(delims_seen) && !(tick_due && !sampling) && !(sampling && adc_ready)) {
             sleep_enable();
             sei();
             sleep_cpu();
