@@ -235,3 +235,29 @@ def test_serve_plant_serial_closed_loop_line_faults_and_a_reset(tmp_path: Path) 
         if server is not None:
             server.stop()
         rig.stop()
+
+
+def test_settings_and_factory_for_plant_serial(pty_pair: tuple[int, str]) -> None:
+    from pydantic import ValidationError
+
+    from server.plants import PlantError, make_live_plant
+    from server.settings import Settings
+
+    _, path = pty_pair
+    with pytest.raises(ValidationError, match="device path"):
+        Settings(plant="serial", rig="127.0.0.1:9870")
+    with pytest.raises(ValidationError, match="HOST:PORT with plant udp"):
+        Settings(plant="udp", rig="/dev/ttyACM0")
+    with pytest.raises(ValidationError, match="baud must be one of"):
+        Settings(plant="serial", rig=path, baud=1234)
+    with pytest.raises(ValidationError, match="real rig"):
+        Settings(plant="serial", rig=path, plant_noise_deg=0.1)
+    with pytest.raises(PlantError, match="--rig DEVICE"):
+        make_live_plant(Settings(plant="serial"))
+    plant = make_live_plant(Settings(plant="serial", rig=path, baud=115200))
+    try:
+        assert plant.name == "serial" and not plant.simulated
+        stats = plant.link_stats()
+        assert stats is not None and stats["baud"] == 115200
+    finally:
+        plant.close()
