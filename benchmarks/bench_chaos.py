@@ -436,13 +436,12 @@ def run_one(name: str, window_s: float, presses: int = 12) -> dict[str, Any]:
             note: dict[str, Any] = {}
             th = threading.Thread(target=ATTACKS[name], args=(srv, port, stop, note), daemon=True)
             t_attack = time.monotonic()
-            run0 = _status(c).get("run_id")
             th.start()
             time.sleep(1.0)
             att = Window(c, window_s, db)
             row["ticks_per_s"], row["p99_ms"] = att.ticks_per_s, att.p99_ms
             row["rate_from"] = att.source
-            run_id = note.get("run_id") or att.status.get("run_id") or run0
+            run_id = None
             row["estop_port"] = _presses(c, lambda: _press_port(port), presses)
             row["state_after_port"] = _state(c)
             row["estop_main"] = _presses(c, lambda: _press_main(c), presses)
@@ -453,7 +452,12 @@ def run_one(name: str, window_s: float, presses: int = 12) -> dict[str, Any]:
             row["note"] = note
             if record:
                 time.sleep(1.5)  # the recorder's commit interval, then the run's row
-                with contextlib.suppress(httpx.HTTPError, ValueError):
+                with contextlib.suppress(httpx.HTTPError, ValueError, KeyError):
+                    # The attacked run is the first one of the server (fsize: the one started
+                    # under the limit, whose row the recorder created when the limit was lifted)
+                    listed = c.get("/api/runs", timeout=10).json()["runs"]
+                    want = min if name == "sigstop" else max
+                    run_id = want(int(x["id"]) for x in listed)
                     r = c.get(f"/api/runs/{run_id}", timeout=10).json()
                     row["run"] = {
                         key: r.get(key)
