@@ -1,0 +1,95 @@
+"""How long does ``pam-control`` take to start? Wall time of a few commands beside ``python``.
+
+Usage: ``uv run python benchmarks/bench_startup.py [--runs 10]``
+
+Each command runs ``--runs`` times in a fresh interpreter of this environment, the commands
+interleaved so that load on the machine hits them alike; printed: the median and the fastest
+wall time of each, and the same minus the bare interpreter's (``python -c pass``) median, in the
+same run. Then ``python -X importtime -c 'import pam_control.cli'``: the summed self time of
+every module it imports (the medians of ``--runs``), and whether any heavy module (numpy, scipy,
+pandas, pyarrow, dask, fastapi) is among them. Asserts nothing about time;
+``tests/test_startup.py`` checks that the light commands import none of the heavy modules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HEAVY = ("numpy", "scipy", "pandas", "pyarrow", "dask", "fastapi")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-c", "import sys; from pam_control.cli import main; "
+            "sys.exit(main(sys.argv[1:]))", *args]  # fmt: skip
+
+
+def wall_s(cmd: list[str], env: dict[str, str]) -> float:
+    """One run of ``cmd``: its wall time (s), output discarded."""
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+    return time.perf_counter() - t0
+
+
+def import_profile(module: str) -> tuple[float, list[str]]:
+    """``-X importtime`` of ``import module``: summed self time (s) and the top-level names."""
+    out = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", f"import {module}"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stderr
+    total_us = 0
+    tops: set[str] = set()
+    for line in out.splitlines():
+        if not line.startswith("import time:") or "self [us]" in line:
+            continue
+        self_us, _cum, name = line.removeprefix("import time:").split("|")
+        total_us += int(self_us)
+        tops.add(name.strip().split(".")[0])
+    return total_us / 1e6, sorted(tops)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=10)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp())
+    env = {**os.environ, "PAM_DB": str(tmp / "runs.db")}  # runs list: an empty database
+    cmds = {
+        "python -c pass": [sys.executable, "-c", "pass"],
+        "import pam_control.cli": [sys.executable, "-c", "import pam_control.cli"],
+        "pam-control --help": _cli("--help"),
+        "pam-control runs list": _cli("runs", "list"),
+        "pam-control simulate --help": _cli("simulate", "--help"),
+    }
+    times: dict[str, list[float]] = {name: [] for name in cmds}
+    for _ in range(args.runs):
+        for name, cmd in cmds.items():
+            times[name].append(wall_s(cmd, env))
+    print(f"python {platform.python_version()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    base = statistics.median(times["python -c pass"])
+    print(f"{'command':<30} {'median s':>9} {'min s':>7} {'- python s':>10}  ({args.runs} runs)")
+    for name, ts in times.items():
+        med = statistics.median(ts)
+        print(f"{name:<30} {med:9.3f} {min(ts):7.3f} {med - base:10.3f}")
+    totals = []
+    for _ in range(args.runs):
+        total_s, tops = import_profile("pam_control.cli")
+        totals.append(total_s)
+    heavy = [m for m in HEAVY if m in tops]
+    print(
+        f"python -X importtime -c 'import pam_control.cli': {statistics.median(totals):.3f} s "
+        f"summed self time (median of {args.runs}); heavy modules: {', '.join(heavy) or 'none'}"
+    )
+
+
+if __name__ == "__main__":
+    main()
