@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from . import names
 from .loop import TRACE_COLUMNS
 from .rundata import connect_ro, iter_csv_chunks, load_run_trace
 from .runschema import read_schema_version
@@ -63,8 +64,8 @@ __all__ = [
     "suffix",
 ]
 
-#: The export formats, in the order a reply lists them.
-FORMATS: tuple[str, ...] = ("csv", "parquet", "mat", "mcap")
+#: The export formats, in the order a reply lists them (written in :mod:`pam_control.names`).
+FORMATS: tuple[str, ...] = names.EXPORT_FORMATS
 
 #: The unit of every trace column (design.md section 5, *The trace CSV*); ``s`` is deg/s for the
 #: hardware ASMC (its surface is in deg/s: ``run_metadata`` names the kind).

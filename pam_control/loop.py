@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
+from . import names
 from .controllers.base import Controller, RefWindow
 from .plants.base import Plant
 from .references import Trajectory
@@ -50,8 +51,8 @@ __all__ = [
 ]
 
 SafeMode = Literal["hold", "ramp", "vent"]
-#: The safe-state modes.
-SAFE_MODES: tuple[str, ...] = ("hold", "ramp", "vent")
+#: The safe-state modes (written in :mod:`pam_control.names`, for the command line).
+SAFE_MODES: tuple[str, ...] = names.SAFE_MODES
 #: Why the loop left control: the causes :class:`SafePolicy` maps to a mode.
 TRIP_CAUSES: tuple[str, ...] = (
     "estop",

@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from .. import names
 from ..model import PAPER_MODEL, ArxModel
 from .base import ConfigBase, Controller, GainError, Param
 from .baseline import PidConfig, TwoDofPID
@@ -312,6 +313,8 @@ PRESETS: dict[str, Preset] = {
         ),
     )
 }
+if tuple(PRESETS) != names.PRESET_NAMES:  # the list the command line offers without this import
+    raise RuntimeError(f"PRESETS {tuple(PRESETS)} differ from names.PRESET_NAMES")
 
 
 def preset(name: str) -> Preset:

@@ -9,14 +9,16 @@ from __future__ import annotations
 
 from typing import Any
 
+from .. import names
 from .arx import ArxPlant
 from .base import Plant
 from .twin import DEFAULT_PARAMS, ITV2030_PARAMS, TwinPlant
 
 __all__ = ["PLANTS", "PLANT_NOISE_DEG", "default_noise_deg", "make_plant"]
 
-#: Names of the simulated plants, in the order the commands list them.
-PLANTS: tuple[str, ...] = ("arx", "twin", "twin-itv")
+#: Names of the simulated plants, in the order the commands list them (written in
+#: :mod:`pam_control.names`, which the command line reads without importing the plants).
+PLANTS: tuple[str, ...] = names.PLANTS
 
 #: Each simulated plant's potentiometer noise by default (deg, 1 sigma): the one default every
 #: command and the server use (``--plant-noise-deg`` overrides it). The twin's is its parameter
