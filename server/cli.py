@@ -14,9 +14,7 @@ import argparse
 from typing import Any
 
 from pam_control.cli import ArgError, bounded_float, bounded_int
-from pam_control.controllers import PRESETS
-from pam_control.loop import SAFE_MODES
-from pam_control.plants.registry import PLANTS
+from pam_control.names import PLANTS, PRESET_NAMES, SAFE_MODES
 
 __all__ = ["register_serve"]
 
@@ -59,7 +57,7 @@ def register_serve(sub: Any) -> None:
     )
     p.add_argument(
         "--preset",
-        choices=tuple(PRESETS),
+        choices=PRESET_NAMES,
         default=None,
         help="initial controller preset (default hardware; or PAM_PRESET)",
     )

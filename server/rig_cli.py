@@ -15,7 +15,7 @@ import time
 from typing import Any
 
 from pam_control.cli import ArgError, bounded_float, bounded_int
-from pam_control.plants.registry import PLANTS, make_plant
+from pam_control.names import PLANTS
 
 __all__ = ["register_rig"]
 
@@ -85,6 +85,8 @@ def register_rig(sub: Any) -> None:
 
 
 def _rig(args: argparse.Namespace) -> int:
+    from pam_control.plants.registry import make_plant
+
     from .rig_emulator import RigEmulator
 
     kwargs: dict[str, Any] = {}

@@ -15,15 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pam_control.cli import ArgError, bounded_int
-from pam_control.export import FORMATS, ExportUnavailableError, export_run, suffix
-from pam_control.rundata import (
-    RunNotFoundError,
-    connect_ro,
-    count_runs,
-    iter_csv_chunks,
-    list_runs,
-    resolve_db_path,
-)
+from pam_control.names import EXPORT_FORMATS as FORMATS
 
 __all__ = ["register_runs"]
 
@@ -56,6 +48,8 @@ def register_runs(sub: Any) -> None:
 
 
 def _open(db: str | None) -> Any:
+    from pam_control.rundata import connect_ro
+
     try:
         return connect_ro(db)
     except FileNotFoundError as exc:
@@ -74,6 +68,8 @@ def _gain(v: Any) -> str:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
+    from pam_control.rundata import count_runs, list_runs, resolve_db_path
+
     con = _open(args.db)
     try:
         total = count_runs(con)
@@ -105,6 +101,8 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _format_of(args: argparse.Namespace) -> str:
+    from pam_control.export import suffix
+
     if args.format is not None:
         return str(args.format)
     ext = Path(args.out).suffix.lower()
@@ -112,6 +110,9 @@ def _format_of(args: argparse.Namespace) -> str:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    from pam_control.export import ExportUnavailableError, export_run
+    from pam_control.rundata import RunNotFoundError, iter_csv_chunks
+
     fmt = _format_of(args)
     if fmt != "csv":
         if args.out == "-":
