@@ -16,12 +16,15 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sqlite3
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from pam_control.runschema import ensure_schema
 
 HEAVY = ("numpy", "scipy", "pandas", "pyarrow", "dask", "fastapi")
 
@@ -61,8 +64,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
     args = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp())
-    env = {**os.environ, "PAM_DB": str(tmp / "runs.db")}  # runs list: an empty database
+    db = Path(tempfile.mkdtemp()) / "runs.db"
+    con = sqlite3.connect(db, isolation_level=None)
+    ensure_schema(con, db)  # runs list: an empty database
+    con.close()
+    env = {**os.environ, "PAM_DB": str(db)}
     cmds = {
         "python -c pass": [sys.executable, "-c", "pass"],
         "import pam_control.cli": [sys.executable, "-c", "import pam_control.cli"],
@@ -74,7 +80,9 @@ def main() -> None:
     for _ in range(args.runs):
         for name, cmd in cmds.items():
             times[name].append(wall_s(cmd, env))
-    print(f"python {platform.python_version()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"python {platform.python_version()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}"
+    )
     base = statistics.median(times["python -c pass"])
     print(f"{'command':<30} {'median s':>9} {'min s':>7} {'- python s':>10}  ({args.runs} runs)")
     for name, ts in times.items():

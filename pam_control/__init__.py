@@ -14,10 +14,11 @@ pam_control.simulate import Trace``) does not rebind the package's attribute.
 
 from __future__ import annotations
 
-import importlib
 import sys
 import types
 from typing import TYPE_CHECKING, Any
+
+from .lazy import attach
 
 if TYPE_CHECKING:
     from .controllers import TABLE2_GAINS, ControllerConfig, GainError, SlidingModeController
@@ -72,24 +73,7 @@ _HOME: dict[str, str] = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    """A re-exported name, or a submodule, imported on first use."""
-    home = _HOME.get(name)
-    if home is not None:
-        value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
-    else:
-        try:
-            value = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = attach(__name__, _HOME, __all__)
 
 
 class _Package(types.ModuleType):

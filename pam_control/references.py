@@ -31,10 +31,11 @@ import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
-import numpy as np
-from numpy.typing import NDArray
+if TYPE_CHECKING:  # numpy is imported where a batch of times is evaluated (values)
+    import numpy as np
+    from numpy.typing import NDArray
 
 __all__ = [
     "FREQ_MAX_HZ",
@@ -241,6 +242,8 @@ class Reference:
 
     def values(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
         """r(t) for an array of times (s), vectorised; equals :meth:`value` element-wise."""
+        import numpy as np
+
         t = np.asarray(t, dtype=float)
         k = self.kind
         f = self.freq_hz

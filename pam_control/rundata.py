@@ -21,17 +21,19 @@ import os
 import sqlite3
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from .controllers import key_gains
+from .controllers.registry import key_gains
 from .loop import TRACE_COLUMNS
-from .metrics import command_metrics
 from .runschema import SAMPLE_SELECT_SQL, check_readable
-from .simulate import Trace
-from .stepmetrics import run_steps
 from .valves import U_MAX_V
+
+# numpy and what needs it are imported by the functions that build arrays: listing runs
+# (``pam-control runs list``) and streaming one as CSV need none of it.
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .simulate import Trace
 
 __all__ = [
     "COMMAND_METRICS",
@@ -271,6 +273,10 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
     >>> tr = load_run_trace("runs.db", 3)  # doctest: +SKIP
     >>> tr.theta[:3]                        # doctest: +SKIP
     """
+    import numpy as np
+
+    from .simulate import Trace
+
     con = connect_ro(db_path)
     try:
         meta = get_run(con, run_id)
@@ -342,6 +348,10 @@ class CommandColumns:
 
         Ticks with a non-finite ``u`` are left out; each figure is None when no tick is left.
         """
+        import numpy as np
+
+        from .metrics import command_metrics
+
         lo = 0 if k_from is None else int(np.searchsorted(self.k, k_from, "left"))
         hi = len(self.k) if k_to is None else int(np.searchsorted(self.k, k_to, "left"))
         u, ur, um = self.u[lo:hi], self.u_raw[lo:hi], self.u_max[lo:hi]
@@ -370,6 +380,8 @@ def read_command_columns(
     RunNotFoundError
         No such run.
     """
+    import numpy as np
+
     row = con.execute("SELECT Ts, settings FROM runs WHERE id=?", (run_id,)).fetchone()
     if row is None:
         raise RunNotFoundError(run_id, "the database")
@@ -496,6 +508,10 @@ def run_step_metrics(
     RunNotFoundError
         No such run.
     """
+    import numpy as np
+
+    from .stepmetrics import run_steps
+
     row = con.execute("SELECT Ts FROM runs WHERE id=?", (run_id,)).fetchone()
     if row is None:
         raise RunNotFoundError(run_id, "the database")

@@ -1,4 +1,4 @@
-"""The command starts without the numerics: what ``pam-control --help`` imports, and the lazy package.
+"""The command starts without the numerics: what ``pam-control --help`` imports; the lazy package.
 
 A behaviour check, not a timing (``benchmarks/bench_startup.py`` prints the times): each command
 runs in a fresh interpreter under ``python -X importtime``, and none of the heavy modules may be
@@ -45,6 +45,25 @@ def heavy(modules: set[str]) -> list[str]:
 )
 def test_help_imports_no_numerics(args: list[str]) -> None:
     assert heavy(imported_modules(args)) == []
+
+
+def test_runs_list_imports_no_numerics(tmp_path: Path) -> None:
+    from pam_control.controllers import TABLE2_GAINS, SlidingModeController
+    from pam_control.loop import tick
+    from pam_control.plants.arx import ArxPlant
+    from pam_control.references import Reference
+    from server.storage import RunStore
+
+    db = tmp_path / "runs.db"
+    plant, ctrl = ArxPlant(seed=1), SlidingModeController(TABLE2_GAINS["asmc"])
+    ref = Reference("pure_sine", 20.0, 0.5)
+    with RunStore(db) as store:  # one run, so that the list formats a row (and its key gains)
+        store.begin_run({"plant": "arx", "controller": ctrl.config.to_dict()}).result(5)
+        store.on_samples([tick(k, plant, ctrl, ref) for k in range(50)])
+        store.end_run("stopped")
+    mods = imported_modules(["runs", "list", "--db", str(db)])
+    assert "pam_control.rundata" in mods
+    assert heavy(mods) == []
 
 
 def test_a_subcommands_help_builds_its_options() -> None:

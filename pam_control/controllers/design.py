@@ -14,8 +14,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import numpy as np
-
 from ..model import ArxModel
 
 __all__ = ["B1_MIN", "b1_problem", "check_design_model", "design_problems", "pole_radius"]
@@ -62,6 +60,8 @@ def check_design_model(model: ArxModel) -> None:
 
 def pole_radius(a: Sequence[float]) -> float:
     """Largest |z| of the roots of ``z^n + a1 z^(n-1) + ... + an``; inf if not computable."""
+    import numpy as np  # here: the controllers import without numpy (pam-control runs list)
+
     with np.errstate(all="ignore"):
         try:
             r = np.abs(np.roots([1.0, *a]))

@@ -52,8 +52,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
-import numpy as np
-
 from ..model import PAPER_MODEL, ArxModel, continuous
 from ..valves import U_MAX_V
 from .base import ConfigBase, GainError, Param, RefWindow
@@ -192,6 +190,8 @@ def design_observer(
     if not (math.isfinite(K) and K > 0.0):
         raise ValueError(f"the design model's static gain must be > 0 deg/V (got {K:.4g})")
     Ts = model.Ts
+    import numpy as np  # here, as scipy below: the controllers import without numpy
+
     M = np.zeros((3, 3))
     M[0, 1] = 1.0
     M[1, 0] = -wn * wn

@@ -30,10 +30,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import TYPE_CHECKING, ClassVar, Literal
 
-import numpy as np
-from numpy.typing import NDArray
+if TYPE_CHECKING:  # numpy is imported by the batch form, where it runs
+    import numpy as np
+    from numpy.typing import NDArray
 
 from ..model import PAPER_MODEL, ArxModel
 from ..valves import U_MAX_V
@@ -408,7 +409,8 @@ class SlidingModeController:
         return u
 
 
-Arr = NDArray[np.float64]
+if TYPE_CHECKING:
+    Arr = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -444,6 +446,8 @@ class BatchGains:
         ValueError
             If the model is not ARX(2, 2) or b1 is (near) zero.
         """
+        import numpy as np
+
         check_design_model(model)
         adaptive = np.array([c.kind == "asmc" for c in configs], dtype=bool)
         safe = np.array([c.mode == "safe" for c in configs], dtype=bool)
@@ -509,6 +513,8 @@ def law_batch(
     e, s, p_hat, u_raw, u : ndarray
         Eq. (4), (5), (12), the unclipped and the applied command (V).
     """
+    import numpy as np  # once loaded, a lookup in sys.modules per call; the package needs none
+
     alpha = g.alpha
     e = r_k - y_k
     s = e + alpha * e_prev
