@@ -2,8 +2,9 @@
 
 Registered into the ``pam-control`` command through the ``pam_control.commands`` entry-point
 group. It talks to the server's REST API (``GET/POST /api/controller/presets``,
-``DELETE /api/controller/presets/{name}``) with the standard library only, so the presets file
-keeps one owner, the server's web process.
+``DELETE /api/controller/presets/{name}``) through :func:`pam_control.rest.request`, the
+commands' one HTTP call (the standard library), so the presets file keeps one owner, the
+server's web process.
 
 The server is ``--url`` (default ``$PAM_URL``, else ``http://127.0.0.1:8000``), the token
 ``--token`` (default ``$PAM_TOKEN``). A refusal of the server (409, 422, ...) exits with status 1
@@ -16,13 +17,12 @@ import argparse
 import json
 import os
 import sys
-import urllib.error
 import urllib.parse
-import urllib.request
 from pathlib import Path
 from typing import Any
 
 from pam_control.cli import ArgError
+from pam_control.rest import request
 
 __all__ = ["register_presets"]
 
@@ -68,26 +68,15 @@ def _request(args: argparse.Namespace, method: str, path: str, body: Any = None)
     base = (args.url or os.environ.get("PAM_URL") or _DEFAULT_URL).rstrip("/")
     if not base.startswith(("http://", "https://")):
         raise ArgError(f"argument --url: {base!r} must start with http:// or https://")
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(base + path, data=data, method=method)
-    if data is not None:
-        req.add_header("Content-Type", "application/json")
     token = args.token or os.environ.get("PAM_TOKEN")
-    if token:
-        req.add_header("Authorization", f"Bearer {token}")
-    try:
-        with urllib.request.urlopen(req, timeout=15) as resp:
-            raw = resp.read()
-    except urllib.error.HTTPError as err:
-        text = err.read().decode("utf-8", "replace")
+    status, raw = request(method, base + path, token, body, timeout_s=15.0, server=base)
+    if status >= 400:
+        text = raw.decode("utf-8", "replace")
         try:
             message = json.loads(text).get("message") or text
         except (ValueError, AttributeError):
             message = text
-        raise ValueError(f"the server refused ({err.code}): {message}") from None
-    except (urllib.error.URLError, OSError) as exc:
-        reason = getattr(exc, "reason", exc)
-        raise ValueError(f"cannot reach the server at {base}: {reason}") from None
+        raise ValueError(f"the server refused ({status}): {message}")
     return json.loads(raw) if raw else None
 
 

@@ -104,41 +104,17 @@ def _experiment_offline(args: argparse.Namespace, exp: Any) -> int:
     return 0
 
 
-def _http_json(
-    method: str, url: str, token: str | None, body: Any = None, timeout_s: float = 10.0
-) -> tuple[int, Any]:
-    """One request to the server; ``(status, parsed JSON body or text)``."""
-    import json
-    import urllib.error
-    import urllib.request
-
-    data = None if body is None else json.dumps(body, default=str).encode()
-    req = urllib.request.Request(url, data=data, method=method)
-    req.add_header("Content-Type", "application/json")
-    if token:
-        req.add_header("Authorization", f"Bearer {token}")
-    try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as resp:
-            status, raw = int(resp.status), resp.read()
-    except urllib.error.HTTPError as exc:
-        status, raw = int(exc.code), exc.read()
-    except (urllib.error.URLError, TimeoutError, ConnectionError) as exc:
-        reason = getattr(exc, "reason", exc)
-        raise OSError(f"cannot reach the server at {url}: {reason}") from None
-    try:
-        return status, json.loads(raw)
-    except ValueError:
-        return status, raw.decode(errors="replace")
-
-
 def _experiment_live(args: argparse.Namespace, exp: Any) -> int:
     """POST the file's body to ``/api/experiments``, follow it to its end, print its ticks."""
     import time
+    from http import HTTPStatus
+
+    from ..rest import request, request_json
 
     base = args.server.rstrip("/")
-    status, rep = _http_json("POST", f"{base}/api/experiments", args.token, exp.source)
+    status, rep = request_json("POST", f"{base}/api/experiments", args.token, exp.source)
     if status != 200:
-        msg = rep.get("message", rep) if isinstance(rep, dict) else rep
+        msg = rep.get("message", rep) if isinstance(rep, dict) else rep or ""
         if status == 422:
             raise ArgError(f"{args.file}: the server refused it: {msg}")
         raise OSError(f"the server refused the experiment ({status}): {msg}")
@@ -150,7 +126,7 @@ def _experiment_live(args: argparse.Namespace, exp: Any) -> int:
         if time.monotonic() > deadline:
             raise OSError(f"the experiment did not end within {exp.duration_s + 30.0:g} s")
         time.sleep(min(0.25, max(0.05, exp.duration_s / 20)))
-        status, got = _http_json("GET", f"{base}/api/experiments/current", args.token)
+        status, got = request_json("GET", f"{base}/api/experiments/current", args.token)
         if status != 200 or not isinstance(got, dict):
             raise OSError(f"GET /api/experiments/current answered {status}: {got}")
         cur = got.get("experiment") or {}
@@ -164,14 +140,12 @@ def _experiment_live(args: argparse.Namespace, exp: Any) -> int:
     ended = cur.get("ended")
     print(f"ended: {ended} ({cur.get('reason')}), db run {cur.get('db_run_id')}")
     if args.out and cur.get("db_run_id") is not None:
-        import urllib.request
-
         url = f"{base}/api/runs/{cur['db_run_id']}/samples.csv"
-        req = urllib.request.Request(url)
-        if args.token:
-            req.add_header("Authorization", f"Bearer {args.token}")
-        with urllib.request.urlopen(req, timeout=60) as resp, open(args.out, "wb") as fh:
-            fh.write(resp.read())
+        status, raw = request("GET", url, args.token, timeout_s=60.0)
+        if status != 200:
+            raise OSError(f"HTTP Error {status}: {HTTPStatus(status).phrase}")
+        with open(args.out, "wb") as fh:
+            fh.write(raw)
         print(f"wrote the run to {args.out}")
     write_json(args.json, {"experiment": exp.to_dict(), "live": cur})
     return 0 if ended == "done" else 1
