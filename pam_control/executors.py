@@ -1,6 +1,6 @@
 """Where batches of independent tasks run: in this process, or on a Dask cluster.
 
-:func:`pam_control.tune.tune` and :func:`pam_control.experiments.sweep` hand their runs to an
+:func:`pam_control.tune.tune` and :func:`pam_control.studies.sweep` hand their runs to an
 :class:`Executor` as one batch of pure tasks and get the results back **in submission order**,
 so what they compute does not depend on where, or in which order, the tasks finished: the same
 arguments and seed give the same numbers in process and on a cluster.

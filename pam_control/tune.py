@@ -2,7 +2,7 @@
 
 The cost of a candidate setting (docs/tuning.md states it in full):
 
-1. Every **cell** is one of Table III's rows (:data:`pam_control.experiments.TABLE3_CELLS`: pure
+1. Every **cell** is one of Table III's rows (:data:`pam_control.studies.TABLE3_CELLS`: pure
    sine 0.1 / 0.5 / 0.8 Hz, mixed sine 0.05 / 0.25 / 0.4 Hz, 20 deg, Table III's run length and
    steady-state window), run on one **variant** of the plant. Its score is::
 
@@ -45,7 +45,6 @@ import numpy as np
 
 from .controllers import ConfigBase, config_from_dict, make_controller, preset, spec
 from .executors import DaskExecutor, Executor, LocalExecutor
-from .experiments import PAPER_TABLE3, TABLE3_CELLS, default_duration_s, run_table3
 from .metrics import steady_state_start_s
 from .model import PAPER_MODEL, ArxModel
 from .plants.base import Plant
@@ -53,6 +52,7 @@ from .plants.twin import DEFAULT_PARAMS, ITV2030_PARAMS, TwinParams, TwinPlant
 from .plants.wrappers import InputGain
 from .references import Reference
 from .simulate import simulate
+from .studies import PAPER_TABLE3, TABLE3_CELLS, default_duration_s, run_table3
 
 __all__ = [
     "DEFAULT_BUDGET",
@@ -323,8 +323,8 @@ def evaluate_cell(
 ) -> dict[str, Any]:
     """One task: the controller ``body`` on one variant and one Table III row.
 
-    Run as :func:`pam_control.experiments.run_table3` runs a cell: 20 deg reference, its run
-    length (``duration_s`` or :func:`~pam_control.experiments.default_duration_s`) and
+    Run as :func:`pam_control.studies.run_table3` runs a cell: 20 deg reference, its run
+    length (``duration_s`` or :func:`~pam_control.studies.default_duration_s`) and
     steady-state window.
 
     Parameters

@@ -84,7 +84,7 @@ def _print_events(events: list[dict[str, Any]], Ts: float) -> None:
 
 
 def _experiment_offline(args: argparse.Namespace, exp: Any) -> int:
-    from ..experiments import make_plant
+    from ..plants.registry import make_plant
     from ..scenario import run_offline
 
     plant = make_plant(args.plant, seed=args.seed)

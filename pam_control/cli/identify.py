@@ -67,12 +67,12 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     """``pam-control identify``: excite a plant, or read a trace CSV or a recorded run, and fit."""
     import numpy as np
 
-    from ..experiments import plant_noise_deg
     from ..identify import identify_plant, identify_trace
     from ..model import TABLE1_K_WN_ZETA
     from ..plants.registry import make_plant
     from ..rundata import load_run_trace
     from ..simulate import Trace
+    from ..studies import plant_noise_deg
 
     na, nb = int(args.na), int(args.nb)
     method = getattr(args, "method", "oe") or "oe"

@@ -39,9 +39,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if getattr(args, "from_run", None) is not None:
         return _cmd_simulate_from_run(args)
     from ..controllers import make_controller
-    from ..experiments import make_plant, plant_noise_deg
+    from ..plants.registry import make_plant
     from ..references import Reference, ReferenceError
     from ..simulate import simulate
+    from ..studies import plant_noise_deg
 
     cfg = controller_from_args(args)
     check_load_at(args)

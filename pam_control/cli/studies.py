@@ -1,5 +1,5 @@
 """``pam-control table3``, ``trend``, ``robustness``, ``ablation``: the studies of
-:mod:`pam_control.experiments`, printed and written as JSON (``table3`` also as CSV).
+:mod:`pam_control.studies`, printed and written as JSON (``table3`` also as CSV).
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def _populate_ablation(p: Parser) -> None:
 
 
 def _cmd_table3(args: argparse.Namespace) -> int:
-    from ..experiments import format_error_split, format_preset_table3, format_table3, run_table3
+    from ..studies import format_error_split, format_preset_table3, format_table3, run_table3
 
     if args.preset is not None:
         if args.mode is not None or args.boundary_layer is not None:
@@ -167,7 +167,7 @@ def _cmd_table3(args: argparse.Namespace) -> int:
 
 
 def _cmd_trend(args: argparse.Namespace) -> int:
-    from ..experiments import format_trend_study, trend_study
+    from ..studies import format_trend_study, trend_study
 
     recs = trend_study(duration_s=args.duration, seed=args.seed, mode=args.mode)
     print(format_trend_study(recs))
@@ -176,7 +176,7 @@ def _cmd_trend(args: argparse.Namespace) -> int:
 
 
 def _cmd_robustness(args: argparse.Namespace) -> int:
-    from ..experiments import format_robustness, robustness_study
+    from ..studies import format_robustness, robustness_study
 
     cfg = controller_from_args(args)
     recs = robustness_study(
@@ -192,7 +192,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
 
 def _cmd_ablation(args: argparse.Namespace) -> int:
-    from ..experiments import ablation_study, format_ablation
+    from ..studies import ablation_study, format_ablation
 
     recs = ablation_study(seed=args.seed)
     print(format_ablation(recs))

@@ -33,7 +33,7 @@ def register(sub: Any) -> None:
 
 
 def _populate_sweep(p: Parser) -> None:
-    from ..experiments import SWEEP_COSTS, SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG
+    from ..studies import SWEEP_COSTS, SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG
 
     add_common_run_args(p, names.PLANTS)
     p.add_argument("--amplitude", type=bounded_float(0.0, 90.0), default=20.0)
@@ -77,10 +77,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     import contextlib
 
     from ..controllers import GainError, all_params, patch_config, spec
-    from ..experiments import SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG, sweep, sweep_edges
     from ..metrics import steady_state_start_s
     from ..plants.registry import default_noise_deg
     from ..references import Reference, ReferenceError
+    from ..studies import SWEEP_W_DU_DEG_PER_V, SWEEP_W_SAT_DEG, sweep, sweep_edges
 
     check_load_at(args)
     if args.cost == "rmse" and (args.w_sat_deg is not None or args.w_du_deg_per_v is not None):
