@@ -460,3 +460,16 @@ def test_one_b1_rule_for_every_law_and_for_a_model_switch(b1: float) -> None:
     problems, _ = design_problems(list(model.a), list(model.b))
     assert problems[0] == f"b: b1 must be away from zero, |b1| >= {B1_MIN} deg/V (got {b1:.6g})"
     check_design_model(ArxModel(a=PAPER_MODEL.a, b=(B1_MIN, 0.0005)))  # the bound itself passes
+
+
+@pytest.mark.parametrize("cls", [ControllerConfig, HardwareConfig, PidConfig])
+def test_each_settings_default_is_its_params(cls: type) -> None:
+    # A default is written once, in its Param record: the dataclass field takes it from there.
+    import dataclasses
+
+    fields = [f for f in dataclasses.fields(cls) if f.name != "kind"]
+    assert [f.name for f in fields] == [p.name for p in cls.PARAMS]
+    for f, p in zip(fields, cls.PARAMS, strict=True):
+        assert f.default == p.default, f.name
+        assert type(f.default) is type(p.default), f.name
+    assert cls().to_dict() == {"type": cls().kind, **{p.name: p.default for p in cls.PARAMS}}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 
@@ -25,6 +25,7 @@ __all__ = [
     "GainError",
     "Param",
     "RefWindow",
+    "param_default",
 ]
 
 
@@ -152,6 +153,28 @@ class Param:
                 d[key] = val
                 d[f"{key}_exclusive"] = open_
         return d
+
+
+def param_default(params: Sequence[Param], name: str) -> Any:
+    """The default of field ``name`` as its :class:`Param` record writes it.
+
+    A settings dataclass takes each field's default from here (``lam: float =
+    param_default(HW_PARAMS, "lam")``), so a default is written once, in its record.
+
+    Raises
+    ------
+    KeyError
+        If no record of ``params`` is named ``name``.
+
+    Examples
+    --------
+    >>> param_default((Param("k", 0.5, "a gain"),), "k")
+    0.5
+    """
+    for p in params:
+        if p.name == name:
+            return p.default
+    raise KeyError(f"no Param named {name!r} among {', '.join(p.name for p in params)}")
 
 
 class ConfigBase:

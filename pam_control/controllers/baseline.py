@@ -21,8 +21,7 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal
 
 from ..model import PAPER_MODEL, ArxModel, continuous
-from ..valves import U_MAX_V
-from .base import ConfigBase, GainError, Param, RefWindow
+from .base import ConfigBase, GainError, Param, RefWindow, param_default
 from .common import SLEW_PARAM, U_MAX_PARAM, delay_param, limit, lumped_inverse
 from .design import check_design_model
 
@@ -47,13 +46,14 @@ class PidConfig(ConfigBase):
     PARAMS: ClassVar[tuple[Param, ...]] = PID_PARAMS
 
     kind: Literal["pid2dof"] = "pid2dof"
-    kp: float = 0.1
-    ki: float = 0.5
-    kd: float = 0.002
-    tau_d: float = 0.02
-    delay_ticks: int = 4
-    slew_v_per_s: float | None = 20.0
-    u_max: float = U_MAX_V
+    # Each default is its Param record's (PID_PARAMS): written there only.
+    kp: float = param_default(PID_PARAMS, "kp")
+    ki: float = param_default(PID_PARAMS, "ki")
+    kd: float = param_default(PID_PARAMS, "kd")
+    tau_d: float = param_default(PID_PARAMS, "tau_d")
+    delay_ticks: int = param_default(PID_PARAMS, "delay_ticks")
+    slew_v_per_s: float | None = param_default(PID_PARAMS, "slew_v_per_s")
+    u_max: float = param_default(PID_PARAMS, "u_max")
 
     def inactive_fields(self) -> dict[str, str]:
         """``tau_d`` while ``kd`` is 0 (no derivative to filter)."""

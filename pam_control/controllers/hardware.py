@@ -53,8 +53,7 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal
 
 from ..model import PAPER_MODEL, ArxModel, continuous
-from ..valves import U_MAX_V
-from .base import ConfigBase, GainError, Param, RefWindow
+from .base import ConfigBase, GainError, Param, RefWindow, param_default
 from .common import SLEW_PARAM, U_MAX_PARAM, delay_param, limit, lumped_inverse
 from .design import check_design_model
 
@@ -122,16 +121,17 @@ class HardwareConfig(ConfigBase):
     PARAMS: ClassVar[tuple[Param, ...]] = HW_PARAMS
 
     kind: Literal["asmc_hw"] = "asmc_hw"
-    lam: float = 12.0
-    k_s: float = 12.0
-    eta: float = 0.0
-    boundary_layer: float = 2.0
-    delay_ticks: int = 4
-    noise_deg: float = 0.05
-    dist_rate: float = 1.0
-    model_rate: float = 50.0
-    slew_v_per_s: float | None = 20.0
-    u_max: float = U_MAX_V
+    # Each default is its Param record's (HW_PARAMS): written there only.
+    lam: float = param_default(HW_PARAMS, "lam")
+    k_s: float = param_default(HW_PARAMS, "k_s")
+    eta: float = param_default(HW_PARAMS, "eta")
+    boundary_layer: float = param_default(HW_PARAMS, "boundary_layer")
+    delay_ticks: int = param_default(HW_PARAMS, "delay_ticks")
+    noise_deg: float = param_default(HW_PARAMS, "noise_deg")
+    dist_rate: float = param_default(HW_PARAMS, "dist_rate")
+    model_rate: float = param_default(HW_PARAMS, "model_rate")
+    slew_v_per_s: float | None = param_default(HW_PARAMS, "slew_v_per_s")
+    u_max: float = param_default(HW_PARAMS, "u_max")
 
     def inactive_fields(self) -> dict[str, str]:
         """``boundary_layer`` while ``eta`` is 0 (no switching term to smooth)."""

@@ -38,7 +38,7 @@ if TYPE_CHECKING:  # numpy is imported by the batch form, where it runs
 
 from ..model import PAPER_MODEL, ArxModel
 from ..valves import U_MAX_V
-from .base import ConfigBase, GainError, Param, RefWindow
+from .base import ConfigBase, GainError, Param, RefWindow, param_default
 from .design import check_design_model
 
 __all__ = [
@@ -155,13 +155,14 @@ class ControllerConfig(ConfigBase):
     PARAMS: ClassVar[tuple[Param, ...]] = SMC_PARAMS
 
     kind: Kind = "asmc"
-    k_sw: float = 0.5
-    alpha: float = 0.1
-    phi: float = 0.04
-    mode: Mode = "paper"
-    boundary_layer: float | None = None
-    p_max: float | None = None
-    u_max: float = U_MAX_V
+    # Each default is its Param record's (SMC_PARAMS): written there only.
+    k_sw: float = param_default(SMC_PARAMS, "k_sw")
+    alpha: float = param_default(SMC_PARAMS, "alpha")
+    phi: float = param_default(SMC_PARAMS, "phi")
+    mode: Mode = param_default(SMC_PARAMS, "mode")  # noqa: RUF009 (a str: immutable)
+    boundary_layer: float | None = param_default(SMC_PARAMS, "boundary_layer")
+    p_max: float | None = param_default(SMC_PARAMS, "p_max")
+    u_max: float = param_default(SMC_PARAMS, "u_max")
 
     def inactive_fields(self) -> dict[str, str]:
         """SMC: ``phi``, ``p_max`` (it has no p_hat); paper mode: ``boundary_layer``, ``p_max``."""
