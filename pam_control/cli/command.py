@@ -1,12 +1,13 @@
 """The ``pam-control`` parser and its entry point.
 
-The offline commands are this package's modules, one a command group; each adds its
-sub-command with a ``populate`` function, so a sub-command's options (and whatever their
-choices come from) are built only when that sub-command is used. Commands that need the server
-(``serve``, ``rig``, ``runs``, ``presets``) are registered by other packages through the
-``pam_control.commands`` entry-point group -- each entry point is a function
-``register(subparsers) -> None`` that adds a sub-parser with ``set_defaults(func=handler)``,
-``handler(args) -> int`` -- so this package never imports the server.
+The offline commands are this package's modules, one a command group; each declares its
+sub-commands in ``COMMANDS`` (name, help, ``populate``), and ``populate`` adds the options only
+when that sub-command is used, so nothing their choices come from is imported before. Commands
+that need the server (``serve``, ``rig``, ``runs``, ``presets``) are registered by other
+packages through the ``pam_control.commands`` entry-point group -- each entry point is a
+function ``register(subparsers) -> None`` that adds a sub-parser with
+``set_defaults(func=handler)``, ``handler(args) -> int`` -- so this package never imports the
+server.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ from .common import ArgError, Parser, fail
 
 __all__ = ["build_parser", "main"]
 
+#: The command modules, in the order ``pam-control --help`` lists their commands.
+GROUPS = (simulate, studies, sweep, experiment, identify, tune)
+
 #: The first line of the package's docstring: the parser's description.
 DESCRIPTION = "The ``pam-control`` command."
 
@@ -30,15 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="pam-control", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
-    simulate.register(sub)
-    studies.register_table3(sub)
-    studies.register_trend(sub)
-    sweep.register(sub)
-    studies.register_robustness(sub)
-    studies.register_ablation(sub)
-    experiment.register(sub)
-    identify.register(sub)
-    tune.register(sub)
+    for group in GROUPS:
+        for name, cmd in group.COMMANDS.items():
+            sub.add_parser(name, help=cmd.help, populate=cmd.populate)
     for ep in entry_points(group="pam_control.commands"):
         try:
             register = ep.load()

@@ -11,18 +11,20 @@ import argparse
 import json
 import math
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, NoReturn
+from typing import Any, NamedTuple, NoReturn
 
 from .. import names
 
 __all__ = [
     "NULL",
     "ArgError",
+    "Command",
     "Parser",
     "add_common_run_args",
     "add_controller_args",
     "add_noise_arg",
     "add_preset_args",
+    "base_controller",
     "bounded_float",
     "bounded_int",
     "check_load_at",
@@ -77,6 +79,15 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class Command(NamedTuple):
+    """One sub-command as its module declares it (each command module's ``COMMANDS``)."""
+
+    help: str
+    """The one line ``pam-control --help`` lists."""
+    populate: Callable[[Parser], None]
+    """Adds its options and ``set_defaults(func=handler)``, when the sub-command is used."""
 
 
 def bounded_float(
@@ -263,6 +274,27 @@ def add_controller_args(p: argparse.ArgumentParser, grids: bool = False) -> None
             p.add_argument(opt, type=_field_value, default=None, help=f"{prm.doc}{unit}")
 
 
+def base_controller(args: argparse.Namespace) -> Any:
+    """The settings the controller options start from: ``--preset``'s, else the defaults of
+    ``--controller``'s kind (``asmc`` when neither is given).
+
+    Raises
+    ------
+    ArgError
+        ``--controller`` contradicting ``--preset``, or as :func:`preset_from_args`.
+    """
+    if args.preset is not None:
+        base = preset_from_args(args)
+        if args.controller is not None and args.controller != base.kind:
+            raise ArgError(
+                f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
+            )
+        return base
+    from ..controllers import spec
+
+    return spec(args.controller or "asmc").default_config()
+
+
 def controller_from_args(args: argparse.Namespace) -> Any:
     """The controller settings the options ask for (``--preset``, ``--controller``, fields).
 
@@ -272,18 +304,10 @@ def controller_from_args(args: argparse.Namespace) -> Any:
         Naming the option and its bounds, for a value out of bounds, a field the kind does not
         have, or ``--controller`` contradicting ``--preset``.
     """
-    from ..controllers import GainError, all_params, patch_config, spec
+    from ..controllers import GainError, all_params, patch_config
 
     try:
-        if args.preset is not None:
-            base = preset_from_args(args)
-            if args.controller is not None and args.controller != base.kind:
-                raise ArgError(
-                    f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
-                )
-        else:
-            kind = args.controller or "asmc"
-            base = spec(kind).default_config()
+        base = base_controller(args)
         changes: dict[str, Any] = {}
         for name in all_params():
             v = getattr(args, name, None)

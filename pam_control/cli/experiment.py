@@ -10,19 +10,13 @@ from typing import Any
 from .. import names
 from .common import (
     ArgError,
+    Command,
     Parser,
     bounded_int,
     write_json,
 )
 
-
-def register(sub: Any) -> None:
-    """Add ``experiment`` (its options are added when it is used)."""
-    sub.add_parser(
-        "experiment",
-        help="a declarative experiment file (TOML or JSON), live or offline",
-        populate=_populate_experiment,
-    )
+__all__ = ["COMMANDS"]
 
 
 def _populate_experiment(p: Parser) -> None:
@@ -149,3 +143,12 @@ def _experiment_live(args: argparse.Namespace, exp: Any) -> int:
         print(f"wrote the run to {args.out}")
     write_json(args.json, {"experiment": exp.to_dict(), "live": cur})
     return 0 if ended == "done" else 1
+
+
+#: The sub-commands of this module: name, one-line help, the function that adds the options.
+COMMANDS: dict[str, Command] = {
+    "experiment": Command(
+        "a declarative experiment file (TOML or JSON), live or offline",
+        _populate_experiment,
+    ),
+}

@@ -4,25 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
 
 from .. import names
 from .common import (
     ArgError,
+    Command,
     Parser,
     add_noise_arg,
     bounded_float,
     bounded_int,
 )
 
-
-def register(sub: Any) -> None:
-    """Add ``identify`` (its options are added when it is used)."""
-    sub.add_parser(
-        "identify",
-        help="least-squares ARX model from a plant or a trace CSV",
-        populate=_populate_identify,
-    )
+__all__ = ["COMMANDS"]
 
 
 def _populate_identify(p: Parser) -> None:
@@ -139,3 +132,12 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         with open(args.json, "w") as fh:
             json.dump(fit.to_dict(), fh, indent=1)
     return 0
+
+
+#: The sub-commands of this module: name, one-line help, the function that adds the options.
+COMMANDS: dict[str, Command] = {
+    "identify": Command(
+        "least-squares ARX model from a plant or a trace CSV",
+        _populate_identify,
+    ),
+}

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 from .. import names
 from .common import (
     ArgError,
+    Command,
     Parser,
     add_common_run_args,
     add_controller_args,
@@ -17,12 +17,7 @@ from .common import (
     controller_from_args,
 )
 
-__all__ = ["register"]
-
-
-def register(sub: Any) -> None:
-    """Add ``simulate`` (its options are added when it is used)."""
-    sub.add_parser("simulate", help="one closed-loop run to a trace CSV", populate=_populate)
+__all__ = ["COMMANDS"]
 
 
 def _populate(p: Parser) -> None:
@@ -124,3 +119,12 @@ def _cmd_simulate_from_run(args: argparse.Namespace) -> int:
         f"{f(c['rmse_deg'])} deg (recorded {f(c['recorded_rmse_deg'])} deg)"
     )
     return 0
+
+
+#: The sub-commands of this module: name, one-line help, the function that adds the options.
+COMMANDS: dict[str, Command] = {
+    "simulate": Command(
+        "one closed-loop run to a trace CSV",
+        _populate,
+    ),
+}

@@ -5,11 +5,11 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 from .. import names
 from .common import (
     ArgError,
+    Command,
     Parser,
     add_controller_args,
     add_noise_arg,
@@ -22,42 +22,7 @@ from .common import (
     write_json,
 )
 
-
-def register_table3(sub: Any) -> None:
-    """Add ``table3`` (its options are added when it is used)."""
-    sub.add_parser(
-        "table3",
-        help="the paper's Table III grid beside the paper's numbers",
-        populate=_populate_table3,
-    )
-
-
-def register_trend(sub: Any) -> None:
-    """Add ``trend`` (its options are added when it is used)."""
-    sub.add_parser(
-        "trend",
-        help="does the SMC error rise with frequency and load? Table III's pure-sine rows on "
-        "variants of the twin, each identified",
-        populate=_populate_trend,
-    )
-
-
-def register_robustness(sub: Any) -> None:
-    """Add ``robustness`` (its options are added when it is used)."""
-    sub.add_parser(
-        "robustness",
-        help="one controller, design model unchanged, on twins with noise, dead time, gain, load",
-        populate=_populate_robustness,
-    )
-
-
-def register_ablation(sub: Any) -> None:
-    """Add ``ablation`` (its options are added when it is used)."""
-    sub.add_parser(
-        "ablation",
-        help="the hardware ASMC with one part removed at a time",
-        populate=_populate_ablation,
-    )
+__all__ = ["COMMANDS"]
 
 
 def _populate_table3(p: Parser) -> None:
@@ -198,3 +163,25 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
     print(format_ablation(recs))
     write_json(args.json, recs)
     return 0
+
+
+#: The sub-commands of this module: name, one-line help, the function that adds the options.
+COMMANDS: dict[str, Command] = {
+    "table3": Command(
+        "the paper's Table III grid beside the paper's numbers",
+        _populate_table3,
+    ),
+    "trend": Command(
+        "does the SMC error rise with frequency and load? Table III's pure-sine rows on "
+        "variants of the twin, each identified",
+        _populate_trend,
+    ),
+    "robustness": Command(
+        "one controller, design model unchanged, on twins with noise, dead time, gain, load",
+        _populate_robustness,
+    ),
+    "ablation": Command(
+        "the hardware ASMC with one part removed at a time",
+        _populate_ablation,
+    ),
+}

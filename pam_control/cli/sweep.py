@@ -10,26 +10,20 @@ from typing import Any
 from .. import names
 from .common import (
     ArgError,
+    Command,
     Parser,
     add_common_run_args,
     add_controller_args,
+    base_controller,
     bounded_float,
     bounded_int,
     check_load_at,
     dask_address,
-    preset_from_args,
     refuse_inactive,
     write_json,
 )
 
-
-def register(sub: Any) -> None:
-    """Add ``sweep`` (its options are added when it is used)."""
-    sub.add_parser(
-        "sweep",
-        help="a gain grid over any controller's fields, best first",
-        populate=_populate_sweep,
-    )
+__all__ = ["COMMANDS"]
 
 
 def _populate_sweep(p: Parser) -> None:
@@ -92,14 +86,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         ref = Reference(args.reference, args.amplitude, args.freq)
     except ReferenceError as exc:
         raise ArgError(f"argument --{exc.field.replace('_', '-')}: {exc}") from None
-    if args.preset is not None:
-        base = preset_from_args(args)
-        if args.controller is not None and args.controller != base.kind:
-            raise ArgError(
-                f"argument --controller: preset {args.preset!r} is a {base.kind!r} controller"
-            )
-    else:
-        base = spec(args.controller or "asmc").default_config()
+    base = base_controller(args)
     axes: dict[str, list[float]] = {}
     fixed: dict[str, Any] = {}
     for name in all_params():
@@ -220,3 +207,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             },
         )
     return 0
+
+
+#: The sub-commands of this module: name, one-line help, the function that adds the options.
+COMMANDS: dict[str, Command] = {
+    "sweep": Command(
+        "a gain grid over any controller's fields, best first",
+        _populate_sweep,
+    ),
+}

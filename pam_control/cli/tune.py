@@ -10,6 +10,7 @@ from typing import Any
 
 from .common import (
     ArgError,
+    Command,
     Parser,
     add_preset_args,
     bounded_float,
@@ -19,7 +20,7 @@ from .common import (
     write_json,
 )
 
-__all__ = ["register"]
+__all__ = ["COMMANDS"]
 
 
 def _cells(text: str) -> tuple[tuple[str, float], ...]:
@@ -29,15 +30,6 @@ def _cells(text: str) -> tuple[tuple[str, float], ...]:
         return parse_cells(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def register(sub: Any) -> None:
-    """Add ``tune`` (its options are added when it is used)."""
-    sub.add_parser(
-        "tune",
-        help="gains of one controller kind for the worst of seeded plant variants (Table III cost)",
-        populate=_populate,
-    )
 
 
 def _populate(p: Parser) -> None:
@@ -222,3 +214,12 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     print(format_tune(result))
     write_json(args.json, result.to_dict())
     return 0
+
+
+#: The sub-commands of this module: name, one-line help, the function that adds the options.
+COMMANDS: dict[str, Command] = {
+    "tune": Command(
+        "gains of one controller kind for the worst of seeded plant variants (Table III cost)",
+        _populate,
+    ),
+}
