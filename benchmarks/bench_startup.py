@@ -5,9 +5,9 @@ Usage: ``uv run python benchmarks/bench_startup.py [--runs 10]``
 Each command runs ``--runs`` times in a fresh interpreter of this environment, the commands
 interleaved so that load on the machine hits them alike; printed: the median and the fastest
 wall time of each, and the same minus the bare interpreter's (``python -c pass``) median, in the
-same run. Then ``python -X importtime -c 'import pam_control.cli'``: the summed self time of
-every module it imports (the medians of ``--runs``), and whether any heavy module (numpy, scipy,
-pandas, pyarrow, dask, fastapi) is among them. Asserts nothing about time;
+same run. Then each under ``python -X importtime``: the summed self time of every module it
+imports (the median of ``--runs``), and whether any heavy module (numpy, scipy, pandas, pyarrow,
+dask, fastapi) is among them. Asserts nothing about time;
 ``tests/test_startup.py`` checks that the light commands import none of the heavy modules.
 """
 
@@ -41,13 +41,14 @@ def wall_s(cmd: list[str], env: dict[str, str]) -> float:
     return time.perf_counter() - t0
 
 
-def import_profile(module: str) -> tuple[float, list[str]]:
-    """``-X importtime`` of ``import module``: summed self time (s) and the top-level names."""
+def import_profile(argv: list[str], env: dict[str, str]) -> tuple[float, list[str]]:
+    """``python -X importtime ARGV...``: summed self time of its imports (s), top-level names."""
     out = subprocess.run(
-        [sys.executable, "-X", "importtime", "-c", f"import {module}"],
+        [sys.executable, "-X", "importtime", *argv[1:]],
         capture_output=True,
         text=True,
-        check=True,
+        env=env,
+        check=False,
     ).stderr
     total_us = 0
     tops: set[str] = set()
@@ -76,27 +77,30 @@ def main() -> None:
         "pam-control runs list": _cli("runs", "list"),
         "pam-control simulate --help": _cli("simulate", "--help"),
     }
+    script = Path(sys.executable).with_name("pam-control")  # the installed console script
+    if script.exists():
+        cmds["(script) pam-control --help"] = [str(script), "--help"]
     times: dict[str, list[float]] = {name: [] for name in cmds}
     for _ in range(args.runs):
         for name, cmd in cmds.items():
             times[name].append(wall_s(cmd, env))
     print(
-        f"python {platform.python_version()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}"
+        f"python {platform.python_version()}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.1f}"
     )
     base = statistics.median(times["python -c pass"])
     print(f"{'command':<30} {'median s':>9} {'min s':>7} {'- python s':>10}  ({args.runs} runs)")
     for name, ts in times.items():
         med = statistics.median(ts)
         print(f"{name:<30} {med:9.3f} {min(ts):7.3f} {med - base:10.3f}")
-    totals = []
-    for _ in range(args.runs):
-        total_s, tops = import_profile("pam_control.cli")
-        totals.append(total_s)
-    heavy = [m for m in HEAVY if m in tops]
-    print(
-        f"python -X importtime -c 'import pam_control.cli': {statistics.median(totals):.3f} s "
-        f"summed self time (median of {args.runs}); heavy modules: {', '.join(heavy) or 'none'}"
-    )
+    print(f"python -X importtime, summed self time of every import (median of {args.runs}):")
+    for name, cmd in cmds.items():
+        if name.startswith(("python -c pass", "(script)")):
+            continue
+        profiles = [import_profile(cmd, env) for _ in range(args.runs)]
+        heavy = [m for m in HEAVY if m in profiles[0][1]]
+        med = statistics.median(p[0] for p in profiles)
+        print(f"  {name:<28} {med:6.3f} s; heavy modules: {', '.join(heavy) or 'none'}")
 
 
 if __name__ == "__main__":

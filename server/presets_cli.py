@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 from pam_control.cli import ArgError
-from pam_control.rest import request
 
 __all__ = ["register_presets"]
 
@@ -68,6 +67,8 @@ def _request(args: argparse.Namespace, method: str, path: str, body: Any = None)
     base = (args.url or os.environ.get("PAM_URL") or _DEFAULT_URL).rstrip("/")
     if not base.startswith(("http://", "https://")):
         raise ArgError(f"argument --url: {base!r} must start with http:// or https://")
+    from pam_control.rest import request  # urllib.request (ssl, http.client): with the call
+
     token = args.token or os.environ.get("PAM_TOKEN")
     status, raw = request(method, base + path, token, body, timeout_s=15.0, server=base)
     if status >= 400:
