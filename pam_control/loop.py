@@ -27,13 +27,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 from . import names
 from .controllers.base import Controller, RefWindow
 from .plants.base import Plant
-from .references import Trajectory
 from .valves import valve_voltages
+
+if TYPE_CHECKING:  # an annotation only: the trace columns import without the references
+    from .references import Trajectory
 
 __all__ = [
     "SAFE_MODES",

@@ -14,10 +14,12 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, runtime_checkable
 
 from ..model import ArxModel
-from ..references import Trajectory
+
+if TYPE_CHECKING:  # an annotation only (RefWindow's reference)
+    from ..references import Trajectory
 
 __all__ = [
     "ConfigBase",
