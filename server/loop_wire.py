@@ -31,6 +31,7 @@ __all__ = [
     "decode_error",
     "encode",
     "encode_error",
+    "unicode_message",
 ]
 
 #: Loop-side methods a :class:`LoopCall` may name (run at a tick boundary, microseconds each).
@@ -98,10 +99,25 @@ class LoopCall:
         return f"LoopCall({self.name!r}, ...)"
 
 
+#: Types :func:`encode` passes unchanged (exactly these, not subclasses).
+_SCALARS: frozenset[type] = frozenset({bool, int, float, str, type(None)})
+
+
 def encode(v: Any) -> Any:
     """``v`` as plain data: contract objects tagged, tuples as lists, numpy as Python numbers."""
-    if v is None or type(v) in (bool, int, float, str):
+    t = type(v)
+    if t in _SCALARS:
         return v
+    # Plain dicts and lists first, their scalars inline: a status carries an experiment's
+    # events (up to 10,000 dicts), pushed to the web side several times a second from the loop
+    # process, holding the GIL the timing thread needs.
+    if t is dict:
+        return {
+            (k if type(k) is str else str(k)): (x if type(x) in _SCALARS else encode(x))
+            for k, x in v.items()
+        }
+    if t is list:
+        return [x if type(x) in _SCALARS else encode(x) for x in v]
     # Subclasses as their base types (a trip reason is a str carrying its safe state; numpy's
     # float64 is a float): what crosses is the value, never the class.
     if isinstance(v, bool):
@@ -174,9 +190,28 @@ def _plain_value(x: Any) -> Any:
     return out
 
 
+def unicode_message(exc: UnicodeError) -> str:
+    """What a client is told of text that cannot be encoded (a lone surrogate, ``\\ud800``).
+
+    Parameters
+    ----------
+    exc : UnicodeError
+        The codec's error (its own text names a codec and a byte position, not a field).
+    """
+    bad = ""
+    if isinstance(exc, UnicodeEncodeError):
+        bad = f" ({exc.object[exc.start : exc.end]!r})"
+    return (
+        f"a string holds a lone surrogate{bad}, which is not valid Unicode text; "
+        "send text without one"
+    )
+
+
 def encode_error(exc: BaseException) -> dict[str, Any]:
     """An exception as plain data (type name, message, and the fields of the known ones)."""
     d: dict[str, Any] = {"type": type(exc).__name__, "message": str(exc)}
+    if isinstance(exc, UnicodeError):  # not the codec's text ("'utf-8' codec can't encode ...")
+        return {"type": "ValueError", "message": unicode_message(exc), "family": "value"}
     if isinstance(exc, GainError | ReferenceError):
         d["family"] = "gain" if isinstance(exc, GainError) else "reference"
         d["field"] = exc.field
