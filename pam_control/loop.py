@@ -27,12 +27,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
+from . import names
 from .controllers.base import Controller, RefWindow
 from .plants.base import Plant
-from .references import Trajectory
 from .valves import valve_voltages
+
+if TYPE_CHECKING:  # an annotation only: the trace columns import without the references
+    from .references import Trajectory
 
 __all__ = [
     "SAFE_MODES",
@@ -50,8 +53,8 @@ __all__ = [
 ]
 
 SafeMode = Literal["hold", "ramp", "vent"]
-#: The safe-state modes.
-SAFE_MODES: tuple[str, ...] = ("hold", "ramp", "vent")
+#: The safe-state modes (written in :mod:`pam_control.names`, for the command line).
+SAFE_MODES: tuple[str, ...] = names.SAFE_MODES
 #: Why the loop left control: the causes :class:`SafePolicy` maps to a mode.
 TRIP_CAUSES: tuple[str, ...] = (
     "estop",

@@ -30,14 +30,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import TYPE_CHECKING, ClassVar, Literal
 
-import numpy as np
-from numpy.typing import NDArray
+if TYPE_CHECKING:  # numpy is imported by the batch form, where it runs
+    import numpy as np
+    from numpy.typing import NDArray
 
 from ..model import PAPER_MODEL, ArxModel
 from ..valves import U_MAX_V
-from .base import ConfigBase, GainError, Param, RefWindow
+from .base import ConfigBase, GainError, Param, RefWindow, param_default
 from .design import check_design_model
 
 __all__ = [
@@ -154,13 +155,14 @@ class ControllerConfig(ConfigBase):
     PARAMS: ClassVar[tuple[Param, ...]] = SMC_PARAMS
 
     kind: Kind = "asmc"
-    k_sw: float = 0.5
-    alpha: float = 0.1
-    phi: float = 0.04
-    mode: Mode = "paper"
-    boundary_layer: float | None = None
-    p_max: float | None = None
-    u_max: float = U_MAX_V
+    # Each default is its Param record's (SMC_PARAMS): written there only.
+    k_sw: float = param_default(SMC_PARAMS, "k_sw")
+    alpha: float = param_default(SMC_PARAMS, "alpha")
+    phi: float = param_default(SMC_PARAMS, "phi")
+    mode: Mode = param_default(SMC_PARAMS, "mode")  # noqa: RUF009 (a str: immutable)
+    boundary_layer: float | None = param_default(SMC_PARAMS, "boundary_layer")
+    p_max: float | None = param_default(SMC_PARAMS, "p_max")
+    u_max: float = param_default(SMC_PARAMS, "u_max")
 
     def inactive_fields(self) -> dict[str, str]:
         """SMC: ``phi``, ``p_max`` (it has no p_hat); paper mode: ``boundary_layer``, ``p_max``."""
@@ -408,7 +410,8 @@ class SlidingModeController:
         return u
 
 
-Arr = NDArray[np.float64]
+if TYPE_CHECKING:
+    Arr = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -444,6 +447,8 @@ class BatchGains:
         ValueError
             If the model is not ARX(2, 2) or b1 is (near) zero.
         """
+        import numpy as np
+
         check_design_model(model)
         adaptive = np.array([c.kind == "asmc" for c in configs], dtype=bool)
         safe = np.array([c.mode == "safe" for c in configs], dtype=bool)
@@ -509,6 +514,8 @@ def law_batch(
     e, s, p_hat, u_raw, u : ndarray
         Eq. (4), (5), (12), the unclipped and the applied command (V).
     """
+    import numpy as np  # once loaded, a lookup in sys.modules per call; the package needs none
+
     alpha = g.alpha
     e = r_k - y_k
     s = e + alpha * e_prev
