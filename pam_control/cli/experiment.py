@@ -131,6 +131,13 @@ def _experiment_live(args: argparse.Namespace, exp: Any) -> int:
     # each as applied: its run tick is the one the loop applied it at
     events = [{**e, "k": e["applied_k"]} for e in cur["events"] if e["applied_k"] is not None]
     _print_events(events, exp.Ts)
+    total = int(cur.get("events_total", len(cur["events"])))
+    if total > len(cur["events"]):  # the server shows a window of a long schedule
+        lo = int(cur.get("events_from", 0))
+        print(
+            f"  (events {lo + 1}-{lo + len(cur['events'])} of {total} shown, "
+            f"{cur.get('events_applied')} applied; all of them are in the recorded run)"
+        )
     ended = cur.get("ended")
     print(f"ended: {ended} ({cur.get('reason')}), db run {cur.get('db_run_id')}")
     if args.out and cur.get("db_run_id") is not None:
