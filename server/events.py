@@ -83,6 +83,8 @@ class RunEvent(EventStamp):
     # An end.
     reason: NotRequired[str]
     ticks: NotRequired[int]
+    #: Deadlines the loop skipped during the run: ticks missing from its time (a hole).
+    ticks_skipped: NotRequired[int]
 
 
 class ControllerEvent(EventStamp):

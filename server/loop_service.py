@@ -979,11 +979,12 @@ class LoopService:
                 ends_run=True,
                 reason=reason,
                 ticks=self._k - start_k,
+                # Deadlines skipped during the run (a stalled or stopped loop): ticks missing
+                # from its time, which the recorder flags.
+                ticks_skipped=max(
+                    0, int(self.stats.ticks_skipped) - getattr(self, "_run_skipped0", 0)
+                ),
             )
-            # Deadlines skipped during the run (a stalled or stopped loop): ticks missing from
-            # its time, which the recorder flags. Additive; RunEvent's fields live elsewhere.
-            skipped = int(self.stats.ticks_skipped) - getattr(self, "_run_skipped0", 0)
-            cast("dict[str, Any]", end)["ticks_skipped"] = max(0, skipped)
             self._emit(end)
             self._run_active = None
             self._run_start_k = None

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from pam_control.plants.base import ABILITIES, LinkStats, Plant, PlantBase
+from pam_control.plants.base import ABILITIES, SERIAL_LINK_KEYS, LinkStats, Plant, PlantBase
 from pam_control.plants.registry import PLANTS, make_plant
 from pam_control.plants.wrappers import InputGain
 from server.udp_plant import UdpPlant
@@ -86,7 +86,7 @@ def test_the_udp_plant_has_every_ability(udp_plant: UdpPlant) -> None:
     assert p.start() is None
     assert p.phase_nudge_ns() == 0  # too young to judge
     stats = p.link_stats()
-    assert set(stats) == set(LinkStats.__annotations__)
+    assert set(stats) == set(LinkStats.__annotations__) - SERIAL_LINK_KEYS
     assert p.fault is None  # start-up grace
     p.read()
     p.read()  # silent for more than watchdog_ticks: a fault while armed, none while disarmed
@@ -174,6 +174,6 @@ def test_input_gain_forwards_each_ability(ability: str) -> None:
 def test_input_gain_forwards_the_udp_plant(udp_plant: UdpPlant) -> None:
     wrapped = InputGain(udp_plant, 1.0)
     assert wrapped.simulated is False
-    assert set(wrapped.link_stats() or {}) == set(LinkStats.__annotations__)
+    assert set(wrapped.link_stats() or {}) == set(LinkStats.__annotations__) - SERIAL_LINK_KEYS
     wrapped.arm(False)
     assert udp_plant.armed is False

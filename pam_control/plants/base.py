@@ -18,7 +18,15 @@ import math
 from collections.abc import Awaitable
 from typing import Protocol, TypedDict, runtime_checkable
 
-__all__ = ["ABILITIES", "LOAD_MAX_KG", "LinkStats", "Plant", "PlantBase", "check_load"]
+__all__ = [
+    "ABILITIES",
+    "LOAD_MAX_KG",
+    "SERIAL_LINK_KEYS",
+    "LinkStats",
+    "Plant",
+    "PlantBase",
+    "check_load",
+]
 
 #: The optional abilities of a plant: members of :class:`Plant` that :class:`PlantBase` gives a
 #: default (``simulated`` True, ``fault`` None, ``theta_true`` NaN, ``arm`` returns ``fault``,
@@ -33,6 +41,23 @@ ABILITIES: tuple[str, ...] = (
     "link_stats",
     "start",
     "close",
+)
+
+
+#: The keys of :class:`LinkStats` that only a serial line reports (a UDP link has all others).
+SERIAL_LINK_KEYS = frozenset(
+    {
+        "baud",
+        "rx_bytes",
+        "tx_bytes",
+        "frames",
+        "frame_errors",
+        "crc_errors",
+        "cobs_errors",
+        "short_frames",
+        "overflows",
+        "discarded_bytes",
+    }
 )
 
 
