@@ -198,6 +198,14 @@ def test_serve_plant_serial_closed_loop_line_faults_and_a_reset(tmp_path: Path) 
                 10,
                 "the six faults of the line counted",
             )
+            # The four rejected measurements (cut, corrupted) are consecutive: they open one
+            # gap in the sequence numbers, counted as lost when the next good one arrives, which
+            # may be after the frames' rejections were counted. So wait for that too.
+            wait_until(
+                lambda: http.get("/api/status").json()["link"]["lost"] >= link0["lost"] + 4,
+                10,
+                "the cut and the corrupted frames counted lost",
+            )
             st = http.get("/api/status").json()
             assert st["running"], st["alarms"]  # faults of the line cost a measurement, no trip
             link = st["link"]
