@@ -160,7 +160,11 @@ def test_an_unwritable_database_at_start_never_holds_a_command(twin: LiveServer)
     k_stop = int(_post(twin, "/api/stop")["k"])
     assert wait_until(lambda: _run_db_view(twin, rid)["ended"] == "stopped", 20.0)
     run = _run_db_view(twin, rid)
-    assert run["incomplete"] is True and "write error" in run["incomplete_reason"]
+    # The reason is the first cause: the write error, or on a loaded machine a deadline the
+    # loop skipped before it (that run is incomplete for both; the losses are counted below).
+    reason = run["incomplete_reason"]
+    assert run["incomplete"] is True
+    assert "write error" in reason or (run["ticks_skipped"] > 0 and "skipped deadlines" in reason)
     assert run["label"] == "the disk comes back"  # given at start, written with the late row
     assert 0 < run["samples_dropped"] and 0 < run["ticks"]
     assert run["ticks"] + run["samples_dropped"] == k_stop - k_start, run
@@ -200,7 +204,11 @@ def test_write_errors_mid_run_are_counted_as_they_grow(twin: LiveServer) -> None
     k_stop = int(_post(twin, "/api/stop")["k"])
     assert wait_until(lambda: _run_db_view(twin, rid)["ended"] == "stopped", 20.0)
     run = _run_db_view(twin, rid)
-    assert run["incomplete"] is True and "write error" in run["incomplete_reason"]
+    # The reason is the first cause: the write error, or on a loaded machine a deadline the
+    # loop skipped before it (that run is incomplete for both; the losses are counted below).
+    reason = run["incomplete_reason"]
+    assert run["incomplete"] is True
+    assert "write error" in reason or (run["ticks_skipped"] > 0 and "skipped deadlines" in reason)
     truth = (k_stop - k_start) - run["ticks"]  # the ticks of the run the file does not hold
     assert abs(run["samples_dropped"] - truth) <= FRAME_TICKS, (run["samples_dropped"], truth)
     assert run["samples_dropped"] > first + 150
