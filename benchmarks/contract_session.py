@@ -46,7 +46,8 @@ VOLATILE = re.compile(
     r"theta_deg|ref_deg|e_deg|load_kg_now|rmse_deg|max_abs_e_deg|saturated_fraction|"
     r"mean_abs_du_v|sign_flips|p_true|value|k_first|k_last|server_time|commits|ticks_recorded|"
     r"backlog|db_run_id)$"
-    r"|_ms$|_ns$|_at$|_s$|_hz$|_k$|^k_|^(window|history)_ticks$|_rms_deg$|^band_deg$|^peak_dev_deg$|_time$|^u_start$|commits|lateness|overrun|period|boundary|timing|jitter|latency|"
+    r"|_ms$|_ns$|_at$|_s$|_hz$|_k$|^k_|^(window|history)_ticks$|_rms_deg$|^band_deg$"
+    r"|^peak_dev_deg$|_time$|^u_start$|commits|lateness|overrun|period|boundary|timing|jitter|latency|"
     r"dropped|queue|ring|figures|stats|health|summary|link"
 )
 
