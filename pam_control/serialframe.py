@@ -23,7 +23,9 @@ implement the same bytes.
 from __future__ import annotations
 
 __all__ = [
+    "BAUD_RATES",
     "CRC_SIZE",
+    "DEFAULT_BAUD",
     "MAX_FRAME",
     "MAX_PAYLOAD",
     "Deframer",
@@ -35,6 +37,23 @@ __all__ = [
     "encode_frame",
 ]
 
+#: Baud rate when none is given (what the reference firmware runs at).
+DEFAULT_BAUD = 1_000_000
+#: The rates accepted (the POSIX ones and the common USB-serial ones above 115200).
+BAUD_RATES = (
+    9600,
+    19200,
+    38400,
+    57600,
+    115200,
+    230400,
+    250000,
+    460800,
+    500000,
+    921600,
+    1_000_000,
+    2_000_000,
+)
 #: Bytes of CRC after the packet, inside the COBS body.
 CRC_SIZE = 2
 #: Largest packet a frame may carry (bytes); version-1 packets are 32 and 40.

@@ -38,29 +38,12 @@ from collections.abc import Iterable
 from typing import Any
 
 from pam_control.plants.base import LinkStats
-from pam_control.serialframe import Deframer, encode_frame
+from pam_control.serialframe import BAUD_RATES, DEFAULT_BAUD, Deframer, encode_frame
 
 from .rig_link import DEFAULT_WATCHDOG_TICKS, RigLinkPlant
 
 __all__ = ["BAUD_RATES", "DEFAULT_BAUD", "SerialPlant"]
 
-#: Baud rate when none is given (what the reference firmware runs at).
-DEFAULT_BAUD = 1_000_000
-#: The rates accepted (the POSIX ones and the common USB-serial ones above 115200).
-BAUD_RATES = (
-    9600,
-    19200,
-    38400,
-    57600,
-    115200,
-    230400,
-    250000,
-    460800,
-    500000,
-    921600,
-    1_000_000,
-    2_000_000,
-)
 # Bytes per read at most: 4 KiB is about 90 measurement frames, 20 ticks at 1 Mbaud.
 _MAX_READ = 4096
 # Chunks the reader thread queues at most (older ones are dropped beyond: a stalled loop).

@@ -16,6 +16,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from pam_control.controllers import PRESETS
 from pam_control.plants.registry import PLANTS
+from pam_control.serialframe import BAUD_RATES
 
 __all__ = [
     "LEGACY_CONTROLLER_FIELDS",
@@ -118,7 +119,7 @@ class Settings(BaseSettings):
     )
     baud: int = Field(
         default=1_000_000,
-        description="plant=serial: the line rate, bit/s (server.serial_plant.BAUD_RATES)",
+        description="plant=serial: the line rate, bit/s (pam_control.serialframe.BAUD_RATES)",
     )
     rig_watchdog_ticks: int = Field(
         default=3, ge=1, le=1000, description="plant=udp: ticks without a fresh measurement allowed"
@@ -355,8 +356,6 @@ class Settings(BaseSettings):
     @field_validator("baud")
     @classmethod
     def _check_baud(cls, v: int) -> int:
-        from .serial_plant import BAUD_RATES
-
         if v not in BAUD_RATES:
             raise ValueError(f"baud must be one of {', '.join(map(str, BAUD_RATES))} (got {v!r})")
         return v
