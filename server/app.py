@@ -26,6 +26,7 @@ from fastapi.staticfiles import StaticFiles
 from pam_control import __version__
 from pam_control.plants.base import Plant
 
+from .access import ControlLock
 from .build import PaperStartError, build_service, check_initial_controller, initial_controller
 from .errors import field_bounds, install_error_handlers
 from .estop_port import EstopListener
@@ -39,6 +40,7 @@ from .runs_context import lifespan as runs_lifespan
 from .schemas import LoadIn, PresetIn, ReferenceIn, SafetyIn
 from .security import SecurityMiddleware
 from .settings import Settings
+from .tls import fingerprint_sha256
 
 __all__ = [
     "PaperStartError",
@@ -189,6 +191,8 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.control_lock = lock = ControlLock(settings.lock_enabled, settings.control_lock_idle_s)
+    app.state.tls_fingerprint = fingerprint_sha256(settings.tls_cert) if settings.tls_cert else None
     install_error_handlers(app, field_bounds([ReferenceIn, LoadIn, SafetyIn, PresetIn]))
     for r in ROUTERS:
         app.include_router(r)
@@ -199,5 +203,5 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
     if settings.web_dir.is_dir():
         # Last, so every route above wins; serves the dashboard's other files (JS, CSS, vendor).
         app.mount("/", StaticFiles(directory=settings.web_dir), name="web")
-    app.add_middleware(SecurityMiddleware, settings=settings)
+    app.add_middleware(SecurityMiddleware, settings=settings, lock=lock)
     return app

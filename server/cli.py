@@ -45,7 +45,27 @@ def register_serve(sub: Any) -> None:
         help="potentiometer noise of the simulated plant, deg (1 sigma) [0, 10] (default: the "
         "plant's own, 0.05; or PAM_PLANT_NOISE_DEG)",
     )
-    p.add_argument("--token", default=None, help="bearer token (or PAM_TOKEN)")
+    p.add_argument("--token", default=None, help="the operator's bearer token (or PAM_TOKEN)")
+    p.add_argument(
+        "--viewer-token",
+        default=None,
+        help="a read-only token: stream, status, runs, exports and E-STOP (or PAM_VIEWER_TOKEN)",
+    )
+    p.add_argument(
+        "--no-viewer-estop",
+        dest="viewer_estop",
+        action="store_false",
+        default=None,
+        help="viewers may not press E-STOP (default: they may; or PAM_VIEWER_ESTOP=false)",
+    )
+    p.add_argument(
+        "--control-lock",
+        choices=("auto", "on", "off"),
+        default=None,
+        help="one operator session drives at a time (auto: on when a token is set)",
+    )
+    p.add_argument("--tls-cert", default=None, help="TLS certificate, PEM (HTTPS; or PAM_TLS_CERT)")
+    p.add_argument("--tls-key", default=None, help="TLS private key, PEM (or PAM_TLS_KEY)")
     p.add_argument("--db", default=None, help="run database path (or PAM_DB)")
     p.add_argument(
         "--no-record",
@@ -110,6 +130,11 @@ def _settings(args: argparse.Namespace) -> Any:
             "baud",
             "plant_noise_deg",
             "token",
+            "viewer_token",
+            "viewer_estop",
+            "control_lock",
+            "tls_cert",
+            "tls_key",
             "db",
             "record",
             "timing",
@@ -146,6 +171,7 @@ def _serve(args: argparse.Namespace) -> int:
     from .plants import PlantError, make_live_plant
     from .remote import loop_process_enabled
     from .security import guarded_http_protocol, redacting_log_config
+    from .tls import check_tls, insecure_warning
 
     settings = _settings(args)
     if not settings.loopback and not settings.token:
@@ -155,6 +181,7 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if settings.port == 0:
         raise ArgError("--port must be in 1..65535 (0 would hide the URL)")
+    fingerprint = check_tls(settings)
     if settings.foxglove_port is not None:
         import importlib.util
 
@@ -184,11 +211,15 @@ def _serve(args: argparse.Namespace) -> int:
     else:
         app = create_app(settings, plant=plant)
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
-    url = f"http://{host}:{settings.port}/"
+    url = f"{'https' if settings.tls else 'http'}://{host}:{settings.port}/"
     mode = "SIMULATED" if plant.simulated else "REAL RIG"
     print(f"pam-control: serving {url} (plant {plant.name}, {mode}); API docs at {url}docs")
     if settings.token:
         print(f"pam-control: open {url}?token={settings.token} in a browser")
+    if fingerprint:
+        print(f"pam-control: TLS certificate SHA-256 fingerprint {fingerprint}")
+    elif settings.token and not settings.loopback:
+        print(f"pam-control: WARNING: {insecure_warning(settings)}")
     uvicorn.run(
         app,
         host=settings.host,
@@ -204,5 +235,7 @@ def _serve(args: argparse.Namespace) -> int:
         http=guarded_http_protocol(settings.http_header_timeout_s, settings.http_max_connections),
         timeout_keep_alive=settings.http_keep_alive_s,
         h11_max_incomplete_event_size=settings.http_max_header_bytes,
+        ssl_certfile=str(settings.tls_cert) if settings.tls else None,
+        ssl_keyfile=str(settings.tls_key) if settings.tls else None,
     )
     return 0

@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import hmac
 import logging
 import re
 import selectors
@@ -555,8 +554,9 @@ class EstopListener:
         a reply to it would make this port a reflector.
         """
         word, _, cred = data.strip().partition(b" ")
-        token = self._checks.token
-        if word != b"ESTOP" or (token is not None and not hmac.compare_digest(cred, token)):
+        chk = self._checks
+        role = chk.role_of({"authorization": "Bearer " + cred.decode("latin-1")}, b"")
+        if word != b"ESTOP" or role is None or (role == "viewer" and not chk.viewer_estop):
             self.udp.dropped += 1
             return None
         self.udp.requests += 1
@@ -617,8 +617,11 @@ class EstopListener:
             return 204, {}, cors
         if req.method != "POST":
             return 405, {"message": "use POST /api/estop"}, [*cors, ("Allow", "POST, OPTIONS")]
-        if not chk.token_ok(h, req.query):
+        role = chk.role_of(h, req.query)
+        if role is None:
             return 401, {"message": "missing or wrong bearer token"}, cors
+        if role == "viewer" and not chk.viewer_estop:
+            return 403, {"message": "role viewer: E-STOP is switched off for viewers"}, cors
         self.requests += 1
         try:
             reply = self._estop(APPLY_TIMEOUT_S)

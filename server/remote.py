@@ -354,9 +354,10 @@ class RemoteLoopService:
         cmd_r, cmd_w = ctx.Pipe(duplex=False)
         out_r, out_w = ctx.Pipe(duplex=False)
         # The fields that were given (some settings depend on which were: the preset or the
-        # paper's law), without the token: the loop process serves no requests.
+        # paper's law), without the tokens: the loop process serves no requests.
         dump = st.model_dump(exclude_unset=True)
-        dump.pop("token", None)
+        for secret in ("token", "viewer_token"):
+            dump.pop(secret, None)
         spec = ChildSpec(
             settings=dump,
             layout=mem.layout,

@@ -53,6 +53,14 @@ from collections.abc import Callable, Mapping
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+from .access import (
+    ControlLock,
+    LockHeldError,
+    Role,
+    actor_from_headers,
+    is_change,
+    viewer_may,
+)
 from .jsonenc import dumps
 from .settings import Settings, is_loopback_host
 
@@ -145,10 +153,17 @@ class SecurityMiddleware:
     """
 
     def __init__(
-        self, app: Any, settings: Settings, body_limits: Mapping[str, int] | None = None
+        self,
+        app: Any,
+        settings: Settings,
+        body_limits: Mapping[str, int] | None = None,
+        lock: ControlLock | None = None,
     ) -> None:
         self.app = app
         self.token = settings.token.encode() if settings.token else None
+        self.viewer_token = settings.viewer_token.encode() if settings.viewer_token else None
+        self.viewer_estop = bool(settings.viewer_estop)
+        self.lock = lock if lock is not None else ControlLock(False, 1.0)
         self.allowed_origins = {_norm_origin(o) for o in settings.allowed_origins}
         hosts = set(_LOOPBACK_NAMES)
         bind = settings.host.strip("[]").lower()
@@ -183,17 +198,33 @@ class SecurityMiddleware:
         return o in (f"http://{h}", f"https://{h}")
 
     def token_ok(self, headers: dict[str, str], query: bytes) -> bool:
-        """Bearer header or ``token`` query parameter equal to the token (constant time)."""
+        """Bearer header or ``token`` query parameter equal to a token (constant time)."""
+        return self.role_of(headers, query) is not None
+
+    def role_of(self, headers: dict[str, str], query: bytes) -> Role | None:
+        """The role the request's token gives (``operator`` without a server token), or None.
+
+        Both tokens are compared every time (constant time, whichever matches), so the reply
+        time does not tell a viewer's token from a wrong one.
+        """
         if self.token is None:
-            return True
+            return "operator"
+        creds: list[bytes] = []
         auth = headers.get("authorization", "")
         scheme, _, cred = auth.partition(" ")
-        if scheme.lower() == "bearer" and hmac.compare_digest(cred.strip().encode(), self.token):
-            return True
+        if scheme.lower() == "bearer":
+            creds.append(cred.strip().encode())
         if query:
-            vals = parse_qs(query.decode("latin-1")).get("token", [])
-            return any(hmac.compare_digest(v.encode(), self.token) for v in vals)
-        return False
+            creds += [v.encode() for v in parse_qs(query.decode("latin-1")).get("token", [])]
+        operator = viewer = False
+        for c in creds:
+            operator |= hmac.compare_digest(c, self.token)
+            viewer |= hmac.compare_digest(c, self.viewer_token or b"\x00")
+        if operator:
+            return "operator"
+        if viewer and self.viewer_token is not None:
+            return "viewer"
+        return None
 
     def cross_site_read(self, headers: dict[str, str]) -> str | None:
         """Why a data GET/HEAD is refused as cross-site, or None if it is not.
@@ -241,9 +272,15 @@ class SecurityMiddleware:
             await self._deny(scope, send, 403, f"host {host!r} not allowed", has_body)
             return
         protected = kind == "websocket" or path.startswith("/api") or path == "/metrics"
-        if protected and not self.token_ok(headers, scope.get("query_string", b"")):
+        role = self.role_of(headers, scope.get("query_string", b""))
+        if protected and role is None:
             await self._deny(scope, send, 401, "missing or wrong bearer token", has_body)
             return
+        actor = actor_from_headers(role or "viewer", headers, scope.get("client"))
+        if isinstance(actor, str):
+            await self._deny(scope, send, 400, actor, has_body)
+            return
+        scope.setdefault("state", {})["actor"] = actor
         origin = headers.get("origin")
         needs_origin = kind == "websocket" or method not in _SAFE_METHODS
         if origin is not None and needs_origin and not self.origin_ok(origin, host):
@@ -257,6 +294,23 @@ class SecurityMiddleware:
         if kind == "websocket":
             await self.app(scope, receive, send)
             return
+        if protected and actor.role == "viewer" and not viewer_may(method, path, self.viewer_estop):
+            what = "E-STOP is switched off for viewers" if path == "/api/estop" else "read only"
+            await self._deny(
+                scope,
+                send,
+                403,
+                f"role viewer: {method} {path} is a change ({what}); it needs the operator's token",
+                has_body,
+                role="viewer",
+            )
+            return
+        if protected and actor.role == "operator" and is_change(method, path):
+            try:
+                self.lock.check_change(actor)
+            except LockHeldError as exc:
+                await self._deny(scope, send, 409, str(exc), has_body, holder=exc.holder)
+                return
         if has_body:
             replay = await self._read_body(scope, headers, receive, send)
             if replay is None:
@@ -351,14 +405,20 @@ class SecurityMiddleware:
         await send({"type": "http.response.body", "body": body})
 
     async def _deny(
-        self, scope: dict[str, Any], send: Any, status: int, message: str, close: bool = False
+        self,
+        scope: dict[str, Any],
+        send: Any,
+        status: int,
+        message: str,
+        close: bool = False,
+        **fields: Any,
     ) -> None:
         extra: list[tuple[bytes, bytes]] = []
         if status == 401:
             extra.append((b"www-authenticate", b'Bearer realm="pam-control"'))
         if close:  # a body is on its way that nobody will read: do not wait for it
             extra.append((b"connection", b"close"))
-        headers, body = _json_reply(status, message, extra)
+        headers, body = _json_reply(status, message, extra, **fields)
         if scope["type"] == "http":
             await send({"type": "http.response.start", "status": status, "headers": headers})
             await send({"type": "http.response.body", "body": body})

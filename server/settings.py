@@ -11,7 +11,7 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from pam_control.controllers import PRESETS
@@ -67,6 +67,25 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="bind address; non-loopback needs a token")
     port: int = Field(default=8000, ge=0, le=65535, description="TCP port (0: any free port)")
     token: str | None = Field(default=None, description="bearer token required on REST and /ws")
+    viewer_token: str | None = Field(
+        default=None,
+        description="read-only token: the stream, status, runs, exports and (viewer_estop) E-STOP",
+    )
+    viewer_estop: bool = Field(
+        default=True, description="a viewer may press E-STOP (anyone who sees the rig may stop it)"
+    )
+    control_lock: Literal["auto", "on", "off"] = Field(
+        default="auto",
+        description="one operator session drives at a time (auto: on when a token is set)",
+    )
+    control_lock_idle_s: float = Field(
+        default=300.0,
+        gt=0.0,
+        le=86400.0,
+        description="the lock lapses after this long without a change from its holder (s)",
+    )
+    tls_cert: Path | None = Field(default=None, description="TLS certificate (PEM) for HTTPS")
+    tls_key: Path | None = Field(default=None, description="TLS private key (PEM) for HTTPS")
     allowed_origins: list[str] = Field(
         default_factory=list,
         description="extra browser origins (scheme://host:port) allowed on /ws and writes",
@@ -376,14 +395,38 @@ class Settings(BaseSettings):
             )
         return v
 
-    @field_validator("token")
+    @field_validator("token", "viewer_token")
     @classmethod
-    def _check_token(cls, v: str | None) -> str | None:
+    def _check_token(cls, v: str | None, info: ValidationInfo) -> str | None:
         if v is None or v == "":
             return None
         if len(v) < 8 or any(c.isspace() for c in v):
-            raise ValueError("token must be at least 8 characters without whitespace")
+            raise ValueError(f"{info.field_name} must be at least 8 characters without whitespace")
         return v
+
+    @model_validator(mode="after")
+    def _check_roles_and_tls(self) -> Settings:
+        if self.viewer_token is not None:
+            if self.token is None:
+                raise ValueError(
+                    "viewer_token needs an operator token: give --token T as well (without one "
+                    "everybody is an operator)"
+                )
+            if self.viewer_token == self.token:
+                raise ValueError("viewer_token must differ from the operator's token")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: give both --tls-cert and --tls-key")
+        return self
+
+    @property
+    def lock_enabled(self) -> bool:
+        """True when the control lock is on (``auto``: when a token is set)."""
+        return self.control_lock == "on" or (self.control_lock == "auto" and bool(self.token))
+
+    @property
+    def tls(self) -> bool:
+        """True when the server speaks HTTPS (a certificate and a key are given)."""
+        return self.tls_cert is not None and self.tls_key is not None
 
     @property
     def loopback(self) -> bool:

@@ -1,6 +1,7 @@
 """One router per resource; ``server.app`` includes them all in one place."""
 
 from . import (
+    control,
     controller,
     experiments,
     freqresp,
@@ -26,6 +27,7 @@ ROUTERS = (
     health.router,
     status.router,
     run.router,
+    control.router,
     controller.router,
     reference.router,
     load.router,
