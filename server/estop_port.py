@@ -66,6 +66,7 @@ import logging
 import re
 import selectors
 import socket
+import ssl
 import struct
 import threading
 import time
@@ -79,6 +80,7 @@ import orjson
 from .loop_wire import LoopUnavailableError
 from .security import FRAME_HEADERS, SecurityMiddleware
 from .settings import Settings
+from .tls import server_context
 
 __all__ = [
     "ACCEPT_BURST",
@@ -145,6 +147,8 @@ class _Conn:
     fd: int
     since: float
     buf: bytearray = field(default_factory=bytearray)
+    #: A TLS connection whose handshake has not finished yet.
+    handshake: bool = False
 
 
 @dataclass
@@ -214,9 +218,15 @@ class EstopListener:
         self._thread: threading.Thread | None = None
         self._sock = self._bind(settings)
         self.port: int = int(self._sock.getsockname()[1])
+        #: HTTPS on the port when the main port has it (the same certificate and key).
+        self._tls = server_context(settings)
         self.udp = _UdpCounters()
         self._udp_thread: threading.Thread | None = None
         self._udp: socket.socket | None = None
+        if udp and self._tls is not None and settings.token:
+            # A datagram would carry the token in clear where the lab asked for TLS.
+            log.info("no UDP e-stop with TLS and a token (it would send the token in clear)")
+            udp = False
         if udp:
             try:
                 self._udp = self._bind_udp(settings.host, self.port)
@@ -291,6 +301,7 @@ class EstopListener:
         return {
             "port": self.port,
             "path": "/api/estop",
+            "tls": self._tls is not None,
             "alive": self.alive,
             "failure": self.failure,
             "requests": self.requests,
@@ -407,13 +418,19 @@ class EstopListener:
             try:
                 sock.setblocking(False)
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                c = _Conn(sock, sock.fileno(), time.monotonic())
+                if self._tls is not None:
+                    sock = self._tls.wrap_socket(
+                        sock, server_side=True, do_handshake_on_connect=False
+                    )
+                c = _Conn(sock, sock.fileno(), time.monotonic(), handshake=self._tls is not None)
                 table.sel.register(sock, selectors.EVENT_READ, c)
             except (OSError, ValueError):  # reset before we got to it
                 with contextlib.suppress(OSError):
                     sock.close()
                 continue
             table.conns[c.fd] = c
+            if c.handshake:
+                table.partial[c.fd] = c  # evicted first while it has not said a word
             self._readable(table, c)  # a request sent with the connect is served at once
 
     def _evict(self, table: _Table) -> None:
@@ -435,9 +452,19 @@ class EstopListener:
             c.sock.close()
 
     def _readable(self, table: _Table, c: _Conn) -> None:
+        if c.handshake:
+            assert isinstance(c.sock, ssl.SSLSocket)
+            try:
+                c.sock.do_handshake()
+            except (ssl.SSLWantReadError, ssl.SSLWantWriteError):
+                return  # more of the handshake to come (bounded by READ_TIMEOUT_S)
+            except (ssl.SSLError, OSError):
+                self._drop(table, c)  # not TLS, a wrong version, a reset: that connection only
+                return
+            c.handshake = False
         try:
             data = c.sock.recv(4096)
-        except (BlockingIOError, InterruptedError):
+        except (BlockingIOError, InterruptedError, ssl.SSLWantReadError, ssl.SSLWantWriteError):
             return
         except OSError:
             data = b""

@@ -375,6 +375,26 @@ def test_tls_serves_https_with_the_fingerprint_it_prints(tmp_path: Path) -> None
         assert "https://" in srv.log.read_text()
         with pytest.raises(httpx.HTTPError):  # plain HTTP to a TLS port gets nowhere
             httpx.get(f"http://127.0.0.1:{srv.port}/api/status", timeout=5)
+        # The e-stop port speaks TLS with the same certificate; no UDP e-stop (clear token).
+        port = c.get("/api/loop").json()["estop_port"]
+        assert port["tls"] and port["udp"] is None
+        ctx = ssl.create_default_context(cafile=str(cert))
+        url = f"https://127.0.0.1:{port['port']}/api/estop"
+        r = httpx.post(url, headers={"Authorization": f"Bearer {OP}"}, verify=ctx, timeout=10)
+        assert r.status_code == 200, r.text
+        assert c.get("/api/status").json()["state"] == "safe"
+        with pytest.raises(httpx.HTTPError):
+            httpx.post(url.replace("https", "http"), timeout=5)
+        # A client that never finishes its handshake does not keep the next e-stop out.
+        import socket
+
+        stalled = [socket.create_connection(("127.0.0.1", port["port"])) for _ in range(20)]
+        try:
+            r = httpx.post(url, headers={"Authorization": f"Bearer {OP}"}, verify=ctx, timeout=10)
+            assert r.status_code == 200
+        finally:
+            for s in stalled:
+                s.close()
     finally:
         srv.stop()
 

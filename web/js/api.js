@@ -119,20 +119,25 @@ const confirmQuery = (confirm) => (confirm ? "?confirm=paper" : "");
 // The e-stop port (GET /api/loop: estop_port): a listener of the server's outside its event loop,
 // so an e-stop never queues behind the dashboard's own traffic or anyone else's
 // (docs/server.md). The page falls back to POST /api/estop on the main port when there is no
-// such port, the page is served over https (a plain-http port would be mixed content), or the
-// direct request fails or takes longer than ESTOP_DIRECT_MS.
+// such port, the page is served over https and the port is not (mixed content), or the direct
+// request fails or takes longer than ESTOP_DIRECT_MS. With TLS (serve --tls-cert) both ports
+// speak https with the same certificate.
 let estopPort = null;
+let estopTls = false;
 const ESTOP_DIRECT_MS = 400;
 
-/** Use this e-stop port (a number), or none (null). */
-export function setEstopPort(port) {
+/** Use this e-stop port (a number), or none (null); `tls`: the port speaks https. */
+export function setEstopPort(port, tls = false) {
   estopPort = Number.isInteger(port) && port > 0 && port < 65536 ? port : null;
+  estopTls = Boolean(tls);
 }
 
 /** The direct e-stop URL, or null when the page cannot use one. */
 export function estopUrl() {
-  if (estopPort === null || location.protocol !== "http:") return null;
-  const u = new URL(`http://${location.hostname}:${estopPort}/api/estop`);
+  if (estopPort === null) return null;
+  const scheme = estopTls ? "https" : "http";
+  if (location.protocol !== `${scheme}:`) return null;
+  const u = new URL(`${scheme}://${location.hostname}:${estopPort}/api/estop`);
   const t = getToken();
   if (t) u.searchParams.set("token", t);
   return u.href;

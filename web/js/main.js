@@ -588,7 +588,10 @@ initEstopKey(() => controls.run("estop"));
 /** Where the loop runs; its e-stop port (used by E-STOP when there is one). */
 async function refreshLoop() {
   const r = await api.loop();
-  if (r.ok && r.data) setEstopPort(r.data.estop_port ? r.data.estop_port.port : null);
+  if (r.ok && r.data) {
+    const port = r.data.estop_port;
+    setEstopPort(port ? port.port : null, Boolean(port && port.tls));
+  }
 }
 
 $("btn-loop-restart").addEventListener("click", async () => {
