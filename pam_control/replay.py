@@ -25,10 +25,17 @@ preview ``r_{k+1}`` included) rather than rebuilding it from settings whose star
 on a noisy first measurement. Before the run's first tick and after its last the column's end
 values hold.
 
-The plant starts at rest with the run's load and is held at u = 0 for ``settle_s`` before the
-run's first tick (a loaded joint sags to its open-loop rest, as the live plant had while the
-server idled); the controller starts from u = 0. An open-loop run (an identification
-experiment, kind ``identify``) has no law to replay and is refused.
+**The plant starts where the run started.** A run starts from wherever the joint was: at rest
+after a fresh start, or held at the angle where the last run left it (the valves keep their
+command in the safe state and while stopped). For ``settle_s`` before the run's first tick the
+replay drives the simulated joint, under the run's load, to the angle the run measured at its
+first tick (``start="recorded"``): the run's own law, tracking that angle as a constant
+reference, then the law of the run is started bumplessly from the command that holds it there
+(as :meth:`~pam_control.controllers.Controller.reset` ``u_prev`` does when the live loop
+starts). ``start="rest"`` holds the plant at u = 0 instead (the earlier behaviour: the joint
+sags to its open-loop rest; a run that started away from rest then replays with a start-up
+transient). An open-loop run (an identification experiment, kind ``identify``) has no law to
+replay and is refused.
 """
 
 from __future__ import annotations
@@ -176,6 +183,22 @@ def _compare(rep: Trace, rec: Trace) -> dict[str, Any]:
     }
 
 
+def _drive_to(sim: Any, ctrl: Controller, theta_deg: float, k0: int, n: int) -> float:
+    """Track the constant ``theta_deg`` with ``ctrl`` on ``sim`` for ``n`` ticks from ``k0``;
+    the command (V) applied at the last of them, which holds the joint there."""
+    hold = RecordedReference(np.array([theta_deg]), sim.Ts)
+    u = 0.0
+    for j in range(n):
+        sample, trip = guarded_tick(k0 + j, sim, ctrl, hold, k0)
+        if trip is not None:  # the law cannot hold that angle on this plant: hold where it is
+            u = trip.safe.command(k0 + j)
+            for jj in range(j + 1, n):
+                hold_tick(k0 + jj, sim, hold, k0, u)
+            return u
+        u = sample.u
+    return u
+
+
 def replay_run(
     db_path: str | os.PathLike[str] | None,
     run_id: int,
@@ -183,6 +206,7 @@ def replay_run(
     seed: int | None = 0,
     settle_s: float = 2.0,
     noise_std_deg: float | None = None,
+    start: str = "recorded",
 ) -> ReplayResult:
     """Replay recorded run ``run_id`` on the simulated ``plant`` (see the module docstring).
 
@@ -200,6 +224,9 @@ def replay_run(
         Hold at u = 0 before the run's first tick (s), in [0, 60].
     noise_std_deg : float or None
         The plant's potentiometer noise (deg, 1 sigma), in [0, 10]; None: the plant's own.
+    start : {"recorded", "rest"}
+        Where the plant is at the run's first tick: driven to the recorded first angle during
+        ``settle_s`` (default), or held at u = 0 (see the module docstring).
 
     Returns
     -------
@@ -225,6 +252,8 @@ def replay_run(
         math.isfinite(noise_std_deg) and 0.0 <= noise_std_deg <= 10.0
     ):
         raise ReplayError(f"noise_std_deg must be in [0, 10] deg (got {noise_std_deg!r})")
+    if start not in ("recorded", "rest"):
+        raise ReplayError(f"start must be 'recorded' or 'rest' (got {start!r})")
     rec = load_run_trace(None if db_path is None else str(db_path), run_id)
     p = rec.params
     if len(rec) == 0:
@@ -248,8 +277,14 @@ def replay_run(
     k = rec.k
     k_first = int(k[0])
     n = len(rec)
-    for j in range(round(settle_s / Ts)):
-        hold_tick(k_first - 1 - j, sim, RecordedReference(rec.ref[:1], Ts), 0, 0.0)
+    n_settle = round(settle_s / Ts)
+    theta0 = float(rec.theta[0])
+    if start == "recorded" and n_settle > 0 and math.isfinite(theta0):
+        u_hold = _drive_to(sim, make_controller(cfg, model), theta0, k_first - n_settle, n_settle)
+        ctrl.reset(u_prev=u_hold)
+    else:
+        for j in range(n_settle):
+            hold_tick(k_first - 1 - j, sim, RecordedReference(rec.ref[:1], Ts), 0, 0.0)
     traj = RecordedReference(rec.ref, Ts)
     by_tick: dict[int, list[dict[str, Any]]] = {}
     skipped: list[dict[str, Any]] = []
@@ -300,6 +335,8 @@ def replay_run(
         "recorded_plant": p.get("plant"),
         "seed": seed,
         "settle_s": settle_s,
+        "start": start,
+        "theta_start_deg": theta0,
         "noise_std_deg": noise_std_deg,
         "controller": settings.get("controller"),
         "model": settings.get("model"),

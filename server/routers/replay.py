@@ -17,7 +17,7 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, HTTPException
@@ -76,7 +76,15 @@ class ReplayIn(BaseModel):
         description="potentiometer noise, deg (1 sigma) [0, 10]; null: the plant's own",
     )
     settle_s: float = Field(
-        2.0, ge=0.0, le=60.0, allow_inf_nan=False, description="hold at u = 0 before, s [0, 60]"
+        2.0,
+        ge=0.0,
+        le=60.0,
+        allow_inf_nan=False,
+        description="before the run's first tick, s [0, 60]: driven to where the run started",
+    )
+    start: Literal["recorded", "rest"] = Field(
+        "recorded",
+        description="the plant at the first tick: at the run's first angle, or at rest (u = 0)",
     )
     max_points: int = Field(
         4000, ge=10, le=MAX_POINTS, description=f"points per column at most [10, {MAX_POINTS}]"
@@ -113,6 +121,7 @@ def replay_view(res: ReplayResult, run_id: int, body: ReplayIn) -> dict[str, Any
             "seed": body.seed,
             "noise_std_deg": body.noise_std_deg,
             "settle_s": body.settle_s,
+            "start": body.start,
             "ticks": n,
             "step": step,
             "points": len(range(0, n, step)),
@@ -155,6 +164,7 @@ def _replay(ctx_db: Any, run_id: int, body: ReplayIn) -> dict[str, Any]:
             seed=body.seed,
             settle_s=body.settle_s,
             noise_std_deg=body.noise_std_deg,
+            start=body.start,
         )
         return replay_view(res, run_id, body)
     except rundata.RunNotFoundError:
