@@ -181,3 +181,154 @@ def test_estimators_reject_bad_input() -> None:
         identify_delayed(np.zeros(50), np.zeros(50), TS, -1)
     with pytest.raises(ValueError, match="no step"):
         dead_time_figures(np.zeros(500), np.zeros(500), TS)
+
+
+# -- the stage drivers and the window guard --------------------------------------------------
+
+from pam_control.commissioning.drivers import (  # noqa: E402
+    ClosedLoopDriver,
+    SequenceDriver,
+    Window,
+)
+from pam_control.commissioning.sequence import (  # noqa: E402
+    STAGES,
+    CommissionSettings,
+    run_commissioning,
+)
+from pam_control.controllers import config_from_dict, make_controller, preset  # noqa: E402
+from pam_control.loop import guarded_tick  # noqa: E402
+from pam_control.plants.registry import make_plant  # noqa: E402
+from pam_control.plants.rigfaults import InvertTheta, StuckSensor  # noqa: E402
+from pam_control.plants.wrappers import InputGain  # noqa: E402
+from pam_control.references import Reference  # noqa: E402
+
+
+class _Const:
+    def __init__(self, r: float) -> None:
+        self.r = r
+
+    def value(self, t: float) -> float:
+        return self.r
+
+
+def _drive(plant: object, driver: object, ref: object, limit: int = 20000) -> list[float]:
+    """Run a driver through the guarded tick to its end; the true angles (deg)."""
+    out = []
+    k = 0
+    while not driver.finished and k < limit:  # type: ignore[attr-defined]
+        guarded_tick(k, plant, driver, ref)  # type: ignore[arg-type]
+        out.append(plant.theta_true)  # type: ignore[attr-defined]
+        k += 1
+    return out
+
+
+def test_the_window_stops_a_closed_loop_driven_the_wrong_way_before_it_leaves() -> None:
+    plant = InvertTheta(make_plant("twin", seed=0))
+    rest = plant.read()
+    plant.reset()
+    win = Window(rest, 10.0, 0.0, 2.0)  # the command limit wide open: only the window acts
+    ctrl = make_controller(preset("hardware").config)
+    from pam_control.references import RampIn
+
+    d = ClosedLoopDriver("verification_small", ctrl, 2000, TS, win)
+    theta = _drive(plant, d, RampIn(Reference("pure_sine", 5.0, 0.25), rest, 1.0))
+    assert d.stopped is not None and "stopped before the window" in d.stopped
+    assert d.finished and len(theta) < 2000
+    assert max(abs(t - rest) for t in theta) < 10.0  # never left, settling included
+
+
+def test_the_window_stops_an_open_loop_pulse_on_a_rig_stronger_than_expected() -> None:
+    plant = InputGain(make_plant("twin", seed=0), 3.0)  # 83 deg/V: 0.3 V would be 25 deg
+    rest = 0.0
+    d = SequenceDriver("dead_time", [0.0] * 40 + [0.3] * 400 + [0.0] * 100, TS, Window(rest))
+    theta = _drive(plant, d, _Const(rest))
+    assert d.stopped is not None
+    assert max(abs(t - rest) for t in theta) < 10.0
+
+
+def test_a_command_beyond_the_limit_is_never_applied() -> None:
+    plant = make_plant("twin", seed=0)
+    d = SequenceDriver("x", [0.5] * 10 + [0.0] * 10, TS, Window(0.0, 10.0, 0.1, 0.3))
+    _drive(plant, d, _Const(0.0))
+    assert d.clipped == 10
+    assert max(d.u_log) == pytest.approx(0.4) and min(d.u_log) == pytest.approx(0.1)
+
+
+def test_window_settings_are_validated_by_name() -> None:
+    with pytest.raises(ValueError, match="half_width_deg"):
+        Window(0.0, 0.0)
+    with pytest.raises(ValueError, match="du_limit_v"):
+        Window(0.0, 10.0, 0.0, 3.0)
+
+
+# -- the sequence offline ---------------------------------------------------------------------
+
+FAST = CommissionSettings(ident_s=20.0, verify_s=10.0, small_s=6.0)
+
+
+def test_the_twin_commissions_through_every_stage() -> None:
+    r = run_commissioning(make_plant("twin", seed=0, load_kg=1.0), FAST)
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    assert [s["name"] for s in r["stages"]] == list(STAGES)
+    assert all(set(s) == {"name", "ok", "figures", "message", "run_id"} for s in r["stages"])
+    assert r["sign"] == "normal" and r["dead_time_ms"] == 0.0
+    m = r["model"]
+    assert m["b"][0] > 0.0 and m["b"][1] > 0.0 and m["nk"] == 0
+    assert_allclose([m["K"], m["wn"], m["zeta"]], [27.8, 6.06, 0.714], rtol=0.12)
+    config_from_dict(r["controller"], whole=True)  # a body PUT /api/controller accepts
+    v = r["verification"]
+    assert v["saturated_fraction"] <= 0.01 and v["mean_abs_du_v"] <= 0.05
+    assert r["profile_data"]["controller"] == r["controller"]
+    assert set(r["traces"]) >= {"link", "sensor", "polarity", "dead_time", "identification"}
+
+
+def test_dead_time_is_measured_and_designed_for() -> None:
+    from dataclasses import replace
+
+    from pam_control.plants.twin import DEFAULT_PARAMS, TwinPlant
+
+    plant = TwinPlant(seed=0, load_kg=1.0, params=replace(DEFAULT_PARAMS, dead_time_s=0.035))
+    r = run_commissioning(plant, FAST, compare_preset=False)
+    assert abs(r["dead_time_ms"] - 35.0) <= 5.0
+    assert r["model"]["b"][0] > 0.0  # the delay is nk, not folded into b1
+    assert r["controller"]["delay_ticks"] == r["model"]["nk"]
+
+
+def test_an_inverted_sign_stops_at_polarity_with_the_fix_inside_the_window() -> None:
+    plant = InvertTheta(make_plant("twin", seed=0, load_kg=1.0))
+    r = run_commissioning(plant, FAST)
+    assert not r["ok"] and r["failed_stage"] == "polarity" and r["sign"] == "inverted"
+    msg = r["stages"][-1]["message"]
+    assert "--invert-theta" in msg and "PAM_INVERT_THETA" in msg and "swap the valves" in msg
+    center = r["window"]["center_deg"]
+    for tr in r["traces"].values():
+        assert np.max(np.abs(tr.theta - center)) < 10.0
+    assert "verification" not in r["traces"]  # the loop was never closed
+
+
+def test_a_stuck_sensor_stops_at_the_sensor_stage() -> None:
+    r = run_commissioning(StuckSensor(make_plant("twin", seed=0)), FAST)
+    assert not r["ok"] and r["failed_stage"] == "sensor"
+    assert r["stages"][-1]["figures"]["stuck"] is True
+    assert "stuck sensor" in r["stages"][-1]["message"]
+
+
+@pytest.mark.parametrize("at_tick", [100, 900, 1500, 2500])
+def test_an_abort_on_any_tick_stops_the_stage_in_the_safe_state_with_its_record(
+    at_tick: int,
+) -> None:
+    asked: list[int] = []
+
+    def abort(k: int) -> bool:
+        asked.append(k)
+        return k >= at_tick
+
+    r = run_commissioning(make_plant("twin", seed=0), FAST, abort=abort)
+    assert not r["ok"]
+    last = r["stages"][-1]
+    assert not last["ok"] and f"aborted at tick {at_tick}" in last["message"]
+    assert asked == list(range(at_tick + 1))  # asked before every tick, and it stopped there
+    tr = r["traces"][last["name"]]
+    assert len(tr) > 0
+    assert np.isnan(tr.s[-1])  # the recorded run ends in hold ticks (the safe state)
+    assert r["stages"][-1]["name"] == r["failed_stage"]

@@ -148,8 +148,9 @@ def sensor_figures(
     Returns
     -------
     dict
-        ``noise_sigma_deg`` (standard deviation at rest about a straight line: the noise with
-        the quantisation's ``q / sqrt(12)`` in it), ``quant_step_deg`` (the smallest step
+        ``noise_sigma_deg`` (the standard deviation of successive differences at rest over
+        sqrt(2), so a slow settling or drift does not count: the noise with the quantisation's
+        ``q / sqrt(12)`` in it), ``quant_step_deg`` (the smallest step
         between readings; 0 for a constant reading), ``drift_deg_per_s`` (the line's slope),
         ``distinct_readings``, ``rest_ticks``, ``command_ptp_v``, ``response_ptp_deg`` (the
         readings' peak-to-peak while the command moved) and ``stuck`` (True when the command
@@ -170,8 +171,9 @@ def sensor_figures(
         raise ValueError(f"need at least 10 ticks at rest (got {int(rest.sum())})")
     tr = np.flatnonzero(rest) * Ts
     yr = th[rest]
-    slope, icpt = np.polyfit(tr, yr, 1)
-    resid = yr - (slope * tr + icpt)
+    slope = float(np.polyfit(tr, yr, 1)[0])
+    # successive differences: a slow settling or drift cancels, white noise has var(diff) = 2 s^2
+    dr = np.diff(yr)
     q = _quantum(th)
     ptp_u = float(np.ptp(ua))
     resp = float(np.ptp(th[moving])) if moving.any() else 0.0
@@ -180,9 +182,9 @@ def sensor_figures(
         resp = max(resp, float(np.max(np.abs(th[moving] - np.mean(yr)))))
     stuck = bool(moving.any() and ptp_u >= moving_v and resp <= max(q, 1e-9) * 1.01)
     return {
-        "noise_sigma_deg": float(np.std(resid, ddof=2)) if resid.size > 2 else 0.0,
+        "noise_sigma_deg": float(np.std(dr) / math.sqrt(2.0)),
         "quant_step_deg": q,
-        "drift_deg_per_s": float(slope),
+        "drift_deg_per_s": slope,
         "distinct_readings": int(np.unique(th).size),
         "rest_ticks": int(rest.sum()),
         "command_ptp_v": ptp_u,

@@ -7,6 +7,7 @@ Each wraps a plant and changes one thing; everything else (the optional abilitie
 - :class:`InvertTheta`: the potentiometer wired the other way (the reading is -theta).
 - :class:`InvertInput`: the valves swapped (the plant sees -u).
 - :class:`StuckSensor`: the reading frozen at a value (a broken wire, a seized pot).
+- :class:`InputDelay`: the commands arrive late (a dead time the model must be told about).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import math
 from .base import Plant
 from .wrappers import InputGain
 
-__all__ = ["InvertInput", "InvertTheta", "StuckSensor"]
+__all__ = ["InputDelay", "InvertInput", "InvertTheta", "StuckSensor"]
 
 
 class InvertTheta(InputGain):
@@ -110,3 +111,45 @@ class StuckSensor(InputGain):
     def write(self, u: float) -> None:
         """Apply ``u`` (V) unchanged."""
         self.plant.write(u)
+
+
+class InputDelay(InputGain):
+    """A plant that sees each command ``ticks`` ticks late (valve and tubing dead time).
+
+    Parameters
+    ----------
+    plant : Plant
+        The rig.
+    ticks : int
+        The delay (ticks, >= 0); the commands before the first are 0 V (P0).
+    """
+
+    def __init__(self, plant: Plant, ticks: int) -> None:
+        super().__init__(plant, 1.0)
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 0:
+            raise ValueError(f"ticks must be an integer >= 0 (got {ticks!r})")
+        self.name = f"{plant.name}+{ticks}T"
+        self.ticks = ticks
+        self._buf = [0.0] * ticks
+        self._i = 0
+
+    def reset(self) -> None:
+        """Reset the wrapped plant and empty the delay line."""
+        self.plant.reset()
+        self._buf = [0.0] * self.ticks
+        self._i = 0
+
+    def write(self, u: float) -> None:
+        """Apply the command of ``ticks`` ticks ago (V) and remember ``u``."""
+        if self.ticks == 0:
+            self.plant.write(u)
+            return
+        i = self._i
+        late = self._buf[i]
+        self._buf[i] = u
+        self._i = (i + 1) % self.ticks
+        self.plant.write(late)
+
+    def hold(self) -> None:
+        """The safe state enters the delay line like any command (u = 0)."""
+        self.write(0.0)

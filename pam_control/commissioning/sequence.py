@@ -1,0 +1,606 @@
+"""The commissioning sequence: the stages in order, offline against a plant, and its result.
+
+Stages (names as in the result's ``stages``), each run through the one tick
+(:func:`pam_control.loop.guarded_tick`) by a driver of :mod:`.drivers`, each stoppable on any
+tick by the ``abort`` callback, each judged from its own recording by :mod:`.estimators`:
+
+1. ``link``: holding at the bias; packet rate, loss, jitter, round trip.
+2. ``sensor``: at rest, then a small dither (``dither_v``); noise, quantum, drift; a stuck
+   sensor stops here.
+3. ``polarity``: one small pulse of each sign; the sign of dtheta/du and the bias. An inverted
+   sign stops here, before any loop is closed, with the fix.
+4. ``dead_time``: pulses of both signs, sized from stage 3's gain to stay inside the window;
+   dead time (ms, ticks) and static gain.
+5. ``identification``: a PRBS inside the window; ARX(2, 2) with the dead time as its input
+   delay.
+6. ``design``: the ``hardware`` controller on the identified model with the measured dead time
+   and noise, beside the built-in preset, both predicted on the identified model.
+7. ``verification``: the designed controller closed at small amplitude inside the window
+   (gates: saturated fraction and mean |du|), then the operator's reference with the live guard,
+   beside the prediction on the identified model.
+
+:func:`run_commissioning` returns the result as plain data (the CLI's ``--json`` and the REST
+job's result). Stage runs are returned as :class:`~pam_control.simulate.Trace` objects in
+``traces`` (not JSON); a server stores them as runs and fills each stage's ``run_id``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, cast
+
+import numpy as np
+
+from ..controllers import HardwareConfig, make_controller, preset
+from ..controllers.base import Controller
+from ..identify import design_excitation
+from ..loop import Sample, guarded_tick, hold_tick, tick
+from ..metrics import chattering_index, rmse, saturated_fraction
+from ..model import ArxModel, zoh
+from ..plants.arx import ArxPlant
+from ..plants.base import Plant
+from ..plants.rigfaults import InputDelay
+from ..references import RampIn, Reference, Trajectory
+from ..simulate import Trace
+from .drivers import ClosedLoopDriver, SequenceDriver, StageDriver, Window
+from .estimators import (
+    dead_time_figures,
+    identify_delayed,
+    link_figures,
+    pulse_figures,
+    sensor_figures,
+)
+
+__all__ = ["STAGES", "CommissionSettings", "run_commissioning"]
+
+#: The stages, in order.
+STAGES: tuple[str, ...] = (
+    "link",
+    "sensor",
+    "polarity",
+    "dead_time",
+    "identification",
+    "design",
+    "verification",
+)
+
+#: What a lab does about an inverted sign (the message of the polarity stage).
+SIGN_FIX = (
+    "theta moves against the command: the measured angle is inverted or the valves are swapped. "
+    "The loop was not closed. Fix: the server-side sign setting (serve --invert-theta, or "
+    "PAM_INVERT_THETA=1; the rig profile keeps it), or swap the valves' connections (u1 <-> u2), "
+    "or rewire the potentiometer; then commission again"
+)
+
+
+@dataclass(frozen=True)
+class CommissionSettings:
+    """The operator's choices for a commissioning sequence.
+
+    Parameters
+    ----------
+    half_width_deg : float
+        The window: theta within +/- this of where the joint rests at the start (deg).
+    du_limit_v : float
+        |u - bias| within this until the loop is verified (V).
+    link_s, rest_s, dither_s : float
+        Durations of the link stage, of the sensor stage's rest and dither (s).
+    dither_v : float
+        The sensor stage's dither (V), a 2 Hz square.
+    polarity_v : float
+        Height of the polarity pulses (V).
+    pulse_s : float
+        Each pulse's length, and the rest after it (s).
+    ident_s : float
+        Identification's length (s).
+    small_amplitude_deg, small_freq_hz, small_s : float
+        The small-amplitude verification: a sine inside the window.
+    reference : Reference
+        The operator's reference for the last verification.
+    verify_s : float
+        Its length (s).
+    max_sat_fraction : float
+        Gate: saturated fraction at most this.
+    max_mean_abs_du_v : float
+        Gate: mean |du| per tick at most this (V).
+    profile : str
+        The rig profile's name.
+    seed : int
+        The PRBS's seed.
+    """
+
+    half_width_deg: float = 10.0
+    du_limit_v: float = 0.3
+    link_s: float = 2.0
+    rest_s: float = 2.0
+    dither_s: float = 1.0
+    dither_v: float = 0.05
+    polarity_v: float = 0.1
+    pulse_s: float = 1.25
+    ident_s: float = 30.0
+    small_amplitude_deg: float = 5.0
+    small_freq_hz: float = 0.25
+    small_s: float = 8.0
+    reference: Reference = field(default_factory=Reference)
+    verify_s: float = 20.0
+    max_sat_fraction: float = 0.01
+    max_mean_abs_du_v: float = 0.05
+    profile: str = "rig"
+    seed: int = 0
+
+
+class _Const:
+    """A constant reference (deg)."""
+
+    __slots__ = ("r",)
+
+    def __init__(self, r: float) -> None:
+        self.r = float(r)
+
+    def value(self, t: float) -> float:
+        return self.r
+
+
+class _Offset:
+    """A reference shifted by a constant (deg): the operator's reference about the window."""
+
+    __slots__ = ("base", "d")
+
+    def __init__(self, base: Trajectory, d: float) -> None:
+        self.base = base
+        self.d = float(d)
+
+    def value(self, t: float) -> float:
+        return self.base.value(t) + self.d
+
+
+@dataclass
+class _Run:
+    """The sequence's state across stages: the plant, the tick counter, the records."""
+
+    plant: Plant
+    abort: Callable[[int], bool] | None
+    k: int = 0
+    traces: dict[str, Trace] = field(default_factory=dict)
+    aborted: str | None = None
+
+    def stage(self, driver: StageDriver, reference: Trajectory) -> list[Sample]:
+        """Run ``driver`` to its end through the guarded tick; its samples."""
+        out: list[Sample] = []
+        k_ref = self.k
+        plant = self.plant
+        while not driver.finished:
+            if self.abort is not None and self.abort(self.k):
+                driver.abort(f"aborted at tick {self.k}")
+                self.aborted = driver.aborted
+                break
+            # a driver has what guarded_tick reads of a controller (update, e, s, p_hat, u_raw, u)
+            s, trip = guarded_tick(self.k, plant, cast(Controller, driver), reference, k_ref)
+            out.append(s)
+            self.k += 1
+            if trip is not None:
+                driver.abort(f"trip: {trip}")
+                break
+        if driver.aborted is not None:  # the safe state: hold what was applied, a moment
+            u = out[-1].u if out else 0.0
+            for _ in range(20):
+                out.append(hold_tick(self.k, plant, reference, k_ref, u))
+                self.k += 1
+        self.traces[driver.name] = Trace.from_samples(out, plant.Ts, {"stage": driver.name})
+        return out
+
+
+def _pulse_train(heights: list[float], n_on: int, n_off: int, n_lead: int) -> list[float]:
+    seq = [0.0] * n_lead
+    for h in heights:
+        seq += [h] * n_on + [0.0] * n_off
+    return seq
+
+
+def _stage(name: str, ok: bool, figures: dict[str, Any], message: str) -> dict[str, Any]:
+    return {"name": name, "ok": bool(ok), "figures": figures, "message": message, "run_id": None}
+
+
+def _window_message(d: StageDriver) -> str | None:
+    if d.aborted is not None:
+        return d.aborted
+    if d.stopped is not None:
+        return d.stopped
+    return None
+
+
+def _predict(
+    controller: Controller, model: ArxModel, nk: int, reference: Trajectory, n: int, y0: float
+) -> Trace:
+    """The designed loop on the identified model with its dead time (no noise, no load)."""
+    plant = InputDelay(ArxPlant(model, theta0_deg=y0), nk)
+    ref = RampIn(reference, y0, 1.0)
+    out = []
+    for k in range(n):
+        out.append(tick(k, plant, controller, ref))
+    return Trace.from_samples(out, model.Ts)
+
+
+def _loop_figures(
+    samples: list[Sample], u_max: float, start: int, r_log: list[float] | None = None
+) -> dict[str, float]:
+    e = np.array([s.e for s in samples[start:]])
+    u = np.array([s.u for s in samples[start:]])
+    ur = np.array([s.u_raw for s in samples[start:]])
+    return {
+        "rmse_deg": rmse(e) if e.size else math.nan,
+        "saturated_fraction": saturated_fraction(ur, 0.98 * u_max) if ur.size else math.nan,
+        "mean_abs_du_v": chattering_index(u) if u.size > 1 else math.nan,
+    }
+
+
+def run_commissioning(
+    plant: Plant,
+    settings: CommissionSettings | None = None,
+    abort: Callable[[int], bool] | None = None,
+    bias_v: float = 0.0,
+    compare_preset: bool = True,
+) -> dict[str, Any]:
+    """Commission ``plant`` offline: every stage in order, stopping at the first that fails.
+
+    The plant is not reset: the sequence starts where the joint rests (a real rig is where it
+    is). ``abort(k)`` is asked before every tick; True stops the stage in progress (the safe
+    state: the command held) and the sequence.
+
+    Parameters
+    ----------
+    plant : Plant
+        The rig (simulated or live behind the plant interface).
+    settings : CommissionSettings or None
+        The operator's choices; None: the defaults.
+    abort : callable or None
+        ``abort(k) -> bool``, checked every tick (E-STOP, cancel).
+    bias_v : float
+        The command in force at the start, that holds the joint still (V).
+    compare_preset : bool
+        Also run the built-in ``hardware`` preset on the operator's reference after the
+        designed controller (``verification["preset"]``).
+
+    Returns
+    -------
+    dict
+        ``ok``, ``stages`` (``name, ok, figures, message, run_id``), ``sign`` (``"normal"``,
+        ``"inverted"`` or None), ``dead_time_ms``, ``model`` (``a, b, K, wn, zeta, nk``),
+        ``controller`` (a body ``PUT /api/controller`` accepts), ``verification``
+        (``rmse_deg, saturated_fraction, mean_abs_du_v``, the prediction and the preset's
+        figures), ``window``, ``profile`` (its name) and ``profile_data`` (what the profile
+        holds), and ``traces`` (each stage's :class:`~pam_control.simulate.Trace`; not JSON).
+    """
+    cfg = settings if settings is not None else CommissionSettings()
+    Ts = plant.Ts
+    run = _Run(plant, abort)
+    stages: list[dict[str, Any]] = []
+    result: dict[str, Any] = {
+        "ok": False,
+        "stages": stages,
+        "sign": None,
+        "dead_time_ms": None,
+        "model": None,
+        "controller": None,
+        "verification": None,
+        "window": None,
+        "profile": cfg.profile,
+        "profile_data": None,
+        "traces": run.traces,
+        "failed_stage": None,
+    }
+
+    def fail(name: str, figures: dict[str, Any], message: str) -> dict[str, Any]:
+        stages.append(_stage(name, False, figures, message))
+        result["failed_stage"] = name
+        return result
+
+    def n(t_s: float) -> int:
+        return max(1, round(t_s / Ts))
+
+    # -- 1. link -----------------------------------------------------------------------------
+    win0 = Window(0.0, cfg.half_width_deg, bias_v, cfg.du_limit_v)
+    stats0 = plant.link_stats()
+    d = SequenceDriver("link", [0.0] * n(cfg.link_s), Ts, win0)
+    d.window = None  # the window is centred on where the joint rests: known after this stage
+    samples = run.stage(d, _Const(0.0))
+    if d.aborted is not None:
+        return fail("link", {}, d.aborted)
+    center = float(np.mean([s.theta for s in samples]))
+    win = Window(center, cfg.half_width_deg, bias_v, cfg.du_limit_v)
+    result["window"] = win.to_dict()
+    stats1 = plant.link_stats()
+    k_arr = np.array([s.k for s in samples])
+    if stats0 is None or stats1 is None:
+        lf = link_figures(k_arr * Ts, k_arr, Ts)
+        lf["source"] = "tick clock (simulated plant: no link)"
+        link_ok, msg = True, "no link: a simulated plant (figures from the tick clock)"
+    else:
+        lf = link_figures(k_arr * Ts, k_arr, Ts)
+        sent = int(stats1.get("sent", 0)) - int(stats0.get("sent", 0))
+        lost = int(stats1.get("lost", 0)) - int(stats0.get("lost", 0))
+        lf.update(
+            {
+                "source": "plant link_stats",
+                "sent": sent,
+                "lost": lost,
+                "loss_fraction": lost / sent if sent > 0 else math.nan,
+                "rtt_p50_ms": stats1.get("rtt_p50_ms"),
+                "rtt_p99_ms": stats1.get("rtt_p99_ms"),
+            }
+        )
+        lossf = lf["loss_fraction"]
+        link_ok = bool(stats1.get("healthy", True)) and not (lossf > 0.2)
+        msg = f"loss {lossf:.1%}" if link_ok else f"link unhealthy: loss {lossf:.1%}"
+    lf["rest_deg"] = center
+    stages.append(_stage("link", link_ok, lf, msg))
+    if not link_ok:
+        result["failed_stage"] = "link"
+        return result
+
+    # -- 2. sensor at rest ---------------------------------------------------------------------
+    nd = n(cfg.dither_s)
+    half = max(1, n(0.25))
+    dither = [cfg.dither_v if (i // half) % 2 == 0 else -cfg.dither_v for i in range(nd)]
+    d = SequenceDriver("sensor", [0.0] * n(cfg.rest_s) + dither + [0.0] * n(0.5), Ts, win)
+    samples = run.stage(d, _Const(center))
+    stop = _window_message(d)
+    if stop is not None:
+        return fail("sensor", {}, stop)
+    sf = sensor_figures(d.theta, d.u_log, Ts, moving_v=0.5 * cfg.dither_v)
+    if sf["stuck"]:
+        return fail(
+            "sensor",
+            sf,
+            "stuck sensor: the reading did not change while the command "
+            f"moved {sf['command_ptp_v']:.2f} V (check the potentiometer's wiring and "
+            "supply, the ADC channel)",
+        )
+    if not sf["noise_sigma_deg"] < 1.0:
+        return fail("sensor", sf, f"noise {sf['noise_sigma_deg']:.2f} deg (1 sigma) is too large")
+    stages.append(
+        _stage(
+            "sensor",
+            True,
+            sf,
+            f"noise {sf['noise_sigma_deg']:.3f} deg, "
+            f"quantum {sf['quant_step_deg']:.3f} deg, drift "
+            f"{sf['drift_deg_per_s']:+.3f} deg/s",
+        )
+    )
+
+    # -- 3. polarity and the valves' zero --------------------------------------------------------
+    on, off = n(cfg.pulse_s), n(cfg.pulse_s)
+    d = SequenceDriver(
+        "polarity", _pulse_train([cfg.polarity_v, -cfg.polarity_v], on, off, n(0.4)), Ts, win
+    )
+    samples = run.stage(d, _Const(center))
+    stop = _window_message(d)
+    if stop is not None and d.aborted is not None:
+        return fail("polarity", {}, stop)
+    pf = pulse_figures(d.theta, d.u_log, Ts, bias_v)
+    pf["max_excursion_deg"] = d.max_excursion_deg
+    if stop is not None:
+        pf["stopped"] = stop
+    if pf["sign"] < 0:
+        result["sign"] = "inverted"
+        return fail("polarity", pf, SIGN_FIX)
+    if pf["sign"] == 0 or not pf["static_gain_deg_per_v"] > 0.05 * cfg.half_width_deg:
+        return fail(
+            "polarity",
+            pf,
+            "the joint did not respond to the pulses (no air? a valve "
+            "stuck or not powered? a sensor on the wrong joint?)",
+        )
+    result["sign"] = "normal"
+    K3 = float(pf["static_gain_deg_per_v"])
+    stages.append(
+        _stage("polarity", True, pf, f"sign normal; gain {K3:.1f} deg/V; bias {bias_v:+.3f} V")
+    )
+
+    # -- 4. dead time and static gain -----------------------------------------------------
+    amp = min(0.85 * cfg.du_limit_v, 0.6 * cfg.half_width_deg / K3)
+    d = SequenceDriver("dead_time", _pulse_train([amp, -amp, amp, -amp], on, off, n(0.4)), Ts, win)
+    samples = run.stage(d, _Const(center))
+    stop = _window_message(d)
+    if stop is not None:
+        return fail("dead_time", {"amplitude_v": amp}, stop)
+    dt = dead_time_figures(d.theta, d.u_log, Ts, max_ticks=30)
+    pf4 = pulse_figures(d.theta, d.u_log, Ts, bias_v)
+    dt.update(
+        {
+            "amplitude_v": amp,
+            "static_gain_deg_per_v": pf4["static_gain_deg_per_v"],
+            "gains_deg_per_v": pf4["gains_deg_per_v"],
+        }
+    )
+    nk = int(dt["dead_ticks"])
+    K4 = float(pf4["static_gain_deg_per_v"])
+    result["dead_time_ms"] = dt["dead_time_ms"]
+    stages.append(
+        _stage(
+            "dead_time",
+            True,
+            dt,
+            f"dead time {dt['dead_time_ms']:.0f} ms ({nk} ticks), static gain {K4:.1f} deg/V",
+        )
+    )
+    # the window's prediction horizon now knows the dead time
+    win = Window(
+        center,
+        cfg.half_width_deg,
+        bias_v,
+        cfg.du_limit_v,
+        t_stop_s=max(win.t_stop_s, nk * Ts + 0.15),
+    )
+    result["window"] = win.to_dict()
+
+    # -- 5. identification inside the window ---------------------------------------------
+    a_id = min(cfg.du_limit_v, 0.7 * cfg.half_width_deg / K4)
+    u_id = design_excitation("prbs", n(cfg.ident_s), a_id, cfg.seed, Ts)
+    d = SequenceDriver("identification", [0.0] * n(0.5) + u_id.tolist(), Ts, win)
+    samples = run.stage(d, _Const(center))
+    stop = _window_message(d)
+    if stop is not None:
+        return fail("identification", {"amplitude_v": a_id}, stop)
+    lead = n(0.5)
+    # the measured dead time is the model's input delay; a regulator's pressure lag on top of
+    # it shows as a b1 of the wrong sign, which one or two more ticks of delay take up
+    fit = identify_delayed(d.theta[lead:], d.u_log[lead:], Ts, nk)
+    nk_id = nk
+    for extra in range(1, 6):
+        if fit.b[0] > 0.0 and fit.b[1] > 0.0:
+            break
+        nk_id = nk + extra
+        fit = identify_delayed(d.theta[lead:], d.u_log[lead:], Ts, nk_id)
+    idf = fit.to_dict()
+    idf.update({"amplitude_v": a_id, "max_excursion_deg": d.max_excursion_deg, "nk": nk_id})
+    arx = fit.model
+    good = (
+        fit.K is not None
+        and fit.wn is not None
+        and fit.zeta is not None
+        and arx.is_stable()
+        and fit.b[0] > 0.0
+        and fit.fit_percent > 50.0
+    )
+    if not good:
+        return fail(
+            "identification",
+            idf,
+            f"the model is not fit to design on (b1 {fit.b[0]:+.4f}"
+            f" at {nk_id} ticks of delay, fit {fit.fit_percent:.0f} %, stable "
+            f"{arx.is_stable()})",
+        )
+    assert fit.K is not None and fit.wn is not None and fit.zeta is not None
+    # The design model: the identification's dynamics (wn, zeta) with the pulses' static gain.
+    # Inside the window the PRBS is small and its bits short, so a muscle's hysteresis and
+    # friction show as a lower small-signal gain (the twin: 24.8 deg/V at 0.15 V, 27.0 at
+    # 0.3 V); the pulses settle, so their gain is the static one the operator's larger
+    # reference sees.
+    K_design = K4 if math.isfinite(K4) and K4 > 0.0 else fit.K
+    model = zoh(K_design, fit.wn, fit.zeta, Ts)
+    result["model"] = {
+        "a": list(model.a),
+        "b": list(model.b),
+        "K": K_design,
+        "wn": fit.wn,
+        "zeta": fit.zeta,
+        "nk": nk_id,
+        "Ts": Ts,
+        "K_arx": fit.K,
+        "arx": {"a": list(fit.a), "b": list(fit.b)},
+    }
+    result["dead_time_ms"] = nk_id * Ts * 1e3
+    stages.append(
+        _stage(
+            "identification",
+            True,
+            idf,
+            f"ARX(2,2) with {nk_id} ticks of input "
+            f"delay: K {fit.K:.1f} deg/V, wn {fit.wn:.2f} rad/s, zeta "
+            f"{fit.zeta:.3f}, b1 {fit.b[0]:+.4f}, fit "
+            f"{fit.fit_percent:.0f} %",
+        )
+    )
+    nk = nk_id
+
+    # -- 6. design -------------------------------------------------------------------------------
+    noise = max(0.01, float(sf["noise_sigma_deg"]))
+    hw = HardwareConfig(delay_ticks=nk, noise_deg=noise)
+    # small enough that the command stays well inside the window's limit
+    a_small = min(
+        cfg.small_amplitude_deg, 0.5 * cfg.half_width_deg, 0.5 * cfg.du_limit_v * K_design
+    )
+    small_ref = Reference("pure_sine", a_small, cfg.small_freq_hz)
+    op_ref = cfg.reference
+    n_pred = n(cfg.verify_s)
+    design_fig: dict[str, Any] = {}
+    for label, conf in (("designed", hw), ("preset", preset("hardware").config)):
+        tr = _predict(make_controller(conf, model), model, nk, op_ref, n_pred, 0.0)
+        m = tr.metrics(2.0)
+        design_fig[label] = {
+            "rmse_deg": m["rmse_deg"],
+            "saturated_fraction": m["saturated_fraction"],
+            "mean_abs_du_v": m["chattering_v"],
+        }
+    result["controller"] = hw.to_dict()
+    design_fig["controller"] = hw.to_dict()
+    design_fig["tuner"] = "not run (offline core: the robust tuner is the server job's option)"
+    stages.append(
+        _stage(
+            "design",
+            True,
+            design_fig,
+            f"hardware law, delay {nk} ticks, noise "
+            f"{noise:.3f} deg; predicted RMSE {design_fig['designed']['rmse_deg']:.2f}"
+            f" deg (preset {design_fig['preset']['rmse_deg']:.2f})",
+        )
+    )
+
+    # -- 7. verification --------------------------------------------------------------------------
+    small_cfg = hw.with_changes(u_max=min(2.0, abs(bias_v) + cfg.du_limit_v))
+    ctrl = make_controller(small_cfg, model)
+    ctrl.reset(u_prev=bias_v)
+    ref_small = RampIn(_Offset(small_ref, center), center, 1.0)
+    d_small = ClosedLoopDriver(
+        "verification_small", ctrl, n(cfg.small_s), Ts, win, u_max_v=small_cfg.u_max
+    )
+    samples = run.stage(d_small, ref_small)
+    stop = _window_message(d_small)
+    vf_small = _loop_figures(samples, small_cfg.u_max, n(1.0))
+    vf_small["max_excursion_deg"] = d_small.max_excursion_deg
+    if stop is not None:
+        return fail("verification", {"small": vf_small}, stop)
+    gate_msgs = []
+    if vf_small["saturated_fraction"] > cfg.max_sat_fraction:
+        gate_msgs.append(f"saturated {vf_small['saturated_fraction']:.1%}")
+    if vf_small["mean_abs_du_v"] > cfg.max_mean_abs_du_v:
+        gate_msgs.append(f"mean |du| {vf_small['mean_abs_du_v']:.3f} V")
+    if gate_msgs:
+        return fail("verification", {"small": vf_small}, "small amplitude: " + ", ".join(gate_msgs))
+    # the loop is verified: the window is lifted, the live guard stays
+    ctrl = make_controller(hw, model)
+    ctrl.reset(u_prev=samples[-1].u)
+    y_now = samples[-1].theta
+    ref_op = RampIn(_Offset(op_ref, center), y_now, 1.0)
+    d_op = ClosedLoopDriver("verification", ctrl, n(cfg.verify_s), Ts, None, u_max_v=hw.u_max)
+    samples = run.stage(d_op, ref_op)
+    vf = _loop_figures(samples, hw.u_max, n(2.0))
+    pred = design_fig["designed"]
+    verification: dict[str, Any] = {**vf, "small": vf_small, "predicted": pred}
+    if d_op.aborted is not None:
+        result["verification"] = verification
+        return fail("verification", verification, d_op.aborted)
+    if compare_preset:
+        pc = make_controller(preset("hardware").config)
+        pc.reset(u_prev=samples[-1].u)
+        ref_p = RampIn(_Offset(op_ref, center), samples[-1].theta, 1.0)
+        d_p = ClosedLoopDriver("preset_hardware", pc, n(cfg.verify_s), Ts, None)
+        sp = run.stage(d_p, ref_p)
+        pv: dict[str, Any] = {**_loop_figures(sp, 2.0, n(2.0)), "tripped": d_p.aborted}
+        verification["preset"] = pv
+    result["verification"] = verification
+    ok = vf["saturated_fraction"] <= cfg.max_sat_fraction and (
+        vf["mean_abs_du_v"] <= cfg.max_mean_abs_du_v
+    )
+    msg = (
+        f"RMSE {vf['rmse_deg']:.2f} deg (predicted {pred['rmse_deg']:.2f}), saturated "
+        f"{vf['saturated_fraction']:.1%}, mean |du| {vf['mean_abs_du_v']:.3f} V"
+    )
+    stages.append(_stage("verification", ok, verification, msg))
+    if not ok:
+        result["failed_stage"] = "verification"
+        return result
+    result["ok"] = True
+    result["profile_data"] = {
+        "name": cfg.profile,
+        "invert_theta": False,
+        "window": win.to_dict(),
+        "dead_time_ms": result["dead_time_ms"],
+        "model": {**result["model"], "source": "commissioning"},
+        "controller": result["controller"],
+    }
+    return result
