@@ -33,12 +33,15 @@ import numpy as np
 
 from pam_control.commissioning.estimators import identify_delayed
 from pam_control.commissioning.sequence import CommissionSettings, run_commissioning
+from pam_control.controllers import make_controller, preset
+from pam_control.guard import SaturationGuard
 from pam_control.identify import design_excitation, run_excitation
+from pam_control.loop import tick
 from pam_control.plants.base import Plant
-from pam_control.plants.rigfaults import InvertTheta, StuckSensor
+from pam_control.plants.rigfaults import InvertInput, InvertTheta, StuckSensor
 from pam_control.plants.twin import DEFAULT_PARAMS, ITV2030_PARAMS, TwinPlant
 from pam_control.plants.wrappers import InputGain
-from pam_control.references import Reference
+from pam_control.references import RampIn, Reference
 
 LOAD_KG = 1.0
 
@@ -76,6 +79,11 @@ def _cases() -> dict[str, tuple[Callable[[], Plant], dict[str, Any]]]:
         ),
         "twin theta inverted": (lambda: InvertTheta(twin()), truth("inverted", 0.0, table1)),
         "twin stuck sensor": (lambda: StuckSensor(twin()), truth("normal", 0.0, table1)),
+        # the server-side sign setting applied to the inverted rig: the reading negated again
+        "twin theta inverted + sign setting": (
+            lambda: InvertTheta(InvertTheta(twin())),
+            truth("normal", 0.0, table1),
+        ),
         "twin-itv": (
             lambda: TwinPlant(seed=0, load_kg=LOAD_KG, params=ITV2030_PARAMS, name="twin-itv"),
             truth("normal", 20.0, _itv_truth()),
@@ -87,6 +95,24 @@ def _cases() -> dict[str, tuple[Callable[[], Plant], dict[str, Any]]]:
             truth("inverted", 20.0, (math.nan,) * 3),
         ),
     }
+
+
+def _guard_start(plant: Plant, preset_name: str) -> tuple[int | None, float, str | None]:
+    """Start a run on ``plant`` with a preset and the live guard; (trip tick, |dtheta|, why)."""
+    ctrl = make_controller(preset(preset_name).config)
+    guard = SaturationGuard(plant.Ts)
+    ref = RampIn(Reference(), plant.read(), 1.0)
+    plant.reset()
+    th0 = None
+    th = 0.0
+    for k in range(400):
+        s = tick(k, plant, ctrl, ref)
+        th0 = s.theta if th0 is None else th0
+        th = s.theta
+        why = guard.update(s.theta, s.ref, s.u, 2.0)
+        if why is not None:
+            return k, abs(th - th0), why
+    return None, abs(th - (th0 or 0.0)), None
 
 
 def _fmt(v: Any, f: str = ".3g") -> str:
@@ -157,6 +183,33 @@ def main() -> None:
                 f" |du| {s['mean_abs_du_v']:.4f} V"
             )
         out.append({"case": name, "truth": truth, "max_excursion_deg": exc, "wall_s": wall, **r})
+    print("\n== the live guard: Start on an inverted rig from rest (the server's 1 s start ramp)")
+    print(f"   {'plant':26s} {'preset':10s} {'trip tick':>9s} {'t (s)':>6s} {'|dtheta| deg':>12s}")
+    for pname, mk in (
+        ("twin theta inverted", lambda: InvertTheta(TwinPlant(seed=1))),
+        (
+            "twin 35 ms theta inverted",
+            lambda: InvertTheta(
+                TwinPlant(seed=1, params=replace(DEFAULT_PARAMS, dead_time_s=0.035))
+            ),
+        ),
+        ("twin-itv theta inverted", lambda: InvertTheta(TwinPlant(seed=1, params=ITV2030_PARAMS))),
+        ("twin valves swapped", lambda: InvertInput(TwinPlant(seed=1))),
+    ):
+        for pre in ("hardware", "baseline", "safe"):
+            k, moved, reason = _guard_start(mk(), pre)
+            kk = "-" if k is None else str(k)
+            ts = "-" if k is None else f"{k * 0.005:.3f}"
+            print(f"   {pname:26s} {pre:10s} {kk:>9s} {ts:>6s} {moved:12.1f}")
+            out.append(
+                {
+                    "guard": pname,
+                    "preset": pre,
+                    "trip_tick": k,
+                    "moved_deg": moved,
+                    "reason": reason,
+                }
+            )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1, default=str)

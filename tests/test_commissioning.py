@@ -332,3 +332,48 @@ def test_an_abort_on_any_tick_stops_the_stage_in_the_safe_state_with_its_record(
     assert len(tr) > 0
     assert np.isnan(tr.s[-1])  # the recorded run ends in hold ticks (the safe state)
     assert r["stages"][-1]["name"] == r["failed_stage"]
+
+
+# -- the command (server/commission_cli.py; the entry point is the lead's line) ----------------
+
+
+def _commission_cli(argv: list[str]) -> int:
+    import argparse
+
+    from pam_control.cli.common import Parser
+    from server.commission_cli import register_commission
+
+    parser = Parser(prog="pam-control")
+    sub = parser.add_subparsers(dest="command", parser_class=Parser)
+    register_commission(sub)
+    args: argparse.Namespace = parser.parse_args(argv)
+    status: int = args.func(args)
+    return status
+
+
+def test_the_command_exits_0_when_ready_with_the_json(tmp_path: object, capsys: object) -> None:
+    import json
+    from pathlib import Path
+
+    out = Path(str(tmp_path)) / "c.json"
+    assert _commission_cli(["commission", "--plant", "twin", "--yes", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["ok"] is True and r["sign"] == "normal" and r["profile"] == "rig"
+    assert {"a", "b", "K", "wn", "zeta"} <= set(r["model"])
+    assert {"rmse_deg", "saturated_fraction", "mean_abs_du_v"} <= set(r["verification"])
+    assert [s["name"] for s in r["stages"]] == list(STAGES)
+
+
+def test_the_command_names_the_failing_stage(capsys: pytest.CaptureFixture[str]) -> None:
+    # the twin read through the sign setting is a rig wired the wrong way
+    assert _commission_cli(["commission", "--plant", "twin", "--invert-theta", "--yes"]) == 1
+    err = capsys.readouterr().err
+    assert "stopped at stage polarity" in err and "--invert-theta" in err
+
+
+def test_the_command_asks_before_a_stage_that_moves_the_joint(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr("builtins.input", lambda prompt: "n")
+    assert _commission_cli(["commission", "--plant", "twin"]) == 1
+    assert "stopped at stage sensor: declined by the operator" in capsys.readouterr().err

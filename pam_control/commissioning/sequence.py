@@ -242,6 +242,7 @@ def run_commissioning(
     abort: Callable[[int], bool] | None = None,
     bias_v: float = 0.0,
     compare_preset: bool = True,
+    confirm: Callable[[str, str], bool] | None = None,
 ) -> dict[str, Any]:
     """Commission ``plant`` offline: every stage in order, stopping at the first that fails.
 
@@ -262,6 +263,10 @@ def run_commissioning(
     compare_preset : bool
         Also run the built-in ``hardware`` preset on the operator's reference after the
         designed controller (``verification["preset"]``).
+    confirm : callable or None
+        ``confirm(stage, what) -> bool``, asked before each stage that moves the joint (the
+        command line asks the operator; ``--yes`` and the REST job pass None: all run).
+        False stops the sequence there, that stage failed as declined.
 
     Returns
     -------
@@ -296,6 +301,9 @@ def run_commissioning(
         stages.append(_stage(name, False, figures, message))
         result["failed_stage"] = name
         return result
+
+    def declined(name: str, what: str) -> bool:
+        return confirm is not None and not confirm(name, what)
 
     def n(t_s: float) -> int:
         return max(1, round(t_s / Ts))
@@ -344,6 +352,8 @@ def run_commissioning(
     nd = n(cfg.dither_s)
     half = max(1, n(0.25))
     dither = [cfg.dither_v if (i // half) % 2 == 0 else -cfg.dither_v for i in range(nd)]
+    if declined("sensor", f"a {cfg.dither_v:g} V dither for {cfg.dither_s:g} s"):
+        return fail("sensor", {}, "declined by the operator")
     d = SequenceDriver("sensor", [0.0] * n(cfg.rest_s) + dither + [0.0] * n(0.5), Ts, win)
     samples = run.stage(d, _Const(center))
     stop = _window_message(d)
@@ -373,6 +383,8 @@ def run_commissioning(
 
     # -- 3. polarity and the valves' zero --------------------------------------------------------
     on, off = n(cfg.pulse_s), n(cfg.pulse_s)
+    if declined("polarity", f"pulses of +/- {cfg.polarity_v:g} V, {cfg.pulse_s:g} s each"):
+        return fail("polarity", {}, "declined by the operator")
     d = SequenceDriver(
         "polarity", _pulse_train([cfg.polarity_v, -cfg.polarity_v], on, off, n(0.4)), Ts, win
     )
@@ -402,6 +414,8 @@ def run_commissioning(
 
     # -- 4. dead time and static gain -----------------------------------------------------
     amp = min(0.85 * cfg.du_limit_v, 0.6 * cfg.half_width_deg / K3)
+    if declined("dead_time", f"four pulses of +/- {amp:.3f} V"):
+        return fail("dead_time", {}, "declined by the operator")
     d = SequenceDriver("dead_time", _pulse_train([amp, -amp, amp, -amp], on, off, n(0.4)), Ts, win)
     samples = run.stage(d, _Const(center))
     stop = _window_message(d)
@@ -440,6 +454,8 @@ def run_commissioning(
     # -- 5. identification inside the window ---------------------------------------------
     a_id = min(cfg.du_limit_v, 0.7 * cfg.half_width_deg / K4)
     u_id = design_excitation("prbs", n(cfg.ident_s), a_id, cfg.seed, Ts)
+    if declined("identification", f"a {a_id:.3f} V PRBS for {cfg.ident_s:g} s"):
+        return fail("identification", {}, "declined by the operator")
     d = SequenceDriver("identification", [0.0] * n(0.5) + u_id.tolist(), Ts, win)
     samples = run.stage(d, _Const(center))
     stop = _window_message(d)
@@ -545,6 +561,11 @@ def run_commissioning(
     ctrl = make_controller(small_cfg, model)
     ctrl.reset(u_prev=bias_v)
     ref_small = RampIn(_Offset(small_ref, center), center, 1.0)
+    if declined(
+        "verification",
+        f"the designed loop closed at +/- {a_small:.1f} deg, then the operator's reference",
+    ):
+        return fail("verification", {}, "declined by the operator")
     d_small = ClosedLoopDriver(
         "verification_small", ctrl, n(cfg.small_s), Ts, win, u_max_v=small_cfg.u_max
     )

@@ -1,0 +1,168 @@
+"""``pam-control commission``: guided bring-up of a rig from the command line.
+
+Registered through the ``pam_control.commands`` entry points like ``serve``. It takes the plant
+options of ``serve`` (a simulated plant, ``--plant udp --rig HOST:PORT``, ``--plant serial --rig
+DEV``), runs :func:`pam_control.commissioning.sequence.run_commissioning` against it -- asking
+before each stage that moves the joint unless ``--yes`` -- prints each stage's result, writes
+the result JSON with ``--json FILE`` and exits 0 when the rig is ready, 1 naming the failing
+stage and why, 2 for bad arguments. On a real rig the ticks are paced to Ts on absolute
+deadlines (this module owns the clock; the sequence is pure numerics). ``--invert-theta`` is
+the server-side sign setting: the measured angle negated before anything sees it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from typing import Any
+
+from pam_control.cli import ArgError, bounded_float, bounded_int
+from pam_control.names import PLANTS
+
+__all__ = ["register_commission"]
+
+
+def register_commission(sub: Any) -> None:
+    """Add the ``commission`` sub-command to the ``pam-control`` parser."""
+    p: argparse.ArgumentParser = sub.add_parser(
+        "commission",
+        help="guided bring-up of a rig: link, sensor, sign, dead time, model, controller",
+        description="Runs the commissioning stages one after the other with the joint kept in a "
+        "window; exit 0 when the rig is ready, 1 with the failing stage.",
+    )
+    p.add_argument("--plant", choices=(*PLANTS, "udp", "serial"), default="twin", help="the rig")
+    p.add_argument("--rig", default=None, help="HOST:PORT with --plant udp, a device with serial")
+    p.add_argument("--baud", type=bounded_int(300, 4_000_000), default=1_000_000)
+    p.add_argument(
+        "--plant-noise-deg",
+        type=bounded_float(0.0, 10.0),
+        default=None,
+        help="potentiometer noise of a simulated plant, deg (1 sigma)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of a simulated plant and the PRBS")
+    p.add_argument(
+        "--invert-theta",
+        action="store_true",
+        help="the server-side sign setting: negate the measured angle",
+    )
+    p.add_argument(
+        "--window-deg",
+        type=bounded_float(0.5, 45.0),
+        default=10.0,
+        help="theta stays within +/- this of its rest until the loop is verified [0.5, 45]",
+    )
+    p.add_argument(
+        "--du-limit-v",
+        type=bounded_float(0.01, 2.0),
+        default=0.3,
+        help="|u - bias| stays within this until the loop is verified, V [0.01, 2]",
+    )
+    p.add_argument("--profile", default="rig", help="the rig profile's name (default rig)")
+    p.add_argument("--yes", action="store_true", help="run every stage without asking")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the result JSON here")
+    p.set_defaults(func=_commission)
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe: NaN and inf as null, tuples as lists."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
+
+
+class _Paced:
+    """Paces a real rig's reads to Ts on absolute deadlines (monotonic clock)."""
+
+    def __init__(self, plant: Any) -> None:
+        self._plant = plant
+        self._next = time.monotonic()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._plant, name)
+
+    def read(self) -> float:
+        now = time.monotonic()
+        if self._next > now:
+            time.sleep(self._next - now)
+        self._next = max(self._next + self._plant.Ts, time.monotonic() - self._plant.Ts)
+        return float(self._plant.read())
+
+
+def _make_plant(args: argparse.Namespace) -> Any:
+    from pam_control.plants.registry import make_plant
+
+    if args.plant in ("udp", "serial"):
+        if not args.rig:
+            raise ArgError(f"--rig is required with --plant {args.plant}")
+        if args.plant == "udp":
+            from .udp_plant import UdpPlant
+
+            return UdpPlant(args.rig)
+        from .serial_plant import SerialPlant
+
+        return SerialPlant(args.rig, baud=args.baud)
+    return make_plant(args.plant, seed=args.seed, noise_std_deg=args.plant_noise_deg)
+
+
+def _ask(stage: str, what: str) -> bool:
+    try:
+        reply = input(f"stage {stage}: {what}. Run it? [y/N] ")
+    except EOFError:
+        return False
+    return reply.strip().lower() in ("y", "yes")
+
+
+def _commission(args: argparse.Namespace) -> int:
+    from pam_control.commissioning.sequence import CommissionSettings, run_commissioning
+    from pam_control.plants.rigfaults import InvertTheta
+
+    try:
+        plant = _make_plant(args)
+    except (OSError, ValueError) as exc:
+        raise ArgError(f"--plant {args.plant}: {exc}") from exc
+    if args.invert_theta:
+        plant = InvertTheta(plant)
+    settings = CommissionSettings(
+        half_width_deg=args.window_deg,
+        du_limit_v=args.du_limit_v,
+        profile=args.profile,
+        seed=args.seed,
+    )
+    live = not plant.simulated
+    rig: Any = _Paced(plant) if live else plant
+    try:
+        started = plant.start()
+        if started is not None:  # an awaitable: run it to completion
+            import asyncio
+
+            asyncio.run(started)
+        plant.arm(True)
+        result = run_commissioning(rig, settings, confirm=None if args.yes else _ask)
+    finally:
+        plant.arm(False)
+        closed = plant.close()
+        if closed is not None:
+            import asyncio
+
+            asyncio.run(closed)
+    result.pop("traces", None)
+    result["sign_setting"] = {"invert_theta": bool(args.invert_theta)}
+    for st in result["stages"]:
+        print(f"{'PASS' if st['ok'] else 'FAIL'} {st['name']:15s} {st['message']}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(_clean(result), fh, indent=1)
+    if result["ok"]:
+        print(f"ready: profile {result['profile']!r}")
+        return 0
+    failed = result.get("failed_stage") or "?"
+    why = result["stages"][-1]["message"] if result["stages"] else ""
+    print(f"commission: stopped at stage {failed}: {why}", file=sys.stderr)
+    return 1
