@@ -78,21 +78,48 @@ def _clean(v: Any) -> Any:
 
 
 class _Paced:
-    """Paces a real rig's reads to Ts on absolute deadlines (monotonic clock)."""
+    """Paces a real rig's reads to Ts on absolute deadlines (monotonic clock).
 
-    def __init__(self, plant: Any) -> None:
+    Between two stages the sequence computes its estimates (up to a few seconds) and no command
+    goes out, so the rig's command timeout puts it in its own safe state. A read that finds the
+    clock more than ``gap_ticks`` behind is the first of a new stage: the watchdog is disarmed,
+    the link held at P0 until fresh measurements flow again, then re-armed. (The live server
+    runs the estimators off its loop, which holds the bias meanwhile.)
+    """
+
+    def __init__(self, plant: Any, gap_ticks: int = 5) -> None:
         self._plant = plant
+        self._gap_s = gap_ticks * plant.Ts
         self._next = time.monotonic()
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._plant, name)
 
-    def read(self) -> float:
+    def _wait(self) -> None:
         now = time.monotonic()
         if self._next > now:
             time.sleep(self._next - now)
         self._next = max(self._next + self._plant.Ts, time.monotonic() - self._plant.Ts)
+
+    def read(self) -> float:
+        if time.monotonic() - self._next > self._gap_s:
+            self._resync()
+        self._wait()
         return float(self._plant.read())
+
+    def _resync(self) -> None:
+        p = self._plant
+        p.arm(False)
+        self._next = time.monotonic()
+        fresh = 0
+        for _ in range(400):
+            self._wait()
+            y = p.read()
+            p.hold()
+            fresh = fresh + 1 if math.isfinite(y) and p.fault is None else 0
+            if fresh >= 20:
+                break
+        p.arm(True)
 
 
 def _make_plant(args: argparse.Namespace) -> Any:
@@ -109,6 +136,17 @@ def _make_plant(args: argparse.Namespace) -> Any:
 
         return SerialPlant(args.rig, baud=args.baud)
     return make_plant(args.plant, seed=args.seed, noise_std_deg=args.plant_noise_deg)
+
+
+def _first_measurement(rig: Any, ticks: int = 400) -> bool:
+    """Hold at P0 on the tick clock until the rig's first measurement arrives (a link reads NaN
+    until then); False if none within ``ticks``."""
+    for _ in range(ticks):
+        y = rig.read()
+        rig.hold()
+        if math.isfinite(y) and rig.fault is None:
+            return True
+    return False
 
 
 def _ask(stage: str, what: str) -> bool:
@@ -143,6 +181,13 @@ def _commission(args: argparse.Namespace) -> int:
             import asyncio
 
             asyncio.run(started)
+        if live and not _first_measurement(rig):
+            print(
+                "commission: stopped at stage link: no measurement from the rig within 2 s "
+                f"({args.rig})",
+                file=sys.stderr,
+            )
+            return 1
         plant.arm(True)
         result = run_commissioning(rig, settings, confirm=None if args.yes else _ask)
     finally:

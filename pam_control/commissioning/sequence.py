@@ -326,7 +326,14 @@ def run_commissioning(
         lf["source"] = "tick clock (simulated plant: no link)"
         link_ok, msg = True, "no link: a simulated plant (figures from the tick clock)"
     else:
-        lf = link_figures(k_arr * Ts, k_arr, Ts)
+        # loss and round trip from the link's own counters; the inter-arrival jitter needs
+        # per-packet arrival times, which the plant interface does not carry
+        lf = {
+            "jitter_ms": None,
+            "wait_p50_ms": stats1.get("wait_p50_ms"),
+            "wait_p99_ms": stats1.get("wait_p99_ms"),
+            "rate_hz": 1.0 / Ts,
+        }
         sent = int(stats1.get("sent", 0)) - int(stats0.get("sent", 0))
         lost = int(stats1.get("lost", 0)) - int(stats0.get("lost", 0))
         lf.update(
@@ -467,7 +474,7 @@ def run_commissioning(
     fit = identify_delayed(d.theta[lead:], d.u_log[lead:], Ts, nk)
     nk_id = nk
     for extra in range(1, 6):
-        if fit.b[0] > 0.0 and fit.b[1] > 0.0:
+        if not fit.b[0] <= 0.0 < fit.b[1]:  # only the folded-delay signature walks on
             break
         nk_id = nk + extra
         fit = identify_delayed(d.theta[lead:], d.u_log[lead:], Ts, nk_id)
@@ -480,13 +487,14 @@ def run_commissioning(
         and fit.zeta is not None
         and arx.is_stable()
         and fit.b[0] > 0.0
+        and fit.b[1] > 0.0
         and fit.fit_percent > 50.0
     )
     if not good:
         return fail(
             "identification",
             idf,
-            f"the model is not fit to design on (b1 {fit.b[0]:+.4f}"
+            f"the model is not fit to design on (b {fit.b[0]:+.4f}, {fit.b[1]:+.4f}"
             f" at {nk_id} ticks of delay, fit {fit.fit_percent:.0f} %, stable "
             f"{arx.is_stable()})",
         )
