@@ -6,6 +6,7 @@ plants wired wrong by :mod:`pam_control.plants.rigfaults`. No wall clock: time i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import pytest
@@ -250,3 +251,42 @@ def test_the_other_limit_starts_a_new_episode() -> None:
 def test_bad_settings_are_rejected_by_name(kwargs: dict[str, float], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         SaturationGuard(**kwargs)
+
+
+def test_the_server_hook_holds_the_command_of_the_run_start_and_the_joint_comes_back() -> None:
+    # What the live loop does (the hook the lead wires): after guarded_tick on a control tick,
+    # feed the guard; on a reason, trip to the safe state *holding the command in force when the
+    # run started* (the one that held the joint at rest), then hold-tick. Not a ramp from the
+    # saturated command, nor a hold of the last commands' mean: those are what drives the joint
+    # away (measured: a 2 s ramp from +2 V took the inverted twin from 10 deg to 57 deg).
+    from pam_control.loop import CommandMean, SafeState, Trip, guarded_tick
+
+    plant = InvertTheta(make_plant("twin", seed=1))
+    ctrl = make_controller(preset("hardware").config)
+    guard = SaturationGuard(TS)
+    u_mean = CommandMean(20)
+    u_run_start = 0.0  # the command applied when Start was pressed (here: at rest, P0)
+    ref = RampIn(Reference(), plant.read(), 1.0)
+    plant.reset()
+    trip: Trip | None = None
+    k_trip = -1
+    worst = 0.0
+    theta0 = math.nan
+    for k in range(1200):
+        if trip is None:
+            s, t = guarded_tick(k, plant, ctrl, ref, 0, u_hold=u_mean.mean())
+            assert t is None
+            why = guard.update(s.theta, s.ref, s.u, ctrl.config.u_max)
+            if why is not None:
+                safe = SafeState("hold", u_run_start, k + 1, cause="runaway")
+                trip = Trip(f"live guard: {why}", "runaway", safe)
+                k_trip = k
+        else:
+            s = hold_tick(k, plant, ref, 0, trip.safe.command(k))
+        if k == 0:
+            theta0 = s.theta
+        u_mean.push(s.u)
+        worst = max(worst, abs(s.theta - theta0))
+    assert trip is not None and 0 <= k_trip < 100
+    assert worst < 25.0  # it coasts on past the trip point (measured 19 deg), then comes back
+    assert abs(s.theta - theta0) < 1.0  # and is back at rest
