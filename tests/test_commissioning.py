@@ -331,6 +331,7 @@ def test_an_abort_on_any_tick_stops_the_stage_in_the_safe_state_with_its_record(
     tr = r["traces"][last["name"]]
     assert len(tr) > 0
     assert np.isnan(tr.s[-1])  # the recorded run ends in hold ticks (the safe state)
+    assert tr.u[-1] == 0.0  # holding the command that held the joint still (the bias)
     assert r["stages"][-1]["name"] == r["failed_stage"]
 
 

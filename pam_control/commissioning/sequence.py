@@ -183,8 +183,12 @@ class _Run:
             if trip is not None:
                 driver.abort(f"trip: {trip}")
                 break
-        if driver.aborted is not None:  # the safe state: hold what was applied, a moment
-            u = out[-1].u if out else 0.0
+        if driver.aborted is not None:
+            # the safe state: the command that held the joint still (the window's bias, or what
+            # the stage started from), not the last one -- after a runaway trip that is the
+            # saturated command that drove the joint away
+            w = driver.window
+            u = w.bias_v if w is not None else (out[0].u if out else 0.0)
             for _ in range(20):
                 out.append(hold_tick(self.k, plant, reference, k_ref, u))
                 self.k += 1
