@@ -1,0 +1,380 @@
+"""Commissioning: the stage estimators on synthetic data with a known answer, the stage drivers
+with their window guard, and the sequence on the simulated plants (no wall clock: time is k Ts).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.signal import lfilter
+
+from pam_control.commissioning.estimators import (
+    dead_time_figures,
+    identify_delayed,
+    link_figures,
+    pulse_figures,
+    pulse_segments,
+    sensor_figures,
+)
+from pam_control.identify import design_excitation
+from pam_control.model import zoh
+
+TS = 0.005
+K_TRUE, WN_TRUE, ZETA_TRUE = 22.0, 7.5, 0.55  # an unseen rig's joint
+
+
+def _plant_response(u: np.ndarray, nk: int, sign: float = 1.0, K: float = K_TRUE) -> np.ndarray:
+    """theta[k] (deg) read before u[k] applied: y_{k+1} = -a y + b u_{k-nk}; rest at 0."""
+    m = zoh(K, WN_TRUE, ZETA_TRUE, TS)
+    ud = np.concatenate((np.zeros(nk), u[: u.size - nk]))
+    y_next = lfilter([m.b[0], m.b[1]], [1.0, m.a[0], m.a[1]], sign * ud)
+    return np.concatenate(([0.0], y_next[:-1]))
+
+
+def _pulses(height: float = 0.2, n_each: int = 250, rest: int = 200) -> np.ndarray:
+    seg = [0.0] * rest
+    for h in (height, -height, height, -height):
+        seg += [h] * n_each + [0.0] * n_each
+    return np.array(seg)
+
+
+# -- link -------------------------------------------------------------------------------------
+
+
+def test_link_figures_against_a_synthetic_link_with_loss_and_jitter() -> None:
+    rng = np.random.default_rng(0)
+    n = 4000
+    seq = np.arange(n)
+    keep = rng.random(n) >= 0.05
+    jitter = rng.normal(0.0, 0.2e-3, n)
+    t = seq * TS + jitter
+    rtt = 1.0e-3 + rng.exponential(0.2e-3, n)
+    f = link_figures(t[keep], seq[keep], TS, rtt[keep])
+    lost = int(n - keep.sum())
+    span = int(seq[keep][-1] - seq[keep][0] + 1)
+    assert f["expected"] == span
+    assert f["lost"] == span - int(keep.sum())
+    assert lost >= f["lost"]
+    assert_allclose(f["loss_fraction"], 1.0 - keep.sum() / span)
+    assert_allclose(f["rate_hz"], (keep.sum() - 1) / (t[keep][-1] - t[keep][0]))
+    assert 180.0 < f["rate_hz"] < 200.0
+    # inter-arrival: one or more ticks apart plus the difference of two jitters
+    dt = np.diff(t[keep])
+    assert_allclose(f["jitter_ms"], np.std(dt) * 1e3)
+    assert_allclose(f["rtt_p50_ms"], np.percentile(rtt[keep], 50) * 1e3)
+    assert f["duplicates"] == 0 and f["out_of_order"] == 0
+
+
+def test_link_figures_count_duplicates_and_reordering() -> None:
+    seq = np.array([0, 1, 3, 2, 3, 4])
+    t = np.arange(6) * TS
+    f = link_figures(t, seq, TS)
+    assert (f["duplicates"], f["out_of_order"], f["lost"], f["expected"]) == (1, 1, 0, 5)
+    assert f["rtt_p50_ms"] is None
+
+
+def test_a_perfect_link() -> None:
+    f = link_figures(np.arange(200) * TS, np.arange(200), TS)
+    assert f["loss_fraction"] == 0.0 and f["jitter_ms"] < 1e-9
+    assert_allclose(f["rate_hz"], 200.0)
+
+
+# -- sensor at rest ----------------------------------------------------------------------------
+
+
+def test_sensor_figures_recover_noise_quantum_and_drift() -> None:
+    rng = np.random.default_rng(1)
+    n = 800
+    q = 345.0 / 4096
+    sigma, drift = 0.08, 0.02
+    t = np.arange(n) * TS
+    theta = np.round((3.0 + drift * t + rng.normal(0.0, sigma, n)) / q) * q
+    u = np.zeros(n)
+    u[600:] = 0.05 * np.sign(np.sin(2 * np.pi * 2.0 * t[600:]) + 1e-9)  # a small dither
+    theta[600:] += 22.0 * u[600:]  # the joint follows it
+    f = sensor_figures(theta, u, TS)
+    expected = math.sqrt(sigma**2 + q**2 / 12.0)  # a quantiser adds q^2 / 12
+    assert_allclose(f["noise_sigma_deg"], expected, rtol=0.1)
+    assert_allclose(f["quant_step_deg"], q, rtol=1e-6)
+    assert abs(f["drift_deg_per_s"] - drift) < 0.03
+    assert f["rest_ticks"] == 600
+    assert not f["stuck"]
+
+
+def test_a_stuck_sensor_does_not_change_while_the_command_moves() -> None:
+    n = 600
+    u = np.zeros(n)
+    u[300:] = 0.05
+    f = sensor_figures(np.full(n, -7.03), u, TS)
+    assert f["stuck"] and f["distinct_readings"] == 1 and f["quant_step_deg"] == 0.0
+    assert f["noise_sigma_deg"] < 1e-12
+
+
+# -- polarity, zero, gain, dead time ----------------------------------------------------------
+
+
+def test_pulse_segments() -> None:
+    assert pulse_segments([0, 0, 1, 1, 0, -1, 0], 0.0) == [(2, 4), (5, 6)]
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_pulse_figures_sign_and_static_gain(sign: float) -> None:
+    u = _pulses()
+    rng = np.random.default_rng(2)
+    theta = _plant_response(u, 0, sign) + rng.normal(0.0, 0.05, u.size)
+    f = pulse_figures(theta, u, TS, 0.0)
+    assert f["sign"] == int(sign) and f["consistent"] and f["pulses"] == 4
+    assert_allclose(f["static_gain_deg_per_v"], K_TRUE, rtol=0.03)
+
+
+def test_pulse_figures_around_a_nonzero_bias() -> None:
+    bias = 0.12
+    u = _pulses() + bias
+    theta = 5.0 + _plant_response(u - bias, 0)
+    f = pulse_figures(theta, u, TS, bias)
+    assert f["sign"] == 1 and f["bias_v"] == bias
+    assert_allclose(f["static_gain_deg_per_v"], K_TRUE, rtol=0.02)
+    assert abs(f["rest_drift_deg_per_s"]) < 1e-9
+
+
+@pytest.mark.parametrize("nk", [0, 4, 7])
+def test_dead_time_is_found_to_the_tick(nk: int) -> None:
+    u = _pulses()
+    rng = np.random.default_rng(nk)
+    theta = _plant_response(u, nk) + rng.normal(0.0, 0.05, u.size)
+    f = dead_time_figures(theta, u, TS, max_ticks=20)
+    assert f["dead_ticks"] == nk
+    assert_allclose(f["dead_time_ms"], nk * 5.0)
+    assert_allclose([f["K_onset_deg_per_v"], f["wn_onset_rad_s"], f["zeta_onset"]],
+                    [K_TRUE, WN_TRUE, ZETA_TRUE], rtol=0.1)  # fmt: skip
+    assert f["edges"] == 8
+
+
+def test_identification_with_the_dead_time_as_the_input_delay() -> None:
+    u = design_excitation("prbs", 6000, 0.3, seed=1)
+    rng = np.random.default_rng(3)
+    theta = _plant_response(u, 7) + rng.normal(0.0, 0.05, u.size)
+    folded = identify_delayed(theta, u, TS, 0)  # the delay folded into the numerator
+    assert folded.b[0] < 0.0 < folded.b[1]
+    fit = identify_delayed(theta, u, TS, 7)
+    m = zoh(K_TRUE, WN_TRUE, ZETA_TRUE, TS)
+    assert fit.b[0] > 0.0 and fit.b[1] > 0.0
+    assert_allclose(fit.b, m.b, rtol=0.1)
+    assert fit.K is not None and fit.wn is not None and fit.zeta is not None
+    assert_allclose([fit.K, fit.wn, fit.zeta], [K_TRUE, WN_TRUE, ZETA_TRUE], rtol=0.03)
+    assert fit.extra["nk"] == 7 and fit.extra["dead_time_ms"] == 35.0
+
+
+def test_estimators_reject_bad_input() -> None:
+    with pytest.raises(ValueError, match="same length"):
+        link_figures([0.0, 1.0], [0], TS)
+    with pytest.raises(ValueError, match="at least 2 packets"):
+        link_figures([0.0], [0], TS)
+    with pytest.raises(ValueError, match="10 ticks at rest"):
+        sensor_figures(np.zeros(5), np.zeros(5), TS)
+    with pytest.raises(ValueError, match="no pulse"):
+        pulse_figures(np.zeros(50), np.zeros(50), TS, 0.0)
+    with pytest.raises(ValueError, match="nk must be"):
+        identify_delayed(np.zeros(50), np.zeros(50), TS, -1)
+    with pytest.raises(ValueError, match="no step"):
+        dead_time_figures(np.zeros(500), np.zeros(500), TS)
+
+
+# -- the stage drivers and the window guard --------------------------------------------------
+
+from pam_control.commissioning.drivers import (  # noqa: E402
+    ClosedLoopDriver,
+    SequenceDriver,
+    Window,
+)
+from pam_control.commissioning.sequence import (  # noqa: E402
+    STAGES,
+    CommissionSettings,
+    run_commissioning,
+)
+from pam_control.controllers import config_from_dict, make_controller, preset  # noqa: E402
+from pam_control.loop import guarded_tick  # noqa: E402
+from pam_control.plants.registry import make_plant  # noqa: E402
+from pam_control.plants.rigfaults import InvertTheta, StuckSensor  # noqa: E402
+from pam_control.plants.wrappers import InputGain  # noqa: E402
+from pam_control.references import Reference  # noqa: E402
+
+
+class _Const:
+    def __init__(self, r: float) -> None:
+        self.r = r
+
+    def value(self, t: float) -> float:
+        return self.r
+
+
+def _drive(plant: object, driver: object, ref: object, limit: int = 20000) -> list[float]:
+    """Run a driver through the guarded tick to its end; the true angles (deg)."""
+    out = []
+    k = 0
+    while not driver.finished and k < limit:  # type: ignore[attr-defined]
+        guarded_tick(k, plant, driver, ref)  # type: ignore[arg-type]
+        out.append(plant.theta_true)  # type: ignore[attr-defined]
+        k += 1
+    return out
+
+
+def test_the_window_stops_a_closed_loop_driven_the_wrong_way_before_it_leaves() -> None:
+    plant = InvertTheta(make_plant("twin", seed=0))
+    rest = plant.read()
+    plant.reset()
+    win = Window(rest, 10.0, 0.0, 2.0)  # the command limit wide open: only the window acts
+    ctrl = make_controller(preset("hardware").config)
+    from pam_control.references import RampIn
+
+    d = ClosedLoopDriver("verification_small", ctrl, 2000, TS, win)
+    theta = _drive(plant, d, RampIn(Reference("pure_sine", 5.0, 0.25), rest, 1.0))
+    assert d.stopped is not None and "stopped before the window" in d.stopped
+    assert d.finished and len(theta) < 2000
+    assert max(abs(t - rest) for t in theta) < 10.0  # never left, settling included
+
+
+def test_the_window_stops_an_open_loop_pulse_on_a_rig_stronger_than_expected() -> None:
+    plant = InputGain(make_plant("twin", seed=0), 3.0)  # 83 deg/V: 0.3 V would be 25 deg
+    rest = 0.0
+    d = SequenceDriver("dead_time", [0.0] * 40 + [0.3] * 400 + [0.0] * 100, TS, Window(rest))
+    theta = _drive(plant, d, _Const(rest))
+    assert d.stopped is not None
+    assert max(abs(t - rest) for t in theta) < 10.0
+
+
+def test_a_command_beyond_the_limit_is_never_applied() -> None:
+    plant = make_plant("twin", seed=0)
+    d = SequenceDriver("x", [0.5] * 10 + [0.0] * 10, TS, Window(0.0, 10.0, 0.1, 0.3))
+    _drive(plant, d, _Const(0.0))
+    assert d.clipped == 10
+    assert max(d.u_log) == pytest.approx(0.4) and min(d.u_log) == pytest.approx(0.1)
+
+
+def test_window_settings_are_validated_by_name() -> None:
+    with pytest.raises(ValueError, match="half_width_deg"):
+        Window(0.0, 0.0)
+    with pytest.raises(ValueError, match="du_limit_v"):
+        Window(0.0, 10.0, 0.0, 3.0)
+
+
+# -- the sequence offline ---------------------------------------------------------------------
+
+FAST = CommissionSettings(ident_s=20.0, verify_s=10.0, small_s=6.0)
+
+
+def test_the_twin_commissions_through_every_stage() -> None:
+    r = run_commissioning(make_plant("twin", seed=0, load_kg=1.0), FAST)
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    assert [s["name"] for s in r["stages"]] == list(STAGES)
+    assert all(set(s) == {"name", "ok", "figures", "message", "run_id"} for s in r["stages"])
+    assert r["sign"] == "normal" and r["dead_time_ms"] == 0.0
+    m = r["model"]
+    assert m["b"][0] > 0.0 and m["b"][1] > 0.0 and m["nk"] == 0
+    assert_allclose([m["K"], m["wn"], m["zeta"]], [27.8, 6.06, 0.714], rtol=0.12)
+    config_from_dict(r["controller"], whole=True)  # a body PUT /api/controller accepts
+    v = r["verification"]
+    assert v["saturated_fraction"] <= 0.01 and v["mean_abs_du_v"] <= 0.05
+    assert r["profile_data"]["controller"] == r["controller"]
+    assert set(r["traces"]) >= {"link", "sensor", "polarity", "dead_time", "identification"}
+
+
+def test_dead_time_is_measured_and_designed_for() -> None:
+    from dataclasses import replace
+
+    from pam_control.plants.twin import DEFAULT_PARAMS, TwinPlant
+
+    plant = TwinPlant(seed=0, load_kg=1.0, params=replace(DEFAULT_PARAMS, dead_time_s=0.035))
+    r = run_commissioning(plant, FAST, compare_preset=False)
+    assert abs(r["dead_time_ms"] - 35.0) <= 5.0
+    assert r["model"]["b"][0] > 0.0  # the delay is nk, not folded into b1
+    assert r["controller"]["delay_ticks"] == r["model"]["nk"]
+
+
+def test_an_inverted_sign_stops_at_polarity_with_the_fix_inside_the_window() -> None:
+    plant = InvertTheta(make_plant("twin", seed=0, load_kg=1.0))
+    r = run_commissioning(plant, FAST)
+    assert not r["ok"] and r["failed_stage"] == "polarity" and r["sign"] == "inverted"
+    msg = r["stages"][-1]["message"]
+    assert "--invert-theta" in msg and "PAM_INVERT_THETA" in msg and "swap the valves" in msg
+    center = r["window"]["center_deg"]
+    for tr in r["traces"].values():
+        assert np.max(np.abs(tr.theta - center)) < 10.0
+    assert "verification" not in r["traces"]  # the loop was never closed
+
+
+def test_a_stuck_sensor_stops_at_the_sensor_stage() -> None:
+    r = run_commissioning(StuckSensor(make_plant("twin", seed=0)), FAST)
+    assert not r["ok"] and r["failed_stage"] == "sensor"
+    assert r["stages"][-1]["figures"]["stuck"] is True
+    assert "stuck sensor" in r["stages"][-1]["message"]
+
+
+@pytest.mark.parametrize("at_tick", [100, 900, 1500, 2500])
+def test_an_abort_on_any_tick_stops_the_stage_in_the_safe_state_with_its_record(
+    at_tick: int,
+) -> None:
+    asked: list[int] = []
+
+    def abort(k: int) -> bool:
+        asked.append(k)
+        return k >= at_tick
+
+    r = run_commissioning(make_plant("twin", seed=0), FAST, abort=abort)
+    assert not r["ok"]
+    last = r["stages"][-1]
+    assert not last["ok"] and f"aborted at tick {at_tick}" in last["message"]
+    assert asked == list(range(at_tick + 1))  # asked before every tick, and it stopped there
+    tr = r["traces"][last["name"]]
+    assert len(tr) > 0
+    assert np.isnan(tr.s[-1])  # the recorded run ends in hold ticks (the safe state)
+    assert tr.u[-1] == 0.0  # holding the command that held the joint still (the bias)
+    assert r["stages"][-1]["name"] == r["failed_stage"]
+
+
+# -- the command (server/commission_cli.py; the entry point is the lead's line) ----------------
+
+
+def _commission_cli(argv: list[str]) -> int:
+    import argparse
+
+    from pam_control.cli.common import Parser
+    from server.commission_cli import register_commission
+
+    parser = Parser(prog="pam-control")
+    sub = parser.add_subparsers(dest="command", parser_class=Parser)
+    register_commission(sub)
+    args: argparse.Namespace = parser.parse_args(argv)
+    status: int = args.func(args)
+    return status
+
+
+def test_the_command_exits_0_when_ready_with_the_json(tmp_path: object, capsys: object) -> None:
+    import json
+    from pathlib import Path
+
+    out = Path(str(tmp_path)) / "c.json"
+    assert _commission_cli(["commission", "--plant", "twin", "--yes", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["ok"] is True and r["sign"] == "normal" and r["profile"] == "rig"
+    assert {"a", "b", "K", "wn", "zeta"} <= set(r["model"])
+    assert {"rmse_deg", "saturated_fraction", "mean_abs_du_v"} <= set(r["verification"])
+    assert [s["name"] for s in r["stages"]] == list(STAGES)
+
+
+def test_the_command_names_the_failing_stage(capsys: pytest.CaptureFixture[str]) -> None:
+    # the twin read through the sign setting is a rig wired the wrong way
+    assert _commission_cli(["commission", "--plant", "twin", "--invert-theta", "--yes"]) == 1
+    err = capsys.readouterr().err
+    assert "stopped at stage polarity" in err and "--invert-theta" in err
+
+
+def test_the_command_asks_before_a_stage_that_moves_the_joint(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr("builtins.input", lambda prompt: "n")
+    assert _commission_cli(["commission", "--plant", "twin"]) == 1
+    assert "stopped at stage sensor: declined by the operator" in capsys.readouterr().err
