@@ -45,6 +45,13 @@ def register_serve(sub: Any) -> None:
         help="potentiometer noise of the simulated plant, deg (1 sigma) [0, 10] (default: the "
         "plant's own, 0.05; or PAM_PLANT_NOISE_DEG)",
     )
+    p.add_argument(
+        "--invert-theta",
+        action="store_true",
+        default=None,
+        help="negate the measured angle: the sign fix for a potentiometer wired the other way "
+        "(or PAM_INVERT_THETA; see pam-control commission)",
+    )
     p.add_argument("--token", default=None, help="the operator's bearer token (or PAM_TOKEN)")
     p.add_argument(
         "--viewer-token",
@@ -129,6 +136,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "rig",
             "baud",
             "plant_noise_deg",
+            "invert_theta",
             "token",
             "viewer_token",
             "viewer_estop",

@@ -40,8 +40,8 @@ def make_live_plant(settings: Settings) -> Plant:
     ----------
     settings : Settings
         Uses ``plant``, ``rig`` (``HOST:PORT``, or a device for ``serial``), ``baud``,
-        ``rig_watchdog_ticks``, ``seed`` and
-        ``plant_noise_deg``.
+        ``rig_watchdog_ticks``, ``seed``, ``plant_noise_deg`` and ``invert_theta`` (the measured
+        angle negated: the server-side sign fix, :class:`pam_control.plants.rigfaults.InvertTheta`).
 
     Returns
     -------
@@ -53,6 +53,15 @@ def make_live_plant(settings: Settings) -> Plant:
     PlantError
         For ``udp`` without ``rig``, or any construction error (the message names the setting).
     """
+    plant = _make(settings)
+    if settings.invert_theta:
+        from pam_control.plants.rigfaults import InvertTheta
+
+        plant = InvertTheta(plant)
+    return plant
+
+
+def _make(settings: Settings) -> Plant:
     name = settings.plant
     if name == "serial":
         if not settings.rig:

@@ -97,12 +97,48 @@ def register_rig(sub: Any) -> None:
     )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0, help="seed of the draws")
     p.add_argument(
+        "--wiring",
+        choices=("normal", "inverted-theta", "inverted-valves", "stuck-sensor"),
+        default="normal",
+        help="a rig wired wrong in one known way (what commissioning and the live guard catch)",
+    )
+    p.add_argument(
+        "--input-gain",
+        type=bounded_float(0.05, 5.0),
+        default=1.0,
+        help="scale the valves' effect (0.65: a rig 35 %% weaker than the model) [0.05, 5]",
+    )
+    p.add_argument(
+        "--dead-time-ms",
+        type=bounded_float(0.0, 200.0),
+        default=0.0,
+        help="extra input dead time of the simulated rig, ms [0, 200] (whole ticks of 5 ms)",
+    )
+    p.add_argument(
         "--duration",
         type=bounded_float(0.0, lo_open=True),
         default=None,
         help="stop after this many seconds (default: run until interrupted)",
     )
     p.set_defaults(func=_rig)
+
+
+def _rewire(plant: Any, wiring: str, input_gain: float, dead_time_ms: float) -> Any:
+    """``plant`` with the emulated rig's wiring fault, input gain and extra dead time."""
+    from pam_control.plants.rigfaults import InputDelay, InvertInput, InvertTheta, StuckSensor
+    from pam_control.plants.wrappers import InputGain
+
+    if dead_time_ms > 0.0:
+        plant = InputDelay(plant, round(dead_time_ms / 1e3 / plant.Ts))
+    if input_gain != 1.0:
+        plant = InputGain(plant, input_gain)
+    if wiring == "inverted-theta":
+        plant = InvertTheta(plant)
+    elif wiring == "inverted-valves":
+        plant = InvertInput(plant)
+    elif wiring == "stuck-sensor":
+        plant = StuckSensor(plant)
+    return plant
 
 
 def _rig(args: argparse.Namespace) -> int:
@@ -117,6 +153,7 @@ def _rig(args: argparse.Namespace) -> int:
         plant = make_plant(args.plant, load_kg=args.load_kg, seed=args.seed, **kwargs)
     except TypeError as exc:
         raise ArgError(f"--plant {args.plant}: {exc}") from None
+    plant = _rewire(plant, args.wiring, args.input_gain, args.dead_time_ms)
 
     def log(msg: str) -> None:
         print(f"[rig {time.strftime('%H:%M:%S')}] {msg}", flush=True)

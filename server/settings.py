@@ -140,6 +140,11 @@ class Settings(BaseSettings):
         default=1_000_000,
         description="plant=serial: the line rate, bit/s (pam_control.serialframe.BAUD_RATES)",
     )
+    invert_theta: bool = Field(
+        default=False,
+        description="negate the measured angle: the sign fix for a potentiometer wired the "
+        "other way (commissioning's polarity stage says when)",
+    )
     rig_watchdog_ticks: int = Field(
         default=3, ge=1, le=1000, description="plant=udp: ticks without a fresh measurement allowed"
     )
