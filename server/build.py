@@ -11,10 +11,12 @@ from pam_control.controllers import (
     TABLE2_GAINS,
     ConfigBase,
     ControllerConfig,
+    config_from_dict,
     make_controller,
     preset,
 )
 from pam_control.loop import Guard
+from pam_control.model import ArxModel
 from pam_control.plants.base import Plant
 from pam_control.references import Reference
 from pam_control.rundata import resolve_db_path
@@ -38,6 +40,8 @@ def initial_controller(settings: Settings) -> tuple[ConfigBase, str | None]:
     ``controller`` (default ``asmc``) in ``mode`` (default ``safe``), with the boundary layer in
     safe mode, as before presets existed (no preset).
     """
+    if settings.initial_controller is not None:  # from a rig profile (serve --profile)
+        return config_from_dict(settings.initial_controller, whole=True), settings.profile
     if not settings.legacy_controller:
         p = preset(settings.preset)
         return p.config, p.name
@@ -52,6 +56,14 @@ def initial_controller(settings: Settings) -> tuple[ConfigBase, str | None]:
         boundary_layer=bl,
     )
     return config, None
+
+
+def initial_model(settings: Settings) -> ArxModel | None:
+    """The initial design model from a rig profile (``initial_model``), or None: the paper's."""
+    m = settings.initial_model
+    if m is None:
+        return None
+    return ArxModel(a=tuple(m["a"]), b=tuple(m["b"]), Ts=float(m["Ts"]))
 
 
 def check_initial_controller(settings: Settings, plant: Plant) -> tuple[ConfigBase, str | None]:
@@ -86,7 +98,8 @@ def build_service(
         ``settings.confirm_paper`` is false.
     """
     config, preset_name = check_initial_controller(settings, plant)
-    controller = make_controller(config)
+    model = initial_model(settings)
+    controller = make_controller(config) if model is None else make_controller(config, model)
     reference = Reference("pure_sine", amplitude_deg=20.0, freq_hz=0.1)
     guard = Guard(theta_limit_deg=settings.theta_limit_deg, u_raw_limit_v=settings.u_raw_limit_v)
     service = service_cls(
@@ -102,6 +115,7 @@ def build_service(
         safe_ramp_s=settings.safe_ramp_s,
         start_ramp_s=settings.start_ramp_s,
         reference_blend_s=settings.reference_blend_s,
+        model_source="paper" if model is None else f"profile {settings.profile}",
     )
     # an experiment's {"preset": NAME} may name a user preset: the file beside the run database
     service.presets_file = presets_path(resolve_db_path(settings.db))

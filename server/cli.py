@@ -46,6 +46,12 @@ def register_serve(sub: Any) -> None:
         "plant's own, 0.05; or PAM_PLANT_NOISE_DEG)",
     )
     p.add_argument(
+        "--profile",
+        default=None,
+        help="start from a rig profile saved by pam-control commission (its sign setting, "
+        "model and controller; or PAM_PROFILE)",
+    )
+    p.add_argument(
         "--invert-theta",
         action="store_true",
         default=None,
@@ -136,6 +142,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "rig",
             "baud",
             "plant_noise_deg",
+            "profile",
             "invert_theta",
             "token",
             "viewer_token",
@@ -157,7 +164,11 @@ def _settings(args: argparse.Namespace) -> Any:
     if getattr(args, "log_level", None) is not None:
         overrides["log_level"] = args.log_level
     try:
-        return Settings(**overrides)
+        settings = Settings(**overrides)
+        if settings.profile:
+            overrides.update(_from_profile(settings))
+            settings = Settings(**overrides)
+        return settings
     except ValidationError as exc:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err.get("loc") else "setting"
@@ -165,6 +176,25 @@ def _settings(args: argparse.Namespace) -> Any:
             raise ArgError(str(err["msg"]).removeprefix("Value error, ")) from None
         flag = "--" + name.replace("_", "-") if name in overrides else "PAM_" + name.upper()
         raise ArgError(f"{flag}: {err['msg']}") from None
+
+
+def _from_profile(settings: Any) -> dict[str, Any]:
+    """The settings a rig profile gives (``--profile NAME``), or ArgError naming the profile."""
+    from pam_control.rundata import resolve_db_path
+
+    from .profiles import ProfileError, load_profile, profiles_path
+
+    path = profiles_path(resolve_db_path(None if settings.db is None else str(settings.db)))
+    try:
+        prof = load_profile(path, settings.profile)
+    except ProfileError as exc:
+        raise ArgError(f"--profile {settings.profile}: {exc}") from None
+    return {
+        "profile": prof.name,
+        "invert_theta": prof.invert_theta or settings.invert_theta,
+        "initial_controller": prof.controller,
+        "initial_model": {k: prof.model[k] for k in ("a", "b", "Ts")},
+    }
 
 
 def _serve(args: argparse.Namespace) -> int:

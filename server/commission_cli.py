@@ -60,7 +60,14 @@ def register_commission(sub: Any) -> None:
         default=0.3,
         help="|u - bias| stays within this until the loop is verified, V [0.01, 2]",
     )
-    p.add_argument("--profile", default="rig", help="the rig profile's name (default rig)")
+    p.add_argument(
+        "--profile",
+        default="rig",
+        help="the rig profile's name (default rig): saved beside the run database when the rig "
+        "is ready, for serve --profile NAME",
+    )
+    p.add_argument("--db", default=None, help="the run database whose folder keeps the profile")
+    p.add_argument("--no-save", dest="save", action="store_false", help="do not save the profile")
     p.add_argument("--yes", action="store_true", help="run every stage without asking")
     p.add_argument("--json", default=None, metavar="FILE", help="write the result JSON here")
     p.set_defaults(func=_commission)
@@ -157,9 +164,52 @@ def _ask(stage: str, what: str) -> bool:
     return reply.strip().lower() in ("y", "yes")
 
 
+def _profile_paths(args: argparse.Namespace) -> tuple[Any, Any]:
+    from pam_control.rundata import resolve_db_path
+    from pam_control.userpresets import presets_path
+
+    from .profiles import profiles_path
+
+    db = resolve_db_path(args.db)
+    return profiles_path(db), presets_path(db)
+
+
+def _save_profile(args: argparse.Namespace, result: dict[str, Any]) -> Any:
+    """Save the profile and its controller as a user preset of the same name; the file."""
+    from datetime import UTC, datetime
+
+    from .profiles import ProfileError, save_profile
+    from .user_presets import UserPresets
+
+    prof_file, presets_file = _profile_paths(args)
+    data = dict(_clean(result["profile_data"]))
+    data["invert_theta"] = bool(args.invert_theta)
+    data["created_at"] = datetime.now(UTC).isoformat(timespec="seconds")
+    try:
+        prof = save_profile(prof_file, data)
+        UserPresets(presets_file).save(
+            prof.name,
+            prof.config(),
+            f"commissioned {data['created_at']}: dead time {prof.dead_time_ms:g} ms",
+            overwrite=True,
+        )
+    except (ProfileError, ValueError, OSError) as exc:
+        raise ArgError(f"--profile {args.profile}: the rig is ready but not saved: {exc}") from None
+    return prof_file
+
+
 def _commission(args: argparse.Namespace) -> int:
     from pam_control.commissioning.sequence import CommissionSettings, run_commissioning
     from pam_control.plants.rigfaults import InvertTheta
+
+    from .user_presets import builtin_clash, check_name
+
+    try:
+        check_name(args.profile)
+    except ValueError as exc:
+        raise ArgError(f"--profile: {exc}") from None
+    if builtin_clash(args.profile):
+        raise ArgError(f"--profile {args.profile}: the name of a built-in preset; choose another")
 
     try:
         plant = _make_plant(args)
@@ -205,7 +255,14 @@ def _commission(args: argparse.Namespace) -> int:
         with open(args.json, "w") as fh:
             json.dump(_clean(result), fh, indent=1)
     if result["ok"]:
-        print(f"ready: profile {result['profile']!r}")
+        if args.save:
+            where = _save_profile(args, result)
+            print(
+                f"ready: profile {result['profile']!r} saved in {where} (serve --profile "
+                f"{result['profile']})"
+            )
+        else:
+            print(f"ready: profile {result['profile']!r} (not saved: --no-save)")
         return 0
     failed = result.get("failed_stage") or "?"
     why = result["stages"][-1]["message"] if result["stages"] else ""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -139,6 +139,18 @@ class Settings(BaseSettings):
     baud: int = Field(
         default=1_000_000,
         description="plant=serial: the line rate, bit/s (pam_control.serialframe.BAUD_RATES)",
+    )
+    profile: str | None = Field(
+        default=None,
+        description="a rig profile saved by pam-control commission (beside the run database): "
+        "its sign setting, design model and controller are the initial ones",
+    )
+    initial_controller: dict[str, Any] | None = Field(
+        default=None,
+        description="(from --profile) the initial controller's body, as PUT /api/controller",
+    )
+    initial_model: dict[str, Any] | None = Field(
+        default=None, description="(from --profile) the initial design model {a, b, Ts}"
     )
     invert_theta: bool = Field(
         default=False,
