@@ -8,6 +8,19 @@
 - ``live_server``: one such server with ``--plant arx`` (module-scoped).
 - ``app_client``: the app in process with ``timing="manual"`` (ticks only on ``step(n)``), a
   Starlette ``TestClient`` with the lifespan running, deterministic to the tick.
+
+It also gives every test its markers and its xdist group (``pytest_collection_modifyitems``,
+below; the layout and the quick command are in docs/testing.md):
+
+- by folder: ``unit/`` → ``unit``, ``server/`` → ``server``, ``e2e/`` → ``e2e``, ``browser/`` →
+  ``browser``, ``firmware/`` → ``firmware``, ``lint/`` → ``lint``; the last four are also ``slow``;
+- by fixture, in any folder (a file added at the ``tests/`` root too): a test on a real
+  ``pam-control serve`` (``live_server``, ``live_server_factory``) is ``e2e`` and ``slow``, one on
+  Chromium (``browser``) is ``browser`` and ``slow``; a file at the root whose name says
+  ``browser``, ``e2e`` or ``live`` is marked so, and is ``slow``;
+- a test that uses a fixture of module (or class) scope stays on one xdist worker with the other
+  tests of its file (``xdist_group``: its server or cluster starts once); the rest are handed
+  out one by one. An explicit ``@pytest.mark.xdist_group`` wins.
 """
 
 from __future__ import annotations
@@ -293,3 +306,71 @@ def app_client_factory(tmp_path: Path) -> Iterator[Callable[..., AppClient]]:
 def app_client(app_client_factory: Callable[..., AppClient]) -> AppClient:
     """The app in process, ``--plant arx``, manual ticking."""
     return app_client_factory()
+
+
+# -- markers and xdist groups -------------------------------------------------------------------
+TESTS = Path(__file__).resolve().parent
+
+#: The folders of tests/ and the markers each gives its tests.
+FOLDER_MARKERS: dict[str, tuple[str, ...]] = {
+    "unit": ("unit",),
+    "server": ("server",),
+    "e2e": ("e2e", "slow"),
+    "browser": ("browser", "slow"),
+    "firmware": ("firmware", "slow"),
+    "lint": ("lint", "slow"),
+}
+
+#: Fixtures that mean a real server or a real browser, wherever the test lives.
+FIXTURE_MARKERS: dict[str, tuple[str, ...]] = {
+    "live_server": ("e2e", "slow"),
+    "live_server_factory": ("e2e", "slow"),
+    "browser": ("browser", "slow"),
+}
+
+#: A file at the tests/ root (not yet in its folder) named like one of these.
+ROOT_NAME_MARKERS: dict[str, tuple[str, ...]] = {
+    "browser": ("browser", "slow"),
+    "e2e": ("e2e", "slow"),
+    "live": ("e2e", "slow"),
+}
+
+
+def _markers_of(item: pytest.Item) -> set[str]:
+    """The markers ``item`` gets from its folder, its fixtures and (at the root) its name."""
+    path = Path(str(item.path)).resolve()
+    names: set[str] = set()
+    try:
+        parts = path.relative_to(TESTS).parts
+    except ValueError:  # a test outside tests/ (a path given on the command line)
+        parts = ()
+    if len(parts) > 1:
+        names.update(FOLDER_MARKERS.get(parts[0], ()))
+    elif parts:
+        for word, marks in ROOT_NAME_MARKERS.items():
+            if word in path.stem:
+                names.update(marks)
+    for fixture in getattr(item, "fixturenames", ()):
+        names.update(FIXTURE_MARKERS.get(fixture, ()))
+    return names
+
+
+def _shares_a_module_fixture(item: pytest.Item) -> bool:
+    """True when a fixture in ``item``'s closure lives for its module or class."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    return any(
+        d.scope in ("module", "class", "package")
+        for defs in info.name2fixturedefs.values()
+        for d in defs
+    )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Markers by folder and fixture; module-fixture tests of a file kept on one xdist worker."""
+    for item in items:
+        for name in sorted(_markers_of(item)):
+            item.add_marker(name)
+        if item.get_closest_marker("xdist_group") is None and _shares_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))

@@ -21,7 +21,7 @@ import httpx
 import pytest
 from conftest import LiveServer
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
 CURLS = re.findall(r"`(curl [^`]+)`", README)
 
 pytestmark = pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")

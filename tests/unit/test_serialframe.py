@@ -32,7 +32,7 @@ from pam_control.serialframe import (
     encode_frame,
 )
 
-GOLDEN = Path(__file__).resolve().parents[1] / "firmware" / "golden" / "packets.txt"
+GOLDEN = Path(__file__).resolve().parents[2] / "firmware" / "golden" / "packets.txt"
 
 
 def golden_records() -> list[list[str]]:

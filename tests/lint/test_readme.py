@@ -26,7 +26,7 @@ from pam_control.cli import main
 from pam_control.controllers import preset
 from pam_control.experiments import run_table3
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+README = (Path(__file__).resolve().parents[2] / "README.md").read_text()
 # The README wraps prose at 100 columns; compare sentences with the line breaks as spaces.
 PROSE = " ".join(README.split())
 

@@ -20,7 +20,7 @@ from conftest import CHROMIUM, CHROMIUM_ARGS
 
 from pam_control.loop import TRACE_COLUMNS
 
-WEB = Path(__file__).resolve().parents[1] / "web"
+WEB = Path(__file__).resolve().parents[2] / "web"
 ORIGIN = "http://dashboard.test"
 
 if not CHROMIUM.exists() and not os.environ.get("CI"):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
+FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
 
 
 def _make(target: str, build: Path, **env: str) -> subprocess.CompletedProcess[str]:

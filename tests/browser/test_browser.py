@@ -33,7 +33,7 @@ from conftest import CHROMIUM, CHROMIUM_ARGS, LiveServer
 
 from pam_control.loop import TRACE_COLUMNS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "artifacts"
 WAIT_MS = 45_000  # upper bound of a condition wait; a pass normally takes a fraction of it
 

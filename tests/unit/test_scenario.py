@@ -132,7 +132,7 @@ def test_bad_experiments_name_the_entry(change: dict[str, Any], field: str, matc
 
 
 def test_toml_file_and_the_example(tmp_path: Path) -> None:
-    example = Path(__file__).resolve().parent.parent / "examples" / "load-and-gain.toml"
+    example = Path(__file__).resolve().parents[2] / "examples" / "load-and-gain.toml"
     exp = Experiment.from_toml(example)
     assert exp.preset == "hardware" and exp.controller == preset("hardware").config
     assert [(e.k, e.kind) for e in exp.events] == [(1000, "load"), (1600, "controller")]

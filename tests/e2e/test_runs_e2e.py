@@ -34,7 +34,7 @@ from pam_control import rundata
 from pam_control.loop import TRACE_COLUMNS
 from pam_control.simulate import Trace
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 Ts = 0.005
 
 

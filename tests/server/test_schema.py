@@ -510,7 +510,7 @@ _NAME = re.compile(r"[a-z_][a-z_0-9]*")
 def test_the_docs_list_the_trace_columns_in_order(doc: str) -> None:
     # Every place a doc writes the columns out (from "t, ref, theta" on) names them all, in
     # order; a list ends at the first name that is not a trace column (e.g. sent_at).
-    text = (Path(__file__).resolve().parents[1] / doc).read_text()
+    text = (Path(__file__).resolve().parents[2] / doc).read_text()
     starts = [m.start() for m in re.finditer(r"\bt[\"',\s`]+ref[\"',\s`]+theta\b", text)]
     assert starts, f"{doc} no longer lists the trace columns: drop it from DOCS"
     for at in starts:
