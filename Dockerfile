@@ -7,7 +7,7 @@
 #
 # then open http://<host>:8000/?token=<the token>. The container binds 0.0.0.0 and therefore
 # refuses to start without PAM_TOKEN (the token is read from the environment only, so it never
-# shows in `ps`; docker/entrypoint.sh). `hadolint Dockerfile` is clean, and tests/test_docker.py
+# shows in `ps`; docker/entrypoint.sh). `hadolint Dockerfile` is clean, and tests/e2e/test_docker.py
 # runs each stage's commands outside a container. Runs are kept in the volume /data (PAM_DB).
 # Other PAM_* settings (PAM_PLANT, PAM_RIG, PAM_ALLOWED_ORIGINS, ...) pass through `-e` as well.
 

@@ -8,7 +8,7 @@ wall time of each, and the same minus the bare interpreter's (``python -c pass``
 same run. Then each under ``python -X importtime``: the summed self time of every module it
 imports (the median of ``--runs``), and whether any heavy module (numpy, scipy, pandas, pyarrow,
 dask, fastapi) is among them. Asserts nothing about time;
-``tests/test_startup.py`` checks that the light commands import none of the heavy modules.
+``tests/e2e/test_startup.py`` checks that the light commands import none of the heavy modules.
 """
 
 from __future__ import annotations

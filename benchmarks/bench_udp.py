@@ -15,7 +15,7 @@ Prints figures; asserts nothing about time.
    RMSE over the wall-clock link against the baseline measured in the same run (the same law on
    the noise-free twin directly, no network: ``simulate``), the link's counters, round trip,
    phase-lock wait, the server's lateness, the rig's own late wake-ups. These are the figures
-   tests/test_udp_e2e.py used to assert and no longer does: a busy machine moves them.
+   tests/e2e/test_udp_e2e.py used to assert and no longer does: a busy machine moves them.
 """
 
 from __future__ import annotations

@@ -134,7 +134,8 @@ class LiveServer:
         """Start and wait for ``/healthz``; raises with the log's tail if it does not come up."""
         if self.proc is not None and self.proc.poll() is None:
             return self
-        if not self.port:
+        picked = not self.port
+        if picked:
             self.port = free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
         # the e-stop listener on a free port: port + 1 may be the next test server's port
@@ -156,6 +157,11 @@ class LiveServer:
         deadline = time.monotonic() + self.startup_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
+                if picked and "address already in use" in self.log():
+                    # another xdist worker's server took the port between free_port() and bind
+                    self.proc = None
+                    self.port = 0
+                    return self.start()
                 raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
             with contextlib.suppress(httpx.HTTPError):
                 if httpx.get(self.base_url + "/healthz", timeout=1.0).status_code == 200:
