@@ -15,7 +15,8 @@ below; the layout and the quick command are in docs/testing.md):
 - by folder: ``unit/`` → ``unit``, ``server/`` → ``server``, ``e2e/`` → ``e2e``, ``browser/`` →
   ``browser``, ``firmware/`` → ``firmware``, ``lint/`` → ``lint``; the last four are also ``slow``;
 - by fixture, in any folder (a file added at the ``tests/`` root too): a test on a real
-  ``pam-control serve`` (``live_server``, ``live_server_factory``) is ``e2e`` and ``slow``, one on
+  ``pam-control serve`` (``live_server``, ``live_server_factory``, or a fixture annotated to
+  return or yield a ``LiveServer``) is ``e2e`` and ``slow``, one on
   Chromium (``browser``) is ``browser`` and ``slow``; a file at the root whose name says
   ``browser``, ``e2e`` or ``live`` is marked so, and is ``slow``;
 - a test that uses a fixture of module (or class) scope stays on one xdist worker with the other
@@ -358,6 +359,12 @@ def _markers_of(item: pytest.Item) -> set[str]:
                 names.update(marks)
     for fixture in getattr(item, "fixturenames", ()):
         names.update(FIXTURE_MARKERS.get(fixture, ()))
+    info = getattr(item, "_fixtureinfo", None)
+    for defs in info.name2fixturedefs.values() if info is not None else ():
+        for d in defs:
+            # a fixture that yields a real server (``-> Iterator[LiveServer]``)
+            if "LiveServer" in str(getattr(d.func, "__annotations__", {}).get("return", "")):
+                names.update(("e2e", "slow"))
     return names
 
 

@@ -345,6 +345,7 @@ def remote_client(app_client_factory: Callable[..., AppClient]) -> AppClient:
     return ac
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", CONTRACT)
 def test_the_in_process_contract_holds_with_the_loop_process(
     remote_client: AppClient, name: str
@@ -352,6 +353,7 @@ def test_the_in_process_contract_holds_with_the_loop_process(
     getattr(api_tests, name)(remote_client)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", [0, 3, 9, 21, 23, 31], ids=lambda i: api_tests.BAD[i][1])
 def test_bad_input_is_refused_the_same_way(remote_client: AppClient, case: int) -> None:
     api_tests.test_bad_input_is_4xx_naming_the_field_and_changes_nothing(
@@ -359,6 +361,7 @@ def test_bad_input_is_refused_the_same_way(remote_client: AppClient, case: int) 
     )
 
 
+@pytest.mark.slow
 def test_loop_calls_closures_and_errors_through_the_proxy(remote_client: AppClient) -> None:
     ac = remote_client
     portal = ac.client.portal
@@ -378,6 +381,7 @@ def test_loop_calls_closures_and_errors_through_the_proxy(remote_client: AppClie
     assert ac.client.post("/api/loop/restart").status_code == 409  # it is running
 
 
+@pytest.mark.slow
 def test_estop_is_applied_within_two_ticks_of_reaching_the_loop(remote_client: AppClient) -> None:
     ac = remote_client
     ac.client.post("/api/start")

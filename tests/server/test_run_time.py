@@ -162,7 +162,11 @@ def _flush(ac: AppClient) -> None:
     assert ctx.store.flush(10)
 
 
-@pytest.mark.parametrize("loop_process", [False, True], ids=["in-process", "loop-process"])
+@pytest.mark.parametrize(
+    "loop_process",
+    [False, pytest.param(True, marks=pytest.mark.slow)],  # a loop process per test: seconds
+    ids=["in-process", "loop-process"],
+)
 def test_an_experiment_applies_its_events_at_exact_ticks_and_is_recorded(
     app_client_factory: Callable[..., AppClient], loop_process: bool
 ) -> None:

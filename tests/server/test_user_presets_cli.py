@@ -167,6 +167,7 @@ def test_file_problems(db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert status == 2 and "a user preset whose body validates (lam: must be" in err
 
 
+@pytest.mark.slow
 def test_table3_sweep_robustness_and_tune_take_a_user_preset(
     db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

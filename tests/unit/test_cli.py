@@ -104,6 +104,7 @@ def test_simulate_writes_contract_csv(tmp_path: Path, capsys: pytest.CaptureFixt
     assert tr.load_kg[399] == 0.0 and tr.load_kg[400] == 5.0
 
 
+@pytest.mark.slow
 def test_table3_arx_prints_24_cells_and_json(tmp_path: Path) -> None:
     js = tmp_path / "t3.json"
     proc = run_cli(
@@ -161,6 +162,7 @@ def test_trend_refuses_a_bad_duration_in_one_line() -> None:
     assert "--duration" in err and "\n" not in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_table3_preset_runs_the_12_cells_beside_the_papers_asmc(tmp_path: Path) -> None:
     js = tmp_path / "t3.json"
     proc = run_cli(
@@ -181,6 +183,7 @@ def test_table3_preset_runs_the_12_cells_beside_the_papers_asmc(tmp_path: Path) 
         assert r["saturated_fraction"] <= 0.01 and r["chattering_v"] <= 0.05
 
 
+@pytest.mark.slow
 def test_simulate_preset_and_sweep_over_a_new_kinds_field(tmp_path: Path) -> None:
     out = tmp_path / "t.csv"
     proc = run_cli("simulate", "--preset", "baseline", "--duration", "2", "--out", str(out))

@@ -56,6 +56,7 @@ def test_split_of_a_pure_delay_reports_that_delay(kind: str, f: float) -> None:
     assert _split(cols, ref.period_s, ref, True)["lag_ms"] is None
 
 
+@pytest.mark.slow
 def test_table3_records_carry_the_split_and_it_adds_up() -> None:
     recs = run_table3("arx", mode="safe", duration_s=20.0)
     for r in recs:
@@ -67,6 +68,7 @@ def test_table3_records_carry_the_split_and_it_adds_up() -> None:
     assert len(text.splitlines()) == 2 + 6 + 1
 
 
+@pytest.mark.slow
 def test_trend_study_cells_are_the_runs_and_fits_they_claim() -> None:
     from pam_control.controllers import TABLE2_GAINS, SlidingModeController
     from pam_control.experiments import make_plant, trend_study

@@ -183,6 +183,7 @@ def test_fit_rejects_bad_data() -> None:
 B_TABLE1_STD = np.array(PAPER_MODEL_STD.b)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("excitation", "seed"), [("prbs", 3), ("multisine", 5)])
 def test_twin_identifies_as_table_i(excitation: str, seed: int) -> None:
     # seeds other than the calibration's (0, 1)
@@ -196,6 +197,7 @@ def test_twin_identifies_as_table_i(excitation: str, seed: int) -> None:
     assert np.max(np.abs(trace["u"])) <= 0.3 + 1e-12
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("excitation", "seed"), [("prbs", 3), ("multisine", 5)])
 def test_twin_with_datasheet_valves_identifies_as_table_i_but_b1_is_negative(
     excitation: str, seed: int
@@ -228,6 +230,7 @@ def test_twin_b_split_is_table_i_s(seed: int) -> None:
     np.testing.assert_allclose(b, z.b, rtol=0.25)
 
 
+@pytest.mark.slow
 def test_twin_b_split_needs_a_broadband_excitation() -> None:
     # A multisine up to 4 Hz leaves u_{k-1} and u_{k-2} nearly collinear, and the twin's
     # rate-independent hysteresis (plays and the regulator's dead band) lags a smooth input by a

@@ -78,6 +78,7 @@ def test_one_tick_from_random_states(seed: int) -> None:
     assert (g.has_bl & (np.abs(want[1]) < g.bl_div)).sum() > 50
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), noise=st.sampled_from([0.0, 0.05, 0.5]))
 def test_closed_loop_batch_equals_per_tick_runs(seed: int, noise: float) -> None:

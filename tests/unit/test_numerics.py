@@ -240,6 +240,7 @@ def test_output_error_fit_agrees_with_both_minimisers(plant: str, excitation: st
         assert np.max(np.abs(got - theta[:4]) / std) < 1e-3, refine.__name__
 
 
+@pytest.mark.slow
 def test_output_error_fit_of_an_ill_conditioned_model_is_at_least_as_good() -> None:
     # ARX(3, 3) of the twin: a near pole-zero cancellation, a long flat valley in the cost.
     y, u = _id_data("twin", "prbs", 20.0)

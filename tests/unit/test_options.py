@@ -93,6 +93,7 @@ def test_table3_and_simulate_run_the_same_arx_plant(
     assert f"RMSE {cell['rmse_deg']:.3f} deg" in text
 
 
+@pytest.mark.slow
 def test_plant_noise_option_reaches_every_command_and_its_json(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

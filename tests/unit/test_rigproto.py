@@ -223,6 +223,7 @@ def _decoders_return_or_raise_packet_error(data: object) -> None:
         assert isinstance(out2, Command | Measurement)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.binary(max_size=128))
 def test_fuzz_garbage(data: bytes) -> None:
@@ -237,6 +238,7 @@ _VALID = st.one_of(
 )
 
 
+@pytest.mark.slow
 @FUZZ
 @given(_VALID, st.data())
 def test_fuzz_mutated_valid_packets(pkt: bytes, data: st.DataObject) -> None:
@@ -258,6 +260,7 @@ def test_fuzz_mutated_valid_packets(pkt: bytes, data: st.DataObject) -> None:
     _decoders_return_or_raise_packet_error(memoryview(raw))
 
 
+@pytest.mark.slow
 @FUZZ
 @given(
     st.one_of(

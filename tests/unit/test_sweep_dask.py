@@ -56,6 +56,7 @@ def scheduler() -> Iterator[str]:
         yield str(cluster.scheduler_address)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("kind", "kw"), [("asmc", ARX), ("asmc_hw", TWIN)])
 def test_the_same_records_on_dask_for_every_chunk_size(
     scheduler: str, kind: str, kw: dict[str, Any]
@@ -94,6 +95,7 @@ def _run(argv: list[str], tmp: Path, name: str, capsys: Any) -> tuple[str, dict[
     return text, json.loads(out.read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:Port 8787 is already in use")
 def test_the_command_gives_the_same_output_on_dask(
     scheduler: str, tmp_path: Path, capsys: Any

@@ -62,6 +62,7 @@ def _comparable(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+@pytest.mark.slow
 def test_same_result_in_process_and_on_a_dask_local_cluster(small_result: Any) -> None:
     with DaskExecutor("local", workers=2) as ex:
         assert ex.address.startswith("tcp://127.0.0.1:")
@@ -70,6 +71,7 @@ def test_same_result_in_process_and_on_a_dask_local_cluster(small_result: Any) -
     assert on_dask.settings["executor"].startswith("tcp://127.0.0.1:")
 
 
+@pytest.mark.slow
 def test_progress_observes_without_changing_the_result(small_result: Any) -> None:
     recs: list[dict[str, Any]] = []
     watched = tune(**SMALL, progress=recs.append)
@@ -83,6 +85,7 @@ def test_progress_observes_without_changing_the_result(small_result: Any) -> Non
     assert its == sorted(its) and its[0] == 0
 
 
+@pytest.mark.slow
 def test_cost_not_above_the_start_and_the_start_is_the_preset(small_result: Any) -> None:
     r = small_result
     assert r.cost <= r.start_cost
@@ -94,6 +97,7 @@ def test_cost_not_above_the_start_and_the_start_is_the_preset(small_result: Any)
     assert r.cost == min(e["cost"] for e in r.evaluations)
 
 
+@pytest.mark.slow
 def test_cost_recomputed_independently_for_one_candidate(small_result: Any) -> None:
     """The tuned controller's cost again, each variant through run_table3 and the stated formula."""
     r = small_result
@@ -192,6 +196,7 @@ def test_parse_cells() -> None:
         parse_cells("pure:0.3")
 
 
+@pytest.mark.slow
 def test_differential_evolution_is_reproducible() -> None:
     kw = {**SMALL, "method": "de", "budget": 6, "fields": ("lam", "k_s")}
     a, b = tune(**kw), tune(**kw)

@@ -395,6 +395,7 @@ def _coulomb_width_deg(params: TwinParams = P) -> float:
     return 2.0 * math.degrees(params.coulomb_nm / joint_stiffness_nm_per_rad(params))
 
 
+@pytest.mark.slow
 def test_hysteresis_loop_width_in_a_slow_sine_sweep_is_as_documented() -> None:
     # Documented (twin.md): in a sweep wider than the largest threshold, every play and the
     # regulator's dead band lag each muscle's pressure by their threshold, so at mid-range the
@@ -418,6 +419,7 @@ def test_hysteresis_loop_width_in_a_slow_sine_sweep_is_as_documented() -> None:
     assert w2 > w1 > static  # the dynamic part grows with frequency
 
 
+@pytest.mark.slow
 def test_without_hysteresis_only_the_coulomb_width_is_left() -> None:
     plain = replace(P, hyst_weights=(0.0, 0.0, 0.0), dead_band_mpa=0.0)
     static = 2.0 * _loop_width(0.01, plain) - _loop_width(0.02, plain)
