@@ -17,8 +17,9 @@ below; the layout and the quick command are in docs/testing.md):
 - by fixture, in any folder (a file added at the ``tests/`` root too): a test on a real
   ``pam-control serve`` (``live_server``, ``live_server_factory``, or a fixture annotated to
   return or yield a ``LiveServer``) is ``e2e`` and ``slow``, one on
-  Chromium (``browser``) is ``browser`` and ``slow``; a file at the root whose name says
-  ``browser``, ``e2e`` or ``live`` is marked so, and is ``slow``;
+  Chromium (``browser``) is ``browser`` and ``slow``; a file at the root with the word
+  ``browser``, ``e2e`` or ``live`` in its name (``test_browser_phone.py``) is marked so, and
+  ``slow``;
 - a test that uses a fixture of module (or class) scope stays on one xdist worker with the other
   tests of its file (``xdist_group``: its server or cluster starts once); the rest are handed
   out one by one. An explicit ``@pytest.mark.xdist_group`` wins.
@@ -335,7 +336,7 @@ FIXTURE_MARKERS: dict[str, tuple[str, ...]] = {
     "browser": ("browser", "slow"),
 }
 
-#: A file at the tests/ root (not yet in its folder) named like one of these.
+#: A file at the tests/ root (not yet in its folder) with one of these words in its name.
 ROOT_NAME_MARKERS: dict[str, tuple[str, ...]] = {
     "browser": ("browser", "slow"),
     "e2e": ("e2e", "slow"),
@@ -354,9 +355,8 @@ def _markers_of(item: pytest.Item) -> set[str]:
     if len(parts) > 1:
         names.update(FOLDER_MARKERS.get(parts[0], ()))
     elif parts:
-        for word, marks in ROOT_NAME_MARKERS.items():
-            if word in path.stem:
-                names.update(marks)
+        for word in path.stem.split("_"):
+            names.update(ROOT_NAME_MARKERS.get(word, ()))
     for fixture in getattr(item, "fixturenames", ()):
         names.update(FIXTURE_MARKERS.get(fixture, ()))
     info = getattr(item, "_fixtureinfo", None)
