@@ -3,7 +3,7 @@
 Usage: ``uv run python benchmarks/bench_sweep.py [--twin-points 48] [--arx-points 2000]
 [--duration 60]``
 
-Two grids through :func:`pam_control.experiments.sweep`, chunked as ``pam-control sweep --dask``
+Two grids through :func:`pam_control.studies.sweep`, chunked as ``pam-control sweep --dask``
 chunks them:
 
 - the hardware ASMC on the twin (``lam x k_s``): no vectorised path, each grid point is one run
@@ -31,8 +31,8 @@ import numpy as np
 
 from pam_control.controllers import preset
 from pam_control.executors import DaskExecutor, LocalExecutor
-from pam_control.experiments import sweep
 from pam_control.references import Reference
+from pam_control.studies import sweep
 
 REF = Reference("pure_sine", 20.0, 0.5)
 

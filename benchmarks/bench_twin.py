@@ -15,12 +15,13 @@ import time
 import timeit
 
 from pam_control.controllers import SlidingModeController
-from pam_control.experiments import make_plant, run_table3
 from pam_control.loop import tick
 from pam_control.plants.arx import ArxPlant
 from pam_control.plants.base import Plant
+from pam_control.plants.registry import make_plant
 from pam_control.plants.twin import TwinPlant
 from pam_control.references import Reference
+from pam_control.studies import run_table3
 
 
 def _plant_tick_s(plant: Plant, n: int) -> float:

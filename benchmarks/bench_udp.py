@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 
 from pam_control.controllers import ControllerConfig, SlidingModeController
-from pam_control.experiments import make_plant
 from pam_control.plants.arx import ArxPlant
+from pam_control.plants.registry import make_plant
 from pam_control.references import Reference
 from pam_control.rigproto import decode_measurement, encode_command, encode_measurement
 from pam_control.simulate import simulate

@@ -231,7 +231,7 @@ def replay_run(
         raise ReplayError(f"run {run_id} has no ticks to replay")
     events = list(p.get("events") or [])
     if p.get("kind") == "identify" or any(e.get("kind") == "open_loop" for e in events):
-        raise ReplayError(f"run {run_id} is open loop (an identification experiment): no law")
+        raise ReplayError(f"run {run_id} is open loop (an identification run): no law")
     settings = p.get("settings") or {}
     try:
         cfg = config_from_dict(settings.get("controller") or {}, whole=True)

@@ -29,7 +29,7 @@ __all__ = ["SampleCollector", "db_run_id", "finish_identify"]
 
 
 class SampleCollector:
-    """A temporary listener keeping the samples of an identification experiment."""
+    """A temporary listener keeping the samples of an identification run."""
 
     def __init__(self) -> None:
         self.samples: list[Sample] = []

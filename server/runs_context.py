@@ -4,7 +4,7 @@
 feeding it (when recording is on), the loop service (typed by :class:`RunsService`, what these
 routes need of the in-process :class:`~server.loop_service.LoopService` and of the loop
 process's :class:`~server.remote.RemoteLoopService` alike), the known uncertainty of design
-models, and the state of the identification experiment. :func:`lifespan` is entered by the
+models, and the state of the identification run. :func:`lifespan` is entered by the
 app's lifespan once the loop service exists (:mod:`server.app`).
 """
 
@@ -91,7 +91,7 @@ class RunsService(Protocol):
 
 @dataclass
 class IdentifyJob:
-    """The current or last identification experiment (``GET /api/identify``)."""
+    """The current or last identification run (``GET /api/identify``)."""
 
     state: Literal["idle", "running", "done", "failed"] = "idle"
     request: dict[str, Any] = field(default_factory=dict)
@@ -143,7 +143,7 @@ class RunsContext:
     model_info : dict
         Known uncertainty of models by coefficients: ``(a, b) -> {"a_std", "b_std", ...}``.
     identify : IdentifyJob
-        The current or last identification experiment.
+        The current or last identification run.
     """
 
     db_path: Path

@@ -189,10 +189,7 @@ def test_an_identification_run_cannot_be_replayed(server: tuple[LiveServer, Path
         rid = job["run_id"]
         r = c.post(f"/api/runs/{rid}/replay")
     assert r.status_code == 422, r.text
-    assert (
-        r.json()["message"]
-        == f"run_id: run {rid} is open loop (an identification experiment): no law"
-    )
+    assert r.json()["message"] == f"run_id: run {rid} is open loop (an identification run): no law"
 
 
 def test_the_server_keeps_serving_while_a_replay_runs(

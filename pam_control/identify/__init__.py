@@ -9,7 +9,7 @@ zeta). It raises ``ValueError`` for bad arguments or data and imports nothing ab
 
 Modules, each importing only those after it (an import-linter contract in pyproject.toml):
 
-``experiment``
+``run``
     :func:`identify_plant` (reset, settle, excite, fit) and :func:`identify_trace`.
 ``candidates``
     :func:`law_candidates`: the models a fit offers the law (the fit, its second-order
@@ -27,7 +27,7 @@ to import them.
 from .candidates import law_candidates, zoh_b_std
 from .estimators import METHODS, ArxFit, fit_arx, simulate_arx
 from .excitation import EXCITATIONS, design_excitation, run_excitation
-from .experiment import identify_plant, identify_trace
+from .run import identify_plant, identify_trace
 
 __all__ = [
     "EXCITATIONS",

@@ -1,7 +1,7 @@
 """The simulated plants by name: the one list of plant names and the one factory.
 
-Everything that builds a simulated rig from a name -- the ``pam-control`` commands, the
-experiments, identification, the live server and the rig emulator -- goes through
+Everything that builds a simulated rig from a name -- the ``pam-control`` commands,
+the studies, identification, the live server and the rig emulator -- goes through
 :func:`make_plant`, and every list of choices of a simulated plant is :data:`PLANTS`.
 """
 

@@ -1,7 +1,7 @@
 """The physics twin of the antagonistic PAM rig: muscles, valves, hysteresis, joint, potentiometer.
 
 This module is the simulated rig that behaves like hardware, behind the same plant interface as the
-ARX plant (:class:`pam_control.plants.base.PlantBase`), so the dashboard, the experiments and gain
+ARX plant (:class:`pam_control.plants.base.PlantBase`), so the dashboard, the studies and gain
 tuning run against something with the real rig's large-signal behaviour: valve range and flow
 limits, pressure hysteresis, friction, end stops, a switchable load, a quantised noisy sensor.
 How it is built and calibrated, with sources, is in ``docs/twin.md``; the numbers are here.

@@ -4,7 +4,7 @@ For a run that followed a chirp from its start: the closed loop r -> theta and t
 u -> theta estimated by :func:`pam_control.freqresp.run_response` on the run's samples (up to the
 first reference change, if any), and the design model's plant response on the same frequencies
 -- the run's own (``settings.model``), or the server's current one for a run recorded without
-it. For an open-loop run (an identification experiment: PRBS or multisine commands), the plant
+it. For an open-loop run (an identification run: PRBS or multisine commands), the plant
 only, over the driven ticks, at the excited frequencies up to the references' 5 Hz.
 
 The numerics are all in :mod:`pam_control.freqresp`; this module reads the samples, picks the

@@ -1,4 +1,4 @@
-"""``/api/identify``: an identification experiment on the live plant, and its result.
+"""``/api/identify``: an identification run on the live plant, and its result.
 
 Open loop, the excitation of :mod:`pam_control.identify`, recorded as a run of kind
 ``identify``; the fit and its +/- are returned and stored with the run, with the models it
@@ -32,12 +32,12 @@ __all__ = ["MULTISINE_MAX_S", "IdentifyRequest", "router"]
 
 router = APIRouter(prefix="/api", tags=["model"])
 
-#: Longest multisine experiment (s); see post_identify.
+#: Longest multisine identification run (s); see post_identify.
 MULTISINE_MAX_S = 60.0
 
 
 class IdentifyRequest(BaseModel):
-    """An identification experiment on the live plant (open loop, around P0)."""
+    """An identification run on the live plant (open loop, around P0)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -58,17 +58,17 @@ class IdentifyRequest(BaseModel):
 
 @router.get("/identify")
 def get_identify(ctx: RunsDep) -> dict[str, Any]:
-    """The current or last identification experiment."""
+    """The current or last identification run."""
     return ctx.identify.view()
 
 
 @router.post("/identify")
 async def post_identify(ctx: RunsDep, body: IdentifyRequest) -> JSONResponse:
-    """Run an identification experiment: excite, record as a run, fit, return the model +/-."""
+    """Start an identification run: excite, record as a run, fit, return the model +/-."""
     svc = require_service(ctx)
     job = ctx.identify
     if job.state == "running":
-        raise HTTPException(409, "an identification experiment is already running")
+        raise HTTPException(409, "an identification run is already running")
     if svc.state == "running":
         raise HTTPException(409, "a run is in progress: stop it before identifying")
     if body.excitation == "multisine" and body.duration_s > MULTISINE_MAX_S:
@@ -76,7 +76,7 @@ async def post_identify(ctx: RunsDep, body: IdentifyRequest) -> JSONResponse:
         raise FieldError(
             "duration_s",
             f"a multisine is limited to {MULTISINE_MAX_S:g} s (its design cost grows with the "
-            "square of its length); use prbs for a longer experiment",
+            "square of its length); use prbs for a longer run",
         )
     n = round(body.duration_s / svc.Ts)
     try:
@@ -95,7 +95,7 @@ async def post_identify(ctx: RunsDep, body: IdentifyRequest) -> JSONResponse:
         status = getattr(exc, "status_code", 409 if not isinstance(exc, ValueError) else 422)
         raise HTTPException(status, str(exc)) from None
     handle = applied.value
-    svc_run: int | None = svc.run_id  # the service's counter of the run this experiment opened
+    svc_run: int | None = svc.run_id  # the service's counter of the run this identification opened
     ctx.identify = job = IdentifyJob(
         state="running",
         request=body.model_dump(),

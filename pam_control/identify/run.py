@@ -1,4 +1,8 @@
-"""The identification experiment: excite a plant open loop and fit, or fit a recorded trace."""
+"""The identification run: excite a plant open loop and fit, or fit a recorded trace.
+
+(Called ``experiment`` before issue 20; "experiment" now means only the declarative runs of
+:mod:`pam_control.scenario`.)
+"""
 
 from __future__ import annotations
 
