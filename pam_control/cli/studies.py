@@ -84,6 +84,15 @@ def _populate_robustness(p: Parser) -> None:
 
 
 def _populate_ablation(p: Parser) -> None:
+    p.add_argument(
+        "--duration",
+        type=bounded_float(0.0, 3600.0, lo_open=True),
+        default=None,
+        help=(
+            "s per run, to shorten the study (default: a Table III cell 3 periods and at "
+            "least 20 s, the square wave 20 s; the square at least 5 s)"
+        ),
+    )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0)
     p.add_argument("--json", default=None)
     p.set_defaults(func=_cmd_ablation)
@@ -159,7 +168,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 def _cmd_ablation(args: argparse.Namespace) -> int:
     from ..studies import ablation_study, format_ablation
 
-    recs = ablation_study(seed=args.seed)
+    recs = ablation_study(seed=args.seed, duration_s=args.duration)
     print(format_ablation(recs))
     write_json(args.json, recs)
     return 0

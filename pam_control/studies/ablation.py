@@ -53,6 +53,7 @@ def ablation_study(
     ablations: Sequence[tuple[str, dict[str, Any], dict[str, Any]]] = ABLATIONS,
     base: HardwareConfig | None = None,
     seed: int | None = 0,
+    duration_s: float | None = None,
 ) -> list[dict[str, Any]]:
     """The hardware ASMC with one part removed at a time: does each part earn its place?
 
@@ -60,6 +61,9 @@ def ablation_study(
     worst saturated fraction and mean |du|, mean reversals/s), and the saturating square wave
     (:data:`SATURATING_REFERENCE`, 10 kg, 20 s): its RMSE and the largest overshoot beyond the
     square's level after the edges settle (deg).
+    ``duration_s`` shortens the runs (s; None: the study as published): each Table III cell's
+    length (default :func:`default_duration_s`, three periods and at least 20 s) and the square
+    wave's (default 20 s; at least 5 s, its score starts at 2.5 s).
 
     Returns
     -------
@@ -71,6 +75,7 @@ def ablation_study(
     out: list[dict[str, Any]] = []
     kind, amp, f = SATURATING_REFERENCE
     sq = Reference(kind, amp, f)
+    sq_s = 20.0 if duration_s is None else max(duration_s, 5.0)
     for label, changes, switches in ablations:
         cfg = base.with_changes(**changes)
         cls = _variant(**switches) if switches else HardwareASMC
@@ -78,7 +83,7 @@ def ablation_study(
             recs = []
             for signal, fr in TABLE3_CELLS:
                 ref = Reference(signal, 20.0, fr)
-                dur = default_duration_s(ref)
+                dur = default_duration_s(ref) if duration_s is None else duration_s
                 start = steady_state_start_s(dur, ref.period_s)
                 for load in (0.0, 5.0):
                     p = make_plant(plant, load_kg=load, seed=seed)
@@ -90,7 +95,7 @@ def ablation_study(
                     recs.append((math.inf if bad else ratio, f"{signal} {fr:g} Hz {load:g} kg", m))
             worst = max(recs, key=lambda r: r[0])
             p = make_plant(plant, load_kg=10.0, seed=seed)
-            tr = simulate(p, cls(cfg), sq, 20.0)
+            tr = simulate(p, cls(cfg), sq, sq_s)
             m_sq = tr.metrics(2.5, cfg.u_max)
             th = np.asarray(tr.theta)
             r = np.asarray(tr.ref)
