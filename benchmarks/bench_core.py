@@ -1,6 +1,7 @@
 """Core speed: one controller step, one tick, and a 1,000-run gain sweep, batch vs per-run.
 
-Usage: ``uv run python benchmarks/bench_core.py [--grid 10] [--duration 40]``
+Usage: ``uv run python benchmarks/bench_core.py [--grid 10] [--duration 40] [--sweep-only]
+[--loop-runs N] [--save F.npz]``
 
 Every controller kind of the registry is timed: its ``update`` (the protocol's tick, with the
 reference preview; goal 5 us) and the whole tick on the ARX plant. Kinds the batch runner does
@@ -8,8 +9,9 @@ not vectorise are timed running one by one, as ``sweep`` runs them.
 
 Prints figures; asserts nothing about time. The baseline for the sweep is the plain per-tick
 Python path (``simulate`` with ``ArxPlant`` and ``SlidingModeController``, floats, one run after
-the other) over exactly the same runs, measured in the same process; the two results are
-checked equal before the ratio is printed.
+the other) over exactly the same runs (or every k-th of them, ``--loop-runs``), measured in the
+same process in CPU seconds; the two results are checked equal (bit for bit, and to 1e-12) and
+the ratio batch / loop is printed (issue 20's goal: below 0.1, ideally 0.05).
 """
 
 from __future__ import annotations
@@ -87,7 +89,14 @@ def bench_kinds(n: int = 200_000) -> None:
         )
 
 
-def bench_sweep(grid: int, duration: float) -> None:
+def bench_sweep(grid: int, duration: float, loop_runs: int | None, save: str | None) -> None:
+    """The 1,000-run sweep batched, against the plain per-tick loop over the same runs.
+
+    Times are CPU seconds of this process (``time.process_time``: the machine is shared, and
+    other processes' load does not count). ``loop_runs`` times the per-tick loop on every
+    (n / loop_runs)-th run only and scales it to all n (its cost per run is the same for every
+    run: same ticks, same arithmetic); the runs it did are checked equal to the batch's.
+    """
     ref = Reference("pure_sine", 20.0, 0.5)
     ks = np.linspace(0.05, 1.0, grid)
     al = np.linspace(0.05, 0.9, grid)
@@ -99,35 +108,61 @@ def bench_sweep(grid: int, duration: float) -> None:
         for c in ph
     ]
     n = len(configs)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     res = simulate_batch(configs, ref, duration, window_start_s=duration / 2)
-    t_batch = time.perf_counter() - t0
+    t_batch = time.process_time() - t0
+    if save:
+        figs = ("rmse_deg", "max_abs_e_deg", "diverged", "saturated_fraction", "chattering_v")
+        np.savez(save, **{f: np.asarray(getattr(res, f)) for f in figs})
+        print(f"  (batch figures saved to {save})")
 
-    t0 = time.perf_counter()
-    rm = np.empty(n)
-    for i, cfg in enumerate(configs):
-        tr = simulate(ArxPlant(), SlidingModeController(cfg), ref, duration)
-        rm[i] = tr.metrics(duration / 2)["rmse_deg"]
-    t_loop = time.perf_counter() - t0
-    same = np.allclose(rm, res.rmse_deg, rtol=1e-9, atol=1e-12)
+    step = 1 if not loop_runs or loop_runs >= n else max(1, n // loop_runs)
+    idx = list(range(0, n, step))
+    t0 = time.process_time()
+    rm = np.empty(len(idx))
+    for j, i in enumerate(idx):
+        tr = simulate(ArxPlant(), SlidingModeController(configs[i]), ref, duration)
+        rm[j] = tr.metrics(duration / 2)["rmse_deg"]
+    t_loop = (time.process_time() - t0) * n / len(idx)
+    # The plainest per-tick loop: loop.tick on floats, nothing recorded, over the same runs.
+    n_ticks = round(duration / 0.005)
+    t0 = time.process_time()
+    for i in idx:
+        plant, ctrl = ArxPlant(), SlidingModeController(configs[i])
+        for k in range(n_ticks):
+            tick(k, plant, ctrl, ref)
+    t_tick = (time.process_time() - t0) * n / len(idx)
+    same = bool(np.array_equal(rm, np.asarray(res.rmse_deg)[idx]))
+    close = bool(np.allclose(rm, np.asarray(res.rmse_deg)[idx], rtol=1e-12, atol=0.0))
     ticks = n * round(duration / 0.005)
-    print(f"sweep: {n} runs x {duration:g} s = {ticks:,} ticks")
+    how = "" if step == 1 else f", timed on {len(idx)} of them and scaled to {n}"
+    print(f"sweep: {n} runs x {duration:g} s = {ticks:,} ticks (CPU s of this process{how})")
     print(
         f"  batch (numpy across runs): {t_batch:8.2f} s  ({ticks / t_batch / 1e6:6.2f} M ticks/s)"
     )
     print(f"  per-run Python loop      : {t_loop:8.2f} s  ({ticks / t_loop / 1e6:6.2f} M ticks/s)")
-    print(f"  speed-up: {t_loop / t_batch:6.1f}x   results equal run by run: {same}")
+    print(f"  plain loop.tick loop     : {t_tick:8.2f} s  ({ticks / t_tick / 1e6:6.2f} M ticks/s)")
+    print(
+        f"  batch / per-run loop: {t_batch / t_loop:6.3f}x   batch / plain tick loop: "
+        f"{t_batch / t_tick:6.3f}x   RMSE equal run by run: bit for bit {same}, to 1e-12 {close}"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=int, default=10, help="values per gain (runs = grid^3)")
     ap.add_argument("--duration", type=float, default=40.0, help="s per run")
+    ap.add_argument(
+        "--loop-runs", type=int, default=None, help="time the per-tick loop on this many runs"
+    )
+    ap.add_argument("--sweep-only", action="store_true", help="only the sweep")
+    ap.add_argument("--save", default=None, help="save the batch's figures (.npz) to compare")
     args = ap.parse_args()
     print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}")
-    bench_step()
-    bench_kinds()
-    bench_sweep(args.grid, args.duration)
+    if not args.sweep_only:
+        bench_step()
+        bench_kinds()
+    bench_sweep(args.grid, args.duration, args.loop_runs, args.save)
 
 
 if __name__ == "__main__":

@@ -336,7 +336,7 @@ def simulate_batch(
     g = BatchGains.from_configs(configs, design_model)
 
     t = np.arange(n_ticks + 1) * Ts
-    r_all = np.array([reference.value(float(x)) for x in t])
+    r_all = [reference.value(float(x)) for x in t]  # Python floats: cheaper scalars per tick
 
     noise: NDArray[np.float64] | None = None
     if noise_std_deg > 0.0:
@@ -344,11 +344,12 @@ def simulate_batch(
         if len(seeds_l) != n:
             raise ValueError("seeds must have one entry per run")
         nblocks = -(-n_ticks // _NOISE_BLOCK)
-        noise = np.empty((n, n_ticks))
+        # tick-major (n_ticks x n): a tick reads one contiguous row, not a column n_ticks apart
+        noise = np.empty((n_ticks, n))
         for i, sd in enumerate(seeds_l):
             rng = np.random.default_rng(sd)
             blocks = [rng.standard_normal(_NOISE_BLOCK) for _ in range(nblocks)]
-            noise[i] = np.concatenate(blocks)[:n_ticks] * noise_std_deg
+            noise[:, i] = np.concatenate(blocks)[:n_ticks] * noise_std_deg
 
     d_load = -LOAD_V_PER_KG * float(load_kg)
     k_load = 0 if load_at_s is None else max(0, math.ceil(load_at_s / Ts - 1e-9))
@@ -366,7 +367,9 @@ def simulate_batch(
     count = 0
     n_sat = np.zeros(n)
     sum_du = np.zeros(n)
-    bad = np.zeros(n, dtype=bool)
+    # the largest |theta| read; NaN once a reading was NaN (maximum propagates it): a run
+    # diverged when it is not <= 180 deg at the end, the per-tick test done once
+    max_abs_y = np.zeros(n)
     rec: dict[str, NDArray[np.float64]] = {}
     if record:
         for name in ("theta", "e", "s", "p_hat", "u_raw", "u"):
@@ -375,9 +378,10 @@ def simulate_batch(
 
     with np.errstate(all="ignore"):
         for k in range(n_ticks):
-            ym = y + noise[:, k] if noise is not None else y.copy()
+            # y is never written in place (each tick makes a new array), so no copies
+            ym = y + noise[k] if noise is not None else y
             if k == 0:
-                ym_prev = ym.copy()
+                ym_prev = ym
             e, s, p_hat, u_raw, u = law_batch(
                 g, r_all[k], r_all[k + 1], ym, ym_prev, e_prev, p_prev, u_prev
             )
@@ -395,7 +399,7 @@ def simulate_batch(
                 if count:  # du within the window, as chattering_index over the window's u
                     sum_du += np.abs(u - u_prev)
                 count += 1
-            bad |= ~np.isfinite(ym) | (np.abs(ym) > 180.0)
+            np.maximum(max_abs_y, np.abs(ym), out=max_abs_y)
             # plant: the per-tick plant's own equation, on arrays
             d = d_load if k >= k_load else 0.0
             y_next, _ = arx_step(y, y_prev, u, u_prev_plant, d, d_prev, pa1, pa2, pb1, pb2)
@@ -409,7 +413,7 @@ def simulate_batch(
             u_prev = u
             ym_prev = ym
     rmse_v = np.sqrt(sum_e2 / max(count, 1))
-    bad |= ~np.isfinite(rmse_v)
+    bad = ~(max_abs_y <= 180.0) | ~np.isfinite(rmse_v)
     return BatchResult(
         configs=list(configs),
         rmse_deg=rmse_v,

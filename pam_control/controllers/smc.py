@@ -29,7 +29,7 @@ until they agree.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Literal
 
 if TYPE_CHECKING:  # numpy is imported by the batch form, where it runs
@@ -435,6 +435,29 @@ class BatchGains:
     bl_div: Arr
     p_max: Arr
     u_max: Arr
+    #: Derived once (:meth:`__post_init__`), so that a tick does no work that does not change:
+    #: the negated bounds, and whether a mask is all-true or all-false (then ``law_batch``
+    #: takes the one branch instead of computing both and selecting; the values are the same).
+    neg_u_max: Arr = field(init=False, repr=False, compare=False)
+    neg_p_max: Arr = field(init=False, repr=False, compare=False)
+    all_adaptive: bool = field(init=False, repr=False, compare=False)
+    any_bl: bool = field(init=False, repr=False, compare=False)
+    all_bl: bool = field(init=False, repr=False, compare=False)
+    any_safe_ad: bool = field(init=False, repr=False, compare=False)
+    all_safe_ad: bool = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        derived = {
+            "neg_u_max": -self.u_max,
+            "neg_p_max": -self.p_max,
+            "all_adaptive": bool(self.adaptive.all()),
+            "any_bl": bool(self.has_bl.any()),
+            "all_bl": bool(self.has_bl.all()),
+            "any_safe_ad": bool(self.safe_ad.any()),
+            "all_safe_ad": bool(self.safe_ad.all()),
+        }
+        for name, value in derived.items():
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_configs(
@@ -516,24 +539,42 @@ def law_batch(
     """
     import numpy as np  # once loaded, a lookup in sys.modules per call; the package needs none
 
+    # Every value is the per-tick step's, operation for operation. What makes this faster than
+    # the plain transcription: np.clip(x, lo, hi) written as minimum(maximum(x, lo), hi) (the
+    # same value, NaN included, without clip's dispatch), bounds negated once (BatchGains),
+    # and a mask that is the same for every run selecting its branch instead of both
+    # computed and np.where'd (benchmarks/bench_core.py).
+    mx, mn, where = np.maximum, np.minimum, np.where
     alpha = g.alpha
     e = r_k - y_k
     s = e + alpha * e_prev
-    p_hat = np.where(g.adaptive, p_prev - g.phi * s, 0.0)
-    sw = np.where(g.has_bl, np.clip(s / g.bl_div, -1.0, 1.0), np.sign(s))
+    if g.all_adaptive:
+        p_hat = p_prev - g.phi * s
+    else:
+        p_hat = where(g.adaptive, p_prev - g.phi * s, 0.0)
+    if not g.any_bl:
+        sw = np.sign(s)
+    elif g.all_bl:
+        sw = mn(mx(s / g.bl_div, -1.0), 1.0)
+    else:
+        sw = where(g.has_bl, mn(mx(s / g.bl_div, -1.0), 1.0), np.sign(s))
     base = r_next + g.a1 * y_k + g.a2 * y_prev - g.b2 * u_prev + alpha * e - s + g.k_sw * sw
-    b1, u_max, safe_ad = g.b1, g.u_max, g.safe_ad
-    if safe_ad.any():
-        p_max = g.p_max
-        p_hat = np.where(safe_ad, np.clip(p_hat, -p_max, p_max), p_hat)
+    b1, u_max, neg_u_max = g.b1, g.u_max, g.neg_u_max
+    if g.any_safe_ad:
+        p_max, neg_p_max = g.p_max, g.neg_p_max
+        if g.all_safe_ad:
+            p_hat = mn(mx(p_hat, neg_p_max), p_max)
+        else:
+            p_hat = where(g.safe_ad, mn(mx(p_hat, neg_p_max), p_max), p_hat)
         u_raw = (base - p_hat) / b1
         # Conditional integration, as in the per-tick step.
         freeze = (
-            safe_ad
-            & ((u_raw > u_max) | (u_raw < -u_max))
+            ((u_raw > u_max) | (u_raw < neg_u_max))
             & ((u_raw > 0.0) == ((p_prev - p_hat) / b1 > 0.0))
             & (p_hat != p_prev)
         )
-        p_hat = np.where(freeze, np.clip(p_prev, -p_max, p_max), p_hat)
+        if not g.all_safe_ad:
+            freeze &= g.safe_ad
+        p_hat = where(freeze, mn(mx(p_prev, neg_p_max), p_max), p_hat)
     u_raw = (base - p_hat) / b1
-    return e, s, p_hat, u_raw, np.clip(u_raw, -u_max, u_max)
+    return e, s, p_hat, u_raw, mn(mx(u_raw, neg_u_max), u_max)
