@@ -39,6 +39,7 @@ if TYPE_CHECKING:  # numpy is imported by the batch form, where it runs
 from ..model import PAPER_MODEL, ArxModel
 from ..valves import U_MAX_V
 from .base import ConfigBase, GainError, Param, RefWindow, param_default
+from .common import U_MAX_PARAM
 from .design import check_design_model
 
 __all__ = [
@@ -123,7 +124,7 @@ SMC_PARAMS: tuple[Param, ...] = (
         lo_open=True,
         nullable=True,
     ),
-    Param("u_max", U_MAX_V, "command limit", "V", lo=0.0, hi=U_MAX_V, lo_open=True),
+    U_MAX_PARAM,
 )
 
 
@@ -179,8 +180,10 @@ class ControllerConfig(ConfigBase):
 
 #: Table II of the paper.
 TABLE2_GAINS: dict[str, ControllerConfig] = {
-    "asmc": ControllerConfig(kind="asmc", k_sw=0.5, alpha=0.1, phi=0.04),
-    "smc": ControllerConfig(kind="smc", k_sw=0.75, alpha=0.1),
+    # ASMC's are the fields' defaults (K_sw 0.5, alpha 0.1, phi 0.04: SMC_PARAMS); SMC's K_sw
+    # is 0.75, its alpha ASMC's.
+    "asmc": ControllerConfig(kind="asmc"),
+    "smc": ControllerConfig(kind="smc", k_sw=0.75),
 }
 
 
