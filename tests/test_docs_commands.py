@@ -591,9 +591,10 @@ def test_command_runs(
         full = _cli(*rest)
     elif argv[0] == "python":
         full = [sys.executable, *argv[1:]]
-    else:  # a console script of this environment (lint-imports)
+    else:  # a console script of this environment (lint-imports: reads ./pyproject.toml)
         full = [str(Path(sys.executable).with_name(argv[0])), *argv[1:]]
+    cwd = ROOT if argv[0] == "lint-imports" else tmp_path
     done = subprocess.run(
-        full, cwd=tmp_path, env=_env(mine), capture_output=True, text=True, timeout=900
+        full, cwd=cwd, env=_env(mine), capture_output=True, text=True, timeout=900
     )
     assert done.returncode == 0, (full, done.stdout[-3000:], done.stderr[-3000:])

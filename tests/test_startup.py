@@ -116,3 +116,18 @@ def test_the_light_names_are_the_registries() -> None:
     assert PLANTS == names.PLANTS
     assert SAFE_MODES == names.SAFE_MODES
     assert FORMATS == names.EXPORT_FORMATS
+
+
+def test_help_does_not_import_importlib_metadata() -> None:
+    # half of --help's imports were importlib.metadata's (email, zipfile, ...), for one lookup
+    assert "importlib.metadata" not in imported_modules(["--help"])
+
+
+def test_plugin_commands_are_the_entry_points_importlib_metadata_finds() -> None:
+    from importlib.metadata import entry_points
+
+    from pam_control.cli.command import plugin_entry_points
+
+    expected = [(ep.name, ep.value) for ep in entry_points(group="pam_control.commands")]
+    assert plugin_entry_points("pam_control.commands") == expected
+    assert {name for name, _ in expected} >= {"serve", "rig", "runs", "presets"}
