@@ -579,8 +579,8 @@ def test_command_runs(
         "F.csv": str(tmp_path / "F.csv"),
         "HOST:PORT": f"{rig.host}:{rig.port}",
     }
-    argv = [subs.get(a, a) for a in shlex.split(cmd)]
-    argv = [str(tmp_path / a.removeprefix("/tmp/")) if a.startswith("/tmp/") else a for a in argv]
+    argv = [str(tmp_path / a[5:]) if a.startswith("/tmp/") else a for a in shlex.split(cmd)]
+    argv = [subs.get(a, a) for a in argv]  # after: tmp_path itself may be under /tmp
     if argv[0] == "pam-control":
         rest = _shorten(argv[1:])
         if rest[0] == "experiment" and "--plant" not in rest:
