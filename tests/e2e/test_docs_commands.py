@@ -35,7 +35,9 @@ What is done with each (one test id per distinct command, named by its first pla
   ``presets``) pointed at a fixture server; and the studies shortened (:data:`SHORTEN`: e.g.
   ``--duration 2``, ``tune --budget 2 --variants 0 --no-table3``) -- the figures the docs print
   at full length are checked by ``tests/test_readme.py``;
-- **skipped**: the explicit :data:`SKIP` list, each with its reason (hardware, a network beyond
+- **skipped**: ``pytest ...`` lines (parts of the suite that runs this), a command naming an
+  IPv4 address other than loopback (a rig or machine on the lab's network: no traffic leaves
+  this machine), and the explicit :data:`SKIP` list, each with its reason (hardware, a network beyond
   loopback, the test suite itself).
 
 A command in the docs that fits none of these fails :func:`test_every_command_has_a_way_to_run`.
@@ -106,6 +108,9 @@ SKIP: dict[str, str] = {
     ),
     "python -c": "a fragment of a sentence, not a command",
 }
+
+#: An IPv4 address that is not loopback: traffic there would leave this machine.
+_BEYOND_LOOPBACK = re.compile(r"\b(?!127\.)(?:\d{1,3}\.){3}\d{1,3}\b")
 
 #: Options that make a study short, by sub-command: replaced when printed, appended if not.
 SHORTEN: dict[str, dict[str, str | None]] = {
@@ -214,6 +219,10 @@ TYPED = {normalise(p.text) for path in DOCS for p in extract(path) if p.typed}
 def kind_of(cmd: str) -> str:
     """How the command is run (see the module docstring)."""
     if cmd in SKIP:
+        return "skip"
+    if cmd.startswith("pytest "):  # the suite, or a part of it: the suite runs it already
+        return "skip"
+    if _BEYOND_LOOPBACK.search(cmd):  # a real rig or machine on the lab's network
         return "skip"
     if cmd.startswith("python benchmarks/"):
         return "benchmark"
