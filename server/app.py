@@ -31,6 +31,8 @@ from .errors import field_bounds, install_error_handlers
 from .estop_port import EstopListener
 from .hub import Hub
 from .loop_api import install as install_loop_api
+from .loop_commands import Start
+from .loop_port import LoopPort
 from .plants import make_live_plant
 from .remote import loop_process_enabled, start_loop_process
 from .routers import ROUTERS, RUNS_ROUTERS
@@ -60,7 +62,9 @@ async def _call_optional(fn: Callable[[], Awaitable[None] | None] | None) -> Non
         await result
 
 
-def _estop_listener(settings: Settings, service: Any, in_process: bool) -> EstopListener | None:
+def _estop_listener(
+    settings: Settings, service: LoopPort, in_process: bool
+) -> EstopListener | None:
     """The dedicated e-stop port (server/estop_port.py), started; None where there is none.
 
     Only with the loop in its own process and real timing: the listener reaches the loop
@@ -79,7 +83,7 @@ def _estop_listener(settings: Settings, service: Any, in_process: bool) -> Estop
     return listener
 
 
-def _foxglove_bridge(settings: Settings, service: Any) -> Any:
+def _foxglove_bridge(settings: Settings, service: LoopPort) -> Any:
     """The Foxglove live stream (server/foxglove_bridge.py) as a hub listener; None when off."""
     if settings.foxglove_port is None:
         return None
@@ -117,7 +121,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        service: Any
+        service: LoopPort
         the_plant: Plant | None
         if in_process:
             the_plant = plant if plant is not None else make_live_plant(settings)
@@ -152,7 +156,7 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
                     sys.setswitchinterval(settings.switch_interval_ms / 1e3)
                 service.start_ticking()
                 if settings.autostart:
-                    await service.start()
+                    await service.send(Start())
                 try:
                     yield
                 finally:

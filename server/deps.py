@@ -7,16 +7,16 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from .hub import Hub
-from .loop_service import LoopService
+from .loop_port import LoopPort
 from .settings import Settings
 
-__all__ = ["HubDep", "ServiceDep", "SettingsDep"]
+__all__ = ["HubDep", "PortDep", "SettingsDep"]
 
 
-def get_service(request: Request) -> LoopService:
-    """The app's loop service (created by the lifespan)."""
-    service: LoopService = request.app.state.service
-    return service
+def get_port(request: Request) -> LoopPort:
+    """The app's loop port (created by the lifespan): the loop here or in its own process."""
+    port: LoopPort = request.app.state.service
+    return port
 
 
 def get_hub(request: Request) -> Hub:
@@ -31,6 +31,6 @@ def get_settings(request: Request) -> Settings:
     return settings
 
 
-ServiceDep = Annotated[LoopService, Depends(get_service)]
+PortDep = Annotated[LoopPort, Depends(get_port)]
 HubDep = Annotated[Hub, Depends(get_hub)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]

@@ -23,7 +23,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 
 from .events import AnyEvent
 from .jsonenc import clean, dumps_text
-from .loop_service import LoopService
+from .loop_port import LoopPort
 from .loop_wire import LoopUnavailableError
 
 __all__ = ["ClientQueue", "Hub", "samples_columns"]
@@ -140,7 +140,7 @@ class Hub:
 
     Parameters
     ----------
-    service : LoopService
+    service : LoopPort
         The loop whose outbox is drained.
     frame_hz : float
         Samples frames per second (20-50).
@@ -152,7 +152,7 @@ class Hub:
 
     def __init__(
         self,
-        service: LoopService,
+        service: LoopPort,
         frame_hz: float = 40.0,
         queue_s: float = 2.0,
         history_s: float = 60.0,
@@ -203,7 +203,7 @@ class Hub:
 
     def status(self) -> dict[str, Any]:
         """``/api/status``: the loop's status plus the hub's figures."""
-        st = self.service.status()
+        st = self.service.status_body()
         st["clients"] = len(self.clients)
         st["stream"] = {
             "frame_hz": 1.0 / self.frame_period_s,

@@ -21,8 +21,7 @@ from pam_control.simulate import Trace
 
 from .events import AnyEvent
 from .jsonenc import clean
-from .loop_service import OpenLoopHandle
-from .loop_wire import LoopCall
+from .loop_commands import Emit, OpenLoopHandle, SetModel
 from .runs_context import IdentifyJob, RunsContext, require_service, wait_db_run_id
 
 __all__ = ["SampleCollector", "db_run_id", "finish_identify"]
@@ -122,20 +121,17 @@ async def finish_identify(
                 ctx.model_info[(tuple(m["a"]), tuple(m["b"]))] = {
                     k: v for k, v in m.items() if k not in ("a", "b", "Ts", "source")
                 }
-        await svc.apply(
-            LoopCall(
-                "emit",
+        chosen_name = result["recommended"]
+        await svc.send(
+            Emit(
                 "identify",
-                action="done",
-                run_id=run_id,
-                fit=fit_d,
-                recommended=result["recommended"],
+                {"action": "done", "run_id": run_id, "fit": fit_d, "recommended": chosen_name},
             )
         )
         if req["apply"] and chosen is not None:
             m = chosen["model"]
             model = ArxModel(a=tuple(m["a"]), b=tuple(m["b"]), Ts=svc.Ts)
-            applied = await svc.set_model(model, m["source"])
+            applied = await svc.send(SetModel(model, m["source"]))
             result["applied"] = {"k": applied.k, "model": chosen["name"]}
         job.result = result
         job.state = "done"

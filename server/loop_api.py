@@ -9,13 +9,12 @@ down, ``/api/status`` and every command answer 503 with the reason (:func:`insta
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 from fastapi import APIRouter, FastAPI, Request
 
 from .jsonenc import JsonResponse
-from .loop_service import CommandError
+from .loop_port import LoopPort
 from .loop_wire import LoopUnavailableError
 
 __all__ = ["install", "router"]
@@ -23,27 +22,15 @@ __all__ = ["install", "router"]
 router = APIRouter(prefix="/api", tags=["loop"])
 
 
-def _remote(request: Request) -> Any:
-    svc = request.app.state.service
-    return svc if callable(getattr(svc, "restart", None)) else None
+def _port(request: Request) -> LoopPort:
+    port: LoopPort = request.app.state.service
+    return port
 
 
 @router.get("/loop")
 async def get_loop(request: Request) -> dict[str, Any]:
     """Where the loop runs (``process`` or ``thread``), whether it is alive, and why not."""
-    svc = _remote(request)
-    if svc is None:
-        return {
-            "mode": "thread",
-            "alive": True,
-            "reason": None,
-            "pid": os.getpid(),
-            "timing": request.app.state.settings.timing,
-            "restart": None,
-            "estop_port": None,
-            "foxglove": _foxglove(request),
-        }
-    info: dict[str, Any] = svc.info()
+    info: dict[str, Any] = _port(request).info()
     listener = getattr(request.app.state, "estop_listener", None)
     info["estop_port"] = None if listener is None else listener.info()
     info["foxglove"] = _foxglove(request)
@@ -64,11 +51,8 @@ def _foxglove(request: Request) -> dict[str, Any] | None:
 )
 async def restart_loop(request: Request) -> dict[str, Any]:
     """Start a new loop process after one died; it continues k in the safe state, with an alarm."""
-    svc = _remote(request)
-    if svc is None:
-        raise CommandError("the loop runs in the server process (PAM_LOOP_PROCESS is off)")
     try:
-        info: dict[str, Any] = await svc.restart()
+        info: dict[str, Any] = await _port(request).restart()
     except RuntimeError as exc:  # LoopStartError
         raise LoopUnavailableError(str(exc)) from exc
     return info

@@ -22,7 +22,8 @@ Threads of this process:
 main (asyncio)
     Every 10 ms it drains the service's outbox (:class:`~server.hub.Hub` with no clients) to
     the run recorder (:mod:`server.storage`, whose writer is a thread of this process). It runs
-    the commands the reader hands over (each through ``LoopService.apply``, so it is applied at
+    the commands the reader hands over (each decoded by the codec and executed through
+    ``LoopService.send``, as in the web process with the loop in it, so it is applied at
     a tick boundary and acknowledged with its k; at most four wait at a boundary), and pushes a
     status snapshot to the web side on every change and five times a second.
 reader
@@ -67,8 +68,9 @@ from pam_control.plants.base import Plant
 from pam_control.runschema import SchemaError
 
 from .events import AnyEvent
-from .loop_service import CommandError, LoopService, OpenLoopHandle
-from .loop_wire import LoopCall, decode, encode, encode_error
+from .loop_commands import EStop, OpenLoopHandle, RaiseAlarm
+from .loop_service import CommandError, LoopService
+from .loop_wire import decode, decode_command, encode, encode_error
 from .shm import (
     H_BEAT_NS,
     H_ESTOP_DONE,
@@ -296,15 +298,23 @@ class ProcessLoopService(LoopService):
         self._hdr[H_ESTOP_DONE_K] = self._k
         self._hdr[H_ESTOP_DONE] = req
 
-    def estop_ack(self, n: int) -> tuple[int, dict[str, Any]]:
-        """The acknowledged e-stop command for request ``n``: the k the counter applied it at.
+    def _estop_command(self, cmd: EStop) -> dict[str, Any]:
+        """The e-stop command; one that acknowledges shared-memory request ``cmd.request``.
 
-        Runs at a boundary after the shared-memory check, so the request is normally applied
-        already; with manual timing (no tick since the request) it is applied here.
+        Runs at a boundary after the shared-memory check, so that request is normally applied
+        already (its tick is :attr:`estop_k`); with manual timing (no tick since the request)
+        it is applied here.
         """
-        if self._estop_seen < n:
-            self._estop_now(max(n, int(self._hdr[H_ESTOP_REQ])))
-        return int(self._hdr[H_ESTOP_DONE_K]), {"changed": True}
+        if not cmd.request:
+            return super()._estop_command(cmd)
+        if self._estop_seen < cmd.request:
+            self._estop_now(max(cmd.request, int(self._hdr[H_ESTOP_REQ])))
+        return {"changed": True}
+
+    @property
+    def estop_k(self) -> int:
+        """The tick of the last e-stop the shared counter applied (its first held tick)."""
+        return int(self._hdr[H_ESTOP_DONE_K])
 
     def _web_silent(self, age_s: float) -> None:
         """The web side's heartbeat is ``age_s`` old: while running, the safe state for a fault.
@@ -529,7 +539,7 @@ class LoopChild:
         return 0
 
     def _open_store(self, settings: Any, svc: LoopService) -> Any:
-        from .runs_context import make_runs_context, recording_alarm
+        from .runs_context import make_runs_context
         from .storage import Retention
 
         loop = self.loop
@@ -544,8 +554,7 @@ class LoopChild:
             # From the writer thread: raised on the loop at a tick boundary like any change.
             def _submit() -> None:
                 if svc._accepting:
-                    call = LoopCall("raise_alarm", "recording", message)
-                    task = loop.create_task(svc.apply(call))
+                    task = loop.create_task(svc.send(RaiseAlarm("recording", message)))
                     task.add_done_callback(lambda t: t.cancelled() or t.exception())
 
             with contextlib.suppress(RuntimeError):
@@ -555,7 +564,8 @@ class LoopChild:
             # The lost count grew (writer thread): the active recording alarm follows it.
             def _submit() -> None:
                 if svc._accepting:
-                    task = loop.create_task(svc.apply(lambda s: recording_alarm(s, message)))
+                    cmd = RaiseAlarm("recording", message, update=True)
+                    task = loop.create_task(svc.send(cmd))
                     task.add_done_callback(lambda t: t.cancelled() or t.exception())
 
             with contextlib.suppress(RuntimeError):
@@ -653,27 +663,19 @@ class LoopChild:
         mid = int(msg["id"])
         op = msg.get("op")
         try:
-            if op == "estop":
-                n = int(msg["n"])
-                applied = await svc.apply(lambda _s: svc.estop_ack(n), urgent=True)
-                k, value = applied.value
-                self._reply(mid, k=k, value=value)
-            elif op == "call":
-                name = str(msg["name"])
-                fn = _command(svc, name)
-                args = decode(msg.get("args") or [])
-                kwargs = decode(msg.get("kwargs") or {})
+            if op == "cmd":
+                cmd = decode_command(msg["cmd"])
+                if isinstance(cmd, EStop):  # first at the boundary, never behind the others
+                    applied = await svc.send(cmd)
+                    k = svc.estop_k if cmd.request else applied.k
+                    self._reply(mid, k=k, value=applied.value)
+                    return
                 async with self._sem:
-                    applied = await fn(*args, **kwargs)
+                    applied = await svc.send(cmd)
                 if isinstance(applied.value, OpenLoopHandle):
                     self._reply(mid, k=applied.k, handle=self._track(applied.value))
                 else:
                     self._reply(mid, k=applied.k, value=applied.value)
-            elif op == "apply":
-                call = LoopCall.from_wire(msg["call"])
-                async with self._sem:
-                    applied = await svc.apply(call, urgent=bool(msg.get("urgent")))
-                self._reply(mid, k=applied.k, value=applied.value)
             elif op == "step":
                 if svc.timing != "manual":
                     raise CommandError("step is for manual timing only")
@@ -761,7 +763,7 @@ class LoopChild:
                     extra["db_ids"] = ids
             except Exception:  # pragma: no cover - a bug here must not hold the replies
                 log.exception("recorder status failed")
-        return {"seq": self._status_seq, "status": encode(svc.status()), "extra": extra}
+        return {"seq": self._status_seq, "status": encode(svc.status_body()), "extra": extra}
 
     def _push_status(self, force: bool = False) -> None:
         svc = self.svc
@@ -818,19 +820,6 @@ class LoopChild:
                 self._push_status()
             except Exception:  # pragma: no cover - a bug here must not stop the pump
                 log.exception("loop process pump failed")
-
-
-def _command(svc: LoopService, name: str) -> Callable[..., Any]:
-    """The service's coroutine method ``name`` (a public command; not apply or shutdown)."""
-    import inspect
-
-    if name.startswith("_") or name in ("apply", "shutdown"):
-        raise ValueError(f"{name!r} is not a loop command")
-    fn = getattr(type(svc), name, None)
-    if fn is None or not inspect.iscoroutinefunction(fn):
-        raise ValueError(f"{name!r} is not a loop command")
-    bound: Callable[..., Any] = getattr(svc, name)
-    return bound
 
 
 def child_main(spec: ChildSpec, cmd: Connection, out: Connection) -> None:

@@ -7,10 +7,13 @@ is called (``"manual"``, for deterministic tests). Every tick is
 :func:`pam_control.loop.guarded_tick` while running and :func:`pam_control.loop.hold_tick`
 otherwise -- the same tick code the simulator runs.
 
-Changes never touch the loop's objects directly: they are functions queued with
-:meth:`LoopService.apply` and executed by the loop at the next tick boundary (before tick k), so a
-change is atomic with respect to ticks and its reply names k. The loop emits its samples and
-events into an outbox that the WebSocket hub drains (the loop never awaits anything).
+Changes never touch the loop's objects directly: each is a command (:mod:`server.loop_commands`)
+handed to :meth:`LoopService.send` and executed by :meth:`LoopService.execute` at the next tick
+boundary (before tick k), so a change is atomic with respect to ticks and its reply names k.
+This class is the loop core and, in this process, its own :class:`~server.loop_port.LoopPort`;
+the loop process runs the same core and executes the same commands through the same method.
+The loop emits its samples and events into an outbox that the WebSocket hub drains (the loop
+never awaits anything).
 
 States: ``stopped`` (the safe state after a stop: the valves keep the last command), ``running``
 (the law drives the valves, or an open-loop sequence does), ``safe`` (the safe state after an
@@ -37,10 +40,10 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Literal, NamedTuple, Protocol, cast
+from typing import Any, Literal, TypeVar, cast
 
 from pam_control.controllers import (
     ConfigBase,
@@ -86,7 +89,31 @@ from .events import (
     RunSettings,
     SafetyEvent,
 )
-from .timing import DeadlineScheduler, TimingSnapshot, TimingStats
+from .loop_commands import (
+    Applied,
+    Command,
+    ControllerReply,
+    Emit,
+    EStop,
+    ModelReply,
+    OpenLoopHandle,
+    PatchController,
+    RaiseAlarm,
+    Reset,
+    RunReply,
+    SetController,
+    SetLoad,
+    SetModel,
+    SetOpenLoop,
+    SetReference,
+    SetSafety,
+    Start,
+    StartExperiment,
+    Stop,
+    check_ramp_s,
+)
+from .loop_port import Listener, LoopStatus
+from .timing import DeadlineScheduler, SnapshotCache, TimingStats
 
 __all__ = [
     "BOUNDARY_BUDGET_NS",
@@ -107,6 +134,8 @@ __all__ = [
 
 log = logging.getLogger("pam_control.server")
 
+R = TypeVar("R")
+
 State = Literal["stopped", "running", "safe"]
 #: The reason of the stop that ends an experiment's run at its duration.
 EXPERIMENT_DONE = "experiment done"
@@ -125,21 +154,6 @@ BOUNDARY_MAX_EVENTS = EVENTS_PER_TICK_MAX
 #: An experiment's events in the status (``experiment.events``), at most: a window around the
 #: first pending one (``events_from`` is the first one's index, ``events_total`` all of them).
 EVENTS_IN_STATUS = 64
-
-
-class Listener(Protocol):
-    """Receives every sample and event, in tick order, from the hub (never blocks: enqueue only).
-
-    ``on_samples`` gets consecutive ticks; an event with ``k`` arrives after the samples of the
-    ticks before k and before sample k (a change applied at the boundary before tick k), or just
-    after sample k for a trip detected during tick k.
-    """
-
-    def on_samples(self, samples: list[Sample]) -> None:
-        """New ticks, in order."""
-
-    def on_event(self, event: AnyEvent) -> None:
-        """One event (``kind``, ``k``, ``t``, ``wall_time`` and the kind's fields)."""
 
 
 class CommandError(Exception):
@@ -332,33 +346,6 @@ class OpenLoopAbortedError(Exception):
     """An open-loop sequence ended before its last value (stop, e-stop, trip, reset)."""
 
 
-class Applied(NamedTuple):
-    """What :meth:`LoopService.apply` returns: the tick it applied at, and the function's result."""
-
-    k: int
-    value: Any
-
-
-@dataclass
-class OpenLoopHandle:
-    """A running open-loop sequence.
-
-    Attributes
-    ----------
-    k_start : int
-        First tick driven by the sequence.
-    n : int
-        Length of the sequence (ticks).
-    done : asyncio.Future
-        Resolves to the first tick after the sequence (k_start + n) when it completes, or raises
-        :class:`OpenLoopAbortedError` if stopped early.
-    """
-
-    k_start: int
-    n: int
-    done: asyncio.Future[int]
-
-
 class _OpenLoopDriver:
     """Stands in for the controller inside ``guarded_tick``: u_k comes from a sequence.
 
@@ -416,7 +403,7 @@ def _settle(fut: asyncio.Future[Any], value: Any = None, exc: BaseException | No
         loop.call_soon_threadsafe(_do)
 
 
-class LoopService:
+class LoopService(SnapshotCache):
     """The live loop: ticks, run control, safety, the command queue and the outbox.
 
     Parameters
@@ -547,8 +534,10 @@ class LoopService:
         self._accepting = True
         self._ticking = False
         self._started_wall = time.time()
-        self._snap: TimingSnapshot | None = None
-        self._snap_at = 0.0
+        #: The event loop the commands come from (set by :meth:`start_ticking`).
+        self._event_loop: asyncio.AbstractEventLoop | None = None
+        #: Something the status shows changed in place (the loop process pushes its status).
+        self.changed = False
 
     # -- read-only views (safe to read from the event loop thread) ---------------------------
     @property
@@ -668,8 +657,8 @@ class LoopService:
     def emit(self, kind: str, **fields: Any) -> OtherEvent:
         """Emit an event of any kind at the current tick into the outbox (loop side only).
 
-        For extensions (``LoopCall("emit", kind, ...)``); the server's own kinds are made typed
-        (:mod:`server.events`) and pushed by ``_emit``.
+        For extensions (the :class:`~server.loop_commands.Emit` command); the server's own
+        kinds are made typed (:mod:`server.events`) and pushed by ``_emit``.
         """
         k = self._k
         t = (k - self._k_ref) * self.Ts
@@ -712,181 +701,131 @@ class LoopService:
             except IndexError:
                 return out
 
-    # -- commands (coroutines for the routers) --------------------------------------------------
-    async def start(self) -> Applied:
-        """Start a run, bumpless: the law is reset from the command the safe state applies now,
-        the reference starts at its t = 0, ramped in from the measured angle over
-        ``start_ramp_s`` (0: no ramp)."""
-        return await self.apply(LoopService._do_start)
+    # -- commands ------------------------------------------------------------------------------
+    async def send(self, cmd: Command[R]) -> Applied[R]:
+        """Execute ``cmd`` (:mod:`server.loop_commands`) at the next tick boundary.
 
-    async def stop(self) -> Applied:
-        """Stop the run: the safe state for a stop (hold: the valves keep the last command)."""
-        return await self.apply(lambda s: s._do_stop("stop", "stop"))
-
-    async def estop(self) -> Applied:
-        """E-stop: the e-stop's safe state (``safe_policy.estop``, hold by default) at once, an
-        alarm, the run ends; only an explicit start resumes. In a safe state already, the
-        command in force is kept."""
-        return await self.apply(LoopService._do_estop, urgent=True)
-
-    async def reset(self) -> Applied:
-        """Stop any run, return plant and controller to rest, clear alarms; stays stopped."""
-        return await self.apply(LoopService._do_reset)
-
-    async def set_controller(
-        self, config: ConfigBase, *, preset: str | None = None, confirm_paper: bool = False
-    ) -> Applied:
-        """Switch to ``config``, of any kind (bumpless: see :meth:`patch_controller`).
-
-        Parameters
-        ----------
-        config : ConfigBase
-            The whole configuration.
-        preset : str, optional
-            The preset it comes from (shown as ``preset`` in the status).
-        confirm_paper : bool
-            Allow the paper's mode on a plant that is not simulated.
+        What needs no loop state but costs time is done here first, off the boundary: an
+        experiment is parsed and checked against this plant and trip limit, an open-loop
+        sequence gets its future. Then :meth:`execute` runs at the boundary (an e-stop ahead
+        of everything else); the reply is ``Applied(k, value)``, ``value`` of the command's
+        reply type, and the command's errors are raised here (nothing changed).
 
         Raises
         ------
-        PaperModeError
-            The paper's mode on a real rig without ``confirm_paper`` (nothing changes).
-        CommandError
-            The kind cannot run on the design model in force.
+        ServiceStoppedError
+            When the service is shutting down.
         """
-        return await self.apply(
-            lambda s: s._do_controller(lambda _cur: config, preset, confirm_paper)
+        prep: Any = None
+        if isinstance(cmd, StartExperiment):
+            prep = self._prepare_experiment(cmd)
+        elif isinstance(cmd, SetOpenLoop) and cmd.u_sequence is not None:
+            prep = asyncio.get_running_loop().create_future()
+        applied = await self.apply(lambda s: s.execute(cmd, prep), urgent=cmd.urgent)
+        if isinstance(cmd, StartExperiment):
+            # Built here, not at the boundary: the events' window is work the tick would wait for.
+            return cast(Applied[R], Applied(applied.k, self.experiment_status() or {}))
+        return cast(Applied[R], applied)
+
+    def execute(self, cmd: Command[Any], prep: Any = None) -> Any:
+        """Execute one command now (the loop's thread, at a tick boundary); its reply.
+
+        The one place commands are executed, wherever the loop runs (in this process or in
+        the loop process). ``prep`` is what :meth:`send` prepared (an experiment's parse, an
+        open-loop sequence's future).
+        """
+        match cmd:
+            case EStop():
+                return self._run_reply(self._estop_command(cmd))
+            case Start():
+                return self._run_reply(self._do_start())
+            case Stop():
+                return self._run_reply(self._do_stop("stop", "stop"))
+            case Reset():
+                return self._run_reply(self._do_reset())
+            case SetController(config=config, preset=preset, confirm_paper=confirm):
+                new = self._do_controller(lambda _cur: config, preset, confirm)
+                return ControllerReply(controller=new, preset=self.preset)
+            case PatchController(changes=changes, confirm_paper=confirm):
+                new = self._do_controller(_patcher(changes), None, confirm)
+                return ControllerReply(controller=new, preset=self.preset)
+            case SetSafety(changes=changes):
+                return self._do_safety(dict(changes))
+            case SetReference(reference=reference):
+                return self._do_reference(reference)
+            case SetLoad(mass_kg=mass_kg):
+                return {**self._do_load(mass_kg), "simulated": bool(self.plant.simulated)}
+            case SetModel(model=model, source=source):
+                return ModelReply(model=self._do_model(model, source), source=source)
+            case SetOpenLoop(u_sequence=None):
+                self._do_stop("stop", "open loop cancelled")
+                return None
+            case SetOpenLoop(u_sequence=seq, label=label):
+                assert seq is not None  # None is the case above
+                fut = prep if prep is not None else asyncio.get_running_loop().create_future()
+                return self._do_open_loop(list(seq), fut, label)
+            case StartExperiment():
+                exp, record = prep if prep is not None else self._prepare_experiment(cmd)
+                return self._do_experiment(exp, record)
+            case Emit(kind=kind, fields=fields):
+                return self.emit(kind, **fields)
+            case RaiseAlarm(source=source, reason=reason, update=update):
+                self._alarm_command(source, reason, update)
+                return None
+        raise TypeError(f"{type(cmd).__name__} is not a loop command")
+
+    def _run_reply(self, value: dict[str, Any]) -> RunReply:
+        return RunReply(
+            changed=bool(value.get("changed", True)),
+            state=self._state,
+            run_id=self._run_active,
         )
 
-    async def patch_controller(
-        self, changes: Mapping[str, Any], *, confirm_paper: bool = False
-    ) -> Applied:
-        """Change some fields; with ``type`` of another family, that kind's defaults + ``changes``.
+    def _estop_command(self, cmd: EStop) -> dict[str, Any]:
+        """The e-stop (the loop process's port first acknowledges its shared counter)."""
+        return self._do_estop()
 
-        Same law family: the law's state is kept (``configure``). Another family: a new law on
-        the same design model, started from the command applied (``reset(u_prev)``), through
-        :func:`pam_control.controllers.switch_controller`.
+    def _alarm_command(self, source: str, reason: str, update: bool) -> None:
+        """Raise an alarm; with ``update``, the active one of ``source`` follows in place."""
+        if update:
+            for alarm in reversed(self._alarms):
+                if alarm.get("source") == source:
+                    alarm["reason"] = reason
+                    alarm["updates"] = int(alarm.get("updates", 0)) + 1
+                    alarm["updated_k"] = self._k
+                    self.changed = True  # the loop process pushes its status on a change
+                    return
+        self._raise_alarm(source, reason)
 
-        Raises
-        ------
-        GainError
-            An unknown field or a value out of bounds (nothing changes).
-        PaperModeError
-            As for :meth:`set_controller`.
-        """
-        ch = dict(changes)
-        if "kind" in ch:
-            ch["type"] = ch.pop("kind")
-        return await self.apply(
-            lambda s: s._do_controller(lambda cur: patch_config(cur, ch), None, confirm_paper)
-        )
-
-    async def set_safety(self, changes: Mapping[str, Any]) -> Applied:
-        """Change ``estop`` (mode), ``ramp_s`` (s) and/or ``start_ramp_s`` (s) at the boundary.
-
-        The new policy applies from the next safe-state entry on (a safe state in force keeps
-        its command). Emits a ``safety`` event; ``value`` is :meth:`safety`.
-
-        Raises
-        ------
-        ValueError
-            A value out of bounds, naming the field (nothing changes).
-        """
-        ch = dict(changes)
-        return await self.apply(lambda s: s._do_safety(ch))
-
-    async def set_reference(self, reference: Reference) -> Applied:
-        """Switch the reference, on the run's clock; ``value`` is ``{"reference", "changed"}``.
-
-        The same reference again changes nothing (``changed`` false, no event). During a run a
-        new one is blended in over ``reference_blend_s`` from the tick it applies at
-        (:class:`~pam_control.references.Blend`), so the reference never steps; while no run is
-        in progress it is simply the reference the next start ramps into.
-        """
-        return await self.apply(lambda s: s._do_reference(reference))
-
-    async def start_experiment(
-        self, body: Mapping[str, Any], user_presets: Mapping[str, ConfigBase] | None = None
-    ) -> Applied:
-        """Start an experiment (:class:`pam_control.scenario.Experiment`'s body) as a new run.
-
-        Validated here (before anything is applied), then at one tick boundary: the
-        controller and the reference are set, a run starts (its start event carries the
-        experiment), and the loop applies each scheduled event at exactly its boundary,
-        ``k_start`` + its run tick, and stops the run at ``k_start + n_ticks``. ``value`` is
-        :meth:`experiment_status` (``run_id``, ``k_start``, each event's ``k`` and ``k_abs``).
-        ``user_presets`` (name -> configuration) holds the user preset ``controller.preset``
-        names, resolved by the caller (``POST /api/experiments`` reads the presets file off its
-        event loop); without it only a built-in preset can be named.
-
-        Raises
-        ------
-        ExperimentError
-            An entry out of bounds (a ValueError naming it; nothing changes).
-        CommandError
-            A run or an experiment is in progress, the plant is not the one the experiment
-            expects, or the plant has a fault (409; nothing changes).
-        PaperModeError
-            A controller in the paper's mode on a plant that is not simulated.
-        """
-        data = dict(body)
+    def _prepare_experiment(self, cmd: StartExperiment) -> tuple[Experiment, dict[str, Any]]:
+        """Parse and check an experiment for this loop (before anything is applied)."""
+        data = dict(cmd.body)
         # No file is read here (the loop process's boundaries, the web side's event loop): the
         # caller resolved a user preset and hands over its configuration.
-        exp = Experiment.from_dict(data, self.Ts, user_presets or {})
-        check_experiment(exp, self.guard.theta_limit_deg, self.plant)
-        # The record and the reply are built here, not at the boundary: for 10,000 events each
-        # is milliseconds of work the tick would wait for.
+        exp = Experiment.from_dict(data, self.Ts, cmd.user_presets)
+        check_experiment(exp, self.guard.theta_limit_deg, self.plant.name, self.plant.simulated)
+        # The record is built here, not at the boundary: for 10,000 events it is milliseconds
+        # of work the tick would wait for.
         record = {**data, "events": [e.to_dict() for e in exp.events], "Ts": self.Ts}
-        applied = await self.apply(lambda s: s._do_experiment(exp, record))
-        return Applied(applied.k, self.experiment_status() or {})
+        return exp, record
 
-    async def set_load(self, mass_kg: float) -> Applied:
-        """Load step to ``mass_kg`` (kg), effective at the next tick; ValueError if out of range.
-
-        ``value`` is ``{"mass_kg": the load in force, "changed": bool}``; the mass already in
-        force changes nothing (no event, so no new segment of the run).
-        """
-        return await self.apply(lambda s: s._do_load(mass_kg))
-
-    async def set_model(self, model: ArxModel, source: str = "custom") -> Applied:
-        """Switch the controller's design model (ValueError if not ARX(2, 2) or b1 ~ 0)."""
-        return await self.apply(lambda s: s._do_model(model, source))
-
-    async def set_open_loop(
-        self, u_sequence: Sequence[float] | None, *, label: str = "open_loop"
-    ) -> Applied:
-        """Drive the plant open loop with ``u_sequence`` (V), one value per tick, then hold.
-
-        While the sequence runs, each tick writes its next value instead of the law's command,
-        through ``guarded_tick``'s checks (a plant fault, a non-finite or out-of-range theta trips
-        to the safe state as usual). If no run is in progress, one starts (a ``run`` event with
-        ``open_loop: true``); when the sequence ends the run stops and the plant is held.
-        ``None`` cancels a running sequence (the run stops).
-
-        Returns
-        -------
-        Applied
-            ``k`` is the first driven tick; ``value`` an :class:`OpenLoopHandle` whose ``done``
-            future resolves to the tick after the last value (or raises
-            :class:`OpenLoopAbortedError`); None when cancelling.
+    def estop_direct(self, timeout_s: float = 0.5) -> dict[str, Any]:
+        """E-stop from a thread that is not the event loop; the ``POST /api/estop`` reply.
 
         Raises
         ------
-        ValueError
-            If a value is non-finite or beyond +/-U_MAX_V, or the sequence is empty.
-        CommandError
-            If the plant has a fault.
+        ServiceStoppedError
+            The loop does not keep time (no event loop to reach it through).
+        TimeoutError
+            It was not applied within ``timeout_s``.
         """
-        if u_sequence is None:
-            return await self.apply(lambda s: s._do_stop("stop", "open loop cancelled"))
-        seq = [float(u) for u in u_sequence]
-        if not seq:
-            raise ValueError("u_sequence must hold at least one value")
-        for i, u in enumerate(seq):
-            if not math.isfinite(u) or abs(u) > U_MAX_V:
-                raise ValueError(f"u_sequence[{i}] must be finite within +/-{U_MAX_V} V (got {u})")
-        fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
-        return await self.apply(lambda s: s._do_open_loop(seq, fut, label))
+        loop = self._event_loop
+        if loop is None or not self._ticking:
+            raise ServiceStoppedError("the control loop is not ticking")
+        fut = asyncio.run_coroutine_threadsafe(self.send(EStop()), loop)
+        applied = fut.result(timeout_s)
+        v = applied.value
+        return {"k": applied.k, "state": v["state"], "changed": v["changed"], "run_id": v["run_id"]}
 
     # -- loop-side implementations ------------------------------------------------------------
     def settings_snapshot(self) -> RunSettings:
@@ -1478,6 +1417,7 @@ class LoopService:
             return
         self._halt.clear()
         self._ticking = True
+        self._event_loop = asyncio.get_running_loop()
         if self.timing == "thread":
             self._thread = threading.Thread(target=self._thread_main, name="pam-loop", daemon=True)
             self._thread.start()
@@ -1509,14 +1449,6 @@ class LoopService:
                     _settle(fut, exc=ServiceStoppedError("the control loop is shutting down"))
 
     # -- status ---------------------------------------------------------------------------------
-    def timing_snapshot(self, max_age_s: float = 0.2) -> TimingSnapshot:
-        """Timing figures, cached for ``max_age_s`` (percentiles sort the whole window)."""
-        now = time.monotonic()
-        if self._snap is None or now - self._snap_at > max_age_s or self.timing == "manual":
-            self._snap = self.stats.snapshot()
-            self._snap_at = now
-        return self._snap
-
     def boundary_figures(self) -> dict[str, Any]:
         """The bounds of the work at one tick boundary and what the loop did within them.
 
@@ -1536,7 +1468,26 @@ class LoopService:
             "commands_waiting": len(self._cmds),
         }
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> LoopStatus:
+        """The loop's state now, as one snapshot (what the routers read)."""
+        return LoopStatus.from_body(self.status_body(), self.Ts)
+
+    def info(self) -> dict[str, Any]:
+        """``GET /api/loop``: the loop runs in this process."""
+        return {
+            "mode": "thread",
+            "alive": True,
+            "reason": None,
+            "pid": os.getpid(),
+            "timing": self.timing,
+            "restart": None,
+        }
+
+    async def restart(self) -> dict[str, Any]:
+        """Nothing to restart: the loop runs in this process (409)."""
+        raise CommandError("the loop runs in the server process (PAM_LOOP_PROCESS is off)")
+
+    def status_body(self) -> dict[str, Any]:
         """The ``/api/status`` body except the hub's fields (clients)."""
         k = self._k
         plant = self.plant
@@ -1583,7 +1534,9 @@ class LoopService:
         return out
 
 
-def check_experiment(exp: Experiment, theta_limit_deg: float, plant: Plant) -> None:
+def check_experiment(
+    exp: Experiment, theta_limit_deg: float, plant_name: str, simulated: bool
+) -> None:
     """Refuse what a loop with this limit and plant cannot run, before anything is applied.
 
     Parameters
@@ -1592,8 +1545,10 @@ def check_experiment(exp: Experiment, theta_limit_deg: float, plant: Plant) -> N
         The parsed experiment.
     theta_limit_deg : float
         The loop's trip limit (deg): no reference peak may exceed it.
-    plant : Plant
-        The live plant (its ``name`` and ``simulated``).
+    plant_name : str
+        The live plant's name.
+    simulated : bool
+        Whether it is simulated (the paper's mode needs no confirmation there).
 
     Raises
     ------
@@ -1616,7 +1571,7 @@ def check_experiment(exp: Experiment, theta_limit_deg: float, plant: Plant) -> N
                 f"such that the peak ({ref.peak_deg:g} deg) is <= theta_limit_deg = "
                 f"{theta_limit_deg:g} deg",
             )
-    if bool(plant.simulated):
+    if bool(simulated):
         return
     cfg = exp.controller
     configs = [cfg]
@@ -1625,7 +1580,7 @@ def check_experiment(exp: Experiment, theta_limit_deg: float, plant: Plant) -> N
             cfg = patch_config(cfg, ev.value)
             configs.append(cfg)
     if any(getattr(c, "mode", None) == "paper" for c in configs):
-        raise PaperModeError(paper_mode_message(plant.name))
+        raise PaperModeError(paper_mode_message(plant_name))
 
 
 #: The event kinds an experiment's schedule makes that record their ``scheduled_k`` when late.
@@ -1639,21 +1594,9 @@ def _patcher(changes: Mapping[str, Any]) -> Callable[[ConfigBase], ConfigBase]:
 
 def _check_blend(value: object) -> float:
     """``reference_blend_s`` validated: a number in [0, 60] s."""
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not (math.isfinite(value) and 0.0 <= value <= 60.0)
-    ):
-        raise ValueError(f"reference_blend_s must be in [0, 60] s (got {value!r})")
-    return float(value)
+    return check_ramp_s("reference_blend_s", value)
 
 
 def _check_start_ramp(value: object) -> float:
     """``start_ramp_s`` validated: a number in [0, 60] s."""
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not (math.isfinite(value) and 0.0 <= value <= 60.0)
-    ):
-        raise ValueError(f"start_ramp_s must be in [0, 60] s (got {value!r})")
-    return float(value)
+    return check_ramp_s("start_ramp_s", value)

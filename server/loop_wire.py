@@ -1,11 +1,10 @@
 """What crosses between the web process and the loop process: plain data only.
 
-A command is a name and arguments; a reply is a tick and a value; an error is its type's name,
-its message and its fields. Closures cannot cross a process boundary, so the changes the web
-side asks of the loop are either the loop service's own coroutine methods called by name
-(``start``, ``set_controller``, ...) or a :class:`LoopCall`: a named loop-side method with
-plain-data arguments, which is also an ordinary callable for :meth:`LoopService.apply` in the
-same process (so the routers' code is the same in both modes).
+A command is one of the loop's command objects (:mod:`server.loop_commands`), the same ones the
+loop executes in this process: :func:`encode_command` writes it as its type's name and its fields,
+:func:`decode_command` rebuilds it (and so checks it again) from the registry
+(:data:`WIRE_COMMANDS`, the only place a command's name is a string). A reply is a tick and a
+value; an error is its type's name, its message and its fields.
 
 Objects of the contract (controller settings, references, ARX models) travel as their JSON forms
 (``to_dict``) with a tag, and are rebuilt (and so validated again) on the other side. Errors
@@ -14,6 +13,7 @@ come back as the same exception types, so the HTTP codes do not depend on where 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -21,21 +21,24 @@ from pam_control.controllers.base import ConfigBase, GainError
 from pam_control.model import ArxModel
 from pam_control.references import Reference, ReferenceError
 
+from .loop_commands import COMMANDS, Command
 from .loop_service import CommandError, OpenLoopAbortedError, PaperModeError, ServiceStoppedError
 
 __all__ = [
-    "LOOP_CALLS",
-    "LoopCall",
+    "WIRE_COMMANDS",
     "LoopUnavailableError",
     "decode",
+    "decode_command",
     "decode_error",
     "encode",
+    "encode_command",
     "encode_error",
     "unicode_message",
 ]
 
-#: Loop-side methods a :class:`LoopCall` may name (run at a tick boundary, microseconds each).
-LOOP_CALLS: frozenset[str] = frozenset({"emit", "raise_alarm"})
+#: The codec's registry: every command type by its wire name.
+WIRE_COMMANDS: dict[str, type[Command[Any]]] = dict(COMMANDS)
+_WIRE_NAMES: dict[type[Command[Any]], str] = {c: n for n, c in WIRE_COMMANDS.items()}
 
 _TAG = "__pam__"
 
@@ -57,46 +60,6 @@ class LoopUnavailableError(ServiceStoppedError):
         super().__init__(f"the control loop is not running: {reason}")
         self.reason = reason
         self.body = body if body is not None else {"loop": {"alive": False, "reason": reason}}
-
-
-class LoopCall:
-    """A named loop-side call with plain-data arguments: ``LoopCall("emit", "identify", ...)``.
-
-    Calling it with a service runs ``service.<name>(*args, **kwargs)``; pass it to
-    ``service.apply`` to run it at a tick boundary, in this process or in the loop process.
-
-    Parameters
-    ----------
-    name : str
-        One of :data:`LOOP_CALLS`.
-    *args, **kwargs
-        Plain data (numbers, strings, lists, dicts, None).
-    """
-
-    __slots__ = ("args", "kwargs", "name")
-
-    def __init__(self, name: str, *args: Any, **kwargs: Any) -> None:
-        if name not in LOOP_CALLS:
-            known = ", ".join(sorted(LOOP_CALLS))
-            raise ValueError(f"{name!r} is not a loop call (one of {known})")
-        self.name = name
-        self.args = args
-        self.kwargs = kwargs
-
-    def __call__(self, service: Any) -> Any:
-        return getattr(service, self.name)(*self.args, **self.kwargs)
-
-    def to_wire(self) -> dict[str, Any]:
-        """The call as plain data."""
-        return {"name": self.name, "args": encode(list(self.args)), "kwargs": encode(self.kwargs)}
-
-    @classmethod
-    def from_wire(cls, d: dict[str, Any]) -> LoopCall:
-        """Rebuild (and check the name of) a call from :meth:`to_wire`."""
-        return cls(str(d["name"]), *decode(d.get("args") or []), **decode(d.get("kwargs") or {}))
-
-    def __repr__(self) -> str:
-        return f"LoopCall({self.name!r}, ...)"
 
 
 #: Types :func:`encode` passes unchanged (exactly these, not subclasses).
@@ -162,6 +125,40 @@ def decode(v: Any) -> Any:
     if tag == "arx":
         return ArxModel(a=tuple(v["a"]), b=tuple(v["b"]), Ts=float(v["Ts"]))
     raise ValueError(f"unknown tag {tag!r} from the loop process")
+
+
+def encode_command(cmd: Command[Any]) -> dict[str, Any]:
+    """A command as plain data: ``{"cmd": its type's wire name, "f": its fields}``.
+
+    Raises
+    ------
+    TypeError
+        For anything that is not a registered command.
+    """
+    name = _WIRE_NAMES.get(type(cmd))
+    if name is None:
+        raise TypeError(f"{type(cmd).__name__} is not a loop command (server.loop_commands)")
+    fields = {f.name: getattr(cmd, f.name) for f in dataclasses.fields(cmd)}  # type: ignore[arg-type]
+    return {"cmd": name, "f": encode(fields)}
+
+
+def decode_command(d: dict[str, Any]) -> Command[Any]:
+    """The command :func:`encode_command` wrote, rebuilt (and so checked again).
+
+    Raises
+    ------
+    ValueError
+        An unknown command name, or a field the command refuses.
+    """
+    name = d.get("cmd")
+    cls = WIRE_COMMANDS.get(name) if isinstance(name, str) else None
+    if cls is None:
+        known = ", ".join(sorted(WIRE_COMMANDS))
+        raise ValueError(f"{name!r} is not a loop command (one of {known})")
+    fields = decode(d.get("f") or {})
+    if not isinstance(fields, dict):
+        raise ValueError(f"the fields of {name} must be an object")
+    return cls(**fields)
 
 
 _BUILTIN_ERRORS: dict[str, type[Exception]] = {

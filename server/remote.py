@@ -1,14 +1,16 @@
-"""The web side of the loop process: a proxy with the loop service's API, and its supervision.
+"""The web side of the loop process: its :class:`~server.loop_port.LoopPort`, and its supervision.
 
-:class:`RemoteLoopService` stands where :class:`~server.loop_service.LoopService` stands in the
-app (``app.state.service``): the routers, the hub and the run API call the same coroutines and
-read the same attributes, and get the same replies and the same exceptions (so the same HTTP
+:class:`RemoteLoopService` is the port the app holds (``app.state.service``) when the loop runs
+in its own process: the routers, the hub and the jobs send it the same command objects
+(:mod:`server.loop_commands`) and read the same :class:`~server.loop_port.LoopStatus` as from
+the loop in this process, and get the same replies and the same exceptions (so the same HTTP
 codes). Underneath:
 
-- **Commands** go to the loop process (:mod:`server.loop_process`) as plain data
-  (:mod:`server.loop_wire`) through a pipe written by a sender thread: the event loop never
-  blocks on it, at most :data:`MAX_IN_FLIGHT` wait for an answer (beyond: 503), and each is
-  acknowledged with the k it was applied at and a fresh status.
+- **Commands** go to the loop process (:mod:`server.loop_process`) through the one codec
+  (:mod:`server.loop_wire`), on a pipe written by a sender thread; the loop process executes
+  them with the same core method as in this process. The event loop never blocks on the pipe,
+  at most :data:`MAX_IN_FLIGHT` wait for an answer (beyond: 503), and each is acknowledged
+  with the k it was applied at and a fresh status.
 - **E-stop** first increments a counter in shared memory, which the loop reads at every tick
   boundary ahead of everything else; the acknowledged command that follows only fetches the k.
 - **Samples** come from the shared-memory ring and **events** from the event ring
@@ -28,7 +30,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import inspect
+import dataclasses
 import logging
 import multiprocessing as mp
 import os
@@ -36,27 +38,19 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 from pam_control.loop import Sample
-from pam_control.model import ArxModel
-from pam_control.references import Reference
 
 from .events import AnyEvent, LoopEvent
+from .loop_commands import Applied, Command, EStop, OpenLoopHandle
+from .loop_port import Listener, LoopStatus
 from .loop_process import ChildSpec, child_main
-from .loop_service import (
-    Applied,
-    CommandError,
-    Listener,
-    LoopService,
-    OpenLoopAbortedError,
-    OpenLoopHandle,
-    ServiceStoppedError,
-)
-from .loop_wire import LoopCall, LoopUnavailableError, decode, decode_error, encode
+from .loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
+from .loop_wire import LoopUnavailableError, decode, decode_error, encode, encode_command
 from .settings import Settings
 from .shm import (
     H_BEAT_NS,
@@ -72,7 +66,7 @@ from .shm import (
     SampleReader,
     ShmTimingStats,
 )
-from .timing import TimingSnapshot, TimingStats
+from .timing import SnapshotCache, TimingStats
 
 __all__ = [
     "MAX_IN_FLIGHT",
@@ -84,6 +78,8 @@ __all__ = [
 ]
 
 log = logging.getLogger("pam_control.server.loop")
+
+R = TypeVar("R")
 
 #: Commands waiting for the loop's answer, at most (an e-stop always goes through).
 MAX_IN_FLIGHT = 64
@@ -141,73 +137,6 @@ def _describe_exit(code: int | None, bye: str | None) -> str:
     if bye:
         return f"loop process exited ({bye})"
     return f"loop process exited with code {code}"
-
-
-class _GuardView:
-    """``service.guard`` of the proxy (the limits are settings)."""
-
-    def __init__(self, settings: Settings) -> None:
-        self.theta_limit_deg = float(settings.theta_limit_deg)
-        self.u_raw_limit_v = float(settings.u_raw_limit_v)
-
-
-class _PlantView:
-    """``service.plant`` of the proxy: what the loop last reported of its plant."""
-
-    def __init__(self, svc: RemoteLoopService) -> None:
-        self._svc = svc
-
-    @property
-    def name(self) -> str:
-        return str(self._svc._status.get("plant", "?"))
-
-    @property
-    def simulated(self) -> bool:
-        return bool(self._svc._status.get("simulated", True))
-
-    @property
-    def load_kg(self) -> float:
-        return float(self._svc._status.get("load_kg", 0.0))
-
-    @property
-    def fault(self) -> str | None:
-        f = self._svc._status.get("plant_fault")
-        return None if f is None else str(f)
-
-    @property
-    def Ts(self) -> float:  # noqa: N802 - the plant attribute's name
-        return self._svc.Ts
-
-    def link_stats(self) -> dict[str, Any]:
-        """The rig link's figures (empty for a simulated plant)."""
-        link = self._svc._status.get("link")
-        return dict(link) if isinstance(link, dict) else {}
-
-
-class _ControllerView:
-    """``service.controller`` of the proxy: the settings and design model in force."""
-
-    def __init__(self, svc: RemoteLoopService) -> None:
-        self._svc = svc
-
-    @property
-    def config(self) -> Any:
-        return self._svc._decoded("controller")
-
-    @property
-    def model(self) -> ArxModel:
-        m: ArxModel = self._svc._decoded("model")
-        return m
-
-
-class _HealthView:
-    """``service.command_health`` of the proxy: the loop's last reported figures."""
-
-    def __init__(self, svc: RemoteLoopService) -> None:
-        self._svc = svc
-
-    def snapshot(self) -> dict[str, Any]:
-        return dict(self._svc._status.get("command_health") or {})
 
 
 class _RemoteStore:
@@ -272,7 +201,7 @@ class _RemoteRecorder:
         return self._svc._store_request("set_meta_of_run", [int(svc_run), dict(changes)])
 
 
-class RemoteLoopService:
+class RemoteLoopService(SnapshotCache):
     """The loop service's API for a loop running in its own process (see the module docstring).
 
     Parameters
@@ -287,9 +216,6 @@ class RemoteLoopService:
         self.Ts = 0.005
         self.period_ns = round(self.Ts * 1e9)
         self.listeners: list[Listener] = []
-        self.guard = _GuardView(settings)
-        self.plant = _PlantView(self)
-        self.controller = _ControllerView(self)
         self.stats: Any = TimingStats(self.Ts, 1)
         self.alive = False
         self.reason: str | None = "not started"
@@ -302,7 +228,7 @@ class RemoteLoopService:
         self._status: dict[str, Any] = {}
         self._status_seq = 0
         self._extra: dict[str, Any] = {}
-        self._decoded_cache: dict[str, tuple[int, Any]] = {}
+        self._status_cache: tuple[int, bool, LoopStatus] | None = None
         self._db_ids: dict[int, concurrent.futures.Future[int | None]] = {}
         self._pending: dict[int, tuple[concurrent.futures.Future[Any], Callable[..., Any]]] = {}
         self._next_id = 0
@@ -320,8 +246,6 @@ class RemoteLoopService:
         self._outq: queue.SimpleQueue[dict[str, Any] | None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._started_wall = time.time()
-        self._snap: TimingSnapshot | None = None
-        self._snap_at = 0.0
         self._ticking = False
         self._accepting = True
         self._shutting_down = False
@@ -743,45 +667,21 @@ class RemoteLoopService:
             transform=lambda m: decode(m.get("value")),
         )
 
-    async def _call(self, name: str, *args: Any, **kwargs: Any) -> Applied:
-        return await self._command(
-            {"op": "call", "name": name, "args": encode(list(args)), "kwargs": encode(kwargs)}
-        )
+    # -- the loop port ---------------------------------------------------------------------------
+    async def send(self, cmd: Command[R]) -> Applied[R]:
+        """Send ``cmd`` to the loop process, which executes it at a tick boundary like the loop
+        in this process does (:meth:`LoopService.execute`); its tick and reply, or its error
+        as the same type.
 
-    # -- the loop service's API ------------------------------------------------------------------
-    async def apply(self, fn: Any, *, urgent: bool = False) -> Applied:
-        """Run a :class:`~server.loop_wire.LoopCall` at the loop's next tick boundary.
-
-        Raises
-        ------
-        TypeError
-            For anything else: a function cannot cross to the loop process.
+        An e-stop first increments the shared counter (applied at the loop's next boundary,
+        ahead of every queued command), then the acknowledged command brings back its k.
         """
-        if not isinstance(fn, LoopCall):
-            raise TypeError(
-                "the loop runs in its own process: apply() takes a LoopCall (a named loop-side "
-                "call with plain-data arguments), not a function"
-            )
-        return await self._command({"op": "apply", "call": fn.to_wire(), "urgent": urgent})
-
-    async def start(self) -> Applied:
-        """Start a run (as :meth:`LoopService.start`)."""
-        return await self._call("start")
-
-    async def stop(self) -> Applied:
-        """Stop the run."""
-        return await self._call("stop")
-
-    async def reset(self) -> Applied:
-        """Stop, plant and controller to rest, clear alarms."""
-        return await self._call("reset")
-
-    async def estop(self) -> Applied:
-        """E-stop: the shared counter first (applied at the loop's next tick boundary, ahead of
-        every queued command), then the acknowledged command that brings back its k."""
-        n = self._request_estop()
-        self.estop_requests += 1
-        return await self._command({"op": "estop", "n": n}, urgent=True)
+        if isinstance(cmd, EStop):
+            n = self._request_estop()
+            self.estop_requests += 1
+            msg = {"op": "cmd", "cmd": encode_command(EStop(request=n))}
+            return cast(Applied[R], await self._command(msg, urgent=True))
+        return cast(Applied[R], await self._command({"op": "cmd", "cmd": encode_command(cmd)}))
 
     def _request_estop(self) -> int:
         """Increment the shared e-stop counter (any thread); the request's number."""
@@ -840,49 +740,6 @@ class RemoteLoopService:
             # has to win the interpreter lock back, so as few as possible.
             wait_ns = beat + self.period_ns + 200_000 - time.monotonic_ns()
             time.sleep(min(max(wait_ns, 200_000), 2 * self.period_ns) / 1e9)
-
-    async def set_controller(self, config: Any, **kw: Any) -> Applied:
-        """Switch the controller settings (``preset``, ``confirm_paper`` as in-process)."""
-        return await self._call("set_controller", config, **kw)
-
-    async def patch_controller(self, changes: dict[str, Any], **kw: Any) -> Applied:
-        """Change some controller fields (``confirm_paper`` as in-process)."""
-        return await self._call("patch_controller", dict(changes), **kw)
-
-    async def set_safety(self, changes: dict[str, Any]) -> Applied:
-        """Change the safe-state policy."""
-        return await self._call("set_safety", dict(changes))
-
-    async def set_reference(self, reference: Reference) -> Applied:
-        """Switch the reference."""
-        return await self._call("set_reference", reference)
-
-    async def set_load(self, mass_kg: float) -> Applied:
-        """Load step (kg)."""
-        return await self._call("set_load", float(mass_kg))
-
-    async def set_model(self, model: ArxModel, source: str = "custom") -> Applied:
-        """Switch the design model."""
-        return await self._call("set_model", model, source)
-
-    async def set_open_loop(
-        self, u_sequence: Sequence[float] | None, *, label: str = "open_loop"
-    ) -> Applied:
-        """Drive the plant open loop (V per tick); ``value`` is an :class:`OpenLoopHandle`."""
-        seq = None if u_sequence is None else [float(u) for u in u_sequence]
-        return await self._call("set_open_loop", seq, label=label)
-
-    def __getattr__(self, name: str) -> Any:
-        # Any other public coroutine of LoopService is a command by the same name.
-        if not name.startswith("_") and name not in ("apply", "shutdown"):
-            fn = getattr(LoopService, name, None)
-            if fn is not None and inspect.iscoroutinefunction(fn):
-
-                async def _remote(*args: Any, **kwargs: Any) -> Applied:
-                    return await self._call(name, *args, **kwargs)
-
-                return _remote
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def step(self, n: int = 1) -> int:
         """Run ``n`` ticks now (manual timing, tests; from a thread other than the event loop)."""
@@ -956,52 +813,7 @@ class RemoteLoopService:
         mem.close()
         mem.unlink()
 
-    # -- read-only views -------------------------------------------------------------------------
-    def _decoded(self, key: str) -> Any:
-        hit = self._decoded_cache.get(key)
-        if hit is not None and hit[0] == self._status_seq:
-            return hit[1]
-        raw = self._status.get(key)
-        if key == "controller":
-            from pam_control.controllers.registry import config_from_dict
-
-            value: Any = config_from_dict(raw or {"type": self.settings.controller})
-        elif key == "model":
-            d = raw or {}
-            value = ArxModel(a=tuple(d.get("a", ())), b=tuple(d.get("b", ())), Ts=self.Ts)
-        elif key == "reference":
-            value = Reference(**(raw or {}))
-        else:  # pragma: no cover
-            value = raw
-        self._decoded_cache[key] = (self._status_seq, value)
-        return value
-
-    @property
-    def reference(self) -> Reference:
-        """The reference in force."""
-        ref: Reference = self._decoded("reference")
-        return ref
-
-    @property
-    def preset(self) -> str | None:
-        """The preset the controller in force comes from, or None."""
-        p = self._status.get("preset")
-        return None if p is None else str(p)
-
-    def safety(self) -> dict[str, Any]:
-        """The ``/api/safety`` body (policy, modes, the safe state in force)."""
-        return dict(self._status.get("safety") or {})
-
-    @property
-    def command_health(self) -> _HealthView:
-        """The command-health figures the loop last reported (``snapshot()``)."""
-        return _HealthView(self)
-
-    @property
-    def model_source(self) -> str:
-        """Where the design model came from."""
-        return str((self._status.get("model") or {}).get("source", "paper"))
-
+    # -- what the loop reports -----------------------------------------------------------------
     @property
     def k(self) -> int:
         """Index of the next tick to run."""
@@ -1011,50 +823,26 @@ class RemoteLoopService:
         return int(getattr(self, "_last_k", self._status.get("k", 0)))
 
     @property
-    def state(self) -> str:
-        """``stopped``, ``running`` or ``safe`` (``down`` while the loop process is not running)."""
-        if not self.alive:
-            return "down"
-        return str(self._status.get("state", "stopped"))
-
-    @property
-    def run_id(self) -> int | None:
-        """Id of the run in progress, or None."""
-        rid = self._status.get("run_id")
-        return None if rid is None else int(rid)
-
-    @property
-    def alarms(self) -> list[dict[str, Any]]:
-        """Active alarms."""
-        return list(self._status.get("alarms") or [])
-
-    @property
-    def open_loop_active(self) -> bool:
-        """True while an open-loop sequence drives the plant."""
-        return bool(self._status.get("open_loop", False))
-
-    @property
     def ticking(self) -> bool:
         """True once the loop process keeps time."""
         return self._ticking and self.alive
 
-    @property
-    def tick_errors(self) -> int:
-        """Ticks that raised."""
-        return int((self._status.get("loop") or {}).get("tick_errors", 0))
+    def status(self) -> LoopStatus:
+        """The loop's last reported state with the k of now (``down`` while it is not running).
 
-    @property
-    def outbox_dropped(self) -> int:
-        """Samples/events the loop process's outbox dropped."""
-        return int((self._status.get("loop") or {}).get("outbox_dropped", 0))
-
-    def settings_snapshot(self) -> dict[str, Any]:
-        """Plant, controller, model, reference, load in force."""
-        s = self._status
-        return {
-            key: s.get(key)
-            for key in ("plant", "simulated", "controller", "model", "reference", "load_kg")
-        }
+        Rebuilt only when the loop pushed a new status; never raises for a loop that is down
+        (its last settings stay readable).
+        """
+        alive = self.alive
+        hit = self._status_cache
+        if hit is None or hit[0] != self._status_seq or hit[1] != alive:
+            hit = (
+                self._status_seq,
+                alive,
+                LoopStatus.from_body(self._status, self.Ts, alive=alive),
+            )
+            self._status_cache = hit
+        return dataclasses.replace(hit[2], k=self.k)
 
     def add_listener(self, listener: Listener) -> None:
         """Register a sample/event listener (called by the hub in tick order)."""
@@ -1064,14 +852,6 @@ class RemoteLoopService:
         """Unregister a listener."""
         if listener in self.listeners:
             self.listeners.remove(listener)
-
-    def timing_snapshot(self, max_age_s: float = 0.2) -> TimingSnapshot:
-        """Timing figures from the shared window, cached for ``max_age_s``."""
-        now = time.monotonic()
-        if self._snap is None or now - self._snap_at > max_age_s or self.timing == "manual":
-            self._snap = self.stats.snapshot()
-            self._snap_at = now
-        return self._snap
 
     def estop_figures(self) -> dict[str, Any]:
         """The e-stop path: requests made here, the last one applied, and the ticks involved."""
@@ -1088,7 +868,7 @@ class RemoteLoopService:
             "applied_k": int(h[H_ESTOP_DONE_K]),
         }
 
-    def status(self) -> dict[str, Any]:
+    def status_body(self) -> dict[str, Any]:
         """The ``/api/status`` body except the hub's fields.
 
         Raises

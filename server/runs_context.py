@@ -1,9 +1,8 @@
 """What the run, model and identify routes share (``app.state.runs``), and the lifespan making it.
 
 :class:`RunsContext` holds the run database's path, its writer and the loop service's listener
-feeding it (when recording is on), the loop service (typed by :class:`RunsService`, what these
-routes need of the in-process :class:`~server.loop_service.LoopService` and of the loop
-process's :class:`~server.remote.RemoteLoopService` alike), the known uncertainty of design
+feeding it (when recording is on), the loop's port (:class:`~server.loop_port.LoopPort`, the
+loop in this process or in its own), the known uncertainty of design
 models, and the state of the identification experiment. :func:`lifespan` is entered by the
 app's lifespan once the loop service exists (:mod:`server.app`).
 """
@@ -13,19 +12,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Protocol
+from typing import Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 
 from pam_control import rundata
-from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD, ArxModel
+from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD
 
 from .jsonenc import clean
-from .loop_service import Applied, Listener
-from .loop_wire import LoopCall
+from .loop_commands import RaiseAlarm
+from .loop_port import LoopPort
 from .settings import Settings
 from .storage import Retention, RunStore, ServiceRecorder
 
@@ -36,57 +35,14 @@ __all__ = [
     "RunsService",
     "lifespan",
     "make_runs_context",
-    "recording_alarm",
     "require_service",
 ]
 
 log = logging.getLogger("pam_control.server.runs")
 
 
-class _HasModel(Protocol):
-    @property
-    def model(self) -> ArxModel: ...
-
-
-class RunsService(Protocol):
-    """What the runs, model and identify routes use of the loop service (either kind)."""
-
-    @property
-    def Ts(self) -> float:  # noqa: N802 - the loop's sample time (s), named as everywhere
-        """The loop's sample time (s)."""
-
-    @property
-    def state(self) -> str:
-        """``"idle"``, ``"running"``, ... (the run state)."""
-
-    @property
-    def run_id(self) -> int | None:
-        """The service's counter of the current or last run."""
-
-    @property
-    def controller(self) -> _HasModel:
-        """The law in force (its design ``model``)."""
-
-    @property
-    def model_source(self) -> str:
-        """Where the design model came from."""
-
-    def add_listener(self, listener: Listener) -> None:
-        """Receive the samples and events (from the hub's pump)."""
-
-    def remove_listener(self, listener: Listener) -> None:
-        """Stop receiving them."""
-
-    async def apply(self, fn: LoopCall, *, urgent: bool = False) -> Applied:
-        """Run ``fn`` on the loop at a tick boundary."""
-
-    async def set_model(self, model: ArxModel, source: str = "custom") -> Applied:
-        """Switch the law's design model."""
-
-    async def set_open_loop(
-        self, u_sequence: Sequence[float] | None, *, label: str = "open_loop"
-    ) -> Applied:
-        """Drive the plant open loop (V per tick); ``value`` is an OpenLoopHandle."""
+#: What the runs, model and identify routes use of the loop: its port.
+RunsService = LoopPort
 
 
 @dataclass
@@ -221,26 +177,6 @@ async def wait_db_run_id(recorder: Any, svc_run: int, timeout_s: float = 5.0) ->
     return None if value is None else int(value)
 
 
-def recording_alarm(service: Any, message: str) -> None:
-    """Raise the recorder's alarm, or update the one still active in place (a tick boundary).
-
-    The recorder reports a run's losses as they grow (``RunStore.on_loss``): the count in the
-    active ``recording`` alarm follows them (its ``reason``, ``updates`` and ``updated_k``)
-    instead of piling up one alarm per report, which would push other alarms out of the list.
-    Runs on the loop (``service.apply``); reads and writes the service's alarm list there.
-    """
-    alarms: list[dict[str, Any]] = getattr(service, "_alarms", [])
-    for alarm in reversed(alarms):
-        if alarm.get("source") == "recording":
-            alarm["reason"] = message
-            alarm["updates"] = int(alarm.get("updates", 0)) + 1
-            alarm["updated_k"] = int(getattr(service, "k", 0))
-            if hasattr(service, "changed"):
-                service.changed = True  # the loop process pushes its status on a change
-            return
-    service.raise_alarm("recording", message)
-
-
 def require_service(ctx: RunsContext) -> RunsService:
     """``ctx.service``, or 503 when this server has no control loop."""
     if ctx.service is None:
@@ -271,9 +207,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # other change, so it reaches /api/status, every client and the run's events.
         def _submit() -> None:
             if getattr(service, "_accepting", True):
-                task = loop.create_task(
-                    service.apply(LoopCall("raise_alarm", "recording", message))
-                )
+                task = loop.create_task(service.send(RaiseAlarm("recording", message)))
                 task.add_done_callback(lambda t: t.cancelled() or t.exception())
 
         with contextlib.suppress(RuntimeError):  # the event loop has closed
@@ -283,9 +217,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # The count grew (writer thread): the active recording alarm follows it.
         def _submit() -> None:
             if getattr(service, "_accepting", True):
-                # in this process the service takes a function (the remote one records itself)
-                inproc: Any = service
-                task = loop.create_task(inproc.apply(lambda s: recording_alarm(s, message)))
+                cmd = RaiseAlarm("recording", message, update=True)
+                task = loop.create_task(service.send(cmd))
                 task.add_done_callback(lambda t: t.cancelled() or t.exception())
 
         with contextlib.suppress(RuntimeError):

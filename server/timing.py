@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "LATENESS_BUCKETS_S",
     "DeadlineScheduler",
+    "SnapshotCache",
     "TimingSnapshot",
     "TimingStats",
     "Wake",
@@ -261,3 +262,25 @@ def window_snapshot(
         ticks_skipped=ticks_skipped,
         rate_hz=(n - 1) / span_s if span_s > 0 else 0.0,
     )
+
+
+class SnapshotCache:
+    """``timing_snapshot`` of a loop port: its ``stats`` snapshot, cached for ``max_age_s``.
+
+    Percentiles sort the whole window, so a request flood must not recompute them per request;
+    with manual timing every call is fresh (a test steps, then reads). Mixed into both ports
+    (the loop in this process and the loop process's proxy), so it is written once.
+    """
+
+    stats: TimingStats
+    timing: str
+    _snap: TimingSnapshot | None = None
+    _snap_at: float = 0.0
+
+    def timing_snapshot(self, max_age_s: float = 0.2) -> TimingSnapshot:
+        """Timing figures, cached for ``max_age_s`` (s)."""
+        now = time.monotonic()
+        if self._snap is None or now - self._snap_at > max_age_s or self.timing == "manual":
+            self._snap = self.stats.snapshot()
+            self._snap_at = now
+        return self._snap

@@ -32,8 +32,9 @@ from pam_control.controllers import (
     describe_kinds,
 )
 
-from ..deps import ServiceDep, SettingsDep
+from ..deps import PortDep, SettingsDep
 from ..errors import FieldError
+from ..loop_commands import Applied, ControllerReply, PatchController, SetController
 from ..schemas import (
     CONTROLLER_PATCH,
     ControllerOutBody,
@@ -135,19 +136,25 @@ async def resolve_preset_async(name: str, users: UserPresets) -> ConfigBase:
     return _pick(name, mine)
 
 
-def _out(service: Any, k: int | None) -> dict[str, Any]:
-    return {**service.controller.config.to_dict(), "k": k, "preset": service.preset}
+def _out(config: ConfigBase, preset: str | None, k: int | None) -> dict[str, Any]:
+    return {**config.to_dict(), "k": k, "preset": preset}
+
+
+def _applied(applied: Applied[ControllerReply]) -> dict[str, Any]:
+    """The reply of a change: the settings in force right after it, from the loop's answer."""
+    return _out(applied.value["controller"], applied.value["preset"], applied.k)
 
 
 @router.get("/controller", response_model=ControllerOutBody)
-async def get_controller(service: ServiceDep) -> dict[str, Any]:
+async def get_controller(service: PortDep) -> dict[str, Any]:
     """The configuration in force (``type`` and its fields), ``k: null`` and ``preset``."""
-    return _out(service, None)
+    st = service.status()
+    return _out(st.controller, st.preset, None)
 
 
 @router.put("/controller", response_model=ControllerOutBody, responses=_PAPER_409)
 async def put_controller(
-    body: ControllerPutBody, service: ServiceDep, users: UserPresetsDep, confirm: Confirm = None
+    body: ControllerPutBody, service: PortDep, users: UserPresetsDep, confirm: Confirm = None
 ) -> dict[str, Any]:
     """Replace the whole configuration, of any kind, or apply ``{"preset": NAME}`` (a built-in
     or a user preset, alike).
@@ -162,8 +169,8 @@ async def put_controller(
         cfg = await resolve_preset_async(name, users)
     else:
         cfg = config_from_dict(m.model_dump(), whole=True)  # GainError -> 422
-    applied = await service.set_controller(cfg, preset=name, confirm_paper=confirm == "paper")
-    return _out(service, applied.k)
+    cmd = SetController(cfg, preset=name, confirm_paper=confirm == "paper")
+    return _applied(await service.send(cmd))
 
 
 @router.patch(
@@ -178,7 +185,7 @@ async def put_controller(
     },
 )
 async def patch_controller(
-    service: ServiceDep,
+    service: PortDep,
     body: Annotated[dict[str, Any], Body()],
     confirm: Confirm = None,
 ) -> dict[str, Any]:
@@ -187,8 +194,7 @@ async def patch_controller(
     With ``type`` of another family, the fields are that kind's: its defaults plus the ones
     given. A field the kind does not have is a 422 naming it and listing the kind's fields.
     """
-    cur = service.controller.config
-    kind = body.get("type", cur.kind)
+    kind = body.get("type", service.status().controller.kind)
     if not isinstance(kind, str) or kind not in KINDS:
         raise RequestValidationError(
             [
@@ -209,8 +215,8 @@ async def patch_controller(
             e["loc"] = ("body", kind, *err.get("loc", ()))
             errors.append(e)
         raise RequestValidationError(errors) from None
-    applied = await service.patch_controller(changes, confirm_paper=confirm == "paper")
-    return _out(service, applied.k)
+    cmd = PatchController(changes, confirm_paper=confirm == "paper")
+    return _applied(await service.send(cmd))
 
 
 @router.get("/controller/presets")
@@ -251,14 +257,14 @@ async def get_presets(settings: SettingsDep, users: UserPresetsDep) -> dict[str,
     },
 )
 async def save_preset(
-    body: PresetSaveIn, service: ServiceDep, users: UserPresetsDep
+    body: PresetSaveIn, service: PortDep, users: UserPresetsDep
 ) -> dict[str, Any]:
     """Save a user preset: ``{"name", "controller": body}`` (a whole body of any kind,
     validated as ``PUT /api/controller`` does) or ``{"name", "from_current": true}`` (the
     settings in force); ``description`` optional; ``overwrite: true`` replaces one of the same
     name. The reply is the preset as listed."""
     if body.from_current:
-        cfg = service.controller.config
+        cfg = service.status().controller
     else:
         assert body.controller is not None
         try:

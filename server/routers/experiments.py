@@ -19,8 +19,9 @@ from pam_control.controllers import PRESETS
 from pam_control.safeio import FileRefusedError, read_off_loop
 from pam_control.scenario import Experiment, ExperimentError
 
-from ..deps import ServiceDep
+from ..deps import PortDep
 from ..errors import FieldError
+from ..loop_commands import StartExperiment
 from ..loop_service import check_experiment
 from ..loop_wire import unicode_message
 from .controller import get_user_presets
@@ -84,7 +85,7 @@ def _view(request: Request, status: dict[str, Any] | None) -> dict[str, Any] | N
 )
 async def post_experiment(
     request: Request,
-    service: ServiceDep,
+    service: PortDep,
     body: dict[str, Any] = Body(..., examples=[_EXAMPLE]),  # noqa: B008 - FastAPI's idiom
 ) -> dict[str, Any]:
     """Start an experiment: ``controller`` (``{"preset": NAME}`` or a whole controller body),
@@ -111,11 +112,12 @@ async def post_experiment(
             what="presets file",
             timeout_s=users.timeout_s,
         )
-        check_experiment(exp, service.guard.theta_limit_deg, service.plant)
+        st = service.status()
+        check_experiment(exp, st.theta_limit_deg, st.plant, st.simulated)
         resolved = (
             {} if exp.preset is None or exp.preset in PRESETS else {exp.preset: exp.controller}
         )
-        applied = await service.start_experiment(body, user_presets=resolved)
+        applied = await service.send(StartExperiment(body, resolved))
     except FileRefusedError as exc:  # the file was not read in time
         raise FieldError(
             "controller.preset", f"must be in a readable presets file ({exc})"
@@ -132,9 +134,9 @@ async def post_experiment(
 
 
 @router.get("/experiments/current")
-async def get_current_experiment(request: Request, service: ServiceDep) -> dict[str, Any]:
+async def get_current_experiment(request: Request, service: PortDep) -> dict[str, Any]:
     """The experiment in progress, or the last one (``state``: ``running`` or ``ended``;
     ``ended``: ``done`` at its duration, else how its run ended), with each event's run tick
     ``k`` and ``applied_k`` (null until applied); ``experiment`` null if none has run."""
-    status = service.status()
-    return {"k": status.get("k"), "experiment": _view(request, status.get("experiment"))}
+    st = service.status()
+    return {"k": st.k, "experiment": _view(request, st.experiment)}

@@ -55,7 +55,7 @@ def _model(ctx: RunsContext, settings: dict[str, Any], Ts: float) -> tuple[ArxMo
             pass
     svc = ctx.service
     if svc is not None:
-        return svc.controller.model, "server"
+        return svc.status().model, "server"
     return None
 
 
@@ -166,7 +166,7 @@ def get_frequency_response(ctx: RunsDep, run_id: RunId) -> dict[str, Any]:
         mr = freqresp.model_response(m, plant.freq_hz)
         src = settings.get("model", {}).get("source") if where == "run" else None
         if where == "server" and ctx.service is not None:
-            src = ctx.service.model_source
+            src = ctx.service.status().model_source
         out["model"] = {
             **mr.to_dict(),
             "a": list(m.a),

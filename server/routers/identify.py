@@ -26,6 +26,7 @@ from pam_control import identify as ident
 
 from ..errors import FieldError
 from ..jobs import SampleCollector, finish_identify
+from ..loop_commands import SetOpenLoop
 from ..runs_context import IdentifyJob, RunsDep, require_service
 
 __all__ = ["MULTISINE_MAX_S", "IdentifyRequest", "router"]
@@ -69,7 +70,7 @@ async def post_identify(ctx: RunsDep, body: IdentifyRequest) -> JSONResponse:
     job = ctx.identify
     if job.state == "running":
         raise HTTPException(409, "an identification experiment is already running")
-    if svc.state == "running":
+    if svc.status().state == "running":
         raise HTTPException(409, "a run is in progress: stop it before identifying")
     if body.excitation == "multisine" and body.duration_s > MULTISINE_MAX_S:
         # Its design builds an (n x harmonics) array, harmonics growing with n: quadratic.
@@ -89,13 +90,15 @@ async def post_identify(ctx: RunsDep, body: IdentifyRequest) -> JSONResponse:
     collector = SampleCollector()
     svc.add_listener(collector)
     try:
-        applied = await svc.set_open_loop(u.tolist(), label="identify")
+        applied = await svc.send(SetOpenLoop(tuple(u.tolist()), label="identify"))
     except Exception as exc:
         svc.remove_listener(collector)
         status = getattr(exc, "status_code", 409 if not isinstance(exc, ValueError) else 422)
         raise HTTPException(status, str(exc)) from None
     handle = applied.value
-    svc_run: int | None = svc.run_id  # the service's counter of the run this experiment opened
+    assert handle is not None  # a sequence was given: its handle
+    # the loop's counter of the run this experiment opened
+    svc_run: int | None = svc.status().run_id
     ctx.identify = job = IdentifyJob(
         state="running",
         request=body.model_dump(),

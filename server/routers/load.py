@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..deps import ServiceDep
+from ..deps import PortDep
 from ..errors import FieldError
+from ..loop_commands import SetLoad
 from ..schemas import LoadIn, LoadOut
 
 router = APIRouter(prefix="/api", tags=["load"])
@@ -28,21 +29,21 @@ def _note(simulated: bool) -> str | None:
 
 
 @router.get("/load")
-async def get_load(service: ServiceDep) -> LoadOut:
+async def get_load(service: PortDep) -> LoadOut:
     """The load mass in force (kg); on a real rig, the label last recorded."""
-    sim = bool(service.plant.simulated)
-    return LoadOut(mass_kg=service.plant.load_kg, simulated=sim, note=_note(sim))
+    st = service.status()
+    return LoadOut(mass_kg=st.load_kg, simulated=st.simulated, note=_note(st.simulated))
 
 
 @router.post("/load")
-async def post_load(body: LoadIn, service: ServiceDep) -> LoadOut:
+async def post_load(body: LoadIn, service: PortDep) -> LoadOut:
     """Load step to ``mass_kg``; ``k`` is the first tick with it (None when nothing changed)."""
     try:
-        applied = await service.set_load(body.mass_kg)
+        applied = await service.send(SetLoad(body.mass_kg))
     except ValueError as exc:  # a plant with a narrower range than the API's
         raise FieldError("mass_kg", str(exc)) from exc
     v = applied.value
-    sim = bool(service.plant.simulated)
+    sim = bool(v["simulated"])
     changed = bool(v["changed"])
     return LoadOut(
         mass_kg=float(v["mass_kg"]),

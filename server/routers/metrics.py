@@ -7,7 +7,7 @@ import contextlib
 import math
 import re
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
@@ -80,6 +80,7 @@ def _loop_metrics(
 ) -> None:
     st = svc.stats
     snap = svc.timing_snapshot()
+    now = svc.status()
 
     metric("pam_ticks_total", "counter", "Loop ticks executed.", st.ticks)
     metric(
@@ -92,7 +93,7 @@ def _loop_metrics(
         "pam_tick_errors_total",
         "counter",
         "Ticks that raised (turned into trips).",
-        svc.tick_errors,
+        now.tick_errors,
     )
     lines.append("# HELP pam_tick_lateness_seconds Wake-up time minus the tick's deadline.")
     lines.append("# TYPE pam_tick_lateness_seconds histogram")
@@ -135,14 +136,14 @@ def _loop_metrics(
         "Samples dropped for the connected clients (slow readers).",
         sum(c.dropped_samples for c in hub.clients),
     )
-    metric("pam_running", "gauge", "1 while a run is in progress.", svc.state == "running")
+    metric("pam_running", "gauge", "1 while a run is in progress.", now.state == "running")
     metric(
-        "pam_safe_state", "gauge", "1 while in the safe state after an alarm.", svc.state == "safe"
+        "pam_safe_state", "gauge", "1 while in the safe state after an alarm.", now.state == "safe"
     )
-    metric("pam_alarms_active", "gauge", "Active alarms.", len(svc.alarms))
-    metric("pam_tick", "gauge", "Index of the next tick.", svc.k)
-    metric("pam_load_kg", "gauge", "Load mass in force (kg).", svc.plant.load_kg)
-    health = cast(dict[str, Any], svc.command_health.snapshot())
+    metric("pam_alarms_active", "gauge", "Active alarms.", len(now.alarms))
+    metric("pam_tick", "gauge", "Index of the next tick.", now.k)
+    metric("pam_load_kg", "gauge", "Load mass in force (kg).", now.load_kg)
+    health = now.command_health
     window = f"over the last {health['window_s']:g} s"
     metric(
         "pam_command_saturated_fraction",
@@ -168,11 +169,7 @@ def _loop_metrics(
         "Command health: 0 ok, 1 amber, 2 red.",
         HEALTH_LEVELS.index(str(health["level"])),
     )
-    try:
-        stats = dict(svc.plant.link_stats() or {})
-    except Exception:
-        stats = {}
-    for key, value in stats.items():
+    for key, value in now.link.items():
         if isinstance(value, bool | int | float):
             name = "pam_link_" + _NAME_BAD.sub("_", str(key))
             metric(name, "gauge", f"Rig link: {key}.", value)

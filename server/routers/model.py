@@ -21,6 +21,7 @@ from pam_control.model import ArxModel, continuous
 
 from ..errors import FieldError
 from ..jsonenc import clean
+from ..loop_commands import SetModel
 from ..runs_context import RunsDep, require_service
 
 __all__ = ["ModelIn", "model_view", "router"]
@@ -81,8 +82,9 @@ def model_view(model: ArxModel, source: str, info: dict[str, Any] | None = None)
 def get_model(ctx: RunsDep) -> dict[str, Any]:
     """The model the law uses now, with the +/- of its fit when known."""
     svc = require_service(ctx)
-    m: ArxModel = svc.controller.model
-    return model_view(m, svc.model_source, ctx.model_info.get((m.a, m.b)))
+    st = svc.status()
+    m: ArxModel = st.model
+    return model_view(m, st.model_source, ctx.model_info.get((m.a, m.b)))
 
 
 @router.put("/model")
@@ -108,7 +110,7 @@ async def put_model(ctx: RunsDep, body: ModelIn) -> dict[str, Any]:
         ctx.model_info[(model.a, model.b)] = info
     known = ctx.model_info.get((model.a, model.b))
     try:
-        applied = await svc.set_model(model, body.source)
+        applied = await svc.send(SetModel(model, body.source))
     except ValueError as exc:
         raise FieldError("model", str(exc)) from None
     return {

@@ -6,8 +6,9 @@ from fastapi import APIRouter
 
 from pam_control.references import Reference
 
-from ..deps import ServiceDep
+from ..deps import PortDep
 from ..errors import FieldError
+from ..loop_commands import SetReference
 from ..schemas import ReferenceIn, ReferenceOut
 
 router = APIRouter(prefix="/api", tags=["reference"])
@@ -18,13 +19,13 @@ def _out(ref: Reference, k: int | None, changed: bool | None = None) -> Referenc
 
 
 @router.get("/reference")
-async def get_reference(service: ServiceDep) -> ReferenceOut:
+async def get_reference(service: PortDep) -> ReferenceOut:
     """The reference in force."""
-    return _out(service.reference, None)
+    return _out(service.status().reference, None)
 
 
 @router.put("/reference")
-async def put_reference(body: ReferenceIn, service: ServiceDep) -> ReferenceOut:
+async def put_reference(body: ReferenceIn, service: PortDep) -> ReferenceOut:
     """Switch the reference from the reply's ``k``, on the run's clock, bumpless.
 
     The reference already in force again changes nothing (``changed: false``, no event, no
@@ -35,7 +36,7 @@ async def put_reference(body: ReferenceIn, service: ServiceDep) -> ReferenceOut:
     exceed the server's ``theta_limit_deg`` (see ``/api/status``).
     """
     ref = Reference(**body.model_dump())  # ReferenceError -> 422
-    limit = service.guard.theta_limit_deg
+    limit = service.status().theta_limit_deg
     if ref.peak_deg > limit and ref.kind == "table":
         raise FieldError(
             "table",
@@ -49,6 +50,6 @@ async def put_reference(body: ReferenceIn, service: ServiceDep) -> ReferenceOut:
             f"{'1.64 ' if ref.kind == 'mixed_sine' else ''}amplitude_deg) must be <= "
             f"theta_limit_deg = {limit:g} deg",
         )
-    applied = await service.set_reference(ref)
+    applied = await service.send(SetReference(ref))
     value = applied.value
     return _out(value["reference"], applied.k, bool(value["changed"]))

@@ -8,8 +8,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, HTTPException, Request
 
-from ..deps import ServiceDep
-from ..loop_service import Applied, LoopService
+from ..deps import PortDep
+from ..loop_commands import Applied, EStop, Reset, RunReply, Start, Stop
 from ..schemas import CommandOut, ResetOut, StartIn, StartOut
 
 __all__ = ["RESET_CLEARS", "RESET_KEEPS", "router"]
@@ -17,7 +17,7 @@ __all__ = ["RESET_CLEARS", "RESET_KEEPS", "router"]
 router = APIRouter(prefix="/api", tags=["run"])
 log = logging.getLogger("pam_control.server.run")
 
-# What LoopService._do_reset does (server/loop_service.py), said once for the reply and the
+# What the loop does for a Reset command (server/loop_service.py), said once for the reply and the
 # dashboard; tests/test_presets_api.py checks each line against the server's own replies.
 #: What a reset leaves as it was. Each line: a short name, then details in brackets.
 RESET_KEEPS: tuple[str, ...] = (
@@ -38,9 +38,10 @@ RESET_CLEARS: tuple[str, ...] = (
 )
 
 
-def _reply(service: LoopService, applied: Applied) -> CommandOut:
-    changed = bool(applied.value.get("changed", True)) if isinstance(applied.value, dict) else True
-    return CommandOut(k=applied.k, state=service.state, changed=changed, run_id=service.run_id)
+def _reply(applied: Applied[RunReply]) -> CommandOut:
+    """The reply of run control: the state and run right after the command, from its answer."""
+    v = applied.value
+    return CommandOut(k=applied.k, state=v["state"], changed=v["changed"], run_id=v["run_id"])
 
 
 def _recording(request: Request) -> tuple[Any, Any]:
@@ -105,7 +106,7 @@ async def _label_run(request: Request, svc_run: int, label: str | None) -> int |
 )
 async def start(
     request: Request,
-    service: ServiceDep,
+    service: PortDep,
     body: Annotated[StartIn | None, Body()] = None,
 ) -> StartOut:
     """Start a run, bumpless: the law from the command applied, the reference from its t = 0
@@ -120,7 +121,7 @@ async def start(
         label = body.label
         if None in _recording(request):  # refused before anything starts
             raise HTTPException(409, "this server does not record runs: a label cannot be stored")
-    r = _reply(service, await service.start())
+    r = _reply(await service.send(Start()))
     if label is None:  # the reply as before labels existed
         return StartOut(**r.model_dump())
     db_id = None if r.run_id is None else await _label_run(request, r.run_id, label)
@@ -128,24 +129,24 @@ async def start(
 
 
 @router.post("/stop")
-async def stop(service: ServiceDep) -> CommandOut:
+async def stop(service: PortDep) -> CommandOut:
     """Stop the run: hold (the valves keep the last command, so a load stays where it is)."""
-    return _reply(service, await service.stop())
+    return _reply(await service.send(Stop()))
 
 
 @router.post("/reset", response_model=ResetOut)
-async def reset(service: ServiceDep) -> dict[str, Any]:
+async def reset(service: PortDep) -> dict[str, Any]:
     """Stop, return plant and controller state to rest, clear alarms (stays stopped).
 
     The reply lists what a reset ``keeps`` (the controller settings and preset, the model, the
     safety settings, the reference) and what it ``clears``.
     """
-    r = _reply(service, await service.reset())
+    r = _reply(await service.send(Reset()))
     return {**r.model_dump(), "keeps": list(RESET_KEEPS), "clears": list(RESET_CLEARS)}
 
 
 @router.post("/estop")
-async def estop(service: ServiceDep) -> CommandOut:
+async def estop(service: PortDep) -> CommandOut:
     """E-stop: the e-stop's safe state (``GET /api/safety``: hold by default) at the next tick
     boundary, alarm; only start resumes. An e-stop in a safe state keeps its command."""
-    return _reply(service, await service.estop())
+    return _reply(await service.send(EStop()))

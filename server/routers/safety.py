@@ -13,8 +13,9 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from ..deps import ServiceDep
+from ..deps import PortDep
 from ..errors import FieldError
+from ..loop_commands import SetSafety
 from ..schemas import SafetyIn, SafetyOut
 
 __all__ = ["router"]
@@ -23,19 +24,19 @@ router = APIRouter(prefix="/api", tags=["safety"])
 
 
 @router.get("/safety")
-async def get_safety(service: ServiceDep) -> SafetyOut:
+async def get_safety(service: PortDep) -> SafetyOut:
     """The policy in force and the safe state now (``active``; null while running)."""
-    return SafetyOut.model_validate(service.safety())
+    return SafetyOut.model_validate(service.status().safety)
 
 
 @router.put("/safety")
-async def put_safety(body: SafetyIn, service: ServiceDep) -> SafetyOut:
+async def put_safety(body: SafetyIn, service: PortDep) -> SafetyOut:
     """Change any of ``estop``, ``ramp_s`` (s), ``start_ramp_s`` (s); ``k``: the first tick.
 
     A safe state already in force keeps its command; the new policy applies from the next entry.
     """
     try:
-        applied = await service.set_safety(body.changes())
+        applied = await service.send(SetSafety(body.changes()))
     except ValueError as exc:  # bounds narrower than the schema's (none today)
         field = str(exc).split(" ", 1)[0]
         raise FieldError(field, str(exc)) from exc

@@ -209,7 +209,7 @@ def _design_model(http: Request, body: TuneRequest) -> dict[str, Any] | None:
             )
         return {"a": list(fit["a"]), "b": list(fit["b"]), "Ts": fit.get("Ts", 0.005)}
     if body.model == "current":
-        m = http.app.state.service.controller.model
+        m = http.app.state.service.status().model
         return {"a": list(m.a), "b": list(m.b), "Ts": m.Ts}
     return None
 
