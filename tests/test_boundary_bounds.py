@@ -24,6 +24,7 @@ from pam_control.experiments import make_plant
 from pam_control.loop import tick
 from pam_control.references import Reference
 from pam_control.scenario import EVENTS_PER_TICK_MAX, Event, Experiment
+from server.loop_commands import PatchController
 from server.loop_service import (
     BOUNDARY_BUDGET_NS,
     BOUNDARY_MAX_COMMANDS,
@@ -182,7 +183,7 @@ def test_apply_in_manual_timing_still_applies_at_once() -> None:
     async def go() -> None:
         for lam in (3.0, 4.0, 5.0):
             k = svc.k
-            applied = await svc.patch_controller({"lam": lam})
+            applied = await svc.send(PatchController({"lam": lam}))
             assert applied.k == k and svc.controller.config.lam == lam
 
     asyncio.run(go())

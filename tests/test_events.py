@@ -23,6 +23,17 @@ from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
 from server.events import EVENT_TYPES, EventStamp, LoopEvent, RunSettings
 from server.hub import Hub
+from server.loop_commands import (
+    EStop,
+    Reset,
+    SetController,
+    SetLoad,
+    SetModel,
+    SetOpenLoop,
+    SetReference,
+    SetSafety,
+    Start,
+)
 from server.loop_service import LoopService, OpenLoopAbortedError
 
 
@@ -62,32 +73,33 @@ def run_every_kind() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
             svc.step(n)
             hub.pump()
 
-        await svc.set_reference(Reference("constant", 10.0))
-        await svc.set_load(2.0)
-        await svc.set_controller(svc.controller.config)
-        await svc.set_safety({"ramp_s": 1.0})
-        await svc.set_model(PAPER_MODEL, "paper")
+        await svc.send(SetReference(Reference("constant", 10.0)))
+        await svc.send(SetLoad(2.0))
+        await svc.send(SetController(svc.controller.config))
+        await svc.send(SetSafety({"ramp_s": 1.0}))
+        await svc.send(SetModel(PAPER_MODEL, "paper"))
         tick()
-        await svc.start()
+        await svc.send(Start())
         tick()
-        await svc.estop()  # the run ends (estop), an alarm is raised
+        await svc.send(EStop())  # the run ends (estop), an alarm is raised
         tick()
-        await svc.start()  # the alarm is cleared, a run starts
+        await svc.send(Start())  # the alarm is cleared, a run starts
         tick()
         plant.fault = "link stale"
         tick()  # a trip: the run ends, an alarm
         plant.fault = None
-        await svc.reset()  # run reset; the load back to its initial 0 kg (reason "reset")
+        await svc.send(Reset())  # run reset; the load back to its initial 0 kg (reason "reset")
         tick()
-        applied = await svc.set_open_loop([0.1, 0.2, 0.3], label="steps")
+        applied = await svc.send(SetOpenLoop((0.1, 0.2, 0.3), label="steps"))
         tick()  # the sequence ends: open_loop end, the run stops
+        assert applied.value is not None
         await applied.value.done
-        applied = await svc.set_open_loop([0.1] * 100)
+        applied = await svc.send(SetOpenLoop((0.1,) * 100))
         tick()
-        await svc.set_open_loop(None)  # cancelled: open_loop abort, the run stops
+        await svc.send(SetOpenLoop(None))  # cancelled: open_loop abort, the run stops
         with pytest.raises(OpenLoopAbortedError):
             await applied.value.done
-        await svc.start()
+        await svc.send(Start())
         tick()
         await svc.shutdown()  # the run ends with shutdown
         hub.pump()

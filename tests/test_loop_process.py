@@ -38,13 +38,15 @@ from pam_control.controllers.base import GainError
 from pam_control.loop import TRACE_COLUMNS, SafeState, Sample, Trip
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference, ReferenceError
+from server.loop_commands import Emit, EStop, PatchController, Stop
 from server.loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
 from server.loop_wire import (
-    LoopCall,
     LoopUnavailableError,
     decode,
+    decode_command,
     decode_error,
     encode,
+    encode_command,
     encode_error,
 )
 from server.shm import (
@@ -198,17 +200,14 @@ def test_contract_objects_and_errors_cross_as_plain_data() -> None:
     assert isinstance(decode_error({"type": "ZeroDivisionError", "message": "x"}), RuntimeError)
 
 
-def test_a_loop_call_names_a_loop_method_and_runs_in_process_too() -> None:
-    class Svc:
-        def emit(self, kind: str, **fields: Any) -> dict[str, Any]:
-            return {"kind": kind, **fields}
-
-    call = LoopCall("emit", "note", text="hello")
-    assert call(Svc()) == {"kind": "note", "text": "hello"}
-    again = LoopCall.from_wire(json.loads(json.dumps(call.to_wire())))
-    assert again(Svc()) == {"kind": "note", "text": "hello"}
-    with pytest.raises(ValueError, match="not a loop call"):
-        LoopCall("_do_reset")
+def test_a_command_crosses_as_its_name_and_fields_and_is_checked_again() -> None:
+    cmd = Emit("note", {"text": "hello"})
+    again = decode_command(json.loads(json.dumps(encode_command(cmd))))
+    assert again == cmd and type(again) is Emit
+    with pytest.raises(ValueError, match="not a loop command"):
+        decode_command({"cmd": "_do_reset", "f": {}})
+    with pytest.raises(ValueError, match="kind must be a non-empty string"):
+        decode_command({"cmd": "Emit", "f": {"kind": ""}})  # rebuilt, so checked again
     assert LoopUnavailableError("gone").status_code == 503
 
 
@@ -254,7 +253,9 @@ def test_the_estop_counter_is_applied_at_the_next_boundary_ahead_of_everything(
         "start",
         "estop",
     ]
-    assert svc.estop_ack(1) == (k, {"changed": True})  # the acknowledgement: no second e-stop
+    # the acknowledgement: no second e-stop, the k the counter applied it at
+    assert svc.execute(EStop(request=1)) == {"changed": True, "state": "safe", "run_id": None}
+    assert svc.estop_k == k
     assert len(svc.alarms) == 1
 
 
@@ -364,15 +365,15 @@ def test_loop_calls_closures_and_errors_through_the_proxy(remote_client: AppClie
     portal = ac.client.portal
     assert portal is not None
     ac.step(3)
-    applied = portal.call(ac.service.apply, LoopCall("emit", "note", text="hello"))
+    applied = portal.call(ac.service.send, Emit("note", {"text": "hello"}))
     assert applied.k == 3 and applied.value["kind"] == "note"
     ac.step(1)
     ev = api_tests.samples(ac, 1)["events"]
     assert ev[-1]["kind"] == "note" and ev[-1]["k"] == 3 and ev[-1]["text"] == "hello"
-    with pytest.raises(TypeError, match="LoopCall"):
-        portal.call(ac.service.apply, lambda s: s.k)
+    with pytest.raises(TypeError, match="not a loop command"):  # a function cannot cross
+        portal.call(ac.service.send, lambda s: s.k)
     with pytest.raises(GainError, match="alpha"):  # raised in the loop process, same type here
-        portal.call(ac.service.patch_controller, {"alpha": 2.0})
+        portal.call(ac.service.send, PatchController({"alpha": 2.0}))
     r = ac.client.get("/api/loop").json()
     assert r["mode"] == "process" and r["alive"] is True and r["pid"] != os.getpid()
     assert ac.client.post("/api/loop/restart").status_code == 409  # it is running
@@ -521,19 +522,20 @@ def test_the_command_channel_is_bounded_but_an_estop_always_goes_through() -> No
     svc = RemoteLoopService(Settings(plant="arx", record=False))
     svc.alive = True  # no process: only the channel's bookkeeping is exercised
     svc._outq = queue.SimpleQueue()
-    futs = [svc._send({"op": "call", "name": "stop"}) for _ in range(MAX_IN_FLIGHT)]
+    stop = {"op": "cmd", "cmd": encode_command(Stop())}
+    futs = [svc._send(stop) for _ in range(MAX_IN_FLIGHT)]
     with pytest.raises(LoopBusyError, match="full") as exc:
-        svc._send({"op": "call", "name": "stop"})
+        svc._send(stop)
     assert exc.value.status_code == 503
-    urgent = svc._send({"op": "estop", "n": 1}, urgent=True)
+    urgent = svc._send({"op": "cmd", "cmd": encode_command(EStop(request=1))}, urgent=True)
     assert svc._outq.qsize() == MAX_IN_FLIGHT + 1 and not urgent.done()
     svc._on_down(svc._gen, "loop process killed by SIGKILL", -9)  # every waiter learns why
     for f in (*futs, urgent):
         with pytest.raises(LoopUnavailableError, match="SIGKILL"):
             f.result(0)
-    assert isinstance(svc._send({"op": "call"}), concurrent.futures.Future)
+    assert isinstance(svc._send(stop), concurrent.futures.Future)
     with pytest.raises(LoopUnavailableError) as down:
-        svc.status()
+        svc.status_body()
     assert down.value.body["loop"]["alive"] is False and down.value.body["state"] == "down"
 
 

@@ -20,6 +20,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL
 from pam_control.plants.arx import LOAD_V_PER_KG, ArxPlant
 from pam_control.references import Reference
+from server.loop_commands import SetOpenLoop
 from server.settings import Settings
 
 if TYPE_CHECKING:
@@ -320,7 +321,7 @@ def test_open_loop_sequence_drives_u_then_holds(app_client: AppClient) -> None:
     portal = ac.client.portal
     assert portal is not None
     seq = [0.5] * 10 + [-0.25] * 10
-    applied = portal.call(ac.service.set_open_loop, seq)
+    applied = portal.call(ac.service.send, SetOpenLoop(tuple(seq)))
     handle = applied.value
     assert applied.k == 0 and handle.n == 20
     assert ac.client.get("/api/status").json()["open_loop"] is True
@@ -338,7 +339,7 @@ def test_open_loop_sequence_drives_u_then_holds(app_client: AppClient) -> None:
     assert ("run", "stop", 20) in kinds
     assert ac.client.get("/api/status").json()["state"] == "stopped"
     with pytest.raises(ValueError, match=r"u_sequence\[1\]"):
-        portal.call(ac.service.set_open_loop, [0.0, 9.0])
+        portal.call(ac.service.send, SetOpenLoop((0.0, 9.0)))
 
 
 def test_apply_runs_a_function_at_the_boundary_and_emits(app_client: AppClient) -> None:
