@@ -313,7 +313,7 @@ def test_put_controller_replaces_the_whole_configuration(app_client: AppClient) 
     assert r.status_code == 200, r.text
     got = r.json()
     assert got["type"] == "smc" and got["mode"] == "paper" and got["boundary_layer"] is None
-    assert ac.service.controller.config.alpha == 0.2
+    assert ac.service.status().controller.alpha == 0.2
 
 
 def test_open_loop_sequence_drives_u_then_holds(app_client: AppClient) -> None:
@@ -510,7 +510,7 @@ def test_token_guards_rest_and_ws(app_client_factory: Any) -> None:
     assert c.get("/api/status", headers={"Authorization": "Bearer s3cret-token"}).status_code == 200
     assert c.get("/api/status?token=s3cret-token").status_code == 200
     assert c.post("/api/estop").status_code == 401
-    assert ac.service.state == "stopped"  # the refused e-stop did nothing
+    assert ac.service.status().state == "stopped"  # the refused e-stop did nothing
     with pytest.raises(WebSocketDisconnect), c.websocket_connect("/ws") as ws:
         ws.receive_json()
     with c.websocket_connect("/ws?token=s3cret-token") as ws:
@@ -521,7 +521,7 @@ def test_cross_site_writes_and_rebinding_are_refused(app_client: AppClient) -> N
     c = app_client.client
     r = c.post("/api/estop", headers={"Origin": "http://evil.example"})
     assert r.status_code == 403 and "origin" in r.json()["message"]
-    assert app_client.service.state == "stopped"
+    assert app_client.service.status().state == "stopped"
     assert c.post("/api/start", headers={"Origin": "http://testserver"}).status_code == 200
     # a foreign page may not GET data either (tests/test_web_limits.py has the whole rule)
     r = c.get("/api/status", headers={"Origin": "http://evil.example"})
