@@ -34,12 +34,15 @@ from pam_control.valves import U_MAX_V
 
 __all__ = [
     "COMMANDS",
+    "STORE_REQUESTS",
     "Applied",
     "ChangedReply",
     "Command",
     "ControllerReply",
+    "DeleteRun",
     "EStop",
     "Emit",
+    "FlushRecorder",
     "LoadReply",
     "ModelReply",
     "OpenLoopHandle",
@@ -51,13 +54,17 @@ __all__ = [
     "RunState",
     "SetController",
     "SetLoad",
+    "SetMetaOfRun",
     "SetModel",
     "SetOpenLoop",
     "SetReference",
+    "SetRunMeta",
+    "SetRunSummary",
     "SetSafety",
     "Start",
     "StartExperiment",
     "Stop",
+    "StoreRequest",
     "check_ramp_s",
 ]
 
@@ -381,6 +388,87 @@ class RaiseAlarm(Command[None]):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be a string (got {getattr(self, name)!r})")
 
+
+# -- requests to the loop process's run recorder --------------------------------------------------
+class StoreRequest(Generic[R_co]):
+    """Base of the requests to the run recorder of the loop process (``R_co``: the reply type).
+
+    Not loop commands: the recorder answers them (a database write), not the loop at a tick
+    boundary; they cross the same codec.
+    """
+
+    __slots__ = ()
+
+
+def _check_id(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} must be an integer >= 0 (got {value!r})")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class DeleteRun(StoreRequest[Any]):
+    """Delete run ``run_id`` (its database id)."""
+
+    run_id: int
+
+    def __post_init__(self) -> None:
+        _check_id("run_id", self.run_id)
+
+
+@dataclass(frozen=True, slots=True)
+class SetRunSummary(StoreRequest[None]):
+    """Store ``summary`` on run ``run_id`` (its database id)."""
+
+    run_id: int
+    summary: Mapping[str, Any]
+
+    def __post_init__(self) -> None:
+        _check_id("run_id", self.run_id)
+        object.__setattr__(self, "summary", dict(self.summary))
+
+
+@dataclass(frozen=True, slots=True)
+class SetRunMeta(StoreRequest[Any]):
+    """Change ``label`` / ``notes`` of run ``run_id`` (its database id)."""
+
+    run_id: int
+    changes: Mapping[str, str | None]
+
+    def __post_init__(self) -> None:
+        _check_id("run_id", self.run_id)
+        object.__setattr__(self, "changes", dict(self.changes))
+
+
+@dataclass(frozen=True, slots=True)
+class SetMetaOfRun(StoreRequest[Any]):
+    """Change ``label`` / ``notes`` of the loop's run ``svc_run`` (its counter, not its database
+    id), in order after its start: never waits for the id."""
+
+    svc_run: int
+    changes: Mapping[str, str | None]
+
+    def __post_init__(self) -> None:
+        _check_id("svc_run", self.svc_run)
+        object.__setattr__(self, "changes", dict(self.changes))
+
+
+@dataclass(frozen=True, slots=True)
+class FlushRecorder(StoreRequest[bool]):
+    """Wait until the recorder has written everything the loop emitted so far (s)."""
+
+    timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        t = self.timeout_s
+        if isinstance(t, bool) or not isinstance(t, int | float) or not 0.0 < t <= 600.0:
+            raise ValueError(f"timeout_s must be in (0, 600] s (got {t!r})")
+
+
+#: Every recorder request type, by its wire name.
+STORE_REQUESTS: dict[str, type[StoreRequest[Any]]] = {
+    c.__name__: c for c in (DeleteRun, SetRunSummary, SetRunMeta, SetMetaOfRun, FlushRecorder)
+}
 
 #: Every command type, by its wire name (the codec's registry; a test checks it is complete).
 COMMANDS: dict[str, type[Command[Any]]] = {

@@ -68,9 +68,20 @@ from pam_control.plants.base import Plant
 from pam_control.runschema import SchemaError
 
 from .events import AnyEvent
-from .loop_commands import EStop, OpenLoopHandle, RaiseAlarm
+from .loop_commands import (
+    Command,
+    DeleteRun,
+    EStop,
+    FlushRecorder,
+    OpenLoopHandle,
+    RaiseAlarm,
+    SetMetaOfRun,
+    SetRunMeta,
+    SetRunSummary,
+    StoreRequest,
+)
 from .loop_service import CommandError, LoopService
-from .loop_wire import decode, decode_command, encode, encode_error
+from .loop_wire import decode_command, encode, encode_error
 from .shm import (
     H_BEAT_NS,
     H_ESTOP_DONE,
@@ -665,6 +676,8 @@ class LoopChild:
         try:
             if op == "cmd":
                 cmd = decode_command(msg["cmd"])
+                if not isinstance(cmd, Command):
+                    raise ValueError(f"{type(cmd).__name__} is not a loop command")
                 if isinstance(cmd, EStop):  # first at the boundary, never behind the others
                     applied = await svc.send(cmd)
                     k = svc.estop_k if cmd.request else applied.k
@@ -682,7 +695,10 @@ class LoopChild:
                 k = svc.step(int(msg["n"]))
                 self._reply(mid, k=k, value=k)
             elif op == "store":
-                value = await self._store_op(str(msg["name"]), decode(msg.get("args") or []))
+                req = decode_command(msg["req"])
+                if not isinstance(req, StoreRequest):
+                    raise ValueError(f"{type(req).__name__} is not a run recorder request")
+                value = await self._store_op(req)
                 self._reply(mid, k=svc.k, value=value)
             elif op == "status":
                 self._reply(mid, k=svc.k, value=None)
@@ -691,26 +707,27 @@ class LoopChild:
         except Exception as exc:
             self._reply(mid, error=exc)
 
-    async def _store_op(self, name: str, args: list[Any]) -> Any:
+    async def _store_op(self, req: StoreRequest[Any]) -> Any:
         store = None if self.runs is None else self.runs.store
         if store is None:
             raise RuntimeError("the run store is not open")
-        if name == "flush":
-            self.hub.pump()  # everything the loop emitted so far goes to the writer first
-            return await asyncio.to_thread(store.flush, float(args[0]) if args else 5.0)
-        if name == "delete_run":
-            return await asyncio.wrap_future(store.delete_run(int(args[0])))
-        if name == "set_summary":
-            await asyncio.wrap_future(store.set_summary(int(args[0]), dict(args[1])))
-            return None
-        if name == "set_meta":
-            self.hub.pump()  # a run just started is the writer's before its label
-            return await asyncio.wrap_future(store.set_meta(int(args[0]), dict(args[1])))
-        if name == "set_meta_of_run":  # by the service's run counter: never waits for the id
-            self.hub.pump()  # the run's start reaches the recorder first
-            fut = self.runs.recorder.set_meta_of_run(int(args[0]), dict(args[1]))
-            return await asyncio.wrap_future(fut)
-        raise ValueError(f"unknown store operation {name!r}")
+        match req:
+            case FlushRecorder(timeout_s=timeout_s):
+                self.hub.pump()  # everything the loop emitted so far goes to the writer first
+                return await asyncio.to_thread(store.flush, float(timeout_s))
+            case DeleteRun(run_id=run_id):
+                return await asyncio.wrap_future(store.delete_run(run_id))
+            case SetRunSummary(run_id=run_id, summary=summary):
+                await asyncio.wrap_future(store.set_summary(run_id, dict(summary)))
+                return None
+            case SetRunMeta(run_id=run_id, changes=changes):
+                self.hub.pump()  # a run just started is the writer's before its label
+                return await asyncio.wrap_future(store.set_meta(run_id, dict(changes)))
+            case SetMetaOfRun(svc_run=svc_run, changes=changes):  # never waits for the id
+                self.hub.pump()  # the run's start reaches the recorder first
+                fut = self.runs.recorder.set_meta_of_run(svc_run, dict(changes))
+                return await asyncio.wrap_future(fut)
+        raise ValueError(f"{type(req).__name__} is not a run recorder request")
 
     def _track(self, handle: OpenLoopHandle) -> dict[str, Any]:
         self._next_handle += 1

@@ -21,7 +21,7 @@ from pam_control.controllers.base import ConfigBase, GainError
 from pam_control.model import ArxModel
 from pam_control.references import Reference, ReferenceError
 
-from .loop_commands import COMMANDS, Command
+from .loop_commands import COMMANDS, STORE_REQUESTS, Command, StoreRequest
 from .loop_service import CommandError, OpenLoopAbortedError, PaperModeError, ServiceStoppedError
 
 __all__ = [
@@ -36,9 +36,9 @@ __all__ = [
     "unicode_message",
 ]
 
-#: The codec's registry: every command type by its wire name.
-WIRE_COMMANDS: dict[str, type[Command[Any]]] = dict(COMMANDS)
-_WIRE_NAMES: dict[type[Command[Any]], str] = {c: n for n, c in WIRE_COMMANDS.items()}
+#: The codec's registry: every command type (and the run recorder's requests) by its wire name.
+WIRE_COMMANDS: dict[str, type[Command[Any] | StoreRequest[Any]]] = {**COMMANDS, **STORE_REQUESTS}
+_WIRE_NAMES: dict[type[Any], str] = {c: n for n, c in WIRE_COMMANDS.items()}
 
 _TAG = "__pam__"
 
@@ -127,7 +127,7 @@ def decode(v: Any) -> Any:
     raise ValueError(f"unknown tag {tag!r} from the loop process")
 
 
-def encode_command(cmd: Command[Any]) -> dict[str, Any]:
+def encode_command(cmd: Command[Any] | StoreRequest[Any]) -> dict[str, Any]:
     """A command as plain data: ``{"cmd": its type's wire name, "f": its fields}``.
 
     Raises
@@ -142,7 +142,7 @@ def encode_command(cmd: Command[Any]) -> dict[str, Any]:
     return {"cmd": name, "f": encode(fields)}
 
 
-def decode_command(d: dict[str, Any]) -> Command[Any]:
+def decode_command(d: dict[str, Any]) -> Command[Any] | StoreRequest[Any]:
     """The command :func:`encode_command` wrote, rebuilt (and so checked again).
 
     Raises

@@ -46,11 +46,22 @@ from typing import Any, TypeVar, cast
 from pam_control.loop import Sample
 
 from .events import AnyEvent, LoopEvent
-from .loop_commands import Applied, Command, EStop, OpenLoopHandle
+from .loop_commands import (
+    Applied,
+    Command,
+    DeleteRun,
+    EStop,
+    FlushRecorder,
+    OpenLoopHandle,
+    SetMetaOfRun,
+    SetRunMeta,
+    SetRunSummary,
+    StoreRequest,
+)
 from .loop_port import Listener, LoopStatus
 from .loop_process import ChildSpec, child_main
 from .loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
-from .loop_wire import LoopUnavailableError, decode, decode_error, encode, encode_command
+from .loop_wire import LoopUnavailableError, decode, decode_error, encode_command
 from .settings import Settings
 from .shm import (
     H_BEAT_NS,
@@ -166,19 +177,20 @@ class _RemoteStore:
         return out
 
     def delete_run(self, run_id: int) -> concurrent.futures.Future[Any]:
-        return self._svc._store_request("delete_run", [int(run_id)])
+        return self._svc._store_request(DeleteRun(int(run_id)))
 
     def set_summary(self, run_id: int, summary: dict[str, Any]) -> concurrent.futures.Future[Any]:
-        return self._svc._store_request("set_summary", [int(run_id), summary])
+        return self._svc._store_request(SetRunSummary(int(run_id), summary))
 
     def set_meta(
         self, run_id: int, changes: dict[str, str | None]
     ) -> concurrent.futures.Future[Any]:
-        return self._svc._store_request("set_meta", [int(run_id), dict(changes)])
+        return self._svc._store_request(SetRunMeta(int(run_id), changes))
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         try:
-            return bool(self._svc._store_request("flush", [timeout_s]).result(timeout_s + 5.0))
+            fut = self._svc._store_request(FlushRecorder(timeout_s))
+            return bool(fut.result(timeout_s + 5.0))
         except Exception:
             return False
 
@@ -198,7 +210,7 @@ class _RemoteRecorder:
     ) -> concurrent.futures.Future[Any]:
         """``label`` / ``notes`` of the service's run ``svc_run``, in order after its start:
         the loop process's recorder writes them without waiting for the run's id."""
-        return self._svc._store_request("set_meta_of_run", [int(svc_run), dict(changes)])
+        return self._svc._store_request(SetMetaOfRun(int(svc_run), changes))
 
 
 class RemoteLoopService(SnapshotCache):
@@ -661,9 +673,9 @@ class RemoteLoopService(SnapshotCache):
             self._settle_handle(early)
         return OpenLoopHandle(int(h["k_start"]), int(h["n"]), fut)
 
-    def _store_request(self, name: str, args: list[Any]) -> concurrent.futures.Future[Any]:
+    def _store_request(self, req: StoreRequest[Any]) -> concurrent.futures.Future[Any]:
         return self._send(
-            {"op": "store", "name": name, "args": encode(args)},
+            {"op": "store", "req": encode_command(req)},
             transform=lambda m: decode(m.get("value")),
         )
 

@@ -26,21 +26,28 @@ from pam_control.references import Reference
 from server import loop_commands
 from server.loop_commands import (
     COMMANDS,
+    STORE_REQUESTS,
     Command,
+    DeleteRun,
     Emit,
     EStop,
+    FlushRecorder,
     PatchController,
     RaiseAlarm,
     Reset,
     SetController,
     SetLoad,
+    SetMetaOfRun,
     SetModel,
     SetOpenLoop,
     SetReference,
+    SetRunMeta,
+    SetRunSummary,
     SetSafety,
     Start,
     StartExperiment,
     Stop,
+    StoreRequest,
 )
 from server.loop_port import LoopPort, LoopStatus
 from server.loop_service import LoopService
@@ -68,19 +75,27 @@ EXAMPLES: list[Command[Any]] = [
     Emit("note", {"text": "hello", "n": [1, 2.5, None]}),
     RaiseAlarm("recording", "disk full", update=True),
 ]
+#: One instance of every request to the loop process's run recorder (the same codec).
+REQUESTS: list[StoreRequest[Any]] = [
+    DeleteRun(3),
+    SetRunSummary(3, {"identify": {"a": [-1.9, 0.95]}}),
+    SetRunMeta(3, {"label": "x", "notes": None}),
+    SetMetaOfRun(2, {"label": "y"}),
+    FlushRecorder(2.5),
+]
 
 
-def _command_types() -> set[type]:
-    """Every concrete command type defined in server.loop_commands."""
+def _command_types(base: type = Command) -> set[type]:
+    """Every concrete command type (or ``base`` type) defined in server.loop_commands."""
     return {
         c
         for c in vars(loop_commands).values()
-        if inspect.isclass(c) and issubclass(c, Command) and c is not Command
+        if inspect.isclass(c) and issubclass(c, base) and c is not base
     }
 
 
-@pytest.mark.parametrize("cmd", EXAMPLES, ids=lambda c: type(c).__name__)
-def test_every_command_round_trips_the_codec(cmd: Command[Any]) -> None:
+@pytest.mark.parametrize("cmd", EXAMPLES + REQUESTS, ids=lambda c: type(c).__name__)
+def test_every_command_round_trips_the_codec(cmd: Command[Any] | StoreRequest[Any]) -> None:
     wire = json.loads(json.dumps(encode_command(cmd)))  # plain JSON data only
     again = decode_command(wire)
     assert type(again) is type(cmd) and again == cmd
@@ -88,11 +103,14 @@ def test_every_command_round_trips_the_codec(cmd: Command[Any]) -> None:
 
 def test_the_examples_cover_every_command_type() -> None:
     assert {type(c) for c in EXAMPLES} == _command_types()
+    assert {type(c) for c in REQUESTS} == _command_types(StoreRequest)
 
 
 def test_a_command_is_one_type_and_the_cores_case() -> None:
     # The codec's registry is the command types (a new type is registered, nothing else is).
-    assert set(WIRE_COMMANDS.values()) == set(COMMANDS.values()) == _command_types()
+    assert set(COMMANDS.values()) == _command_types()
+    assert set(STORE_REQUESTS.values()) == _command_types(StoreRequest)
+    assert set(WIRE_COMMANDS.values()) == _command_types() | _command_types(StoreRequest)
     assert all(name == cls.__name__ for name, cls in WIRE_COMMANDS.items())
     # Nothing forwards by attribute name.
     from server.loop_process import ProcessLoopService
