@@ -101,6 +101,7 @@ from .loop_commands import (
     RaiseAlarm,
     Reset,
     RunReply,
+    RunState,
     SetController,
     SetLoad,
     SetModel,
@@ -136,7 +137,7 @@ log = logging.getLogger("pam_control.server")
 
 R = TypeVar("R")
 
-State = Literal["stopped", "running", "safe"]
+State = RunState
 #: The reason of the stop that ends an experiment's run at its duration.
 EXPERIMENT_DONE = "experiment done"
 #: Work begun at one tick boundary (queued commands, then an experiment's due events) stops
