@@ -79,7 +79,7 @@ def encode(v: Any) -> Any:
             (k if type(k) is str else str(k)): (x if type(x) in _SCALARS else encode(x))
             for k, x in v.items()
         }
-    if t is list:
+    if t is list or t is tuple:  # a tuple crosses as a list (an open-loop sequence: 6000)
         return [x if type(x) in _SCALARS else encode(x) for x in v]
     # Subclasses as their base types (a trip reason is a str carrying its safe state; numpy's
     # float64 is a float): what crosses is the value, never the class.
