@@ -37,8 +37,8 @@ What is done with each (one test id per distinct command, named by its first pla
   at full length are checked by ``tests/test_readme.py``;
 - **skipped**: ``pytest ...`` lines (parts of the suite that runs this), a command naming an
   IPv4 address other than loopback (a rig or machine on the lab's network: no traffic leaves
-  this machine), and the explicit :data:`SKIP` list, each with its reason (hardware, a network beyond
-  loopback, the test suite itself).
+  this machine), and the explicit :data:`SKIP` list, each with its reason (hardware, a
+  network beyond loopback, the test suite itself).
 
 A command in the docs that fits none of these fails :func:`test_every_command_has_a_way_to_run`.
 """

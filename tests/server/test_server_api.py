@@ -20,6 +20,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL
 from pam_control.plants.arx import LOAD_V_PER_KG, ArxPlant
 from pam_control.references import Reference
+from server.loop_commands import SetOpenLoop
 from server.settings import Settings
 
 if TYPE_CHECKING:
@@ -312,7 +313,7 @@ def test_put_controller_replaces_the_whole_configuration(app_client: AppClient) 
     assert r.status_code == 200, r.text
     got = r.json()
     assert got["type"] == "smc" and got["mode"] == "paper" and got["boundary_layer"] is None
-    assert ac.service.controller.config.alpha == 0.2
+    assert ac.service.status().controller.alpha == 0.2
 
 
 def test_open_loop_sequence_drives_u_then_holds(app_client: AppClient) -> None:
@@ -320,7 +321,7 @@ def test_open_loop_sequence_drives_u_then_holds(app_client: AppClient) -> None:
     portal = ac.client.portal
     assert portal is not None
     seq = [0.5] * 10 + [-0.25] * 10
-    applied = portal.call(ac.service.set_open_loop, seq)
+    applied = portal.call(ac.service.send, SetOpenLoop(tuple(seq)))
     handle = applied.value
     assert applied.k == 0 and handle.n == 20
     assert ac.client.get("/api/status").json()["open_loop"] is True
@@ -338,7 +339,7 @@ def test_open_loop_sequence_drives_u_then_holds(app_client: AppClient) -> None:
     assert ("run", "stop", 20) in kinds
     assert ac.client.get("/api/status").json()["state"] == "stopped"
     with pytest.raises(ValueError, match=r"u_sequence\[1\]"):
-        portal.call(ac.service.set_open_loop, [0.0, 9.0])
+        portal.call(ac.service.send, SetOpenLoop((0.0, 9.0)))
 
 
 def test_apply_runs_a_function_at_the_boundary_and_emits(app_client: AppClient) -> None:
@@ -509,7 +510,7 @@ def test_token_guards_rest_and_ws(app_client_factory: Any) -> None:
     assert c.get("/api/status", headers={"Authorization": "Bearer s3cret-token"}).status_code == 200
     assert c.get("/api/status?token=s3cret-token").status_code == 200
     assert c.post("/api/estop").status_code == 401
-    assert ac.service.state == "stopped"  # the refused e-stop did nothing
+    assert ac.service.status().state == "stopped"  # the refused e-stop did nothing
     with pytest.raises(WebSocketDisconnect), c.websocket_connect("/ws") as ws:
         ws.receive_json()
     with c.websocket_connect("/ws?token=s3cret-token") as ws:
@@ -520,7 +521,7 @@ def test_cross_site_writes_and_rebinding_are_refused(app_client: AppClient) -> N
     c = app_client.client
     r = c.post("/api/estop", headers={"Origin": "http://evil.example"})
     assert r.status_code == 403 and "origin" in r.json()["message"]
-    assert app_client.service.state == "stopped"
+    assert app_client.service.status().state == "stopped"
     assert c.post("/api/start", headers={"Origin": "http://testserver"}).status_code == 200
     # a foreign page may not GET data either (tests/test_web_limits.py has the whole rule)
     r = c.get("/api/status", headers={"Origin": "http://evil.example"})
