@@ -64,6 +64,7 @@ TRIP_CAUSES: tuple[str, ...] = (
     "theta_limit",
     "diverging",
     "loop_error",
+    "runaway",
 )
 
 
@@ -222,8 +223,8 @@ class SafePolicy:
         """The mode for ``cause`` (see the module docstring)."""
         if cause == "estop":
             return self.estop
-        if cause in ("stop", "fault", "measurement"):
-            return "hold"
+        if cause in ("stop", "fault", "measurement", "runaway"):
+            return "hold"  # runaway (the live guard): the command in force at the run's start
         if cause == "reset":
             return "vent"
         return "ramp"  # theta_limit, diverging, loop_error and anything unforeseen

@@ -54,6 +54,7 @@ from pam_control.controllers import (
     spec,
     switch_controller,
 )
+from pam_control.guard import SaturationGuard
 from pam_control.loop import (
     SAFE_MODES,
     TRIP_CAUSES,
@@ -62,6 +63,7 @@ from pam_control.loop import (
     SafePolicy,
     SafeState,
     Sample,
+    Trip,
     guarded_tick,
     hold_tick,
 )
@@ -507,6 +509,12 @@ class LoopService(SnapshotCache):
         #: The experiment in progress, or the last one (``experiment_status``).
         self._exp: _ExperimentRun | None = None
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
+        #: The live guard (pam_control.guard): a loop closed the wrong way, a stuck or swapped
+        #: valve, a broken sensor -- whatever the controller -- trips to the safe state.
+        self.live_guard = SaturationGuard(Ts=self.Ts)
+        #: The command in force when the run started: where a live-guard trip holds the valves
+        #: (not the saturated command, nor the mean of the last ones: both keep driving).
+        self._u_run_start = 0.0
         self._cmds: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
         #: E-stops (``apply(..., urgent=True)``): executed first at every boundary, unbounded.
         self._urgent: deque[tuple[Callable[[LoopService], Any], asyncio.Future[Any]]] = deque()
@@ -985,6 +993,8 @@ class LoopService(SnapshotCache):
         self._clear_alarms("start")
         u_now = self._safe.command(self._k)
         self.controller.reset(u_prev=u_now if math.isfinite(u_now) else 0.0)
+        self._u_run_start = u_now if math.isfinite(u_now) else 0.0
+        self.live_guard.reset()
         self._k_ref = self._k  # run time t = 0, the reference at its phase 0
         ramp_s = self.start_ramp_s if ramp_s is None else ramp_s
         if ramp_s > 0.0:
@@ -1330,6 +1340,11 @@ class LoopService(SnapshotCache):
             u_raw = sample.u_raw
             u_max = getattr(ctrl.config, "u_max", U_MAX_V) if drv is None else math.inf
             self.command_health.push(sample.u, u_raw > u_max or u_raw < -u_max)
+            if reason is None and drv is None:
+                why = self.live_guard.update(sample.theta, sample.ref, sample.u, u_max)
+                if why is not None:
+                    safe = SafeState("hold", self._u_run_start, k + 1, cause="runaway")
+                    reason = Trip(f"live guard: {why}", "runaway", safe)
             if reason is not None:
                 self._do_trip(reason)
             elif drv is not None and drv.finished:
