@@ -53,7 +53,7 @@ from pam_control.loop import tick  # noqa: E402
 from pam_control.plants.arx import ArxPlant  # noqa: E402
 from pam_control.references import Reference  # noqa: E402
 from pam_control.rundata import iter_csv_chunks  # noqa: E402
-from server.storage import Retention, RunStore  # noqa: E402
+from server.runs.storage import Retention, RunStore  # noqa: E402
 
 Ts = 0.005
 

@@ -45,7 +45,7 @@ from pam_control.plants.registry import make_plant
 from pam_control.references import Reference
 from pam_control.rigproto import decode_measurement, encode_command, encode_measurement
 from pam_control.simulate import simulate
-from server.udp_plant import UdpPlant
+from server.rig.udp_plant import UdpPlant
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -133,7 +133,7 @@ def bench_live(seconds: float, drop: float) -> None:
     import httpx
     from websockets.sync.client import connect
 
-    from server.rig_emulator import control_request
+    from server.rig.emulator import control_request
 
     py = [sys.executable, "-m", "pam_control.cli"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}

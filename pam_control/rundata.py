@@ -1,6 +1,6 @@
 """Read recorded runs from the run database (read-only, stdlib :mod:`sqlite3`).
 
-The live server (``server/storage.py``) records every run of the loop -- metadata, events and
+The live server (``server/runs/storage.py``) records every run of the loop -- metadata, events and
 one row per tick in the trace columns -- in an SQLite file. This module reads it back for the
 offline side: :func:`load_run_trace` gives a :class:`~pam_control.simulate.Trace` (so
 ``pam-control identify --run ID`` fits a recorded run exactly like a trace CSV), and

@@ -1,6 +1,6 @@
 """The run database's schema: its tables, its version, and the migrations between versions.
 
-The live server writes the run database (``server/storage.py``) and :mod:`pam_control.rundata`
+The live server writes the run database (``server/runs/storage.py``) and :mod:`pam_control.rundata`
 reads it; both take the SQL from here. The ``samples`` table has one column per trace column
 (:data:`pam_control.loop.TRACE_COLUMNS`), so its ``CREATE TABLE``, the writer's ``INSERT`` and the
 reader's ``SELECT`` are generated from that one list.

@@ -94,7 +94,7 @@ class Settings(BaseSettings):
         default_factory=list, description="extra Host names accepted besides loopback and host"
     )
 
-    # -- HTTP limits (server/security.py; docs/server.md "Web-side limits") ---------------------
+    # -- HTTP limits (server/api/security.py; docs/server.md "Web-side limits") ---------------
     http_max_body_bytes: int = Field(
         default=65536,
         ge=1024,
@@ -241,7 +241,7 @@ class Settings(BaseSettings):
         default=60.0, ge=1.0, le=3600.0, description="window of the lateness/compute percentiles"
     )
 
-    # -- the loop process (server/loop_process.py, server/remote.py; docs/server.md) ------------
+    # -- the loop process (server/loop/process.py, server/loop/remote.py; docs/server.md) ------
     loop_process: bool | None = Field(
         default=None,
         description="run the control loop in its own OS process; None: yes with timing=thread",

@@ -18,7 +18,8 @@ deeply nested file in its place is a :class:`PresetsFileError` naming the file a
 (the routes' 503, or the list's ``problem``), never a hang of the server.
 
 Why a file and not a table of the run database: the run database has one writer, the loop
-process's recorder (``server/storage.py``), and a second writer in the web process would contend
+process's recorder (``server/runs/storage.py``), and a second writer in the web process would
+contend
 with its 25 ms commits; forwarding preset writes to the recorder would make the loop process own
 them. The file is also there with ``--no-record``, is read by nobody else, and is small (at most
 :data:`MAX_PRESETS` entries). Every write goes to a temporary file in the same directory, is

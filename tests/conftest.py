@@ -58,7 +58,8 @@ CHROMIUM_ARGS = [
 ROOT = Path(__file__).resolve().parent.parent
 
 #: ``pam-control`` without the console script and without ``-m pam_control.cli``: run as
-#: ``__main__``, that module's ``ArgError`` would not be the class ``server.cli`` raises, and a
+#: ``__main__``, that module's ``ArgError`` would not be the class ``server.cli.serve`` raises, and
+# a
 #: refusal would exit 1 instead of 2.
 SERVE_MAIN = "import sys; from pam_control.cli import main; sys.exit(main(sys.argv[1:]))"
 
@@ -250,12 +251,12 @@ class AppClient:
 
     @property
     def service(self) -> Any:
-        """The app's :class:`server.loop_service.LoopService`."""
+        """The app's :class:`server.loop.core.LoopService`."""
         return self.app.state.service
 
     @property
     def hub(self) -> Any:
-        """The app's :class:`server.hub.Hub`."""
+        """The app's :class:`server.loop.hub.Hub`."""
         return self.app.state.hub
 
     def step(self, n: int = 1) -> int:
@@ -281,7 +282,7 @@ def app_client_factory(tmp_path: Path) -> Iterator[Callable[..., AppClient]]:
     """
     from fastapi.testclient import TestClient
 
-    from server.app import create_app
+    from server.api.app import create_app
     from server.settings import Settings
 
     stack = contextlib.ExitStack()

@@ -24,7 +24,9 @@ from pam_control.controllers import config_from_dict
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference
 from server import loop_commands
-from server.loop_commands import (
+from server.loop.core import LoopService
+from server.loop.wire import WIRE_COMMANDS, decode_command, encode_command
+from server.port.commands import (
     COMMANDS,
     STORE_REQUESTS,
     Command,
@@ -49,9 +51,7 @@ from server.loop_commands import (
     Stop,
     StoreRequest,
 )
-from server.loop_port import LoopPort, LoopStatus
-from server.loop_service import LoopService
-from server.loop_wire import WIRE_COMMANDS, decode_command, encode_command
+from server.port.port import LoopPort, LoopStatus
 
 #: One instance of every command type, with every kind of field it carries.
 EXAMPLES: list[Command[Any]] = [
@@ -86,7 +86,7 @@ REQUESTS: list[StoreRequest[Any]] = [
 
 
 def _command_types(base: type = Command) -> set[type]:
-    """Every concrete command type (or ``base`` type) defined in server.loop_commands."""
+    """Every concrete command type (or ``base`` type) defined in server.port.commands."""
     return {
         c
         for c in vars(loop_commands).values()
@@ -113,8 +113,8 @@ def test_a_command_is_one_type_and_the_cores_case() -> None:
     assert set(WIRE_COMMANDS.values()) == _command_types() | _command_types(StoreRequest)
     assert all(name == cls.__name__ for name, cls in WIRE_COMMANDS.items())
     # Nothing forwards by attribute name.
-    from server.loop_process import ProcessLoopService
-    from server.remote import RemoteLoopService
+    from server.loop.process import ProcessLoopService
+    from server.loop.remote import RemoteLoopService
 
     for cls in (LoopService, ProcessLoopService, RemoteLoopService):
         assert "__getattr__" not in {k for c in cls.__mro__ for k in vars(c)}, cls
@@ -130,8 +130,8 @@ def test_a_command_that_is_not_one_is_refused_by_the_codec_and_the_core() -> Non
         encode_command(lambda s: s)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="not a loop command"):
         decode_command({"cmd": "Shutdown", "f": {}})
-    from server.build import build_service
-    from server.plants import make_live_plant
+    from server.loop.build import build_service
+    from server.rig.plants import make_live_plant
     from server.settings import Settings
 
     settings = Settings(plant="arx", timing="manual", record=False)

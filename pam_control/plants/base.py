@@ -64,9 +64,9 @@ SERIAL_LINK_KEYS = frozenset(
 class LinkStats(TypedDict, total=False):
     """A rig link's figures (``/api/status`` ``link``, ``/metrics`` ``pam_link_*``).
 
-    Every key is optional: a link reports what it measures. ``server.udp_plant.UdpPlant``
+    Every key is optional: a link reports what it measures. ``server.rig.udp_plant.UdpPlant``
     reports all but the serial ones (its ``link_stats`` says what each means);
-    ``server.serial_plant.SerialPlant`` adds the serial line's: ``transport`` (``"udp"`` or
+    ``server.rig.serial_plant.SerialPlant`` adds the serial line's: ``transport`` (``"udp"`` or
     ``"serial"``), ``baud``, ``rx_bytes``, ``tx_bytes``, ``frames`` (valid frames), and the frames
     rejected by :class:`pam_control.serialframe.Deframer`: ``frame_errors`` (all of them),
     ``crc_errors``, ``cobs_errors``, ``short_frames``, ``overflows``, ``discarded_bytes``.

@@ -197,7 +197,7 @@ def test_csv_has_the_trace_columns_and_empty_cells_for_unknowns(page: Any) -> No
 
 
 def test_bounds_come_from_the_servers_request_models(page: Any) -> None:
-    from server.app import create_app
+    from server.api.app import create_app
     from server.settings import Settings
 
     # The schema the page reads for the reference and the load: the real app's /openapi.json

@@ -23,7 +23,7 @@ import pytest
 import websockets
 from conftest import ROOT, SERVE_MAIN, free_port, wait_until
 
-from server.access import (
+from server.api.access import (
     Actor,
     ControlLock,
     LockHeldError,
@@ -31,8 +31,8 @@ from server.access import (
     is_change,
     viewer_may,
 )
+from server.api.tls import insecure_warning
 from server.settings import Settings
-from server.tls import insecure_warning
 
 OP = "operator-token-1"
 VIEW = "viewer-token-1"

@@ -102,7 +102,7 @@ SKIP: dict[str, str] = {
     ),
     "pam-control sweep --preset hardware --plant twin --lam 6:24:6 --k-s 6:24:6 --duration 20 "
     "--dask tcp://10.0.0.5:8786": "a Dask scheduler on another machine (10.0.0.5)",
-    "python -m server.tune_worker --nice 10": (
+    "python -m server.jobs.tune_worker --nice 10": (
         "not typed: the server's tune job starts it and writes its arguments to its stdin "
         "(tests/test_tune_api.py runs it that way)"
     ),
@@ -289,7 +289,7 @@ def run_db(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     from pam_control.loop import tick
     from pam_control.plants.registry import make_plant
     from pam_control.references import Reference
-    from server.storage import RunStore
+    from server.runs.storage import RunStore
 
     db = tmp_path_factory.mktemp("docs-db") / "runs.db"
     cfg = preset("hardware").config

@@ -32,7 +32,7 @@ import pytest
 from conftest import AppClient, LiveServer, wait_until
 
 from server import estop_port
-from server.estop_port import EstopListener
+from server.api.estop_port import EstopListener
 from server.settings import Settings
 
 

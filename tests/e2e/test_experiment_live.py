@@ -20,7 +20,7 @@ from conftest import wait_until
 from pam_control.cli import main as cli_main
 from pam_control.experiments import make_plant
 from pam_control.scenario import Experiment, run_offline
-from server.loop_service import EVENTS_IN_STATUS
+from server.loop.core import EVENTS_IN_STATUS
 
 if TYPE_CHECKING:
     from conftest import LiveServer
@@ -113,7 +113,7 @@ def test_an_experiment_file_live_three_times_lands_on_the_same_ticks_as_offline(
 
 
 # -- bounded work at a tick boundary (issue 19, item 2), on a real server ----------------------
-#: The loop's bounds (server.loop_service): commands and events executed at one boundary.
+#: The loop's bounds (server.loop.core): commands and events executed at one boundary.
 BOUNDARY_ITEMS_MAX = 16 + 16
 
 

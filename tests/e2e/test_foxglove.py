@@ -18,7 +18,7 @@ from conftest import ROOT, LiveServer
 from websockets.sync.client import connect
 
 from pam_control.loop import TRACE_COLUMNS
-from server.foxglove_bridge import EVENTS_TOPIC, SAMPLES_TOPIC
+from server.api.foxglove import EVENTS_TOPIC, SAMPLES_TOPIC
 from server.settings import Settings
 
 pytest.importorskip("foxglove")

@@ -17,7 +17,7 @@ import pytest
 from conftest import LiveServer
 
 from pam_control.cli import main
-from server.profiles import (
+from server.rig.profiles import (
     FILE_FORMAT,
     ProfileError,
     load_profile,

@@ -1,4 +1,4 @@
-"""``POST /api/runs/{id}/replay`` on a live twin server (server/routers/replay.py).
+"""``POST /api/runs/{id}/replay`` on a live twin server (server/api/routers/replay.py).
 
 A real ``pam-control serve`` (uvicorn on 127.0.0.1, the twin at 200 Hz, recording to a temp
 database) records a short run with a load step; the route's reply is checked against

@@ -14,7 +14,7 @@ from pam_control.loop import tick
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
 from pam_control.simulate import Trace
-from server.storage import RunStore
+from server.runs.storage import RunStore
 
 
 @pytest.fixture

@@ -34,8 +34,8 @@ from pam_control.rigproto import (
     encode_measurement,
 )
 from pam_control.serialframe import Deframer, encode_frame
-from server.rig_emulator import control_request
-from server.serial_plant import SerialPlant
+from server.rig.emulator import control_request
+from server.rig.serial_plant import SerialPlant
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys, POSIX signals")
 
@@ -248,7 +248,7 @@ def test_serve_plant_serial_closed_loop_line_faults_and_a_reset(tmp_path: Path) 
 def test_settings_and_factory_for_plant_serial(pty_pair: tuple[int, str]) -> None:
     from pydantic import ValidationError
 
-    from server.plants import PlantError, make_live_plant
+    from server.rig.plants import PlantError, make_live_plant
     from server.settings import Settings
 
     _, path = pty_pair

@@ -52,7 +52,7 @@ def test_runs_list_imports_no_numerics(tmp_path: Path) -> None:
     from pam_control.loop import tick
     from pam_control.plants.arx import ArxPlant
     from pam_control.references import Reference
-    from server.storage import RunStore
+    from server.runs.storage import RunStore
 
     db = tmp_path / "runs.db"
     plant, ctrl = ArxPlant(seed=1), SlidingModeController(TABLE2_GAINS["asmc"])

@@ -39,7 +39,7 @@ from pam_control.controllers import ControllerConfig, SlidingModeController
 from pam_control.experiments import make_plant
 from pam_control.references import Reference
 from pam_control.simulate import simulate
-from server.rig_emulator import control_request
+from server.rig.emulator import control_request
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="POSIX signals, loopback UDP")
 

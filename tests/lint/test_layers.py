@@ -130,7 +130,7 @@ def test_lint_imports_keeps_every_contract() -> None:
 def test_no_module_of_pam_control_or_server_is_on_an_import_cycle() -> None:
     graph = _import_map(ROOT)
     assert {m.split(".")[0] for m in graph} == set(PACKAGES)
-    assert "pam_control.plants.registry" in graph["server.plants"]
+    assert "pam_control.plants.registry" in graph["server.rig.plants"]
     assert _cycles(graph) == []
 
 
@@ -152,3 +152,31 @@ def test_an_upward_import_breaks_the_layers(tmp_path: Path) -> None:
     graph = _import_map(tmp_path)
     assert "pam_control.cli" in graph["pam_control.model"]
     assert any({"pam_control.model", "pam_control.cli"} <= set(c) for c in _cycles(graph))
+
+
+def test_an_upward_import_in_the_server_breaks_its_layers(tmp_path: Path) -> None:
+    """The rig link importing the HTTP side (an upward import) is caught by the server's layers
+    contract, in a copy of the tree."""
+    for pkg in PACKAGES:
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    link = tmp_path / "server" / "rig" / "link.py"
+    link.write_text(
+        link.read_text()
+        + "\n\ndef _upward() -> None:\n    import server.api.app  # noqa: F401  (deliberate)\n"
+    )
+    proc = _lint_imports(tmp_path, tmp_path)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0, out[-4000:]
+    assert "server is layered" in out and "BROKEN" in out
+    assert "server.rig is not allowed to import server.api" in out, out[-4000:]
+    assert "server.rig.link -> server.api.app" in out
+
+
+def test_the_server_is_in_its_packages() -> None:
+    """No module of the server's parts lies loose in server/: only the base (settings, the JSON
+    encoder, the user presets) and one package per part."""
+    loose = sorted(p.stem for p in (ROOT / "server").glob("*.py") if p.stem != "__init__")
+    assert loose == ["jsonenc", "settings", "user_presets"]
+    parts = sorted(p.name for p in (ROOT / "server").iterdir() if (p / "__init__.py").exists())
+    assert parts == ["api", "cli", "jobs", "loop", "port", "rig", "runs"]

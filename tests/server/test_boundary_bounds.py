@@ -24,13 +24,13 @@ from pam_control.experiments import make_plant
 from pam_control.loop import tick
 from pam_control.references import Reference
 from pam_control.scenario import EVENTS_PER_TICK_MAX, Event, Experiment
-from server.loop_commands import PatchController
-from server.loop_service import (
+from server.loop.core import (
     BOUNDARY_BUDGET_NS,
     BOUNDARY_MAX_COMMANDS,
     BOUNDARY_MAX_EVENTS,
     LoopService,
 )
+from server.port.commands import PatchController
 
 
 def _service() -> LoopService:

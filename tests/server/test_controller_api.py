@@ -352,7 +352,7 @@ def test_paper_mode_on_a_real_plant_needs_the_confirm_flag(app_client_factory: A
 def test_the_server_will_not_start_in_paper_mode_on_a_real_plant(
     app_client_factory: Any, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from server.app import PaperStartError
+    from server.api.app import PaperStartError
 
     with pytest.raises(PaperStartError, match="--confirm-paper"):
         app_client_factory(plant=RealArx(), preset="paper")

@@ -1,4 +1,4 @@
-"""The e-stop port (server/estop_port.py) and the web process's heartbeat, on real sockets.
+"""The e-stop port (server/api/estop_port.py) and the web process's heartbeat, on real sockets.
 
 The listener is tested first against a stand-in for the loop (a function that records the
 call), so every rule of the port is checked without a loop process: the reply, the token, the
@@ -24,8 +24,8 @@ import pytest
 from conftest import LiveServer, wait_until
 
 from server import estop_port
-from server.estop_port import EstopListener
-from server.loop_wire import LoopUnavailableError
+from server.api.estop_port import EstopListener
+from server.loop.wire import LoopUnavailableError
 from server.settings import Settings
 
 MAIN_PORT = 8000  # the port the page would be served from (nothing listens there)

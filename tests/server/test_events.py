@@ -1,4 +1,5 @@
-"""The loop's events: each kind's fields match its type in server.events, and the wire is pinned.
+"""The loop's events: each kind's fields match its type in server.port.events, and the wire is
+pinned.
 
 A short in-process run with manual timing (no wall clock) goes through every kind the loop
 makes -- reference, load, controller, safety, model, run (start, end, reset, shutdown), alarm
@@ -21,9 +22,9 @@ from pam_control.controllers import SlidingModeController
 from pam_control.model import PAPER_MODEL
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
-from server.events import EVENT_TYPES, EventStamp, LoopEvent, RunSettings
-from server.hub import Hub
-from server.loop_commands import (
+from server.loop.core import LoopService, OpenLoopAbortedError
+from server.loop.hub import Hub
+from server.port.commands import (
     EStop,
     Reset,
     SetController,
@@ -34,7 +35,7 @@ from server.loop_commands import (
     SetSafety,
     Start,
 )
-from server.loop_service import LoopService, OpenLoopAbortedError
+from server.port.events import EVENT_TYPES, EventStamp, LoopEvent, RunSettings
 
 
 class FaultyArx(ArxPlant):

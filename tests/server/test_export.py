@@ -1,6 +1,6 @@
 """Run exports (``pam_control.export``): every format read back by its own reader.
 
-A run is written by the real run store (``server.storage.RunStore``) with NaN in ``s``,
+A run is written by the real run store (``server.runs.storage.RunStore``) with NaN in ``s``,
 ``p_hat`` (hold ticks) and ``p_true``; each export is read back by pandas / pyarrow,
 ``scipy.io.loadmat`` and the mcap reader, and every trace column must equal the database's
 (NaN where the database has NULL), with the units and settings present. Then the same through
@@ -37,7 +37,7 @@ from pam_control.loop import TRACE_COLUMNS, hold_tick, tick
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
 from pam_control.runschema import SCHEMA_VERSION
-from server.storage import RunStore
+from server.runs.storage import RunStore
 
 
 @pytest.fixture

@@ -17,7 +17,8 @@ from server.jsonenc import JsonResponse, clean, dumps, dumps_text
 NAN, INF = float("nan"), float("inf")
 
 
-# -- the cleaners as they were (server/storage.py, server/hub.py, server/shm.py) ---------------
+# -- the cleaners as they were (server/runs/storage.py, server/loop/hub.py, server/loop/shm.py)
+# ---------------
 def old_storage_clean(o: Any) -> Any:
     if isinstance(o, float):
         return o if math.isfinite(o) else None

@@ -38,18 +38,8 @@ from pam_control.controllers.base import GainError
 from pam_control.loop import TRACE_COLUMNS, SafeState, Sample, Trip
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference, ReferenceError
-from server.loop_commands import Emit, EStop, PatchController, Stop
-from server.loop_service import CommandError, OpenLoopAbortedError, ServiceStoppedError
-from server.loop_wire import (
-    LoopUnavailableError,
-    decode,
-    decode_command,
-    decode_error,
-    encode,
-    encode_command,
-    encode_error,
-)
-from server.shm import (
+from server.loop.core import CommandError, OpenLoopAbortedError, ServiceStoppedError
+from server.loop.shm import (
     H_ESTOP_DONE,
     H_ESTOP_DONE_K,
     H_ESTOP_REQ,
@@ -61,7 +51,17 @@ from server.shm import (
     SampleWriter,
     ShmTimingStats,
 )
-from server.timing import TimingStats
+from server.loop.wire import (
+    LoopUnavailableError,
+    decode,
+    decode_command,
+    decode_error,
+    encode,
+    encode_command,
+    encode_error,
+)
+from server.port.commands import Emit, EStop, PatchController, Stop
+from server.port.timing import TimingStats
 
 if TYPE_CHECKING:
     from conftest import AppClient, LiveServer
@@ -216,9 +216,9 @@ def test_a_command_crosses_as_its_name_and_fields_and_is_checked_again() -> None
 
 @pytest.fixture
 def loop_side() -> Iterator[tuple[Any, LoopShm]]:
-    from server.app import build_service
-    from server.loop_process import ProcessLoopService
-    from server.plants import make_live_plant
+    from server.api.app import build_service
+    from server.loop.process import ProcessLoopService
+    from server.rig.plants import make_live_plant
     from server.settings import Settings
 
     settings = Settings(plant="arx", timing="manual", record=False)
@@ -340,7 +340,7 @@ CONTRACT = [
 def remote_client(app_client_factory: Callable[..., AppClient]) -> AppClient:
     # the settings of test_server_api's own app_client (the paper's law, no start ramp)
     ac = app_client_factory(loop_process=True, **api_tests.PAPER_LAW)
-    from server.remote import RemoteLoopService
+    from server.loop.remote import RemoteLoopService
 
     assert isinstance(ac.service, RemoteLoopService)
     return ac
@@ -520,7 +520,7 @@ def test_the_command_channel_is_bounded_but_an_estop_always_goes_through() -> No
     import concurrent.futures
     import queue
 
-    from server.remote import MAX_IN_FLIGHT, LoopBusyError, RemoteLoopService
+    from server.loop.remote import MAX_IN_FLIGHT, LoopBusyError, RemoteLoopService
     from server.settings import Settings
 
     svc = RemoteLoopService(Settings(plant="arx", record=False))

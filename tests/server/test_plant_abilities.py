@@ -12,7 +12,7 @@ import pytest
 from pam_control.plants.base import ABILITIES, SERIAL_LINK_KEYS, LinkStats, Plant, PlantBase
 from pam_control.plants.registry import PLANTS, make_plant
 from pam_control.plants.wrappers import InputGain
-from server.udp_plant import UdpPlant
+from server.rig.udp_plant import UdpPlant
 
 #: The members every plant implements itself (no default).
 CORE = {"Ts", "name", "reset", "read", "write", "hold", "load_kg", "set_load", "p_true"}

@@ -16,7 +16,7 @@ import pytest
 
 from pam_control.cli import main as cli_main
 from pam_control.controllers import PRESETS, key_gains
-from server.routers.run import RESET_CLEARS, RESET_KEEPS
+from server.api.routers.run import RESET_CLEARS, RESET_KEEPS
 from server.user_presets import FILE_FORMAT, MAX_PRESETS, UserPresets, presets_path
 
 if TYPE_CHECKING:

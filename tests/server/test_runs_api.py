@@ -27,7 +27,7 @@ from pam_control.metrics import chattering_index, du_sign_flips_per_s, saturated
 from pam_control.model import PAPER_MODEL
 from pam_control.rundata import load_run_trace
 from pam_control.simulate import Trace
-from server.app import create_app
+from server.api.app import create_app
 from server.settings import Settings
 
 BASE = "http://127.0.0.1:8000"

@@ -24,8 +24,8 @@ import pytest
 
 from pam_control.experiments import make_plant
 from pam_control.loop import TRIP_CAUSES
-from server.rig_emulator import RigEmulator
-from server.udp_plant import UdpPlant
+from server.rig.emulator import RigEmulator
+from server.rig.udp_plant import UdpPlant
 
 if TYPE_CHECKING:
     from conftest import AppClient
@@ -365,7 +365,7 @@ def test_estop_hold_on_the_udp_path_keeps_the_load(udp: Lockstep) -> None:
 
 def test_serve_flags_set_the_safe_state_and_the_preset() -> None:
     from pam_control.cli import build_parser
-    from server.cli import _settings
+    from server.cli.serve import _settings
 
     argv = ["serve", "--estop-safe", "vent", "--preset", "baseline", "--confirm-paper"]
     s = _settings(build_parser().parse_args(argv))

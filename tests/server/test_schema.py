@@ -34,12 +34,12 @@ from pam_control.runschema import (
     ensure_schema,
     read_schema_version,
 )
-from server.routers.runs import _open
-from server.runs_context import RunsContext
-from server.storage import RunStore
+from server.api.routers.runs import _open
+from server.runs.context import RunsContext
+from server.runs.storage import RunStore
 
 # The run store's DDL and sample INSERT as written until the schema moved to pam_control
-# (server/storage.py, schema version 1), frozen here on purpose: never generate these.
+# (server/runs/storage.py, schema version 1), frozen here on purpose: never generate these.
 V1_DDL = """
 CREATE TABLE IF NOT EXISTS meta (
     key   TEXT PRIMARY KEY,

@@ -20,7 +20,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample
 from pam_control.model import PAPER_MODEL
 from pam_control.plants.arx import LOAD_V_PER_KG, ArxPlant
 from pam_control.references import Reference
-from server.loop_commands import SetOpenLoop
+from server.port.commands import SetOpenLoop
 from server.settings import Settings
 
 if TYPE_CHECKING:

@@ -12,9 +12,9 @@ import pytest
 from pam_control.controllers import SlidingModeController
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
-from server.hub import ClientQueue, Hub, samples_columns
-from server.loop_service import LoopService
-from server.timing import DeadlineScheduler, TimingStats
+from server.loop.core import LoopService
+from server.loop.hub import ClientQueue, Hub, samples_columns
+from server.port.timing import DeadlineScheduler, TimingStats
 
 P = 5_000_000  # 5 ms in ns
 

@@ -1,4 +1,4 @@
-"""Run storage (server/storage.py) and its reader (pam_control/rundata.py), without a server.
+"""Run storage (server/runs/storage.py) and its reader (pam_control/rundata.py), without a server.
 
 Samples come from the real tick function on the ARX plant, so what is stored is what the loop
 produces; the reader's trace and CSV are checked against the simulator's own :class:`Trace`.
@@ -34,7 +34,7 @@ from pam_control.rundata import (
     run_segments,
 )
 from pam_control.simulate import Trace
-from server.storage import Retention, RunStore, iso_utc
+from server.runs.storage import Retention, RunStore, iso_utc
 
 META = {
     "plant": "arx",
@@ -412,7 +412,7 @@ def _read_only(store: RunStore, on: bool) -> None:
 def test_a_run_refused_at_start_keeps_its_count_and_is_created_when_the_file_recovers(
     db: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr("server.storage.RETRY_CREATE_S", 0.0)  # retry at every commit
+    monkeypatch.setattr("server.runs.storage.RETRY_CREATE_S", 0.0)  # retry at every commit
     alarms: list[str] = []
     losses: list[str] = []
     late: list[int] = []
@@ -446,7 +446,7 @@ def test_a_run_refused_at_start_keeps_its_count_and_is_created_when_the_file_rec
 def test_a_run_that_ends_while_the_file_refuses_writes_is_stored_when_it_recovers(
     db: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr("server.storage.RETRY_CREATE_S", 0.05)
+    monkeypatch.setattr("server.runs.storage.RETRY_CREATE_S", 0.05)
     samples = _samples(200)
     with RunStore(db) as store:
         rid = store.begin_run(META).result(5)

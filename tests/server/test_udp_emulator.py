@@ -26,7 +26,7 @@ from pam_control.rigproto import (
     encode_command,
 )
 from pam_control.valves import valve_voltages
-from server.rig_emulator import CONTROL_MAGIC, RigEmulator, control_request
+from server.rig.emulator import CONTROL_MAGIC, RigEmulator, control_request
 
 MS = 1_000_000  # ns
 

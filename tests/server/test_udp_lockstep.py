@@ -1,7 +1,7 @@
 """The whole UDP path under ideal timing equals the simulator, tick for tick.
 
-Server side: ``guarded_tick`` on a :class:`server.udp_plant.UdpPlant`. Rig side: a
-:class:`server.rig_emulator.RigEmulator` driven by hand with a fake clock (tick at k * 5 ms, the
+Server side: ``guarded_tick`` on a :class:`server.rig.udp_plant.UdpPlant`. Rig side: a
+:class:`server.rig.emulator.RigEmulator` driven by hand with a fake clock (tick at k * 5 ms, the
 server reads 1 ms later, its command is handed to the emulator at once). Real sockets carry every
 packet; only the scheduling is scripted. With nothing late, the closed loop must be the one
 :func:`pam_control.simulate.simulate` computes on the same plant: the protocol adds no delay,
@@ -21,8 +21,8 @@ from pam_control.experiments import make_plant
 from pam_control.loop import guarded_tick
 from pam_control.references import Reference
 from pam_control.simulate import simulate
-from server.rig_emulator import RigEmulator
-from server.udp_plant import UdpPlant
+from server.rig.emulator import RigEmulator
+from server.rig.udp_plant import UdpPlant
 
 MS = 1_000_000
 CFG = ControllerConfig(kind="asmc", mode="safe", boundary_layer=0.5)

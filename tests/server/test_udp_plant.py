@@ -29,7 +29,7 @@ from pam_control.rigproto import (
     decode_command,
     encode_measurement,
 )
-from server.udp_plant import UdpPlant, parse_rig_address, phase_step_ns
+from server.rig.udp_plant import UdpPlant, parse_rig_address, phase_step_ns
 
 LINK_KEYS = {
     "sent",
@@ -177,10 +177,10 @@ def test_garbage_and_truncated_packets_are_counted_not_raised(rig: Rig, junk: by
 
 
 def test_a_flood_cannot_stretch_a_tick(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
-    import server.udp_plant
+    import server.rig.udp_plant
 
-    assert server.udp_plant._MAX_DRAIN == 256
-    monkeypatch.setattr(server.udp_plant, "_MAX_DRAIN", 50)  # the kernel buffer holds ~256
+    assert server.rig.udp_plant._MAX_DRAIN == 256
+    monkeypatch.setattr(server.rig.udp_plant, "_MAX_DRAIN", 50)  # the kernel buffer holds ~256
     for _ in range(80):
         rig.sock.sendto(b"junk", rig.dest)
     rig.meas(1, 3.0)

@@ -33,8 +33,8 @@ from pam_control.rigproto import (
     STATUS_SENSOR_FAULT,
     encode_measurement,
 )
-from server.rig_emulator import CONTROL_MAGIC, RigEmulator
-from server.udp_plant import JUMP_CONFIRM, JUMP_WINDOW, UdpPlant
+from server.rig.emulator import CONTROL_MAGIC, RigEmulator
+from server.rig.udp_plant import JUMP_CONFIRM, JUMP_WINDOW, UdpPlant
 
 MS = 1_000_000  # ns
 STALE = "rig link stale: no fresh measurement for more than 3 ticks (15 ms)"

@@ -30,8 +30,8 @@ import pytest
 from conftest import ROOT, AppClient, LiveServer
 from websockets.sync.client import connect
 
-from server.errors import MAX_REPORTED_ERRORS
-from server.security import SecurityMiddleware, TokenRedactor, redact, redacting_log_config
+from server.api.errors import MAX_REPORTED_ERRORS
+from server.api.security import SecurityMiddleware, TokenRedactor, redact, redacting_log_config
 from server.settings import Settings
 
 FRAME = {"content-security-policy": "frame-ancestors 'none'", "x-frame-options": "DENY"}
@@ -597,7 +597,7 @@ def test_the_dockerfile_vendors_the_same_files_as_the_build_hook() -> None:
 # -- large replies off the event loop ------------------------------------------------------------
 def test_samples_json_is_the_same_values_as_before(app_client: AppClient) -> None:
     """orjson's bytes parse to exactly what the former ``json.dumps`` reply held (NaN -> null)."""
-    from server.hub import samples_columns
+    from server.loop.hub import samples_columns
 
     app_client.step(30)  # stopped: s and p_hat are NaN on hold ticks
     app_client.client.post("/api/start")
@@ -621,7 +621,7 @@ def test_samples_are_encoded_in_a_worker_thread(
 ) -> None:
     import threading
 
-    import server.routers.samples as mod
+    import server.api.routers.samples as mod
 
     threads: list[int] = []
     real = mod.encode_samples
@@ -643,7 +643,7 @@ def test_samples_are_encoded_in_a_worker_thread(
 
 
 def test_a_full_history_streams_in_pieces(app_client: AppClient) -> None:
-    from server.routers.samples import CHUNK_BYTES
+    from server.api.routers.samples import CHUNK_BYTES
 
     app_client.step(12_000)  # 60 s of history
     r = app_client.client.get("/api/samples", params={"last": 120_000})

@@ -335,14 +335,14 @@ def test_an_abort_on_any_tick_stops_the_stage_in_the_safe_state_with_its_record(
     assert r["stages"][-1]["name"] == r["failed_stage"]
 
 
-# -- the command (server/commission_cli.py; the entry point is the lead's line) ----------------
+# -- the command (server/cli/commission.py; the entry point is the lead's line) ----------------
 
 
 def _commission_cli(argv: list[str]) -> int:
     import argparse
 
     from pam_control.cli.common import Parser
-    from server.commission_cli import register_commission
+    from server.cli.commission import register_commission
 
     parser = Parser(prog="pam-control")
     sub = parser.add_subparsers(dest="command", parser_class=Parser)

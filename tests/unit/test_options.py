@@ -119,7 +119,7 @@ def test_plant_noise_option_reaches_every_command_and_its_json(
 def test_serve_settings_take_the_noise_and_refuse_it_on_a_real_rig() -> None:
     from pydantic import ValidationError
 
-    from server.plants import make_live_plant
+    from server.rig.plants import make_live_plant
     from server.settings import Settings
 
     assert make_live_plant(Settings(plant="arx")).noise_std_deg == 0.05  # type: ignore[attr-defined]

@@ -11,8 +11,8 @@ from __future__ import annotations
 import pytest
 
 from pam_control.plants.registry import make_plant
-from server.plants import make_live_plant
-from server.rig_cli import _rewire
+from server.cli.rig import _rewire
+from server.rig.plants import make_live_plant
 from server.settings import Settings
 
 
