@@ -62,6 +62,7 @@ from server.api.access import (
     viewer_may,
 )
 from server.jsonenc import dumps
+from server.port.commands import ACTOR
 from server.settings import Settings, is_loopback_host
 
 __all__ = [
@@ -281,6 +282,7 @@ class SecurityMiddleware:
             await self._deny(scope, send, 400, actor, has_body)
             return
         scope.setdefault("state", {})["actor"] = actor
+        ACTOR.set(actor.to_dict())  # this request's task: the commands it sends say who
         origin = headers.get("origin")
         needs_origin = kind == "websocket" or method not in _SAFE_METHODS
         if origin is not None and needs_origin and not self.origin_ok(origin, host):

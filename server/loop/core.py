@@ -75,6 +75,7 @@ from pam_control.scenario import EVENTS_PER_TICK_MAX, Experiment, ExperimentErro
 from pam_control.scenario import Event as ScheduledEvent
 from pam_control.valves import U_MAX_V
 from server.port.commands import (
+    ACTOR,
     Applied,
     Command,
     ControllerReply,
@@ -507,6 +508,8 @@ class LoopService(SnapshotCache):
         self._traj_until: int | None = None
         #: The experiment in progress, or the last one (``experiment_status``).
         self._exp: _ExperimentRun | None = None
+        #: Who sent the command being executed (its events carry it), else None.
+        self._by: dict[str, str] | None = None
         self.command_health = CommandHealth(self.Ts, max(2, round(health_window_s / self.Ts)))
         #: The live guard (pam_control.guard): a loop closed the wrong way, a stuck or swapped
         #: valve, a broken sensor -- whatever the controller -- trips to the safe state.
@@ -679,7 +682,10 @@ class LoopService(SnapshotCache):
         """The stamp of an event at the current tick: ``k``, ``t`` (run time, s), ``wall_time``
         (epoch s)."""
         k = self._k
-        return {"k": k, "t": (k - self._k_ref) * self.Ts, "wall_time": time.time()}
+        stamp: EventStamp = {"k": k, "t": (k - self._k_ref) * self.Ts, "wall_time": time.time()}
+        if self._by is not None:
+            stamp["by"] = self._by
+        return stamp
 
     def _emit(self, ev: Event) -> None:
         """Push one of the server's own events (built on :meth:`_stamp`) into the outbox.
@@ -729,19 +735,30 @@ class LoopService(SnapshotCache):
             prep = self._prepare_experiment(cmd)
         elif isinstance(cmd, SetOpenLoop) and cmd.u_sequence is not None:
             prep = asyncio.get_running_loop().create_future()
-        applied = await self.apply(lambda s: s.execute(cmd, prep), urgent=cmd.urgent)
+        by = ACTOR.get()
+        applied = await self.apply(lambda s: s.execute(cmd, prep, by), urgent=cmd.urgent)
         if isinstance(cmd, StartExperiment):
             # Built here, not at the boundary: the events' window is work the tick would wait for.
             return cast(Applied[R], Applied(applied.k, self.experiment_status() or {}))
         return cast(Applied[R], applied)
 
-    def execute(self, cmd: Command[Any], prep: Any = None) -> Any:
+    def execute(
+        self, cmd: Command[Any], prep: Any = None, by: Mapping[str, str] | None = None
+    ) -> Any:
         """Execute one command now (the loop's thread, at a tick boundary); its reply.
 
         The one place commands are executed, wherever the loop runs (in this process or in
         the loop process). ``prep`` is what :meth:`send` prepared (an experiment's parse, an
-        open-loop sequence's future).
+        open-loop sequence's future); ``by`` who sent it (:data:`server.port.commands.ACTOR`):
+        the events it makes carry it.
         """
+        self._by = dict(by) if by else None
+        try:
+            return self._execute_command(cmd, prep)
+        finally:
+            self._by = None
+
+    def _execute_command(self, cmd: Command[Any], prep: Any) -> Any:
         match cmd:
             case EStop():
                 return self._run_reply(self._estop_command(cmd))

@@ -84,6 +84,7 @@ from server.loop.shm import (
 )
 from server.loop.wire import decode_command, encode, encode_error
 from server.port.commands import (
+    ACTOR,
     Command,
     DeleteRun,
     EStop,
@@ -677,6 +678,8 @@ class LoopChild:
                 cmd = decode_command(msg["cmd"])
                 if not isinstance(cmd, Command):
                     raise ValueError(f"{type(cmd).__name__} is not a loop command")
+                by = msg.get("by")
+                ACTOR.set(by if isinstance(by, dict) else None)  # this task's: the command's sender
                 if isinstance(cmd, EStop):  # first at the boundary, never behind the others
                     applied = await svc.send(cmd)
                     k = svc.estop_k if cmd.request else applied.k

@@ -62,6 +62,7 @@ from server.loop.shm import (
 )
 from server.loop.wire import LoopUnavailableError, decode, decode_error, encode_command
 from server.port.commands import (
+    ACTOR,
     Applied,
     Command,
     DeleteRun,
@@ -688,12 +689,18 @@ class RemoteLoopService(SnapshotCache):
         An e-stop first increments the shared counter (applied at the loop's next boundary,
         ahead of every queued command), then the acknowledged command brings back its k.
         """
+        by = ACTOR.get()
         if isinstance(cmd, EStop):
             n = self._request_estop()
             self.estop_requests += 1
             msg = {"op": "cmd", "cmd": encode_command(EStop(request=n))}
+            if by:
+                msg["by"] = dict(by)
             return cast(Applied[R], await self._command(msg, urgent=True))
-        return cast(Applied[R], await self._command({"op": "cmd", "cmd": encode_command(cmd)}))
+        msg = {"op": "cmd", "cmd": encode_command(cmd)}
+        if by:
+            msg["by"] = dict(by)
+        return cast(Applied[R], await self._command(msg))
 
     def _request_estop(self) -> int:
         """Increment the shared e-stop counter (any thread); the request's number."""

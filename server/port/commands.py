@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import math
 from collections.abc import Mapping
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Generic, Literal, NamedTuple, TypedDict, TypeVar
 
@@ -33,6 +34,7 @@ from pam_control.references import Reference
 from pam_control.valves import U_MAX_V
 
 __all__ = [
+    "ACTOR",
     "COMMANDS",
     "STORE_REQUESTS",
     "Applied",
@@ -67,6 +69,12 @@ __all__ = [
     "StoreRequest",
     "check_ramp_s",
 ]
+
+#: Who is sending commands in this context: ``{"role", "session", "name"}`` of the web request
+#: (set by the request checks, :class:`server.api.security.SecurityMiddleware`), or None (the
+#: server itself: a job, the recorder). The port carries it with the command, and the loop
+#: stamps the events the command makes with it (``by``): every change says who made it.
+ACTOR: ContextVar[Mapping[str, str] | None] = ContextVar("pam_actor", default=None)
 
 #: The loop's run state (``LoopService.state``).
 RunState = Literal["stopped", "running", "safe"]

@@ -40,11 +40,13 @@ RunAction = Literal["start", "stop", "estop", "trip", "shutdown", "reset"]
 
 class EventStamp(TypedDict):
     """Where an event sits: before tick ``k``, at run time ``t`` (s since the run's start, or
-    the last one's while none is in progress), ``wall_time`` (epoch s)."""
+    the last one's while none is in progress), ``wall_time`` (epoch s); ``by``: who made the
+    change (``{"role", "session", "name"}``), on an event a request's command made."""
 
     k: int
     t: float
     wall_time: float
+    by: NotRequired[dict[str, str]]
 
 
 class RunSettings(TypedDict):

@@ -31,7 +31,7 @@ import httpx
 import pytest
 from conftest import AppClient, LiveServer, wait_until
 
-from server import estop_port
+from server.api import estop_port
 from server.api.estop_port import EstopListener
 from server.settings import Settings
 

@@ -23,7 +23,7 @@ import httpx
 import pytest
 from conftest import LiveServer, wait_until
 
-from server import estop_port
+from server.api import estop_port
 from server.api.estop_port import EstopListener
 from server.loop.wire import LoopUnavailableError
 from server.settings import Settings

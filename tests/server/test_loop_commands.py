@@ -23,9 +23,9 @@ from conftest import AppClient
 from pam_control.controllers import config_from_dict
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference
-from server import loop_commands
 from server.loop.core import LoopService
 from server.loop.wire import WIRE_COMMANDS, decode_command, encode_command
+from server.port import commands as loop_commands
 from server.port.commands import (
     COMMANDS,
     STORE_REQUESTS,
