@@ -25,7 +25,7 @@ from fastapi.staticfiles import StaticFiles
 
 from pam_control import __version__
 from pam_control.plants.base import Plant
-from server.api.access import ControlLock
+from server.api.access import Actor, ControlLock
 from server.api.errors import field_bounds, install_error_handlers
 from server.api.estop_port import EstopListener
 from server.api.routers import ROUTERS, RUNS_ROUTERS
@@ -42,7 +42,7 @@ from server.loop.build import (
 )
 from server.loop.hub import Hub
 from server.loop.remote import loop_process_enabled, start_loop_process
-from server.port.commands import Start
+from server.port.commands import Emit, Start
 from server.port.port import LoopPort
 from server.rig.plants import make_live_plant
 from server.runs.context import lifespan as runs_lifespan
@@ -105,6 +105,27 @@ def _foxglove_bridge(settings: Settings, service: LoopPort) -> Any:
     return bridge
 
 
+def _record_control_changes(lock: ControlLock, port: LoopPort) -> Callable[[], None]:
+    """Put every take, take-over, release and lapse of the control lock in the loop's record
+    (a ``control`` event, stamped ``by`` the session that caused it); the unhook."""
+    pending: set[asyncio.Task[Any]] = set()
+
+    def on_change(kind: str, actor: Actor, previous: dict[str, Any] | None) -> None:
+        prev = None if previous is None else {k: previous[k] for k in ("role", "session", "name")}
+        cmd = Emit("control", {"action": kind, "holder": actor.to_dict(), "previous": prev})
+        task = asyncio.get_running_loop().create_task(port.send(cmd))
+        pending.add(task)
+        task.add_done_callback(_forget)
+
+    def _forget(task: asyncio.Task[Any]) -> None:
+        pending.discard(task)
+        if not task.cancelled() and task.exception() is not None:  # the record's, not the lock's
+            log.warning("control event not recorded: %s", task.exception())
+
+    lock.listeners.append(on_change)
+    return lambda: lock.listeners.remove(on_change)
+
+
 def create_app(settings: Settings | None = None, *, plant: Plant | None = None) -> FastAPI:
     """Make the app.
 
@@ -163,9 +184,11 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
                 service.start_ticking()
                 if settings.autostart:
                     await service.send(Start())
+                unhook = _record_control_changes(app.state.control_lock, service)
                 try:
                     yield
                 finally:
+                    unhook()
                     await service.shutdown()
                     pump.cancel()
                     with contextlib.suppress(asyncio.CancelledError):

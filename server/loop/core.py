@@ -671,9 +671,7 @@ class LoopService(SnapshotCache):
         For extensions (the :class:`~server.port.commands.Emit` command); the server's own
         kinds are made typed (:mod:`server.port.events`) and pushed by ``_emit``.
         """
-        k = self._k
-        t = (k - self._k_ref) * self.Ts
-        ev: OtherEvent = {"kind": kind, "k": k, "t": t, "wall_time": time.time()}
+        ev: OtherEvent = {"kind": kind, **self._stamp()}
         ev.update(fields)
         self._push(ev)
         return ev

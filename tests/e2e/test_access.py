@@ -418,3 +418,30 @@ def test_serve_refuses_access_options_that_cannot_work_in_one_line(
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_every_change_is_an_event_of_the_run_saying_who(shared: Serve) -> None:
+    """Who, when, what, applied at k: the controller, load and control events of a recorded run
+    carry the session that made them."""
+    ana, ben = shared.client(OP, "ana2"), shared.client(OP, "ben2")
+    ana.post("/api/control/take").raise_for_status()
+    ana.post("/api/reset").raise_for_status()
+    ana.post("/api/start").raise_for_status()
+    k_patch = ana.patch("/api/controller", json={"lam": 9}).json()["k"]
+    ben.post("/api/control/take").raise_for_status()
+    k_load = ben.post("/api/load", json={"mass_kg": 1.5}).json()["k"]
+    ben.post("/api/stop").raise_for_status()
+    ben.post("/api/load", json={"mass_kg": 0.0}).raise_for_status()
+    ben.post("/api/control/release").raise_for_status()
+    c = shared.client(VIEW)
+    rid = c.get("/api/runs?limit=1").json()["runs"][0]["id"]
+    assert wait_until(lambda: c.get(f"/api/runs/{rid}").json()["ended"] == "stopped", 30)
+    events = c.get(f"/api/runs/{rid}").json()["events"]
+    by_kind = {(e["kind"], e.get("k")): e for e in events}
+    patch = by_kind[("controller", k_patch)]
+    assert patch["by"] == {"role": "operator", "session": "ana2", "name": "Ana2"}
+    assert by_kind[("load", k_load)]["by"]["session"] == "ben2"
+    control = [e for e in events if e["kind"] == "control"]
+    assert [e["action"] for e in control] == ["taken over"]
+    assert control[0]["previous"]["session"] == "ana2" and control[0]["by"]["session"] == "ben2"
+    assert all(isinstance(e["wall_time"], float) for e in (patch, control[0]))
