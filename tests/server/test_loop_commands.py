@@ -120,7 +120,7 @@ def test_a_command_is_one_type_and_the_cores_case() -> None:
         assert "__getattr__" not in {k for c in cls.__mro__ for k in vars(c)}, cls
     # The core's one dispatch has a case for each type (the fallthrough names "not a loop
     # command"; a command of a known type refused by the state it meets says something else).
-    src = inspect.getsource(LoopService.execute)
+    src = inspect.getsource(LoopService._execute_command)
     for cls in _command_types():
         assert f"case {cls.__name__}(" in src, cls.__name__
 

@@ -215,6 +215,7 @@ def test_the_policy_per_cause_and_its_changes(app_client: AppClient) -> None:
         "theta_limit": "ramp",
         "diverging": "ramp",
         "loop_error": "ramp",
+        "runaway": "hold",  # the live guard: the command in force at the run's start
     }
     assert set(body["per_cause"]) == set(TRIP_CAUSES)
     assert body["active"] == {

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from pam_control.controllers import ControllerConfig, HardwareConfig, PidConfig
 
-PKG = Path(__file__).resolve().parents[1] / "pam_control"
+PKG = Path(__file__).resolve().parents[2] / "pam_control"
 CONTROLLERS = sorted((PKG / "controllers").glob("*.py"))
 CONFIGS = {cls.__name__: cls for cls in (ControllerConfig, HardwareConfig, PidConfig)}
 
