@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 from .controllers.registry import key_gains
 from .loop import TRACE_COLUMNS
-from .runschema import SAMPLE_SELECT_SQL, check_readable
+from .runschema import CHUNK_SELECT_SQL, check_readable
+from .samplechunks import CHUNK_TICKS, VALUE_COLUMNS, decode
 from .valves import U_MAX_V
 
 # numpy and what needs it are imported by the functions that build arrays: listing runs
@@ -46,8 +47,10 @@ __all__ = [
     "format_csv_row",
     "get_run",
     "iter_csv_chunks",
+    "iter_sample_chunks",
     "list_runs",
     "load_run_trace",
+    "read_columns",
     "read_command_columns",
     "read_samples",
     "resolve_db_path",
@@ -63,7 +66,7 @@ DB_ENV = "PAM_DB"
 #: Rows fetched per round trip when streaming a run (bounded memory: ~13 floats per row).
 _CHUNK_ROWS = 5000
 
-_SAMPLE_SELECT = SAMPLE_SELECT_SQL
+_VALUE_INDEX = {c: i for i, c in enumerate(VALUE_COLUMNS)}
 
 
 class RunNotFoundError(LookupError, ValueError):
@@ -213,6 +216,65 @@ def format_csv_row(row: tuple[Any, ...], _repr: Any = repr) -> str:
     )
 
 
+def iter_sample_chunks(
+    con: sqlite3.Connection, run_id: int, k_from: int | None = None, k_to: int | None = None
+) -> Iterator[tuple[int, np.ndarray]]:
+    """A run's stored ticks, chunk by chunk in k order: ``(k0, values)``.
+
+    ``values`` is ``n`` x 12 float64 (the trace columns after ``k``, in order) for the ticks
+    ``k0 .. k0 + n - 1`` (:mod:`pam_control.samplechunks`; NaN as stored). Only the chunks
+    holding a tick in ``k_from <= k < k_to`` are read (None: no bound); they are not trimmed.
+    """
+    q, params = "SELECT k0, n, data FROM sample_chunks WHERE run_id=?", [run_id]
+    if k_from is not None:  # a chunk holds at most CHUNK_TICKS ticks: the index bounds it
+        q += " AND k0>?"
+        params.append(int(k_from) - CHUNK_TICKS)
+    if k_to is not None:
+        q += " AND k0<?"
+        params.append(int(k_to))
+    cur = con.execute(q + " ORDER BY k0" if len(params) > 1 else CHUNK_SELECT_SQL, params)
+    for k0, n, data in cur:
+        if k_from is not None and k0 + n <= k_from:
+            continue
+        yield int(k0), decode(data, int(n), int(k0))
+
+
+def read_columns(
+    con: sqlite3.Connection,
+    run_id: int,
+    columns: tuple[str, ...] = VALUE_COLUMNS,
+    k_from: int | None = None,
+    k_to: int | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A run's ``k`` (int64) and ``columns`` (float64, NaN as stored) for ``k_from <= k < k_to``.
+
+    Raises
+    ------
+    ValueError
+        A column that is not a trace column after ``k``.
+    """
+    import numpy as np
+
+    bad = [c for c in columns if c not in _VALUE_INDEX]
+    if bad:
+        raise ValueError(f"columns: unknown column {bad[0]!r} (one of {', '.join(VALUE_COLUMNS)})")
+    idx = [_VALUE_INDEX[c] for c in columns]
+    ks: list[np.ndarray] = []
+    vs: list[np.ndarray] = []
+    for k0, v in iter_sample_chunks(con, run_id, k_from, k_to):
+        k = np.arange(k0, k0 + len(v), dtype=np.int64)
+        keep = np.ones(len(k), dtype=bool)
+        if k_from is not None:
+            keep &= k >= k_from
+        if k_to is not None:
+            keep &= k < k_to
+        ks.append(k[keep])
+        vs.append(v[keep][:, idx])
+    k_all = np.concatenate(ks) if ks else np.empty(0, dtype=np.int64)
+    v_all = np.concatenate(vs) if vs else np.empty((0, len(idx)))
+    return k_all, {c: v_all[:, j].copy() for j, c in enumerate(columns)}
+
+
 def iter_csv_chunks(
     db_path: str | os.PathLike[str] | None, run_id: int, chunk_rows: int = _CHUNK_ROWS
 ) -> Iterator[str]:
@@ -238,12 +300,15 @@ def iter_csv_chunks(
 def _csv_gen(con: sqlite3.Connection, run_id: int, chunk_rows: int) -> Iterator[str]:
     try:
         yield ",".join(TRACE_COLUMNS) + "\n"
-        cur = con.execute(_SAMPLE_SELECT, (run_id,))
-        while True:
-            rows = cur.fetchmany(chunk_rows)
-            if not rows:
-                break
-            yield "".join(map(format_csv_row, rows))
+        lines: list[str] = []
+        fmt = format_csv_row
+        for k0, v in iter_sample_chunks(con, run_id):
+            lines.extend(fmt((k, *row)) for k, row in enumerate(v.tolist(), k0))
+            while len(lines) >= chunk_rows:
+                yield "".join(lines[:chunk_rows])
+                del lines[:chunk_rows]
+        if lines:
+            yield "".join(lines)
     finally:
         con.close()
 
@@ -278,7 +343,6 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
     >>> tr = load_run_trace("runs.db", 3)  # doctest: +SKIP
     >>> tr.theta[:3]                        # doctest: +SKIP
     """
-    import numpy as np
 
     from .simulate import Trace
 
@@ -287,26 +351,13 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
         meta = get_run(con, run_id)
         if meta is None:
             raise RunNotFoundError(run_id, resolve_db_path(db_path))
-        n = int(con.execute("SELECT count(*) FROM samples WHERE run_id=?", (run_id,)).fetchone()[0])
-        block = np.empty((n, len(TRACE_COLUMNS)), dtype=np.float64)
         con.row_factory = None
-        cur = con.execute(_SAMPLE_SELECT, (run_id,))
-        i = 0
-        while i < n:
-            rows = cur.fetchmany(_CHUNK_ROWS * 10)
-            if not rows:
-                break
-            # None (SQLite stores NaN as NULL) converts to NaN under dtype=float.
-            chunk = np.array(rows, dtype=np.float64)
-            block[i : i + len(chunk)] = chunk[: n - i]
-            i += len(chunk)
-        block = block[:i]
+        k, values = read_columns(con, run_id)
         events = run_events(con, run_id)
     finally:
         con.close()
-    cols: dict[str, Any] = {}
-    for j, name in enumerate(TRACE_COLUMNS):
-        cols[name] = block[:, j].astype(np.int64) if name == "k" else block[:, j].copy()
+    cols: dict[str, Any] = {"k": k, **values}
+    cols = {name: cols[name] for name in TRACE_COLUMNS}
     Ts = float(meta.get("Ts") or 0.005)
     params = {
         "run_id": run_id,
@@ -402,15 +453,11 @@ def read_command_columns(
         um = _u_max_of(ev.get("controller")) if ev.get("kind") == "controller" else None
         if um is not None and isinstance(ev.get("k"), int):
             changes.append((int(ev["k"]), um))
-    rows = con.execute(
-        "SELECT k, u, u_raw FROM samples WHERE run_id=? ORDER BY k", (run_id,)
-    ).fetchall()
-    data = np.array(rows, dtype=np.float64).reshape(-1, 3)
-    k = data[:, 0].astype(np.int64)
+    k, v = read_columns(con, run_id, ("u", "u_raw"))
     u_max = np.full(len(k), start if start is not None else U_MAX_V)
     for kc, um in sorted(changes):
         u_max[np.searchsorted(k, kc, "left") :] = um
-    return CommandColumns(k, data[:, 1].copy(), data[:, 2].copy(), u_max, Ts)
+    return CommandColumns(k, v["u"], v["u_raw"], u_max, Ts)
 
 
 def run_command_metrics(
@@ -481,14 +528,20 @@ def run_segments(
         if ev.get("k") is not None and ev["k"] <= k_first
     ]
     cols = read_command_columns(con, run_id, evs) if columns is None else columns
+    import numpy as np
+
+    ks, ev = read_columns(con, run_id, ("e",), cuts[0], cuts[-1])
+    e_all = ev["e"]
     out: list[dict[str, Any]] = []
     for i in range(len(cuts) - 1):
         a, b = cuts[i], cuts[i + 1]
-        n, n_e, se2, mx = con.execute(
-            "SELECT count(*), count(e), sum(e*e), max(abs(e)) FROM samples"
-            " WHERE run_id=? AND k>=? AND k<?",
-            (run_id, a, b),
-        ).fetchone()
+        lo, hi = np.searchsorted(ks, [a, b], "left")
+        e = e_all[lo:hi]
+        e = e[~np.isnan(e)]  # version 2 stored NaN as NULL, which count(e) and sum(e*e) skip
+        n, n_e = int(hi - lo), len(e)
+        # cumsum adds in tick order, as SQL's sum(e*e) over the rows did
+        se2 = float(np.cumsum(e * e)[-1]) if n_e else None
+        mx = float(np.abs(e).max()) if n_e else None
         out.append(
             {
                 "k_from": a,
@@ -516,7 +569,6 @@ def run_step_metrics(
     RunNotFoundError
         No such run.
     """
-    import numpy as np
 
     from .stepmetrics import run_steps
 
@@ -525,13 +577,9 @@ def run_step_metrics(
         raise RunNotFoundError(run_id, "the database")
     Ts = float(row[0] or 0.005)
     evs = run_events(con, run_id) if events is None else events
-    rows = con.execute(
-        "SELECT k, ref, theta, e FROM samples WHERE run_id=? ORDER BY k", (run_id,)
-    ).fetchall()
-    if len(rows) < 3:
+    k, v = read_columns(con, run_id, ("ref", "theta", "e"))
+    if len(k) < 3:
         return []
-    data = np.array(rows, dtype=np.float64).reshape(-1, 4)
-    k = data[:, 0].astype(np.int64)
     t = (k - k[0]) * Ts
     loads: list[tuple[int, float, float]] = []
     for ev in evs:
@@ -540,7 +588,7 @@ def run_step_metrics(
                 loads.append((int(ev["k"]), float(ev["previous_kg"]), float(ev["mass_kg"])))
             except (KeyError, TypeError, ValueError):
                 continue
-    return [dict(m) for m in run_steps(t, data[:, 1], data[:, 2], data[:, 3], k, loads, Ts)]
+    return [dict(m) for m in run_steps(t, v["ref"], v["theta"], v["e"], k, loads, Ts)]
 
 
 def read_samples(
@@ -576,23 +624,23 @@ def read_samples(
     row = con.execute("SELECT k_first FROM runs WHERE id=?", (run_id,)).fetchone()
     if row is None:
         raise RunNotFoundError(run_id, "the database")
+    import numpy as np
+
     k0 = row[0] if row[0] is not None else 0
-    q = (
-        f"SELECT {','.join(cols)} FROM samples WHERE run_id=? AND k>=?"
-        + (" AND (k-?)%?=0" if step > 1 else "")
-        + " ORDER BY k LIMIT ?"
-    )
-    params: tuple[Any, ...] = (
-        (run_id, k0 + offset, k0, step, limit + 1) if step > 1 else (run_id, k0 + offset, limit + 1)
-    )
-    rows = con.execute(q, params).fetchall()
-    more = len(rows) > limit
-    rows = rows[:limit]
-    out: dict[str, Any] = {c: [] for c in cols}
-    for r in rows:
-        for c, v in zip(cols, r, strict=True):
-            out[c].append(
-                None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
-            )
-    out["next_offset"] = (rows[-1][0] - k0 + step) if more and rows else None
+    vals = [_VALUE_INDEX[c] for c in cols[1:]]
+    ks: list[int] = []
+    rows: list[list[float]] = []
+    for c0, v in iter_sample_chunks(con, run_id, k0 + offset):
+        k = np.arange(c0, c0 + len(v), dtype=np.int64)
+        keep = (k >= k0 + offset) & ((k - k0) % step == 0)
+        ks.extend(k[keep].tolist())
+        rows.extend(v[keep][:, vals].tolist())
+        if len(ks) > limit:
+            break
+    more = len(ks) > limit
+    ks, rows = ks[:limit], rows[:limit]
+    out: dict[str, Any] = {"k": ks}
+    for j, c in enumerate(cols[1:]):
+        out[c] = [v if math.isfinite(v) else None for v in (r[j] for r in rows)]
+    out["next_offset"] = (ks[-1] - k0 + step) if more and ks else None
     return out

@@ -1,9 +1,11 @@
 """The run database's schema: its tables, its version, and the migrations between versions.
 
 The live server writes the run database (``server/storage.py``) and :mod:`pam_control.rundata`
-reads it; both take the SQL from here. The ``samples`` table has one column per trace column
-(:data:`pam_control.loop.TRACE_COLUMNS`), so its ``CREATE TABLE``, the writer's ``INSERT`` and the
-reader's ``SELECT`` are generated from that one list.
+reads it; both take the SQL from here. A run's samples are ``sample_chunks`` rows since version 3:
+each holds the trace columns of up to :data:`~pam_control.samplechunks.CHUNK_TICKS` consecutive
+ticks, packed by :mod:`pam_control.samplechunks` (bit-exact, about a fifth of version 2's
+bytes). ``samples`` is a view of ``(run_id, k)``, one row per stored tick, for SQL tools that
+count or list a run's ticks; the values are read through :mod:`pam_control.rundata`.
 
 Every database records the version of its schema in ``meta.schema_version``. Opening one for
 writing (:func:`ensure_schema`) reads it first:
@@ -19,14 +21,15 @@ writing (:func:`ensure_schema`) reads it first:
 
 A read-only connection (:func:`check_readable`) refuses a version other than
 :data:`SCHEMA_VERSION` with the same error (it cannot migrate). Version 1 is the schema the run
-store wrote first; version 2 adds a run's ``label`` and ``notes``.
+store wrote first; version 2 adds a run's ``label`` and ``notes``; version 3 packs the samples
+(one row per tick in a ``samples`` table until then) into ``sample_chunks``.
 
 Examples
 --------
 >>> import sqlite3
 >>> con = sqlite3.connect(":memory:", isolation_level=None)
 >>> ensure_schema(con, ":memory:").version
-2
+3
 >>> read_schema_version(con) == SCHEMA_VERSION
 True
 """
@@ -38,15 +41,17 @@ import sqlite3
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from .loop import TRACE_COLUMNS
+from .samplechunks import CHUNK_TICKS, pack
 
 __all__ = [
-    "INSERT_SAMPLE_SQL",
+    "CHUNK_SELECT_SQL",
+    "INSERT_CHUNK_SQL",
     "LABEL_MAX_CHARS",
     "MIGRATIONS",
     "NOTES_MAX_CHARS",
-    "SAMPLE_SELECT_SQL",
     "SAMPLE_VALUE_COLUMNS",
     "SCHEMA_SQL",
     "SCHEMA_STATEMENTS",
@@ -67,7 +72,10 @@ SAMPLE_VALUE_COLUMNS: tuple[str, ...] = tuple(c for c in TRACE_COLUMNS if c != "
 
 
 def samples_table_sql(columns: Sequence[str] = SAMPLE_VALUE_COLUMNS) -> str:
-    """``CREATE TABLE samples``: ``run_id``, ``k`` and one untyped column per trace column.
+    """Version 2's ``CREATE TABLE samples``: ``run_id``, ``k``, an untyped column per trace column.
+
+    Version 3 packs these rows into ``sample_chunks`` (:func:`_v2_to_v3`); this is the table it
+    reads them from.
 
     Parameters
     ----------
@@ -91,6 +99,29 @@ def samples_table_sql(columns: Sequence[str] = SAMPLE_VALUE_COLUMNS) -> str:
         ") WITHOUT ROWID"
     )
 
+
+# Version 3's sample tables: the chunks and the view's offsets.
+_CHUNK_STATEMENTS: tuple[str, ...] = (
+    # v3: n ticks with consecutive k from k0; data is samplechunks' (a packed chunk or a raw
+    # piece). A rowid table: its rows are a few KB, too large to be the key of a WITHOUT ROWID one.
+    """CREATE TABLE IF NOT EXISTS sample_chunks (
+    id      INTEGER PRIMARY KEY,
+    run_id  INTEGER NOT NULL,
+    k0      INTEGER NOT NULL,
+    n       INTEGER NOT NULL,
+    data    BLOB NOT NULL
+)""",
+    "CREATE UNIQUE INDEX IF NOT EXISTS sample_chunks_by_run ON sample_chunks(run_id, k0)",
+    # 0 .. CHUNK_TICKS - 1: the view's tick offsets inside a chunk
+    "CREATE TABLE IF NOT EXISTS sample_offsets (i INTEGER PRIMARY KEY)",
+    "WITH RECURSIVE x(i) AS (SELECT 0 UNION ALL SELECT i + 1 FROM x WHERE i + 1 < "
+    f"{CHUNK_TICKS}) INSERT OR IGNORE INTO sample_offsets (i) SELECT i FROM x",
+)
+# one row per stored tick, (run_id, k): what SQL tools count and list (values: rundata)
+_SAMPLES_VIEW = (
+    "CREATE VIEW IF NOT EXISTS samples AS SELECT c.run_id AS run_id, c.k0 + o.i AS k"
+    " FROM sample_chunks AS c JOIN sample_offsets AS o ON o.i < c.n"
+)
 
 #: The schema of :data:`SCHEMA_VERSION`, one statement each (``IF NOT EXISTS``: idempotent).
 SCHEMA_STATEMENTS: tuple[str, ...] = (
@@ -134,20 +165,23 @@ SCHEMA_STATEMENTS: tuple[str, ...] = (
     payload TEXT
 )""",
     "CREATE INDEX IF NOT EXISTS events_by_run ON events(run_id, seq)",
-    samples_table_sql(),
+    *_CHUNK_STATEMENTS,
+    _SAMPLES_VIEW,
 )
 
 #: :data:`SCHEMA_STATEMENTS` as one script.
 SCHEMA_SQL: str = ";\n".join(SCHEMA_STATEMENTS) + ";\n"
 
-#: The writer's row: ``(run_id, k, t, ref, ...)`` in trace order.
-INSERT_SAMPLE_SQL: str = (
-    f"INSERT OR REPLACE INTO samples (run_id,{','.join(TRACE_COLUMNS)})"
-    f" VALUES (?{',?' * len(TRACE_COLUMNS)})"
+#: The writer's chunk: ``(run_id, k0, n, data)``; a chunk replaces the one at the same k0.
+INSERT_CHUNK_SQL: str = (
+    "INSERT OR REPLACE INTO sample_chunks (run_id, k0, n, data) VALUES (?,?,?,?)"
 )
 
-#: The reader's rows of one run (``run_id`` bound), in trace order, by k.
-SAMPLE_SELECT_SQL: str = f"SELECT {','.join(TRACE_COLUMNS)} FROM samples WHERE run_id=? ORDER BY k"
+#: The reader's chunks of one run (``run_id`` bound), by k: ``k0, n, data``.
+CHUNK_SELECT_SQL: str = "SELECT k0, n, data FROM sample_chunks WHERE run_id=? ORDER BY k0"
+
+# Version 2's rows of one run, in trace order, by k (what version 3 packs).
+_V2_SELECT_SQL = f"SELECT {','.join(TRACE_COLUMNS)} FROM samples WHERE run_id=? ORDER BY k"
 
 
 @dataclass(frozen=True)
@@ -177,9 +211,44 @@ def _v1_to_v2(con: sqlite3.Connection) -> None:
             con.execute(f"ALTER TABLE runs ADD COLUMN {name} TEXT")
 
 
+def _v2_to_v3(con: sqlite3.Connection) -> None:
+    """Version 3: every run's ``samples`` rows packed into ``sample_chunks``, bit for bit.
+
+    Streamed run by run, :data:`~pam_control.samplechunks.CHUNK_TICKS` rows at a time (an hour
+    of a run is never in memory at once); a chunk ends where k jumps. NULL (version 2's NaN) is
+    packed as NaN. The ``samples`` table then becomes the view of ``(run_id, k)``.
+    """
+    if con.execute("SELECT type FROM sqlite_master WHERE name='samples'").fetchone() != ("table",):
+        return
+    for stmt in _CHUNK_STATEMENTS:
+        con.execute(stmt)
+    Ts_of = dict(con.execute("SELECT id, Ts FROM runs").fetchall())
+    for (rid,) in con.execute("SELECT DISTINCT run_id FROM samples ORDER BY run_id").fetchall():
+        Ts = float(Ts_of.get(rid) or 0.005)
+        cur = con.execute(_V2_SELECT_SQL, (rid,))
+        chunk: list[tuple[Any, ...]] = []
+        while rows := cur.fetchmany(CHUNK_TICKS):
+            for r in rows:
+                if chunk and (r[0] != chunk[-1][0] + 1 or len(chunk) == CHUNK_TICKS):
+                    _insert_packed(con, rid, chunk, Ts)
+                    chunk = []
+                chunk.append(tuple(r))
+        if chunk:
+            _insert_packed(con, rid, chunk, Ts)
+    con.execute("DROP TABLE samples")
+    con.execute(_SAMPLES_VIEW)
+
+
+def _insert_packed(
+    con: sqlite3.Connection, rid: int, rows: list[tuple[Any, ...]], Ts: float
+) -> None:
+    con.execute(INSERT_CHUNK_SQL, (rid, int(rows[0][0]), len(rows), pack(rows, Ts)))
+
+
 #: The migrations, in order: ``MIGRATIONS[i]`` takes version ``i + 1`` to ``i + 2``.
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "runs.label and runs.notes, set at start or edited later", _v1_to_v2),
+    Migration(2, "samples packed into sample_chunks (bit-exact, zstd)", _v2_to_v3),
 )
 
 #: The longest run label (characters; one line) and notes (characters) the database takes.
@@ -433,4 +502,8 @@ def ensure_schema(
                 + (f" (a copy is at {copy})" if copy else "")
             ) from exc
         raise
+    if found is not None and found < target:
+        # A migration that packed the samples freed most pages: give them back to the file
+        # system (a no-op on a file without auto_vacuum).
+        con.executescript("PRAGMA incremental_vacuum;")
     return SchemaOpen(found, target, copy)

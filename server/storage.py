@@ -48,8 +48,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pam_control.loop import TRACE_COLUMNS, Sample
-from pam_control.runschema import INSERT_SAMPLE_SQL, SCHEMA_VERSION, ensure_schema
+from pam_control.rundata import iter_sample_chunks, read_columns
+from pam_control.runschema import INSERT_CHUNK_SQL, SCHEMA_VERSION, ensure_schema
+from pam_control.samplechunks import CHUNK_TICKS, RAW, pack, pack_array, raw
 
 from .events import AnyEvent
 from .jsonenc import dumps_text
@@ -70,8 +74,10 @@ log = logging.getLogger("pam_control.server.storage")
 #: How a run can end.
 ENDINGS: tuple[str, ...] = ("stopped", "estop", "trip", "shutdown", "interrupted")
 
-# The schema (its DDL, version and migrations) lives next to its reader: pam_control.runschema.
-_INSERT_SAMPLE = INSERT_SAMPLE_SQL
+# The schema (its DDL, version and migrations) lives next to its reader: pam_control.runschema;
+# the chunks' layout is pam_control.samplechunks.
+_INSERT_CHUNK = INSERT_CHUNK_SQL
+_DELETE_PIECES = "DELETE FROM sample_chunks WHERE run_id=? AND k0>=? AND k0<?"
 
 _E_INDEX = TRACE_COLUMNS.index("e")
 
@@ -188,6 +194,10 @@ class _Run:
     reported_at: float = 0.0
     failing: bool = False
     end_error: str | None = None
+    #: The chunk being filled: its rows ``(k, t, ...)`` (consecutive k, at most CHUNK_TICKS),
+    #: of which the first ``open_written`` are in the database as raw pieces.
+    open_rows: list[tuple[Any, ...]] = field(default_factory=list)
+    open_written: int = 0
 
     def lost_view(self) -> dict[str, Any]:
         """The run's losses for ``status()``: db id, ticks stored, samples lost, ticks skipped."""
@@ -753,7 +763,7 @@ class RunStore:
         fut: Any,
         on_id: Callable[[int], None] | None,
     ) -> None:
-        self._commit(con)
+        self._commit(con, final=True)
         if self._run is not None:  # an END was lost: close the old run first
             self._finish(con, "stopped", unix_s, None, None, None)
         run = _Run(None, meta=meta, unix_s=unix_s, fut=fut, on_id=on_id)
@@ -833,7 +843,7 @@ class RunStore:
         ticks: int | None,
         skipped: int | None,
     ) -> None:
-        self._commit(con)
+        self._commit(con, final=True)
         if self._run is None:
             return
         self._finish(con, ended, unix_s, reason, ticks, skipped)
@@ -960,8 +970,50 @@ class RunStore:
             )
             run.dirty = True
 
-    def _commit(self, con: sqlite3.Connection) -> None:
-        """Write the pending samples and events of the open run in one transaction."""
+    @staticmethod
+    def _chunk_ops(
+        run: _Run, rows: list[tuple[Any, ...]], final: bool
+    ) -> tuple[list[tuple[str, tuple[Any, ...]]], list[tuple[Any, ...]], int]:
+        """The statements that store ``rows`` (``(k, t, ...)``), and the open chunk after them.
+
+        Computed on copies: a failed transaction leaves ``run``'s open chunk as it was (its
+        pieces still in the file), and the next rows, no longer consecutive, close it.
+        """
+        rid = run.id
+        Ts = float(run.meta.get("Ts") or 0.005)
+        ops: list[tuple[str, tuple[Any, ...]]] = []
+        open_rows, written = list(run.open_rows), run.open_written
+
+        def close() -> None:
+            nonlocal open_rows, written
+            if open_rows:
+                k0, n = int(open_rows[0][0]), len(open_rows)
+                if written:
+                    ops.append((_DELETE_PIECES, (rid, k0, k0 + n)))
+                ops.append((_INSERT_CHUNK, (rid, k0, n, pack(open_rows, Ts))))
+            open_rows, written = [], 0
+
+        for r in rows:
+            if open_rows and r[0] != open_rows[-1][0] + 1:
+                close()
+            open_rows.append(r)
+            if len(open_rows) >= CHUNK_TICKS:
+                close()
+        if final:
+            close()
+        if len(open_rows) > written:
+            piece = open_rows[written:]
+            ops.append((_INSERT_CHUNK, (rid, int(piece[0][0]), len(piece), raw(piece))))
+            written = len(open_rows)
+        return ops, open_rows, written
+
+    def _commit(self, con: sqlite3.Connection, final: bool = False) -> None:
+        """Write the pending samples and events of the open run in one transaction.
+
+        The ticks go into the chunk being filled: a raw piece per commit (what is new since the
+        last), and once the chunk is full (or k jumps, or ``final``: the run ends) one packed
+        chunk in place of its pieces (:mod:`pam_control.samplechunks`).
+        """
         self._deadline = math.inf
         self._retry_unstored(con)
         run = self._run
@@ -987,7 +1039,7 @@ class RunStore:
                 self._drop_pending(run, self._write_error(exc))
                 return
         pending, self._pending = self._pending, []
-        if not pending and not run.dirty:
+        if not pending and not run.dirty and not (final and run.open_rows):
             return
         t0 = time.perf_counter()
         # Stats are computed on a copy so a failed transaction leaves them as stored.
@@ -1004,6 +1056,9 @@ class RunStore:
                 events.append((rid, ev.get("k"), str(ev.get("kind", "event")), dumps_text(payload)))
                 continue
             k = int(item[0])
+            if k_last is not None and k <= k_last:  # the loop's k only grows: never seen
+                log.warning("run %s: tick %d after tick %d not stored", rid, k, k_last)
+                continue
             if k_first is None:
                 k_first = k
             k_last = k
@@ -1017,15 +1072,16 @@ class RunStore:
                     ae = abs(ef)
                     if max_e is None or ae > max_e:
                         max_e = ae
-            rows.append((rid, k, *map(float, item[1:])))
+            rows.append((k, *map(float, item[1:])))
+        chunk_ops, open_rows, open_written = self._chunk_ops(run, rows, final)
         try:
             if self.fail_next_commit is not None:
                 injected, self.fail_next_commit = self.fail_next_commit, None
                 raise injected
             con.execute("BEGIN")
             try:
-                if rows:
-                    con.executemany(_INSERT_SAMPLE, rows)
+                for sql, params in chunk_ops:
+                    con.execute(sql, params)
                 if events:
                     con.executemany(
                         "INSERT INTO events (run_id, k, kind, payload) VALUES (?,?,?,?)", events
@@ -1067,6 +1123,7 @@ class RunStore:
             return
         run.k_first, run.k_last, run.ticks = k_first, k_last, ticks
         run.sum_n, run.sum_e2, run.max_e = sum_n, sum_e2, max_e
+        run.open_rows, run.open_written = open_rows, open_written
         run.dirty = False
         if run.failing:  # the store took data again: say so, with the final count
             run.failing = False
@@ -1117,6 +1174,7 @@ class RunStore:
             run.dropped += gone
             run.k_first = run.k_last = None
             run.ticks, run.sum_n, run.sum_e2, run.max_e = 0, 0, 0.0, None
+            run.open_rows, run.open_written = [], 0
             run.failing = True
             reason = f"the run database {self.path} was removed or replaced while recording"
             run.incomplete_reason = run.incomplete_reason or reason
@@ -1229,24 +1287,67 @@ class RunStore:
     # ------------------------------------------------------------------ maintenance
     @staticmethod
     def _mark_interrupted(con: sqlite3.Connection) -> list[int]:
-        ids = [r[0] for r in con.execute("SELECT id FROM runs WHERE ended IS NULL")]
-        for rid in ids:
-            # The stats were committed with the samples, but recompute them from what survived:
-            # this is the one place the truth is only on disk.
-            n, k0, k1, sn, se2, mx = con.execute(
-                "SELECT count(*), min(k), max(k), count(e), COALESCE(sum(e*e), 0.0),"
-                " max(abs(e)) FROM samples WHERE run_id=?",
-                (rid,),
-            ).fetchone()
-            con.execute(
-                "UPDATE runs SET ended='interrupted', stopped_at=COALESCE(updated_at, started_at),"
-                " incomplete=1, incomplete_reason="
-                "'the server stopped without ending the run (crash or kill)'"
-                " || COALESCE('; before: ' || incomplete_reason, ''),"
-                " ticks=?, k_first=?, k_last=?, sum_n=?, sum_e2=?, max_abs_e_deg=? WHERE id=?",
-                (n, k0, k1, sn, se2, mx, rid),
-            )
-        return ids
+        ids = con.execute("SELECT id, Ts FROM runs WHERE ended IS NULL").fetchall()
+        for rid, Ts in ids:
+            con.execute("BEGIN IMMEDIATE")
+            try:
+                RunStore._interrupted(con, rid, float(Ts or 0.005))
+                con.execute("COMMIT")
+            except BaseException:
+                con.execute("ROLLBACK")
+                raise
+        return [rid for rid, _Ts in ids]
+
+    @staticmethod
+    def _interrupted(con: sqlite3.Connection, rid: int, Ts: float) -> None:
+        """Mark run ``rid`` interrupted (in the caller's transaction), its figures from disk."""
+        # Its open chunk is raw pieces: packed now, as the run's end would have.
+        RunStore._compact(con, rid, Ts)
+        # The stats were committed with the samples, but recompute them from what survived:
+        # this is the one place the truth is only on disk. As the writer counts them: the
+        # finite e, e*e added in tick order.
+        k, ev = read_columns(con, rid, ("e",))
+        e = ev["e"][np.isfinite(ev["e"])]
+        n, sn = len(k), len(e)
+        k0 = int(k[0]) if n else None
+        k1 = int(k[-1]) if n else None
+        se2 = float(np.cumsum(e * e)[-1]) if sn else 0.0
+        mx = float(np.abs(e).max()) if sn else None
+        con.execute(
+            "UPDATE runs SET ended='interrupted', stopped_at=COALESCE(updated_at, started_at),"
+            " incomplete=1, incomplete_reason="
+            "'the server stopped without ending the run (crash or kill)'"
+            " || COALESCE('; before: ' || incomplete_reason, ''),"
+            " ticks=?, k_first=?, k_last=?, sum_n=?, sum_e2=?, max_abs_e_deg=? WHERE id=?",
+            (n, k0, k1, sn, se2, mx, rid),
+        )
+
+    @staticmethod
+    def _compact(con: sqlite3.Connection, rid: int, Ts: float) -> int:
+        """Pack a run's raw pieces into chunks (consecutive k, at most CHUNK_TICKS each).
+
+        Returns the number of pieces replaced.
+        """
+        pieces = con.execute(
+            "SELECT k0, n FROM sample_chunks WHERE run_id=? AND substr(data, 1, 1)=? ORDER BY k0",
+            (rid, bytes((RAW,))),
+        ).fetchall()
+        if not pieces:
+            return 0
+        groups: list[list[tuple[int, int]]] = []
+        for k0, n in pieces:
+            g = groups[-1] if groups else None
+            if g and k0 == g[-1][0] + g[-1][1] and sum(p[1] for p in g) + n <= CHUNK_TICKS:
+                g.append((k0, n))
+            else:
+                groups.append([(k0, n)])
+        for g in groups:
+            lo, hi = g[0][0], g[-1][0] + g[-1][1]
+            parts = [v for _k0, v in iter_sample_chunks(con, rid, lo, hi)]
+            values = np.concatenate(parts)[: hi - lo]
+            con.execute(_DELETE_PIECES, (rid, lo, hi))
+            con.execute(_INSERT_CHUNK, (rid, lo, hi - lo, pack_array(values, lo, Ts)))
+        return len(pieces)
 
     def _apply_retention(self, con: sqlite3.Connection) -> int:
         """Delete old finished runs per :attr:`retention`; returns how many were deleted."""
@@ -1302,7 +1403,7 @@ class RunStore:
         try:
             n = 0
             for rid in ids:
-                con.execute("DELETE FROM samples WHERE run_id=?", (rid,))
+                con.execute("DELETE FROM sample_chunks WHERE run_id=?", (rid,))
                 con.execute("DELETE FROM events WHERE run_id=?", (rid,))
                 n += con.execute("DELETE FROM runs WHERE id=?", (rid,)).rowcount
             if own_txn:

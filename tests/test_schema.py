@@ -21,10 +21,17 @@ from fastapi import HTTPException
 from pam_control import runschema
 from pam_control.cli import main
 from pam_control.loop import TRACE_COLUMNS
-from pam_control.rundata import connect_ro, get_run, list_runs, read_samples, run_events
+from pam_control.rundata import (
+    connect_ro,
+    get_run,
+    iter_sample_chunks,
+    list_runs,
+    read_samples,
+    run_events,
+)
 from pam_control.runschema import (
-    INSERT_SAMPLE_SQL,
-    SAMPLE_SELECT_SQL,
+    CHUNK_SELECT_SQL,
+    INSERT_CHUNK_SQL,
     SCHEMA_VERSION,
     Migration,
     SchemaError,
@@ -33,7 +40,9 @@ from pam_control.runschema import (
     check_writable,
     ensure_schema,
     read_schema_version,
+    samples_table_sql,
 )
+from pam_control.samplechunks import VALUE_COLUMNS
 from server.routers.runs import _open
 from server.runs_context import RunsContext
 from server.storage import RunStore
@@ -188,17 +197,36 @@ def _key(v: Any) -> Any:
     return (type(v).__name__, v.hex() if isinstance(v, float) else v)
 
 
+def _skey(v: Any) -> Any:
+    """:func:`_key` of a sample value: NULL is NaN (versions 1 and 2 stored NaN as NULL)."""
+    return _key(math.nan if v is None else v)
+
+
+def _sample_rows(con: sqlite3.Connection) -> list[tuple[Any, ...]]:
+    """Every sample, ``(run_id, k, t, ...)`` by run and k: version 3's chunks, or the table."""
+    kind = con.execute("SELECT type FROM sqlite_master WHERE name='samples'").fetchone()
+    if kind == ("table",):
+        return con.execute("SELECT * FROM samples ORDER BY run_id, k").fetchall()
+    out: list[tuple[Any, ...]] = []
+    for (rid,) in con.execute("SELECT DISTINCT run_id FROM sample_chunks ORDER BY run_id"):
+        for k0, v in iter_sample_chunks(con, rid):
+            out += [(rid, k, *row) for k, row in enumerate(v.tolist(), k0)]
+    return out
+
+
 def _dump(path: Path) -> dict[str, list[tuple[Any, ...]]]:
     """Every row of the run tables, every value as :func:`_key`."""
     con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
     try:
-        return {
+        out = {
             table: [
                 tuple(map(_key, r))
                 for r in con.execute(f"SELECT * FROM {table} ORDER BY {order}").fetchall()
             ]
-            for table, order in (("runs", "id"), ("samples", "run_id, k"), ("events", "seq"))
+            for table, order in (("runs", "id"), ("events", "seq"))
         }
+        out["samples"] = [tuple(map(_skey, r)) for r in _sample_rows(con)]
+        return out
     finally:
         con.close()
 
@@ -234,16 +262,15 @@ def _set_version(path: Path, version: int) -> None:
 def test_the_samples_table_and_its_sql_have_exactly_the_trace_columns(tmp_path: Path) -> None:
     con = sqlite3.connect(":memory:", isolation_level=None)
     ensure_schema(con, ":memory:")
-    cols = [r[1] for r in con.execute("PRAGMA table_info(samples)")]
+    # version 3: the view of (run_id, k), the chunks of the value columns
+    assert [r[1] for r in con.execute("PRAGMA table_info(samples)")] == ["run_id", "k"]
+    assert ("k", *VALUE_COLUMNS) == TRACE_COLUMNS
+    assert "sample_chunks (run_id, k0, n, data)" in INSERT_CHUNK_SQL
+    assert CHUNK_SELECT_SQL.startswith("SELECT k0, n, data FROM sample_chunks WHERE run_id=?")
+    # version 2's table, which version 3 packs, had one column per trace column
+    con.execute(samples_table_sql().replace("samples", "samples_v2"))
+    cols = [r[1] for r in con.execute("PRAGMA table_info(samples_v2)")]
     assert cols == ["run_id", *TRACE_COLUMNS]
-    insert = re.fullmatch(
-        r"INSERT OR REPLACE INTO samples \((.*)\) VALUES \((.*)\)", INSERT_SAMPLE_SQL
-    )
-    assert insert is not None
-    assert insert[1].split(",") == ["run_id", *TRACE_COLUMNS]
-    assert insert[2].split(",") == ["?"] * (1 + len(TRACE_COLUMNS))
-    select = re.fullmatch(r"SELECT (.*) FROM samples WHERE run_id=\? ORDER BY k", SAMPLE_SELECT_SQL)
-    assert select is not None and tuple(select[1].split(",")) == TRACE_COLUMNS
     # Today's list is the one version 1 froze: changing it needs a migration.
     frozen = re.search(r"\n    (t, .*),\n    PRIMARY KEY", V1_DDL)
     assert frozen is not None and ("k", *frozen[1].split(", ")) == TRACE_COLUMNS
@@ -254,7 +281,7 @@ def test_the_generated_schema_is_version_1s_migrated(tmp_path: Path) -> None:
     old = sqlite3.connect(":memory:", isolation_level=None)
     old.executescript(V1_DDL)
     old.execute("INSERT INTO meta (key, value) VALUES ('schema_version', '1')")
-    assert ensure_schema(old, ":memory:").version == SCHEMA_VERSION == 2
+    assert ensure_schema(old, ":memory:").version == SCHEMA_VERSION == 3
     new = sqlite3.connect(":memory:", isolation_level=None)
     ensure_schema(new, ":memory:")
     assert _table_shapes(new) == _table_shapes(old)
@@ -277,7 +304,7 @@ def test_a_version_1_database_reads_back_identically_and_is_current(tmp_path: Pa
     make_v1_db(db)
     before = _dump(db)
     assert len(before["samples"]) == 49 and len(before["events"]) == 8
-    with RunStore(db) as store:  # the writer's open: migrates to version 2, then records on
+    with RunStore(db) as store:  # the writer's open: migrates to version 3, then records on
         assert store.interrupted_on_open == []
         assert store.begin_run({"plant": "twin"}).result(5) == 3
         assert store.set_meta(1, {"label": "old run"}).result(5)["label"] == "old run"
@@ -334,7 +361,7 @@ def test_the_cli_lists_a_version_1_database_once_the_server_migrated_it(
     digest = _sha(db)
     # A reader cannot migrate: one line saying what to do, the file untouched.
     assert main(["runs", "list", "--db", str(db)]) == 1
-    assert "version 1; this pam-control supports version 2: start the server" in (
+    assert f"version 1; this pam-control supports version {SCHEMA_VERSION}: start the server" in (
         capsys.readouterr().err
     )
     assert _sha(db) == digest
@@ -350,7 +377,7 @@ def test_the_v1_to_v2_migration_keeps_every_run_and_is_idempotent(tmp_path: Path
     before = _dump(db)
     con = sqlite3.connect(str(db), isolation_level=None)
     opened = ensure_schema(con, db)
-    assert (opened.found, opened.version) == (1, 2)
+    assert (opened.found, opened.version) == (1, 3)
     cols = [r[1] for r in con.execute("PRAGMA table_info(runs)")]
     assert cols[-2:] == ["label", "notes"]
     assert con.execute("SELECT id, label, notes FROM runs").fetchall() == [
@@ -361,7 +388,7 @@ def test_the_v1_to_v2_migration_keeps_every_run_and_is_idempotent(tmp_path: Path
     con.execute("BEGIN")
     runschema.MIGRATIONS[0].apply(con)
     con.execute("ROLLBACK")
-    assert ensure_schema(con, db) == runschema.SchemaOpen(2, 2, None)
+    assert ensure_schema(con, db) == runschema.SchemaOpen(3, 3, None)
     con.close()
     after = _dump(db)
     assert after["samples"] == before["samples"] and after["events"] == before["events"]

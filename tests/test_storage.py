@@ -296,7 +296,7 @@ def test_retention_by_size_deletes_oldest_first_and_shrinks_the_file(db: Path) -
             store.end_run()
         store.flush()
     big = db.stat().st_size
-    assert big > 2 * 1024 * 1024
+    assert big > 512 * 1024  # 24,000 ticks: 0.8 MB packed (schema 3)
     limit = big // 2
     with RunStore(db, retention=Retention(max_bytes=limit)):
         pass
