@@ -540,7 +540,8 @@ def run_segments(
         e = e[~np.isnan(e)]  # version 2 stored NaN as NULL, which count(e) and sum(e*e) skip
         n, n_e = int(hi - lo), len(e)
         # cumsum adds in tick order, as SQL's sum(e*e) over the rows did
-        se2 = float(np.cumsum(e * e)[-1]) if n_e else None
+        with np.errstate(over="ignore"):
+            se2 = float(np.cumsum(e * e)[-1]) if n_e else None
         mx = float(np.abs(e).max()) if n_e else None
         out.append(
             {

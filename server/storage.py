@@ -1311,7 +1311,8 @@ class RunStore:
         n, sn = len(k), len(e)
         k0 = int(k[0]) if n else None
         k1 = int(k[-1]) if n else None
-        se2 = float(np.cumsum(e * e)[-1]) if sn else 0.0
+        with np.errstate(over="ignore"):  # a huge e: inf, as the writer's own sum
+            se2 = float(np.cumsum(e * e)[-1]) if sn else 0.0
         mx = float(np.abs(e).max()) if sn else None
         con.execute(
             "UPDATE runs SET ended='interrupted', stopped_at=COALESCE(updated_at, started_at),"
