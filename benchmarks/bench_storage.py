@@ -1,6 +1,6 @@
 """Run-storage benchmark: loop lateness with and without recording, database size, CSV export.
 
-Three parts, each against real components:
+Four parts, each against real components:
 
 1. **Loop lateness, recording off vs on.** Starts a real ``pam-control serve`` (simulated twin,
    200 Hz) twice on a free loopback port, first with recording off (``PAM_RECORD=false``), then
@@ -17,11 +17,25 @@ Three parts, each against real components:
    ``pam-control runs export`` does) and over HTTP from ``GET /api/runs/{id}/samples.csv`` on a
    server that is running a live run meanwhile; the live loop's lateness during the download is
    reported too.
+4. **Storage layout, before and after, on one twin hour.** ``--layout-hours`` (default 1) of the
+   live loop's tick (:func:`pam_control.loop.guarded_tick`) on the twin under the ``hardware``
+   preset -- a 15 deg 0.5 Hz sine, a load step every minute, the amplitude changed every 5
+   minutes -- made offline, faster than real time (about a minute for the hour: the tick is
+   the same, only the clock is not waited for). The same ticks are then recorded by the
+   schema-2 writer (``server/storage.py`` and ``pam_control/runschema.py`` as they were before
+   schema 3, loaded from git history) and by today's, in 5-tick commits (what the recorder
+   commits every 25 ms at 200 Hz), each commit timed in the writer's own code (thread CPU
+   time): bytes per tick, MB per rig-hour and write cost per tick before and after; the
+   schema-3 file is read back and compared bit for bit. Then the packed layout at other chunk
+   sizes, on the same ticks, for the choice of ``CHUNK_TICKS``.
 
 Usage::
 
     uv run python benchmarks/bench_storage.py [--duration 600] [--clients 1]
-        [--export-hours 1] [--skip-loop] [--skip-export] [--json out.json]
+        [--export-hours 1] [--layout-hours 1] [--skip-loop] [--skip-export] [--skip-layout]
+        [--json out.json]
+
+``--skip-loop --skip-export`` runs the layout part alone (a few minutes; no server).
 
 Prints the figures; exits 0 whatever they are (a benchmark reports, it does not judge).
 """
@@ -48,11 +62,14 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pam_control import samplechunks  # noqa: E402
 from pam_control.controllers import TABLE2_GAINS, SlidingModeController  # noqa: E402
-from pam_control.loop import tick  # noqa: E402
+from pam_control.controllers.registry import make_controller, preset  # noqa: E402
+from pam_control.loop import Sample, guarded_tick, tick  # noqa: E402
 from pam_control.plants.arx import ArxPlant  # noqa: E402
+from pam_control.plants.registry import make_plant  # noqa: E402
 from pam_control.references import Reference  # noqa: E402
-from pam_control.rundata import iter_csv_chunks  # noqa: E402
+from pam_control.rundata import connect_ro, iter_csv_chunks, read_columns  # noqa: E402
 from server.storage import Retention, RunStore  # noqa: E402
 
 Ts = 0.005
@@ -312,6 +329,196 @@ def _poll(srv: Server, work: Any, duration_s: float | None) -> dict[str, Any]:
     }
 
 
+# ------------------------------------------------------------------ 4. storage layout
+def twin_recording(hours: float) -> tuple[list[Sample], float]:
+    """``hours`` of the live tick on the twin (hardware preset), made as fast as it runs."""
+    n = round(hours * 3600 / Ts)
+    plant = make_plant("twin", seed=1)
+    ctrl = make_controller(preset("hardware").config)
+    k0 = 1000
+    rows: list[Sample] = []
+    t0 = time.perf_counter()
+    ref = Reference("pure_sine", 15.0, 0.5)
+    for i in range(n):
+        if i % 12_000 == 6_000:  # a load step every minute (0, 1, 2, 3 kg)
+            plant.set_load(float((i // 12_000) % 4))
+        if i % 60_000 == 0:  # the amplitude changes every 5 minutes
+            ref = Reference("pure_sine", (15.0, 10.0, 20.0)[(i // 60_000) % 3], 0.5)
+        rows.append(guarded_tick(k0 + i, plant, ctrl, ref, k_ref=k0)[0])
+    return rows, time.perf_counter() - t0
+
+
+def v2_store_class() -> type[Any] | None:
+    """The schema-2 ``RunStore`` (before sample chunks), loaded from git history; None without."""
+    import types
+
+    def show(rev: str, path: str) -> str:
+        return subprocess.run(
+            ["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True, capture_output=True, text=True
+        ).stdout
+
+    try:
+        first = subprocess.run(
+            ["git", "log", "--format=%H", "--reverse", "-S_v2_to_v3", "--",
+             "pam_control/runschema.py"],
+            cwd=ROOT, check=True, capture_output=True, text=True,
+        ).stdout.split()[0]  # fmt: skip
+        schema_src = show(f"{first}^", "pam_control/runschema.py")
+        store_src = show(f"{first}^", "server/storage.py")
+    except (OSError, subprocess.CalledProcessError, IndexError):
+        return None
+    schema = types.ModuleType("pam_control._v2_runschema")
+    sys.modules[schema.__name__] = schema  # before exec: its dataclasses look themselves up
+    exec(schema_src.replace("from .loop import", "from pam_control.loop import"), schema.__dict__)
+    store = types.ModuleType("server._v2_storage")
+    sys.modules[store.__name__] = store
+    for old, new in (
+        ("from pam_control.runschema import", "from pam_control._v2_runschema import"),
+        ("from .events import", "from server.events import"),
+        ("from .jsonenc import", "from server.jsonenc import"),
+    ):
+        store_src = store_src.replace(old, new)
+    exec(store_src, store.__dict__)
+    assert schema.SCHEMA_VERSION == 2
+    return store.RunStore  # type: ignore[no-any-return]
+
+
+def record_timed(store_cls: type[Any], db: Path, rows: list[Sample], per_commit: int = 5) -> dict:
+    """Record ``rows`` with ``store_cls``'s writer code, ``per_commit`` ticks per commit.
+
+    The writer's own methods run in this thread (no queue, no sleeping), so each commit's cost
+    is the thread CPU time of ``_commit``: what the recorder's thread spends per tick, live.
+    """
+    from concurrent.futures import Future
+
+    store = store_cls(db, retention=Retention(None))
+    con = store._connect()
+    store._con = con
+    store._ino = store._file_id()
+    meta = {"plant": "twin", "controller": preset("hardware").config.to_dict(), "Ts": Ts}
+    fut: Future[int | None] = Future()
+    store._begin(con, {**meta, "kind": "control"}, time.time(), fut, None)
+    cpu = 0.0
+    worst = 0.0
+    for i in range(0, len(rows), per_commit):
+        store._pending.extend(rows[i : i + per_commit])
+        c0 = time.thread_time()
+        store._commit(con)
+        dt = time.thread_time() - c0
+        cpu += dt
+        worst = max(worst, dt)
+    c0 = time.thread_time()
+    store._end(con, "stopped", time.time(), None, len(rows), 0)
+    cpu += time.thread_time() - c0
+    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    con.close()
+    size = sum(p.stat().st_size for p in db.parent.glob(db.name + "*"))
+    return {
+        "run_id": fut.result(0),
+        "db_bytes": size,
+        "bytes_per_tick": size / len(rows),
+        "mb_per_hour": size / len(rows) * 720_000 / 1e6,
+        "write_us_per_tick": cpu / len(rows) * 1e6,
+        "worst_commit_ms": worst * 1e3,
+    }
+
+
+def chunk_sizes(rows: list[Sample], work: Path, sizes: tuple[int, ...]) -> list[dict[str, Any]]:
+    """The packed layout at other chunk sizes: whole chunks into an SQLite file, its bytes."""
+    import sqlite3
+
+    import numpy as np
+
+    a = np.array(rows, dtype=np.float64)
+    out = []
+    for size in sizes:
+        db = work / f"chunks-{size}.db"
+        con = sqlite3.connect(str(db), isolation_level=None)
+        con.execute("PRAGMA journal_mode=WAL")
+        con.execute(
+            "CREATE TABLE c (id INTEGER PRIMARY KEY, run_id INTEGER, k0 INTEGER, n INTEGER,"
+            " data BLOB)"
+        )
+        con.execute("CREATE UNIQUE INDEX ci ON c(run_id, k0)")
+        blobs = 0
+        c0 = time.thread_time()
+        con.execute("BEGIN")
+        for i in range(0, len(a), size):
+            k0 = int(a[i, 0])
+            blob = samplechunks.pack_array(a[i : i + size, 1:], k0, Ts)
+            blobs += len(blob)
+            con.execute("INSERT INTO c (run_id, k0, n, data) VALUES (1,?,?,?)", (k0, size, blob))
+        con.execute("COMMIT")
+        cpu = time.thread_time() - c0
+        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        con.close()
+        nbytes = db.stat().st_size
+        out.append(
+            {
+                "chunk_ticks": size,
+                "blob_bytes_per_tick": blobs / len(a),
+                "bytes_per_tick": nbytes / len(a),
+                "mb_per_hour": nbytes / len(a) * 720_000 / 1e6,
+                "pack_us_per_tick": cpu / len(a) * 1e6,
+            }
+        )
+    return out
+
+
+def layout_bench(hours: float, work: Path) -> dict[str, Any]:
+    import numpy as np
+
+    rows, t_gen = twin_recording(hours)
+    out: dict[str, Any] = {"hours": hours, "ticks": len(rows), "generate_s": t_gen}
+    v2 = v2_store_class()
+    if v2 is not None:
+        out["v2"] = record_timed(v2, work / "layout-v2" / "runs.db", rows)
+    out["v3"] = record_timed(RunStore, work / "layout-v3" / "runs.db", rows)
+    con = connect_ro(work / "layout-v3" / "runs.db")
+    try:
+        k, cols = read_columns(con, out["v3"]["run_id"])
+    finally:
+        con.close()
+    want = np.array(rows, dtype=np.float64)
+    got = np.column_stack([cols[c] for c in samplechunks.VALUE_COLUMNS])
+    out["v3"]["bit_exact"] = bool(
+        np.array_equal(k, want[:, 0].astype(np.int64))
+        and np.array_equal(got.view(np.uint64), want[:, 1:].view(np.uint64))
+    )
+    out["chunk_sizes"] = chunk_sizes(rows, work, (20, 100, 200, 400, 1000))
+    return out
+
+
+def print_layout(lay: dict[str, Any]) -> None:
+    print(
+        f"storage layout on a {lay['hours']:g}-hour twin recording ({lay['ticks']} ticks, the "
+        f"hardware preset, made offline in {lay['generate_s']:.0f} s), 5 ticks per commit:"
+    )
+    print(
+        f"  {'layout':<34} {'B/tick':>7} {'MB/rig-hour':>11} {'write us/tick':>13} {'worst ms':>8}"
+    )
+    for key, name in (("v2", "schema 2: a row per tick"), ("v3", "schema 3: packed chunks")):
+        if key not in lay:
+            print(f"  {name:<34} (not measured: no git history)")
+            continue
+        r = lay[key]
+        print(
+            f"  {name:<34} {r['bytes_per_tick']:>7.1f} {r['mb_per_hour']:>11.1f} "
+            f"{r['write_us_per_tick']:>13.1f} {r['worst_commit_ms']:>8.2f}"
+        )
+    print(f"  schema 3 read back bit for bit: {lay['v3']['bit_exact']}")
+    print(f"  packed chunks by size (CHUNK_TICKS = {samplechunks.CHUNK_TICKS}):")
+    print(
+        f"    {'ticks':>6} {'blob B/tick':>11} {'file B/tick':>11} {'MB/rig-hour':>11} "
+        f"{'pack us':>8}"
+    )
+    for r in lay["chunk_sizes"]:
+        print(
+            f"    {r['chunk_ticks']:>6} {r['blob_bytes_per_tick']:>11.1f} "
+            f"{r['bytes_per_tick']:>11.1f} {r['mb_per_hour']:>11.1f} {r['pack_us_per_tick']:>8.1f}"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--duration", type=float, default=600.0, help="s per loop run (default 600)")
@@ -319,6 +526,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--export-hours", type=float, default=1.0, help="hours of ticks to export")
     p.add_argument("--skip-loop", action="store_true")
     p.add_argument("--skip-export", action="store_true")
+    p.add_argument("--layout-hours", type=float, default=1.0, help="hours of twin ticks")
+    p.add_argument("--skip-layout", action="store_true")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="bench-storage-"))
@@ -381,6 +590,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"    {name:<31} {x['p99_1s_median_ms']:>10.3f} {x['p99_1s_worst_ms']:>10.3f}"
                     f" {x['max_ms']:>6.2f} {x['overruns']:>9}"
                 )
+        if not args.skip_layout:
+            lay = layout_bench(args.layout_hours, work)
+            out["layout"] = lay
+            print_layout(lay)
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=1))
     finally:

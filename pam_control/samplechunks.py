@@ -82,9 +82,9 @@ def raw_array(values: np.ndarray) -> bytes:
 
 def raw(rows: Sequence[Sequence[Any]]) -> bytes:
     """A raw piece of ``rows`` (``(k, t, ref, ...)`` in trace order, consecutive k)."""
-    import numpy as np
-
-    return raw_array(np.array(rows, dtype=np.float64)[:, 1:])
+    # struct, not numpy: the recorder writes one of a few ticks every commit
+    flat = [float(v) for r in rows for v in r[1:]]
+    return bytes((RAW,)) + struct.pack(f"<{len(flat)}d", *flat)
 
 
 def _predict(c: str, v: np.ndarray, k_ref: int, Ts: float, k0: int) -> np.ndarray | None:

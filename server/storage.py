@@ -976,13 +976,15 @@ class RunStore:
     ) -> tuple[list[tuple[str, tuple[Any, ...]]], list[tuple[Any, ...]], int]:
         """The statements that store ``rows`` (``(k, t, ...)``), and the open chunk after them.
 
-        Computed on copies: a failed transaction leaves ``run``'s open chunk as it was (its
-        pieces still in the file), and the next rows, no longer consecutive, close it.
+        A failed transaction puts ``run``'s open chunk back as it was (its pieces are still in
+        the file), and the next rows, no longer consecutive, close it.
         """
         rid = run.id
         Ts = float(run.meta.get("Ts") or 0.005)
         ops: list[tuple[str, tuple[Any, ...]]] = []
-        open_rows, written = list(run.open_rows), run.open_written
+        # Appended to in place (copying it every commit would cost more than the rest): the
+        # caller truncates it to its length before if the transaction fails (_restore_open).
+        open_rows, written = run.open_rows, run.open_written
 
         def close() -> None:
             nonlocal open_rows, written
@@ -1073,6 +1075,7 @@ class RunStore:
                     if max_e is None or ae > max_e:
                         max_e = ae
             rows.append((k, *map(float, item[1:])))
+        saved_open = (run.open_rows, len(run.open_rows), run.open_written)
         chunk_ops, open_rows, open_written = self._chunk_ops(run, rows, final)
         try:
             if self.fail_next_commit is not None:
@@ -1117,6 +1120,9 @@ class RunStore:
         except (sqlite3.Error, OSError) as exc:
             self.commit_errors += 1
             run.failing = True
+            opened, n_open, n_written = saved_open  # the open chunk as it was before
+            del opened[n_open:]
+            run.open_rows, run.open_written = opened, n_written
             self._lose(len(rows), self._write_error(exc))
             if events:
                 log.warning("run %d: %d events lost to a write error", rid, len(events))

@@ -197,6 +197,30 @@ def test_every_column_of_every_sample_round_trips_through_the_recorder(tmp_path:
     _assert_exact(tr.k, {c: tr[c] for c in TRACE_COLUMNS[1:]}, want)
 
 
+def test_a_failed_commit_loses_its_own_ticks_only_and_the_rest_stays_exact(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "runs.db"
+    ticks = _awkward_samples(900, 0, seed=11)
+    failed = {200, 395, 400}  # mid-chunk, the commit that would close a chunk, the one after
+    with RunStore(db) as store:
+        rid = store.begin_run(META).result(5)
+        for i in range(0, len(ticks), 5):
+            assert store.flush()
+            if i in failed:
+                store.fail_next_commit = sqlite3.OperationalError("disk I/O error")
+            store.on_samples(ticks[i : i + 5])
+        store.end_run("stopped")
+        assert store.flush()
+    want = [s for s in ticks if s.k - s.k % 5 not in failed]
+    _assert_exact(*_read(db, rid), want)
+    assert set(_kinds(db, rid)) == {samplechunks.PACKED}
+    con = rundata.connect_ro(db)
+    run = rundata.get_run(con, rid)
+    con.close()
+    assert run["samples_dropped"] == 15 and run["ticks"] == len(want) and run["incomplete"]
+
+
 def test_a_crashed_run_keeps_its_raw_pieces_and_the_next_open_packs_them(tmp_path: Path) -> None:
     db = tmp_path / "runs.db"
     want = _awkward_samples(530, 7, seed=5)
