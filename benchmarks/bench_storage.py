@@ -383,6 +383,11 @@ def v2_store_class() -> type[Any] | None:
     return store.RunStore  # type: ignore[no-any-return]
 
 
+def _db_bytes(db: Path) -> int:
+    """The database and its WAL (not a backup beside it)."""
+    return sum(p.stat().st_size for p in (db, db.with_name(db.name + "-wal")) if p.exists())
+
+
 def record_timed(store_cls: type[Any], db: Path, rows: list[Sample], per_commit: int = 5) -> dict:
     """Record ``rows`` with ``store_cls``'s writer code, ``per_commit`` ticks per commit.
 
@@ -412,7 +417,7 @@ def record_timed(store_cls: type[Any], db: Path, rows: list[Sample], per_commit:
     cpu += time.thread_time() - c0
     con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     con.close()
-    size = sum(p.stat().st_size for p in db.parent.glob(db.name + "*"))
+    size = _db_bytes(db)
     return {
         "run_id": fut.result(0),
         "db_bytes": size,
@@ -420,6 +425,33 @@ def record_timed(store_cls: type[Any], db: Path, rows: list[Sample], per_commit:
         "mb_per_hour": size / len(rows) * 720_000 / 1e6,
         "write_us_per_tick": cpu / len(rows) * 1e6,
         "worst_commit_ms": worst * 1e3,
+    }
+
+
+def migrate_timed(db: Path, rows: list[Sample], run_id: int) -> dict[str, Any]:
+    """Open the schema-2 file with today's store (backup, then migration): time, size, exactness.
+
+    Version 2 stored NaN as NULL: the check compares NaN as NaN, every other value bit for bit.
+    """
+    import numpy as np
+
+    before = db.stat().st_size
+    t0 = time.perf_counter()
+    RunStore(db, retention=Retention(None)).open().close()
+    dt = time.perf_counter() - t0
+    con = connect_ro(db)
+    try:
+        k, cols = read_columns(con, run_id)
+    finally:
+        con.close()
+    want = np.array(rows, dtype=np.float64)[:, 1:]
+    got = np.column_stack([cols[c] for c in samplechunks.VALUE_COLUMNS])
+    same = np.isnan(want) & np.isnan(got) | (want.view(np.uint64) == got.view(np.uint64))
+    return {
+        "s": dt,
+        "bytes_before": before,
+        "bytes_after": _db_bytes(db),
+        "bit_exact_but_nan_payloads": bool(same.all() and len(k) == len(rows)),
     }
 
 
@@ -473,6 +505,7 @@ def layout_bench(hours: float, work: Path) -> dict[str, Any]:
     v2 = v2_store_class()
     if v2 is not None:
         out["v2"] = record_timed(v2, work / "layout-v2" / "runs.db", rows)
+        out["migration"] = migrate_timed(work / "layout-v2" / "runs.db", rows, out["v2"]["run_id"])
     out["v3"] = record_timed(RunStore, work / "layout-v3" / "runs.db", rows)
     con = connect_ro(work / "layout-v3" / "runs.db")
     try:
@@ -507,6 +540,13 @@ def print_layout(lay: dict[str, Any]) -> None:
             f"{r['write_us_per_tick']:>13.1f} {r['worst_commit_ms']:>8.2f}"
         )
     print(f"  schema 3 read back bit for bit: {lay['v3']['bit_exact']}")
+    mig = lay.get("migration")
+    if mig:
+        print(
+            f"  the schema-2 file migrated by today's store (backup first) in {mig['s']:.1f} s: "
+            f"{mig['bytes_before'] / 1e6:.1f} -> {mig['bytes_after'] / 1e6:.1f} MB, every value "
+            f"as stored (NaN as NaN): {mig['bit_exact_but_nan_payloads']}"
+        )
     print(f"  packed chunks by size (CHUNK_TICKS = {samplechunks.CHUNK_TICKS}):")
     print(
         f"    {'ticks':>6} {'blob B/tick':>11} {'file B/tick':>11} {'MB/rig-hour':>11} "
