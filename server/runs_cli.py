@@ -23,8 +23,10 @@ _DB_HELP = "run database (default: $PAM_DB, else $XDG_DATA_HOME/pam-control/runs
 
 
 def register_runs(sub: Any) -> None:
-    """Add the ``runs`` sub-command (``list``, ``export``)."""
-    p: argparse.ArgumentParser = sub.add_parser("runs", help="recorded runs: list, export")
+    """Add the ``runs`` sub-command (``list``, ``export``, ``archive``, ``query``)."""
+    p: argparse.ArgumentParser = sub.add_parser(
+        "runs", help="recorded runs: list, export, archive, query"
+    )
     inner = p.add_subparsers(dest="runs_command", metavar="ACTION", parser_class=type(p))
     inner.required = True
 
@@ -45,6 +47,50 @@ def register_runs(sub: Any) -> None:
     )
     q.add_argument("--db", default=None, help=_DB_HELP)
     q.set_defaults(func=_cmd_export)
+
+    q = inner.add_parser("archive", help="ended runs into the lab archive (Parquet by rig/date)")
+    q.add_argument("--to", required=True, metavar="DIR", help="the archive's folder")
+    q.add_argument("--rig-name", default=None, help="this rig's name (default: the host name)")
+    q.add_argument("--run", type=bounded_int(1, 2**62), action="append", help="only this run")
+    q.add_argument("--db", default=None, help=_DB_HELP)
+    q.set_defaults(func=_cmd_archive)
+
+    q = inner.add_parser("query", help="SQL (DuckDB) over the archive: tables runs, samples")
+    q.add_argument("sql", metavar="SQL")
+    q.add_argument("--archive", default=os.environ.get("PAM_ARCHIVE"), help="archive folder")
+    q.set_defaults(func=_cmd_query)
+
+
+def _cmd_archive(args: argparse.Namespace) -> int:
+    from pam_control.archive import archive_runs
+
+    try:
+        done = archive_runs(args.db, args.to, args.rig_name, args.run)
+    except FileNotFoundError as exc:
+        raise ArgError(f"argument --db: {exc}") from None
+    except ValueError as exc:
+        raise ArgError(f"argument --rig-name: {exc}") from None
+    for r in done:
+        print(f"archived run {r['run_id']} ({r['ticks']} ticks) as {r['run_uid']}")
+    print(f"{len(done)} runs archived to {args.to}")
+    return 0
+
+
+def _cmd_query(args: argparse.Namespace) -> int:
+    from pam_control.archive import query
+
+    if not args.archive:
+        raise ArgError("argument --archive: required (or set PAM_ARCHIVE)")
+    try:
+        cols, rows = query(args.archive, args.sql)
+    except FileNotFoundError as exc:
+        raise ArgError(f"argument --archive: {exc}") from None
+    except Exception as exc:  # DuckDB's errors (a bad query) in one line
+        raise ArgError(f"argument SQL: {str(exc).splitlines()[0]}") from None
+    print("\t".join(cols))
+    for r in rows:
+        print("\t".join("" if v is None else str(v) for v in r))
+    return 0
 
 
 def _open(db: str | None) -> Any:
