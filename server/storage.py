@@ -982,8 +982,8 @@ class RunStore:
         rid = run.id
         Ts = float(run.meta.get("Ts") or 0.005)
         ops: list[tuple[str, tuple[Any, ...]]] = []
-        # Appended to in place (copying it every commit would cost more than the rest): the
-        # caller truncates it to its length before if the transaction fails (_restore_open).
+        # Appended to in place (copying it every commit would cost more than the rest): if the
+        # transaction fails, _commit truncates it back to its length before.
         open_rows, written = run.open_rows, run.open_written
 
         def close() -> None:
