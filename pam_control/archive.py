@@ -31,7 +31,14 @@ from typing import Any
 from .loop import TRACE_COLUMNS
 from .rundata import connect_ro, get_run, read_columns, run_command_metrics, run_events
 
-__all__ = ["RUN_COLUMNS", "archive_runs", "default_rig_name", "query", "run_file_stem"]
+__all__ = [
+    "RUN_COLUMNS",
+    "archive_runs",
+    "check_rig",
+    "default_rig_name",
+    "query",
+    "run_file_stem",
+]
 
 #: The columns of the ``runs`` table (besides the partitions ``rig`` and ``date``).
 RUN_COLUMNS: tuple[str, ...] = (
@@ -63,7 +70,8 @@ def default_rig_name() -> str:
     return name[:64]
 
 
-def _check_rig(rig: str) -> str:
+def check_rig(rig: str) -> str:
+    """``rig`` if it is a usable rig name (it is part of every path); else ValueError."""
     if not _NAME.fullmatch(rig):
         raise ValueError(
             f"rig name {rig!r} must be 1-64 letters, digits, '.', '_' or '-' (not first)"
@@ -116,7 +124,7 @@ def archive_runs(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    rig = _check_rig(rig or default_rig_name())
+    rig = check_rig(rig or default_rig_name())
     root = Path(dest)
     con = connect_ro(db_path)
     out: list[dict[str, Any]] = []

@@ -54,6 +54,8 @@ def register_serve(sub: Any) -> None:
         default=None,
         help="do not record runs (or PAM_RECORD=false)",
     )
+    p.add_argument("--archive", default=None, help="lab archive folder (or PAM_ARCHIVE)")
+    p.add_argument("--rig-name", default=None, help="rig name in the archive (default: host)")
     p.add_argument(
         "--timing", choices=("thread", "asyncio"), default=None, help="loop timing (thread)"
     )
@@ -112,6 +114,8 @@ def _settings(args: argparse.Namespace) -> Any:
             "token",
             "db",
             "record",
+            "archive",
+            "rig_name",
             "timing",
             "autostart",
             "foxglove_port",

@@ -257,6 +257,33 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     On exit (after the last tick and the final delivery of events, so a run ended by shutdown is
     stored as such) it closes the store.
     """
+    # The archiver stops after the store closes: its last look takes the run shutdown ended.
+    async with _archiving(app), _recording(app):
+        yield
+
+
+@contextlib.asynccontextmanager
+async def _archiving(app: FastAPI) -> AsyncIterator[None]:
+    """``serve --archive DIR``: the archiver thread (server/archiver.py) while the app runs."""
+    settings: Settings = app.state.settings
+    if settings.archive is None:
+        yield
+        return
+    from pam_control.archive import default_rig_name
+
+    from .archiver import Archiver
+
+    db = rundata.resolve_db_path(None if settings.db is None else str(settings.db))
+    arch = Archiver(db, settings.archive, settings.rig_name or default_rig_name()).start()
+    app.state.archiver = arch
+    try:
+        yield
+    finally:
+        await asyncio.to_thread(arch.stop)
+
+
+@contextlib.asynccontextmanager
+async def _recording(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
     service: RunsService = app.state.service
     remote_runs = getattr(service, "runs_context", None)

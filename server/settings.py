@@ -274,6 +274,8 @@ class Settings(BaseSettings):
     # -- files ---------------------------------------------------------------------------------
     db: Path | None = Field(default=None, description="run database path (run storage)")
     record: bool = Field(default=True, description="record every run (run storage)")
+    archive: Path | None = Field(default=None, description="lab archive folder: ended runs")
+    rig_name: str | None = Field(default=None, description="this rig's name in the archive")
     retention_max_mb: float | None = Field(
         default=2048.0, gt=0.0, description="run database size limit (MB); None: unlimited"
     )

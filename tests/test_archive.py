@@ -1,7 +1,8 @@
 """The lab archive (pam_control/archive.py): three rigs' runs in one folder, read four ways.
 
 Three run databases (three rigs, twins with different seeds) are archived into one folder at the
-same time, by three threads; ``runs query`` (DuckDB) counts the runs and computes each rig's
+same time, by three threads, and three servers (``serve --archive``) archive their runs into one
+folder as they end; ``runs query`` (DuckDB) counts the runs and computes each rig's
 mean RMSE, and pandas and Dask give the same numbers from the same folder. A run archived again
 is not counted twice; a file being written (its temporary name) is never read as a run.
 """
@@ -10,10 +11,12 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import LiveServer, wait_until
 
 from pam_control.archive import archive_runs, query
 from pam_control.cli import main
@@ -159,3 +162,53 @@ def test_the_command_line_archives_and_queries(
     assert main(["runs", "archive", "--db", str(dbs["rig-a"]), "--to", str(dest),
                  "--rig-name", "../x"]) == 2  # fmt: skip
     assert "rig name '../x'" in capsys.readouterr().err
+
+
+def test_three_servers_archive_their_runs_into_one_folder(
+    live_server_factory: Callable[..., LiveServer], tmp_path: Path
+) -> None:
+    # Three rigs (twins with different seeds) with `serve --archive` on one folder, at once.
+    pd = pytest.importorskip("pandas")
+    dd = pytest.importorskip("dask.dataframe")
+    dest = tmp_path / "lab-archive"
+    servers = {}
+    for rig, seed in RIGS.items():
+        args = ["--plant", "twin", "--archive", str(dest), "--rig-name", rig]
+        servers[rig] = live_server_factory(*args, env={"PAM_SEED": str(seed)})
+    clients = {rig: srv.client() for rig, srv in servers.items()}
+    try:
+        for c in clients.values():
+            k0 = c.post("/api/start").json()["k"]
+            assert wait_until(lambda c=c, k0=k0: c.get("/api/status").json()["k"] > k0 + 100)
+        for c in clients.values():
+            c.post("/api/stop")
+        want = {}
+        for rig, c in clients.items():
+            assert wait_until(lambda c=c: c.get("/api/runs").json()["runs"][0]["ended"] is not None)
+            run = c.get("/api/runs").json()["runs"][0]
+            want[rig] = (run["ticks"], run["rmse_deg"])
+
+        def archived() -> bool:
+            return len(list((dest / "runs").glob("rig=*/date=*/*.parquet"))) == 3
+
+        assert wait_until(archived, timeout_s=60)
+    finally:
+        for c in clients.values():
+            c.close()
+    _, rows = query(dest, "SELECT rig, count(*), avg(rmse_deg), sum(ticks) FROM runs GROUP BY rig")
+    got = {r[0]: r[1:] for r in rows}
+    assert set(got) == set(RIGS)
+    for rig, (ticks, rmse) in want.items():
+        assert got[rig][0] == 1 and got[rig][2] == ticks
+        assert math.isclose(got[rig][1], rmse, rel_tol=1e-12)
+    _, rows = query(dest, "SELECT rig, count(*) FROM samples GROUP BY rig")
+    assert dict(rows) == {rig: want[rig][0] for rig in RIGS}
+    runs = pd.read_parquet(dest / "runs")
+    means = runs.groupby("rig", observed=True)["rmse_deg"].mean()
+    assert {str(k): v for k, v in means.items()} == pytest.approx(
+        {rig: w[1] for rig, w in want.items()}, rel=1e-12
+    )
+    counts = dd.read_parquet(str(dest / "samples")).groupby("rig", observed=True)["k"].count()
+    assert {str(k): int(v) for k, v in counts.compute().items()} == {
+        rig: w[0] for rig, w in want.items()
+    }
