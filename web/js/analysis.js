@@ -21,6 +21,29 @@ function el(tag, props = {}, children = []) {
 }
 
 /**
+ * The stretch of the ring the panel analyses: the newest `windowS` seconds by tick (k is
+ * monotonic; the trace's t restarts at every Start, so a search in t finds nonsense for up to a
+ * ring's length after one), and, while a run is in progress, none of the ticks before its start
+ * (the loop was not driving then: the hold's e is no tracking error).
+ * @param {ArrayLike<number>} k the ring's ticks, ascending
+ * @param {number} windowS seconds
+ * @param {number} ts s per tick
+ * @param {{from: number|null, to: number|null} | null} run the run on screen (main.js state.run)
+ * @returns {[number, number, boolean]} i0, i1 and whether the run's start cut the window
+ */
+export function windowIndices(k, windowS, ts, run) {
+  const i1 = k.length;
+  if (i1 === 0) return [0, 0, false];
+  let kFrom = k[i1 - 1] - Math.round(windowS / ts) + 1;
+  let clipped = false;
+  if (run && run.from !== null && run.to === null && run.from > kFrom) {
+    kFrom = run.from;
+    clipped = true;
+  }
+  return [lowerBound(k, kFrom), i1, clipped];
+}
+
+/**
  * @param {{ring: import("./ring.js").SampleRing, state: object,
  *          band: () => {half: number, label: string},
  *          adaptationRate: () => number}} deps the ring and main.js's state; the s band in
@@ -97,11 +120,14 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
     dirty = false;
     lastK = kNew;
     lastAt = now;
-    const i1 = cols.t.length;
-    const i0 = lowerBound(cols.t, cols.t[i1 - 1] - me.windowS + 1e-9);
+    const [i0, i1, clipped] = windowIndices(cols.k, me.windowS, state.ts, state.live ? state.run : null);
     const b = band();
-    const r = analyse(cols, i0, i1, { ts: state.ts, layer: b.half || 0, gamma: adaptationRate() });
-    me.last = { ...r, window_s: me.windowS, band_label: b.label };
+    // The time axis is the charts' clock k·Ts (cols.x): the trace's t is run time, which starts
+    // again at 0 at every Start, so it is not monotonic across a start.
+    const r = analyse({ ...cols, t: cols.x || cols.t }, i0, i1, {
+      ts: state.ts, layer: b.half || 0, gamma: adaptationRate(),
+    });
+    me.last = { ...r, window_s: me.windowS, band_label: b.label, k_from: cols.k[i0], clipped };
     draw(r, b);
     showStep(cols);
     me.draws += 1;
@@ -152,7 +178,9 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
       ],
     });
     const pct = Number.isFinite(r.fracDecreasing) ? `${(100 * r.fracDecreasing).toFixed(1)} %` : "–";
-    frac.textContent = `ΔV < 0 on ${pct} of ${r.outside} ticks with |s| > ${b.half}`;
+    const since = me.last && me.last.clipped
+      ? ` · since the run's start (k=${me.last.k_from}, ${((r.k.length - 1) * r.ts).toFixed(2)} s)` : "";
+    frac.textContent = `ΔV < 0 on ${pct} of ${r.outside} ticks with |s| > ${b.half}${since}`;
     frac.title = "Share of the ticks outside the band (|s_k| > Φ) on which V decreased (ΔV_k < 0)";
   }
 
