@@ -112,6 +112,7 @@ function finiteMinMax(u, scaleKey) {
     const d = u.data[i];
     for (let j = 0; j < d.length; j++) {
       const v = d[j];
+      if (v === null) continue; // a gap (null < x would read it as 0)
       if (v < lo) lo = v;
       if (v > hi) hi = v;
     }
@@ -120,6 +121,47 @@ function finiteMinMax(u, scaleKey) {
 }
 
 const isNum = (v) => typeof v === "number" && v === v;
+
+/** Autoscale over what is drawn (nulls and NaN are not drawn, so not counted). */
+function autoRange(u, min, max, key) {
+  if (!isNum(min) || !isNum(max)) [min, max] = finiteMinMax(u, key);
+  if (!isNum(min) || !isNum(max)) return [-1, 1];
+  return uPlot.rangeNum(min, max, 0.1, true);
+}
+
+/** Where the charts' y-range choices are kept between visits. */
+export const Y_RANGE_KEY = "pam.chartYRange.v1";
+
+function loadYRanges() {
+  try {
+    const v = JSON.parse(localStorage.getItem(Y_RANGE_KEY) || "{}");
+    return v && typeof v === "object" ? v : {};
+  } catch {
+    return {};
+  }
+}
+
+/** The diagonal hatch over ticks the loop did not drive (one pattern, made once). */
+let hatchPattern = null;
+function hatch(c) {
+  if (hatchPattern) return hatchPattern;
+  const n = Math.round(8 * uPlot.pxRatio);
+  const cv = document.createElement("canvas");
+  cv.width = cv.height = n;
+  const g = cv.getContext("2d");
+  g.strokeStyle = "rgba(91, 100, 112, 0.28)";
+  g.lineWidth = Math.max(1, uPlot.pxRatio);
+  g.beginPath();
+  g.moveTo(0, n);
+  g.lineTo(n, 0);
+  g.moveTo(-n / 2, n / 2);
+  g.lineTo(n / 2, -n / 2);
+  g.moveTo(n / 2, n + n / 2);
+  g.lineTo(n + n / 2, n / 2);
+  g.stroke();
+  hatchPattern = c.createPattern(cv, "repeat");
+  return hatchPattern;
+}
 
 /**
  * Path builder for dense data: with at least two samples per pixel column (a 60 s window holds
@@ -210,6 +252,8 @@ export class ChartGroup {
    *   onZoom: (min: number, max: number) => void,
    *   onResetZoom: () => void,
    *   onDraw: () => void,
+   *   idle?: (xmin: number, xmax: number) => Array<[number, number]>,
+   *   onYRange?: () => void,
    * }} ctx
    */
   constructor(ctx) {
@@ -219,7 +263,18 @@ export class ChartGroup {
     this.specs = CHART_SPECS;
     this.simulated = true;
     this._nan = new Float64Array(0);
+    // y range per chart id: {mode: "auto" | "fixed", range: [lo, hi] | null} (localStorage)
+    this.yChoice = loadYRanges();
+    this.yFixed = {};
+    for (const spec of CHART_SPECS) {
+      const c = this.yChoice[spec.id];
+      if (c && c.mode === "fixed" && Array.isArray(c.range) && c.range.every(isNum) && c.range[0] < c.range[1]) {
+        this.yFixed[spec.id] = c.range;
+      }
+    }
+    this.idleShown = {}; // chart id -> the hatched stretches drawn last (x in s), for tests
     for (const spec of CHART_SPECS) this.charts.push(this._make(spec));
+    for (const u of this.charts) this._yButton(u);
     this._resizeObserver = new ResizeObserver(() => this.resize());
     this._resizeObserver.observe(document.getElementById("charts"));
     this.resize();
@@ -258,6 +313,11 @@ export class ChartGroup {
       });
     }
     const yScale = {};
+    // A fixed y range chosen on the chart (its "y" button, kept in localStorage) wins.
+    const fixedOr = (range) => (u, min, max, key) => {
+      const f = this.yFixed[spec.id];
+      return f ? f : range(u, min, max, key);
+    };
     if (spec.band) {
       yScale.range = (u, min, max, key) => {
         if (!isNum(min) || !isNum(max)) [min, max] = finiteMinMax(u, key);
@@ -267,18 +327,17 @@ export class ChartGroup {
         return uPlot.rangeNum(lo, hi, 0.1, true);
       };
     } else if (spec.limits) {
-      // Fixed while streaming: the command's limits and the valves' 0..5 V range.
-      yScale.range = () => {
+      // Fixed while streaming (unless switched to auto): the command's limits and the valves'
+      // 0..5 V range.
+      yScale.range = (u, min, max, key) => {
+        if (this.yMode(spec) === "auto") return autoRange(u, min, max, key);
         const m = ctx.limits().uMax;
         return [-1.25 * m, 5.25];
       };
     } else {
-      yScale.range = (u, min, max, key) => {
-        if (!isNum(min) || !isNum(max)) [min, max] = finiteMinMax(u, key);
-        if (!isNum(min) || !isNum(max)) return [-1, 1];
-        return uPlot.rangeNum(min, max, 0.1, true);
-      };
+      yScale.range = autoRange;
     }
+    yScale.range = fixedOr(yScale.range);
     const hooks = {
       drawAxes: [(u) => this._drawUnder(u, spec)],
       draw: [(u) => this._drawOver(u, spec)],
@@ -367,6 +426,71 @@ export class ChartGroup {
     }
     this.resize();
     return true;
+  }
+
+  /** A chart's y range mode: "fixed" (a range held) or "auto"; the u chart is fixed at its limits
+   * unless switched to auto. */
+  yMode(spec) {
+    const c = this.yChoice[spec.id];
+    if (c && (c.mode === "auto" || c.mode === "fixed")) return c.mode;
+    return spec.limits ? "fixed" : "auto";
+  }
+
+  /**
+   * Fix a chart's y range (the one shown now, or `range`) or let it autoscale; kept in
+   * localStorage for the next visit.
+   * @param {string} id the chart's element id
+   * @param {"auto" | "fixed"} mode
+   * @param {[number, number]} [range]
+   */
+  setYRange(id, mode, range) {
+    const u = this.charts.find((c) => c._spec.id === id);
+    if (!u) return;
+    const spec = u._spec;
+    if (mode === "fixed") {
+      // The u chart's own fixed range is its limits; any other chart holds what it shows.
+      const r = range || (spec.limits ? null : [u.scales.y.min, u.scales.y.max]);
+      if (r) this.yFixed[id] = r;
+      else delete this.yFixed[id];
+      this.yChoice[id] = { mode, range: r };
+    } else {
+      delete this.yFixed[id];
+      this.yChoice[id] = { mode: "auto", range: null };
+    }
+    try {
+      localStorage.setItem(Y_RANGE_KEY, JSON.stringify(this.yChoice));
+    } catch {
+      // private mode or full: the choice holds for this visit
+    }
+    this._yButtonShow(u);
+    if (this.ctx.onYRange) this.ctx.onYRange(); // a redraw runs the range functions again
+  }
+
+  _yButton(u) {
+    const spec = u._spec;
+    const b = document.createElement("button");
+    b.type = "button";
+    b.className = "yrange";
+    b.id = `yr-${spec.id}`;
+    b.addEventListener("click", () => this.setYRange(spec.id, this.yMode(spec) === "auto" ? "fixed" : "auto"));
+    document.getElementById(spec.id).append(b);
+    u._yBtn = b;
+    this._yButtonShow(u);
+  }
+
+  _yButtonShow(u) {
+    const spec = u._spec;
+    const mode = this.yMode(spec);
+    const b = u._yBtn;
+    const r = this.yFixed[spec.id];
+    b.textContent = mode === "fixed" ? "y fixed" : "y auto";
+    b.setAttribute("aria-pressed", String(mode === "fixed"));
+    const what = (document.getElementById(spec.id).getAttribute("aria-label") || spec.id).replace(/^Chart: /, "");
+    b.setAttribute("aria-label", `y range of ${what}: ${mode}`);
+    b.title =
+      mode === "fixed"
+        ? `y range fixed${r ? ` at ${r[0].toPrecision(3)} … ${r[1].toPrecision(3)}` : " at the command's limits"}; click to autoscale (kept for your next visit)`
+        : "y range autoscaled over what is drawn; click to hold the range shown now (kept for your next visit)";
   }
 
   /** The legend labels now shown, chart by chart (for tests). */
@@ -508,6 +632,7 @@ export class ChartGroup {
   _drawUnder(u, spec) {
     const c = u.ctx;
     const { left, top, width, height } = u.bbox;
+    this._drawIdle(u, spec);
     if (spec.band) {
       const { half, label } = this.ctx.band();
       if (half > 0) {
@@ -557,6 +682,38 @@ export class ChartGroup {
       }
       c.restore();
     }
+  }
+
+  /** Hatch the stretches of the data the loop did not drive (stopped, safe state, open loop). */
+  _drawIdle(u, spec) {
+    const xs = u.data[0];
+    const shown = [];
+    this.idleShown[spec.id] = shown;
+    if (!this.ctx.idle || !xs || xs.length < 2) return;
+    const xmin = Math.max(u.scales.x.min, xs[0]);
+    const xmax = Math.min(u.scales.x.max, xs[xs.length - 1]);
+    if (!(xmax > xmin)) return;
+    const c = u.ctx;
+    const { top, height } = u.bbox;
+    c.save();
+    c.fillStyle = hatch(c);
+    for (const [a, b] of this.ctx.idle(xmin, xmax)) {
+      const x0 = Math.max(a, xmin);
+      const x1 = Math.min(b, xmax);
+      if (!(x1 > x0)) continue;
+      shown.push([x0, x1]);
+      const p0 = u.valToPos(x0, "x", true);
+      const p1 = u.valToPos(x1, "x", true);
+      c.fillRect(p0, top, p1 - p0, height);
+      if (spec === CHART_SPECS[0] && p1 - p0 > 90 * uPlot.pxRatio) {
+        c.fillStyle = "rgba(91, 100, 112, 0.9)";
+        c.font = `${Math.round(10 * uPlot.pxRatio)}px system-ui, sans-serif`;
+        c.textBaseline = "top";
+        c.fillText("not driving: no r, no e", p0 + 4 * uPlot.pxRatio, top + 14 * uPlot.pxRatio);
+        c.fillStyle = hatch(c);
+      }
+    }
+    c.restore();
   }
 
   _drawOver(u, spec) {

@@ -14,6 +14,7 @@ import { download, traceCsv } from "./csv.js";
 import { initSafety, showCommandHealth } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
+import { RunSpans } from "./spans.js";
 import { initRuns } from "./runs.js";
 import { initScope } from "./scope.js";
 import { Stream } from "./stream.js";
@@ -29,6 +30,10 @@ const $ = (id) => document.getElementById(id);
 // ---------------------------------------------------------------- state
 const ring = new SampleRing(RING_CAPACITY);
 const since = new SinceStats();
+// The ticks the loop drove (closed-loop runs): the charts draw r and e only there (spans.js).
+const spans = new RunSpans();
+const honestBuf = { ref: [], e: [] };
+let spansDrawn = -1;
 const state = {
   ts: 1 / RATE_HZ, // s per tick; replaced by the model Ts in /api/status
   windowS: 10,
@@ -85,6 +90,12 @@ const charts = new ChartGroup({
   frozenRange: () => (state.frozen ? frozenRange() : null),
   // A recorded run on the charts (runs.js) brings its own events.
   events: () => (state.frozen && state.frozen.events) || state.events,
+  // The stretches where the loop was not driving (x in s), hatched; none on a recorded run.
+  idle: (xmin, xmax) => {
+    if (state.frozen && state.frozen.run) return [];
+    const ts = state.ts;
+    return spans.idle(Math.floor(xmin / ts), Math.ceil(xmax / ts)).map(([a, b]) => [a * ts, b * ts]);
+  },
   band: () => bandInfo(),
   limits: () => ({ uMax: commandLimit() }),
   onZoom: (min, max) => {
@@ -97,6 +108,9 @@ const charts = new ChartGroup({
       state.frozen.zoom = null;
       state.viewDirty = true;
     }
+  },
+  onYRange: () => {
+    state.viewDirty = true;
   },
   onDraw: () => {
     // Runs inside the last chart's draw: every frame ingested so far is now on the canvas.
@@ -183,6 +197,7 @@ function setRunning(running, k) {
 
 function clearData() {
   ring.clear();
+  spans.clear();
   state.events = [];
   since.restart(null);
   if (state.run.to !== null) state.run = { from: null, to: null };
@@ -285,8 +300,14 @@ function onEvent(ev, fromHistory = false) {
   scope.onEvent(ev, fromHistory);
   if (!fromHistory) experiment.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
-  if (ev.kind === "run" && ev.ends_run) setRunning(false, k);
-  if (ev.kind === "run" && ev.starts_run) setRunning(true, k);
+  if (ev.kind === "run" && ev.ends_run) {
+    setRunning(false, k);
+    spans.end(k);
+  }
+  if (ev.kind === "run" && ev.starts_run) {
+    setRunning(true, k);
+    spans.start(k, !ev.open_loop);
+  }
   addEvent(k, ev.kind, describeEvent(ev));
   if (fromHistory) return;
   if (ev.kind === "controller") {
@@ -321,14 +342,33 @@ function viewCols() {
   return runs.withOverlay(ring.views(n));
 }
 
+/**
+ * What the charts draw: the view's columns with r and e null (a gap) where the loop was not
+ * driving -- stopped, safe state, open loop -- so neither is drawn as if tracked and the
+ * autoscale sees only the tracked part. A recorded run is all run ticks: drawn as it is. The
+ * data stay whole everywhere else (CSV, metrics, scope, analysis).
+ */
+function honest(cols) {
+  if ((state.frozen && state.frozen.run) || !cols.k) return cols;
+  const out = { ...cols };
+  if (cols.ref) out.ref = spans.mask(cols.k, cols.ref, honestBuf.ref);
+  if (cols.e) out.e = spans.mask(cols.k, cols.e, honestBuf.e);
+  return out;
+}
+
 function frame(ts) {
   keep(stats.rafTimes, ts);
+  if (spans.version !== spansDrawn) {
+    if (ring.length) spans.prune(ring.views(ring.length).k[0]);
+    spansDrawn = spans.version;
+    state.viewDirty = true;
+  }
   const redraw = state.redrawEveryFrame || state.viewDirty || (state.live && state.dataDirty);
   if (redraw) {
     const t0 = performance.now();
     state.dataDirty = false;
     state.viewDirty = false;
-    charts.draw(viewCols(), state.live ? null : frozenRange());
+    charts.draw(honest(viewCols()), state.live ? null : frozenRange());
     stats.draws += 1;
     keep(stats.drawMs, performance.now() - t0);
   }
@@ -436,6 +476,9 @@ function showStatus(st) {
     // tick comes with its event (the history's, at backfill), else from here.
     const was = state.run.from !== null && state.run.to === null;
     if (st.running !== was) setRunning(st.running, st.k);
+    // The run in progress started at t_origin_k (t = 0 there); a missed end ends it here.
+    if (st.running && typeof st.t_origin_k === "number") spans.start(st.t_origin_k, !st.open_loop);
+    else if (!st.running && spans.open) spans.end(st.k);
   }
   // The tick period the model (and so the loop) runs at; t = k Ts.
   if (st.model && typeof st.model.Ts === "number") state.ts = ring.ts = st.model.Ts;
@@ -645,5 +688,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis, scope, experiment };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment };
 start();
