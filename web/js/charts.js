@@ -709,7 +709,8 @@ export class ChartGroup {
         c.fillStyle = "rgba(91, 100, 112, 0.9)";
         c.font = `${Math.round(10 * uPlot.pxRatio)}px system-ui, sans-serif`;
         c.textBaseline = "top";
-        c.fillText("not driving: no r, no e", p0 + 4 * uPlot.pxRatio, top + 14 * uPlot.pxRatio);
+        c.textAlign = "left";
+        c.fillText("not driving: no r, no e", p0 + 4 * uPlot.pxRatio, top + 4 * uPlot.pxRatio);
         c.fillStyle = hatch(c);
       }
     }

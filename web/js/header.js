@@ -132,3 +132,106 @@ export function initSafety(hooks) {
 
   return { show, refresh, get safety() { return safety; } };
 }
+
+// ------------------------------------------------------------------ the rig link
+/**
+ * The rig link's state, as the header shows it, from /api/status: "simulated" for a simulated
+ * plant (no link); else the link's own figures ("link": lost / sent, the round trip's p50 and
+ * p99) and its condition: red `TRIP` once the loop tripped on it (an alarm whose source is
+ * "trip" and whose reason names the rig link), amber `FAULT` while the link is unhealthy
+ * without a trip yet (`link.fault`, or the plant's `plant_fault`), green `ok` otherwise.
+ * @param {object} st a status body
+ * @returns {{cls: string, text: string, figs: string, title: string}}
+ */
+export function linkView(st) {
+  const link = st && st.link && typeof st.link === "object" ? st.link : null;
+  const simulated = st && (st.simulated === true || (st.simulated === undefined && !link));
+  if (simulated || !link) {
+    return { cls: "rig-sim", text: "simulated", figs: "", title: "The plant is simulated: no rig link" };
+  }
+  if (typeof link.error === "string") {
+    return { cls: "rig-bad", text: "?", figs: "", title: `rig link figures unavailable: ${link.error}` };
+  }
+  const alarms = Array.isArray(st.alarms) ? st.alarms : [];
+  const trip = alarms.find(
+    (a) => a && typeof a === "object" && a.source === "trip" && /rig|link/i.test(String(a.reason || "")),
+  );
+  const fault = link.fault || st.plant_fault || null;
+  const sent = num(link.sent) ? link.sent : 0;
+  const lost = num(link.lost) ? link.lost : 0;
+  const loss = sent > 0 ? `${((100 * lost) / sent).toFixed(lost && lost / sent < 0.001 ? 3 : 1)} %` : "–";
+  const ms = (v) => (num(v) ? v.toFixed(v < 10 ? 2 : 1) : "–");
+  const figs = `loss ${loss} · rtt ${ms(link.rtt_p50_ms)}/${ms(link.rtt_p99_ms)} ms`;
+  const counts =
+    `sent ${sent}, lost ${lost}` +
+    (num(link.late) ? `, late ${link.late}` : "") +
+    (num(link.stale_reads) ? `, stale reads ${link.stale_reads}` : "") +
+    (num(link.outages) ? `, outages ${link.outages}` : "");
+  const where = link.rig ? ` ${link.rig}` : "";
+  const rtt = `round trip p50 ${ms(link.rtt_p50_ms)} ms, p99 ${ms(link.rtt_p99_ms)} ms, max ${ms(link.rtt_max_ms)} ms`;
+  if (trip) {
+    return {
+      cls: "rig-trip", text: "TRIP", figs,
+      title: `Rig link${where} tripped the loop: ${trip.reason}${num(trip.k) ? ` (k=${trip.k})` : ""}. ${counts}; ${rtt}.`,
+    };
+  }
+  if (fault) {
+    return { cls: "rig-fault", text: "FAULT", figs, title: `Rig link${where}: ${fault}. ${counts}; ${rtt}.` };
+  }
+  const armed = link.armed === false ? " (watchdog disarmed)" : "";
+  return { cls: "rig-ok", text: "ok", figs, title: `Rig link${where} healthy${armed}: ${counts}; ${rtt}.` };
+}
+
+/** Show the rig link of a status in the header's Rig group. */
+export function showLink(st) {
+  const v = linkView(st);
+  const pill = $("rig-state");
+  const box = $("rig-link");
+  if (!pill || !box) return;
+  pill.className = `pill ${v.cls}`;
+  pill.textContent = v.text;
+  $("rig-figs").textContent = v.figs;
+  $("rig-figs").hidden = !v.figs;
+  box.title = v.title;
+}
+
+/**
+ * The alarms' whole text on a tap (or Enter / Space): the header cuts a long alarm with an
+ * ellipsis; its title has the whole text for a mouse, and a tap opens it under the header (below
+ * E-STOP's layer), a second tap or Esc closes it.
+ */
+export function initAlarms() {
+  const al = $("alarms");
+  const full = $("alarms-full");
+  if (!al || !full) return;
+  const place = () => {
+    const r = al.getBoundingClientRect();
+    const w = Math.min(640, innerWidth - 16);
+    full.style.top = `${Math.round(r.bottom + 4)}px`;
+    full.style.left = `${Math.round(Math.max(8, Math.min(r.left, innerWidth - w - 8)))}px`;
+    full.style.maxWidth = `${w}px`;
+  };
+  const toggle = (open) => {
+    const on = open === undefined ? full.hidden : open;
+    if (on) {
+      full.textContent = al.textContent;
+      place();
+    }
+    full.hidden = !on;
+    al.setAttribute("aria-expanded", String(on));
+  };
+  al.addEventListener("click", () => toggle());
+  al.addEventListener("keydown", (e) => {
+    if (e.key === "Enter" || e.key === " ") {
+      e.preventDefault();
+      toggle();
+    } else if (e.key === "Escape") toggle(false);
+  });
+  full.addEventListener("click", () => toggle(false));
+  return {
+    /** The alarm text changed: an open panel follows it. */
+    update() {
+      if (!full.hidden) full.textContent = al.textContent;
+    },
+  };
+}

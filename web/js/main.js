@@ -11,7 +11,7 @@ import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
 import { initExperiment } from "./experiment.js";
 import { download, traceCsv } from "./csv.js";
-import { initSafety, showCommandHealth } from "./header.js";
+import { initAlarms, initSafety, showCommandHealth, showLink } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
 import { RunSpans } from "./spans.js";
@@ -515,6 +515,8 @@ function showStatus(st) {
   if ("preset" in st) ctl.setPreset(st.preset);
   if (st.controller_signals && charts.setSignals(st.controller_signals)) state.viewDirty = true;
   if (st.command_health) showCommandHealth(st.command_health);
+  // The rig link's state (or "simulated"); a partial status (a dead loop's) leaves it as it was.
+  if ("plant" in st || "link" in st) showLink(st);
   if (st.safety) safety.show(st.safety);
   const rs = $("run-state");
   // The loop runs in its own process; /api/status (503) and the stream say when it is down.
@@ -556,6 +558,7 @@ function showStatus(st) {
     al.textContent = "none";
     al.title = "";
   }
+  alarmsFull?.update();
   const lk = st.load_kg ?? (st.load && st.load.mass_kg);
   if (typeof lk === "number") setLoad(lk);
 }
@@ -614,6 +617,7 @@ const ctl = initControllerPanel({
   onAuth: () => askToken(),
 });
 
+const alarmsFull = initAlarms();
 const safety = initSafety({ onAuth: () => askToken(), onChange: () => pollStatus() });
 
 async function refreshSettings() {
