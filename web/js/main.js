@@ -83,6 +83,16 @@ const keep = (arr, v) => {
   if (arr.length > STATS_KEEP) arr.splice(0, arr.length - STATS_KEEP);
 };
 
+/**
+ * The header takes two rows (body.hdr2, dashboard.css) where one would clip a group: below
+ * 1200 px, or 1500 px on a real rig (its address and the rig link's figures are wider).
+ */
+function headerRows() {
+  document.body.classList.toggle("hdr2", innerWidth < (state.simulated ? 1200 : 1500));
+}
+addEventListener("resize", headerRows);
+headerRows();
+
 // ---------------------------------------------------------------- charts
 const charts = new ChartGroup({
   windowS: () => state.windowS,
@@ -486,6 +496,7 @@ function showStatus(st) {
     const p = plantInfo(st);
     state.simulated = p.simulated;
     charts.setSimulated(p.simulated);
+    headerRows();
     const b = $("plant-badge");
     // Two lines: what it is, large; which one, small (a rig's address is long).
     const main = document.createElement("span");
