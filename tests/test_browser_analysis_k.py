@@ -59,14 +59,19 @@ def test_analysis_two_seconds_after_start_is_the_runs_window(
         st, body = call("POST", base + "/api/start")
         assert st == 200, body
         k_start = int(body["k"])
-        # 2 s into the run, the panel has analysed up to there.
+        # 2 s into the run the view is paused (at once, in the page: a loaded machine may take
+        # seconds to answer the test), and the panel analyses the frozen samples' last 5 s.
         n_run = round(2.0 / ts)
-        dash.wait(
-            "([k0, n]) => { const a = __pam.analysis.last;"
-            " return a && a.k.length > 0 && a.k[a.k.length - 1] >= k0 + n; }",
+        k_end = dash.wait(
+            "([k0, n]) => { if (__pam.ring.lastK < k0 + n) return false;"
+            " __pam.pause(); return __pam.state.frozen.cols.k.at(-1); }",
             [k_start, n_run],
+        ).json_value()
+        dash.wait(
+            "(k) => { const a = __pam.analysis.last; return a && a.k.at(-1) === k; }", k_end
         )
         a = dash.js(SNAPSHOT_JS)
+        assert k_end - k_start < round(5.0 / ts), "paused too late to test the clipped window"
         k = a["k"]
         assert a["window_s"] == 5
         # the run's ticks only, from its first to the newest, in order

@@ -23,8 +23,8 @@ function el(tag, props = {}, children = []) {
 /**
  * The stretch of the ring the panel analyses: the newest `windowS` seconds by tick (k is
  * monotonic; the trace's t restarts at every Start, so a search in t finds nonsense for up to a
- * ring's length after one), and, while a run is in progress, none of the ticks before its start
- * (the loop was not driving then: the hold's e is no tracking error).
+ * ring's length after one), and, when the newest tick shown is in a run, none of the ticks
+ * before its start (the loop was not driving then: the hold's e is no tracking error).
  * @param {ArrayLike<number>} k the ring's ticks, ascending
  * @param {number} windowS seconds
  * @param {number} ts s per tick
@@ -34,9 +34,12 @@ function el(tag, props = {}, children = []) {
 export function windowIndices(k, windowS, ts, run) {
   const i1 = k.length;
   if (i1 === 0) return [0, 0, false];
-  let kFrom = k[i1 - 1] - Math.round(windowS / ts) + 1;
+  const kEnd = k[i1 - 1];
+  let kFrom = kEnd - Math.round(windowS / ts) + 1;
   let clipped = false;
-  if (run && run.from !== null && run.to === null && run.from > kFrom) {
+  // the run that holds the newest tick shown (live: the run in progress; paused: the frozen end)
+  const holds = run && run.from !== null && run.from <= kEnd && (run.to === null || run.to > kEnd);
+  if (holds && run.from > kFrom) {
     kFrom = run.from;
     clipped = true;
   }
@@ -120,7 +123,7 @@ export function initAnalysis({ ring, state, band, adaptationRate }) {
     dirty = false;
     lastK = kNew;
     lastAt = now;
-    const [i0, i1, clipped] = windowIndices(cols.k, me.windowS, state.ts, state.live ? state.run : null);
+    const [i0, i1, clipped] = windowIndices(cols.k, me.windowS, state.ts, state.run);
     const b = band();
     // The time axis is the charts' clock k·Ts (cols.x): the trace's t is run time, which starts
     // again at 0 at every Start, so it is not monotonic across a start.

@@ -435,6 +435,9 @@ function resume() {
   state.live = true;
   state.frozen = null;
   state.viewDirty = true;
+  // The live controller's signals again (a recorded run's view named its own).
+  const sig = state.status && state.status.controller_signals;
+  if (sig) charts.setSignals(sig);
   const b = $("btn-pause");
   b.textContent = "Pause";
   b.setAttribute("aria-pressed", "false");
@@ -524,7 +527,9 @@ function showStatus(st) {
     if (!same) ctl.setApplied(st.controller, { preset: st.preset });
   }
   if ("preset" in st) ctl.setPreset(st.preset);
-  if (st.controller_signals && charts.setSignals(st.controller_signals)) state.viewDirty = true;
+  // (a recorded run on the charts keeps its own controller's signals: runSignals)
+  const viewingRun = !!(state.frozen && state.frozen.run);
+  if (st.controller_signals && !viewingRun && charts.setSignals(st.controller_signals)) state.viewDirty = true;
   if (st.command_health) showCommandHealth(st.command_health);
   // The rig link's state (or "simulated"); a partial status (a dead loop's) leaves it as it was.
   if ("plant" in st || "link" in st) showLink(st);
@@ -621,7 +626,7 @@ const ctl = initControllerPanel({
     state.controller = body;
     state.controllerPaper = isPaper(kind, body);
     // The kind's own description of its signals, until the status confirms it.
-    if (kind && kind.signals) charts.setSignals(kind.signals);
+    if (kind && kind.signals && !(state.frozen && state.frozen.run)) charts.setSignals(kind.signals);
     state.viewDirty = true;
   },
   simulated: () => state.simulated,
@@ -675,9 +680,32 @@ $("btn-loop-restart").addEventListener("click", async () => {
 
 const experiment = initExperiment({ onAuth: () => askToken() });
 
+let kindsCache = null;
+/**
+ * A recorded run on the charts: its legends name s and p̂ as its own controller's kind defines
+ * them (GET /api/controller/kinds `signals`), not the live controller's.
+ */
+async function runSignals(run) {
+  const type = run && (run.controller_type || (run.controller && run.controller.type));
+  if (!type) return;
+  try {
+    if (!kindsCache) {
+      const r = await api.kinds();
+      if (r.ok && r.data && Array.isArray(r.data.kinds)) kindsCache = r.data.kinds;
+    }
+  } catch (err) {
+    if (err instanceof AuthError) askToken();
+  }
+  const kind = (kindsCache || []).find((x) => x.type === type);
+  if (kind && kind.signals && state.frozen && state.frozen.run && charts.setSignals(kind.signals)) {
+    state.viewDirty = true;
+  }
+}
+
 const runs = initRuns({
   state,
   charts,
+  runSignals,
   pause,
   onAuth: () => askToken(),
   columns: () => ring.columns,

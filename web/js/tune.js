@@ -63,6 +63,7 @@ function build() {
   const apply = el("button", { id: "tune-apply", type: "button", textContent: "Apply", hidden: true,
     title: "PUT /api/controller with the tuned settings, unchanged: they take effect at the next tick" });
   const applyMsg = el("p", { id: "tune-apply-msg", className: "msg", role: "status" });
+  const stale = el("p", { id: "tune-stale", className: "msg bad", role: "note", hidden: true });
   applyMsg.setAttribute("aria-live", "polite");
   const form = el("form", { id: "tune-form", method: "dialog", noValidate: true }, [
     el("h2", { id: "tune-title", textContent: "Auto-tune" }),
@@ -83,6 +84,7 @@ function build() {
     el("div", { className: "btnrow" }, [start, cancel, close]),
     el("div", { className: "tune-bar" }, [bar]),
     status,
+    stale,
     result,
     el("div", { className: "btnrow" }, [apply, applyMsg]),
   ]);
@@ -90,13 +92,15 @@ function build() {
   dlg.setAttribute("aria-labelledby", "tune-title");
   document.body.append(dlg);
   return { dlg, form, preset, kind, plant, method, model, seed, budget, variants, cells, duration, start, cancel,
-    close, bar, status, result, apply, applyMsg };
+    close, bar, status, stale, result, apply, applyMsg };
 }
 
 /** The dialog's choices from GET /api/tune/options; on a later open only the presets are
  * refreshed (`keep`: the preset chosen before), the other inputs keep what the user typed. */
-function fillOptions(ui, opts, keep = null) {
+function fillOptions(ui, opts, keep = null, livePlant = null) {
   const option = (value, text, selected) => el("option", { value, textContent: text, selected });
+  // The plant the loop drives, when the tuner has a twin of that name; else the server's default.
+  const plant = opts.plants.includes(livePlant) ? livePlant : opts.defaults.plant;
   const want = keep !== null && (keep === "" || keep in opts.presets) ? keep : opts.defaults.preset;
   const users = new Set(opts.user_presets || []);
   ui.preset.replaceChildren(
@@ -106,7 +110,9 @@ function fillOptions(ui, opts, keep = null) {
   );
   if (keep !== null) return;
   ui.kind.replaceChildren(option("", "(the preset's)", true), ...Object.keys(opts.kinds).map((k) => option(k, k, false)));
-  ui.plant.replaceChildren(...opts.plants.map((p) => option(p, p, p === opts.defaults.plant)));
+  ui.plant.replaceChildren(
+    ...opts.plants.map((p) => option(p, p === livePlant ? `${p} (the live plant)` : p, p === plant)),
+  );
   ui.method.replaceChildren(...opts.methods.map((m) => option(m, m, m === opts.defaults.method)));
   ui.seed.value = String(opts.defaults.seed);
   ui.budget.value = String(opts.defaults.budget);
@@ -176,7 +182,7 @@ export function initTune() {
   const ui = build();
   // last: the newest job view; seen: what the dialog showed of each (state, evaluations, the
   // bar); applied: the last PUT /api/controller reply.
-  const me = { last: null, seen: [], applied: null, options: null };
+  const me = { last: null, seen: [], applied: null, options: null, stale: false, livePlant: null };
   let timer = null;
   let jobId = null;
 
@@ -199,6 +205,7 @@ export function initTune() {
     running(false);
     stop();
     if (view.state === "done" && view.result) {
+      fresh();
       showResult(ui, view.result);
       ui.apply.hidden = false;
       ui.apply.disabled = false;
@@ -224,18 +231,47 @@ export function initTune() {
     if (r.data.state === "running" && ui.dlg.open) timer = setTimeout(poll, POLL_MS);
   };
 
+  /**
+   * A finished tune's result shown again (the dialog reopened, or a page that found it on the
+   * server) is stale: the loop's settings, plant or model may have changed since. Its table
+   * stays for reading, Apply is disabled; a new Start tune gives a result to apply.
+   */
+  const markStale = () => {
+    const v = me.last;
+    if (!v || v.state === "running") return;
+    me.stale = true;
+    ui.apply.disabled = true;
+    ui.result.classList.add("stale");
+    ui.stale.hidden = !(v.state === "done" && v.result);
+    ui.stale.textContent =
+      `This is an earlier tune's result (tune ${v.id}); the loop may have changed since, so it ` +
+      "cannot be applied from here. Start tune again for a result to apply.";
+  };
+  const fresh = () => {
+    me.stale = false;
+    ui.stale.hidden = true;
+    ui.result.classList.remove("stale");
+  };
+
   const open = async () => {
+    const reopened = !ui.dlg.open;
     if (!ui.dlg.open) {
       ui.dlg.show();
       btn.setAttribute("aria-expanded", "true");
       ui.preset.focus();
     }
+    if (reopened) markStale();
     if (!ui.start.disabled || me.options === null) {
-      const r = await call("GET", "/api/tune/options");
+      const first = me.options === null;
+      const [r, st] = await Promise.all([
+        call("GET", "/api/tune/options"),
+        first ? call("GET", "/api/status") : Promise.resolve(null),
+      ]);
       if (r.ok) {
-        const keep = me.options === null ? null : ui.preset.value;
+        const keep = first ? null : ui.preset.value;
         me.options = r.data;
-        fillOptions(ui, r.data, keep);
+        me.livePlant = st && st.ok ? st.data.plant : me.livePlant ?? null;
+        fillOptions(ui, r.data, keep, me.livePlant);
       }
     }
     // A tune may be running already (started before a reload, or by another client): follow it.
@@ -244,11 +280,13 @@ export function initTune() {
       jobId = cur.data.id;
       show(cur.data);
       if (cur.data.state === "running") poll();
+      else markStale(); // finished before this page saw it run
     }
   };
 
   ui.form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
+    fresh();
     ui.apply.hidden = true;
     ui.applyMsg.textContent = "";
     ui.result.replaceChildren();

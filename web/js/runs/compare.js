@@ -166,8 +166,9 @@ export function initCompare(drawer) {
     cols.t = new Float64Array(n);
     for (let j = 0; j < n; j++) {
       cols.k[j] = k0 + j * step;
-      cols.t[j] = cols.k[j] * ts;
+      cols.t[j] = j * step * ts; // run time: 0 at every compared run's start
     }
+    cols.x = cols.t;
     for (let i = 1; i < runs.length; i++) {
       const r = runs[i];
       const rk0 = typeof r.k_first === "number" ? r.k_first : loaded[i].cols.k[0];
@@ -179,6 +180,7 @@ export function initCompare(drawer) {
     rs.compareShown = true;
     const t1 = cols.t[n - 1];
     state.frozen = { cols, end: t1, zoom: [cols.t[0], t1 > cols.t[0] ? t1 : cols.t[0] + 1], events: [], run: { id: first.id, k_first: k0, step }, compare: ids };
+    ctx.runSignals(first);
     state.viewDirty = true;
     const v = $("view-state");
     v.textContent = `COMPARE ${ids.join(", ")}`;

@@ -1,6 +1,7 @@
 // One run: its details (GET /api/runs/{id}: metrics per segment, the fit of an identification),
 // its θ and e overlaid on the live or frozen charts, or the whole run viewed on the charts.
 
+import { getToken, request } from "../api.js";
 import { bodeBlock } from "./bode.js";
 import {
   $,
@@ -18,6 +19,25 @@ import {
 } from "./format.js";
 import { initReplay } from "./replay.js";
 import { stepsTable } from "./steps.js";
+
+const EXPORT_NAMES = { csv: "CSV", parquet: "Parquet", mat: "MATLAB .mat", mcap: "MCAP" };
+let formatsCache = null;
+
+/** The export formats of GET /api/runs/{id}/export, from /openapi.json (["csv"] without it). */
+export function exportFormats() {
+  if (!formatsCache) {
+    formatsCache = request("GET", "/openapi.json")
+      .then((r) => {
+        const op = r.ok && r.data && r.data.paths && r.data.paths["/api/runs/{run_id}/export"];
+        const prm = op && op.get && (op.get.parameters || []).find((x) => x.name === "format");
+        const m = prm && /one of ([\w, .-]+)/.exec(prm.description || (prm.schema && prm.schema.description) || "");
+        const list = m ? m[1].split(",").map((x) => x.trim()).filter(Boolean) : [];
+        return list.length ? list : ["csv"];
+      })
+      .catch(() => ["csv"]);
+  }
+  return formatsCache;
+}
 
 /** Details, overlay and view of a run; `drawer` is the runs drawer (runs.js). */
 export function initDetail(drawer) {
@@ -43,6 +63,34 @@ export function initDetail(drawer) {
     drawer.renderList();
   }
 
+  /**
+   * A download link per export format the server offers (GET /api/runs/{id}/export?format=F).
+   * The formats are read from the server's own API description (the route's `format`
+   * parameter: "one of csv, parquet, mat, mcap"), so a format added there shows here. Links,
+   * not fetches: the browser streams the file to disk; a token goes in the query.
+   */
+  function exportLinks(id) {
+    const p = el("p", { class: "detail-line run-exports", id: `run-exports-${id}` }, "Export: ");
+    exportFormats().then((formats) => {
+      const t = getToken();
+      formats.forEach((f, i) => {
+        if (i) p.append(" · ");
+        const q = `format=${encodeURIComponent(f)}${t ? `&token=${encodeURIComponent(t)}` : ""}`;
+        p.append(
+          el("a", {
+            class: "run-export",
+            href: `/api/runs/${id}/export?${q}`,
+            download: "",
+            "data-format": f,
+            "aria-label": `Download run ${id} as ${f}`,
+            text: EXPORT_NAMES[f] || f,
+          }),
+        );
+      });
+    });
+    return p;
+  }
+
   function renderDetail(run) {
     $("h-run-detail").textContent = `Run ${run.id} · ${run.kind} · ${endedText(run)}`;
     const body = $("run-detail-body");
@@ -59,6 +107,7 @@ export function initDetail(drawer) {
       lines.push(`incomplete: ${run.incomplete_reason || "?"} (${run.samples_dropped || 0} samples lost)`);
     }
     for (const t of lines) if (t) body.append(el("p", { class: "detail-line", text: t }));
+    body.append(exportLinks(run.id));
     if (run.kind !== "identify" && run.ticks) body.append(replay.replayBox(run));
     const segs = Array.isArray(run.segments) ? run.segments : [];
     if (segs.length && run.kind !== "identify") {
@@ -200,16 +249,18 @@ export function initDetail(drawer) {
       return;
     }
     const ts = typeof detail.Ts === "number" ? detail.Ts : state.ts;
-    // On the charts' axis, the loop's clock k·Ts, as the live view (the run's t is run time).
-    cols.x = Float64Array.from(cols.k, (k) => k * ts);
-    const events = chartEvents(detail.events, ts);
+    const k0 = typeof detail.k_first === "number" ? detail.k_first : cols.k[0];
+    // On the charts' axis: the run's own time (k - k_first)·Ts, 0 at its first tick (not the
+    // loop's clock, which says when in the server's life it ran).
+    cols.x = Float64Array.from(cols.k, (k) => (k - k0) * ts);
+    const events = chartEvents(detail.events, ts, k0);
     if (state.live) ctx.pause();
     const t0 = cols.x[0];
     const t1 = cols.x[n - 1];
-    const k0 = typeof detail.k_first === "number" ? detail.k_first : cols.k[0];
     // Frozen like a pause, with the whole run in view and its own events as markers.
     const zoom = [t0, t1 > t0 ? t1 : t0 + 1];
     state.frozen = { cols, end: t1, zoom, events, run: { id, k_first: k0, step } };
+    ctx.runSignals(detail); // the legends say what s and p̂ meant for this run's controller
     drawer.compareViewChanged(); // a compare view's extra series leave the charts
     state.viewDirty = true;
     const v = $("view-state");

@@ -168,7 +168,8 @@ export function endedText(run) {
 export const $ = (id) => document.getElementById(id);
 
 /** A run's events as chart markers on the loop's clock (k·ts): {k, t, kind, text}. */
-export function chartEvents(events, ts) {
+export function chartEvents(events, ts, k0 = 0) {
+  // k0: the run's first tick, for a run drawn on its own run time (k - k0)·Ts
   const out = [];
   for (const ev of events || []) {
     if (typeof ev.k !== "number") continue;
@@ -176,7 +177,7 @@ export function chartEvents(events, ts) {
       .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
       .map(([key, v]) => `${key}=${v}`)
       .join(" ");
-    out.push({ k: ev.k, t: ev.k * ts, kind: ev.kind, text });
+    out.push({ k: ev.k, t: (ev.k - k0) * ts, kind: ev.kind, text });
   }
   return out;
 }
