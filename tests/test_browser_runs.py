@@ -271,16 +271,19 @@ def test_two_recorded_runs_compared_on_the_charts(
     page.get_by_role("button", name=f"Overlay run {b} on the charts", exact=True).click()
     dash.wait("() => __pam.charts.charts[0].data.length === 4")
     dash.wait("() => !__pam.state.viewDirty")
-    # The charts hold run A's samples, and run B's θ and e tick for tick from A's start.
+    # The charts hold run A's samples, and run B's θ and e tick for tick from A's start; the x
+    # axis is run A's own time, (k - k_first)·Ts (issue 23).
     got = chart_overlay(dash, 0)
-    ks = [round(x / TS) for x in got["x"]]
+    k_first = get(server.base_url + f"/api/runs/{a}")["k_first"]
+    ks = [k_first + round(x / TS) for x in got["x"]]
     assert ks == rec_a["k"]
     assert dash.js("() => Array.from(__pam.charts.charts[0].data[2])") == rec_a["theta"]
     assert got["ov"] == expected_overlay(ks, rec_a["k"][0], rec_b, "theta")
     assert chart_overlay(dash, 1)["ov"] == expected_overlay(ks, rec_a["k"][0], rec_b, "e")
     # The whole of run A is in view, with its own event markers (its load step).
     lo, hi = dash.js("() => __pam.charts.xRange()")
-    assert lo == pytest.approx(rec_a["k"][0] * TS) and hi == pytest.approx(rec_a["k"][-1] * TS)
+    assert lo == pytest.approx((rec_a["k"][0] - k_first) * TS)
+    assert hi == pytest.approx((rec_a["k"][-1] - k_first) * TS)
     kinds = dash.js("() => __pam.state.frozen.events.map(e => e.kind)")
     assert "load" in kinds
     # In-view metrics are run A's own.
@@ -520,7 +523,8 @@ def test_compare_two_runs_side_by_side_and_on_the_charts(
     for chart, own, col, unit, name in ((0, 1, "theta", "deg", "θ"), (1, 0, "e", "deg", "e"),
                                         (4, 0, "u", "V", "u")):  # fmt: skip
         got = chart_series(dash, chart)
-        assert [round(x / TS) for x in got["x"]] == list(range(k0, k0 + n))
+        # run time, 0 at each run's start (issue 23)
+        assert [round(x / TS) for x in got["x"]] == list(range(n)), k0
         assert got["data"][own] == padded(a, col), col
         assert got["labels"][-1] == f"{name} run {b} ({unit})"
         assert got["data"][-1] == padded(b, col), col
