@@ -12,6 +12,7 @@ ones up to the newest, and ė = (e_k - e_{k-1}) / Ts equals the server's samples
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 from typing import Any
@@ -67,9 +68,7 @@ def test_analysis_two_seconds_after_start_is_the_runs_window(
             " __pam.pause(); return __pam.state.frozen.cols.k.at(-1); }",
             [k_start, n_run],
         ).json_value()
-        dash.wait(
-            "(k) => { const a = __pam.analysis.last; return a && a.k.at(-1) === k; }", k_end
-        )
+        dash.wait("(k) => { const a = __pam.analysis.last; return a && a.k.at(-1) === k; }", k_end)
         a = dash.js(SNAPSHOT_JS)
         assert k_end - k_start < round(5.0 / ts), "paused too late to test the clipped window"
         k = a["k"]
@@ -82,7 +81,7 @@ def test_analysis_two_seconds_after_start_is_the_runs_window(
         assert "since the run's start" in a["shown"]
         # the time axis: the charts' clock, increasing, spanning the ticks shown
         t = a["t"]
-        assert all(t1 > t0 for t0, t1 in zip(t, t[1:], strict=False))
+        assert all(t1 > t0 for t0, t1 in itertools.pairwise(t))
         assert math.isclose(t[-1] - t[0], (k[-1] - k[0]) * ts, rel_tol=1e-9)
         assert math.isclose(t[0], k[0] * ts, rel_tol=1e-12)
         # against the server's samples for the same ticks
@@ -102,4 +101,3 @@ def test_analysis_two_seconds_after_start_is_the_runs_window(
         assert dash.problems == []
     finally:
         ctx.close()
-

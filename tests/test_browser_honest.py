@@ -25,9 +25,11 @@ from test_browser import ARTIFACTS, Page, browser, call, get, serve
 __all__ = ["browser"]  # the fixture, imported for pytest
 
 CHART_JS = """(i) => { const u = __pam.charts.charts[i];
-  return {x: Array.from(u.data[0]), data: u.data.slice(1).map(d => Array.from(d, v => (v === v ? v : null))),
-          y: [u.scales.y.min, u.scales.y.max], idle: (__pam.charts.idleShown || {})[u._spec.id] || null,
-          ring: (() => { const v = __pam.ring.views(); return {k: Array.from(v.k), e: Array.from(v.e)}; })()}; }"""
+  const nan = (v) => (v === v ? v : null), v = __pam.ring.views();
+  return {x: Array.from(u.data[0]), data: u.data.slice(1).map(d => Array.from(d, nan)),
+          y: [u.scales.y.min, u.scales.y.max],
+          idle: (__pam.charts.idleShown || {})[u._spec.id] || null,
+          ring: {k: Array.from(v.k), e: Array.from(v.e)}}; }"""
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +119,9 @@ def test_y_range_fixed_or_auto_per_chart_is_kept(browser: Any, server: LiveServe
         assert btn.inner_text() == "y auto" and btn.get_attribute("aria-pressed") == "false"
         # the u chart starts fixed at its limits
         assert page.locator("#yr-chart-u").inner_text() == "y fixed"
-        before = dash.js("() => [__pam.charts.charts[1].scales.y.min, __pam.charts.charts[1].scales.y.max]")
+        before = dash.js(
+            "() => [__pam.charts.charts[1].scales.y.min, __pam.charts.charts[1].scales.y.max]"
+        )
         btn.click()
         assert btn.inner_text() == "y fixed" and btn.get_attribute("aria-pressed") == "true"
         fixed = dash.js("() => __pam.charts.yFixed['chart-e']")
@@ -127,7 +131,9 @@ def test_y_range_fixed_or_auto_per_chart_is_kept(browser: Any, server: LiveServe
         assert st == 200, body
         k = int(body["k"])
         dash.wait("(k) => __pam.ring.lastK > k + 100 && !__pam.state.viewDirty", k)
-        now = dash.js("() => [__pam.charts.charts[1].scales.y.min, __pam.charts.charts[1].scales.y.max]")
+        now = dash.js(
+            "() => [__pam.charts.charts[1].scales.y.min, __pam.charts.charts[1].scales.y.max]"
+        )
         assert now == fixed, (now, fixed, before)
         # kept for the next visit (localStorage), in a new page of the same browser profile
         page2 = Page(ctx.new_page(), base)
@@ -135,14 +141,16 @@ def test_y_range_fixed_or_auto_per_chart_is_kept(browser: Any, server: LiveServe
         assert page2.page.locator("#yr-chart-e").inner_text() == "y fixed"
         assert page2.js("() => __pam.charts.yFixed['chart-e']") == fixed
         page2.wait(
-            "(f) => { const s = __pam.charts.charts[1].scales.y; return s.min === f[0] && s.max === f[1]; }",
+            "(f) => { const s = __pam.charts.charts[1].scales.y;"
+            " return s.min === f[0] && s.max === f[1]; }",
             fixed,
         )
         # back to auto: it follows the data again, and that is kept too
         page2.page.locator("#yr-chart-e").click()
         assert page2.page.locator("#yr-chart-e").inner_text() == "y auto"
         page2.wait(
-            "(f) => { const s = __pam.charts.charts[1].scales.y; return s.min !== f[0] || s.max !== f[1]; }",
+            "(f) => { const s = __pam.charts.charts[1].scales.y;"
+            " return s.min !== f[0] || s.max !== f[1]; }",
             fixed,
         )
         stored = page2.js("() => JSON.parse(localStorage.getItem('pam.chartYRange.v1'))")

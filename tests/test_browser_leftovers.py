@@ -139,7 +139,10 @@ def test_runs_one_scroll_area_run_time_own_legends_and_every_export(
 
     # View: run time on the x axis, the run's own legends
     page.get_by_role("button", name=f"View run {a} on the charts", exact=True).click()
-    dash.wait("(id) => __pam.state.frozen && __pam.state.frozen.run && __pam.state.frozen.run.id === id", a)
+    dash.wait(
+        "(id) => __pam.state.frozen && __pam.state.frozen.run && __pam.state.frozen.run.id === id",
+        a,
+    )
     dash.wait("() => !__pam.state.viewDirty")
     x = dash.js("() => Array.from(__pam.charts.charts[0].data[0])")
     ks = get(base + f"/api/runs/{a}/samples?limit=100000&columns=theta")["k"]

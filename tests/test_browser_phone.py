@@ -66,14 +66,15 @@ def shot(dash: Page, tmp_path: Path, w: int, h: int) -> Path:
 # (an element that clips its content has scrollWidth > clientWidth).
 HEADER_CUTS_JS = """() => {
   const W = innerWidth, H = innerHeight, out = [];
-  const shown = (el) => el.getClientRects().length > 0 && getComputedStyle(el).visibility !== 'hidden';
+  const shown = (el) => el.getClientRects().length > 0
+    && getComputedStyle(el).visibility !== 'hidden';
   for (const el of document.querySelectorAll('.topbar, .topbar *')) {
     if (!shown(el) || el.tagName === 'OPTION') continue;
     const r = el.getBoundingClientRect();
     const name = el.id ? '#' + el.id : el.tagName.toLowerCase() + '.' + el.className;
     if (r.width === 0 && r.height === 0) continue;
     if (r.left < -0.5 || r.top < -0.5 || r.right > W + 0.5 || r.bottom > H + 0.5)
-      out.push(`${name} outside the viewport: ${Math.round(r.left)},${Math.round(r.top)} to ${Math.round(r.right)},${Math.round(r.bottom)}`);
+      out.push(`${name} outside the viewport: ${JSON.stringify(r.toJSON())}`);
     // an alarm text longer than its box is cut with an ellipsis on purpose: the whole text is
     // its title and a tap expands it (test_browser_link.py)
     const whole = el.id === 'alarms' && el.title === el.textContent;
@@ -94,7 +95,7 @@ PHONE_JS = """() => {
     const r = box(id);
     const cv = document.querySelector('#' + id + ' canvas').getBoundingClientRect();
     if (r.width < W - 20 || cv.width < W - 70)
-      out.push(`${id} not full width: box ${Math.round(r.width)}, canvas ${Math.round(cv.width)} of ${W}`);
+      out.push(`${id} not full width: box ${r.width}, canvas ${cv.width} of ${W}`);
     if (r.left < 0 || r.right > W || r.top < 0 || r.bottom > H)
       out.push(`${id} not in the first screen: ${JSON.stringify(r.toJSON())}`);
     if (cv.height < 100) out.push(`${id} too flat: ${cv.height}px`);
@@ -105,7 +106,8 @@ PHONE_JS = """() => {
       out.push(`${id} outside the viewport: ${JSON.stringify(r.toJSON())}`);
   }
   const panel = document.querySelector('.panel').getBoundingClientRect();
-  if (panel.top < box('chart-e').bottom - 1) out.push(`the controls are not below the charts (${panel.top})`);
+  if (panel.top < box('chart-e').bottom - 1)
+    out.push(`the controls are not below the charts (${panel.top})`);
   if (!(se.scrollHeight > H)) out.push(`the page does not scroll vertically (${se.scrollHeight})`);
   return out;
 }"""

@@ -169,21 +169,33 @@ def test_drawer_lists_runs_with_their_metrics_and_fits_1280x800(
     rec = stored[0]["recovery_time_s"]
     assert cells[5].startswith("never" if rec is None else f"{rec:.3f}"), cells
     assert cells[6] == f"{stored[0]['peak_dev_deg']:.2f}" and cells[1] == "load 0.0→2.0 kg"
-    # At 1280 x 800 nothing scrolls: the charts and the drawer's controls are on screen, the
-    # charts are not covered by the drawer, every control is labelled.
+    # At 1280 x 800 the page does not scroll: the charts are on screen and not covered by the
+    # drawer, the drawer's head is on screen, and the drawer is the one area that scrolls (issue
+    # 23: it nested three), so what is below its fold is reached by scrolling it; every control
+    # is labelled.
     size = dash.js(
         "() => { const d = document.documentElement, r = document.getElementById('runs-drawer');"
         " return [d.scrollWidth, d.scrollHeight, r.scrollHeight, r.clientHeight,"
         " r.getBoundingClientRect().left]; }"
     )
-    assert size[0] <= 1280 and size[1] <= 800 and size[2] <= size[3], size
+    assert size[0] <= 1280 and size[1] <= 800, size
+    scrollers = dash.js(
+        "() => [document.getElementById('runs-drawer'),"
+        " ...document.querySelectorAll('#runs-drawer *')]"
+        ".filter(e => ['auto', 'scroll'].includes(getComputedStyle(e).overflowY)).map(e => e.id)"
+    )
+    assert scrollers == ["runs-drawer"], scrollers
     for i in range(5):
         box = page.locator(".chart").nth(i).bounding_box()
         assert box is not None and box["y"] + box["height"] <= 801, (i, box)
         assert box["x"] + box["width"] <= size[4] + 1, (i, box)
-    for name in ("Run identification", "Refresh runs", "Close runs", "E-STOP"):
+    for name in ("Refresh runs", "Close runs", "E-STOP"):
         box = page.get_by_role("button", name=name, exact=True).bounding_box()
         assert box is not None and box["y"] + box["height"] <= 800, (name, box)
+    ident = page.get_by_role("button", name="Run identification", exact=True)
+    ident.scroll_into_view_if_needed()
+    box = ident.bounding_box()
+    assert box is not None and 0 <= box["y"] and box["y"] + box["height"] <= 800, box
     for label in ("Excitation", "Duration (s)", "Amplitude (V)"):
         assert page.get_by_label(label, exact=True).count() == 1, label
     # The control panel under the drawer is out of the keyboard's reach while covered.
