@@ -45,7 +45,7 @@ def stop_for(server: LiveServer, seconds: float) -> int:
     st, body = call("POST", base + "/api/stop")
     assert st == 200, body
     ts = float(get(base + "/api/status")["model"]["Ts"])
-    k_stop = int(get(base + "/api/status")["k"])
+    k_stop = int(body["k"])
     assert wait_until(lambda: get(base + "/api/status")["k"] > k_stop + round(seconds / ts), 60)
     return k_stop
 
@@ -55,19 +55,24 @@ def test_no_reference_or_error_while_not_driving(
 ) -> None:
     base = server.base_url
     ts = float(get(base + "/api/status")["model"]["Ts"])
-    stop_for(server, 4.0)
+    k_stop = stop_for(server, 4.0)
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     try:
         dash = Page(ctx.new_page(), base)
         dash.open()
         dash.wait("(n) => __pam.ring.length > n", round(4.0 / ts))
-        # Stopped: θ is drawn, r and e are not (all null), the window hatched.
+        # Stopped: θ is drawn, r and e are not (null from the stop on), the hold hatched. (The
+        # window may still begin in the run the server started with.)
         th = dash.js(CHART_JS, 0)
-        assert th["data"][0] and all(v is None for v in th["data"][0]), "r drawn while stopped"
-        assert any(v is not None for v in th["data"][1]), "θ is measured: drawn"
+        held_k = [i for i, x in enumerate(th["x"]) if round(x / ts) >= k_stop]
+        assert len(held_k) > round(3.0 / ts)
+        assert all(th["data"][0][i] is None for i in held_k), "r drawn while stopped"
+        assert all(th["data"][1][i] is not None for i in held_k), "θ is measured: drawn"
         er = dash.js(CHART_JS, 1)
-        assert all(v is None for v in er["data"][0]), "e drawn while stopped"
-        assert th["idle"] and th["idle"][0][1] - th["idle"][0][0] > 3.0, th["idle"]
+        assert all(er["data"][0][i] is None for i in held_k), "e drawn while stopped"
+        idle = th["idle"]
+        assert idle and abs(idle[-1][0] - max(k_stop * ts, th["x"][0])) < 1e-6, (idle, k_stop)
+        assert idle[-1][1] - idle[-1][0] > 3.0, idle
         # ... though the hold's e is large (the reference goes on moving)
         held = get(base + "/api/samples?last=800")
         assert max(abs(v) for v in held["e"]) > 5.0
@@ -83,7 +88,7 @@ def test_no_reference_or_error_while_not_driving(
         assert ks[0] < k_start - 400  # the window still holds the hold
         ring = dict(zip(er["ring"]["k"], er["ring"]["e"], strict=True))
         for kk, v in zip(ks, er["data"][0], strict=True):
-            if kk < k_start:
+            if k_stop <= kk < k_start:  # the hold
                 assert v is None, (kk, v)
             else:
                 assert v == ring[kk], (kk, v)
