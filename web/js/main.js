@@ -11,9 +11,10 @@ import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
 import { initExperiment } from "./experiment.js";
 import { download, traceCsv } from "./csv.js";
-import { initSafety, showCommandHealth } from "./header.js";
+import { initAlarms, initSafety, showCommandHealth, showLink } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
 import { SampleRing, lowerBound } from "./ring.js";
+import { RunSpans } from "./spans.js";
 import { initRuns } from "./runs.js";
 import { initScope } from "./scope.js";
 import { Stream } from "./stream.js";
@@ -29,6 +30,10 @@ const $ = (id) => document.getElementById(id);
 // ---------------------------------------------------------------- state
 const ring = new SampleRing(RING_CAPACITY);
 const since = new SinceStats();
+// The ticks the loop drove (closed-loop runs): the charts draw r and e only there (spans.js).
+const spans = new RunSpans();
+const honestBuf = { ref: [], e: [] };
+let spansDrawn = -1;
 const state = {
   ts: 1 / RATE_HZ, // s per tick; replaced by the model Ts in /api/status
   windowS: 10,
@@ -78,6 +83,16 @@ const keep = (arr, v) => {
   if (arr.length > STATS_KEEP) arr.splice(0, arr.length - STATS_KEEP);
 };
 
+/**
+ * The header takes two rows (body.hdr2, dashboard.css) where one would clip a group: below
+ * 1200 px, or 1500 px on a real rig (its address and the rig link's figures are wider).
+ */
+function headerRows() {
+  document.body.classList.toggle("hdr2", innerWidth < (state.simulated ? 1200 : 1500));
+}
+addEventListener("resize", headerRows);
+headerRows();
+
 // ---------------------------------------------------------------- charts
 const charts = new ChartGroup({
   windowS: () => state.windowS,
@@ -85,6 +100,12 @@ const charts = new ChartGroup({
   frozenRange: () => (state.frozen ? frozenRange() : null),
   // A recorded run on the charts (runs.js) brings its own events.
   events: () => (state.frozen && state.frozen.events) || state.events,
+  // The stretches where the loop was not driving (x in s), hatched; none on a recorded run.
+  idle: (xmin, xmax) => {
+    if (state.frozen && state.frozen.run) return [];
+    const ts = state.ts;
+    return spans.idle(Math.floor(xmin / ts), Math.ceil(xmax / ts)).map(([a, b]) => [a * ts, b * ts]);
+  },
   band: () => bandInfo(),
   limits: () => ({ uMax: commandLimit() }),
   onZoom: (min, max) => {
@@ -97,6 +118,9 @@ const charts = new ChartGroup({
       state.frozen.zoom = null;
       state.viewDirty = true;
     }
+  },
+  onYRange: () => {
+    state.viewDirty = true;
   },
   onDraw: () => {
     // Runs inside the last chart's draw: every frame ingested so far is now on the canvas.
@@ -183,6 +207,7 @@ function setRunning(running, k) {
 
 function clearData() {
   ring.clear();
+  spans.clear();
   state.events = [];
   since.restart(null);
   if (state.run.to !== null) state.run = { from: null, to: null };
@@ -285,8 +310,14 @@ function onEvent(ev, fromHistory = false) {
   scope.onEvent(ev, fromHistory);
   if (!fromHistory) experiment.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
-  if (ev.kind === "run" && ev.ends_run) setRunning(false, k);
-  if (ev.kind === "run" && ev.starts_run) setRunning(true, k);
+  if (ev.kind === "run" && ev.ends_run) {
+    setRunning(false, k);
+    spans.end(k);
+  }
+  if (ev.kind === "run" && ev.starts_run) {
+    setRunning(true, k);
+    spans.start(k, !ev.open_loop);
+  }
   addEvent(k, ev.kind, describeEvent(ev));
   if (fromHistory) return;
   if (ev.kind === "controller") {
@@ -321,14 +352,33 @@ function viewCols() {
   return runs.withOverlay(ring.views(n));
 }
 
+/**
+ * What the charts draw: the view's columns with r and e null (a gap) where the loop was not
+ * driving -- stopped, safe state, open loop -- so neither is drawn as if tracked and the
+ * autoscale sees only the tracked part. A recorded run is all run ticks: drawn as it is. The
+ * data stay whole everywhere else (CSV, metrics, scope, analysis).
+ */
+function honest(cols) {
+  if ((state.frozen && state.frozen.run) || !cols.k) return cols;
+  const out = { ...cols };
+  if (cols.ref) out.ref = spans.mask(cols.k, cols.ref, honestBuf.ref);
+  if (cols.e) out.e = spans.mask(cols.k, cols.e, honestBuf.e);
+  return out;
+}
+
 function frame(ts) {
   keep(stats.rafTimes, ts);
+  if (spans.version !== spansDrawn) {
+    if (ring.length) spans.prune(ring.views(ring.length).k[0]);
+    spansDrawn = spans.version;
+    state.viewDirty = true;
+  }
   const redraw = state.redrawEveryFrame || state.viewDirty || (state.live && state.dataDirty);
   if (redraw) {
     const t0 = performance.now();
     state.dataDirty = false;
     state.viewDirty = false;
-    charts.draw(viewCols(), state.live ? null : frozenRange());
+    charts.draw(honest(viewCols()), state.live ? null : frozenRange());
     stats.draws += 1;
     keep(stats.drawMs, performance.now() - t0);
   }
@@ -385,6 +435,9 @@ function resume() {
   state.live = true;
   state.frozen = null;
   state.viewDirty = true;
+  // The live controller's signals again (a recorded run's view named its own).
+  const sig = state.status && state.status.controller_signals;
+  if (sig) charts.setSignals(sig);
   const b = $("btn-pause");
   b.textContent = "Pause";
   b.setAttribute("aria-pressed", "false");
@@ -436,6 +489,9 @@ function showStatus(st) {
     // tick comes with its event (the history's, at backfill), else from here.
     const was = state.run.from !== null && state.run.to === null;
     if (st.running !== was) setRunning(st.running, st.k);
+    // The run in progress started at t_origin_k (t = 0 there); a missed end ends it here.
+    if (st.running && typeof st.t_origin_k === "number") spans.start(st.t_origin_k, !st.open_loop);
+    else if (!st.running && spans.open) spans.end(st.k);
   }
   // The tick period the model (and so the loop) runs at; t = k Ts.
   if (st.model && typeof st.model.Ts === "number") state.ts = ring.ts = st.model.Ts;
@@ -443,6 +499,7 @@ function showStatus(st) {
     const p = plantInfo(st);
     state.simulated = p.simulated;
     charts.setSimulated(p.simulated);
+    headerRows();
     const b = $("plant-badge");
     // Two lines: what it is, large; which one, small (a rig's address is long).
     const main = document.createElement("span");
@@ -470,8 +527,12 @@ function showStatus(st) {
     if (!same) ctl.setApplied(st.controller, { preset: st.preset });
   }
   if ("preset" in st) ctl.setPreset(st.preset);
-  if (st.controller_signals && charts.setSignals(st.controller_signals)) state.viewDirty = true;
+  // (a recorded run on the charts keeps its own controller's signals: runSignals)
+  const viewingRun = !!(state.frozen && state.frozen.run);
+  if (st.controller_signals && !viewingRun && charts.setSignals(st.controller_signals)) state.viewDirty = true;
   if (st.command_health) showCommandHealth(st.command_health);
+  // The rig link's state (or "simulated"); a partial status (a dead loop's) leaves it as it was.
+  if ("plant" in st || "link" in st) showLink(st);
   if (st.safety) safety.show(st.safety);
   const rs = $("run-state");
   // The loop runs in its own process; /api/status (503) and the stream say when it is down.
@@ -513,6 +574,7 @@ function showStatus(st) {
     al.textContent = "none";
     al.title = "";
   }
+  alarmsFull?.update();
   const lk = st.load_kg ?? (st.load && st.load.mass_kg);
   if (typeof lk === "number") setLoad(lk);
 }
@@ -564,13 +626,14 @@ const ctl = initControllerPanel({
     state.controller = body;
     state.controllerPaper = isPaper(kind, body);
     // The kind's own description of its signals, until the status confirms it.
-    if (kind && kind.signals) charts.setSignals(kind.signals);
+    if (kind && kind.signals && !(state.frozen && state.frozen.run)) charts.setSignals(kind.signals);
     state.viewDirty = true;
   },
   simulated: () => state.simulated,
   onAuth: () => askToken(),
 });
 
+const alarmsFull = initAlarms();
 const safety = initSafety({ onAuth: () => askToken(), onChange: () => pollStatus() });
 
 async function refreshSettings() {
@@ -620,9 +683,32 @@ $("btn-loop-restart").addEventListener("click", async () => {
 
 const experiment = initExperiment({ onAuth: () => askToken() });
 
+let kindsCache = null;
+/**
+ * A recorded run on the charts: its legends name s and p̂ as its own controller's kind defines
+ * them (GET /api/controller/kinds `signals`), not the live controller's.
+ */
+async function runSignals(run) {
+  const type = run && (run.controller_type || (run.controller && run.controller.type));
+  if (!type) return;
+  try {
+    if (!kindsCache) {
+      const r = await api.kinds();
+      if (r.ok && r.data && Array.isArray(r.data.kinds)) kindsCache = r.data.kinds;
+    }
+  } catch (err) {
+    if (err instanceof AuthError) askToken();
+  }
+  const kind = (kindsCache || []).find((x) => x.type === type);
+  if (kind && kind.signals && state.frozen && state.frozen.run && charts.setSignals(kind.signals)) {
+    state.viewDirty = true;
+  }
+}
+
 const runs = initRuns({
   state,
   charts,
+  runSignals,
   pause,
   onAuth: () => askToken(),
   columns: () => ring.columns,
@@ -648,5 +734,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, pause, resume, runs, ctl, safety, analysis, scope, experiment };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment };
 start();
