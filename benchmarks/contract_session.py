@@ -60,6 +60,8 @@ def _free_port() -> int:
 
 def normalise(v: Any, key: str = "") -> Any:
     """``v`` with time-dependent values replaced by their type name."""
+    if isinstance(v, str) and v.startswith("<") and v.endswith(">"):
+        return v  # normalised already
     if key and VOLATILE.search(key):
         return f"<{type(v).__name__}>"
     if isinstance(v, dict):
@@ -196,6 +198,7 @@ def session(base: str) -> list[dict[str, Any]]:
     call("start again", "POST", "/api/start")
     _settle(c)
     call("estop", "POST", "/api/estop")
+    _settle(c)  # the run's end reaches the recorder (its status is a snapshot, not the tick's)
     call("status safe", "GET", "/api/status")
     call("start in safe state", "POST", "/api/start")
     call("reset", "POST", "/api/reset")

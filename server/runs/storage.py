@@ -1463,7 +1463,7 @@ class ServiceRecorder:
             meta = {
                 k: v
                 for k, v in event.items()
-                if k not in ("kind", "k", "t", "action", "starts_run", "ends_run", "wall_time")
+                if k not in ("kind", "k", "t", "action", "starts_run", "ends_run", "wall_time", "by")
             }
             meta["Ts"] = self.Ts
             meta["k_start"] = event.get("k")
