@@ -68,6 +68,9 @@ __all__ = [
     "write_meta",
 ]
 
+#: The keys of a run's start event that are the event's own, not the run's settings.
+_NOT_SETTINGS = frozenset(("kind", "k", "t", "action", "starts_run", "ends_run", "wall_time", "by"))
+
 log = logging.getLogger("pam_control.server.storage")
 
 #: How a run can end.
@@ -1460,11 +1463,7 @@ class ServiceRecorder:
     def on_event(self, event: AnyEvent) -> None:
         """Queue an event; open or close a run on ``run`` events."""
         if event.get("kind") == "run" and event.get("starts_run"):
-            meta = {
-                k: v
-                for k, v in event.items()
-                if k not in ("kind", "k", "t", "action", "starts_run", "ends_run", "wall_time", "by")
-            }
+            meta = {k: v for k, v in event.items() if k not in _NOT_SETTINGS}
             meta["Ts"] = self.Ts
             meta["k_start"] = event.get("k")
             kind = "identify" if event.get("label") == "identify" else "control"
