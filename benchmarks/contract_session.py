@@ -184,7 +184,7 @@ def session(base: str) -> list[dict[str, Any]]:
         "controller": {"preset": "hardware"},
         "reference": {"kind": "pure_sine", "amplitude_deg": 5, "freq_hz": 0.5, "offset_deg": 0},
         "duration_s": 1.0,
-        "events": [{"t": 0.3, "load": 1.0}, {"t": 0.6, "controller": {"lam": 8}}],
+        "events": [{"t": 0.3, "load": {"mass_kg": 1.0}}, {"t": 0.6, "controller": {"lam": 8}}],
     }
     call("experiment", "POST", "/api/experiments", exp)
     call("experiment bad event", "POST", "/api/experiments", {**exp, "events": [{"t": -1}]})

@@ -257,6 +257,8 @@ class _ExperimentRun:
         "late",
         "pending",
         "reason",
+        "restore",
+        "restored",
         "run_id",
     )
 
@@ -276,6 +278,12 @@ class _ExperimentRun:
         self.ended: str | None = None
         self.reason: str | None = None
         self.k_end: int | None = None
+        #: What the experiment changes and puts back when it ends: the controller (and its
+        #: preset), the reference and (a simulated plant's) load from before it started.
+        self.restore: dict[str, Any] | None = None
+        #: What was put back when it ended (``controller``, ``reference``, ``load_kg``), or
+        #: why not (``error``); None while it runs.
+        self.restored: dict[str, Any] | None = None
 
     @property
     def running(self) -> bool:
@@ -304,6 +312,7 @@ class _ExperimentRun:
             "events_applied": len(self.applied),
             "events_from": lo,
             "events": events,
+            "restored": self.restored,
         }
 
     def _events_view(self, Ts: float) -> tuple[int, list[dict[str, Any]]]:
@@ -925,6 +934,7 @@ class LoopService(SnapshotCache):
                 )
             )
         exp = self._exp
+        ended_now = exp is not None and exp.running
         if exp is not None and exp.running:
             exp.ended = action if reason != EXPERIMENT_DONE else "done"
             exp.reason = reason
@@ -950,6 +960,29 @@ class LoopService(SnapshotCache):
             self._emit(end)
             self._run_active = None
             self._run_start_k = None
+        if ended_now and exp is not None:
+            self._restore_after(exp)
+
+    def _restore_after(self, exp: _ExperimentRun) -> None:
+        """Put back what the ended experiment changed (after its run's end: the changes are
+        events between runs); what could not be, in ``restored["error"]`` and an alarm."""
+        before = exp.restore
+        if before is None:
+            return
+        done: dict[str, Any] = {}
+        try:
+            cfg, preset = before["controller"], before["preset"]
+            self._do_controller(lambda _cur: cfg, preset)
+            done["controller"] = cfg.to_dict()
+            self._do_reference(before["reference"], blend_s=0.0)
+            done["reference"] = before["reference"].to_dict()
+            if before["load_kg"] is not None:
+                self._do_load(before["load_kg"])
+                done["load_kg"] = before["load_kg"]
+        except Exception as exc:  # the stop has happened; only the restore failed
+            done["error"] = f"{type(exc).__name__}: {exc}"
+            self._raise_alarm("experiment", f"not restored after run {exp.run_id}: {exc}")
+        exp.restored = done
 
     def raise_alarm(self, source: str, reason: str) -> None:
         """Raise an alarm (loop side, e.g. inside :meth:`apply`): listed in ``/api/status`` and
@@ -1043,12 +1076,19 @@ class LoopService(SnapshotCache):
                 f"the experiment expects plant {exp.plant!r}; this server runs {self.plant.name!r}"
             )
         self._check_can_run()
+        before = {
+            "controller": self.controller.config,
+            "preset": self.preset,
+            "reference": self.reference,
+            "load_kg": self.plant.load_kg if self.plant.simulated else None,
+        }
         self._do_controller(lambda _cur: exp.controller, exp.preset)
         self._do_reference(exp.reference)
         self._do_start(exp.start_ramp_s, experiment=record)
         run_id = self._run_active
         assert run_id is not None
         self._exp = _ExperimentRun(exp, record, self._k, run_id)
+        self._exp.restore = before
         return {"run_id": run_id, "k_start": self._k}
 
     def experiment_status(self) -> dict[str, Any] | None:

@@ -112,8 +112,10 @@ def test_the_client_drives_a_10_s_experiment(live_server_factory: Any) -> None:
             assert time.monotonic() < deadline
             time.sleep(0.05)
         got = [(e["kind"], e["k"] - k0) for e in events if e.get("kind") in ("load", "controller")]
-        # the preset at run tick 0, then the schedule at exactly its ticks
-        assert got == [("controller", 0), ("load", 1000), ("controller", 1600)]
+        # the preset at run tick 0, then the schedule at exactly its ticks; then, at the run's
+        # end (tick 2000), the experiment puts back the controller and the load it changed
+        assert got[:3] == [("controller", 0), ("load", 1000), ("controller", 1600)]
+        assert set(got[3:]) <= {("controller", 2000), ("load", 2000)}, got
         run_id = c.runs()[0]["id"]
         run = _wait_recorded_end(c, run_id)
         assert run["ticks"] == 2000 and run["k_first"] == k0

@@ -195,7 +195,11 @@ def test_an_experiment_applies_its_events_at_exact_ticks_and_is_recorded(
     assert _ok(ac.client.get("/api/status"))["state"] == "stopped"
 
     d = _samples(ac, 120)
-    evs = {(e["kind"], e.get("action")): e for e in d["events"] if e["k"] >= k0}
+    # The run's own events (the experiment puts back what it changed at its end tick, after)
+    ran = [e for e in d["events"] if k0 <= e["k"] < k0 + 100 or e["kind"] == "run"]
+    evs = {(e["kind"], e.get("action")): e for e in ran if e["k"] >= k0}
+    after = [(e["kind"], e["k"] - k0) for e in d["events"] if e["k"] >= k0 + 100]
+    assert ("controller", 100) in after and ("load", 100) in after, after
     assert evs[("load", None)]["k"] == k0 + 20 and evs[("load", None)]["t"] == pytest.approx(0.1)
     assert evs[("controller", None)]["k"] == k0 + 40
     assert evs[("controller", None)]["controller"]["k_sw"] == 0.3
