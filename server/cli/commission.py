@@ -42,7 +42,12 @@ def register_commission(sub: Any) -> None:
         default=None,
         help="potentiometer noise of a simulated plant, deg (1 sigma)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of a simulated plant and the PRBS")
+    p.add_argument(
+        "--seed",
+        type=bounded_int(0, 2**32 - 1),
+        default=0,
+        help="seed of a simulated plant and the PRBS [0, 2**32 - 1]",
+    )
     p.add_argument(
         "--invert-theta",
         action="store_true",
