@@ -323,6 +323,11 @@ class ProcessLoopService(LoopService):
         return {"changed": True}
 
     @property
+    def estop_applied(self) -> int:
+        """How many shared-memory e-stop requests this loop has applied (the counter's value)."""
+        return self._estop_seen
+
+    @property
     def estop_k(self) -> int:
         """The tick of the last e-stop the shared counter applied (its first held tick)."""
         return int(self._hdr[H_ESTOP_DONE_K])
@@ -758,6 +763,9 @@ class LoopChild:
             "run_counter": svc.run_counter,
             "orphaned": svc.orphaned,
             "clock": dict(svc.clock_applied),
+            # the shared-memory e-stops this status already shows (the web side marks a status
+            # older than an e-stop it has seen applied as safe until the next one arrives)
+            "estop_applied": svc.estop_applied,
         }
         runs = self.runs
         if runs is not None and runs.store is not None:

@@ -854,14 +854,38 @@ class RemoteLoopService(SnapshotCache):
         """
         alive = self.alive
         hit = self._status_cache
-        if hit is None or hit[0] != self._status_seq or hit[1] != alive:
+        stale = self._estop_newer()
+        if hit is None or hit[0] != self._status_seq or hit[1] != alive or stale:
             hit = (
                 self._status_seq,
                 alive,
-                LoopStatus.from_body(self._status, self.Ts, alive=alive),
+                LoopStatus.from_body(self._pushed_status(stale), self.Ts, alive=alive),
             )
-            self._status_cache = hit
+            self._status_cache = None if stale else hit
         return dataclasses.replace(hit[2], k=self.k)
+
+    def _estop_newer(self) -> bool:
+        """True while the last status pushed predates an e-stop the shared block says applied.
+
+        The e-stop port's reply comes from the block as soon as the loop has applied it; the
+        status snapshot that shows it follows through the pipe a few ms later. Until it does,
+        ``/api/status`` must not say "running" after the reply said "safe".
+        """
+        mem = self._mem
+        if mem is None or not self.alive:
+            return False
+        shown = self._extra.get("estop_applied")
+        return isinstance(shown, int) and int(mem.header[H_ESTOP_DONE]) > shown
+
+    def _pushed_status(self, stale: bool) -> dict[str, Any]:
+        """The last pushed status; with an e-stop applied since, in the safe state it caused."""
+        if not stale:
+            return self._status
+        st = dict(self._status)
+        st.update(
+            state="safe", running=False, safe_state=True, holding=True, run_id=None, open_loop=False
+        )
+        return st
 
     def add_listener(self, listener: Listener) -> None:
         """Register a sample/event listener (called by the hub in tick order)."""
@@ -897,7 +921,7 @@ class RemoteLoopService(SnapshotCache):
         """
         if not self.alive:
             raise LoopUnavailableError(self.reason or "not running", self.down_body())
-        st = dict(self._status)
+        st = dict(self._pushed_status(self._estop_newer()))
         k = self.k
         st["k"] = k
         st["t"] = (k - int(st.get("t_origin_k") or 0)) * self.Ts

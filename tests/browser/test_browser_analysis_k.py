@@ -101,3 +101,43 @@ def test_analysis_two_seconds_after_start_is_the_runs_window(
         assert dash.problems == []
     finally:
         ctx.close()
+
+
+def test_a_status_poll_in_flight_across_a_start_does_not_move_the_runs_start(
+    browser: Any, server: LiveServer
+) -> None:
+    # On a loaded machine a poll sent before a Start was answered after the Start's event: the
+    # page then ended the run at the poll's older k and began it again at the next poll's k, so
+    # the analysis window lost the run's first ticks (CI saw k 1918 for a start at 1830).
+    base = server.base_url
+    st, body = call("POST", base + "/api/stop")
+    assert st == 200, body
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        dash = Page(ctx.new_page(), base)
+        dash.open()
+        dash.wait("() => __pam.state.status && __pam.state.status.running === false")
+        before = get(base + "/api/status")  # what a poll sent now would read
+        assert before["running"] is False
+        held: list[Any] = []
+        dash.page.route("**/api/status", held.append)
+        for _ in range(300):  # the route's handler runs while Playwright is called
+            if held:
+                break
+            dash.page.wait_for_timeout(100)
+        assert held, "no status poll in 30 s"  # a poll now waits in flight
+        st, body = call("POST", base + "/api/start")
+        assert st == 200, body
+        k_start = int(body["k"])
+        dash.wait("(k) => __pam.state.run.from === k && __pam.state.run.to === null", k_start)
+        for route in held[:1]:  # the old poll's answer arrives after the Start's event
+            route.fulfill(json=before)
+        dash.page.unroute("**/api/status")
+        for route in held[1:]:
+            route.continue_()
+        dash.wait("(k) => __pam.state.status.running === true && __pam.state.status.k > k", k_start)
+        run = dash.js("() => __pam.state.run")
+        assert run == {"from": k_start, "to": None}
+        assert dash.problems == []
+    finally:
+        ctx.close()

@@ -399,6 +399,32 @@ def test_estop_is_applied_within_two_ticks_of_reaching_the_loop(remote_client: A
     assert len({*d["u"]}) == 1  # held
 
 
+@pytest.mark.slow
+def test_a_status_older_than_an_applied_estop_reads_safe(remote_client: AppClient) -> None:
+    # The e-stop port answers from the shared block once the loop applied the e-stop; the status
+    # that shows it comes through the pipe a few ms later. A GET in between read "running" after
+    # the reply said "safe" (a browser test caught it on a loaded machine).
+    ac = remote_client
+    svc = ac.service
+    ac.client.post("/api/start")
+    ac.step(5)
+    pushed = (dict(svc._status), dict(svc._extra))  # what the pipe delivered before the e-stop
+    assert ac.client.get("/api/status").json()["state"] == "running"
+    mem = svc._mem
+    assert mem is not None
+    mem.header[H_ESTOP_REQ] = int(mem.header[H_ESTOP_REQ]) + 1  # the e-stop port's request
+    ac.step(2)
+    assert int(mem.header[H_ESTOP_DONE]) == int(mem.header[H_ESTOP_REQ])  # applied in the loop
+    svc._status, svc._extra = pushed  # ... and its status still on its way
+    st = ac.client.get("/api/status").json()
+    assert (st["state"], st["running"], st["safe_state"]) == ("safe", False, True)
+    assert st["run_id"] is None
+    assert svc.status().state == "safe"  # what the routers read
+    # the next status the loop pushes is its own again: a Start after the e-stop runs
+    assert ac.client.post("/api/start").status_code == 200
+    assert ac.client.get("/api/status").json()["state"] == "running"
+
+
 # -- a real server: the loop process with its deadline thread --------------------------------
 
 

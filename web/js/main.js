@@ -49,6 +49,9 @@ const state = {
   // The last run's ticks [from, to) (to null while it runs; from null: no run seen): the
   // toolbar's RMSE and max |e| cover these only, never a stopped loop's hold ticks.
   run: { from: null, to: null },
+  // The tick of the newest run start or end the stream reported: a status answered after it
+  // but taken before it (a poll in flight across a Start) must not undo it.
+  runEventK: -Infinity,
   events: [], // {k, t, kind, text}
   gaps: 0,
   connected: false,
@@ -210,6 +213,7 @@ function clearData() {
   spans.clear();
   state.events = [];
   since.restart(null);
+  state.runEventK = -Infinity;
   if (state.run.to !== null) state.run = { from: null, to: null };
 }
 
@@ -310,6 +314,7 @@ function onEvent(ev, fromHistory = false) {
   scope.onEvent(ev, fromHistory);
   if (!fromHistory) experiment.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
+  if (ev.kind === "run" && (ev.ends_run || ev.starts_run)) state.runEventK = Math.max(state.runEventK, k);
   if (ev.kind === "run" && ev.ends_run) {
     setRunning(false, k);
     spans.end(k);
@@ -488,7 +493,10 @@ function showStatus(st) {
     // The status is authoritative at the hello and after a missed event; the run's own start
     // tick comes with its event (the history's, at backfill), else from here.
     const was = state.run.from !== null && state.run.to === null;
-    if (st.running !== was) setRunning(st.running, st.k);
+    // A run in progress started at t_origin_k; a status taken before the newest run event the
+    // stream brought is older news than that event.
+    const from = st.running && typeof st.t_origin_k === "number" ? st.t_origin_k : st.k;
+    if (st.running !== was && st.k >= state.runEventK) setRunning(st.running, from);
     // The run in progress started at t_origin_k (t = 0 there); a missed end ends it here.
     if (st.running && typeof st.t_origin_k === "number") spans.start(st.t_origin_k, !st.open_loop);
     else if (!st.running && spans.open) spans.end(st.k);
