@@ -64,12 +64,14 @@ __all__ = [
     "DaskExecutor",
     "Executor",
     "LocalExecutor",
+    "ModelVariant",
     "TuneField",
     "TuneResult",
     "Variant",
     "aggregate",
     "candidate_figures",
     "cell_score",
+    "draw_model_variants",
     "draw_variants",
     "evaluate_cell",
     "format_tune",
@@ -228,6 +230,130 @@ class Variant:
         return dataclasses.asdict(self)
 
 
+@dataclass(frozen=True)
+class ModelVariant:
+    """One plant a candidate is scored on: an identified model with some parameters changed.
+
+    What commissioning tunes on (:func:`draw_model_variants`): a rig is not one of the twins,
+    so its variants are of the second-order model identified on it, with its dead time, as an
+    ARX(2, 2) plant (:class:`~pam_control.plants.arx.ArxPlant`) behind the input delay.
+
+    Attributes
+    ----------
+    label : str
+        For tables.
+    load_kg : float
+        Load from the start (kg; the ARX plant's load offset).
+    K : float
+        Static gain (deg/V).
+    wn : float
+        Natural frequency (rad/s).
+    zeta : float
+        Damping ratio (-).
+    nk : int
+        Input delay (ticks).
+    noise_std_deg : float
+        Potentiometer noise (deg, 1 sigma).
+    Ts : float
+        Sample period (s).
+    seed : int
+        The plant's noise seed.
+    """
+
+    label: str
+    load_kg: float
+    K: float
+    wn: float
+    zeta: float
+    nk: int
+    noise_std_deg: float
+    Ts: float
+    seed: int
+
+    def make_plant(self, plant: str = "model") -> Plant:
+        """This variant at rest (``plant`` is ignored: the model is the plant)."""
+        from .model import zoh
+        from .plants.arx import ArxPlant
+        from .plants.rigfaults import InputDelay
+
+        model = zoh(self.K, self.wn, self.zeta, self.Ts)
+        p: Plant = ArxPlant(
+            model, load_kg=self.load_kg, noise_std_deg=self.noise_std_deg, seed=self.seed
+        )
+        return InputDelay(p, self.nk) if self.nk > 0 else p
+
+    def to_dict(self) -> dict[str, Any]:
+        """The variant as JSON."""
+        return dataclasses.asdict(self)
+
+
+def draw_model_variants(
+    K: float,
+    wn: float,
+    zeta: float,
+    nk: int,
+    noise_std_deg: float,
+    Ts: float = 0.005,
+    n: int = DEFAULT_VARIANTS,
+    seed: int = 0,
+) -> tuple[ModelVariant, ...]:
+    """The identified model at 0 and 5 kg, then ``n`` variants around it drawn with ``seed``.
+
+    Each drawn variant takes, independently: load uniform in [0, 10] kg (0.1 kg steps), gain
+    K times a factor uniform in [0.85, 1.15], wn times one in [0.85, 1.15], zeta times one in
+    [0.8, 1.2], the input delay plus a whole number of ticks uniform in [-1, +2] (not below 0),
+    and the sensor noise times a factor log-uniform in [0.5, 2]: an identification's
+    uncertainty and a day's drift, wider than the fits' standard errors.
+
+    Parameters
+    ----------
+    K, wn, zeta : float
+        The identified model (deg/V, rad/s, -); K and wn > 0, zeta > 0.
+    nk : int
+        Its input delay (ticks, >= 0).
+    noise_std_deg : float
+        The sensor noise measured at rest (deg, 1 sigma, >= 0).
+    Ts : float
+        Sample period (s).
+    n : int
+        Drawn variants (>= 0).
+    seed : int
+        Seed of the draw.
+
+    Raises
+    ------
+    ValueError
+        A parameter out of its bounds (named).
+    """
+    for name, v in (("K", K), ("wn", wn), ("zeta", zeta), ("Ts", Ts)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"{name} must be finite and > 0 (got {v!r})")
+    if not (isinstance(nk, int) and nk >= 0):
+        raise ValueError(f"nk must be an integer >= 0 (got {nk!r})")
+    if not (math.isfinite(noise_std_deg) and noise_std_deg >= 0.0):
+        raise ValueError(f"noise_std_deg must be >= 0 (got {noise_std_deg!r})")
+    if n < 0:
+        raise ValueError(f"n must be >= 0 (got {n})")
+    rng = np.random.default_rng(seed)
+    seeds = [int(s) for s in rng.integers(0, 2**31 - 1, size=n + 2)]
+    out = [
+        ModelVariant("model 0 kg", 0.0, K, wn, zeta, nk, noise_std_deg, Ts, seeds[0]),
+        ModelVariant("model 5 kg", 5.0, K, wn, zeta, nk, noise_std_deg, Ts, seeds[1]),
+    ]
+    for i in range(n):
+        load = round(float(rng.uniform(0.0, 10.0)), 1)
+        g = round(float(rng.uniform(0.85, 1.15)), 3)
+        w = round(float(rng.uniform(0.85, 1.15)), 3)
+        z = round(float(rng.uniform(0.8, 1.2)), 3)
+        dk = max(0, nk + int(rng.integers(-1, 3)))
+        noise = round(noise_std_deg * float(math.exp(rng.uniform(math.log(0.5), math.log(2.0)))), 4)
+        label = (
+            f"#{i + 1}: {load:g} kg, K x{g:g}, wn x{w:g}, zeta x{z:g}, {dk} ticks, {noise:g} deg"
+        )
+        out.append(ModelVariant(label, load, K * g, wn * w, zeta * z, dk, noise, Ts, seeds[i + 2]))
+    return tuple(out)
+
+
 def draw_variants(plant: str, n: int = DEFAULT_VARIANTS, seed: int = 0) -> tuple[Variant, ...]:
     """The nominal plant at 0 and 5 kg, then ``n`` variants drawn with ``seed``.
 
@@ -316,7 +442,7 @@ def model_from_dict(d: Mapping[str, Any] | None) -> ArxModel:
 def evaluate_cell(
     body: Mapping[str, Any],
     plant: str,
-    variant: Variant,
+    variant: Variant | ModelVariant,
     cell: tuple[str, float],
     duration_s: float | None = None,
     model: Mapping[str, Any] | None = None,
@@ -388,7 +514,7 @@ def aggregate(variant_scores: Sequence[float], quantile: float = 1.0) -> float:
 def candidate_figures(
     bodies: Sequence[Mapping[str, Any]],
     plant: str,
-    variants: Sequence[Variant],
+    variants: Sequence[Variant | ModelVariant],
     cells: Sequence[tuple[str, float]],
     executor: Executor,
     duration_s: float | None = None,
@@ -439,7 +565,7 @@ class TuneResult:
     settings : dict
         The tune's own settings (plant, kind, preset, seed, budget, method, quantile, weights,
         cells, fields and ranges, duration, executor).
-    variants : tuple of Variant
+    variants : tuple of Variant or ModelVariant
         The variants.
     """
 
@@ -453,7 +579,7 @@ class TuneResult:
     variant_scores: list[float]
     start_variant_scores: list[float]
     settings: dict[str, Any]
-    variants: tuple[Variant, ...]
+    variants: tuple[Variant | ModelVariant, ...]
     table3: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -510,6 +636,7 @@ def tune(
     progress: Callable[[dict[str, Any]], None] | None = None,
     start: ConfigBase | None = None,
     model: ArxModel | None = None,
+    variants: Sequence[Variant | ModelVariant] | None = None,
 ) -> TuneResult:
     """Tune one controller kind's gains for the worst (or a high quantile) of plant variants.
 
@@ -555,6 +682,10 @@ def tune(
     model : ArxModel, optional
         The design model every candidate is built on (default Table I): the one in force on the
         rig, or one identified from a run (``pam-control tune --model-run ID``).
+    variants : sequence of Variant or ModelVariant, optional
+        Score on these plants instead of ``plant``'s drawn variants (``n_variants`` and the
+        draw are then unused): commissioning's :func:`draw_model_variants` around the model
+        identified on the rig.
 
     Returns
     -------
@@ -602,7 +733,13 @@ def tune(
     ex: Executor = executor if executor is not None else LocalExecutor()
     # The design model every candidate is built on (Table I unless given: an identified one).
     model_d = None if model is None else {"a": list(model.a), "b": list(model.b), "Ts": model.Ts}
-    variants = draw_variants(plant, n_variants, seed)
+    if variants is None:
+        drawn: tuple[Variant | ModelVariant, ...] = draw_variants(plant, n_variants, seed)
+    else:
+        drawn = tuple(variants)
+        if not drawn:
+            raise ValueError("variants must hold at least one plant")
+        plant = "model" if all(isinstance(v, ModelVariant) for v in drawn) else plant
     cells = tuple(cells)
 
     cache: dict[tuple[float, ...], tuple[float, Any, list[float]]] = {}
@@ -630,7 +767,7 @@ def tune(
             todo = todo[: max(left, 0)]
         if todo:
             figs = candidate_figures(
-                [body_of(v) for v in todo], plant, variants, cells, ex, duration_s, model_d
+                [body_of(v) for v in todo], plant, drawn, cells, ex, duration_s, model_d
             )
             for vals, fg in zip(todo, figs, strict=True):
                 cost, per_v = _score(fg, weights, quantile)
@@ -727,7 +864,7 @@ def tune(
         variant_scores=per_v,
         start_variant_scores=s_per_v,
         settings=settings,
-        variants=variants,
+        variants=drawn,
     )
 
 
