@@ -260,9 +260,30 @@ def test_every_command_has_a_way_to_run() -> None:
     assert not stale, f"skip-list entries no longer printed in the docs: {stale}"
 
 
+def _needs_live(cmd: str) -> bool:
+    """True for a command that talks to a running server or the rig emulator (wall-clock), or
+    starts a Dask cluster of its own (two more processes busy beside a live loop's test)."""
+    if kind_of(cmd) not in ("run", "synopsis", "name", "benchmark"):
+        return True
+    words = cmd.split()
+    return (
+        "HOST:PORT" in words
+        or "--dask" in words
+        or (len(words) > 1 and words[1] == "experiment" and "--plant" not in words)
+    )
+
+
 def _ids(kind: str) -> list[pytest.param]:  # type: ignore[valid-type]
+    # A command that runs offline (no server, no emulator on the wall clock) is its own xdist
+    # group, handed to any worker: only those that keep time join the one "realtime" worker.
     return [
-        pytest.param(c, id=f"{COMMANDS[c][0]}: {c}"[:120]) for c in COMMANDS if kind_of(c) == kind
+        pytest.param(
+            c,
+            id=f"{COMMANDS[c][0]}: {c}"[:120],
+            marks=() if _needs_live(c) else (pytest.mark.xdist_group(f"docs-offline: {c}"),),
+        )
+        for c in COMMANDS
+        if kind_of(c) == kind
     ]
 
 
@@ -571,10 +592,11 @@ def test_command_runs(
     cmd: str,
     tmp_path: Path,
     run_db: tuple[Path, int],
-    rig: Rig,
     request: pytest.FixtureRequest,
 ) -> None:
     db, run_id = run_db
+    # the emulator only for the commands that name it (the others run offline, on any worker)
+    rig: Rig | None = request.getfixturevalue("rig") if "HOST:PORT" in cmd.split() else None
     # a copy: the commands that record (experiment offline) do not change the fixture's runs
     mine = tmp_path / "runs.db"
     src, dst = sqlite3.connect(db), sqlite3.connect(mine)
@@ -586,8 +608,9 @@ def test_command_runs(
         "PATH": str(mine),
         "FILE": str(ROOT / "examples" / "load-and-gain.toml"),
         "F.csv": str(tmp_path / "F.csv"),
-        "HOST:PORT": f"{rig.host}:{rig.port}",
     }
+    if rig is not None:
+        subs["HOST:PORT"] = f"{rig.host}:{rig.port}"
     argv = [str(tmp_path / a[5:]) if a.startswith("/tmp/") else a for a in shlex.split(cmd)]
     argv = [subs.get(a, a) for a in argv]  # after: tmp_path itself may be under /tmp
     if argv[0] == "pam-control":
