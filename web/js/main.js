@@ -6,6 +6,7 @@ import { initAnalysis } from "./analysis.js";
 import { askInPage } from "./ask.js";
 import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
+import { initCommission } from "./commission.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
@@ -313,6 +314,7 @@ function onEvent(ev, fromHistory = false) {
   runs.onEvent(ev);
   scope.onEvent(ev, fromHistory);
   if (!fromHistory) experiment.onEvent(ev);
+  if (!fromHistory) commission?.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
   if (ev.kind === "run" && (ev.ends_run || ev.starts_run)) state.runEventK = Math.max(state.runEventK, k);
   if (ev.kind === "run" && ev.ends_run) {
@@ -690,6 +692,15 @@ $("btn-loop-restart").addEventListener("click", async () => {
 });
 
 const experiment = initExperiment({ onAuth: () => askToken() });
+// Apply profile changes the sign setting, model and controller: the header and the controller
+// panel follow through the normal status and settings refresh.
+const commission = initCommission({
+  onAuth: () => askToken(),
+  onApplied: () => {
+    pollStatus();
+    refreshSettings();
+  },
+});
 
 let kindsCache = null;
 /**
@@ -742,5 +753,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission };
 start();
