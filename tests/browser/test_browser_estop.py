@@ -194,7 +194,16 @@ LAYERS: dict[str, Layer] = {
         "#btn-scope", "() => document.getElementById('scope')?.hidden === false", "#btn-scope"
     ),
     "restart question": (open_restart_question, lambda dash: click_js(dash, "#btn-ask-cancel")),
+    "commission": button_layer(
+        "#btn-commission",
+        "() => document.getElementById('dlg-commission')?.open"
+        " && document.getElementById('cm-status').textContent !== ''",
+        "#cm-close",
+    ),
 }
+
+#: The Commission panel asks GET /api/commission/current when it opens; 404 is "no job yet".
+NO_JOB_YET = ("/api/commission/current", "status of 404")
 
 
 def open_token_dialog(dash: Page) -> None:
@@ -271,8 +280,9 @@ def test_estop_in_reach_and_clicked_with_every_layer_open(
         if not found and (bad := click_estop_and_check(dash, server, x, y)):
             misses.append(f"token dialog: the click left the server in {bad}")
         assert not misses, "E-STOP out of reach:\n" + "\n".join(misses)
-        # the 401 above is the only refusal the page met
-        assert [p for p in dash.problems if "401" not in p] == []
+        # the 401 above is the only refusal the page met (and "no commissioning job yet")
+        refusals = [p for p in dash.problems if "401" not in p]
+        assert [p for p in refusals if not any(x in p for x in NO_JOB_YET)] == []
     finally:
         ctx.close()
 
@@ -285,6 +295,7 @@ def test_estop_chord_while_a_dialog_field_has_focus(
     try:
         fields = [
             ("#btn-tune", "#tune-seed", "dlg-tune"),
+            ("#btn-commission", "#cm-window_deg", "dlg-commission"),
             ("#btn-experiment", "#exp-text", "dlg-experiment"),
             ("#btn-preset-new", "#ctl-preset-name", "dlg-preset"),
         ]
@@ -310,6 +321,6 @@ def test_estop_chord_while_a_dialog_field_has_focus(
         btn = dash.page.locator("#btn-estop")
         assert btn.get_attribute("aria-keyshortcuts") == CHORD
         assert "Ctrl+Shift+S" in (btn.get_attribute("title") or "")
-        assert dash.problems == []
+        assert [p for p in dash.problems if not any(x in p for x in NO_JOB_YET)] == []
     finally:
         ctx.close()

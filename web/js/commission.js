@@ -185,7 +185,8 @@ function field(id, label, input, hint) {
   input.id = id;
   const err = el("span", { class: "err", id: `${id}-err`, "aria-live": "polite" });
   input.setAttribute("aria-describedby", err.id);
-  return el("div", { class: "field" }, [el("label", { for: id, text: label }), input, hint ? el("span", { class: "cm-hint", text: hint }) : "", err]);
+  const hintEl = el("span", { class: "cm-hint", id: `${id}-hint`, text: hint || "" });
+  return el("div", { class: "field" }, [el("label", { for: id, text: label }), input, hintEl, err]);
 }
 
 function build() {
@@ -218,8 +219,8 @@ function build() {
     el("p", { class: "cm-note", text: "The seven stages on the live loop (stop the run first). θ stays in the window and the " +
       "command near the holding one until the designed loop is verified." }),
     el("div", { class: "grid3 cm-fields" }, [
-      field("cm-window_deg", "Window ± (deg)", window_, "0.5–45"),
-      field("cm-du_limit_v", "|u − bias| limit (V)", du, "0.01–2"),
+      field("cm-window_deg", "Window ± (deg)", window_, describeBound(FORM_BOUNDS.window_deg).replace(/^in /, "")),
+      field("cm-du_limit_v", "|u − bias| limit (V)", du, describeBound(FORM_BOUNDS.du_limit_v).replace(/^in /, "")),
       field("cm-profile", "Profile", profile),
       field("cm-ref-kind", "Verification reference", kind),
       field("cm-ref-amplitude_deg", "Amplitude (deg)", amp),
@@ -267,7 +268,11 @@ function stageChart(box, trace, win) {
           return uPlot.rangeNum(a, b, 0.08, true);
         },
       },
-      V: { auto: true },
+      // a constant command (holding) gets a span of its own, not uPlot's 0..100
+      V: {
+        auto: true,
+        range: (_u, lo, hi) => (hi - lo > 1e-6 ? uPlot.rangeNum(lo, hi, 0.1, true) : [lo - 0.1, hi + 0.1]),
+      },
     },
     series: [
       { label: "t (s)", value: (_u, v) => (v === null ? "–" : v.toFixed(3)) },
@@ -364,7 +369,7 @@ export function initCommission(hooks = {}) {
     const check = (key, inp, bound, into = body) => {
       const { value, error } = checkNumber(FORM_LABELS[key], inp.value, bound);
       if (error) {
-        setFieldError(inp.id, `${error}${key in FORM_BOUNDS ? "" : ""}`);
+        setFieldError(inp.id, error);
         ok = false;
       } else into[key] = value;
     };
@@ -390,8 +395,11 @@ export function initCommission(hooks = {}) {
     boundsLoaded = true;
     const b = boundsFromOpenApi(r.data, "/api/reference", "put", ["amplitude_deg", "freq_hz"]);
     if (b) for (const f of ["amplitude_deg", "freq_hz"]) if (b[f]) refBounds[f] = { ...b[f], nullable: false };
-    ui.amp.title += ` ${describeBound(refBounds.amplitude_deg)}`;
-    ui.freq.title += ` ${describeBound(refBounds.freq_hz)}`;
+    for (const [inp, f] of [[ui.amp, "amplitude_deg"], [ui.freq, "freq_hz"]]) {
+      const text = describeBound(refBounds[f]);
+      inp.title += ` ${text}`;
+      document.getElementById(`${inp.id}-hint`).textContent = text.replace(/^in /, "");
+    }
   }
 
   /** The first time: the verification reference from the page's Reference form. */
@@ -636,6 +644,8 @@ export function initCommission(hooks = {}) {
       text = `Not ready: stopped at stage ${failed}${why ? `: ${why}` : ""}`;
       if (v.error && st && st.message && v.error !== st.message) text += ` (${v.error})`;
       if (failed === "polarity" && res && res.sign === "inverted") {
+        // the stage's message is the fix: shown once, prominently, under the short result
+        text = "Not ready: stopped at stage polarity: the sign is inverted; the loop was not closed.";
         ui.fix.hidden = false;
         ui.fix.textContent = `Inverted sign — the fix: ${(st && st.message) || ""}`;
       }
