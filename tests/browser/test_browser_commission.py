@@ -592,6 +592,10 @@ def test_commission_walks_every_stage_and_applies(
     browser: Any, server: LiveServer, runs: dict[str, dict[str, Any]]
 ) -> None:
     stop_loop(server)
+    st, body = call("PUT", server.base_url + "/api/controller", {"preset": "hardware"})
+    assert st == 200, body
+    designed = runs["twin"]["result"]["controller"]
+    assert body["delay_ticks"] != designed["delay_ticks"]  # so that Apply shows on the page
     ctx, dash, job = open_dash(browser, server, runs["twin"])
     try:
         open_panel(dash)
@@ -646,8 +650,16 @@ def test_commission_walks_every_stage_and_applies(
         assert (
             f"controller {ctl['type']}" in applied and "model K" in applied and "window" in applied
         )
-        assert get(server.base_url + "/api/controller")["type"] == ctl["type"]
-        dash.wait("(t) => document.getElementById('ctl-type').value === t", ctl["type"])
+        now = get(server.base_url + "/api/controller")
+        assert now["type"] == ctl["type"] and now["delay_ticks"] == ctl["delay_ticks"]
+        # the page's controller panel follows (its normal status and settings refresh)
+        dash.wait(
+            "(c) => document.getElementById('ctl-type').value === c.type"
+            " && Number(document.getElementById('ctl-f-delay_ticks').value) === c.delay_ticks"
+            " && Math.abs(Number(document.getElementById('ctl-f-noise_deg').value)"
+            " - c.noise_deg) < 1e-6",
+            ctl,
+        )
         assert problems(dash) == []
     finally:
         ctx.close()
@@ -748,7 +760,7 @@ def test_commission_refusals(
         for fid, value, msg in (
             ("cm-window_deg", "50", "Window ± must be in [0.5, 45]"),
             ("cm-du_limit_v", "0", "|u − bias| limit must be in [0.01, 2]"),
-            ("cm-ref-freq_hz", "9", "Frequency must be in [0.01, 5]"),
+            ("cm-ref-freq_hz", "9", "Verification frequency must be in [0.01, 5]"),
             ("cm-profile", "no spaces", "Profile must be 1-40 characters"),
         ):
             before = dash.js("(id) => document.getElementById(id).value", fid)

@@ -38,8 +38,8 @@ export const FORM_BOUNDS = {
 const FORM_LABELS = {
   window_deg: "Window ±",
   du_limit_v: "|u − bias| limit",
-  amplitude_deg: "Amplitude",
-  freq_hz: "Frequency",
+  amplitude_deg: "Verification amplitude",
+  freq_hz: "Verification frequency",
   profile: "Profile",
 };
 const PROFILE_RE = /^[A-Za-z0-9][A-Za-z0-9_.-]{0,39}$/;
@@ -222,9 +222,9 @@ function build() {
       field("cm-window_deg", "Window ± (deg)", window_, describeBound(FORM_BOUNDS.window_deg).replace(/^in /, "")),
       field("cm-du_limit_v", "|u − bias| limit (V)", du, describeBound(FORM_BOUNDS.du_limit_v).replace(/^in /, "")),
       field("cm-profile", "Profile", profile),
-      field("cm-ref-kind", "Verification reference", kind),
-      field("cm-ref-amplitude_deg", "Amplitude (deg)", amp),
-      field("cm-ref-freq_hz", "Frequency (Hz)", freq),
+      field("cm-ref-kind", "Verification reference kind", kind),
+      field("cm-ref-amplitude_deg", "Verification amplitude (deg)", amp),
+      field("cm-ref-freq_hz", "Verification frequency (Hz)", freq),
     ]),
     el("label", { class: "cm-check", for: "cm-save" }, [save, " save the profile when ready"]),
     el("div", { class: "btnrow" }, [start, cancel]),
