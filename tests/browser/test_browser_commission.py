@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 from urllib.parse import urlparse
 
@@ -57,6 +57,21 @@ NOT_A_PROBLEM = ("/api/commission/current", "status of 404")
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     yield from recording_twin(tmp_path_factory, "commission-ui")
+
+
+@pytest.fixture(scope="module")
+def inverted_server(
+    server: LiveServer, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[LiveServer]:
+    """A rig whose measured angle is inverted: for the real job, a twin served with
+    ``--invert-theta``; the fake plays the inverted run on the same server."""
+    if uses_fake(server):
+        yield server
+        return
+    db = tmp_path_factory.mktemp("commission-inverted") / "runs.db"
+    srv = LiveServer(args=["--plant", "twin", "--invert-theta"], env={"PAM_DB": str(db)}).start()
+    yield srv
+    srv.stop()
 
 
 def problems(dash: Page) -> list[str]:
@@ -372,7 +387,8 @@ class FakeCommission:
 
 
 class RealCommission:
-    """The server's own job: nothing to play; the stages come at the loop's pace."""
+    """The server's own job: the stages come at the loop's pace; ``advance`` and ``finish`` wait
+    on the server (``GET /api/commission/{id}``) for the next stage, or for the job's end."""
 
     real = True
 
@@ -381,11 +397,37 @@ class RealCommission:
         self.server = server
         self.run = run
 
-    def advance(self, job: Any = None) -> None:
-        """The real job advances by itself."""
+    def _view(self, job: dict[str, Any] | None) -> dict[str, Any]:
+        path = "current" if job is None else job["id"]
+        return dict(get(self.server.base_url + f"/api/commission/{path}"))
 
-    def finish(self, job: Any = None) -> None:
-        """The real job finishes by itself."""
+    def _until(
+        self, job: dict[str, Any] | None, cond: Callable[[dict[str, Any]], bool], timeout_s: float
+    ) -> dict[str, Any]:
+        """The job's view once ``cond`` holds (or at the timeout)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            v = self._view(job)
+            if cond(v) or time.monotonic() > deadline:
+                return v
+            time.sleep(0.1)  # a condition poll on loopback, not a timed wait
+
+    def advance(self, job: dict[str, Any] | None = None) -> None:
+        """Until the job has one more stage finished than now, or has ended."""
+        n = len(self._view(job)["stages"])
+
+        def more(v: dict[str, Any]) -> bool:
+            return len(v["stages"]) > n or v["state"] != "running"
+
+        assert more(self._until(job, more, 180.0)), "no stage finished within 180 s"
+
+    def finish(self, job: dict[str, Any] | None = None) -> None:
+        """Until the job has ended."""
+
+        def ended(v: dict[str, Any]) -> bool:
+            return v["state"] != "running"
+
+        assert ended(self._until(job, ended, 600.0)), "the job did not end within 600 s"
 
     def start_external(self, body: dict[str, Any] | None = None) -> dict[str, Any]:
         st, reply = call("POST", self.server.base_url + "/api/commission", body or {})
@@ -397,10 +439,14 @@ def server_has_commission(server: LiveServer) -> bool:
     return "/api/commission" in get(server.base_url + "/openapi.json").get("paths", {})
 
 
+def uses_fake(server: LiveServer) -> bool:
+    """Whether the tests play the job (:data:`FAKE_COMMISSION`; None: the server has none)."""
+    return FAKE_COMMISSION if FAKE_COMMISSION is not None else not server_has_commission(server)
+
+
 def job_for(dash: Page, server: LiveServer, run: dict[str, Any]) -> FakeCommission | RealCommission:
     """The job the page meets: the fake (installed before the page opens) or the real one."""
-    fake = FAKE_COMMISSION if FAKE_COMMISSION is not None else not server_has_commission(server)
-    if not fake:
+    if not uses_fake(server):
         assert server_has_commission(server), (
             "FAKE_COMMISSION is False but the server has no /api/commission"
         )
@@ -431,11 +477,17 @@ def open_panel(dash: Page) -> None:
     dash.wait("() => document.getElementById('cm-status').textContent !== ''")
 
 
-def start(dash: Page) -> None:
-    dash.page.locator("#cm-start").click()
+def start(dash: Page) -> dict[str, Any]:
+    """Start commissioning from the panel; the body the page posted."""
+    posted = dash.page.expect_request(
+        lambda r: r.method == "POST" and urlparse(r.url).path == "/api/commission"
+    )
+    with posted as req:
+        dash.page.locator("#cm-start").click()
     dash.wait(
         "() => /^started: commissioning /.test(document.getElementById('cm-msg').textContent)"
     )
+    return dict(req.value.post_data_json)
 
 
 def stage_state(dash: Page, name: str) -> str:
@@ -608,11 +660,13 @@ def test_commission_walks_every_stage_and_applies(
             " apply: document.getElementById('cm-apply').disabled})"
         )
         assert vals == {"w": "10", "du": "0.3", "p": "rig", "save": True, "apply": True}
-        start(dash)
-        if not job.real:
-            assert job.posts[-1]["window_deg"] == 10 and job.posts[-1]["du_limit_v"] == 0.3
-            assert job.posts[-1]["profile"] == "rig" and job.posts[-1]["save"] is True
-            assert set(job.posts[-1]["reference"]) == {"kind", "amplitude_deg", "freq_hz"}
+        body = start(dash)
+        assert body["window_deg"] == 10 and body["du_limit_v"] == 0.3
+        assert body["profile"] == "rig" and body["save"] is True
+        # the verification reference from the page's Reference form
+        ref = get(server.base_url + "/api/reference")
+        ref = ref.get("reference", ref)
+        assert body["reference"] == {k: ref[k] for k in ("kind", "amplitude_deg", "freq_hz")}
         wait_stage(dash, "link", ("running", "pass"))
         assert dash.js("() => document.getElementById('cm-cancel').disabled") is False
         for i, name in enumerate(STAGES):
@@ -622,6 +676,11 @@ def test_commission_walks_every_stage_and_applies(
             wait_stage(dash, name, ("pass",))
             view = job_view(dash)
             stage = next(s for s in view["stages"] if s["name"] == name)
+            check_stage_shown(dash, stage, view["window"])
+            # drawn again from the next view (the list is rebuilt, the charts kept): the same
+            rendered = dash.js("() => __pam.commission.renders")
+            dash.js("() => __pam.commission.open()")
+            dash.wait("(n) => __pam.commission.renders > n", rendered)
             check_stage_shown(dash, stage, view["window"])
             if i + 1 < len(STAGES) and view["state"] == "running":
                 # the next stage is running, the later ones pending; Apply stays off meanwhile
@@ -666,13 +725,10 @@ def test_commission_walks_every_stage_and_applies(
 
 
 def test_commission_inverted_rig_shows_the_fix_and_no_apply(
-    browser: Any, server: LiveServer, runs: dict[str, dict[str, Any]]
+    browser: Any, inverted_server: LiveServer, runs: dict[str, dict[str, Any]]
 ) -> None:
-    stop_loop(server)
-    ctx, dash, job = open_dash(browser, server, runs["inverted"])
-    if job.real:
-        ctx.close()
-        pytest.skip("the real job on an inverted rig needs a server started with --invert-theta")
+    stop_loop(inverted_server)
+    ctx, dash, job = open_dash(browser, inverted_server, runs["inverted"])
     try:
         open_panel(dash)
         start(dash)
@@ -814,15 +870,13 @@ def test_commission_reopen_shows_the_current_job(
 ) -> None:
     stop_loop(server)
     ctx, dash, job = open_dash(browser, server, runs["twin"])
-    if job.real:
-        ctx.close()
-        pytest.skip("a server that has run jobs in earlier tests has a current job")
     try:
-        # none yet (404): nothing to act on
-        open_panel(dash)
-        assert dash.page.locator("#cm-status").inner_text() == "no commissioning job yet"
-        assert dash.js("() => document.getElementById('cm-apply').disabled") is True
-        dash.page.locator("#cm-close").click()
+        # none yet (404): nothing to act on (a real server has had the other tests' jobs)
+        if call("GET", server.base_url + "/api/commission/current")[0] == 404:
+            open_panel(dash)
+            assert dash.page.locator("#cm-status").inner_text() == "no commissioning job yet"
+            assert dash.js("() => document.getElementById('cm-apply').disabled") is True
+            dash.page.locator("#cm-close").click()
         # a job run to its end by another client: reopening shows it, ready to apply
         a = job.start_external({"profile": "rig"})
         job.finish(a)
@@ -832,7 +886,9 @@ def test_commission_reopen_shows_the_current_job(
             a["id"],
         )
         dash.wait("() => !document.getElementById('cm-apply').disabled")
-        assert len(dash.js("() => Array.from(__pam.commission.charts.keys())")) == 6
+        traced = [x["name"] for x in job_view(dash)["stages"] if x.get("trace")]
+        assert sorted(dash.js("() => Array.from(__pam.commission.charts.keys())")) == sorted(traced)
+        assert len(traced) == 6
         dash.page.locator("#cm-close").click()
         # then another job starts: reopening shows that one, running, no result and no Apply
         b = job.start_external({"profile": "rig"})
@@ -841,7 +897,12 @@ def test_commission_reopen_shows_the_current_job(
         assert job_view(dash)["state"] == "running"
         assert dash.js("() => document.getElementById('cm-apply').disabled") is True
         assert dash.js("() => document.getElementById('cm-result').hidden") is True
-        assert dash.js("() => __pam.commission.charts.size") == 0
+        # only this job's charts (none yet on the fake; the stages it has finished on the server)
+        charts = dash.js("() => Array.from(__pam.commission.charts.keys())")
+        traced = [x["name"] for x in job_view(dash)["stages"] if x.get("trace")]
+        assert sorted(charts) == sorted(traced)
+        if not job.real:
+            assert charts == []
         assert (
             dash.page.locator("#cm-status")
             .inner_text()

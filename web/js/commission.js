@@ -317,7 +317,9 @@ function stageChart(box, trace, win) {
       ],
     },
   };
-  return new uPlot(opts, [t, th, u], box);
+  const plot = new uPlot(opts, [t, th, u], box);
+  plot.root.dataset.band = box.dataset.band; // the chart moves to a new box at each render
+  return plot;
 }
 
 /**
@@ -332,7 +334,7 @@ export function initCommission(hooks = {}) {
   const refBounds = JSON.parse(JSON.stringify(DEFAULT_BOUNDS.reference));
   let boundsLoaded = false;
   // view: the job shown; charts: stage name -> uPlot of the job shown; applied: the last apply reply
-  const me = { view: null, applied: null, polls: 0, charts: new Map(), chartJob: null, events: 0 };
+  const me = { view: null, applied: null, polls: 0, renders: 0, charts: new Map(), chartJob: null, events: 0 };
   let timer = null;
   let polling = false;
   let defaultsFromPage = false;
@@ -489,6 +491,7 @@ export function initCommission(hooks = {}) {
       me.applied = null;
     }
     me.view = view;
+    me.renders += 1;
     renderStatus(view);
     renderStages(view);
     renderResult(view);
@@ -603,6 +606,7 @@ export function initCommission(hooks = {}) {
       const finished = (v.stages || []).find((s) => s && s.name === name);
       const u = kept.get(name);
       if (u) {
+        box.dataset.band = u.root.dataset.band;
         box.append(u.root);
         continue;
       }
