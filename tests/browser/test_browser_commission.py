@@ -33,7 +33,7 @@ from urllib.parse import urlparse
 import numpy as np
 import pytest
 from conftest import LiveServer
-from test_browser import Page, browser, call, get, recording_twin
+from test_browser import Page, browser, call, get, kinds_of, recording_twin
 from test_browser_estop import in_reach
 
 from pam_control.commissioning.sequence import (
@@ -686,6 +686,19 @@ def test_commission_walks_every_stage_and_applies(
                 # the next stage is running, the later ones pending; Apply stays off meanwhile
                 assert stage_state(dash, STAGES[i + 1]) in ("running", "pass")
                 assert dash.js("() => document.getElementById('cm-apply').disabled") is True
+            if name == "design":
+                # the law's fields with their kind's units (GET /api/controller/kinds)
+                c = stage["figures"]["controller"]
+                units = {f["name"]: f["unit"] for f in kinds_of(server)[c["type"]]["fields"]}
+                texts = dash.js(
+                    "() => Object.fromEntries(Array.from(document.querySelectorAll("
+                    "\"li[data-stage='design'] tr[data-fig^='controller.']\"),"
+                    " r => [r.dataset.fig.slice(11), r.cells[1].textContent]))"
+                )
+                for f, v in c.items():
+                    if isinstance(v, float | int) and not isinstance(v, bool):
+                        want = units[f]
+                        assert texts[f].endswith(f" {want}") if want else " " not in texts[f], f
             shot_stage(dash, name, f"commission-{name}.png")
         dash.wait("() => __pam.commission.view.state === 'done'")
         # polled and told by the stream

@@ -117,7 +117,8 @@ const NAMED_UNITS = { Ts: "s", K: "deg/V", K_std: "deg/V", wn: "rad/s", wn_std: 
  * A figure's unit from its name (the last part of its path): "noise_sigma_deg" → "deg",
  * "loss_fraction" → "%" (shown ×100), "dead_ticks" → "ticks"; "" when it has none.
  */
-export function figureUnit(path) {
+export function figureUnit(path, over = {}) {
+  if (path in over) return over[path];
   const name = String(path).split(".").pop();
   if (name in NAMED_UNITS) return NAMED_UNITS[name];
   if (/_ticks$/.test(name) || name === "nk") return "ticks";
@@ -136,8 +137,8 @@ export function fmtNumber(v) {
 }
 
 /** A figure's value with its unit: fractions as %, lists joined, null as "–". */
-export function fmtFigure(path, v) {
-  const unit = figureUnit(path);
+export function fmtFigure(path, v, over = {}) {
+  const unit = figureUnit(path, over);
   const one = (x) => {
     if (x === null || x === undefined) return "–";
     if (typeof x === "number" && String(path).endsWith("_fraction")) return fmtNumber(100 * x);
@@ -334,7 +335,7 @@ export function initCommission(hooks = {}) {
   const refBounds = JSON.parse(JSON.stringify(DEFAULT_BOUNDS.reference));
   let boundsLoaded = false;
   // view: the job shown; charts: stage name -> uPlot of the job shown; applied: the last apply reply
-  const me = { view: null, applied: null, polls: 0, renders: 0, charts: new Map(), chartJob: null, events: 0 };
+  const me = { view: null, applied: null, polls: 0, renders: 0, kindUnits: null, charts: new Map(), chartJob: null, events: 0 };
   let timer = null;
   let polling = false;
   let defaultsFromPage = false;
@@ -401,6 +402,17 @@ export function initCommission(hooks = {}) {
       const text = describeBound(refBounds[f]);
       inp.title += ` ${text}`;
       document.getElementById(`${inp.id}-hint`).textContent = text.replace(/^in /, "");
+    }
+  }
+
+  /** The controller kinds' field units, once (GET /api/controller/kinds). */
+  async function loadKinds() {
+    if (me.kindUnits) return;
+    const r = await call("GET", "/api/controller/kinds");
+    if (!r.ok || !r.data || !Array.isArray(r.data.kinds)) return;
+    me.kindUnits = {};
+    for (const k of r.data.kinds) {
+      me.kindUnits[k.type] = Object.fromEntries((k.fields || []).map((f) => [f.name, f.unit || ""]));
     }
   }
 
@@ -525,26 +537,41 @@ export function initCommission(hooks = {}) {
     return v.state === "done" ? "not reported" : "not run";
   }
 
+  /**
+   * The units of a controller's fields inside a stage's figures (the design's `controller`):
+   * its kind's own, from GET /api/controller/kinds, not guessed from the names (k_s is no time).
+   */
+  function controllerUnits(figs) {
+    const over = {};
+    if (!me.kindUnits) return over;
+    for (const [p, val] of flattenFigures(figs)) {
+      if (!(p === "type" || p.endsWith(".type")) || typeof val !== "string" || !me.kindUnits[val]) continue;
+      const prefix = p.slice(0, -"type".length);
+      for (const [f, unit] of Object.entries(me.kindUnits[val])) over[prefix + f] = unit;
+    }
+    return over;
+  }
+
   function figureRow(path, value, label, extra = {}) {
     const attr = extra.key ? "data-key" : "data-fig";
     const row = el("tr", { [attr]: path, "data-value": JSON.stringify(value ?? null) }, [
       el("th", { scope: "row", text: label || path.replaceAll("_", " ") }),
-      el("td", { text: extra.text ?? fmtFigure(path, value) }),
+      el("td", { text: extra.text ?? fmtFigure(path, value, extra.over) }),
     ]);
     return row;
   }
 
-  function keyRows(name, figs) {
+  function keyRows(name, figs, over) {
     const rows = [];
     for (const kf of KEY_FIGURES[name] || []) {
       const v = at(figs, kf.path);
       if (v === undefined) continue;
-      let text = fmtFigure(kf.path, v);
-      if (kf.unit && typeof v === "number" && !figureUnit(kf.path)) text = `${fmtNumber(v)} ${kf.unit}`;
+      let text = fmtFigure(kf.path, v, over);
+      if (kf.unit && typeof v === "number" && !figureUnit(kf.path, over)) text = `${fmtNumber(v)} ${kf.unit}`;
       const sd = kf.std ? at(figs, kf.std) : undefined;
       if (typeof sd === "number" && typeof v === "number") text = `${fmtNumber(v)} ± ${fmtNumber(sd)}${kf.unit ? ` ${kf.unit}` : ""}`;
       const bv = kf.beside ? at(figs, kf.beside) : undefined;
-      if (bv !== undefined) text += ` (preset ${fmtFigure(kf.beside, bv)})`;
+      if (bv !== undefined) text += ` (preset ${fmtFigure(kf.beside, bv, over)})`;
       if (name === "polarity" && kf.path === "sign" && typeof v === "number") text = v > 0 ? "+1 (normal)" : v < 0 ? "−1 (inverted)" : "0 (no response)";
       rows.push(figureRow(kf.path, v, kf.label, { text, key: true }));
     }
@@ -564,10 +591,11 @@ export function initCommission(hooks = {}) {
     if (finished) {
       li.append(el("p", { class: "cm-stage-msg", text: finished.message || "" }));
       const figs = finished.figures && typeof finished.figures === "object" ? finished.figures : {};
-      const keys = keyRows(name, figs);
+      const over = controllerUnits(figs);
+      const keys = keyRows(name, figs, over);
       // every figure the stage carries, the key ones included, with its unit
       const all = flattenFigures(figs);
-      const rest = all.map(([p, val]) => figureRow(p, val));
+      const rest = all.map(([p, val]) => figureRow(p, val, null, { over }));
       if (keys.length) li.append(el("table", { class: "cm-figs cm-key" }, [el("tbody", {}, keys)]));
       if (rest.length) {
         li.append(el("details", { class: "cm-more" }, [
@@ -744,7 +772,8 @@ export function initCommission(hooks = {}) {
       defaultsFromReference();
       ui.window_.focus();
     }
-    await Promise.all([loadBounds(), loadCurrent()]);
+    await Promise.all([loadBounds(), loadKinds()]);
+    await loadCurrent();
   }
 
   const close = () => {
