@@ -27,7 +27,7 @@ job's result). Stage runs are returned as :class:`~pam_control.simulate.Trace` o
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -44,7 +44,7 @@ from ..plants.base import Plant
 from ..plants.rigfaults import InputDelay
 from ..references import RampIn, Reference, Trajectory
 from ..simulate import Trace
-from .drivers import ClosedLoopDriver, SequenceDriver, StageDriver, Window
+from .drivers import Window
 from .estimators import (
     dead_time_figures,
     identify_delayed,
@@ -52,8 +52,9 @@ from .estimators import (
     pulse_figures,
     sensor_figures,
 )
+from .stages import StageRecord, StageReference, StageSpec
 
-__all__ = ["STAGES", "CommissionSettings", "run_commissioning"]
+__all__ = ["STAGES", "CommissionSettings", "commissioning_steps", "run_commissioning"]
 
 #: The stages, in order.
 STAGES: tuple[str, ...] = (
@@ -131,71 +132,6 @@ class CommissionSettings:
     seed: int = 0
 
 
-class _Const:
-    """A constant reference (deg)."""
-
-    __slots__ = ("r",)
-
-    def __init__(self, r: float) -> None:
-        self.r = float(r)
-
-    def value(self, t: float) -> float:
-        return self.r
-
-
-class _Offset:
-    """A reference shifted by a constant (deg): the operator's reference about the window."""
-
-    __slots__ = ("base", "d")
-
-    def __init__(self, base: Trajectory, d: float) -> None:
-        self.base = base
-        self.d = float(d)
-
-    def value(self, t: float) -> float:
-        return self.base.value(t) + self.d
-
-
-@dataclass
-class _Run:
-    """The sequence's state across stages: the plant, the tick counter, the records."""
-
-    plant: Plant
-    abort: Callable[[int], bool] | None
-    k: int = 0
-    traces: dict[str, Trace] = field(default_factory=dict)
-    aborted: str | None = None
-
-    def stage(self, driver: StageDriver, reference: Trajectory) -> list[Sample]:
-        """Run ``driver`` to its end through the guarded tick; its samples."""
-        out: list[Sample] = []
-        k_ref = self.k
-        plant = self.plant
-        while not driver.finished:
-            if self.abort is not None and self.abort(self.k):
-                driver.abort(f"aborted at tick {self.k}")
-                self.aborted = driver.aborted
-                break
-            # a driver has what guarded_tick reads of a controller (update, e, s, p_hat, u_raw, u)
-            s, trip = guarded_tick(self.k, plant, cast(Controller, driver), reference, k_ref)
-            out.append(s)
-            self.k += 1
-            if trip is not None:
-                driver.abort(f"trip: {trip}")
-                break
-        if driver.aborted is not None:
-            # the safe state: the command that held the joint still (the window's bias, or what
-            # the stage started from), not the last one -- after a runaway trip that is the
-            # saturated command that drove the joint away
-            w = driver.window
-            u = w.bias_v if w is not None else (out[0].u if out else 0.0)
-            for _ in range(20):
-                out.append(hold_tick(self.k, plant, reference, k_ref, u))
-                self.k += 1
-        self.traces[driver.name] = Trace.from_samples(out, plant.Ts, {"stage": driver.name})
-        return out
-
-
 def _pulse_train(heights: list[float], n_on: int, n_off: int, n_lead: int) -> list[float]:
     seq = [0.0] * n_lead
     for h in heights:
@@ -207,7 +143,13 @@ def _stage(name: str, ok: bool, figures: dict[str, Any], message: str) -> dict[s
     return {"name": name, "ok": bool(ok), "figures": figures, "message": message, "run_id": None}
 
 
-def _window_message(d: StageDriver) -> str | None:
+def _seq(
+    name: str, offsets: list[float], window: Window | None, bias_v: float, ref: StageReference
+) -> StageSpec:
+    return StageSpec(name, "sequence", ref, window, bias_v, offsets_v=tuple(offsets))
+
+
+def _window_message(d: StageRecord) -> str | None:
     if d.aborted is not None:
         return d.aborted
     if d.stopped is not None:
@@ -240,51 +182,24 @@ def _loop_figures(
     }
 
 
-def run_commissioning(
-    plant: Plant,
+def commissioning_steps(
+    Ts: float,
     settings: CommissionSettings | None = None,
-    abort: Callable[[int], bool] | None = None,
     bias_v: float = 0.0,
     compare_preset: bool = True,
     confirm: Callable[[str, str], bool] | None = None,
-) -> dict[str, Any]:
-    """Commission ``plant`` offline: every stage in order, stopping at the first that fails.
+) -> Generator[StageSpec, StageRecord, dict[str, Any]]:
+    """The sequence, step by step: yields each stage to run, receives its record, returns the
+    result.
 
-    The plant is not reset: the sequence starts where the joint rests (a real rig is where it
-    is). ``abort(k)`` is asked before every tick; True stops the stage in progress (the safe
-    state: the command held) and the sequence.
-
-    Parameters
-    ----------
-    plant : Plant
-        The rig (simulated or live behind the plant interface).
-    settings : CommissionSettings or None
-        The operator's choices; None: the defaults.
-    abort : callable or None
-        ``abort(k) -> bool``, checked every tick (E-STOP, cancel).
-    bias_v : float
-        The command in force at the start, that holds the joint still (V).
-    compare_preset : bool
-        Also run the built-in ``hardware`` preset on the operator's reference after the
-        designed controller (``verification["preset"]``).
-    confirm : callable or None
-        ``confirm(stage, what) -> bool``, asked before each stage that moves the joint (the
-        command line asks the operator; ``--yes`` and the REST job pass None: all run).
-        False stops the sequence there, that stage failed as declined.
-
-    Returns
-    -------
-    dict
-        ``ok``, ``stages`` (``name, ok, figures, message, run_id``), ``sign`` (``"normal"``,
-        ``"inverted"`` or None), ``dead_time_ms``, ``model`` (``a, b, K, wn, zeta, nk``),
-        ``controller`` (a body ``PUT /api/controller`` accepts), ``verification``
-        (``rmse_deg, saturated_fraction, mean_abs_du_v``, the prediction and the preset's
-        figures), ``window``, ``profile`` (its name) and ``profile_data`` (what the profile
-        holds), and ``traces`` (each stage's :class:`~pam_control.simulate.Trace`; not JSON).
+    All the estimation and design between stages happens here (pure numerics); the caller only
+    runs each :class:`~.stages.StageSpec` through the one tick and sends back its
+    :class:`~.stages.StageRecord` -- offline (:func:`run_commissioning`) or in the live
+    server's loop (``server.jobs.commission``). The parameters are :func:`run_commissioning`'s
+    (``Ts``: the plant's sample time, s); the return value is its result without ``traces``
+    (an empty dict the caller fills).
     """
     cfg = settings if settings is not None else CommissionSettings()
-    Ts = plant.Ts
-    run = _Run(plant, abort)
     stages: list[dict[str, Any]] = []
     result: dict[str, Any] = {
         "ok": False,
@@ -297,7 +212,7 @@ def run_commissioning(
         "window": None,
         "profile": cfg.profile,
         "profile_data": None,
-        "traces": run.traces,
+        "traces": {},
         "failed_stage": None,
     }
 
@@ -313,17 +228,17 @@ def run_commissioning(
         return max(1, round(t_s / Ts))
 
     # -- 1. link -----------------------------------------------------------------------------
-    win0 = Window(0.0, cfg.half_width_deg, bias_v, cfg.du_limit_v)
-    stats0 = plant.link_stats()
-    d = SequenceDriver("link", [0.0] * n(cfg.link_s), Ts, win0)
-    d.window = None  # the window is centred on where the joint rests: known after this stage
-    samples = run.stage(d, _Const(0.0))
+    Window(0.0, cfg.half_width_deg, bias_v, cfg.du_limit_v)  # the settings' checks
+    # no window: it is centred on where the joint rests, known after this stage
+    d = yield _seq("link", [0.0] * n(cfg.link_s), None, bias_v, StageReference(0.0))
+    samples = d.samples
     if d.aborted is not None:
         return fail("link", {}, d.aborted)
     center = float(np.mean([s.theta for s in samples]))
+    at_center = StageReference(center)
     win = Window(center, cfg.half_width_deg, bias_v, cfg.du_limit_v)
     result["window"] = win.to_dict()
-    stats1 = plant.link_stats()
+    stats0, stats1 = d.link_before, d.link_after
     k_arr = np.array([s.k for s in samples])
     if stats0 is None or stats1 is None:
         lf = link_figures(k_arr * Ts, k_arr, Ts)
@@ -365,12 +280,13 @@ def run_commissioning(
     dither = [cfg.dither_v if (i // half) % 2 == 0 else -cfg.dither_v for i in range(nd)]
     if declined("sensor", f"a {cfg.dither_v:g} V dither for {cfg.dither_s:g} s"):
         return fail("sensor", {}, "declined by the operator")
-    d = SequenceDriver("sensor", [0.0] * n(cfg.rest_s) + dither + [0.0] * n(0.5), Ts, win)
-    samples = run.stage(d, _Const(center))
+    d = yield _seq(
+        "sensor", [0.0] * n(cfg.rest_s) + dither + [0.0] * n(0.5), win, bias_v, at_center
+    )
     stop = _window_message(d)
     if stop is not None:
         return fail("sensor", {}, stop)
-    sf = sensor_figures(d.theta, d.u_log, Ts, moving_v=0.5 * cfg.dither_v)
+    sf = sensor_figures(d.theta, d.u, Ts, moving_v=0.5 * cfg.dither_v)
     if sf["stuck"]:
         return fail(
             "sensor",
@@ -396,14 +312,17 @@ def run_commissioning(
     on, off = n(cfg.pulse_s), n(cfg.pulse_s)
     if declined("polarity", f"pulses of +/- {cfg.polarity_v:g} V, {cfg.pulse_s:g} s each"):
         return fail("polarity", {}, "declined by the operator")
-    d = SequenceDriver(
-        "polarity", _pulse_train([cfg.polarity_v, -cfg.polarity_v], on, off, n(0.4)), Ts, win
+    d = yield _seq(
+        "polarity",
+        _pulse_train([cfg.polarity_v, -cfg.polarity_v], on, off, n(0.4)),
+        win,
+        bias_v,
+        at_center,
     )
-    samples = run.stage(d, _Const(center))
     stop = _window_message(d)
     if stop is not None and d.aborted is not None:
         return fail("polarity", {}, stop)
-    pf = pulse_figures(d.theta, d.u_log, Ts, bias_v)
+    pf = pulse_figures(d.theta, d.u, Ts, bias_v)
     pf["max_excursion_deg"] = d.max_excursion_deg
     if stop is not None:
         pf["stopped"] = stop
@@ -427,13 +346,14 @@ def run_commissioning(
     amp = min(0.85 * cfg.du_limit_v, 0.6 * cfg.half_width_deg / K3)
     if declined("dead_time", f"four pulses of +/- {amp:.3f} V"):
         return fail("dead_time", {}, "declined by the operator")
-    d = SequenceDriver("dead_time", _pulse_train([amp, -amp, amp, -amp], on, off, n(0.4)), Ts, win)
-    samples = run.stage(d, _Const(center))
+    d = yield _seq(
+        "dead_time", _pulse_train([amp, -amp, amp, -amp], on, off, n(0.4)), win, bias_v, at_center
+    )
     stop = _window_message(d)
     if stop is not None:
         return fail("dead_time", {"amplitude_v": amp}, stop)
-    dt = dead_time_figures(d.theta, d.u_log, Ts, max_ticks=30)
-    pf4 = pulse_figures(d.theta, d.u_log, Ts, bias_v)
+    dt = dead_time_figures(d.theta, d.u, Ts, max_ticks=30)
+    pf4 = pulse_figures(d.theta, d.u, Ts, bias_v)
     dt.update(
         {
             "amplitude_v": amp,
@@ -467,21 +387,20 @@ def run_commissioning(
     u_id = design_excitation("prbs", n(cfg.ident_s), a_id, cfg.seed, Ts)
     if declined("identification", f"a {a_id:.3f} V PRBS for {cfg.ident_s:g} s"):
         return fail("identification", {}, "declined by the operator")
-    d = SequenceDriver("identification", [0.0] * n(0.5) + u_id.tolist(), Ts, win)
-    samples = run.stage(d, _Const(center))
+    d = yield _seq("identification", [0.0] * n(0.5) + u_id.tolist(), win, bias_v, at_center)
     stop = _window_message(d)
     if stop is not None:
         return fail("identification", {"amplitude_v": a_id}, stop)
     lead = n(0.5)
     # the measured dead time is the model's input delay; a regulator's pressure lag on top of
     # it shows as a b1 of the wrong sign, which one or two more ticks of delay take up
-    fit = identify_delayed(d.theta[lead:], d.u_log[lead:], Ts, nk)
+    fit = identify_delayed(d.theta[lead:], d.u[lead:], Ts, nk)
     nk_id = nk
     for extra in range(1, 6):
         if not fit.b[0] <= 0.0 < fit.b[1]:  # only the folded-delay signature walks on
             break
         nk_id = nk + extra
-        fit = identify_delayed(d.theta[lead:], d.u_log[lead:], Ts, nk_id)
+        fit = identify_delayed(d.theta[lead:], d.u[lead:], Ts, nk_id)
     idf = fit.to_dict()
     idf.update({"amplitude_v": a_id, "max_excursion_deg": d.max_excursion_deg, "nk": nk_id})
     arx = fit.model
@@ -570,18 +489,25 @@ def run_commissioning(
 
     # -- 7. verification --------------------------------------------------------------------------
     small_cfg = hw.with_changes(u_max=min(2.0, abs(bias_v) + cfg.du_limit_v))
-    ctrl = make_controller(small_cfg, model)
-    ctrl.reset(u_prev=bias_v)
-    ref_small = RampIn(_Offset(small_ref, center), center, 1.0)
+    ref_small = StageReference(center, small_ref, center, 1.0)
     if declined(
         "verification",
         f"the designed loop closed at +/- {a_small:.1f} deg, then the operator's reference",
     ):
         return fail("verification", {}, "declined by the operator")
-    d_small = ClosedLoopDriver(
-        "verification_small", ctrl, n(cfg.small_s), Ts, win, u_max_v=small_cfg.u_max
+    d_small = yield StageSpec(
+        "verification_small",
+        "closed_loop",
+        ref_small,
+        win,
+        bias_v,
+        controller=small_cfg,
+        model=model,
+        u_prev_v=bias_v,
+        n_ticks=n(cfg.small_s),
+        u_max_v=small_cfg.u_max,
     )
-    samples = run.stage(d_small, ref_small)
+    samples = d_small.samples
     stop = _window_message(d_small)
     vf_small = _loop_figures(samples, small_cfg.u_max, n(1.0))
     vf_small["max_excursion_deg"] = d_small.max_excursion_deg
@@ -595,12 +521,20 @@ def run_commissioning(
     if gate_msgs:
         return fail("verification", {"small": vf_small}, "small amplitude: " + ", ".join(gate_msgs))
     # the loop is verified: the window is lifted, the live guard stays
-    ctrl = make_controller(hw, model)
-    ctrl.reset(u_prev=samples[-1].u)
     y_now = samples[-1].theta
-    ref_op = RampIn(_Offset(op_ref, center), y_now, 1.0)
-    d_op = ClosedLoopDriver("verification", ctrl, n(cfg.verify_s), Ts, None, u_max_v=hw.u_max)
-    samples = run.stage(d_op, ref_op)
+    d_op = yield StageSpec(
+        "verification",
+        "closed_loop",
+        StageReference(center, op_ref, y_now, 1.0),
+        None,
+        bias_v,
+        controller=hw,
+        model=model,
+        u_prev_v=samples[-1].u,
+        n_ticks=n(cfg.verify_s),
+        u_max_v=hw.u_max,
+    )
+    samples = d_op.samples
     vf = _loop_figures(samples, hw.u_max, n(2.0))
     pred = design_fig["designed"]
     verification: dict[str, Any] = {**vf, "small": vf_small, "predicted": pred}
@@ -608,11 +542,17 @@ def run_commissioning(
         result["verification"] = verification
         return fail("verification", verification, d_op.aborted)
     if compare_preset:
-        pc = make_controller(preset("hardware").config)
-        pc.reset(u_prev=samples[-1].u)
-        ref_p = RampIn(_Offset(op_ref, center), samples[-1].theta, 1.0)
-        d_p = ClosedLoopDriver("preset_hardware", pc, n(cfg.verify_s), Ts, None)
-        sp = run.stage(d_p, ref_p)
+        d_p = yield StageSpec(
+            "preset_hardware",
+            "closed_loop",
+            StageReference(center, op_ref, samples[-1].theta, 1.0),
+            None,
+            bias_v,
+            controller=preset("hardware").config,
+            u_prev_v=samples[-1].u,
+            n_ticks=n(cfg.verify_s),
+        )
+        sp = d_p.samples
         pv: dict[str, Any] = {**_loop_figures(sp, 2.0, n(2.0)), "tripped": d_p.aborted}
         verification["preset"] = pv
     result["verification"] = verification
@@ -637,3 +577,95 @@ def run_commissioning(
         "controller": result["controller"],
     }
     return result
+
+
+def run_commissioning(
+    plant: Plant,
+    settings: CommissionSettings | None = None,
+    abort: Callable[[int], bool] | None = None,
+    bias_v: float = 0.0,
+    compare_preset: bool = True,
+    confirm: Callable[[str, str], bool] | None = None,
+) -> dict[str, Any]:
+    """Commission ``plant`` offline: every stage in order, stopping at the first that fails.
+
+    A thin loop over :func:`commissioning_steps`: each stage's driver runs to its end through
+    the guarded tick (:func:`pam_control.loop.guarded_tick`). The plant is not reset: the
+    sequence starts where the joint rests (a real rig is where it is). ``abort(k)`` is asked
+    before every tick; True stops the stage in progress (the safe state: the command held) and
+    the sequence.
+
+    Parameters
+    ----------
+    plant : Plant
+        The rig (simulated or live behind the plant interface).
+    settings : CommissionSettings or None
+        The operator's choices; None: the defaults.
+    abort : callable or None
+        ``abort(k) -> bool``, checked every tick (E-STOP, cancel).
+    bias_v : float
+        The command in force at the start, that holds the joint still (V).
+    compare_preset : bool
+        Also run the built-in ``hardware`` preset on the operator's reference after the
+        designed controller (``verification["preset"]``).
+    confirm : callable or None
+        ``confirm(stage, what) -> bool``, asked before each stage that moves the joint (the
+        command line asks the operator; ``--yes`` and the REST job pass None: all run).
+        False stops the sequence there, that stage failed as declined.
+
+    Returns
+    -------
+    dict
+        ``ok``, ``stages`` (``name, ok, figures, message, run_id``), ``sign`` (``"normal"``,
+        ``"inverted"`` or None), ``dead_time_ms``, ``model`` (``a, b, K, wn, zeta, nk``),
+        ``controller`` (a body ``PUT /api/controller`` accepts), ``verification``
+        (``rmse_deg, saturated_fraction, mean_abs_du_v``, the prediction and the preset's
+        figures), ``window``, ``profile`` (its name) and ``profile_data`` (what the profile
+        holds), and ``traces`` (each stage's :class:`~pam_control.simulate.Trace`; not JSON).
+    """
+    Ts = plant.Ts
+    steps = commissioning_steps(Ts, settings, bias_v, compare_preset, confirm)
+    traces: dict[str, Trace] = {}
+    k = 0
+    try:
+        spec = next(steps)
+        while True:
+            rec, k = _run_stage(plant, spec, k, abort)
+            traces[spec.name] = Trace.from_samples(rec.samples, Ts, {"stage": spec.name})
+            spec = steps.send(rec)
+    except StopIteration as stop:
+        result: dict[str, Any] = stop.value
+    result["traces"].update(traces)
+    return result
+
+
+def _run_stage(
+    plant: Plant, spec: StageSpec, k: int, abort: Callable[[int], bool] | None
+) -> tuple[StageRecord, int]:
+    """Run one stage's driver to its end through the guarded tick from tick ``k``; its record
+    and the next tick."""
+    driver, reference = spec.build(plant.Ts)
+    before = plant.link_stats()
+    out: list[Sample] = []
+    k_ref = k
+    while not driver.finished:
+        if abort is not None and abort(k):
+            driver.abort(f"aborted at tick {k}")
+            break
+        # a driver has what guarded_tick reads of a controller (update, e, s, p_hat, u_raw, u)
+        s, trip = guarded_tick(k, plant, cast(Controller, driver), reference, k_ref)
+        out.append(s)
+        k += 1
+        if trip is not None:
+            driver.abort(f"trip: {trip}")
+            break
+    if driver.aborted is not None:
+        # the safe state: the command that held the joint still (the window's bias, or what
+        # the stage started from), not the last one -- after a runaway trip that is the
+        # saturated command that drove the joint away
+        w = driver.window
+        u = w.bias_v if w is not None else (out[0].u if out else 0.0)
+        for _ in range(20):
+            out.append(hold_tick(k, plant, reference, k_ref, u))
+            k += 1
+    return StageRecord.of_driver(driver, out, before, plant.link_stats()), k

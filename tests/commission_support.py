@@ -1,9 +1,9 @@
 """The commissioning sequence's outputs on fixed plants, as plain data (for the golden file).
 
-``uv run python -m tests.unit.commission_golden FILE`` writes them; the file in
+``uv run python tests/commission_support.py FILE`` writes them; the file in
 ``tests/unit/data/commission_golden.json`` was written by the sequence as it was before it became
-a step-wise generator (commit 87fa48e), and ``test_commission_steps.py`` checks the sequence
-still gives exactly those numbers (floats compared as their bits).
+a step-wise generator (commit 87fa48e), and ``tests/unit/test_commission_steps.py`` checks the
+sequence still gives exactly those numbers (floats compared as their bits).
 """
 
 from __future__ import annotations
