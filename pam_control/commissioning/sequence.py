@@ -188,6 +188,7 @@ def commissioning_steps(
     bias_v: float = 0.0,
     compare_preset: bool = True,
     confirm: Callable[[str, str], bool] | None = None,
+    into: dict[str, Any] | None = None,
 ) -> Generator[StageSpec, StageRecord, dict[str, Any]]:
     """The sequence, step by step: yields each stage to run, receives its record, returns the
     result.
@@ -197,24 +198,28 @@ def commissioning_steps(
     :class:`~.stages.StageRecord` -- offline (:func:`run_commissioning`) or in the live
     server's loop (``server.jobs.commission``). The parameters are :func:`run_commissioning`'s
     (``Ts``: the plant's sample time, s); the return value is its result without ``traces``
-    (an empty dict the caller fills).
+    (an empty dict the caller fills). ``into``: a dict the result is built in, in place, as the
+    stages finish (a live job shows ``stages`` and ``window`` from it while the sequence runs).
     """
     cfg = settings if settings is not None else CommissionSettings()
     stages: list[dict[str, Any]] = []
-    result: dict[str, Any] = {
-        "ok": False,
-        "stages": stages,
-        "sign": None,
-        "dead_time_ms": None,
-        "model": None,
-        "controller": None,
-        "verification": None,
-        "window": None,
-        "profile": cfg.profile,
-        "profile_data": None,
-        "traces": {},
-        "failed_stage": None,
-    }
+    result: dict[str, Any] = into if into is not None else {}
+    result.update(
+        {
+            "ok": False,
+            "stages": stages,
+            "sign": None,
+            "dead_time_ms": None,
+            "model": None,
+            "controller": None,
+            "verification": None,
+            "window": None,
+            "profile": cfg.profile,
+            "profile_data": None,
+            "traces": {},
+            "failed_stage": None,
+        }
+    )
 
     def fail(name: str, figures: dict[str, Any], message: str) -> dict[str, Any]:
         stages.append(_stage(name, False, figures, message))

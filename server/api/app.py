@@ -29,6 +29,7 @@ from server.api.access import Actor, ControlLock
 from server.api.errors import field_bounds, install_error_handlers
 from server.api.estop_port import EstopListener
 from server.api.routers import ROUTERS, RUNS_ROUTERS
+from server.api.routers.commission import CommissionRequest
 from server.api.routers.docs import router as docs_router
 from server.api.routers.loop import install as install_loop_api
 from server.api.schemas import LoadIn, PresetIn, ReferenceIn, SafetyIn
@@ -224,7 +225,9 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
     app.state.settings = settings
     app.state.control_lock = lock = ControlLock(settings.lock_enabled, settings.control_lock_idle_s)
     app.state.tls_fingerprint = fingerprint_sha256(settings.tls_cert) if settings.tls_cert else None
-    install_error_handlers(app, field_bounds([ReferenceIn, LoadIn, SafetyIn, PresetIn]))
+    install_error_handlers(
+        app, field_bounds([ReferenceIn, LoadIn, SafetyIn, PresetIn, CommissionRequest])
+    )
     for r in ROUTERS:
         app.include_router(r)
     app.include_router(docs_router)

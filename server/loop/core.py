@@ -45,6 +45,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal, TypeVar, cast
 
+from pam_control.commissioning.drivers import StageDriver
+from pam_control.commissioning.stages import StageSpec
 from pam_control.controllers import (
     ConfigBase,
     Controller,
@@ -77,6 +79,7 @@ from pam_control.valves import U_MAX_V
 from server.port.commands import (
     ACTOR,
     Applied,
+    CancelStage,
     Command,
     ControllerReply,
     Emit,
@@ -87,6 +90,7 @@ from server.port.commands import (
     RaiseAlarm,
     Reset,
     RunReply,
+    RunStage,
     RunState,
     SetController,
     SetLoad,
@@ -94,6 +98,7 @@ from server.port.commands import (
     SetOpenLoop,
     SetReference,
     SetSafety,
+    StageHandle,
     Start,
     StartExperiment,
     Stop,
@@ -392,6 +397,33 @@ class _OpenLoopDriver:
         return self.i >= len(self.seq)
 
 
+class _StageRun:
+    """A commissioning stage in the loop: its driver in place of the controller, its handle."""
+
+    __slots__ = ("closed", "driver", "handle", "link_before", "name", "run", "spec")
+
+    def __init__(
+        self, spec: StageSpec, driver: StageDriver, handle: StageHandle, link_before: Any
+    ) -> None:
+        self.spec = spec
+        self.name = spec.name
+        self.driver = driver
+        self.handle = handle
+        self.closed = spec.kind == "closed_loop"
+        self.link_before = link_before
+        self.run: int | None = None
+
+    def hold_command(self) -> float:
+        """What holds the joint still after the stage (V): the window's bias, else the stage's
+        first command (what it started from), else its bias."""
+        d = self.driver
+        if d.window is not None:
+            return d.window.bias_v
+        if d.u_log:
+            return d.u_log[0]
+        return self.spec.bias_v
+
+
 def _settle(fut: asyncio.Future[Any], value: Any = None, exc: BaseException | None = None) -> None:
     """Resolve a future from any thread (no-op if it was cancelled meanwhile)."""
 
@@ -503,6 +535,7 @@ class LoopService(SnapshotCache):
         self._alarm_seq = 0
         self._last_fault: str | None = None
         self._open: _OpenLoopDriver | None = None
+        self._stage: _StageRun | None = None
         self.safe_policy = SafePolicy(estop=estop_safe, ramp_s=safe_ramp_s, Ts=self.Ts)
         self.start_ramp_s = _check_start_ramp(start_ramp_s)
         #: The command while no law drives the valves (stopped, e-stopped, tripped).
@@ -584,6 +617,12 @@ class LoopService(SnapshotCache):
     def open_loop_active(self) -> bool:
         """True while an open-loop sequence drives the plant."""
         return self._open is not None
+
+    @property
+    def stage_active(self) -> str | None:
+        """The name of the commissioning stage driving the plant, or None."""
+        st = self._stage
+        return None if st is None else st.name
 
     @property
     def ticking(self) -> bool:
@@ -742,6 +781,9 @@ class LoopService(SnapshotCache):
             prep = self._prepare_experiment(cmd)
         elif isinstance(cmd, SetOpenLoop) and cmd.u_sequence is not None:
             prep = asyncio.get_running_loop().create_future()
+        elif isinstance(cmd, RunStage):
+            # the driver (a controller's design included) is built here, off the boundary
+            prep = (self._build_stage(cmd), asyncio.get_running_loop().create_future())
         by = ACTOR.get()
         applied = await self.apply(lambda s: s.execute(cmd, prep, by), urgent=cmd.urgent)
         if isinstance(cmd, StartExperiment):
@@ -796,6 +838,16 @@ class LoopService(SnapshotCache):
                 assert seq is not None  # None is the case above
                 fut = prep if prep is not None else asyncio.get_running_loop().create_future()
                 return self._do_open_loop(list(seq), fut, label)
+            case RunStage(label=label):
+                built, fut = (
+                    prep
+                    if prep is not None
+                    else (self._build_stage(cmd), asyncio.get_running_loop().create_future())
+                )
+                spec_, driver, ref = built
+                return self._do_stage(spec_, driver, ref, fut, label)
+            case CancelStage(reason=reason):
+                return self._cancel_stage(reason)
             case StartExperiment():
                 exp, record = prep if prep is not None else self._prepare_experiment(cmd)
                 return self._do_experiment(exp, record)
@@ -919,7 +971,14 @@ class LoopService(SnapshotCache):
         self._emit(ev)
 
     def _end_run(self, action: RunAction, reason: str) -> None:
-        """End the run in progress (if any) with ``action``; abort an open-loop sequence."""
+        """End the run in progress (if any) with ``action``; abort an open-loop sequence or a
+        commissioning stage."""
+        if self._stage is not None:
+            st = self._stage
+            self._stage = None
+            st.driver.abort(f"trip: {reason}" if action == "trip" else reason)
+            self._traj = self.reference
+            _settle(st.handle.done, self._stage_outcome(st, action, reason))
         if self._open is not None:
             drv = self._open
             self._open = None
@@ -1200,7 +1259,9 @@ class LoopService(SnapshotCache):
         """Enter the safe state ``safe_policy`` gives ``cause``, from the command now applied
         (while running: its mean over the policy's hold window)."""
         u_now = self._safe.command(self._k) if self._state != "running" else self._u_mean.mean()
-        if self._open is not None or not math.isfinite(u_now):
+        if self._stage is not None:
+            u_now = self._stage.hold_command()
+        elif self._open is not None or not math.isfinite(u_now):
             u_now = 0.0
         self._safe = self.safe_policy.enter(cause, u_now, self._k)
 
@@ -1326,6 +1387,8 @@ class LoopService(SnapshotCache):
         self._check_can_run()
         if self._open is not None:
             raise CommandError("an open-loop sequence is already running")
+        if self._stage is not None:
+            raise CommandError(f"a commissioning stage ({self._stage.name}) is running")
         handle = OpenLoopHandle(self._k, len(seq), fut)
         self._ramp = None
         self._traj = self.reference
@@ -1341,6 +1404,74 @@ class LoopService(SnapshotCache):
             )
         )
         return handle
+
+    def _build_stage(self, cmd: RunStage) -> tuple[StageSpec, StageDriver, Trajectory]:
+        """The stage's spec, driver and reference (off the boundary: a law's design)."""
+        spec = StageSpec.from_dict(cmd.spec)
+        driver, ref = spec.build(self.Ts)
+        return spec, driver, ref
+
+    def _do_stage(
+        self,
+        spec: StageSpec,
+        driver: StageDriver,
+        ref: Trajectory,
+        fut: asyncio.Future[dict[str, Any]],
+        label: str,
+    ) -> StageHandle:
+        self._check_can_run()
+        if self._state == "running" or self._open is not None or self._stage is not None:
+            what = f"stage {self._stage.name}" if self._stage is not None else "a run"
+            raise CommandError(
+                f"{what} is in progress (run {self._run_active}): a commissioning stage starts "
+                "from rest; stop it first"
+            )
+        handle = StageHandle(self._k, spec.max_ticks, fut)
+        st = _StageRun(spec, driver, handle, self.plant.link_stats())
+        self._ramp = None
+        self._traj = ref  # the stage's own reference, on the stage's clock
+        self._traj_until = None
+        self._clear_alarms("commissioning stage start")
+        self._k_ref = self._k
+        self.live_guard.reset()
+        self._u_run_start = st.hold_command()
+        self._stage = st
+        self._begin_run(open_loop=True, label=f"{label}:{spec.name}")
+        st.run = self._run_active
+        return handle
+
+    def _stage_outcome(self, st: _StageRun, end: str, reason: str | None) -> dict[str, Any]:
+        """What the stage's handle resolves to (its driver's own lists, not copies)."""
+        d = st.driver
+        trip = getattr(d, "trip", None)
+        return {
+            "name": st.name,
+            "k_start": st.handle.k_start,
+            "k_end": self._k,
+            "end": end,
+            "reason": reason,
+            "stopped": d.stopped,
+            "aborted": d.aborted,
+            "max_excursion_deg": d.max_excursion_deg,
+            "clipped": d.clipped,
+            "trip": trip,
+            "theta": d.theta,
+            "u": d.u_log,
+            "hold_v": st.hold_command(),
+            "run": st.run,
+            "link_before": st.link_before,
+            "link_after": self.plant.link_stats(),
+        }
+
+    def _cancel_stage(self, reason: str) -> bool:
+        """Stop the stage in progress now; the loop holds its hold command."""
+        st = self._stage
+        if st is None:
+            return False
+        self._safe = SafeState("hold", st.hold_command(), self._k, cause="stop")
+        self._end_run("stop", reason)
+        self._state = "stopped"
+        return True
 
     # -- the tick -------------------------------------------------------------------------------
     def _tick(self) -> None:
@@ -1368,7 +1499,13 @@ class LoopService(SnapshotCache):
         plant.arm(self._state == "running")
         if self._state == "running":
             drv = self._open
-            ctrl = cast(Controller, drv) if drv is not None else self.controller
+            st = self._stage
+            if drv is not None:
+                ctrl = cast(Controller, drv)
+            elif st is not None:
+                ctrl = cast(Controller, st.driver)
+            else:
+                ctrl = self.controller
             until = self._traj_until
             if until is not None and k >= until:  # the ramp or blend is over
                 self._traj = self.reference
@@ -1392,15 +1529,27 @@ class LoopService(SnapshotCache):
             self._push(sample)
             self._u_mean.push(sample.u)
             u_raw = sample.u_raw
-            u_max = getattr(ctrl.config, "u_max", U_MAX_V) if drv is None else math.inf
+            if st is not None:
+                u_max = st.spec.u_max_v if st.closed else math.inf
+            else:
+                u_max = getattr(ctrl.config, "u_max", U_MAX_V) if drv is None else math.inf
             self.command_health.push(sample.u, u_raw > u_max or u_raw < -u_max)
-            if reason is None and drv is None:
+            if reason is None and drv is None and (st is None or st.closed):
                 why = self.live_guard.update(sample.theta, sample.ref, sample.u, u_max)
                 if why is not None:
                     safe = SafeState("hold", self._u_run_start, k + 1, cause="runaway")
                     reason = Trip(f"live guard: {why}", "runaway", safe)
             if reason is not None:
                 self._do_trip(reason)
+            elif st is not None and st.driver.finished:
+                self._k = k + 1  # the stage's last tick is done: its end at the next tick
+                self._safe = SafeState("hold", st.hold_command(), k + 1, cause="stop")
+                self._stage = None
+                self._traj = self.reference
+                _settle(st.handle.done, self._stage_outcome(st, "done", None))
+                self._end_run("stop", f"commissioning stage {st.name} done")
+                self._state = "stopped"
+                return
             elif drv is not None and drv.finished:
                 self._k = k + 1  # the sequence's last tick is done: events at the next tick
                 self._open = None

@@ -94,6 +94,7 @@ from server.port.commands import (
     SetMetaOfRun,
     SetRunMeta,
     SetRunSummary,
+    StageHandle,
     StoreRequest,
 )
 from server.port.events import AnyEvent
@@ -467,7 +468,7 @@ class LoopChild:
         self._status_seq = 0
         self._last_push = 0.0
         self._sem: asyncio.Semaphore | None = None
-        self._handles: dict[int, OpenLoopHandle] = {}
+        self._handles: dict[int, OpenLoopHandle | StageHandle] = {}
         self._next_handle = 0
         #: The database ids of runs last sent to the web side (None: the database refused it).
         self._db_ids_sent: dict[int, int | None] = {}
@@ -692,7 +693,7 @@ class LoopChild:
                     return
                 async with self._sem:
                     applied = await svc.send(cmd)
-                if isinstance(applied.value, OpenLoopHandle):
+                if isinstance(applied.value, OpenLoopHandle | StageHandle):
                     self._reply(mid, k=applied.k, handle=self._track(applied.value))
                 else:
                     self._reply(mid, k=applied.k, value=applied.value)
@@ -736,23 +737,26 @@ class LoopChild:
                 return await asyncio.wrap_future(fut)
         raise ValueError(f"{type(req).__name__} is not a run recorder request")
 
-    def _track(self, handle: OpenLoopHandle) -> dict[str, Any]:
+    def _track(self, handle: OpenLoopHandle | StageHandle) -> dict[str, Any]:
         self._next_handle += 1
         hid = self._next_handle
         self._handles[hid] = handle
+        stage = isinstance(handle, StageHandle)
 
-        def done(fut: asyncio.Future[int]) -> None:
+        def done(fut: asyncio.Future[Any]) -> None:
             self._handles.pop(hid, None)
             if fut.cancelled():
                 self.out.send({"type": "open_loop", "hid": hid, "error": {"type": "Cancelled"}})
             elif fut.exception() is not None:
                 err = encode_error(fut.exception())  # type: ignore[arg-type]
                 self.out.send({"type": "open_loop", "hid": hid, "error": err})
+            elif stage:  # a commissioning stage's outcome (its records: plain floats)
+                self.out.send({"type": "open_loop", "hid": hid, "outcome": encode(fut.result())})
             else:
                 self.out.send({"type": "open_loop", "hid": hid, "k_end": fut.result()})
 
         handle.done.add_done_callback(done)
-        return {"hid": hid, "k_start": handle.k_start, "n": handle.n}
+        return {"hid": hid, "k_start": handle.k_start, "n": handle.n, "stage": stage}
 
     # -- replies and status ------------------------------------------------------------------------
     def _status_msg(self) -> dict[str, Any]:

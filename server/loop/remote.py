@@ -72,6 +72,7 @@ from server.port.commands import (
     SetMetaOfRun,
     SetRunMeta,
     SetRunSummary,
+    StageHandle,
     StoreRequest,
 )
 from server.port.events import AnyEvent, LoopEvent
@@ -245,7 +246,7 @@ class RemoteLoopService(SnapshotCache):
         self._pending: dict[int, tuple[concurrent.futures.Future[Any], Callable[..., Any]]] = {}
         self._next_id = 0
         self._lock = threading.Lock()
-        self._handles: dict[int, asyncio.Future[int]] = {}
+        self._handles: dict[int, asyncio.Future[Any]] = {}
         self._early: dict[int, dict[str, Any]] = {}
         self._mem: LoopShm | None = None
         self._samples: SampleReader | None = None
@@ -614,6 +615,8 @@ class RemoteLoopService(SnapshotCache):
             if not isinstance(err, OpenLoopAbortedError):
                 err = OpenLoopAbortedError(str(err))
             fut.set_exception(err)
+        elif "outcome" in msg:
+            fut.set_result(decode(msg["outcome"]))
         else:
             fut.set_result(int(msg["k_end"]))
 
@@ -664,14 +667,16 @@ class RemoteLoopService(SnapshotCache):
             return Applied(k, self._new_handle(reply["handle"]))
         return Applied(k, decode(reply.get("value")))
 
-    def _new_handle(self, h: dict[str, Any]) -> OpenLoopHandle:
+    def _new_handle(self, h: dict[str, Any]) -> OpenLoopHandle | StageHandle:
         loop = asyncio.get_running_loop()
-        fut: asyncio.Future[int] = loop.create_future()
+        fut: asyncio.Future[Any] = loop.create_future()
         hid = int(h["hid"])
         self._handles[hid] = fut
         early = self._early.pop(hid, None)
         if early is not None:
             self._settle_handle(early)
+        if h.get("stage"):
+            return StageHandle(int(h["k_start"]), int(h["n"]), fut)
         return OpenLoopHandle(int(h["k_start"]), int(h["n"]), fut)
 
     def _store_request(self, req: StoreRequest[Any]) -> concurrent.futures.Future[Any]:

@@ -38,6 +38,7 @@ __all__ = [
     "COMMANDS",
     "STORE_REQUESTS",
     "Applied",
+    "CancelStage",
     "ChangedReply",
     "Command",
     "ControllerReply",
@@ -53,6 +54,7 @@ __all__ = [
     "ReferenceReply",
     "Reset",
     "RunReply",
+    "RunStage",
     "RunState",
     "SetController",
     "SetLoad",
@@ -63,6 +65,7 @@ __all__ = [
     "SetRunMeta",
     "SetRunSummary",
     "SetSafety",
+    "StageHandle",
     "Start",
     "StartExperiment",
     "Stop",
@@ -108,6 +111,31 @@ class OpenLoopHandle:
     k_start: int
     n: int
     done: asyncio.Future[int]
+
+
+@dataclass
+class StageHandle:
+    """A commissioning stage running in the loop (the reply of :class:`RunStage`).
+
+    Attributes
+    ----------
+    k_start : int
+        The stage's first tick.
+    n : int
+        Its ticks at most (a window stop ends it earlier).
+    done : asyncio.Future
+        Resolves, when the stage ends however it ends, to its outcome: ``k_start``, ``k_end``
+        (the first tick after it), ``end`` (``done``: the driver finished, its window stop
+        included; else the run's end action: ``stop``, ``estop``, ``trip``, ``shutdown``),
+        ``reason``, the driver's ``stopped``, ``aborted``, ``max_excursion_deg``, ``clipped``,
+        ``theta`` and ``u`` (what it saw and applied, one a tick: deg, V), ``hold_v`` (the
+        command the loop holds after it), ``run`` (the loop's run counter) and the plant's
+        ``link_before`` / ``link_after`` (``link_stats()``, None for a simulated plant).
+    """
+
+    k_start: int
+    n: int
+    done: asyncio.Future[dict[str, Any]]
 
 
 class ChangedReply(TypedDict):
@@ -347,6 +375,48 @@ class SetOpenLoop(Command["OpenLoopHandle | None"]):
 
 
 @dataclass(frozen=True, slots=True)
+class RunStage(Command[StageHandle]):
+    """Run one commissioning stage's driver (:class:`pam_control.commissioning.stages.StageSpec`,
+    as its ``to_dict`` data) in place of the controller, as a run of its own labelled
+    ``label:name``; from rest only (409 while a run is in progress). The driver goes through the
+    same guarded tick as the law; a closed-loop stage also through the live guard. It ends when
+    the driver finishes, or at a stop, an e-stop, a trip or a :class:`CancelStage`; the loop
+    then holds the stage's hold command (the window's bias).
+
+    Raises
+    ------
+    ValueError
+        A field of the stage that does not hold (named).
+    """
+
+    spec: Mapping[str, Any]
+    label: str = "commission"
+
+    def __post_init__(self) -> None:
+        from pam_control.commissioning.stages import StageSpec
+
+        if not isinstance(self.spec, Mapping):
+            raise ValueError(f"spec must be an object (got {type(self.spec).__name__})")
+        StageSpec.from_dict(self.spec)  # its checks, by name
+        if not isinstance(self.label, str) or not 0 < len(self.label) <= 40:
+            raise ValueError(f"label must be a string of 1 to 40 characters (got {self.label!r})")
+        object.__setattr__(self, "spec", dict(self.spec))
+
+
+@dataclass(frozen=True, slots=True)
+class CancelStage(Command[bool]):
+    """Stop the commissioning stage in progress at this boundary: the run ends (``stop``,
+    ``reason``) and the loop holds the stage's hold command (the window's bias); the reply says
+    whether a stage was running."""
+
+    reason: str = "cancelled"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.reason, str) or len(self.reason) > 200:
+            raise ValueError("reason must be a string of at most 200 characters")
+
+
+@dataclass(frozen=True, slots=True)
 class StartExperiment(Command[dict[str, Any]]):
     """Start an experiment (:class:`pam_control.scenario.Experiment`'s body) as a new run.
 
@@ -496,5 +566,7 @@ COMMANDS: dict[str, type[Command[Any]]] = {
         StartExperiment,
         Emit,
         RaiseAlarm,
+        RunStage,
+        CancelStage,
     )
 }
