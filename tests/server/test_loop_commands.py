@@ -20,6 +20,8 @@ from typing import Any
 import pytest
 from conftest import AppClient
 
+from pam_control.commissioning.drivers import Window
+from pam_control.commissioning.stages import StageReference, StageSpec
 from pam_control.controllers import config_from_dict
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference
@@ -29,6 +31,7 @@ from server.port import commands as loop_commands
 from server.port.commands import (
     COMMANDS,
     STORE_REQUESTS,
+    CancelStage,
     Command,
     DeleteRun,
     Emit,
@@ -37,6 +40,7 @@ from server.port.commands import (
     PatchController,
     RaiseAlarm,
     Reset,
+    RunStage,
     SetController,
     SetLoad,
     SetMetaOfRun,
@@ -74,6 +78,13 @@ EXAMPLES: list[Command[Any]] = [
     ),
     Emit("note", {"text": "hello", "n": [1, 2.5, None]}),
     RaiseAlarm("recording", "disk full", update=True),
+    RunStage(
+        StageSpec(
+            "sensor", "sequence", StageReference(1.5), Window(1.5), 0.1, offsets_v=(0.0, 0.05)
+        ).to_dict(),
+        label="commission",
+    ),
+    CancelStage("cancelled by the operator"),
 ]
 #: One instance of every request to the loop process's run recorder (the same codec).
 REQUESTS: list[StoreRequest[Any]] = [

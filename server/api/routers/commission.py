@@ -65,6 +65,23 @@ class CommissionRequest(BaseModel):
     )
     profile: str = Field("rig", max_length=80, description="the rig profile's name")
     save: bool = Field(True, description="save the rig profile and its user preset when ready")
+    ident_s: float = Field(
+        30.0, ge=5.0, le=120.0, allow_inf_nan=False, description="identification's length, s"
+    )
+    small_s: float = Field(
+        8.0,
+        ge=2.0,
+        le=60.0,
+        allow_inf_nan=False,
+        description="the small-amplitude verification's length, s",
+    )
+    verify_s: float = Field(
+        20.0,
+        ge=5.0,
+        le=120.0,
+        allow_inf_nan=False,
+        description="the operator reference's verification length (and the preset's), s",
+    )
 
 
 def get_commission_jobs(request: Request) -> CommissionJobs:
@@ -146,6 +163,9 @@ async def post_commission(
         du_limit_v=body.du_limit_v,
         reference=reference,
         profile=body.profile,
+        ident_s=body.ident_s,
+        small_s=body.small_s,
+        verify_s=body.verify_s,
     )
     invert = bool(getattr(request.app.state.settings, "invert_theta", False))
     save = _saver(ctx, get_user_presets(request)) if body.save else None
