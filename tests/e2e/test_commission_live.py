@@ -22,7 +22,7 @@ SHORT: dict[str, Any] = {"ident_s": 10.0, "verify_s": 5.0, "small_s": 4.0}
 
 def test_commissioning_runs_through_the_loop_process(live_server_factory: Any) -> None:
     srv: LiveServer = live_server_factory("--plant", "twin")
-    with srv.client(timeout=30.0) as c:
+    with srv.client() as c:
         r = c.post("/api/commission", json={**SHORT, "save": False})
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
