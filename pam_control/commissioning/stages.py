@@ -185,8 +185,10 @@ class StageSpec:
                 raise ValueError(
                     f"offsets_v must hold 1 to {MAX_STAGE_TICKS} values (got {len(self.offsets_v)})"
                 )
-            for i, v in enumerate(self.offsets_v):
-                _finite(f"offsets_v[{i}]", v, -2 * U_MAX_V, 2 * U_MAX_V)
+            lim = 2 * U_MAX_V
+            for i, v in enumerate(self.offsets_v):  # one comparison a value: 6000 of them
+                if v.__class__ is not float or not -lim <= v <= lim:  # NaN fails it too
+                    _finite(f"offsets_v[{i}]", v, -lim, lim)
         else:
             if not isinstance(self.controller, ConfigBase):
                 raise ValueError("controller must be a controller configuration (closed_loop)")

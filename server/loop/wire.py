@@ -108,13 +108,13 @@ def encode(v: Any) -> Any:
 
 def decode(v: Any) -> Any:
     """Inverse of :func:`encode` (contract objects rebuilt, and so validated)."""
-    if isinstance(v, list):
-        return [decode(x) for x in v]
+    if isinstance(v, list):  # scalars inline, as encode writes them (a sequence: 6000 floats)
+        return [x if type(x) in _SCALARS else decode(x) for x in v]
     if not isinstance(v, dict):
         return v
     tag = v.get(_TAG)
     if tag is None:
-        return {k: decode(x) for k, x in v.items()}
+        return {k: (x if type(x) in _SCALARS else decode(x)) for k, x in v.items()}
     if tag == "config":
         from pam_control.controllers.registry import config_from_dict
 
