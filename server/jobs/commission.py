@@ -300,19 +300,26 @@ async def run_commission(
         if result.get("profile_data") is not None:
             result["profile_data"]["invert_theta"] = bool(invert_theta)
         result["saved"] = None
+        state: State = "done"
+        error: str | None = None
         if collector.estop:
-            job.state, job.error = "failed", "e-stop"
+            state, error = "failed", "e-stop"
         elif job.cancel_requested:
-            job.state, job.error = "cancelled", "cancelled by the operator"
+            state, error = "cancelled", "cancelled by the operator"
         elif result["ok"]:
             if save is not None:
-                result["saved"] = await asyncio.to_thread(save, result)
-            job.state = "done"
+                try:
+                    result["saved"] = await asyncio.to_thread(save, result)
+                except (ValueError, OSError) as exc:  # a profile or presets file refused
+                    state = "failed"
+                    error = f"the rig is ready but its profile was not saved: {exc}"
         else:  # the sequence's verdict: not ready, the failing stage says why
-            job.state = "done"
             last = result["stages"][-1] if result["stages"] else {"message": ""}
-            job.error = f"stopped at stage {result.get('failed_stage')}: {last['message']}"
+            error = f"stopped at stage {result.get('failed_stage')}: {last['message']}"
+        # result first, then the state: a poll never sees an ended job without its result
         job.result = clean(result)
+        job.error = error
+        job.state = state
     except Exception as exc:  # report, never leave the job "running"
         job.state = "failed"
         job.error = f"{type(exc).__name__}: {exc}"

@@ -158,6 +158,8 @@ async def post_commission(
             f"a run is in progress (run {status.run_id}): commissioning starts from rest; stop it "
             "first",
         )
+    if status.plant_fault is not None:
+        raise HTTPException(409, f"the plant has a fault: {status.plant_fault}")
     settings = CommissionSettings(
         half_width_deg=body.window_deg,
         du_limit_v=body.du_limit_v,
