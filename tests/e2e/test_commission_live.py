@@ -56,3 +56,34 @@ def test_commissioning_runs_through_the_loop_process(live_server_factory: Any) -
         assert r.status_code == 200, r.text
         st = c.get("/api/status").json()
         assert st["model"]["a"] == m["a"] and st["model"]["source"] == "commissioning"
+
+
+def test_estop_and_cancel_end_a_job_through_the_loop_process(live_server_factory: Any) -> None:
+    srv: LiveServer = live_server_factory("--plant", "twin")
+    with srv.client() as c:
+
+        def view(job_id: str) -> dict[str, Any]:
+            v: dict[str, Any] = c.get(f"/api/commission/{job_id}").json()
+            return v
+
+        job_id = c.post("/api/commission", json={**SHORT, "save": False}).json()["id"]
+        assert wait_until(lambda: view(job_id)["stage"] == "polarity", WAIT_S)
+        assert c.post("/api/estop").status_code == 200
+        assert wait_until(lambda: view(job_id)["state"] != "running", WAIT_S)
+        v = view(job_id)
+        assert v["state"] == "failed" and v["error"] == "e-stop"
+        assert v["stages"][-1]["name"] == "polarity" and "e-stop" in v["stages"][-1]["message"]
+        st = c.get("/api/status").json()
+        assert st["state"] == "safe" and any(a["source"] == "estop" for a in st["alarms"])
+
+        job_id = c.post("/api/commission", json={**SHORT, "save": False}).json()["id"]
+        assert wait_until(lambda: view(job_id)["stage"] == "sensor", WAIT_S)
+        r = c.post(f"/api/commission/{job_id}/cancel")
+        assert r.status_code == 200
+        assert wait_until(lambda: view(job_id)["state"] != "running", WAIT_S)
+        v = view(job_id)
+        assert v["state"] == "cancelled" and "cancelled" in v["stages"][-1]["message"]
+        st = c.get("/api/status").json()
+        assert st["state"] == "stopped"
+        active = st["safety"]["active"]
+        assert active["mode"] == "hold" and active["u_start"] == v["window"]["bias_v"]
