@@ -190,6 +190,9 @@ def create_app(settings: Settings | None = None, *, plant: Plant | None = None) 
                     yield
                 finally:
                     unhook()
+                    commission = getattr(app.state, "commission", None)  # a running job ends
+                    if commission is not None:
+                        await commission.close()
                     await service.shutdown()
                     pump.cancel()
                     with contextlib.suppress(asyncio.CancelledError):

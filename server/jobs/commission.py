@@ -211,6 +211,17 @@ class CommissionJobs:
         """Job ``job_id``, or None (unknown, or dropped from the kept ones)."""
         return self._jobs.get(job_id)
 
+    async def close(self) -> None:
+        """End a running job (the server shuts down): its task cancelled, the job ``failed``."""
+        job = self.running()
+        if job is None or job.task is None:
+            return
+        job.task.cancel()
+        with contextlib.suppress(BaseException):
+            await job.task
+        if job.state == "running":
+            job.state, job.error, job.ended_at = "failed", "server shutdown", time.time()
+
     def new(self, request: dict[str, Any]) -> CommissionJob:
         """A new running job (the caller checked none runs)."""
         self._next += 1

@@ -302,3 +302,24 @@ def test_the_verification_reference_is_the_operators(app_client_factory: Any) ->
         make_plant("twin", seed=0), CommissionSettings(reference=Reference(**ref))
     )
     assert v["result"]["verification"] == clean(offline["verification"])
+
+
+def test_a_server_shutdown_ends_a_running_job_failed(tmp_path: Any) -> None:
+    from fastapi.testclient import TestClient
+
+    from server.api.app import create_app
+    from server.settings import Settings
+
+    settings = Settings(
+        plant="twin", timing="manual", allowed_hosts=["testserver"], db=tmp_path / "r.db",
+        record=False, gc_freeze=False,
+    )  # fmt: skip
+    app = create_app(settings, plant=make_plant("twin", seed=0))
+    with TestClient(app, base_url="http://testserver") as c:
+        ac = AppClient(c, app)
+        job_id = _start(ac)
+        _drive(ac, job_id, until=lambda job, svc: svc.stage_active == "sensor")
+        ac.step(100)
+    job = app.state.commission.get(job_id)
+    assert job.state == "failed" and job.error == "server shutdown"
+    assert job.ended_at is not None
