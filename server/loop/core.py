@@ -1447,7 +1447,8 @@ class LoopService(SnapshotCache):
         return {
             "name": st.name,
             "k_start": st.handle.k_start,
-            "k_end": self._k,
+            # a trip ends the run during its tick (k not yet counted): that tick is the stage's
+            "k_end": self._k + 1 if end == "trip" else self._k,
             "end": end,
             "reason": reason,
             "stopped": d.stopped,

@@ -159,6 +159,8 @@ def test_a_closed_loop_stage_on_a_wrong_way_rig_is_tripped_by_the_live_guard() -
         assert out["end"] == "trip" and "live guard" in out["aborted"]
         assert "live guard" in out["reason"]
         assert out["k_end"] < 4000  # before its length
+        assert out["k_end"] == svc.k  # the tripping tick is the stage's last
+        assert len(out["u"]) == out["k_end"] - out["k_start"]
         assert svc.state == "safe"
         assert any(a["source"] == "trip" for a in svc.alarms)
 
