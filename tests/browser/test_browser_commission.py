@@ -47,7 +47,10 @@ __all__ = ["browser"]  # the fixture, imported for pytest
 
 #: None: the fake while the server has no ``/api/commission`` (today), the real job once it has.
 #: True / False: insist on the fake / on the real server.
-FAKE_COMMISSION: bool | None = None
+FAKE_COMMISSION: bool | None = False
+#: Shorter identification and verification runs (the job's own optional lengths, s) for the jobs
+#: the tests start from outside the page: about 50 s each on the twin instead of 100.
+SHORT = {"ident_s": 10.0, "small_s": 4.0, "verify_s": 5.0}
 
 TRACE_POINTS = 400
 #: A 404 of ``GET /api/commission/current`` means "no job yet": expected, not a problem.
@@ -891,7 +894,7 @@ def test_commission_reopen_shows_the_current_job(
             assert dash.js("() => document.getElementById('cm-apply').disabled") is True
             dash.page.locator("#cm-close").click()
         # a job run to its end by another client: reopening shows it, ready to apply
-        a = job.start_external({"profile": "rig"})
+        a = job.start_external({"profile": "rig", **SHORT})
         job.finish(a)
         open_panel(dash)
         dash.wait(
@@ -899,12 +902,12 @@ def test_commission_reopen_shows_the_current_job(
             a["id"],
         )
         dash.wait("() => !document.getElementById('cm-apply').disabled")
-        traced = [x["name"] for x in job_view(dash)["stages"] if x.get("trace")]
+        traced = [x["name"] for x in job_view(dash)["stages"] if (x.get("trace") or {}).get("t")]
         assert sorted(dash.js("() => Array.from(__pam.commission.charts.keys())")) == sorted(traced)
         assert len(traced) == 6
         dash.page.locator("#cm-close").click()
         # then another job starts: reopening shows that one, running, no result and no Apply
-        b = job.start_external({"profile": "rig"})
+        b = job.start_external({"profile": "rig", **SHORT})
         open_panel(dash)
         dash.wait("(id) => __pam.commission.view?.id === id", b["id"])
         assert job_view(dash)["state"] == "running"
@@ -912,7 +915,7 @@ def test_commission_reopen_shows_the_current_job(
         assert dash.js("() => document.getElementById('cm-result').hidden") is True
         # only this job's charts (none yet on the fake; the stages it has finished on the server)
         charts = dash.js("() => Array.from(__pam.commission.charts.keys())")
-        traced = [x["name"] for x in job_view(dash)["stages"] if x.get("trace")]
+        traced = [x["name"] for x in job_view(dash)["stages"] if (x.get("trace") or {}).get("t")]
         assert sorted(charts) == sorted(traced)
         if not job.real:
             assert charts == []
