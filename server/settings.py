@@ -8,6 +8,7 @@ at start-up with a message naming the variable. The CLI (``pam-control serve``) 
 from __future__ import annotations
 
 import ipaddress
+import os
 from pathlib import Path
 from typing import Any, Literal
 
@@ -311,7 +312,15 @@ class Settings(BaseSettings):
     # -- files ---------------------------------------------------------------------------------
     db: Path | None = Field(default=None, description="run database path (run storage)")
     record: bool = Field(default=True, description="record every run (run storage)")
-    archive: Path | None = Field(default=None, description="lab archive folder: ended runs")
+    archive: str | None = Field(
+        default=None,
+        description="lab archive: a folder or an fsspec URL (s3://bucket/prefix) for ended runs",
+    )
+    archive_options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="the archive URL's fsspec options (s3fs: endpoint_url, key, secret, anon, "
+        "client_kwargs); PAM_ARCHIVE_OPTIONS as a JSON object",
+    )
     rig_name: str | None = Field(default=None, description="this rig's name in the archive")
     retention_max_mb: float | None = Field(
         default=2048.0, gt=0.0, description="run database size limit (MB); None: unlimited"
@@ -321,6 +330,14 @@ class Settings(BaseSettings):
     )
     web_dir: Path = Field(default_factory=default_web_dir, description="dashboard files")
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    @field_validator("archive", mode="before")
+    @classmethod
+    def _empty_archive_is_none(cls, v: object) -> object:
+        # a Path given in code is kept as its text (a URL is never made a Path: s3:// -> s3:/)
+        if isinstance(v, os.PathLike):
+            return os.fspath(v)
+        return None if isinstance(v, str) and v.strip() == "" else v
 
     @field_validator("db", mode="before")
     @classmethod

@@ -49,27 +49,98 @@ def register_runs(sub: Any) -> None:
     q.set_defaults(func=_cmd_export)
 
     q = inner.add_parser("archive", help="ended runs into the lab archive (Parquet by rig/date)")
-    q.add_argument("--to", required=True, metavar="DIR", help="the archive's folder")
+    q.add_argument(
+        "--to", required=True, metavar="DIR|URL", help="the archive's folder or URL (s3://B/P)"
+    )
     q.add_argument("--rig-name", default=None, help="this rig's name (default: the host name)")
     q.add_argument("--run", type=bounded_int(1, 2**62), action="append", help="only this run")
     q.add_argument("--db", default=None, help=_DB_HELP)
+    add_archive_option(q)
     q.set_defaults(func=_cmd_archive)
 
     q = inner.add_parser("query", help="SQL (DuckDB) over the archive: tables runs, samples")
     q.add_argument("sql", metavar="SQL")
-    q.add_argument("--archive", default=os.environ.get("PAM_ARCHIVE"), help="archive folder")
+    q.add_argument(
+        "--archive",
+        default=os.environ.get("PAM_ARCHIVE"),
+        metavar="DIR|URL",
+        help="the archive's folder or URL (or PAM_ARCHIVE)",
+    )
+    add_archive_option(q)
     q.set_defaults(func=_cmd_query)
 
 
-def _cmd_archive(args: argparse.Namespace) -> int:
-    from pam_control.archive import archive_runs
+def archive_option(text: str) -> tuple[str, Any]:
+    """An argparse ``type`` for ``--archive-option KEY=VALUE`` (the value JSON, else text)."""
+    from pam_control.archive import parse_option
 
     try:
-        done = archive_runs(args.db, args.to, args.rig_name, args.run)
+        return parse_option(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_archive_option(p: argparse.ArgumentParser) -> None:
+    """``--archive-option KEY=VALUE`` (repeatable): the archive URL's fsspec options."""
+    p.add_argument(
+        "--archive-option",
+        dest="archive_options",
+        type=archive_option,
+        action="append",
+        metavar="KEY=VALUE",
+        help="an option of the archive URL's file system, repeatable (s3fs: endpoint_url, "
+        "anon, key, secret, client_kwargs={...}; a JSON value is read as JSON; or "
+        "PAM_ARCHIVE_OPTIONS as a JSON object)",
+    )
+
+
+def archive_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The options of ``PAM_ARCHIVE_OPTIONS`` (a JSON object), overridden by the flags'."""
+    import json
+
+    opts: dict[str, Any] = {}
+    env = os.environ.get("PAM_ARCHIVE_OPTIONS", "").strip()
+    if env:
+        try:
+            loaded = json.loads(env)
+        except ValueError:
+            loaded = None
+        if not isinstance(loaded, dict):
+            raise ArgError('PAM_ARCHIVE_OPTIONS: must be a JSON object ({"KEY": VALUE, ...})')
+        opts.update(loaded)
+    opts.update(dict(getattr(args, "archive_options", None) or []))
+    return opts
+
+
+def _archive_failure(flag: str, dest: str, exc: BaseException) -> ArgError:
+    """One line naming the flag for an archive that cannot be used (no traceback)."""
+    from pam_control.archive import ArchiveError
+
+    if isinstance(exc, ArchiveError):
+        return ArgError(f"argument {flag}: {exc}")
+    text = (str(exc).strip().splitlines() or [""])[0]
+    return ArgError(f"argument {flag}: cannot use the archive {dest}: {type(exc).__name__}: {text}")
+
+
+def _cmd_archive(args: argparse.Namespace) -> int:
+    from pam_control.archive import archive_runs, check_rig, open_archive
+    from pam_control.rundata import connect_ro
+
+    opts = archive_options(args)
+    if args.rig_name is not None:
+        try:
+            check_rig(args.rig_name)
+        except ValueError as exc:
+            raise ArgError(f"argument --rig-name: {exc}") from None
+    try:
+        connect_ro(args.db).close()
     except FileNotFoundError as exc:
         raise ArgError(f"argument --db: {exc}") from None
-    except ValueError as exc:
-        raise ArgError(f"argument --rig-name: {exc}") from None
+    try:
+        open_archive(args.to, opts)
+        done = archive_runs(args.db, args.to, args.rig_name, args.run, opts)
+    except Exception as exc:  # a bad URL, an unreachable store, a folder that refuses writes
+        raise _archive_failure("--to", args.to, exc) from None
     for r in done:
         print(f"archived run {r['run_id']} ({r['ticks']} ticks) as {r['run_uid']}")
     print(f"{len(done)} runs archived to {args.to}")
@@ -77,16 +148,28 @@ def _cmd_archive(args: argparse.Namespace) -> int:
 
 
 def _cmd_query(args: argparse.Namespace) -> int:
-    from pam_control.archive import query
+    from pam_control.archive import open_archive, query
+
+    try:
+        import duckdb
+    except ImportError:
+        raise ArgError("runs query needs duckdb: pip install 'pam-control[archive]'") from None
 
     if not args.archive:
         raise ArgError("argument --archive: required (or set PAM_ARCHIVE)")
+    opts = archive_options(args)
     try:
-        cols, rows = query(args.archive, args.sql)
+        open_archive(args.archive, opts)
+    except Exception as exc:
+        raise _archive_failure("--archive", args.archive, exc) from None
+    try:
+        cols, rows = query(args.archive, args.sql, opts)
     except FileNotFoundError as exc:
         raise ArgError(f"argument --archive: {exc}") from None
-    except Exception as exc:  # DuckDB's errors (a bad query) in one line
+    except duckdb.Error as exc:  # DuckDB's errors (a bad query) in one line
         raise ArgError(f"argument SQL: {str(exc).splitlines()[0]}") from None
+    except Exception as exc:  # the store: unreachable, refused, ...
+        raise _archive_failure("--archive", args.archive, exc) from None
     print("\t".join(cols))
     for r in rows:
         print("\t".join("" if v is None else str(v) for v in r))

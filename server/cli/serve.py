@@ -16,6 +16,8 @@ from typing import Any
 from pam_control.cli import ArgError, bounded_float, bounded_int
 from pam_control.names import PLANTS, PRESET_NAMES, SAFE_MODES
 
+from .runs import add_archive_option
+
 __all__ = ["register_serve"]
 
 
@@ -87,7 +89,13 @@ def register_serve(sub: Any) -> None:
         default=None,
         help="do not record runs (or PAM_RECORD=false)",
     )
-    p.add_argument("--archive", default=None, help="lab archive folder (or PAM_ARCHIVE)")
+    p.add_argument(
+        "--archive",
+        default=None,
+        metavar="DIR|URL",
+        help="lab archive: a folder or a URL (s3://BUCKET/PREFIX; or PAM_ARCHIVE)",
+    )
+    add_archive_option(p)
     p.add_argument("--rig-name", default=None, help="rig name in the archive (default: host)")
     p.add_argument(
         "--timing", choices=("thread", "asyncio"), default=None, help="loop timing (thread)"
@@ -167,6 +175,8 @@ def _settings(args: argparse.Namespace) -> Any:
     }
     if getattr(args, "log_level", None) is not None:
         overrides["log_level"] = args.log_level
+    if getattr(args, "archive_options", None):
+        overrides["archive_options"] = dict(args.archive_options)
     try:
         settings = Settings(**overrides)
         if settings.profile:
@@ -198,6 +208,51 @@ def _from_profile(settings: Any) -> dict[str, Any]:
         "initial_controller": prof.controller,
         "initial_model": {k: prof.model[k] for k in ("a", "b", "Ts")},
     }
+
+
+def _check_archive(settings: Any, timeout_s: float = 10.0) -> None:
+    """A bad ``--archive`` (or rig name) refuses the start; an unreachable one is a warning.
+
+    The archive is looked at once, for at most ``timeout_s``: a store that does not answer now
+    does not keep the rig from running (the archiver tries again, and nothing recorded is lost).
+    """
+    import threading
+
+    from pam_control.archive import ArchiveError, check_rig, open_archive
+
+    try:
+        fs, root = open_archive(settings.archive, settings.archive_options)
+    except ArchiveError as exc:
+        raise ArgError(f"--archive: {exc}") from None
+    if settings.rig_name is not None:
+        try:
+            check_rig(settings.rig_name)
+        except ValueError as exc:
+            raise ArgError(f"--rig-name: {exc}") from None
+    failure: list[str] = []
+    refused: list[str] = []
+
+    def look() -> None:
+        try:
+            fs.invalidate_cache(root)
+            fs.exists(f"{root}/runs")
+        except TypeError as exc:  # an option the file system does not take
+            refused.append(str(exc))
+        except Exception as exc:
+            failure.append(f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
+
+    t = threading.Thread(target=look, name="pam-archive-check", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if refused:
+        raise ArgError(f"--archive-option: {refused[0]} (the options of {settings.archive})")
+    if t.is_alive():
+        failure.append(f"no answer in {timeout_s:g} s")
+    if failure:
+        print(
+            f"pam-control: WARNING: --archive {settings.archive}: cannot reach it now "
+            f"({failure[0]}); every ended run is archived once it answers"
+        )
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -234,6 +289,8 @@ def _serve(args: argparse.Namespace) -> int:
         # A database from a newer pam-control is refused here, in one line, not by a traceback
         # from the lifespan (the run store refuses it too, and never overwrites it).
         check_writable(resolve_db_path(None if settings.db is None else str(settings.db)))
+    if settings.archive is not None:
+        _check_archive(settings)
     try:
         plant = make_live_plant(settings)
     except PlantError as exc:

@@ -1,11 +1,14 @@
-"""``serve --archive DIR``: every ended run written to the lab archive, from the web process.
+"""``serve --archive DIR|URL``: every ended run written to the lab archive, from the web process.
 
 A daemon thread reads the run database (read-only, as every reader does) every ``interval_s``
 and archives the runs that ended since it last looked (:func:`pam_control.archive.archive_runs`:
-Parquet by rig and day, atomic renames). It never touches the recorder or the loop: archiving a
-long run takes its time in this thread, and a failure (a full or unreachable archive) is logged
-and tried again at the next look. A run already in the archive (its row file is there) is not
-written again, so a restart does not redo the archive.
+Parquet by rig and day, in a folder or on an object store through fsspec, each file whole or not
+at all). It never touches the recorder or the loop: archiving a long run takes its time in this
+thread. A failure (a full folder, an unreachable store) is logged, and the look is tried again
+after a back-off that doubles from ``interval_s`` up to ``max_backoff_s``; the runs stay in the
+database meanwhile, so nothing recorded is lost. A run already in the archive (its row file is
+there: one listing of this rig's rows, not a request per run) is not written again, so a restart
+does not redo the archive.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 from pathlib import Path
+from typing import Any
 
 __all__ = ["Archiver"]
 
@@ -26,23 +30,40 @@ class Archiver:
     ----------
     db_path : Path
         The run database.
-    dest : Path
-        The archive's folder.
+    dest : str or Path
+        The archive's folder or URL.
     rig : str
         This rig's name.
     interval_s : float
         Seconds between looks at the database.
+    options : dict, optional
+        The URL's fsspec options (``--archive-option``).
+    max_backoff_s : float
+        The longest wait after failed looks, s.
     """
 
-    def __init__(self, db_path: Path, dest: Path, rig: str, interval_s: float = 2.0) -> None:
-        from pam_control.archive import check_rig
+    def __init__(
+        self,
+        db_path: Path,
+        dest: str | Path,
+        rig: str,
+        interval_s: float = 2.0,
+        options: dict[str, Any] | None = None,
+        max_backoff_s: float = 30.0,
+    ) -> None:
+        from pam_control.archive import check_rig, open_archive
 
         self.db_path = Path(db_path)
-        self.dest = Path(dest)
+        self.dest = str(dest)
+        self.options = dict(options or {})
+        self.fs, self.root = open_archive(self.dest, self.options)
         self.rig = check_rig(rig)
         self.interval_s = float(interval_s)
+        self.max_backoff_s = max(float(max_backoff_s), self.interval_s)
         self.archived: set[int] = set()
         self.errors = 0
+        self.failing = 0  # looks failed in a row (0: the last look worked)
+        self.last_error: str | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pam-archiver", daemon=True)
 
@@ -55,47 +76,61 @@ class Archiver:
         self._stop.set()
         self._thread.join(timeout_s)
 
+    def wait_s(self) -> float:
+        """Seconds to the next look: ``interval_s``, doubled per failed look up to the cap."""
+        return min(self.interval_s * 2.0 ** min(self.failing, 16), self.max_backoff_s)
+
     def _run(self) -> None:
         while True:
-            stopping = self._stop.wait(self.interval_s)
+            stopping = self._stop.wait(self.wait_s())
             try:
                 self.archive_new()
             except Exception as exc:  # tried again at the next look
                 self.errors += 1
-                log.warning("archive %s: %s", self.dest, exc)
+                self.failing += 1
+                self.last_error = f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
+                log.warning(
+                    "archive %s: %s (runs kept in the database; next look in %.0f s)",
+                    self.dest,
+                    self.last_error,
+                    self.wait_s(),
+                )
+            else:
+                if self.failing:
+                    log.warning("archive %s: writable again", self.dest)
+                self.failing = 0
+                self.last_error = None
             if stopping:
                 return
 
     def archive_new(self) -> int:
         """Archive the ended runs not archived yet; returns how many were written."""
-        from pam_control.archive import archive_runs, run_file_stem
+        from pam_control.archive import archive_runs, archived_stems, run_row_path
         from pam_control.rundata import connect_ro, get_run
 
         if not self.db_path.is_file():
             return 0
         con = connect_ro(self.db_path)
         try:
-            todo = []
+            todo: dict[int, str] = {}
             for (rid,) in con.execute("SELECT id FROM runs WHERE ended IS NOT NULL ORDER BY id"):
                 if rid in self.archived:
                     continue
                 run = get_run(con, int(rid))
-                if run is None:
-                    continue
-                date = str(run.get("started_at") or "")[:10] or "unknown"
-                row = (
-                    self.dest / "runs" / f"rig={self.rig}" / f"date={date}"
-                    / f"{run_file_stem(self.rig, run)}.parquet"
-                )  # fmt: skip
-                if row.exists():
-                    self.archived.add(int(rid))
-                else:
-                    todo.append(int(rid))
+                if run is not None:
+                    todo[int(rid)] = run_row_path(self.root, self.rig, run)
         finally:
             con.close()
         if not todo:
             return 0
-        done = archive_runs(self.db_path, self.dest, self.rig, todo)
+        there = set(archived_stems(self.fs, self.root, self.rig).values())
+        for rid, row in list(todo.items()):
+            if row in there:
+                self.archived.add(rid)
+                del todo[rid]
+        if not todo:
+            return 0
+        done = archive_runs(self.db_path, self.dest, self.rig, sorted(todo), self.options)
         self.archived.update(r["run_id"] for r in done)
         for r in done:
             log.info("archived run %d (%d ticks) to %s", r["run_id"], r["ticks"], self.dest)

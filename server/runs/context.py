@@ -199,7 +199,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 @contextlib.asynccontextmanager
 async def _archiving(app: FastAPI) -> AsyncIterator[None]:
-    """``serve --archive DIR``: the archiver thread (server/runs/archiver.py) while the app runs."""
+    """``serve --archive DIR|URL``: the archiver thread (server/runs/archiver.py) while it runs."""
     settings: Settings = app.state.settings
     if settings.archive is None:
         yield
@@ -208,7 +208,12 @@ async def _archiving(app: FastAPI) -> AsyncIterator[None]:
     from server.runs.archiver import Archiver
 
     db = rundata.resolve_db_path(None if settings.db is None else str(settings.db))
-    arch = Archiver(db, settings.archive, settings.rig_name or default_rig_name()).start()
+    arch = Archiver(
+        db,
+        settings.archive,
+        settings.rig_name or default_rig_name(),
+        options=settings.archive_options,
+    ).start()
     app.state.archiver = arch
     try:
         yield
