@@ -412,7 +412,9 @@ def query(
                 con.execute(f"CREATE VIEW {name} AS SELECT NULL::VARCHAR AS run_uid WHERE false")
                 continue
             paths = files if local else [fs.unstrip_protocol(p) for p in files]
-            rel = con.read_parquet(paths, hive_partitioning=True, union_by_name=True)
+            # every file of a table has the same columns (RUN_COLUMNS, the trace's): no
+            # union_by_name, which reads every file's footer before the query (4x on S3)
+            rel = con.read_parquet(paths, hive_partitioning=True)
             rel.create_view(name)
         cur = con.execute(sql)
         cols = [d[0] for d in cur.description or []]
