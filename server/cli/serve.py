@@ -232,9 +232,15 @@ def _check_archive(settings: Any, timeout_s: float = 10.0) -> None:
     failure: list[str] = []
     refused: list[str] = []
 
+    protocols = fs.protocol if isinstance(fs.protocol, tuple | list) else (fs.protocol,)
+    bucket = root.split("/", 1)[0] if set(protocols) & {"s3", "s3a", "gs", "gcs"} else ""
+
     def look() -> None:
         try:
             fs.invalidate_cache(root)
+            if bucket and not fs.exists(bucket):
+                failure.append(f"bucket {bucket} does not exist; the archiver does not create it")
+                return
             fs.exists(f"{root}/runs")
         except TypeError as exc:  # an option the file system does not take
             refused.append(str(exc))

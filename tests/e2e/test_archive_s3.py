@@ -362,3 +362,62 @@ def test_a_server_whose_store_does_not_answer_keeps_recording_and_archives_later
     finally:
         srv.stop()
         store.stop()
+
+
+def test_memory_and_file_urls_take_the_same_path(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # fsspec's other file systems: memory:// (an object store in this process) and file://
+    db = tmp_path / "runs.db"
+    _record(db, 6, runs=2, ticks=100)
+    folder = tmp_path / "by-url"
+    for dest in ("memory://pam-test/lab", f"file://{folder}"):
+        done = archive_runs(db, dest, "rig-m")
+        assert [r["ticks"] for r in done] == [100, 100]
+        archive_runs(db, dest, "rig-m")  # again: the same objects
+        _, rows = query(dest, "SELECT rig, count(*), sum(ticks) FROM runs GROUP BY rig")
+        assert rows == [("rig-m", 2, 200)]
+        _, rows = query(dest, "SELECT count(*) FROM samples")
+        assert rows == [(200,)]
+    # file:// is the folder itself: the folder's readers see the same files
+    _, rows = query(folder, "SELECT count(*) FROM runs")
+    assert rows == [(2,)]
+    assert not list(folder.rglob(".*tmp-*"))  # no temporary file left
+
+
+def test_archive_options_parse_as_json_or_text() -> None:
+    from pam_control.archive import ArchiveError, is_url, parse_option
+
+    assert parse_option("anon=true") == ("anon", True)
+    assert parse_option('client_kwargs={"region_name": "eu-west-1"}') == (
+        "client_kwargs",
+        {"region_name": "eu-west-1"},
+    )
+    assert parse_option("endpoint_url=http://127.0.0.1:9000") == (
+        "endpoint_url",
+        "http://127.0.0.1:9000",
+    )
+    assert parse_option("secret=a=b") == ("secret", "a=b")  # the first '=' splits
+    for bad in ("novalue", "=x", "a b=1"):
+        with pytest.raises(ValueError, match="is not KEY=VALUE"):
+            parse_option(bad)
+    assert is_url("s3://b/p") and is_url("file:///x") and not is_url("/lab/runs")
+    assert not is_url(Path("s3:/b"))  # a Path is a folder
+    with pytest.raises(ArchiveError, match="no bucket"):
+        open_archive("s3://")
+
+
+def test_serve_warns_of_a_missing_bucket_and_starts(
+    moto: Moto, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli.serve import _check_archive
+    from server.settings import Settings
+
+    opts = moto.options()
+    _check_archive(Settings(archive="s3://no-such-bucket/lab", archive_options=opts))
+    out = capsys.readouterr().out
+    assert "WARNING: --archive s3://no-such-bucket/lab: cannot reach it now (bucket" in out
+    assert "no-such-bucket does not exist" in out
+    moto.bucket("lab-g")
+    _check_archive(Settings(archive="s3://lab-g/lab", archive_options=opts))
+    assert capsys.readouterr().out == ""  # a store that answers: nothing to say
