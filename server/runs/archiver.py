@@ -67,6 +67,20 @@ class Archiver:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pam-archiver", daemon=True)
 
+    def state(self) -> dict[str, Any]:
+        """What ``GET /api/status`` shows as ``archive`` (the URL without any user part)."""
+        import re
+
+        return {
+            "dest": re.sub(r"://[^/@]*@", "://", self.dest),
+            "rig": self.rig,
+            "archived": len(self.archived),
+            "errors": self.errors,
+            "failing": self.failing,
+            "last_error": self.last_error,
+            "next_look_s": self.wait_s(),
+        }
+
     def start(self) -> Archiver:
         self._thread.start()
         return self

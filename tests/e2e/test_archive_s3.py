@@ -336,6 +336,9 @@ def test_a_server_whose_store_does_not_answer_keeps_recording_and_archives_later
         assert wait_until(lambda: "archive s3://lab-f/lab: EndpointConnectionError" in srv.log())
         k1 = c.get("/api/status").json()["k"]  # the loop goes on ticking
         assert wait_until(lambda: c.get("/api/status").json()["k"] > k1 + 50)
+        arch = c.get("/api/status").json()["archive"]
+        assert arch["dest"] == "s3://lab-f/lab" and arch["archived"] == 0
+        assert arch["failing"] >= 1 and "EndpointConnectionError" in arch["last_error"]
         listed = {r["id"]: r for r in c.get("/api/runs").json()["runs"]}
     for run in runs:
         assert listed[run["id"]]["ticks"] == run["ticks"] > 100
@@ -359,6 +362,10 @@ def test_a_server_whose_store_does_not_answer_keeps_recording_and_archives_later
         )
         assert rows == [(r["id"], r["ticks"]) for r in runs]  # every tick recorded, archived
         assert wait_until(lambda: "archive s3://lab-f/lab: writable again" in srv.log())
+        with srv.client() as c:
+            arch = c.get("/api/status").json()["archive"]
+        assert (arch["archived"], arch["failing"], arch["last_error"]) == (2, 0, None)
+        assert arch["errors"] >= 1 and arch["next_look_s"] == 2.0
     finally:
         srv.stop()
         store.stop()

@@ -18,6 +18,9 @@ async def get_status(hub: HubDep, request: Request) -> JsonResponse:
     """Everything the dashboard's header shows (see docs/server.md for the fields)."""
     body: dict[str, Any] = dict(hub.status())
     body["plant_noise_deg"] = _plant_noise_deg(body.get("plant"), request)
+    archiver = getattr(request.app.state, "archiver", None)
+    if archiver is not None:  # serve --archive: how the lab archive is doing
+        body["archive"] = archiver.state()
     listener = getattr(request.app.state, "estop_listener", None)
     if listener is not None and not listener.alive:
         body["alarms"] = [*(body.get("alarms") or []), _estop_port_alarm(listener, body)]
