@@ -140,6 +140,7 @@ def register_serve(sub: Any) -> None:
 
 def _settings(args: argparse.Namespace) -> Any:
     from pydantic import ValidationError
+    from pydantic_settings import SettingsError
 
     from server.settings import Settings
 
@@ -183,6 +184,12 @@ def _settings(args: argparse.Namespace) -> Any:
             overrides.update(_from_profile(settings))
             settings = Settings(**overrides)
         return settings
+    except SettingsError as exc:  # a PAM_ variable that does not parse (a dict's JSON)
+        import re
+
+        m = re.search(r'field "(\w+)"', str(exc))
+        name = f"PAM_{m[1].upper()}" if m else "a PAM_ variable"
+        raise ArgError(f"{name}: cannot be parsed (a JSON value is expected)") from None
     except ValidationError as exc:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err.get("loc") else "setting"

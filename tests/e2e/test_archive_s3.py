@@ -293,6 +293,10 @@ def test_bad_urls_and_unreachable_stores_name_the_flag(
         assert "Traceback" not in err and len(err.strip().splitlines()) <= 3
     assert _exit(["runs", "query", "--archive", "nope://lab", "SELECT 1"]) == 2
     assert "argument --archive: nope://lab: Protocol not known" in capsys.readouterr().err
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PAM_ARCHIVE_OPTIONS", "[1, 2]")
+        assert _exit(["runs", "query", "--archive", "s3://lab-e/x", "SELECT 1"]) == 2
+    assert "PAM_ARCHIVE_OPTIONS: must be a JSON object" in capsys.readouterr().err
     flags = ["--archive-option", f"endpoint_url=http://127.0.0.1:{closed}"]
     flags += ["--archive-option", 'config_kwargs={"retries": {"max_attempts": 1}}']
     flags += ["--archive-option", "key=test", "--archive-option", "secret=test"]
@@ -301,9 +305,14 @@ def test_bad_urls_and_unreachable_stores_name_the_flag(
         capsys.readouterr().err
     )
     # serve refuses a bad URL in one line, before it starts anything
-    for flags, message in (
-        (["--archive", "nope://lab"], "--archive: nope://lab: Protocol not known"),
-        (["--archive", "s3://lab-e/x", "--archive-option", "x"], "argument --archive-option:"),
+    for flags, extra, message in (
+        (["--archive", "nope://lab"], {}, "--archive: nope://lab: Protocol not known"),
+        (["--archive", "s3://lab-e/x", "--archive-option", "x"], {}, "argument --archive-option:"),
+        (
+            ["--archive", "s3://lab-e/x"],
+            {"PAM_ARCHIVE_OPTIONS": "{not json"},
+            "PAM_ARCHIVE_OPTIONS: cannot be parsed",
+        ),
     ):
         out = subprocess.run(
             [sys.executable, "-c", SERVE_MAIN, "serve", "--port", str(free_port()), *flags],
@@ -311,7 +320,12 @@ def test_bad_urls_and_unreachable_stores_name_the_flag(
             capture_output=True,
             text=True,
             timeout=120,
-            env={**moto.env(), "PATH": "/usr/bin:/bin", "PAM_DB": str(tmp_path / "s.db")},
+            env={
+                **moto.env(),
+                **extra,
+                "PATH": "/usr/bin:/bin",
+                "PAM_DB": str(tmp_path / "s.db"),
+            },
         )
         assert out.returncode == 2, out
         assert message in out.stderr and "Traceback" not in out.stderr, out.stderr
