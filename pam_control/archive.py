@@ -46,6 +46,7 @@ __all__ = [
     "default_rig_name",
     "is_url",
     "open_archive",
+    "parquet_files",
     "parse_option",
     "query",
     "run_file_stem",
@@ -211,8 +212,13 @@ def run_row_path(root: str, rig: str, run: dict[str, Any]) -> str:
     return f"{root}/runs/{_part(rig, run)}/{run_file_stem(rig, run)}.parquet"
 
 
-def _parquet_files(fs: Any, base: str) -> list[str]:
-    """The Parquet files under ``base`` (none when it is not there), never a temporary one."""
+def parquet_files(fs: Any, base: str) -> list[str]:
+    """The Parquet files under ``base`` (none when it is not there), never a temporary one.
+
+    The listing is fresh (the file system's cached listing of ``base`` dropped first: other
+    rigs write too).
+    """
+    fs.invalidate_cache(base)
     try:
         found = fs.find(base)
     except FileNotFoundError:
@@ -235,8 +241,7 @@ def archived_stems(fs: Any, root: str, rig: str | None = None) -> dict[str, str]
 def archived_stems_of(fs: Any, root: str, table: str, rig: str | None = None) -> dict[str, str]:
     """The Parquet files of ``table`` (``runs`` or ``samples``): ``{path under it: path}``."""
     base = f"{root}/{table}" + (f"/rig={rig}" if rig else "")
-    fs.invalidate_cache(base)
-    return {p[len(root) + len(table) + 2 :]: p for p in _parquet_files(fs, base)}
+    return {p[len(root) + len(table) + 2 :]: p for p in parquet_files(fs, base)}
 
 
 def archive_runs(

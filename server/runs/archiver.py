@@ -7,8 +7,8 @@ at all). It never touches the recorder or the loop: archiving a long run takes i
 thread. A failure (a full folder, an unreachable store) is logged, and the look is tried again
 after a back-off that doubles from ``interval_s`` up to ``max_backoff_s``; the runs stay in the
 database meanwhile, so nothing recorded is lost. A run already in the archive (its row file is
-there: one listing of this rig's rows, not a request per run) is not written again, so a restart
-does not redo the archive.
+there: one listing per day folder of the runs to do, not a request per run) is not written
+again, so a restart does not redo the archive.
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ class Archiver:
 
     def archive_new(self) -> int:
         """Archive the ended runs not archived yet; returns how many were written."""
-        from pam_control.archive import archive_runs, archived_stems, run_row_path
+        from pam_control.archive import archive_runs, parquet_files, run_row_path
         from pam_control.rundata import connect_ro, get_run
 
         if not self.db_path.is_file():
@@ -137,7 +137,10 @@ class Archiver:
             con.close()
         if not todo:
             return 0
-        there = set(archived_stems(self.fs, self.root, self.rig).values())
+        # one listing per day folder of the runs to do (not the rig's whole history)
+        there: set[str] = set()
+        for folder in sorted({row.rsplit("/", 1)[0] for row in todo.values()}):
+            there.update(parquet_files(self.fs, folder))
         for rid, row in list(todo.items()):
             if row in there:
                 self.archived.add(rid)

@@ -442,3 +442,21 @@ def test_serve_warns_of_a_missing_bucket_and_starts(
     moto.bucket("lab-g")
     _check_archive(Settings(archive="s3://lab-g/lab", archive_options=opts))
     assert capsys.readouterr().out == ""  # a store that answers: nothing to say
+
+
+def test_the_archiver_does_not_redo_the_archive_after_a_restart(moto: Moto, tmp_path: Path) -> None:
+    from server.runs.archiver import Archiver
+
+    db = tmp_path / "runs.db"
+    _record(db, 7, runs=3, ticks=50)
+    dest = moto.bucket("lab-h")
+    opts = moto.options()
+    arch = Archiver(db, dest, "rig-h", options=opts)
+    assert arch.archive_new() == 3
+    assert arch.archive_new() == 0  # nothing new
+    before = {k: v["LastModified"] for k, v in moto.fs().find("lab-h", detail=True).items()}
+    again = Archiver(db, dest, "rig-h", options=opts)  # a restart: found in the listing
+    assert again.archive_new() == 0 and again.archived == {1, 2, 3}
+    after = {k: v["LastModified"] for k, v in moto.fs().find("lab-h", detail=True).items()}
+    assert after == before and len(after) == 9  # no object written again
+    assert again.state()["archived"] == 3 and again.state()["failing"] == 0
