@@ -21,7 +21,7 @@ from pam_control.plants.base import Plant
 from pam_control.plants.registry import make_plant
 from pam_control.plants.rigfaults import InvertTheta, StuckSensor
 
-FAST = CommissionSettings(ident_s=20.0, verify_s=10.0, small_s=6.0)
+FAST = CommissionSettings(ident_s=20.0, verify_s=10.0, small_s=6.0, tune_budget=0)
 
 
 def _abort_at(k0: int) -> Callable[[int], bool]:
@@ -30,11 +30,11 @@ def _abort_at(k0: int) -> Callable[[int], bool]:
 
 #: name -> (plant factory, settings, run_commissioning keyword arguments)
 CASES: dict[str, tuple[Callable[[], Plant], CommissionSettings, dict[str, Any]]] = {
-    "twin_default": (lambda: make_plant("twin", seed=0), CommissionSettings(), {}),
+    "twin_default": (lambda: make_plant("twin", seed=0), CommissionSettings(tune_budget=0), {}),
     "twin_fast_load": (lambda: make_plant("twin", seed=0, load_kg=1.0), FAST, {}),
     "twin_itv": (
         lambda: make_plant("twin-itv", seed=2),
-        CommissionSettings(seed=2),
+        CommissionSettings(seed=2, tune_budget=0),
         {"compare_preset": False},
     ),
     "inverted": (lambda: InvertTheta(make_plant("twin", seed=0, load_kg=1.0)), FAST, {}),

@@ -52,7 +52,13 @@ from .estimators import (
     pulse_figures,
     sensor_figures,
 )
+from .robust import RobustSettings, robust_design
 from .stages import StageRecord, StageReference, StageSpec
+
+#: What runs the design stage's robust tuner: called as
+#: ``tuner(start, K, wn, zeta, nk, noise_deg, Ts, settings) -> (settings to verify, figures)``,
+#: like :func:`~pam_control.commissioning.robust.robust_design`.
+Tuner = Callable[..., tuple[Any, dict[str, Any]]]
 
 __all__ = ["STAGES", "CommissionSettings", "commissioning_steps", "run_commissioning"]
 
@@ -109,7 +115,11 @@ class CommissionSettings:
     profile : str
         The rig profile's name.
     seed : int
-        The PRBS's seed.
+        The PRBS's seed, and the robust tuner's.
+    tune_budget : int
+        Candidates the design stage's robust tuner scores on variants of the identified model
+        (:mod:`~pam_control.commissioning.robust`), in [0, 400]; 0: the tuner is off and the
+        designed settings are verified as they are.
     """
 
     half_width_deg: float = 10.0
@@ -130,6 +140,13 @@ class CommissionSettings:
     max_mean_abs_du_v: float = 0.05
     profile: str = "rig"
     seed: int = 0
+    tune_budget: int = 16
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.tune_budget, int) and 0 <= self.tune_budget <= 400):
+            raise ValueError(
+                f"tune_budget must be an integer in [0, 400] (got {self.tune_budget!r})"
+            )
 
 
 def _pulse_train(heights: list[float], n_on: int, n_off: int, n_lead: int) -> list[float]:
@@ -189,6 +206,7 @@ def commissioning_steps(
     compare_preset: bool = True,
     confirm: Callable[[str, str], bool] | None = None,
     into: dict[str, Any] | None = None,
+    tuner: Tuner | None = None,
 ) -> Generator[StageSpec, StageRecord, dict[str, Any]]:
     """The sequence, step by step: yields each stage to run, receives its record, returns the
     result.
@@ -200,6 +218,9 @@ def commissioning_steps(
     (``Ts``: the plant's sample time, s); the return value is its result without ``traces``
     (an empty dict the caller fills). ``into``: a dict the result is built in, in place, as the
     stages finish (a live job shows ``stages`` and ``window`` from it while the sequence runs).
+    ``tuner``: what runs the design stage's robust tuner, called like
+    :func:`~pam_control.commissioning.robust.robust_design` (default: that, here; the live job
+    passes one that runs it in a worker process).
     """
     cfg = settings if settings is not None else CommissionSettings()
     stages: list[dict[str, Any]] = []
@@ -478,9 +499,41 @@ def commissioning_steps(
             "saturated_fraction": m["saturated_fraction"],
             "mean_abs_du_v": m["chattering_v"],
         }
+    tuned_msg = ""
+    if cfg.tune_budget > 0:
+        # The designed gains as the robust tuner's start, scored on variants of the identified
+        # model (gain, dynamics, dead time, noise, load): kept unless a candidate does better.
+        run_tuner = tuner if tuner is not None else robust_design
+        best, tfig = run_tuner(
+            hw,
+            K_design,
+            float(fit.wn),
+            float(fit.zeta),
+            nk,
+            noise,
+            Ts,
+            RobustSettings(budget=cfg.tune_budget, seed=cfg.seed),
+        )
+        design_fig["tuner"] = tfig
+        if tfig["chosen"] == "tuned" and isinstance(best, HardwareConfig):
+            tr = _predict(make_controller(best, model), model, nk, op_ref, n_pred, 0.0)
+            m = tr.metrics(2.0)
+            design_fig["tuned"] = {
+                "rmse_deg": m["rmse_deg"],
+                "saturated_fraction": m["saturated_fraction"],
+                "mean_abs_du_v": m["chattering_v"],
+            }
+            hw = best
+            tuned_msg = (
+                f"; tuned on {len(tfig['variants'])} variants: cost {tfig['start_cost']:.3f} ->"
+                f" {tfig['cost']:.3f}"
+            )
+        else:
+            tuned_msg = f"; the tuner kept the design ({tfig['n_evaluations']} candidates)"
+    else:
+        design_fig["tuner"] = "off (tune_budget 0)"
     result["controller"] = hw.to_dict()
     design_fig["controller"] = hw.to_dict()
-    design_fig["tuner"] = "not run (offline core: the robust tuner is the server job's option)"
     stages.append(
         _stage(
             "design",
@@ -488,7 +541,7 @@ def commissioning_steps(
             design_fig,
             f"hardware law, delay {nk} ticks, noise "
             f"{noise:.3f} deg; predicted RMSE {design_fig['designed']['rmse_deg']:.2f}"
-            f" deg (preset {design_fig['preset']['rmse_deg']:.2f})",
+            f" deg (preset {design_fig['preset']['rmse_deg']:.2f}){tuned_msg}",
         )
     )
 
@@ -541,7 +594,7 @@ def commissioning_steps(
     )
     samples = d_op.samples
     vf = _loop_figures(samples, hw.u_max, n(2.0))
-    pred = design_fig["designed"]
+    pred = design_fig.get("tuned", design_fig["designed"])
     verification: dict[str, Any] = {**vf, "small": vf_small, "predicted": pred}
     if d_op.aborted is not None:
         result["verification"] = verification

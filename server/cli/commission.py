@@ -73,6 +73,13 @@ def register_commission(sub: Any) -> None:
     )
     p.add_argument("--db", default=None, help="the run database whose folder keeps the profile")
     p.add_argument("--no-save", dest="save", action="store_false", help="do not save the profile")
+    p.add_argument(
+        "--tune-budget",
+        type=bounded_int(0, 400),
+        default=16,
+        help="candidates the design stage's robust tuner scores on variants of the identified "
+        "model [0, 400]; 0: off (default 16)",
+    )
     p.add_argument("--yes", action="store_true", help="run every stage without asking")
     p.add_argument("--json", default=None, metavar="FILE", help="write the result JSON here")
     p.set_defaults(func=_commission)
@@ -225,6 +232,7 @@ def _commission(args: argparse.Namespace) -> int:
         du_limit_v=args.du_limit_v,
         profile=args.profile,
         seed=args.seed,
+        tune_budget=args.tune_budget,
     )
     live = not plant.simulated
     rig: Any = _Paced(plant) if live else plant

@@ -22,14 +22,18 @@ failure ends in ``failed`` with the reason.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import math
+import multiprocessing
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from pam_control.commissioning.robust import robust_design
 from pam_control.commissioning.sequence import STAGES, CommissionSettings, commissioning_steps
 from pam_control.commissioning.stages import StageRecord, StageSpec
 from pam_control.loop import Sample
@@ -244,6 +248,24 @@ def _advance(steps: Steps, rec: StageRecord | None) -> tuple[StageSpec | None, d
     return spec, {}
 
 
+def tune_in_a_process(*args: Any) -> tuple[Any, dict[str, Any]]:
+    """The design stage's robust tuner (:func:`~pam_control.commissioning.robust.robust_design`)
+    in a worker process of its own, at nice 10, as the tune job's worker runs.
+
+    Seconds of pure-Python simulation in the web process would hold its interpreter lock
+    against the stream, the requests and the e-stop listener; the sequence's thread only waits
+    here. Same arguments, same result (the tuner is a pure function of them).
+    """
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx, initializer=_nice) as pool:
+        return pool.submit(robust_design, *args).result()
+
+
+def _nice() -> None:
+    with contextlib.suppress(OSError):
+        os.nice(10)
+
+
 async def run_commission(
     ctx: RunsContext,
     port: LoopPort,
@@ -277,7 +299,9 @@ async def run_commission(
     collector = _Collector()
     port.add_listener(collector)
     live: dict[str, Any] = {}
-    steps = commissioning_steps(Ts, settings, bias_v, compare_preset=True, into=live)
+    steps = commissioning_steps(
+        Ts, settings, bias_v, compare_preset=True, into=live, tuner=tune_in_a_process
+    )
     reported = 0
 
     async def report_stages() -> None:

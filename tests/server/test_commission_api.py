@@ -265,6 +265,8 @@ def test_a_running_tune_job_refuses_commissioning(app_client_factory: Any) -> No
         ({"save": "maybe"}, "save"),
         ({"reference": {"kind": "pure_sine", "amplitude_deg": 500.0}}, "amplitude_deg"),
         ({"bogus": 1}, "bogus"),
+        ({"tune_budget": -1}, "tune_budget"),
+        ({"tune_budget": 401}, "tune_budget"),
     ],
 )
 def test_bad_input_is_a_422_naming_the_field(
@@ -274,8 +276,12 @@ def test_bad_input_is_a_422_naming_the_field(
     r = ac.client.post("/api/commission", json=body)
     assert r.status_code == 422, r.text
     assert field in r.text
-    if field in ("window_deg", "du_limit_v"):
-        bounds = {"window_deg": ("0.5", "45"), "du_limit_v": ("0.01", "2")}[field]
+    if field in ("window_deg", "du_limit_v", "tune_budget"):
+        bounds = {
+            "window_deg": ("0.5", "45"),
+            "du_limit_v": ("0.01", "2"),
+            "tune_budget": ("0", "400"),
+        }[field]
         assert all(b in r.text for b in bounds), r.text
     assert ac.client.get("/api/commission/current").status_code == 404
 
@@ -292,14 +298,15 @@ def test_a_viewer_may_watch_but_not_commission(app_client_factory: Any) -> None:
 def test_the_verification_reference_is_the_operators(app_client_factory: Any) -> None:
     ac = app_client_factory(plant=make_plant("twin", seed=0))
     ref = {"kind": "pure_sine", "amplitude_deg": 8.0, "freq_hz": 0.2}
-    r = ac.client.post("/api/commission", json={"reference": ref, "save": False})
+    # the tuner off: the equality test above covers it (in its worker process, as offline)
+    r = ac.client.post("/api/commission", json={"reference": ref, "save": False, "tune_budget": 0})
     assert r.status_code == 202
     v = _drive(ac, r.json()["id"])
     assert v["state"] == "done" and v["result"]["ok"], v["error"]
     assert v["request"]["reference"] == Reference(**ref).to_dict()
     assert v["result"]["saved"] is None
     offline = run_commissioning(
-        make_plant("twin", seed=0), CommissionSettings(reference=Reference(**ref))
+        make_plant("twin", seed=0), CommissionSettings(reference=Reference(**ref), tune_budget=0)
     )
     assert v["result"]["verification"] == clean(offline["verification"])
 

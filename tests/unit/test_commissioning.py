@@ -5,6 +5,7 @@ with their window guard, and the sequence on the simulated plants (no wall clock
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -193,9 +194,15 @@ from pam_control.commissioning.drivers import (  # noqa: E402
 from pam_control.commissioning.sequence import (  # noqa: E402
     STAGES,
     CommissionSettings,
+    commissioning_steps,
     run_commissioning,
 )
-from pam_control.controllers import config_from_dict, make_controller, preset  # noqa: E402
+from pam_control.controllers import (  # noqa: E402
+    HardwareConfig,
+    config_from_dict,
+    make_controller,
+    preset,
+)
 from pam_control.loop import guarded_tick  # noqa: E402
 from pam_control.plants.registry import make_plant  # noqa: E402
 from pam_control.plants.rigfaults import InvertTheta, StuckSensor  # noqa: E402
@@ -263,7 +270,7 @@ def test_window_settings_are_validated_by_name() -> None:
 
 # -- the sequence offline ---------------------------------------------------------------------
 
-FAST = CommissionSettings(ident_s=20.0, verify_s=10.0, small_s=6.0)
+FAST = CommissionSettings(ident_s=20.0, verify_s=10.0, small_s=6.0, tune_budget=0)
 
 
 def test_the_twin_commissions_through_every_stage() -> None:
@@ -280,6 +287,72 @@ def test_the_twin_commissions_through_every_stage() -> None:
     assert v["saturated_fraction"] <= 0.01 and v["mean_abs_du_v"] <= 0.05
     assert r["profile_data"]["controller"] == r["controller"]
     assert set(r["traces"]) >= {"link", "sensor", "polarity", "dead_time", "identification"}
+
+
+def test_the_design_stage_tunes_on_variants_of_the_identified_model() -> None:
+    from dataclasses import replace
+
+    from pam_control.commissioning.robust import RobustSettings, robust_design
+
+    calls: list[tuple[Any, ...]] = []
+
+    def tuner(*args: Any) -> Any:  # what the live job passes: here, the same function, counted
+        calls.append(args)
+        return robust_design(*args)
+
+    cfg = replace(FAST, tune_budget=6)
+    steps = commissioning_steps(0.005, cfg, tuner=tuner)
+    plant = make_plant("twin", seed=0, load_kg=1.0)
+    r = run_commissioning(plant, cfg)  # the default tuner, in this process
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    design = next(s for s in r["stages"] if s["name"] == "design")
+    t = design["figures"]["tuner"]
+    assert t["budget"] == 6 and 1 <= t["n_evaluations"] <= 6 and t["cost"] <= t["start_cost"]
+    # the tuner's figures are robust_design's on the identified model, recomputed here
+    m = r["model"]
+    hw = HardwareConfig(delay_ticks=m["nk"], noise_deg=max(0.01, _noise(r)))
+    best, again = robust_design(
+        hw,
+        m["K"],
+        m["wn"],
+        m["zeta"],
+        m["nk"],
+        max(0.01, _noise(r)),
+        0.005,
+        RobustSettings(budget=6, seed=cfg.seed),
+    )
+    assert again == t
+    # what was verified is what the tuner chose
+    assert r["controller"] == best.to_dict()
+    if t["chosen"] == "tuned":
+        assert design["figures"]["tuned"] == r["verification"]["predicted"]
+        assert "tuned on" in design["message"]
+    # a tuner passed in is the one called, with the same arguments
+    from pam_control.commissioning.sequence import _run_stage
+
+    k = 0
+    try:
+        spec = next(steps)
+        plant2 = make_plant("twin", seed=0, load_kg=1.0)
+        while True:
+            rec, k = _run_stage(plant2, spec, k, None)
+            spec = steps.send(rec)
+    except StopIteration as stop:
+        r2 = stop.value
+    assert len(calls) == 1 and calls[0][0] == hw
+    assert r2["controller"] == r["controller"]
+
+
+def _noise(r: dict[str, Any]) -> float:
+    return float(
+        next(s for s in r["stages"] if s["name"] == "sensor")["figures"]["noise_sigma_deg"]
+    )
+
+
+def test_a_tune_budget_out_of_bounds_names_itself() -> None:
+    for bad in (-1, 401, 2.5):
+        with pytest.raises(ValueError, match=r"^tune_budget must be an integer in \[0, 400\]"):
+            CommissionSettings(tune_budget=bad)  # type: ignore[arg-type]
 
 
 def test_dead_time_is_measured_and_designed_for() -> None:

@@ -82,6 +82,13 @@ class CommissionRequest(BaseModel):
         allow_inf_nan=False,
         description="the operator reference's verification length (and the preset's), s",
     )
+    tune_budget: int = Field(
+        16,
+        ge=0,
+        le=400,
+        description="candidates the design stage's robust tuner scores on variants of the "
+        "identified model (0: off)",
+    )
 
 
 def get_commission_jobs(request: Request) -> CommissionJobs:
@@ -168,6 +175,7 @@ async def post_commission(
         ident_s=body.ident_s,
         small_s=body.small_s,
         verify_s=body.verify_s,
+        tune_budget=body.tune_budget,
     )
     invert = bool(getattr(request.app.state.settings, "invert_theta", False))
     save = _saver(ctx, get_user_presets(request)) if body.save else None
