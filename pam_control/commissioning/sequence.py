@@ -644,6 +644,7 @@ def run_commissioning(
     bias_v: float = 0.0,
     compare_preset: bool = True,
     confirm: Callable[[str, str], bool] | None = None,
+    tuner: Tuner | None = None,
 ) -> dict[str, Any]:
     """Commission ``plant`` offline: every stage in order, stopping at the first that fails.
 
@@ -670,6 +671,8 @@ def run_commissioning(
         ``confirm(stage, what) -> bool``, asked before each stage that moves the joint (the
         command line asks the operator; ``--yes`` and the REST job pass None: all run).
         False stops the sequence there, that stage failed as declined.
+    tuner : callable or None
+        What runs the design stage's robust tuner (:func:`commissioning_steps`); None: here.
 
     Returns
     -------
@@ -682,7 +685,7 @@ def run_commissioning(
         holds), and ``traces`` (each stage's :class:`~pam_control.simulate.Trace`; not JSON).
     """
     Ts = plant.Ts
-    steps = commissioning_steps(Ts, settings, bias_v, compare_preset, confirm)
+    steps = commissioning_steps(Ts, settings, bias_v, compare_preset, confirm, tuner=tuner)
     traces: dict[str, Trace] = {}
     k = 0
     try:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from typing import Any
@@ -23,6 +24,9 @@ from pam_control.cli import ArgError, bounded_float, bounded_int
 from pam_control.names import PLANTS
 
 __all__ = ["register_commission"]
+
+#: SCHED_FIFO priority of the pacing thread on a real rig (the loop process's default).
+RT_PRIORITY = 10
 
 
 def register_commission(sub: Any) -> None:
@@ -236,6 +240,17 @@ def _commission(args: argparse.Namespace) -> int:
     )
     live = not plant.simulated
     rig: Any = _Paced(plant) if live else plant
+    tuner = None
+    if live:
+        # On a real rig this thread keeps the period (SCHED_FIFO where permitted, like the
+        # server's timing thread) and the tuner's seconds of simulation go to a worker process.
+        from server.jobs.commission import tune_in_a_process
+
+        tuner = tune_in_a_process
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+        except (AttributeError, OSError) as exc:
+            print(f"note: the pacing runs without real-time priority ({exc})", file=sys.stderr)
     try:
         started = plant.start()
         if started is not None:  # an awaitable: run it to completion
@@ -250,7 +265,7 @@ def _commission(args: argparse.Namespace) -> int:
             )
             return 1
         plant.arm(True)
-        result = run_commissioning(rig, settings, confirm=None if args.yes else _ask)
+        result = run_commissioning(rig, settings, confirm=None if args.yes else _ask, tuner=tuner)
     finally:
         plant.arm(False)
         closed = plant.close()

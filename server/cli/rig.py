@@ -97,6 +97,13 @@ def register_rig(sub: Any) -> None:
     )
     p.add_argument("--seed", type=bounded_int(0, 2**32 - 1), default=0, help="seed of the draws")
     p.add_argument(
+        "--rt-priority",
+        type=bounded_int(0, 99),
+        default=10,
+        help="SCHED_FIFO priority of the emulator's clock and I/O threads where permitted (a "
+        "rig keeps its period whatever the host runs) [0, 99]; 0: off (default 10)",
+    )
+    p.add_argument(
         "--wiring",
         choices=("normal", "inverted-theta", "inverted-valves", "stuck-sensor"),
         default="normal",
@@ -165,6 +172,7 @@ def _rig(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "catch_up": args.catch_up,
         "log": log,
+        "rt_priority": args.rt_priority,
     }
     emu: RigEmulator
     if args.serial is not None:

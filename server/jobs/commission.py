@@ -262,6 +262,10 @@ def tune_in_a_process(*args: Any) -> tuple[Any, dict[str, Any]]:
 
 
 def _nice() -> None:
+    # A real-time parent (the command line's pacing thread) would hand its SCHED_FIFO down:
+    # the tuner is batch work, below everything that keeps time.
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     with contextlib.suppress(OSError):
         os.nice(10)
 

@@ -34,6 +34,7 @@ import heapq
 import ipaddress
 import json
 import math
+import os
 import random
 import select
 import socket
@@ -116,8 +117,12 @@ class RigEmulator:
         seed: int | None = None,
         catch_up: bool = False,
         log: Callable[[str], None] | None = None,
+        rt_priority: int = 0,
     ) -> None:
         self.plant = plant
+        #: SCHED_FIFO priority of the clock and I/O threads where the process may have it (a
+        #: rig's controller keeps its period whatever else the host runs); 0: off.
+        self.rt_priority = int(rt_priority)
         self.catch_up = bool(catch_up)
         self.Ts = float(plant.Ts)
         self._period_ns = round(self.Ts * 1e9)
@@ -529,7 +534,7 @@ class RigEmulator:
         """Start the clock thread and the I/O thread."""
         gc.freeze()  # start-up garbage out of the collector's way: no multi-ms pauses later
         for target, name in ((self._clock_loop, "rig-clock"), (self._io_loop, "rig-io")):
-            t = threading.Thread(target=target, name=name, daemon=True)
+            t = threading.Thread(target=self._realtime, args=(target,), name=name, daemon=True)
             t.start()
             self._threads.append(t)
 
@@ -542,6 +547,15 @@ class RigEmulator:
         self._threads.clear()
         for s in (self._sock, self._wake_r, self._wake_w):
             s.close()
+
+    def _realtime(self, target: Callable[[], None]) -> None:
+        """Run ``target`` in this thread at SCHED_FIFO ``rt_priority`` where permitted."""
+        if self.rt_priority > 0:
+            try:  # pid 0: this thread only (Linux)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            except (AttributeError, OSError) as exc:
+                self._log(f"rt priority {self.rt_priority} not applied: {exc}")
+        target()
 
     def _clock_loop(self) -> None:
         period = self._period_ns
