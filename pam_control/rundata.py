@@ -473,6 +473,10 @@ def run_command_metrics(
     return cols.metrics()
 
 
+#: Event kinds that change nothing in the loop: they do not cut a run into segments.
+NOT_CHANGES = frozenset({"annotation"})
+
+
 def run_segments(
     con: sqlite3.Connection,
     run_id: int,
@@ -487,7 +491,7 @@ def run_segments(
     reports ``k_from``, ``k_to`` (exclusive), ``start_s``/``stop_s`` from the run's first tick
     (s), ``ticks`` and ``rmse_deg``, ``max_abs_e_deg`` over its finite e samples (None when it has
     none), the command figures of :data:`COMMAND_METRICS` (:class:`CommandColumns`), and the
-    kinds of the events that open it.
+    kinds of the events that open it (a note, :data:`NOT_CHANGES`, opens none).
 
     Parameters
     ----------
@@ -514,6 +518,8 @@ def run_segments(
     opened: dict[int, list[str]] = {}
     for ev in evs:
         k = ev.get("k")
+        if ev.get("kind") in NOT_CHANGES:  # a note changes nothing: no new segment
+            continue
         if isinstance(k, int) and k_first < k <= k_last:
             label = str(ev.get("kind"))
             if ev.get("action"):

@@ -36,6 +36,7 @@ from pam_control.plants.base import LOAD_MAX_KG
 from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ, TABLE_MAX_POINTS
 from pam_control.references import KINDS as REF_KINDS
 from pam_control.runschema import LABEL_MAX_CHARS, NOTES_MAX_CHARS
+from server.port.commands import ANNOTATION_MAX_CHARS
 from server.user_presets import DESCRIPTION_MAX_CHARS, NAME_MAX_CHARS, NAME_PATTERN
 
 __all__ = [
@@ -45,6 +46,7 @@ __all__ = [
     "PUT_TAGS",
     "RAMP_S_MAX",
     "SAMPLES_LAST_MAX",
+    "AnnotationIn",
     "CommandOut",
     "ControllerOutBody",
     "ControllerPatchBase",
@@ -286,6 +288,28 @@ class RunMetaIn(BaseModel):
             v = getattr(self, name)
             out[name] = v if isinstance(v, str) and v.strip() else None
         return out
+
+
+class AnnotationIn(BaseModel):
+    """A note for the record (POST /api/annotations): at tick ``k`` (default: now, in the run
+    in progress; or a tick of a recorded run), or ``run_id`` with ``t`` (run time) or ``k``."""
+
+    model_config = _IN
+
+    text: str = Field(
+        min_length=1,
+        max_length=ANNOTATION_MAX_CHARS,
+        description=f"the note, 1 to {ANNOTATION_MAX_CHARS} characters",
+    )
+    k: int | None = Field(
+        None, ge=0, le=2**62, description="the tick noted (default: now, in the run in progress)"
+    )
+    run_id: int | None = Field(
+        None, ge=1, le=2**62, description="a recorded run (with t or k); default: the live run"
+    )
+    t: float | None = Field(
+        None, ge=0.0, le=10 * TIME_MAX_S, description="run time (s) in run_id, from its start"
+    )
 
 
 class StartIn(BaseModel):

@@ -76,6 +76,7 @@ from pam_control.scenario import Event as ScheduledEvent
 from pam_control.valves import U_MAX_V
 from server.port.commands import (
     ACTOR,
+    Annotate,
     Applied,
     Command,
     ControllerReply,
@@ -801,10 +802,29 @@ class LoopService(SnapshotCache):
                 return self._do_experiment(exp, record)
             case Emit(kind=kind, fields=fields):
                 return self.emit(kind, **fields)
+            case Annotate(text=text, k=k):
+                return self._do_annotate(text, k)
             case RaiseAlarm(source=source, reason=reason, update=update):
                 self._alarm_command(source, reason, update)
                 return None
         raise TypeError(f"{type(cmd).__name__} is not a loop command")
+
+    def _do_annotate(self, text: str, k: int | None) -> OtherEvent:
+        """A note at tick ``k`` of the run in progress (None: now): an ``annotation`` event."""
+        start = self._run_start_k
+        if self._run_active is None or start is None:
+            raise ValueError(
+                "k: no run is in progress; a recorded run takes its note with run_id and t"
+            )
+        at = self._k if k is None else int(k)
+        if not start <= at <= self._k:
+            raise ValueError(
+                f"k: {at} is outside the run in progress (its ticks {start} to {self._k} so far)"
+            )
+        ev: OtherEvent = {"kind": "annotation", **self._stamp()}
+        ev.update({"k": at, "t": (at - self._k_ref) * self.Ts, "text": text, "noted_k": self._k})
+        self._push(ev)
+        return ev
 
     def _run_reply(self, value: dict[str, Any]) -> RunReply:
         return RunReply(

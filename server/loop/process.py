@@ -85,6 +85,7 @@ from server.loop.shm import (
 from server.loop.wire import decode_command, encode, encode_error
 from server.port.commands import (
     ACTOR,
+    AddAnnotation,
     Command,
     DeleteRun,
     EStop,
@@ -730,6 +731,9 @@ class LoopChild:
             case SetRunMeta(run_id=run_id, changes=changes):
                 self.hub.pump()  # a run just started is the writer's before its label
                 return await asyncio.wrap_future(store.set_meta(run_id, dict(changes)))
+            case AddAnnotation(text=text, run_id=run_id, t=t, k=k, by=by):
+                fut = store.add_annotation(text, run_id=run_id, t=t, k=k, by=by)
+                return await asyncio.wrap_future(fut)
             case SetMetaOfRun(svc_run=svc_run, changes=changes):  # never waits for the id
                 self.hub.pump()  # the run's start reaches the recorder first
                 fut = self.runs.recorder.set_meta_of_run(svc_run, dict(changes))

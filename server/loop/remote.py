@@ -63,6 +63,7 @@ from server.loop.shm import (
 from server.loop.wire import LoopUnavailableError, decode, decode_error, encode_command
 from server.port.commands import (
     ACTOR,
+    AddAnnotation,
     Applied,
     Command,
     DeleteRun,
@@ -186,6 +187,17 @@ class _RemoteStore:
         self, run_id: int, changes: dict[str, str | None]
     ) -> concurrent.futures.Future[Any]:
         return self._svc._store_request(SetRunMeta(int(run_id), changes))
+
+    def add_annotation(
+        self,
+        text: str,
+        *,
+        run_id: int | None = None,
+        t: float | None = None,
+        k: int | None = None,
+        by: dict[str, str] | None = None,
+    ) -> concurrent.futures.Future[Any]:
+        return self._svc._store_request(AddAnnotation(text, run_id, t, k, by))
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         try:

@@ -35,8 +35,11 @@ from pam_control.valves import U_MAX_V
 
 __all__ = [
     "ACTOR",
+    "ANNOTATION_MAX_CHARS",
     "COMMANDS",
     "STORE_REQUESTS",
+    "AddAnnotation",
+    "Annotate",
     "Applied",
     "ChangedReply",
     "Command",
@@ -67,6 +70,7 @@ __all__ = [
     "StartExperiment",
     "Stop",
     "StoreRequest",
+    "check_annotation_text",
     "check_ramp_s",
 ]
 
@@ -381,6 +385,49 @@ class Emit(Command[dict[str, Any]]):
         object.__setattr__(self, "fields", dict(self.fields))
 
 
+#: The longest note (characters) an ``annotation`` event holds.
+ANNOTATION_MAX_CHARS = 500
+
+
+def check_annotation_text(text: object) -> str:
+    """``text`` if it is a note (1 to :data:`ANNOTATION_MAX_CHARS` characters, not all blank);
+    else ValueError naming ``text``."""
+    if not isinstance(text, str):
+        raise ValueError(f"text: a string of 1 to {ANNOTATION_MAX_CHARS} characters")
+    if not text.strip() or len(text) > ANNOTATION_MAX_CHARS:
+        raise ValueError(
+            f"text: 1 to {ANNOTATION_MAX_CHARS} characters, not all blank (got {len(text)})"
+        )
+    return text
+
+
+def _check_k(value: object) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 2**62:
+        raise ValueError(f"k: an integer tick in [0, 2^62] (got {value!r})")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Annotate(Command[dict[str, Any]]):
+    """A note in the run in progress: an ``annotation`` event at tick ``k`` (None: the
+    boundary's tick) with ``text``; the reply is the event.
+
+    ``k`` must lie in the run, from its start tick to the boundary's tick (a note is about
+    what has happened); the loop refuses it otherwise (ValueError naming ``k``), and when no
+    run is in progress. The event's ``k`` is the noted tick, its ``t`` that tick's run time;
+    ``noted_k`` the boundary it was made at.
+    """
+
+    text: str
+    k: int | None = None
+
+    def __post_init__(self) -> None:
+        check_annotation_text(self.text)
+        _check_k(self.k)
+
+
 @dataclass(frozen=True, slots=True)
 class RaiseAlarm(Command[None]):
     """Raise an alarm from ``source``; with ``update``, an active alarm of that source is
@@ -473,9 +520,45 @@ class FlushRecorder(StoreRequest[bool]):
             raise ValueError(f"timeout_s must be in (0, 600] s (got {t!r})")
 
 
+@dataclass(frozen=True, slots=True)
+class AddAnnotation(StoreRequest[Any]):
+    """Add a note to a recorded run (not the one being recorded): an ``annotation`` event.
+
+    Where: ``run_id`` with ``t`` (run time, s, from the run's first tick) or ``k`` (a tick of
+    the run); or ``k`` alone: the newest recorded run whose ticks hold it. ``by`` is who
+    (``{"role", "session", "name"}``). The reply is the stored event with its ``run_id``; a
+    ValueError names the field (``run_id``, ``t``, ``k``) when there is no such run or the time
+    lies outside it.
+    """
+
+    text: str
+    run_id: int | None = None
+    t: float | None = None
+    k: int | None = None
+    by: Mapping[str, str] | None = None
+
+    def __post_init__(self) -> None:
+        check_annotation_text(self.text)
+        if self.run_id is not None:
+            _check_id("run_id", self.run_id)
+        _check_k(self.k)
+        t = self.t
+        if t is not None and (
+            isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t)
+        ):
+            raise ValueError(f"t: a finite run time in s (got {t!r})")
+        if self.run_id is None and self.k is None:
+            raise ValueError("run_id: give run_id (with t or k) or k")
+        if self.t is not None and self.k is not None:
+            raise ValueError("t: give t or k, not both")
+        if self.by is not None:
+            object.__setattr__(self, "by", dict(self.by))
+
+
 #: Every recorder request type, by its wire name.
 STORE_REQUESTS: dict[str, type[StoreRequest[Any]]] = {
-    c.__name__: c for c in (DeleteRun, SetRunSummary, SetRunMeta, SetMetaOfRun, FlushRecorder)
+    c.__name__: c
+    for c in (DeleteRun, SetRunSummary, SetRunMeta, SetMetaOfRun, FlushRecorder, AddAnnotation)
 }
 
 #: Every command type, by its wire name (the codec's registry; a test checks it is complete).
@@ -495,6 +578,7 @@ COMMANDS: dict[str, type[Command[Any]]] = {
         SetOpenLoop,
         StartExperiment,
         Emit,
+        Annotate,
         RaiseAlarm,
     )
 }

@@ -64,6 +64,7 @@ __all__ = [
     "Retention",
     "RunStore",
     "ServiceRecorder",
+    "add_annotation",
     "iso_utc",
     "write_meta",
 ]
@@ -149,6 +150,76 @@ def write_meta(
         con.execute(f"UPDATE runs SET {name}=? WHERE id=?", (value, run_id))
     label, notes = con.execute("SELECT label, notes FROM runs WHERE id=?", (run_id,)).fetchone()
     return {"id": run_id, "label": label, "notes": notes}
+
+
+def add_annotation(
+    con: sqlite3.Connection,
+    text: str,
+    *,
+    run_id: int | None = None,
+    t: float | None = None,
+    k: int | None = None,
+    by: Mapping[str, str] | None = None,
+    recording: int | None = None,
+) -> dict[str, Any]:
+    """Add an ``annotation`` event to a recorded run on ``con`` (in the caller's transaction).
+
+    Where: ``run_id`` with ``t`` (run time, s, from its first tick ``k_first``) or ``k``, or
+    ``k`` alone (the newest run whose ticks ``[k_first, k_last]`` hold it). ``recording`` is
+    the run being recorded, which takes notes through the loop instead.
+
+    Returns
+    -------
+    dict
+        The event as :func:`pam_control.rundata.run_events` reads it, with ``run_id``.
+
+    Raises
+    ------
+    ValueError
+        Naming the field first (``run_id: ...``, ``t: ...``, ``k: ...``): no such run, the run
+        being recorded, or a time outside the run's ticks.
+    """
+    if run_id is not None:
+        row = con.execute(
+            "SELECT id, k_first, k_last, Ts FROM runs WHERE id=?", (run_id,)
+        ).fetchone()
+        if row is None:
+            raise ValueError(f"run_id: run {run_id} not found")
+    else:
+        if k is None:
+            raise ValueError("run_id: give run_id (with t or k) or k")
+        row = con.execute(
+            "SELECT id, k_first, k_last, Ts FROM runs WHERE k_first<=? AND k_last>=?"
+            " AND id IS NOT ? ORDER BY id DESC LIMIT 1",
+            (k, k, recording),
+        ).fetchone()
+        if row is None:
+            raise ValueError(f"k: tick {k} is outside every run (the one in progress included)")
+    rid, k_first, k_last, Ts = int(row[0]), row[1], row[2], float(row[3] or 0.005)
+    if recording is not None and rid == recording:
+        raise ValueError(
+            f"run_id: run {rid} is being recorded; annotate it live (POST /api/annotations "
+            "with k or without a time)"
+        )
+    if k_first is None or k_last is None:
+        raise ValueError(f"run_id: run {rid} holds no samples to note a time in")
+    if t is not None:
+        span = (k_last - k_first) * Ts
+        if not -Ts / 2 <= t <= span + Ts / 2:
+            raise ValueError(f"t: {t:g} s is outside run {rid} (0 to {span:g} s)")
+        k = min(max(k_first + round(t / Ts), k_first), k_last)
+    elif k is None:
+        raise ValueError("t: give t (run time, s) or k for the note")
+    elif not k_first <= k <= k_last:
+        raise ValueError(f"k: tick {k} is outside run {rid} (ticks {k_first} to {k_last})")
+    payload: dict[str, Any] = {"t": (k - k_first) * Ts, "wall_time": time.time(), "text": text}
+    if by:
+        payload["by"] = dict(by)
+    con.execute(
+        "INSERT INTO events (run_id, k, kind, payload) VALUES (?,?,?,?)",
+        (rid, k, "annotation", dumps_text(payload)),
+    )
+    return {"run_id": rid, "kind": "annotation", "k": k, **payload}
 
 
 # Queue operations (tuples; the first element says what it is).
@@ -595,6 +666,24 @@ class RunStore:
             return out
 
         return self.call(_set, transaction=False)
+
+    def add_annotation(
+        self,
+        text: str,
+        *,
+        run_id: int | None = None,
+        t: float | None = None,
+        k: int | None = None,
+        by: Mapping[str, str] | None = None,
+    ) -> Future[dict[str, Any]]:
+        """Add a note to a recorded run (:func:`add_annotation`), in order with queued data;
+        never to the run being recorded (the loop notes that one)."""
+
+        def _add(con: sqlite3.Connection) -> dict[str, Any]:
+            recording = self._run.id if self._run is not None else None
+            return add_annotation(con, text, run_id=run_id, t=t, k=k, by=by, recording=recording)
+
+        return self.call(_add)
 
     @property
     def current_run_id(self) -> int | None:

@@ -29,6 +29,8 @@ from server.port import commands as loop_commands
 from server.port.commands import (
     COMMANDS,
     STORE_REQUESTS,
+    AddAnnotation,
+    Annotate,
     Command,
     DeleteRun,
     Emit,
@@ -73,6 +75,8 @@ EXAMPLES: list[Command[Any]] = [
         {"mine": config_from_dict({"type": "smc"})},
     ),
     Emit("note", {"text": "hello", "n": [1, 2.5, None]}),
+    Annotate("valve 2 hisses"),
+    Annotate("here", k=120),
     RaiseAlarm("recording", "disk full", update=True),
 ]
 #: One instance of every request to the loop process's run recorder (the same codec).
@@ -82,6 +86,10 @@ REQUESTS: list[StoreRequest[Any]] = [
     SetRunMeta(3, {"label": "x", "notes": None}),
     SetMetaOfRun(2, {"label": "y"}),
     FlushRecorder(2.5),
+    AddAnnotation(
+        "slack rope", run_id=3, t=1.5, by={"role": "operator", "session": "s", "name": "A"}
+    ),
+    AddAnnotation("by tick", k=400),
 ]
 
 

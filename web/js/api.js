@@ -7,6 +7,60 @@
 
 const TOKEN_KEY = "pam_token";
 
+// Who this page is (server/api/access.py): a session id per browser tab (sessionStorage: a
+// reload keeps it, another tab gets its own) and the operator's name (localStorage: asked once,
+// shared by the browser's tabs, editable in the header). Every REST request carries both as
+// X-PAM-Session / X-PAM-Name; the control lock and the `by` of every change read them. The
+// stream (/ws) changes nothing and carries neither.
+const SESSION_KEY = "pam_session";
+const NAME_KEY = "pam_operator";
+export const DEFAULT_NAME = "operator";
+const NAME_MAX = 64;
+
+function randomId() {
+  const a = new Uint8Array(9);
+  crypto.getRandomValues(a);
+  return Array.from(a, (b) => b.toString(16).padStart(2, "0")).join("");
+}
+
+/** This tab's session id (made once per tab, kept across reloads). */
+export function sessionId() {
+  let s = sessionStorage.getItem(SESSION_KEY);
+  if (!s || !/^[A-Za-z0-9_.:@-]{1,64}$/.test(s)) {
+    s = `tab-${randomId()}`;
+    sessionStorage.setItem(SESSION_KEY, s);
+  }
+  return s;
+}
+
+/** The operator's name, or null when none was chosen yet. */
+export function storedName() {
+  return localStorage.getItem(NAME_KEY);
+}
+
+/** The operator's name as sent (the default until one is chosen). */
+export function operatorName() {
+  return storedName() || DEFAULT_NAME;
+}
+
+/**
+ * Keep a name (trimmed; 1..64 printable characters, what the server takes); the name kept,
+ * or null when `name` is not one.
+ */
+export function setOperatorName(name) {
+  const n = String(name ?? "").trim();
+  if (!n || n.length > NAME_MAX || /[\u0000-\u001f\u007f]/.test(n)) return null;
+  localStorage.setItem(NAME_KEY, n);
+  return n;
+}
+
+// Called with the holder ({name, session, since, ...}) when a change is refused for the lock.
+let lockRefused = null;
+/** Hear of a change the control lock refused (control.js refreshes the header). */
+export function onLockRefused(fn) {
+  lockRefused = fn;
+}
+
 export function takeTokenFromUrl() {
   const url = new URL(location.href);
   const t = url.searchParams.get("token");
@@ -83,7 +137,11 @@ export function parseError(body, status) {
  * @returns {Promise<{ok: boolean, status: number, data: any, fields: Object<string,string>, message: string}>}
  */
 export async function request(method, path, body) {
-  const headers = { Accept: "application/json" };
+  const headers = { Accept: "application/json", "X-PAM-Session": sessionId() };
+  // A header value must be ISO-8859-1: a name outside it goes percent-encoded (rare; the
+  // server shows it as sent).
+  const name = operatorName();
+  headers["X-PAM-Name"] = /^[\x20-\x7e\xa0-\xff]*$/.test(name) ? name : encodeURIComponent(name);
   const t = getToken();
   if (t) headers.Authorization = `Bearer ${t}`;
   if (body !== undefined) headers["Content-Type"] = "application/json";
@@ -107,7 +165,13 @@ export async function request(method, path, body) {
   }
   if (resp.status === 401) throw new AuthError("token required");
   if (!resp.ok) {
-    const { fields, message } = parseError(data, resp.status);
+    let { fields, message } = parseError(data, resp.status);
+    const holder = data && typeof data === "object" ? data.holder : null;
+    if (resp.status === 409 && holder && typeof holder === "object") {
+      // The control lock: another operator drives. Say who, and how to drive instead.
+      message = `refused: the rig is driven by ${holder.name} (Take over to drive)`;
+      if (lockRefused) lockRefused(holder);
+    }
     return { ok: false, status: resp.status, data, fields, message };
   }
   return { ok: true, status: resp.status, data, fields: {}, message: "" };
@@ -186,6 +250,11 @@ export const api = {
   /** A run command; start takes an optional body ({label}). */
   run: (action, body) => (action === "estop" ? api.estop() : request("POST", `/api/${action}`, body)),
   openapi: () => request("GET", "/openapi.json"),
+  /** Who drives (the control lock), this session's role and name (server/api/access.py). */
+  control: () => request("GET", "/api/control"),
+  takeControl: () => request("POST", "/api/control/take"),
+  /** A note in the record: {text, k?} (live run) or {text, run_id, t} (a recorded run). */
+  annotate: (body) => request("POST", "/api/annotations", body),
 };
 
 /**

@@ -1,6 +1,7 @@
 """One router per resource; ``server.api.app`` includes them all in one place."""
 
 from server.api.routers import (
+    annotations,
     control,
     controller,
     experiments,
@@ -42,6 +43,13 @@ ROUTERS = (
 
 #: The run storage's routers (recorded runs, the design model, identification); they need
 #: ``app.state.runs`` (:mod:`server.runs.context`) and come after the loop API.
-RUNS_ROUTERS = (runs.router, freqresp.router, replay.router, model.router, identify.router)
+RUNS_ROUTERS = (
+    runs.router,
+    annotations.router,
+    freqresp.router,
+    replay.router,
+    model.router,
+    identify.router,
+)
 
 __all__ = ["ROUTERS", "RUNS_ROUTERS"]

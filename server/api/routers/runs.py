@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import csv
+import io
 import os
 import sqlite3
 import tempfile
@@ -26,7 +28,7 @@ from pam_control.loop import TRACE_COLUMNS
 from pam_control.runschema import SchemaError, check_readable
 from server.api.errors import FieldError
 from server.api.schemas import RunMetaIn
-from server.jsonenc import clean
+from server.jsonenc import clean, dumps_text
 from server.runs.context import RunsContext, RunsDep
 from server.runs.storage import RunStore, write_meta
 
@@ -181,6 +183,57 @@ def get_run_csv(ctx: RunsDep, run_id: RunId) -> StreamingResponse:
         chunks,
         media_type="text/csv; charset=utf-8",
         headers={"Content-Disposition": f'attachment; filename="run-{run_id}.csv"'},
+    )
+
+
+#: The columns of ``GET /api/runs/{id}/events.csv``.
+EVENT_CSV_COLUMNS = ("k", "t", "kind", "by", "text", "fields")
+
+
+@router.get("/runs/{run_id}/events.csv", response_class=Response)
+def get_run_events_csv(ctx: RunsDep, run_id: RunId) -> Response:
+    """The run's events (annotations included) as CSV: ``k,t,kind,by,text,fields``.
+
+    One row per event in order; ``t`` run time (s) from the run's first tick, ``by`` the name
+    of who made the change, ``text`` a note's text, ``fields`` the rest of the event as JSON.
+    The trace CSV (``samples.csv``, ``export?format=csv``) holds samples only.
+    """
+    con = _open(ctx)
+    try:
+        with run_read_errors(ctx.db_path, run_id):
+            row = con.execute("SELECT k_first, Ts FROM runs WHERE id=?", (run_id,)).fetchone()
+            if row is None:
+                raise rundata.RunNotFoundError(run_id, "the database")
+            events = rundata.run_events(con, run_id)
+    finally:
+        con.close()
+    k0, ts = row[0], float(row[1] or 0.005)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(EVENT_CSV_COLUMNS)
+    for ev in events:
+        k = ev.get("k")
+        t = ev.get("t")
+        if not isinstance(t, int | float) and isinstance(k, int) and isinstance(k0, int):
+            t = (k - k0) * ts
+        by = ev.get("by")
+        name = by.get("name", "") if isinstance(by, dict) else ""
+        rest = {key: v for key, v in ev.items() if key not in ("k", "t", "kind", "by", "text")}
+        text = ev.get("text") if ev.get("kind") == "annotation" else ""
+        w.writerow(
+            [
+                "" if k is None else k,
+                "" if t is None else repr(float(t)),
+                ev.get("kind"),
+                name,
+                text or "",
+                dumps_text(clean(rest)),
+            ]
+        )
+    return Response(
+        buf.getvalue(),
+        media_type="text/csv; charset=utf-8",
+        headers={"Content-Disposition": f'attachment; filename="run-{run_id}-events.csv"'},
     )
 
 
