@@ -302,10 +302,13 @@ class RemoteLoopService(SnapshotCache):
         cmd_r, cmd_w = ctx.Pipe(duplex=False)
         out_r, out_w = ctx.Pipe(duplex=False)
         # The fields that were given (some settings depend on which were: the preset or the
-        # paper's law), without the tokens: the loop process serves no requests.
+        # paper's law), without the tokens: the loop process serves no requests. They are given
+        # as None, not left out: left out, the child would read PAM_TOKEN / PAM_VIEWER_TOKEN
+        # from the environment it inherits (a viewer token from there beside --token T made
+        # the child's settings invalid: "viewer_token needs an operator token").
         dump = st.model_dump(exclude_unset=True)
         for secret in ("token", "viewer_token"):
-            dump.pop(secret, None)
+            dump[secret] = None
         spec = ChildSpec(
             settings=dump,
             layout=mem.layout,

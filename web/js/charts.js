@@ -20,6 +20,7 @@ export const EVENT_STYLE = {
   model: { color: "#1f5fbf", letter: "M" },
   open_loop: { color: "#5b6470", letter: "O" },
   identify: { color: "#ae3ec9", letter: "I" },
+  annotation: { color: "#0b7285", letter: "N" }, // a note (annotate.js): its text beside it
 };
 
 /** A past run drawn over the charts (runs.js): its θ on chart 1, its e on chart 2. */
@@ -278,6 +279,20 @@ export class ChartGroup {
     this._resizeObserver = new ResizeObserver(() => this.resize());
     this._resizeObserver.observe(document.getElementById("charts"));
     this.resize();
+  }
+
+  /**
+   * The x value (s) under a pointer event on one of the charts' plotting areas, or null.
+   * @param {MouseEvent} e
+   */
+  xAt(e) {
+    for (const u of this.charts) {
+      if (!u.over.contains(e.target)) continue;
+      const r = u.over.getBoundingClientRect();
+      const x = u.posToVal(e.clientX - r.left, "x");
+      return Number.isFinite(x) ? x : null;
+    }
+    return null;
   }
 
   _xRange() {
@@ -734,6 +749,9 @@ export class ChartGroup {
       }
     }
     const events = this.ctx.events();
+    // The markers drawn last, per chart (tests read them: {kind, t, text}).
+    const drawn = (this.markersDrawn ||= {});
+    const mine = (drawn[u.root.id || u.root.parentElement?.id || this.charts.indexOf(u)] = []);
     if (!events.length) return;
     const xmin = u.scales.x.min;
     const xmax = u.scales.x.max;
@@ -756,6 +774,15 @@ export class ChartGroup {
       // The letter sits right of its line, or left of it at the right-hand edge.
       const dx = x + 12 * uPlot.pxRatio > left + width ? -6 : 6;
       c.fillText(st.letter, x + dx * uPlot.pxRatio, top + 1);
+      mine.push({ kind: ev.kind, t: ev.t, text: ev.text });
+      if (ev.kind === "annotation" && u === this.charts[0] && ev.note) {
+        // The note itself, on the first chart, cut short (the whole text is in the event).
+        const label = ev.note.length > 40 ? `${ev.note.slice(0, 39)}…` : ev.note;
+        c.save();
+        c.textAlign = dx < 0 ? "right" : "left";
+        c.fillText(label, x + (dx < 0 ? -12 : 12) * uPlot.pxRatio, top + 1);
+        c.restore();
+      }
     }
     c.restore();
   }

@@ -6,6 +6,8 @@ import { initAnalysis } from "./analysis.js";
 import { askInPage } from "./ask.js";
 import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
+import { initAnnotate } from "./annotate.js";
+import { initControl } from "./control.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
@@ -176,15 +178,15 @@ function frozenRange() {
 }
 
 // ---------------------------------------------------------------- ingest
-function addEvent(k, kind, text) {
+function addEvent(k, kind, text, note) {
   // The same event can come twice: from /api/samples' history and from the stream.
   if (state.events.some((e) => e.k === k && e.kind === kind && e.text === text)) return;
-  state.events.push({ k, t: k * state.ts, kind, text });
+  state.events.push(note === undefined ? { k, t: k * state.ts, kind, text } : { k, t: k * state.ts, kind, text, note });
   state.events.sort((a, b) => a.k - b.k);
   // Markers older than the ring are never shown again.
   const oldest = ring.length ? ring.views(ring.length).x[0] : -Infinity;
   while (state.events.length && state.events[0].t < oldest - 1) state.events.shift();
-  restartSince(k);
+  if (kind !== "annotation") restartSince(k); // a note changes nothing: the figures go on
   state.viewDirty = true;
 }
 
@@ -276,6 +278,7 @@ const stream = new Stream(() => wsUrl("/ws"), {
     showStatus(status);
     backfill(status.k);
     refreshSettings();
+    control.refresh(); // the lock may have changed hands while the stream was down
   },
   samples: (m) => {
     if (state.syncing) state.pending.push(m);
@@ -323,7 +326,8 @@ function onEvent(ev, fromHistory = false) {
     setRunning(true, k);
     spans.start(k, !ev.open_loop);
   }
-  addEvent(k, ev.kind, describeEvent(ev));
+  addEvent(k, ev.kind, describeEvent(ev), ev.kind === "annotation" ? String(ev.text ?? "") : undefined);
+  control.onEvent(ev);
   if (fromHistory) return;
   if (ev.kind === "controller") {
     const c = ev.controller || ev.config || ev.settings;
@@ -690,6 +694,7 @@ $("btn-loop-restart").addEventListener("click", async () => {
 });
 
 const experiment = initExperiment({ onAuth: () => askToken() });
+const control = initControl({ onAuth: () => askToken() });
 
 let kindsCache = null;
 /**
@@ -722,6 +727,8 @@ const runs = initRuns({
   columns: () => ring.columns,
 });
 
+const annotate = initAnnotate({ state, charts, onAuth: () => askToken() });
+
 // ---------------------------------------------------------------- start
 async function start() {
   takeTokenFromUrl();
@@ -731,6 +738,7 @@ async function start() {
     const r = await api.status();
     if (r.ok) showStatus(r.data);
     await refreshLoop();
+    control.refresh(); // who drives (the header's lock pill), not awaited
   } catch (err) {
     if (err instanceof AuthError) {
       askToken();
@@ -742,5 +750,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, control, annotate };
 start();

@@ -177,7 +177,9 @@ export function chartEvents(events, ts, k0 = 0) {
       .filter(([key, v]) => !SKIP_EVENT_KEYS.includes(key) && (v === null || typeof v !== "object"))
       .map(([key, v]) => `${key}=${v}`)
       .join(" ");
-    out.push({ k: ev.k, t: (ev.k - k0) * ts, kind: ev.kind, text });
+    const mark = { k: ev.k, t: (ev.k - k0) * ts, kind: ev.kind, text };
+    if (ev.kind === "annotation") mark.note = String(ev.text ?? ""); // drawn beside its marker
+    out.push(mark);
   }
   return out;
 }
