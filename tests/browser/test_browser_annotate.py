@@ -42,7 +42,8 @@ def dash(browser: Any, server: LiveServer) -> Iterator[Page]:
 #: True once every chart drew a marker of a note with this text.
 MARKED_JS = """([charts, text]) => {
   const m = __pam.charts.markersDrawn || {};
-  return charts.every((id) => (m[id] || []).some((e) => e.kind === 'annotation' && e.text.includes(text)));
+  const noted = (e) => e.kind === 'annotation' && e.text.includes(text);
+  return charts.every((id) => (m[id] || []).some(noted));
 }"""
 
 

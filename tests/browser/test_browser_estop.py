@@ -194,6 +194,13 @@ LAYERS: dict[str, Layer] = {
         "#btn-scope", "() => document.getElementById('scope')?.hidden === false", "#btn-scope"
     ),
     "restart question": (open_restart_question, lambda dash: click_js(dash, "#btn-ask-cancel")),
+    "annotation input": button_layer(
+        "#btn-annotate", "() => document.getElementById('dlg-note')?.open", "#btn-note-cancel"
+    ),
+    # the operator's name (shown in the header with a control lock; opened here by its button)
+    "name question": button_layer(
+        "#btn-op-name", "() => document.getElementById('dlg-name')?.open", "#btn-name-cancel"
+    ),
 }
 
 
@@ -287,6 +294,7 @@ def test_estop_chord_while_a_dialog_field_has_focus(
             ("#btn-tune", "#tune-seed", "dlg-tune"),
             ("#btn-experiment", "#exp-text", "dlg-experiment"),
             ("#btn-preset-new", "#ctl-preset-name", "dlg-preset"),
+            ("#btn-annotate", "#note-text", "dlg-note"),
         ]
         is_open = "(id) => document.getElementById(id)?.open === true"
         for button, field, dialog in fields:

@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 from conftest import LiveServer
 from test_browser import ARTIFACTS, WAIT_MS, Page, browser
+from test_browser_phone import HEADER_CUTS_JS
 
 __all__ = ["browser"]  # the fixture, imported for pytest
 
@@ -128,6 +129,7 @@ def test_two_operators_and_a_viewer_share_the_rig(browser: Any, server: LiveServ
             " return n.hidden ? null : n.textContent; }"
         )
         assert note is not None and "Alice" in note and "refused" in note
+        assert b.js(HEADER_CUTS_JS) == []  # the header (in two rows now) clips nothing
         shot(b, "b-driven-by-a")
 
         # B's change is refused with A's name in the page's message
@@ -161,6 +163,8 @@ def test_two_operators_and_a_viewer_share_the_rig(browser: Any, server: LiveServ
         assert v.js("() => document.getElementById('btn-apply').disabled")
         assert v.js("() => document.getElementById('btn-start').disabled")
         assert v.js("() => document.getElementById('sel-estop').disabled")
+        assert v.js("() => !document.getElementById('btn-runs').disabled")  # reading stays
+        assert v.js("() => !document.getElementById('btn-estop').disabled")
         assert "View only" in v.js("() => document.getElementById('lock-note').textContent")
         shot(v, "viewer")
         v.page.locator("#btn-estop").click()

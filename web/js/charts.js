@@ -20,7 +20,8 @@ export const EVENT_STYLE = {
   model: { color: "#1f5fbf", letter: "M" },
   open_loop: { color: "#5b6470", letter: "O" },
   identify: { color: "#ae3ec9", letter: "I" },
-  annotation: { color: "#0b7285", letter: "N" }, // a note (annotate.js): its text beside it
+  annotation: { color: "#0b7285", letter: "N" },
+  control: { color: "#8a5a00", letter: "C" }, // the control lock changed hands (control.js) // a note (annotate.js): its text beside it
 };
 
 /** A past run drawn over the charts (runs.js): its θ on chart 1, its e on chart 2. */

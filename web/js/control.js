@@ -14,6 +14,9 @@ import { AuthError, api, onLockRefused, operatorName, setOperatorName, storedNam
 
 const $ = (id) => document.getElementById(id);
 
+/** Buttons of the panel that only read (a viewer keeps them). */
+const READS = new Set(["btn-runs"]);
+
 /** "HH:MM:SS" of an epoch time (s), in the browser's time zone. */
 function clock(s) {
   if (typeof s !== "number" || !Number.isFinite(s)) return "?";
@@ -21,7 +24,7 @@ function clock(s) {
 }
 
 /**
- * @param {{onAuth: () => void}} hooks
+ * @param {{onAuth: () => void, onLayout?: () => void}} hooks
  */
 export function initControl(hooks) {
   const st = {
@@ -50,7 +53,10 @@ export function initControl(hooks) {
     if (!c) return;
     const viewer = !!(c.you && c.you.role === "viewer");
     st.shown = !!c.enabled || viewer;
-    box.hidden = !st.shown;
+    if (box.hidden === st.shown) {
+      box.hidden = !st.shown;
+      if (hooks.onLayout) hooks.onLayout(); // the header may need its second row now
+    }
     if (!st.shown) {
       note.hidden = true;
       document.body.classList.remove("lock-elsewhere", "view-only");
@@ -99,6 +105,7 @@ export function initControl(hooks) {
       ".panel button, .panel input, .panel select, .panel textarea, #btn-annotate, #btn-loop-restart",
     );
     for (const elm of controls) {
+      if (READS.has(elm.id)) continue;
       if (on) {
         if (!elm.disabled) elm.dataset.viewerDisabled = "1";
         elm.disabled = true;

@@ -90,10 +90,14 @@ const keep = (arr, v) => {
 
 /**
  * The header takes two rows (body.hdr2, dashboard.css) where one would clip a group: below
- * 1200 px, or 1500 px on a real rig (its address and the rig link's figures are wider).
+ * 1200 px, or 1500 px on a real rig (its address and the rig link's figures are wider); 240 px
+ * more with the control lock's group shown.
  */
 function headerRows() {
-  document.body.classList.toggle("hdr2", innerWidth < (state.simulated ? 1200 : 1500));
+  // The control lock's group (control.js), when shown, takes about 240 px more.
+  const lock = document.getElementById("lock-box");
+  const extra = lock && !lock.hidden ? 240 : 0;
+  document.body.classList.toggle("hdr2", innerWidth < (state.simulated ? 1200 : 1500) + extra);
 }
 addEventListener("resize", headerRows);
 headerRows();
@@ -694,7 +698,7 @@ $("btn-loop-restart").addEventListener("click", async () => {
 });
 
 const experiment = initExperiment({ onAuth: () => askToken() });
-const control = initControl({ onAuth: () => askToken() });
+const control = initControl({ onAuth: () => askToken(), onLayout: () => headerRows() });
 
 let kindsCache = null;
 /**
