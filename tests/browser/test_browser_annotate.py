@@ -10,7 +10,10 @@ events hold it, and after a reload the run view shows it again. Screenshots:
 
 from __future__ import annotations
 
+import csv
+import io
 import re
+import urllib.request
 from collections.abc import Iterator
 from typing import Any
 
@@ -58,11 +61,28 @@ def write_note(dash: Page, text: str) -> str:
     assert not dash.js("() => !!document.querySelector('dialog:modal')")  # E-STOP in reach
     dash.page.locator("#note-text").fill(text)
     dash.page.get_by_role("button", name="Add note", exact=True).click()
-    dash.wait("() => !document.getElementById('dlg-note').open")
+    dash.wait(
+        "() => !document.getElementById('dlg-note').open"
+        " || document.getElementById('note-msg').classList.contains('bad')"
+    )
+    refused = dash.js(
+        "() => document.getElementById('dlg-note').open"
+        " && document.getElementById('note-msg').textContent"
+    )
+    assert not refused, refused
     return where
 
 
-def alt_click_chart(dash: Page, frac: float) -> None:
+def alt_click_chart(dash: Page, frac: float, live_run: bool = False) -> None:
+    """Alt+click on the θ chart at ``frac`` of the x range in view; ``live_run``: of the part
+    of it the live run covers (the view may start before the run)."""
+    if live_run:
+        frac = dash.js(
+            "(f) => { const [a, b] = __pam.charts.xRange(), s = __pam.state;"
+            " const from = Math.max(a, s.run.from * s.ts);"
+            " return (from + f * (b - from) - a) / (b - a); }",
+            frac,
+        )
     over = dash.page.locator("#chart-theta .u-over")
     box = over.bounding_box()
     assert box is not None
@@ -95,7 +115,7 @@ def test_notes_live_and_in_a_recorded_runs_view(dash: Page, server: LiveServer) 
 
     # Alt+click: the tick clicked (paused, so the time under the pointer stays put)
     dash.page.get_by_role("button", name="Pause", exact=True).click()
-    alt_click_chart(dash, 0.5)
+    alt_click_chart(dash, 0.5, live_run=True)
     where = write_note(dash, "rope slack here")
     m = re.search(r"k = (\d+)", where)
     assert m, where
@@ -129,6 +149,16 @@ def test_notes_live_and_in_a_recorded_runs_view(dash: Page, server: LiveServer) 
     later = notes_of(server, rid)["after the fact"]
     assert later["t"] == pytest.approx(float(m.group(2)), abs=0.01)
     assert later["k"] == run["k_first"] + round(later["t"] / TS)
+
+    # the run's details link its events as CSV, the notes in them
+    dash.page.get_by_role("button", name=f"Show details of run {rid}", exact=True).click()
+    link = dash.page.get_by_role("link", name=f"Download the events of run {rid} as CSV")
+    link.wait_for()
+    href = link.get_attribute("href")
+    assert href == f"/api/runs/{rid}/events.csv"
+    with urllib.request.urlopen(server.base_url + href, timeout=10) as resp:
+        rows = list(csv.DictReader(io.StringIO(resp.read().decode())))
+    assert {r["text"] for r in rows if r["kind"] == "annotation"} == set(notes_of(server, rid))
 
     # a reload: the run view reads the note back from the run
     dash.page.reload()

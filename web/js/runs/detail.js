@@ -91,6 +91,14 @@ export function initDetail(drawer) {
     return p;
   }
 
+  /** The run's events (notes among them) as CSV: GET /api/runs/{id}/events.csv. */
+  function eventsLink(id) {
+    const t = getToken();
+    const href = `/api/runs/${id}/events.csv${t ? `?token=${encodeURIComponent(t)}` : ""}`;
+    const a = el("a", { class: "run-events", href, download: "", "aria-label": `Download the events of run ${id} as CSV`, text: "CSV" });
+    return el("p", { class: "detail-line", id: `run-events-${id}` }, "Events and notes: ", a);
+  }
+
   function renderDetail(run) {
     $("h-run-detail").textContent = `Run ${run.id} · ${run.kind} · ${endedText(run)}`;
     const body = $("run-detail-body");
@@ -107,7 +115,7 @@ export function initDetail(drawer) {
       lines.push(`incomplete: ${run.incomplete_reason || "?"} (${run.samples_dropped || 0} samples lost)`);
     }
     for (const t of lines) if (t) body.append(el("p", { class: "detail-line", text: t }));
-    body.append(exportLinks(run.id));
+    body.append(exportLinks(run.id), eventsLink(run.id));
     if (run.kind !== "identify" && run.ticks) body.append(replay.replayBox(run));
     const segs = Array.isArray(run.segments) ? run.segments : [];
     if (segs.length && run.kind !== "identify") {
