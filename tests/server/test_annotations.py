@@ -166,6 +166,26 @@ def test_a_recorded_run_takes_a_note_at_a_run_time_and_shows_it_in_the_exports(
         "by tick": k0 + 10,
     }
 
+    # and the MATLAB and MCAP exports, with the other events
+    want = {"slack rope": k0 + 200, "by tick": k0 + 10}
+    scipy_io = pytest.importorskip("scipy.io")
+    r = c.get(f"/api/runs/{rid}/export?format=mat")
+    assert r.status_code == 200, r.text
+    m = scipy_io.loadmat(io.BytesIO(r.content), squeeze_me=True, chars_as_strings=True)
+    mat_events = json.loads(str(m["events_json"]))
+    assert {e["text"]: e["k"] for e in mat_events if e["kind"] == "annotation"} == want
+    mcap_reader = pytest.importorskip("mcap.reader")
+    r = c.get(f"/api/runs/{rid}/export?format=mcap")
+    assert r.status_code == 200, r.text
+    mcap_notes = {}
+    for _schema, _channel, message in mcap_reader.make_reader(io.BytesIO(r.content)).iter_messages(
+        topics=["/pam/events"]
+    ):
+        body = json.loads(message.data)
+        if body["kind"] == "annotation":
+            mcap_notes[body["text"]] = body["k"]
+    assert mcap_notes == want
+
 
 @pytest.mark.parametrize(
     ("body", "field"),
