@@ -299,7 +299,8 @@ class AnnotationIn(BaseModel):
     text: str = Field(
         min_length=1,
         max_length=ANNOTATION_MAX_CHARS,
-        description=f"the note, 1 to {ANNOTATION_MAX_CHARS} characters",
+        pattern=_TEXT,
+        description=f"the note, 1 to {ANNOTATION_MAX_CHARS} characters (lines and tabs allowed)",
     )
     k: int | None = Field(
         None, ge=0, le=2**62, description="the tick noted (default: now, in the run in progress)"

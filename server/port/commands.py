@@ -398,6 +398,10 @@ def check_annotation_text(text: object) -> str:
         raise ValueError(
             f"text: 1 to {ANNOTATION_MAX_CHARS} characters, not all blank (got {len(text)})"
         )
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("text: not valid Unicode (a lone surrogate)") from None
     return text
 
 

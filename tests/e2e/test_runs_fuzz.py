@@ -1,4 +1,4 @@
-"""Fuzz the runs, model and identify operations of the OpenAPI schema: no request may get a 5xx.
+"""Fuzz the runs, model, identify and annotation operations of the OpenAPI schema: no 5xx.
 
 A real server (``--plant arx``, its own database) holds two recorded runs; each operation gets
 ``EXAMPLES`` requests that follow the schema (positive) and as many that break it (negative),
@@ -28,6 +28,7 @@ OURS = (
     "/api/runs/{run_id}/replay",
     "/api/model",
     "/api/identify",
+    "/api/annotations",
 )
 
 

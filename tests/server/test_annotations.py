@@ -193,6 +193,7 @@ def test_a_recorded_run_takes_a_note_at_a_run_time_and_shows_it_in_the_exports(
         ({"text": ""}, "text"),
         ({"text": "   "}, "text"),
         ({"text": "x" * 501}, "text"),
+        ({"text": "bell \u0007"}, "text"),
         ({"k": 5}, "text"),
         ({"text": "a", "k": -1}, "k"),
         ({"text": "a", "t": 1.0}, "t"),
@@ -202,6 +203,14 @@ def test_a_recorded_run_takes_a_note_at_a_run_time_and_shows_it_in_the_exports(
 )
 def test_a_bad_body_is_a_422_naming_its_field(live: Live, body: dict[str, Any], field: str) -> None:
     _refused(live.client.post("/api/annotations", json=body), field)
+
+
+def test_a_lone_surrogate_is_a_422_naming_text(live: Live) -> None:
+    raw = b'{"text": "half \\ud800 a pair"}'  # valid JSON, not valid Unicode
+    r = live.client.post(
+        "/api/annotations", content=raw, headers={"content-type": "application/json"}
+    )
+    _refused(r, "text")
 
 
 def test_a_note_outside_every_run_is_refused_naming_the_field(live: Live) -> None:

@@ -25,7 +25,7 @@ from fastapi import APIRouter, HTTPException, Request
 from server.api.errors import FieldError
 from server.api.schemas import AnnotationIn
 from server.jsonenc import clean
-from server.port.commands import ANNOTATION_MAX_CHARS, Annotate
+from server.port.commands import Annotate, check_annotation_text
 from server.runs.context import RunsContext, RunsDep
 from server.runs.storage import add_annotation
 
@@ -95,8 +95,10 @@ async def annotate(request: Request, ctx: RunsDep, body: AnnotationIn) -> dict[s
     ``annotation``, ``k``, ``t``, ``text``, ``by``) with ``run_id`` (the database's, or null for
     the live run before its row is known) and ``live`` (true: the loop took it).
     """
-    if not body.text.strip():
-        raise FieldError("text", f"1 to {ANNOTATION_MAX_CHARS} characters, not all blank")
+    try:
+        check_annotation_text(body.text)
+    except ValueError as exc:
+        raise _field_error(exc) from None
     if body.t is not None and body.run_id is None:
         raise FieldError("t", "a run time needs run_id (the live run takes k)")
     if body.t is not None and body.k is not None:
