@@ -186,12 +186,20 @@ def test_a_token_in_clear_text_beyond_loopback_is_warned_about() -> None:
 class Serve:
     """``pam-control serve`` with extra args; ``scheme`` https when TLS is on."""
 
-    def __init__(self, tmp: Path, *args: str, scheme: str = "http", verify: Any = True) -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        *args: str,
+        scheme: str = "http",
+        verify: Any = True,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.port = free_port()
         self.base = f"{scheme}://127.0.0.1:{self.port}"
         self.verify = verify
+        extra = env or {}
         env = {k: v for k, v in os.environ.items() if not k.startswith("PAM_")}
-        env.update({"PAM_DB": str(tmp / "runs.db"), "PAM_ESTOP_PORT": "0"})
+        env.update({"PAM_DB": str(tmp / "runs.db"), "PAM_ESTOP_PORT": "0", **extra})
         self.log = tmp / f"serve-{self.port}.log"
         cmd = [sys.executable, "-c", SERVE_MAIN, "serve", "--port", str(self.port), *args]
         with self.log.open("wb") as fh:
@@ -318,6 +326,29 @@ def test_the_control_lock_on_a_shared_server(shared: Serve) -> None:
     assert seen["enabled"] and seen["viewers"] and seen["viewer_estop"]
     assert ben.post("/api/control/release").status_code == 200
     assert ana.post("/api/control/release").status_code == 409
+
+
+@pytest.mark.parametrize(
+    ("args", "env"),
+    [
+        (("--token", OP), {"PAM_VIEWER_TOKEN": VIEW}),
+        (("--viewer-token", VIEW), {"PAM_TOKEN": OP}),
+    ],
+    ids=["viewer-token-from-env", "token-from-env"],
+)
+def test_tokens_half_from_flags_half_from_the_environment(
+    tmp_path: Path, args: tuple[str, ...], env: dict[str, str]
+) -> None:
+    # The loop process once read the tokens it was not given from the environment it inherits:
+    # with only the viewer's there its settings were invalid and serve did not start.
+    srv = Serve(tmp_path, *args, env=env)
+    try:
+        assert srv.client(VIEW).get("/api/status").status_code == 200
+        assert srv.client(VIEW).post("/api/start").status_code == 403
+        r = srv.client(OP).post("/api/start")
+        assert r.status_code == 200 and r.json()["state"] == "running"
+    finally:
+        srv.stop()
 
 
 def test_viewers_without_estop_are_refused_it_on_both_ports(tmp_path: Path) -> None:
