@@ -67,6 +67,7 @@ export function initAnnotate(ctx) {
     "click",
     (e) => {
       if (!e.altKey) return;
+      if (document.body.classList.contains("view-only")) return; // a note is the operator's
       const x = charts.xAt(e);
       if (x === null) return;
       e.preventDefault();
