@@ -267,7 +267,8 @@ def test_page_loads_without_console_errors_and_fits_1280x800(
         assert box is not None and box["y"] + box["height"] <= 801, (i, box)
     # The header keeps every group on screen at 1280 px, and the alarms readable.
     boxes = dash.js(
-        "() => [...document.querySelector('.topbar').children].map(e => {"
+        "() => [...document.querySelector('.topbar').children]"
+        ".filter(e => e.getClientRects().length > 0).map(e => {"  # shown (the lock's: a token)
         " const r = e.getBoundingClientRect(); return [e.id || e.className, r.left, r.right]; })"
     )
     assert all(0 <= left and right <= 1280 for _, left, right in boxes), boxes
