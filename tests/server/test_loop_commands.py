@@ -20,6 +20,8 @@ from typing import Any
 import pytest
 from conftest import AppClient
 
+from pam_control.commissioning.drivers import Window
+from pam_control.commissioning.stages import StageReference, StageSpec
 from pam_control.controllers import config_from_dict
 from pam_control.model import PAPER_MODEL
 from pam_control.references import Reference
@@ -31,6 +33,7 @@ from server.port.commands import (
     STORE_REQUESTS,
     AddAnnotation,
     Annotate,
+    CancelStage,
     Command,
     DeleteRun,
     Emit,
@@ -39,6 +42,7 @@ from server.port.commands import (
     PatchController,
     RaiseAlarm,
     Reset,
+    RunStage,
     SetController,
     SetLoad,
     SetMetaOfRun,
@@ -78,6 +82,13 @@ EXAMPLES: list[Command[Any]] = [
     Annotate("valve 2 hisses"),
     Annotate("here", k=120),
     RaiseAlarm("recording", "disk full", update=True),
+    RunStage(
+        StageSpec(
+            "sensor", "sequence", StageReference(1.5), Window(1.5), 0.1, offsets_v=(0.0, 0.05)
+        ).to_dict(),
+        label="commission",
+    ),
+    CancelStage("cancelled by the operator"),
 ]
 #: One instance of every request to the loop process's run recorder (the same codec).
 REQUESTS: list[StoreRequest[Any]] = [

@@ -8,6 +8,7 @@ import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from 
 import { ChartGroup } from "./charts.js";
 import { initAnnotate } from "./annotate.js";
 import { initControl } from "./control.js";
+import { initCommission } from "./commission.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
@@ -320,6 +321,7 @@ function onEvent(ev, fromHistory = false) {
   runs.onEvent(ev);
   scope.onEvent(ev, fromHistory);
   if (!fromHistory) experiment.onEvent(ev);
+  if (!fromHistory) commission?.onEvent(ev);
   const k = typeof ev.k === "number" ? ev.k : ring.lastK;
   if (ev.kind === "run" && (ev.ends_run || ev.starts_run)) state.runEventK = Math.max(state.runEventK, k);
   if (ev.kind === "run" && ev.ends_run) {
@@ -699,6 +701,15 @@ $("btn-loop-restart").addEventListener("click", async () => {
 
 const experiment = initExperiment({ onAuth: () => askToken() });
 const control = initControl({ onAuth: () => askToken(), onLayout: () => headerRows() });
+// Apply profile changes the sign setting, model and controller: the header and the controller
+// panel follow through the normal status and settings refresh.
+const commission = initCommission({
+  onAuth: () => askToken(),
+  onApplied: () => {
+    pollStatus();
+    refreshSettings();
+  },
+});
 
 let kindsCache = null;
 /**
@@ -754,5 +765,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, control, annotate };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission, control, annotate };
 start();

@@ -2,6 +2,7 @@
 
 from server.api.routers import (
     annotations,
+    commission,
     control,
     controller,
     experiments,
@@ -50,6 +51,7 @@ RUNS_ROUTERS = (
     replay.router,
     model.router,
     identify.router,
+    commission.router,
 )
 
 __all__ = ["ROUTERS", "RUNS_ROUTERS"]
