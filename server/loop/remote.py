@@ -63,6 +63,7 @@ from server.loop.shm import (
 from server.loop.wire import LoopUnavailableError, decode, decode_error, encode_command
 from server.port.commands import (
     ACTOR,
+    AddAnnotation,
     Applied,
     Command,
     DeleteRun,
@@ -188,6 +189,17 @@ class _RemoteStore:
     ) -> concurrent.futures.Future[Any]:
         return self._svc._store_request(SetRunMeta(int(run_id), changes))
 
+    def add_annotation(
+        self,
+        text: str,
+        *,
+        run_id: int | None = None,
+        t: float | None = None,
+        k: int | None = None,
+        by: dict[str, str] | None = None,
+    ) -> concurrent.futures.Future[Any]:
+        return self._svc._store_request(AddAnnotation(text, run_id, t, k, by))
+
     def flush(self, timeout_s: float = 5.0) -> bool:
         try:
             fut = self._svc._store_request(FlushRecorder(timeout_s))
@@ -291,10 +303,13 @@ class RemoteLoopService(SnapshotCache):
         cmd_r, cmd_w = ctx.Pipe(duplex=False)
         out_r, out_w = ctx.Pipe(duplex=False)
         # The fields that were given (some settings depend on which were: the preset or the
-        # paper's law), without the tokens: the loop process serves no requests.
+        # paper's law), without the tokens: the loop process serves no requests. They are given
+        # as None, not left out: left out, the child would read PAM_TOKEN / PAM_VIEWER_TOKEN
+        # from the environment it inherits (a viewer token from there beside --token T made
+        # the child's settings invalid: "viewer_token needs an operator token").
         dump = st.model_dump(exclude_unset=True)
         for secret in ("token", "viewer_token"):
-            dump.pop(secret, None)
+            dump[secret] = None
         spec = ChildSpec(
             settings=dump,
             layout=mem.layout,

@@ -6,6 +6,8 @@ import { initAnalysis } from "./analysis.js";
 import { askInPage } from "./ask.js";
 import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
+import { initAnnotate } from "./annotate.js";
+import { initControl } from "./control.js";
 import { initCommission } from "./commission.js";
 import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
@@ -89,10 +91,14 @@ const keep = (arr, v) => {
 
 /**
  * The header takes two rows (body.hdr2, dashboard.css) where one would clip a group: below
- * 1200 px, or 1500 px on a real rig (its address and the rig link's figures are wider).
+ * 1200 px, or 1500 px on a real rig (its address and the rig link's figures are wider); 240 px
+ * more with the control lock's group shown.
  */
 function headerRows() {
-  document.body.classList.toggle("hdr2", innerWidth < (state.simulated ? 1200 : 1500));
+  // The control lock's group (control.js), when shown, takes about 240 px more.
+  const lock = document.getElementById("lock-box");
+  const extra = lock && !lock.hidden ? 240 : 0;
+  document.body.classList.toggle("hdr2", innerWidth < (state.simulated ? 1200 : 1500) + extra);
 }
 addEventListener("resize", headerRows);
 headerRows();
@@ -177,15 +183,15 @@ function frozenRange() {
 }
 
 // ---------------------------------------------------------------- ingest
-function addEvent(k, kind, text) {
+function addEvent(k, kind, text, note) {
   // The same event can come twice: from /api/samples' history and from the stream.
   if (state.events.some((e) => e.k === k && e.kind === kind && e.text === text)) return;
-  state.events.push({ k, t: k * state.ts, kind, text });
+  state.events.push(note === undefined ? { k, t: k * state.ts, kind, text } : { k, t: k * state.ts, kind, text, note });
   state.events.sort((a, b) => a.k - b.k);
   // Markers older than the ring are never shown again.
   const oldest = ring.length ? ring.views(ring.length).x[0] : -Infinity;
   while (state.events.length && state.events[0].t < oldest - 1) state.events.shift();
-  restartSince(k);
+  if (kind !== "annotation") restartSince(k); // a note changes nothing: the figures go on
   state.viewDirty = true;
 }
 
@@ -277,6 +283,7 @@ const stream = new Stream(() => wsUrl("/ws"), {
     showStatus(status);
     backfill(status.k);
     refreshSettings();
+    control.refresh(); // the lock may have changed hands while the stream was down
   },
   samples: (m) => {
     if (state.syncing) state.pending.push(m);
@@ -325,7 +332,8 @@ function onEvent(ev, fromHistory = false) {
     setRunning(true, k);
     spans.start(k, !ev.open_loop);
   }
-  addEvent(k, ev.kind, describeEvent(ev));
+  addEvent(k, ev.kind, describeEvent(ev), ev.kind === "annotation" ? String(ev.text ?? "") : undefined);
+  control.onEvent(ev);
   if (fromHistory) return;
   if (ev.kind === "controller") {
     const c = ev.controller || ev.config || ev.settings;
@@ -692,6 +700,7 @@ $("btn-loop-restart").addEventListener("click", async () => {
 });
 
 const experiment = initExperiment({ onAuth: () => askToken() });
+const control = initControl({ onAuth: () => askToken(), onLayout: () => headerRows() });
 // Apply profile changes the sign setting, model and controller: the header and the controller
 // panel follow through the normal status and settings refresh.
 const commission = initCommission({
@@ -733,6 +742,8 @@ const runs = initRuns({
   columns: () => ring.columns,
 });
 
+const annotate = initAnnotate({ state, charts, onAuth: () => askToken() });
+
 // ---------------------------------------------------------------- start
 async function start() {
   takeTokenFromUrl();
@@ -742,6 +753,7 @@ async function start() {
     const r = await api.status();
     if (r.ok) showStatus(r.data);
     await refreshLoop();
+    control.refresh(); // who drives (the header's lock pill), not awaited
   } catch (err) {
     if (err instanceof AuthError) {
       askToken();
@@ -753,5 +765,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission, control, annotate };
 start();

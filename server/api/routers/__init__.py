@@ -1,6 +1,7 @@
 """One router per resource; ``server.api.app`` includes them all in one place."""
 
 from server.api.routers import (
+    annotations,
     commission,
     control,
     controller,
@@ -45,6 +46,7 @@ ROUTERS = (
 #: ``app.state.runs`` (:mod:`server.runs.context`) and come after the loop API.
 RUNS_ROUTERS = (
     runs.router,
+    annotations.router,
     freqresp.router,
     replay.router,
     model.router,
