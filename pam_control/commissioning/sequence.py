@@ -175,10 +175,18 @@ def _window_message(d: StageRecord) -> str | None:
 
 
 def _predict(
-    controller: Controller, model: ArxModel, nk: int, reference: Trajectory, n: int, y0: float
+    controller: Controller,
+    model: ArxModel,
+    nk: int,
+    reference: Trajectory,
+    n: int,
+    y0: float,
+    noise_deg: float = 0.0,
+    seed: int = 0,
 ) -> Trace:
-    """The designed loop on the identified model with its dead time (no noise, no load)."""
-    plant = InputDelay(ArxPlant(model, theta0_deg=y0), nk)
+    """The designed loop on the identified model with its dead time (no load; the sensor's
+    noise ``noise_deg``, 1 sigma, drawn with ``seed``, none by default)."""
+    plant = InputDelay(ArxPlant(model, noise_std_deg=noise_deg, seed=seed, theta0_deg=y0), nk)
     ref = RampIn(reference, y0, 1.0)
     out = []
     for k in range(n):
@@ -515,7 +523,48 @@ def commissioning_steps(
             RobustSettings(budget=cfg.tune_budget, seed=cfg.seed),
         )
         design_fig["tuner"] = tfig
+        kept, why_not = True, ""
         if tfig["chosen"] == "tuned" and isinstance(best, HardwareConfig):
+            # The tuner's cost is its own (Table III rows at full command range); the tuned
+            # gains replace the design only if, on the identified model with the measured
+            # noise, they are no worse in any figure -- RMSE, saturation, mean |du| -- on the
+            # operator's reference and in the small-amplitude check at the window's command
+            # limit, and pass its gates there.
+            u_small = min(2.0, abs(bias_v) + cfg.du_limit_v)
+
+            def noisy(conf: HardwareConfig) -> dict[str, dict[str, float]]:
+                out = {}
+                for key, ref_, c_, n_ in (
+                    ("operator", op_ref, conf, n_pred),
+                    ("small", small_ref, conf.with_changes(u_max=u_small), n(cfg.small_s)),
+                ):
+                    tr_ = _predict(
+                        make_controller(c_, model), model, nk, ref_, n_, 0.0, noise, cfg.seed
+                    )
+                    m_ = tr_.metrics(2.0, float(c_.u_max))
+                    out[key] = {
+                        "rmse_deg": m_["rmse_deg"],
+                        "saturated_fraction": m_["saturated_fraction"],
+                        "mean_abs_du_v": m_["chattering_v"],
+                    }
+                return out
+
+            a, b = noisy(hw), noisy(best)
+            tfig["check"] = {"designed": a, "tuned": b}
+            worse = [
+                f"{key} {fig}"
+                for key in ("operator", "small")
+                for fig in ("rmse_deg", "saturated_fraction", "mean_abs_du_v")
+                if not b[key][fig] <= a[key][fig]
+            ]
+            if b["small"]["saturated_fraction"] > cfg.max_sat_fraction:
+                worse.append("small saturated beyond the gate")
+            if b["small"]["mean_abs_du_v"] > cfg.max_mean_abs_du_v:
+                worse.append("small mean |du| beyond the gate")
+            kept = not worse
+            why_not = ", ".join(worse)
+            tfig["kept"] = kept
+        if tfig["chosen"] == "tuned" and kept and isinstance(best, HardwareConfig):
             tr = _predict(make_controller(best, model), model, nk, op_ref, n_pred, 0.0)
             m = tr.metrics(2.0)
             design_fig["tuned"] = {
@@ -528,6 +577,8 @@ def commissioning_steps(
                 f"; tuned on {len(tfig['variants'])} variants: cost {tfig['start_cost']:.3f} ->"
                 f" {tfig['cost']:.3f}"
             )
+        elif tfig["chosen"] == "tuned":
+            tuned_msg = f"; the tuner's gains not kept (worse on the model with noise: {why_not})"
         else:
             tuned_msg = f"; the tuner kept the design ({tfig['n_evaluations']} candidates)"
     else:

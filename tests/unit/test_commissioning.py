@@ -321,12 +321,24 @@ def test_the_design_stage_tunes_on_variants_of_the_identified_model() -> None:
         0.005,
         RobustSettings(budget=6, seed=cfg.seed),
     )
-    assert again == t
-    # what was verified is what the tuner chose
-    assert r["controller"] == best.to_dict()
+    assert again == {key: t[key] for key in again}
+    # what was verified is what the tuner chose, if on the model with the measured noise it is
+    # no worse than the design in any figure (else the design)
     if t["chosen"] == "tuned":
+        chk = t["check"]
+        no_worse = all(
+            chk["tuned"][where][fig] <= chk["designed"][where][fig]
+            for where in ("operator", "small")
+            for fig in ("rmse_deg", "saturated_fraction", "mean_abs_du_v")
+        )
+        assert t["kept"] is (no_worse and chk["tuned"]["small"]["mean_abs_du_v"] <= 0.05)
+    if t["chosen"] == "tuned" and t["kept"]:
+        assert r["controller"] == best.to_dict()
         assert design["figures"]["tuned"] == r["verification"]["predicted"]
         assert "tuned on" in design["message"]
+    else:
+        assert r["controller"] == hw.to_dict()
+        assert "tuned" not in design["figures"]
     # a tuner passed in is the one called, with the same arguments
     from pam_control.commissioning.sequence import _run_stage
 
