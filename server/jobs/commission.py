@@ -143,6 +143,8 @@ class CommissionJob:
     started_at: float = field(default_factory=time.time)
     ended_at: float | None = None
     cancel_requested: bool = field(default=False, repr=False)
+    #: Stages handed to the loop so far (the first may start from the safe state).
+    stages_sent: int = field(default=0, repr=False)
     task: asyncio.Task[None] | None = field(default=None, repr=False)
     #: the loop's run counter and database id of each driver run, by driver name
     runs: dict[str, dict[str, int | None]] = field(default_factory=dict, repr=False)
@@ -398,8 +400,19 @@ async def _run_stage(
         return StageRecord([], [], [], aborted="cancelled by the operator")
     collector.samples = []
     collector.collecting = True
+    first = not job.stages_sent
+    job.stages_sent += 1
     try:
-        applied = await port.send(RunStage(spec.to_dict(), label="commission"))
+        try:
+            applied = await port.send(RunStage(spec.to_dict(), label="commission", from_safe=first))
+        except Exception:
+            # refused (the loop's CommandError) in the safe state: an e-stop (or a trip)
+            # between two stages, whose event may not have reached this listener yet
+            for _ in range(100):
+                if collector.estop:
+                    return StageRecord([], [], [], aborted="e-stop")
+                await asyncio.sleep(0.01)
+            raise
         handle = applied.value
         assert isinstance(handle, StageHandle)
         if job.cancel_requested:  # asked while the stage was being installed

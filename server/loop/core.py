@@ -839,7 +839,12 @@ class LoopService(SnapshotCache):
                 assert seq is not None  # None is the case above
                 fut = prep if prep is not None else asyncio.get_running_loop().create_future()
                 return self._do_open_loop(list(seq), fut, label)
-            case RunStage(label=label):
+            case RunStage(label=label, from_safe=from_safe):
+                if self._state == "safe" and not from_safe:
+                    raise CommandError(
+                        f"the loop is in the safe state ({self._safe.cause}) since the last "
+                        "stage: the stage is not run"
+                    )
                 built, fut = (
                     prep
                     if prep is not None
@@ -1487,8 +1492,8 @@ class LoopService(SnapshotCache):
     def _cancel_stage(self, reason: str) -> bool:
         """Stop the stage in progress now; the loop holds its hold command."""
         st = self._stage
-        if st is None:
-            return False
+        if st is None or self._state == "safe":
+            return False  # nothing to stop; a safe state (an e-stop, a trip) stays as it is
         self._safe = SafeState("hold", st.hold_command(), self._k, cause="stop")
         self._end_run("stop", reason)
         self._state = "stopped"

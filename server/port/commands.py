@@ -395,6 +395,10 @@ class RunStage(Command[StageHandle]):
 
     spec: Mapping[str, Any]
     label: str = "commission"
+    #: May the stage start from the safe state? Only a sequence's first stage: a later one
+    #: finds the loop holding the last stage's bias ("stopped"), and "safe" then means an
+    #: e-stop or a trip since -- the stage is refused, nothing moves.
+    from_safe: bool = True
 
     def __post_init__(self) -> None:
         from pam_control.commissioning.stages import StageSpec
@@ -404,6 +408,8 @@ class RunStage(Command[StageHandle]):
         StageSpec.from_dict(self.spec)  # its checks, by name
         if not isinstance(self.label, str) or not 0 < len(self.label) <= 40:
             raise ValueError(f"label must be a string of 1 to 40 characters (got {self.label!r})")
+        if not isinstance(self.from_safe, bool):
+            raise ValueError(f"from_safe must be true or false (got {self.from_safe!r})")
         object.__setattr__(self, "spec", dict(self.spec))
 
 

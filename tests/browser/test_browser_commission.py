@@ -546,7 +546,6 @@ KEY_UNITS: dict[str, list[tuple[str, str]]] = {
     ],
     "design": [
         ("controller.type", "asmc_hw"),
-        ("controller.lam", "λ"),
         ("designed.rmse_deg", "preset"),
     ],
     "verification": [

@@ -173,3 +173,37 @@ def test_a_stage_spec_the_loop_cannot_build_is_refused_naming_the_field() -> Non
         RunStage(bad)
     with pytest.raises(ValueError, match="offsets_v"):
         RunStage({**_pulses().to_dict(), "offsets_v": []})
+
+
+def test_after_an_estop_between_stages_no_later_stage_runs_and_the_safe_state_stays() -> None:
+    # CI found it: an e-stop between two stages reached the job's listener after the job had
+    # sent the next stage, which then ran from the safe state (the joint moved after an
+    # E-STOP) and ended "stopped". A later stage now says it must not start from "safe".
+    async def go() -> None:
+        svc = _service()
+        h = (await svc.send(RunStage(_pulses(0.1).to_dict(), from_safe=True))).value
+        svc.step(220)
+        assert h.done.done() and svc.state == "stopped"
+        await svc.send(EStop())
+        svc.step(5)
+        assert svc.state == "safe"
+        listen = _Listen()
+        _drain(svc, listen)
+        with pytest.raises(CommandError, match=r"safe state .*the stage is not run"):
+            await svc.send(RunStage(_pulses(0.1).to_dict(), from_safe=False))
+        assert (await svc.send(CancelStage("commissioning failed"))).value is False
+        svc.step(40)
+        _drain(svc, listen)
+        assert svc.state == "safe" and svc.stage_active is None
+        held = {s.u for s in listen.samples if s.k >= 226}
+        assert len(held) == 1  # nothing moved: the e-stop's command held
+        # a sequence's first stage may start from the safe state (commissioning from rest)
+        h2 = (await svc.send(RunStage(_pulses(0.1).to_dict()))).value
+        assert isinstance(h2, StageHandle) and svc.stage_active == "polarity"
+
+    asyncio.run(go())
+
+
+def test_from_safe_must_be_a_bool() -> None:
+    with pytest.raises(ValueError, match=r"^from_safe must be true or false"):
+        RunStage(_pulses().to_dict(), from_safe="no")  # type: ignore[arg-type]

@@ -228,8 +228,11 @@ def test_an_estop_through_the_port_is_applied_within_two_ticks_of_reaching_the_l
         )
         assert r.status_code == 200, r.text
         assert r.headers["access-control-allow-origin"] == srv.base_url
-        # the reply came from the shared counter; the status snapshot follows within 0.2 s
-        assert wait_until(lambda: c.get("/api/status").json()["state"] == "safe")
+        # the reply came from the shared counter; the status snapshot follows within 0.2 s (a
+        # status older than the e-stop already reads safe: its alarm comes with the next one)
+        assert wait_until(
+            lambda: (b := c.get("/api/status").json())["state"] == "safe" and bool(b["alarms"])
+        )
         st = c.get("/api/status").json()
         es = st["loop"]["process"]["estop"]
         assert st["alarms"][0]["source"] == "estop"

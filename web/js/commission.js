@@ -82,11 +82,9 @@ export const KEY_FIGURES = {
     { path: "sigma_deg", label: "residual σ" },
   ],
   design: [
+    // the law's own fields are listed under "all figures" with their kind's units (no field
+    // name of a controller is written into the page)
     { path: "controller.type", label: "law" },
-    { path: "controller.lam", label: "λ" },
-    { path: "controller.k_s", label: "k_s" },
-    { path: "controller.boundary_layer", label: "boundary layer" },
-    { path: "controller.delay_ticks", label: "delay (ticks)" },
     { path: "designed.rmse_deg", label: "predicted RMSE", beside: "preset.rmse_deg" },
   ],
   verification: [
@@ -539,7 +537,7 @@ export function initCommission(hooks = {}) {
 
   /**
    * The units of a controller's fields inside a stage's figures (the design's `controller`):
-   * its kind's own, from GET /api/controller/kinds, not guessed from the names (k_s is no time).
+   * its kind's own, from GET /api/controller/kinds, not guessed from the names.
    */
   function controllerUnits(figs) {
     const over = {};
