@@ -15,6 +15,7 @@
 
 import uPlot from "../vendor/uPlot.esm.js";
 import { authedRequest } from "./api.js";
+import { wirePanelClose } from "./panel.js";
 import { DEFAULT_BOUNDS, boundsFromOpenApi, checkNumber, describeBound } from "./bounds.js";
 
 /** The stages, in order (the server's `stages_planned` replaces this when it comes). */
@@ -774,21 +775,7 @@ export function initCommission(hooks = {}) {
     await loadCurrent();
   }
 
-  const close = () => {
-    if (!ui.dlg.open) return;
-    ui.dlg.close();
-    if (ui.dlg.contains(document.activeElement) || document.activeElement === document.body) btn.focus();
-  };
-  ui.close.addEventListener("click", close);
-  ui.dlg.addEventListener("keydown", (e) => {
-    if (e.key !== "Escape") return;
-    e.stopPropagation(); // Esc closes this panel only (not the runs drawer under it)
-    close();
-  });
-  ui.dlg.addEventListener("close", () => {
-    stop();
-    btn.setAttribute("aria-expanded", "false");
-  });
+  const close = wirePanelClose(ui.dlg, ui.close, btn, stop);
   btn.addEventListener("click", open);
 
   /** A stream event: a `commission` event brings the job's state now, not at the next poll. */

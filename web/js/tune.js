@@ -15,6 +15,7 @@
 // and the last Apply reply for the browser test.
 
 import { authedRequest } from "./api.js";
+import { wirePanelClose } from "./panel.js";
 
 const POLL_MS = 400;
 
@@ -331,21 +332,7 @@ export function initTune() {
     ui.apply.disabled = false;
   });
 
-  const close = () => {
-    if (!ui.dlg.open) return;
-    ui.dlg.close();
-    if (ui.dlg.contains(document.activeElement) || document.activeElement === document.body) btn.focus();
-  };
-  ui.close.addEventListener("click", close);
-  ui.dlg.addEventListener("keydown", (e) => {
-    if (e.key !== "Escape") return;
-    e.stopPropagation(); // Esc closes this dialog only (not the runs drawer under it)
-    close();
-  });
-  ui.dlg.addEventListener("close", () => {
-    stop();
-    btn.setAttribute("aria-expanded", "false");
-  });
+  wirePanelClose(ui.dlg, ui.close, btn, stop);
   btn.addEventListener("click", open);
 
   window.__pamTune = me; // not window.__pam: main.js sets that object whole, maybe after this
