@@ -7,7 +7,7 @@ into a local folder. Printed, best of ``--repeat``:
 - ``archive_runs`` to each (s per run, MB written);
 - a query over every sample (``SELECT rig, count(*), avg(abs(e)) FROM samples GROUP BY rig``)
   and one over the runs (``SELECT count(*), avg(rmse_deg) FROM runs``) through
-  ``pam_control.archive.query`` -- DuckDB reading the files itself in a folder, through the
+  ``pam_control.runs.archive.query`` -- DuckDB reading the files itself in a folder, through the
   fsspec file system registered with DuckDB (``register_filesystem``) on S3 -- beside the same
   query by DuckDB on a pyarrow dataset over the same fsspec file system
   (``pyarrow.fs.PyFileSystem(FSSpecHandler(fs))``), the other way the issue named.
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     from pyarrow.fs import FSSpecHandler, PyFileSystem
     from test_archive import _record
 
-    from pam_control.archive import archive_runs, archived_stems_of, open_archive, query
+    from pam_control.runs.archive import archive_runs, archived_stems_of, open_archive, query
 
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
     srv = ThreadedMotoServer(ip_address="127.0.0.1", port=0)

@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pam_control.runschema import ensure_schema
+from pam_control.runs.schema import ensure_schema
 
 HEAVY = ("numpy", "scipy", "pandas", "pyarrow", "dask", "fastapi")
 

@@ -13,7 +13,7 @@ Four parts, each against real components:
 2. **Database size.** Bytes on disk (database + WAL) of the recorded run, per tick and per hour.
 3. **CSV export of a 1-hour run.** ``--export-hours`` of ticks (default 1 h = 720,000) are made
    by the real tick function on the ARX plant and written through the run store (the writer
-   thread, as live), then exported: by :func:`pam_control.rundata.iter_csv_chunks` (what
+   thread, as live), then exported: by :func:`pam_control.runs.data.iter_csv_chunks` (what
    ``pam-control runs export`` does) and over HTTP from ``GET /api/runs/{id}/samples.csv`` on a
    server that is running a live run meanwhile; the live loop's lateness during the download is
    reported too.
@@ -62,14 +62,14 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pam_control import samplechunks  # noqa: E402
 from pam_control.controllers import TABLE2_GAINS, SlidingModeController  # noqa: E402
 from pam_control.controllers.registry import make_controller, preset  # noqa: E402
 from pam_control.loop import Sample, guarded_tick, tick  # noqa: E402
 from pam_control.plants.arx import ArxPlant  # noqa: E402
 from pam_control.plants.registry import make_plant  # noqa: E402
 from pam_control.references import Reference  # noqa: E402
-from pam_control.rundata import connect_ro, iter_csv_chunks, read_columns  # noqa: E402
+from pam_control.runs import chunks as samplechunks  # noqa: E402
+from pam_control.runs.data import connect_ro, iter_csv_chunks, read_columns  # noqa: E402
 from server.runs.storage import Retention, RunStore  # noqa: E402
 
 Ts = 0.005

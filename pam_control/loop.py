@@ -87,7 +87,7 @@ class Sample(NamedTuple):
 
 
 #: The trace columns, in order (the public contract): :class:`Sample`'s fields, the one list.
-#: The trace CSV, the run database's samples table (:mod:`.runschema`), the WebSocket's samples
+#: The trace CSV, the run database's samples table (:mod:`.runs.schema`), the WebSocket's samples
 #: frames and its hello (which the dashboard takes them from) all follow it.
 TRACE_COLUMNS: tuple[str, ...] = Sample._fields
 

@@ -4,7 +4,7 @@
 entry points register, such as ``serve``) list these as choices; importing this module imports
 nothing, so the parser is built without numpy. Each list is written here once: the modules
 that own the things named use these tuples (:data:`pam_control.plants.registry.PLANTS`,
-:data:`pam_control.loop.SAFE_MODES`, :data:`pam_control.export.FORMATS`), and the built-in
+:data:`pam_control.loop.SAFE_MODES`, :data:`pam_control.runs.export.FORMATS`), and the built-in
 presets (:data:`pam_control.controllers.PRESETS`) are checked against :data:`PRESET_NAMES`
 when the registry is imported.
 """

@@ -1,6 +1,6 @@
 """Replay a recorded run on a simulated plant, through the live loop's tick.
 
-A run in the database (:mod:`pam_control.rundata`) holds what a replay needs: its settings at the
+A run in the database (:mod:`pam_control.runs.data`) holds what a replay needs: its settings at the
 start (controller, design model, load, plant), every change with the tick k it applied at, and
 each tick's reference. :func:`replay_run` builds the controller from the settings, then ticks a
 simulated plant through :func:`pam_control.loop.guarded_tick` -- the function the live loop
@@ -52,7 +52,7 @@ from .controllers import Controller, config_from_dict, make_controller, switch_c
 from .loop import SafePolicy, SafeState, Sample, guarded_tick, hold_tick
 from .model import PAPER_MODEL, ArxModel
 from .plants.registry import PLANTS, make_plant
-from .rundata import load_run_trace
+from .runs.data import load_run_trace
 from .simulate import Trace
 
 __all__ = ["REPLAYED_EVENTS", "RecordedReference", "ReplayError", "ReplayResult", "replay_run"]
@@ -234,7 +234,7 @@ def replay_run(
 
     Raises
     ------
-    FileNotFoundError, pam_control.rundata.RunNotFoundError
+    FileNotFoundError, pam_control.runs.data.RunNotFoundError
         No database, no such run.
     ReplayError
         A run without ticks, an open-loop run, or settings that do not make a controller.

@@ -61,7 +61,7 @@ from .controllers import (
 from .loop import CommandMean, SafePolicy, Sample, hold_tick, tick
 from .plants.base import Plant, check_load
 from .references import Blend, RampIn, Reference, ReferenceError, Trajectory, read_table_csv
-from .runschema import LABEL_MAX_CHARS
+from .runs.schema import LABEL_MAX_CHARS
 from .simulate import Trace
 from .userpresets import PresetsFileError, PresetsSource, resolve_preset
 
@@ -85,7 +85,7 @@ EVENTS_MAX = 10_000
 #: work there is bounded so that an e-stop is never held up; one change costs 25-160 us).
 EVENTS_PER_TICK_MAX = 16
 #: Longest name or notes (characters); a label is one line of at most
-#: :data:`pam_control.runschema.LABEL_MAX_CHARS`, as ``POST /api/start``'s.
+#: :data:`pam_control.runs.schema.LABEL_MAX_CHARS`, as ``POST /api/start``'s.
 TEXT_MAX = 1000
 #: Control characters a one-line label may not hold (``POST /api/start``'s rule).
 _CONTROL = frozenset(map(chr, [*range(0x20), 0x7F]))

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from .controllers import PRESETS, ConfigBase, GainError, config_from_dict
-from .rundata import resolve_db_path
+from .runs.data import resolve_db_path
 from .safeio import MAX_BYTES, MAX_DEPTH, FileRefusedError, read_json
 
 __all__ = [

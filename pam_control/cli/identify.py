@@ -63,7 +63,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from ..identify import identify_plant, identify_trace
     from ..model import TABLE1_K_WN_ZETA
     from ..plants.registry import make_plant
-    from ..rundata import load_run_trace
+    from ..runs.data import load_run_trace
     from ..simulate import Trace
     from ..studies import plant_noise_deg
 

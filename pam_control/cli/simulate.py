@@ -92,7 +92,7 @@ def _cmd_simulate_from_run(args: argparse.Namespace) -> int:
     import json
 
     from ..replay import ReplayError, replay_run
-    from ..rundata import RunNotFoundError
+    from ..runs.data import RunNotFoundError
 
     try:
         res = replay_run(args.db, args.from_run, plant=args.plant, seed=args.seed)

@@ -115,7 +115,7 @@ def _tune_model(args: argparse.Namespace) -> Any:
             raise ArgError(f"argument --model-json: not a readable JSON file ({exc})") from None
         where = "argument --model-json"
     elif args.model_run is not None:
-        from .. import rundata
+        from ..runs import data as rundata
 
         try:
             con = rundata.connect_ro(rundata.resolve_db_path(args.db))

@@ -35,7 +35,7 @@ from pam_control.loop import SAFE_MODES
 from pam_control.plants.base import LOAD_MAX_KG
 from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ, TABLE_MAX_POINTS
 from pam_control.references import KINDS as REF_KINDS
-from pam_control.runschema import LABEL_MAX_CHARS, NOTES_MAX_CHARS
+from pam_control.runs.schema import LABEL_MAX_CHARS, NOTES_MAX_CHARS
 from server.port.commands import ANNOTATION_MAX_CHARS
 from server.user_presets import DESCRIPTION_MAX_CHARS, NAME_MAX_CHARS, NAME_PATTERN
 

@@ -181,7 +181,7 @@ def _ask(stage: str, what: str) -> bool:
 
 
 def _profile_paths(args: argparse.Namespace) -> tuple[Any, Any]:
-    from pam_control.rundata import resolve_db_path
+    from pam_control.runs.data import resolve_db_path
     from pam_control.userpresets import presets_path
     from server.rig.profiles import profiles_path
 

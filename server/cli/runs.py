@@ -1,7 +1,7 @@
 """``pam-control runs``: list recorded runs and export one (trace CSV, Parquet, .mat, MCAP).
 
 Registered into the ``pam-control`` command through the ``pam_control.commands`` entry-point
-group. It only reads the database (:mod:`pam_control.rundata`), so it is safe to run while the
+group. It only reads the database (:mod:`pam_control.runs.data`), so it is safe to run while the
 server records.
 """
 
@@ -72,7 +72,7 @@ def register_runs(sub: Any) -> None:
 
 def archive_option(text: str) -> tuple[str, Any]:
     """An argparse ``type`` for ``--archive-option KEY=VALUE`` (the value JSON, else text)."""
-    from pam_control.archive import parse_option
+    from pam_control.runs.archive import parse_option
 
     try:
         return parse_option(text)
@@ -114,7 +114,7 @@ def archive_options(args: argparse.Namespace) -> dict[str, Any]:
 
 def _archive_failure(flag: str, dest: str, exc: BaseException) -> ArgError:
     """One line naming the flag for an archive that cannot be used (no traceback)."""
-    from pam_control.archive import ArchiveError
+    from pam_control.runs.archive import ArchiveError
 
     if isinstance(exc, ArchiveError):
         return ArgError(f"argument {flag}: {exc}")
@@ -123,8 +123,8 @@ def _archive_failure(flag: str, dest: str, exc: BaseException) -> ArgError:
 
 
 def _cmd_archive(args: argparse.Namespace) -> int:
-    from pam_control.archive import archive_runs, check_rig, open_archive
-    from pam_control.rundata import connect_ro
+    from pam_control.runs.archive import archive_runs, check_rig, open_archive
+    from pam_control.runs.data import connect_ro
 
     opts = archive_options(args)
     if args.rig_name is not None:
@@ -148,7 +148,7 @@ def _cmd_archive(args: argparse.Namespace) -> int:
 
 
 def _cmd_query(args: argparse.Namespace) -> int:
-    from pam_control.archive import open_archive, query
+    from pam_control.runs.archive import open_archive, query
 
     try:
         import duckdb
@@ -177,7 +177,7 @@ def _cmd_query(args: argparse.Namespace) -> int:
 
 
 def _open(db: str | None) -> Any:
-    from pam_control.rundata import connect_ro
+    from pam_control.runs.data import connect_ro
 
     try:
         return connect_ro(db)
@@ -197,7 +197,7 @@ def _gain(v: Any) -> str:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from pam_control.rundata import count_runs, list_runs, resolve_db_path
+    from pam_control.runs.data import count_runs, list_runs, resolve_db_path
 
     con = _open(args.db)
     try:
@@ -230,7 +230,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _format_of(args: argparse.Namespace) -> str:
-    from pam_control.export import suffix
+    from pam_control.runs.export import suffix
 
     if args.format is not None:
         return str(args.format)
@@ -239,8 +239,8 @@ def _format_of(args: argparse.Namespace) -> str:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from pam_control.export import ExportUnavailableError, export_run
-    from pam_control.rundata import RunNotFoundError, iter_csv_chunks
+    from pam_control.runs.data import RunNotFoundError, iter_csv_chunks
+    from pam_control.runs.export import ExportUnavailableError, export_run
 
     fmt = _format_of(args)
     if fmt != "csv":

@@ -201,7 +201,7 @@ def _settings(args: argparse.Namespace) -> Any:
 
 def _from_profile(settings: Any) -> dict[str, Any]:
     """The settings a rig profile gives (``--profile NAME``), or ArgError naming the profile."""
-    from pam_control.rundata import resolve_db_path
+    from pam_control.runs.data import resolve_db_path
     from server.rig.profiles import ProfileError, load_profile, profiles_path
 
     path = profiles_path(resolve_db_path(None if settings.db is None else str(settings.db)))
@@ -225,7 +225,7 @@ def _check_archive(settings: Any, timeout_s: float = 10.0) -> None:
     """
     import threading
 
-    from pam_control.archive import ArchiveError, check_rig, open_archive
+    from pam_control.runs.archive import ArchiveError, check_rig, open_archive
 
     try:
         fs, root = open_archive(settings.archive, settings.archive_options)
@@ -273,8 +273,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from pam_control.rundata import resolve_db_path
-    from pam_control.runschema import check_writable
+    from pam_control.runs.data import resolve_db_path
+    from pam_control.runs.schema import check_writable
     from server.api.app import PaperStartError, check_initial_controller, create_app
     from server.api.security import guarded_http_protocol, redacting_log_config
     from server.api.tls import check_tls, insecure_warning

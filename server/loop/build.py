@@ -19,7 +19,7 @@ from pam_control.loop import Guard
 from pam_control.model import ArxModel
 from pam_control.plants.base import Plant
 from pam_control.references import Reference
-from pam_control.rundata import resolve_db_path
+from pam_control.runs.data import resolve_db_path
 from pam_control.userpresets import presets_path
 from server.loop.core import LoopService, paper_mode_message
 from server.settings import Settings

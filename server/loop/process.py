@@ -65,7 +65,7 @@ from typing import Any, ClassVar
 
 from pam_control.loop import SafeState, Sample
 from pam_control.plants.base import Plant
-from pam_control.runschema import SchemaError
+from pam_control.runs.schema import SchemaError
 from server.loop.core import CommandError, LoopService
 from server.loop.shm import (
     H_BEAT_NS,

@@ -1019,7 +1019,7 @@ class RemoteLoopService(SnapshotCache):
     # -- run storage -------------------------------------------------------------------------------
     def runs_context(self) -> Any:
         """The :class:`server.runs.context.RunsContext` for this app: the loop process records."""
-        from pam_control import rundata
+        from pam_control.runs import data as rundata
         from server.runs.context import RunsContext
 
         db = self.settings.db

@@ -1,7 +1,8 @@
 """``serve --archive DIR|URL``: every ended run written to the lab archive, from the web process.
 
 A daemon thread reads the run database (read-only, as every reader does) every ``interval_s``
-and archives the runs that ended since it last looked (:func:`pam_control.archive.archive_runs`:
+and archives the runs that ended since it last looked
+(:func:`pam_control.runs.archive.archive_runs`:
 Parquet by rig and day, in a folder or on an object store through fsspec, each file whole or not
 at all). It never touches the recorder or the loop: archiving a long run takes its time in this
 thread. A failure (a full folder, an unreachable store) is logged, and the look is tried again
@@ -51,7 +52,7 @@ class Archiver:
         options: dict[str, Any] | None = None,
         max_backoff_s: float = 30.0,
     ) -> None:
-        from pam_control.archive import check_rig, open_archive
+        from pam_control.runs.archive import check_rig, open_archive
 
         self.db_path = Path(db_path)
         self.dest = str(dest)
@@ -119,8 +120,8 @@ class Archiver:
 
     def archive_new(self) -> int:
         """Archive the ended runs not archived yet; returns how many were written."""
-        from pam_control.archive import archive_runs, parquet_files, run_row_path
-        from pam_control.rundata import connect_ro, get_run
+        from pam_control.runs.archive import archive_runs, parquet_files, run_row_path
+        from pam_control.runs.data import connect_ro, get_run
 
         if not self.db_path.is_file():
             return 0

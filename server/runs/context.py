@@ -19,8 +19,8 @@ from typing import Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 
-from pam_control import rundata
 from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD
+from pam_control.runs import data as rundata
 from server.jsonenc import clean
 from server.port.commands import RaiseAlarm
 from server.port.port import LoopPort
@@ -204,7 +204,7 @@ async def _archiving(app: FastAPI) -> AsyncIterator[None]:
     if settings.archive is None:
         yield
         return
-    from pam_control.archive import default_rig_name
+    from pam_control.runs.archive import default_rig_name
     from server.runs.archiver import Archiver
 
     db = rundata.resolve_db_path(None if settings.db is None else str(settings.db))

@@ -3,7 +3,7 @@
 This module owns the run database's *writes*. A run starts with Start and ends with Stop, E-stop,
 a trip or shutdown; a run the server never ended (a crash, ``kill -9``) is marked
 ``interrupted`` the next time the database is opened. Reads live in
-:mod:`pam_control.rundata` so the offline command line shares them.
+:mod:`pam_control.runs.data` so the offline command line shares them.
 
 Timing is the point of the design. The loop side only calls :meth:`RunStore.on_samples` and
 :meth:`RunStore.on_event`, which append to an in-memory queue and return: the loop never waits
@@ -51,9 +51,9 @@ from typing import Any
 import numpy as np
 
 from pam_control.loop import TRACE_COLUMNS, Sample
-from pam_control.rundata import iter_sample_chunks, read_columns
-from pam_control.runschema import INSERT_CHUNK_SQL, SCHEMA_VERSION, ensure_schema
-from pam_control.samplechunks import CHUNK_TICKS, RAW, pack, pack_array, raw
+from pam_control.runs.chunks import CHUNK_TICKS, RAW, pack, pack_array, raw
+from pam_control.runs.data import iter_sample_chunks, read_columns
+from pam_control.runs.schema import INSERT_CHUNK_SQL, SCHEMA_VERSION, ensure_schema
 from server.jsonenc import dumps_text
 from server.port.events import AnyEvent
 
@@ -77,8 +77,8 @@ log = logging.getLogger("pam_control.server.storage")
 #: How a run can end.
 ENDINGS: tuple[str, ...] = ("stopped", "estop", "trip", "shutdown", "interrupted")
 
-# The schema (its DDL, version and migrations) lives next to its reader: pam_control.runschema;
-# the chunks' layout is pam_control.samplechunks.
+# The schema (its DDL, version and migrations) lives next to its reader: pam_control.runs.schema;
+# the chunks' layout is pam_control.runs.chunks.
 _INSERT_CHUNK = INSERT_CHUNK_SQL
 _DELETE_PIECES = "DELETE FROM sample_chunks WHERE run_id=? AND k0>=? AND k0<?"
 
@@ -171,7 +171,7 @@ def add_annotation(
     Returns
     -------
     dict
-        The event as :func:`pam_control.rundata.run_events` reads it, with ``run_id``.
+        The event as :func:`pam_control.runs.data.run_events` reads it, with ``run_id``.
 
     Raises
     ------
@@ -405,9 +405,9 @@ class RunStore:
 
         Raises
         ------
-        pam_control.runschema.SchemaVersionError
+        pam_control.runs.schema.SchemaVersionError
             The file has a newer schema version than this code's (it is left untouched).
-        pam_control.runschema.SchemaError
+        pam_control.runs.schema.SchemaError
             Not a run database, or a migration failed (rolled back).
         """
         if self._thread is not None:
@@ -1105,7 +1105,7 @@ class RunStore:
 
         The ticks go into the chunk being filled: a raw piece per commit (what is new since the
         last), and once the chunk is full (or k jumps, or ``final``: the run ends) one packed
-        chunk in place of its pieces (:mod:`pam_control.samplechunks`).
+        chunk in place of its pieces (:mod:`pam_control.runs.chunks`).
         """
         self._deadline = math.inf
         self._retry_unstored(con)

@@ -1,4 +1,4 @@
-"""The lab archive (pam_control/archive.py): three rigs' runs in one folder, read four ways.
+"""The lab archive (pam_control/runs/archive.py): three rigs' runs in one folder, read four ways.
 
 Three run databases (three rigs, twins with different seeds) are archived into one folder at the
 same time, by three threads, and three servers (``serve --archive``) archive their runs into one
@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 from conftest import LiveServer, wait_until
 
-from pam_control.archive import archive_runs, query
 from pam_control.cli import main
 from pam_control.controllers.registry import make_controller, preset
 from pam_control.loop import TRACE_COLUMNS, guarded_tick
 from pam_control.plants.registry import make_plant
 from pam_control.references import Reference
-from pam_control.rundata import connect_ro, list_runs, read_columns
+from pam_control.runs.archive import archive_runs, query
+from pam_control.runs.data import connect_ro, list_runs, read_columns
 from server.runs.storage import RunStore
 
 pytest.importorskip("duckdb")

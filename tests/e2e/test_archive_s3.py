@@ -26,9 +26,9 @@ import pytest
 from conftest import ROOT, SERVE_MAIN, LiveServer, free_port, wait_until
 from test_archive import RIGS, _expected, _record
 
-from pam_control.archive import archive_runs, open_archive, query
 from pam_control.cli import main
-from pam_control.rundata import connect_ro, read_columns
+from pam_control.runs.archive import archive_runs, open_archive, query
+from pam_control.runs.data import connect_ro, read_columns
 
 pytest.importorskip("duckdb")
 pytest.importorskip("pyarrow")
@@ -407,7 +407,7 @@ def test_memory_and_file_urls_take_the_same_path(
 
 
 def test_archive_options_parse_as_json_or_text() -> None:
-    from pam_control.archive import ArchiveError, is_url, parse_option
+    from pam_control.runs.archive import ArchiveError, is_url, parse_option
 
     assert parse_option("anon=true") == ("anon", True)
     assert parse_option('client_kwargs={"region_name": "eu-west-1"}') == (

@@ -216,7 +216,7 @@ def pyproject_extras() -> dict[str, list[str]]:
 _EXPORT_CHECK = """
 import sys
 from pathlib import Path
-from pam_control import export
+from pam_control.runs import export
 from pam_control.controllers import PRESETS, make_controller
 from pam_control.plants.registry import make_plant
 from pam_control.references import Reference

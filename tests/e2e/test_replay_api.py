@@ -24,7 +24,7 @@ import pytest
 from conftest import LiveServer, wait_until
 
 from pam_control.replay import replay_run
-from pam_control.rundata import load_run_trace
+from pam_control.runs.data import load_run_trace
 
 
 def _ok(r: httpx.Response) -> Any:

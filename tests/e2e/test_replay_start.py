@@ -20,7 +20,7 @@ import pytest
 from conftest import LiveServer, wait_until
 
 from pam_control.replay import replay_run
-from pam_control.rundata import load_run_trace
+from pam_control.runs.data import load_run_trace
 
 NOISE_DEG = 0.05  # the twin's potentiometer noise (1 sigma), its default
 

@@ -30,8 +30,8 @@ import pytest
 from conftest import pid_alive, wait_until
 from websockets.sync.client import connect
 
-from pam_control import rundata
 from pam_control.loop import TRACE_COLUMNS
+from pam_control.runs import data as rundata
 from pam_control.simulate import Trace
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -62,7 +62,7 @@ def test_runs_list_imports_no_numerics(tmp_path: Path) -> None:
         store.on_samples([tick(k, plant, ctrl, ref) for k in range(50)])
         store.end_run("stopped")
     mods = imported_modules(["runs", "list", "--db", str(db)])
-    assert "pam_control.rundata" in mods
+    assert "pam_control.runs.data" in mods
     assert heavy(mods) == []
 
 
@@ -108,9 +108,9 @@ def test_the_package_is_lazy_and_simulate_stays_the_function(tmp_path: Path) -> 
 def test_the_light_names_are_the_registries() -> None:
     from pam_control import names
     from pam_control.controllers import PRESETS
-    from pam_control.export import FORMATS
     from pam_control.loop import SAFE_MODES
     from pam_control.plants.registry import PLANTS
+    from pam_control.runs.export import FORMATS
 
     assert tuple(PRESETS) == names.PRESET_NAMES
     assert PLANTS == names.PLANTS

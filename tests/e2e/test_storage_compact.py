@@ -1,6 +1,6 @@
 """Compact recording (schema 3): every sample bit-exact through the packed chunks, v2 migrated.
 
-A run's samples are ``sample_chunks`` rows (:mod:`pam_control.samplechunks`): raw pieces while a
+A run's samples are ``sample_chunks`` rows (:mod:`pam_control.runs.chunks`): raw pieces while a
 chunk fills, one packed chunk (predictions XORed out, byte-shuffled, zstd) once it is full. Here
 every reader gives back, bit for bit, what the recorder was given -- NaN (its payload too),
 -0.0, +-inf, subnormals, the largest doubles, values that break every prediction -- before the
@@ -28,12 +28,13 @@ import pytest
 from conftest import LiveServer, pid_alive, wait_until
 from websockets.sync.client import connect
 
-from pam_control import rundata, samplechunks
 from pam_control.controllers.registry import make_controller, preset
 from pam_control.loop import TRACE_COLUMNS, Sample, guarded_tick
 from pam_control.plants.registry import make_plant
 from pam_control.references import Reference
-from pam_control.runschema import SCHEMA_VERSION, read_schema_version
+from pam_control.runs import chunks as samplechunks
+from pam_control.runs import data as rundata
+from pam_control.runs.schema import SCHEMA_VERSION, read_schema_version
 from server.runs.storage import RunStore
 
 Ts = 0.005
@@ -253,7 +254,7 @@ def test_a_crashed_run_keeps_its_raw_pieces_and_the_next_open_packs_them(tmp_pat
 
 # ------------------------------------------------------------------ version 2 -> 3
 # The schema-2 samples table and row as the schema-2 run store wrote them (server/runs/storage.py
-# with pam_control/runschema.py at version 2), frozen here on purpose: never generate these.
+# with pam_control/runs/schema.py at version 2), frozen here on purpose: never generate these.
 V2_DDL = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS runs (

@@ -1,4 +1,4 @@
-"""Run exports (``pam_control.export``): every format read back by its own reader.
+"""Run exports (``pam_control.runs.export``): every format read back by its own reader.
 
 A run is written by the real run store (``server.runs.storage.RunStore``) with NaN in ``s``,
 ``p_hat`` (hold ticks) and ``p_true``; each export is read back by pandas / pyarrow,
@@ -23,20 +23,20 @@ import pytest
 import scipy.io
 from mcap.reader import make_reader
 
-from pam_control import rundata
 from pam_control.cli import main
 from pam_control.controllers import TABLE2_GAINS, SlidingModeController
-from pam_control.export import (
+from pam_control.loop import TRACE_COLUMNS, hold_tick, tick
+from pam_control.plants.arx import ArxPlant
+from pam_control.references import Reference
+from pam_control.runs import data as rundata
+from pam_control.runs.export import (
     FORMATS,
     MCAP_EVENTS_TOPIC,
     MCAP_SAMPLES_TOPIC,
     TRACE_UNITS,
     export_run,
 )
-from pam_control.loop import TRACE_COLUMNS, hold_tick, tick
-from pam_control.plants.arx import ArxPlant
-from pam_control.references import Reference
-from pam_control.runschema import SCHEMA_VERSION
+from pam_control.runs.schema import SCHEMA_VERSION
 from server.runs.storage import RunStore
 
 

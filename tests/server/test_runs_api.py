@@ -25,7 +25,7 @@ from pam_control.cli import main as cli_main
 from pam_control.loop import TRACE_COLUMNS
 from pam_control.metrics import chattering_index, du_sign_flips_per_s, saturated_fraction
 from pam_control.model import PAPER_MODEL
-from pam_control.rundata import load_run_trace
+from pam_control.runs.data import load_run_trace
 from pam_control.simulate import Trace
 from server.api.app import create_app
 from server.settings import Settings

@@ -1,4 +1,4 @@
-"""The run database's schema (pam_control/runschema.py): generated SQL, versions, migrations.
+"""The run database's schema (pam_control/runs/schema.py): generated SQL, versions, migrations.
 
 A database is built exactly as the run store wrote it before the schema moved next to its reader
 (the DDL and the INSERT frozen below as literal text), then opened with today's code: every run,
@@ -18,10 +18,11 @@ from typing import Any
 import pytest
 from fastapi import HTTPException
 
-from pam_control import runschema
 from pam_control.cli import main
 from pam_control.loop import TRACE_COLUMNS
-from pam_control.rundata import (
+from pam_control.runs import schema as runschema
+from pam_control.runs.chunks import VALUE_COLUMNS
+from pam_control.runs.data import (
     connect_ro,
     get_run,
     iter_sample_chunks,
@@ -29,7 +30,7 @@ from pam_control.rundata import (
     read_samples,
     run_events,
 )
-from pam_control.runschema import (
+from pam_control.runs.schema import (
     CHUNK_SELECT_SQL,
     INSERT_CHUNK_SQL,
     SCHEMA_VERSION,
@@ -42,7 +43,6 @@ from pam_control.runschema import (
     read_schema_version,
     samples_table_sql,
 )
-from pam_control.samplechunks import VALUE_COLUMNS
 from server.api.routers.runs import _open
 from server.runs.context import RunsContext
 from server.runs.storage import RunStore

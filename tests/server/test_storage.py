@@ -1,4 +1,4 @@
-"""Run storage (server/runs/storage.py) and its reader (pam_control/rundata.py), without a server.
+"""Run storage (server/runs/storage.py) and its reader (pam_control/runs/data.py), without a server.
 
 Samples come from the real tick function on the ARX plant, so what is stored is what the loop
 produces; the reader's trace and CSV are checked against the simulator's own :class:`Trace`.
@@ -21,7 +21,7 @@ from pam_control.loop import TRACE_COLUMNS, Sample, hold_tick, tick
 from pam_control.model import PAPER_MODEL
 from pam_control.plants.arx import ArxPlant
 from pam_control.references import Reference
-from pam_control.rundata import (
+from pam_control.runs.data import (
     RunNotFoundError,
     connect_ro,
     default_db_path,

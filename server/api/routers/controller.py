@@ -22,7 +22,6 @@ from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
-from pam_control import rundata
 from pam_control.controllers import (
     KINDS,
     PRESETS,
@@ -31,6 +30,7 @@ from pam_control.controllers import (
     config_from_dict,
     describe_kinds,
 )
+from pam_control.runs import data as rundata
 from server.api.deps import PortDep, SettingsDep
 from server.api.errors import FieldError
 from server.api.schemas import (

@@ -19,9 +19,10 @@ import numpy as np
 from fastapi import APIRouter
 from fastapi import Path as PathParam
 
-from pam_control import freqresp, rundata
+from pam_control import freqresp
 from pam_control.model import ArxModel
 from pam_control.references import FREQ_MAX_HZ, Reference, ReferenceError
+from pam_control.runs import data as rundata
 from pam_control.simulate import Trace
 from server.api.errors import FieldError
 from server.api.routers.runs import run_read_errors

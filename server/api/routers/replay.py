@@ -24,10 +24,10 @@ from fastapi import APIRouter, HTTPException
 from fastapi import Path as PathParam
 from pydantic import BaseModel, ConfigDict, Field
 
-from pam_control import rundata
 from pam_control.plants.registry import PLANTS
 from pam_control.replay import ReplayError, ReplayResult, replay_run
-from pam_control.runschema import SchemaError
+from pam_control.runs import data as rundata
+from pam_control.runs.schema import SchemaError
 from server.api.errors import FieldError
 from server.jsonenc import clean
 from server.runs.context import RunsDep

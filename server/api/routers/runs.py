@@ -1,6 +1,6 @@
 """``/api/runs``: list, show, export (CSV, Parquet, MATLAB .mat, MCAP) and delete recorded runs.
 
-The reads go straight to the database through :mod:`pam_control.rundata`, read-only, so they
+The reads go straight to the database through :mod:`pam_control.runs.data`, read-only, so they
 never wait on the writer; a delete goes through the writer (:class:`~server.runs.storage.RunStore`)
 when this server records, and is refused for the run being recorded (409).
 """
@@ -23,9 +23,10 @@ from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.background import BackgroundTask
 
-from pam_control import export, rundata
 from pam_control.loop import TRACE_COLUMNS
-from pam_control.runschema import SchemaError, check_readable
+from pam_control.runs import data as rundata
+from pam_control.runs import export
+from pam_control.runs.schema import SchemaError, check_readable
 from server.api.errors import FieldError
 from server.api.schemas import RunMetaIn
 from server.jsonenc import clean, dumps_text
@@ -246,7 +247,7 @@ def export_run(
     ] = "csv",
 ) -> Response:
     """The run as a file: ``csv`` (streamed), ``parquet``, ``mat`` or ``mcap``, with the units
-    and the run's settings as metadata (``pam_control.export``). A sync route: FastAPI runs it
+    and the run's settings as metadata (``pam_control.runs.export``). A sync route: FastAPI runs it
     in its thread pool, so writing the file never blocks the event loop."""
     fmt = format.strip().lower()
     if fmt not in export.FORMATS:

@@ -23,8 +23,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pam_control import rundata
 from pam_control.controllers import PRESETS, ConfigBase
+from pam_control.runs import data as rundata
 from pam_control.tune import DEFAULT_BUDGET, DEFAULT_VARIANTS, TUNE_PLANTS, TUNE_SPACE, parse_cells
 from server.api.errors import FieldError, field_bounds
 from server.api.routers.controller import UserPresetsDep

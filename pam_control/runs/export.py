@@ -43,11 +43,11 @@ from typing import Any
 
 import numpy as np
 
-from . import names
-from .loop import TRACE_COLUMNS
-from .rundata import connect_ro, iter_csv_chunks, load_run_trace
-from .runschema import read_schema_version
-from .simulate import Trace
+from .. import names
+from ..loop import TRACE_COLUMNS
+from ..simulate import Trace
+from .data import connect_ro, iter_csv_chunks, load_run_trace
+from .schema import read_schema_version
 
 __all__ = [
     "FORMATS",

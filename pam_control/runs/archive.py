@@ -34,8 +34,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .loop import TRACE_COLUMNS
-from .rundata import connect_ro, get_run, read_columns, run_command_metrics, run_events
+from ..loop import TRACE_COLUMNS
+from .data import connect_ro, get_run, read_columns, run_command_metrics, run_events
 
 __all__ = [
     "RUN_COLUMNS",

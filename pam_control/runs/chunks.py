@@ -35,8 +35,8 @@ import struct
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from .loop import TRACE_COLUMNS
-from .valves import U0_V, VALVE_MAX_V, VALVE_MIN_V
+from ..loop import TRACE_COLUMNS
+from ..valves import U0_V, VALVE_MAX_V, VALVE_MIN_V
 
 if TYPE_CHECKING:
     import numpy as np

@@ -43,8 +43,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .loop import TRACE_COLUMNS
-from .samplechunks import CHUNK_TICKS, pack
+from ..loop import TRACE_COLUMNS
+from .chunks import CHUNK_TICKS, pack
 
 __all__ = [
     "CHUNK_SELECT_SQL",

@@ -23,18 +23,18 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .controllers.registry import key_gains
-from .loop import TRACE_COLUMNS
-from .runschema import CHUNK_SELECT_SQL, check_readable
-from .samplechunks import CHUNK_TICKS, VALUE_COLUMNS, decode
-from .valves import U_MAX_V
+from ..controllers.registry import key_gains
+from ..loop import TRACE_COLUMNS
+from ..valves import U_MAX_V
+from .chunks import CHUNK_TICKS, VALUE_COLUMNS, decode
+from .schema import CHUNK_SELECT_SQL, check_readable
 
 # numpy and what needs it are imported by the functions that build arrays: listing runs
 # (``pam-control runs list``) and streaming one as CSV need none of it.
 if TYPE_CHECKING:
     import numpy as np
 
-    from .simulate import Trace
+    from ..simulate import Trace
 
 __all__ = [
     "COMMAND_METRICS",
@@ -344,7 +344,7 @@ def load_run_trace(db_path: str | None, run_id: int) -> Trace:
     >>> tr.theta[:3]                        # doctest: +SKIP
     """
 
-    from .simulate import Trace
+    from ..simulate import Trace
 
     con = connect_ro(db_path)
     try:
@@ -409,7 +409,7 @@ class CommandColumns:
         """
         import numpy as np
 
-        from .metrics import command_metrics
+        from ..metrics import command_metrics
 
         lo = 0 if k_from is None else int(np.searchsorted(self.k, k_from, "left"))
         hi = len(self.k) if k_to is None else int(np.searchsorted(self.k, k_to, "left"))
@@ -577,7 +577,7 @@ def run_step_metrics(
         No such run.
     """
 
-    from .stepmetrics import run_steps
+    from ..stepmetrics import run_steps
 
     row = con.execute("SELECT Ts FROM runs WHERE id=?", (run_id,)).fetchone()
     if row is None:
