@@ -61,7 +61,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from pam_control.loop import SafeState, Sample
 from pam_control.plants.base import Plant
@@ -110,6 +110,10 @@ __all__ = [
     "child_main",
     "spin_sleep",
 ]
+
+if TYPE_CHECKING:
+    from server.runs.context import RunsContext
+    from server.runs.storage import RunStore
 
 log = logging.getLogger("pam_control.server.loop")
 
@@ -461,7 +465,9 @@ class LoopChild:
         self.out = _Sender(out)
         self.svc: ProcessLoopService | None = None
         self.hub: Any = None
-        self.runs: Any = None
+        self.runs: RunsContext | None = None
+        #: The loop process's own writer (``check_stall`` from the pump), when recording.
+        self.writer: RunStore | None = None
         self.mem: LoopShm | None = None
         self._stop_reason: str | None = None
         self._stop_reply: int | None = None
@@ -519,7 +525,7 @@ class LoopChild:
                 await res
             self.hub = Hub(svc, CHILD_PUMP_HZ, 1.0, 1.0)  # the outbox to the recorder
             if settings.record:
-                self.runs = await asyncio.to_thread(self._open_store, settings, svc)
+                self.runs, self.writer = await asyncio.to_thread(self._open_store, settings, svc)
 
             def _orphaned() -> None:  # on the timing thread
                 loop.call_soon_threadsafe(self._begin_stop, "orphan")
@@ -556,7 +562,8 @@ class LoopChild:
         await self._shutdown(pump)
         return 0
 
-    def _open_store(self, settings: Any, svc: LoopService) -> Any:
+    def _open_store(self, settings: Any, svc: LoopService) -> tuple[RunsContext, RunStore | None]:
+        """The run context, and its writer (a :class:`RunStore` in this process)."""
         from server.runs.context import make_runs_context
         from server.runs.storage import Retention
 
@@ -589,9 +596,12 @@ class LoopChild:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(_submit)
 
-        return make_runs_context(
+        from server.runs.storage import RunStore
+
+        ctx = make_runs_context(
             settings.db, svc, True, retention=retention, on_alarm=on_alarm, on_loss=on_loss
         )
+        return ctx, ctx.store if isinstance(ctx.store, RunStore) else None
 
     def _begin_stop(self, reason: str, reply_id: int | None = None) -> None:
         if self._stop_reason is None:
@@ -736,9 +746,11 @@ class LoopChild:
                 fut = store.add_annotation(text, run_id=run_id, t=t, k=k, by=by)
                 return await asyncio.wrap_future(fut)
             case SetMetaOfRun(svc_run=svc_run, changes=changes):  # never waits for the id
+                rec = None if self.runs is None else self.runs.recorder
+                if rec is None:
+                    raise RuntimeError("the run recorder is not open")
                 self.hub.pump()  # the run's start reaches the recorder first
-                fut = self.runs.recorder.set_meta_of_run(svc_run, dict(changes))
-                return await asyncio.wrap_future(fut)
+                return await asyncio.wrap_future(rec.set_meta_of_run(svc_run, dict(changes)))
         raise ValueError(f"{type(req).__name__} is not a run recorder request")
 
     def _track(self, handle: OpenLoopHandle | StageHandle) -> dict[str, Any]:
@@ -776,7 +788,7 @@ class LoopChild:
             "estop_applied": svc.estop_applied,
         }
         runs = self.runs
-        if runs is not None and runs.store is not None:
+        if runs is not None and runs.store is not None and runs.recorder is not None:
             # Whatever the recorder's state, the reply and the status go out: a failure here
             # would hold every command's answer (a refused run's id is None, not an int).
             try:
@@ -849,9 +861,8 @@ class LoopChild:
             await asyncio.sleep(period)
             try:
                 hub.pump()
-                runs = self.runs
-                if runs is not None and runs.store is not None:
-                    runs.store.check_stall()  # a writer stuck in SQLite cannot say so itself
+                if self.writer is not None:
+                    self.writer.check_stall()  # a writer stuck in SQLite cannot say so itself
                 self._push_status()
             except Exception:  # pragma: no cover - a bug here must not stop the pump
                 log.exception("loop process pump failed")

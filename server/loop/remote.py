@@ -38,7 +38,7 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, TypeVar, cast
@@ -152,8 +152,9 @@ def _describe_exit(code: int | None, bye: str | None) -> str:
     return f"loop process exited with code {code}"
 
 
-class _RemoteStore:
-    """``RunsContext.store`` when the loop process records: its writer, reached by commands."""
+class RemoteRunWriter:
+    """The recorder port's :class:`~server.port.recorder.RunWriter` when the loop process
+    records: its writer, reached by commands, its state read from the process's status."""
 
     def __init__(self, svc: RemoteLoopService, path: Path) -> None:
         self._svc = svc
@@ -178,16 +179,18 @@ class _RemoteStore:
         out["writer"] = "loop process"
         return out
 
-    def delete_run(self, run_id: int) -> concurrent.futures.Future[Any]:
+    def delete_run(self, run_id: int) -> concurrent.futures.Future[bool]:
         return self._svc._store_request(DeleteRun(int(run_id)))
 
-    def set_summary(self, run_id: int, summary: dict[str, Any]) -> concurrent.futures.Future[Any]:
-        return self._svc._store_request(SetRunSummary(int(run_id), summary))
+    def set_summary(
+        self, run_id: int, summary: Mapping[str, Any]
+    ) -> concurrent.futures.Future[Any]:
+        return self._svc._store_request(SetRunSummary(int(run_id), dict(summary)))
 
     def set_meta(
-        self, run_id: int, changes: dict[str, str | None]
-    ) -> concurrent.futures.Future[Any]:
-        return self._svc._store_request(SetRunMeta(int(run_id), changes))
+        self, run_id: int, changes: Mapping[str, str | None]
+    ) -> concurrent.futures.Future[dict[str, Any]]:
+        return self._svc._store_request(SetRunMeta(int(run_id), dict(changes)))
 
     def add_annotation(
         self,
@@ -196,9 +199,11 @@ class _RemoteStore:
         run_id: int | None = None,
         t: float | None = None,
         k: int | None = None,
-        by: dict[str, str] | None = None,
-    ) -> concurrent.futures.Future[Any]:
-        return self._svc._store_request(AddAnnotation(text, run_id, t, k, by))
+        by: Mapping[str, str] | None = None,
+    ) -> concurrent.futures.Future[dict[str, Any]]:
+        return self._svc._store_request(
+            AddAnnotation(text, run_id, t, k, None if by is None else dict(by))
+        )
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         try:
@@ -207,23 +212,24 @@ class _RemoteStore:
         except Exception:
             return False
 
-    def close(self, *args: Any, **kwargs: Any) -> None:
+    def close(self) -> None:
         """Nothing: the loop process closes its store when it stops."""
 
 
-class _RemoteRecorder:
-    """``RunsContext.recorder`` when the loop process records: the run ids it reported."""
+class RemoteRunIds:
+    """The recorder port's :class:`~server.port.recorder.RunIds` when the loop process records:
+    the run ids it reported in its status."""
 
     def __init__(self, svc: RemoteLoopService) -> None:
         self._svc = svc
         self.db_ids = svc._db_ids
 
     def set_meta_of_run(
-        self, svc_run: int, changes: dict[str, str | None]
-    ) -> concurrent.futures.Future[Any]:
+        self, svc_run: int, changes: Mapping[str, str | None]
+    ) -> concurrent.futures.Future[dict[str, Any] | None]:
         """``label`` / ``notes`` of the service's run ``svc_run``, in order after its start:
         the loop process's recorder writes them without waiting for the run's id."""
-        return self._svc._store_request(SetMetaOfRun(int(svc_run), changes))
+        return self._svc._store_request(SetMetaOfRun(int(svc_run), dict(changes)))
 
 
 class RemoteLoopService(SnapshotCache):
@@ -1027,6 +1033,6 @@ class RemoteLoopService(SnapshotCache):
         self.db_path = path
         ctx = RunsContext(path, service=self)
         if self.settings.record:
-            ctx.store = _RemoteStore(self, path)  # type: ignore[assignment]
-            ctx.recorder = _RemoteRecorder(self)  # type: ignore[assignment]
+            ctx.store = RemoteRunWriter(self, path)
+            ctx.recorder = RemoteRunIds(self)
         return ctx

@@ -23,7 +23,8 @@ from pam_control.model import PAPER_MODEL, PAPER_MODEL_STD
 from pam_control.runs import data as rundata
 from server.jsonenc import clean
 from server.port.commands import RaiseAlarm
-from server.port.port import LoopPort
+from server.port.port import Listener, LoopPort
+from server.port.recorder import RunIds, RunWriter
 from server.runs.storage import Retention, RunStore, ServiceRecorder
 from server.settings import Settings
 
@@ -89,26 +90,31 @@ class RunsContext:
     ----------
     db_path : Path
         The run database.
-    store : RunStore or None
-        The writer (None when recording is off: the routes then only read).
-    recorder : ServiceRecorder or None
-        The loop service's listener feeding ``store``.
+    store : RunWriter or None
+        The writer (:mod:`server.port.recorder`): a :class:`RunStore` in this process, or the
+        loop process's, reached by commands. None when recording is off: the routes then only
+        read.
+    recorder : RunIds or None
+        The run ids of the loop service's listener feeding ``store``.
     service : RunsService or None
         The loop service (for ``/api/model`` and identification).
     model_info : dict
         Known uncertainty of models by coefficients: ``(a, b) -> {"a_std", "b_std", ...}``.
     identify : IdentifyJob
         The current or last identification run.
+    listener : Listener or None
+        What :func:`make_runs_context` registered on the loop service (removed at shutdown).
     """
 
     db_path: Path
-    store: RunStore | None = None
-    recorder: ServiceRecorder | None = None
+    store: RunWriter | None = None
+    recorder: RunIds | None = None
     service: RunsService | None = None
     model_info: dict[tuple[tuple[float, ...], tuple[float, ...]], dict[str, Any]] = field(
         default_factory=dict
     )
     identify: IdentifyJob = field(default_factory=IdentifyJob)
+    listener: Listener | None = None
 
     def __post_init__(self) -> None:
         self.model_info[(PAPER_MODEL.a, PAPER_MODEL.b)] = {
@@ -139,10 +145,11 @@ def make_runs_context(
             # the loop's skipped deadlines (an int read): the recorder flags them in the run
             store_kw["skipped_fn"] = lambda: int(stats.ticks_skipped)
         store = RunStore(path, Ts=Ts, on_alarm=alarm, **store_kw).open()
-        ctx.store = store
-        ctx.recorder = ServiceRecorder(store, Ts)
+        recorder = ServiceRecorder(store, Ts)
+        ctx.store, ctx.recorder = store, recorder
         if service is not None:
-            service.add_listener(ctx.recorder)
+            service.add_listener(recorder)
+            ctx.listener = recorder
     return ctx
 
 
@@ -275,7 +282,7 @@ async def _recording(app: FastAPI) -> AsyncIterator[None]:
     try:
         yield
     finally:
-        if ctx.recorder is not None:
-            service.remove_listener(ctx.recorder)
+        if ctx.listener is not None:
+            service.remove_listener(ctx.listener)
         if ctx.store is not None:
             await asyncio.to_thread(ctx.store.close)
