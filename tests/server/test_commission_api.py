@@ -84,13 +84,15 @@ def test_the_job_on_the_twin_gives_exactly_the_offline_figures(
     listen = _Listen()
     ac.service.add_listener(listen)
     assert ac.service.k == 0
-    job_id = _start(ac)
+    # shorter stages than the defaults (the same for both): equality holds at any length
+    short = {"ident_s": 10.0, "small_s": 4.0, "verify_s": 5.0}
+    job_id = _start(ac, short)
     v = _drive(ac, job_id)
     assert v["state"] == "done" and v["error"] is None, v["error"]
     assert v["progress"] == 1.0 and v["stage"] is None and v["ended_at"] >= v["started_at"]
     live = v["result"]
     assert live["ok"] is True
-    offline = run_commissioning(make_plant("twin", seed=0), CommissionSettings())
+    offline = run_commissioning(make_plant("twin", seed=0), CommissionSettings(**short))
     offline.pop("traces")
     want = clean(offline)
     for key in ("sign", "dead_time_ms", "model", "controller", "verification", "window"):
