@@ -13,6 +13,9 @@ from a live run, a recorded run or a simulation.
   signs around the command that holds the joint still (the bias).
 - :func:`dead_time_figures`: the input delay in ticks and ms, and the static gain: the delay of
   a second-order joint through a zero-order hold that fits the pulses best.
+- :func:`delay_lag_figures`: the transport delay and a first-order lag before the joint
+  (delay, tau, K, wn, zeta by output-error least squares on an identification run), which a
+  second-order model with a pure delay takes up together as more delay.
 - :func:`identify_delayed`: ARX(2, 2) with that delay as the model's own input delay
   (:func:`pam_control.identify.fit_arx` on the input shifted by nk ticks), so b1 is not the delay
   folded into a negative coefficient.
@@ -26,13 +29,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
-from scipy.signal import lfilter
+from scipy.signal import cont2discrete, lfilter
 
 from ..identify import ArxFit, fit_arx
 from ..model import zoh
 
 __all__ = [
     "dead_time_figures",
+    "delay_lag_figures",
     "identify_delayed",
     "link_figures",
     "pulse_figures",
@@ -426,6 +430,115 @@ def dead_time_figures(
         "zeta_onset": zeta,
         "residual_deg": resid,
         "fit_rms_deg": resid[nk],
+    }
+
+
+def _lagged_response(
+    p: NDArray[np.float64], nk: int, u: NDArray[np.float64], Ts: float
+) -> NDArray[np.float64]:
+    """theta of ``K wn^2 / ((s^2 + 2 zeta wn s + wn^2)(tau s + 1))`` through a zero-order hold,
+    the input delayed nk ticks, from rest; ``p = (K, wn, zeta, tau)``."""
+    K, wn, zeta, tau = (float(v) for v in p)
+    den = np.polymul([1.0, 2.0 * zeta * wn, wn * wn], [tau, 1.0])
+    bd, ad, _ = cont2discrete(([K * wn * wn], den), Ts, method="zoh")
+    x = np.concatenate((np.zeros(nk), u[: u.size - nk])) if nk else u
+    return np.asarray(lfilter(np.ravel(bd), ad, x), dtype=float)
+
+
+def delay_lag_figures(
+    theta: ArrayLike,
+    u: ArrayLike,
+    Ts: float,
+    max_ticks: int,
+    bias_v: float = 0.0,
+    max_lag_s: float = 0.3,
+) -> dict[str, Any]:
+    """The transport delay and a first-order lag, apart, from an identification run.
+
+    A pressure regulator's lag before the joint shows to a second-order model with a pure
+    input delay as more delay (and as a b1 of the wrong sign). Here the run is fitted as the
+    output error of ``K wn^2 e^{-nk Ts s} / ((s^2 + 2 zeta wn s + wn^2)(tau s + 1))`` through a
+    zero-order hold, simulated from rest on the whole record: (K, wn, zeta, tau) by nonlinear
+    least squares for each delay nk in [0, max_ticks], from the largest down, each started
+    from the last; the delay is the nk with the smallest residual. The readings' offset and a
+    slow drift (a quadratic in time: the rest's drift, a muscle's creep) are projected out of
+    the residual, so they do not pull on the dynamics. Why the whole PRBS and not the pulses:
+    the lag and the delay differ only in how the response starts (t^3 against t^2), which a
+    few pulses with a muscle's hysteresis do not tell apart; thousands of bit edges do.
+
+    Parameters
+    ----------
+    theta, u : array_like
+        Readings (deg) and commands (V), one per tick, starting at rest; ``theta[k]`` read
+        before ``u[k]`` was applied.
+    Ts : float
+        Sample time (s).
+    max_ticks : int
+        The largest delay tried (ticks, >= 0): e.g. the pure-delay model's delay, which holds
+        the transport delay and the lag together.
+    bias_v : float
+        The command at rest (V), subtracted from ``u``.
+    max_lag_s : float
+        The lag's upper bound (s, > 0).
+
+    Returns
+    -------
+    dict
+        ``delay_ticks``, ``delay_ms``, ``lag_ms`` (tau), ``K_deg_per_v``, ``wn_rad_s``,
+        ``zeta`` (the fit with the lag: its own (wn, zeta), not a pure-delay model's),
+        ``fit_rms_deg`` (the RMS residual at the chosen delay) and ``residual_deg`` (per delay
+        tried, index = ticks).
+
+    Raises
+    ------
+    ValueError
+        Lengths that differ, a bad ``max_ticks`` or ``max_lag_s``, or a record shorter than
+        ten times ``max_ticks + 1``.
+    """
+    th = _f(theta, "theta")
+    ua = _f(u, "u") - bias_v
+    if ua.shape != th.shape:
+        raise ValueError(f"theta and u must have the same length ({th.size} != {ua.size})")
+    if isinstance(max_ticks, bool) or not (isinstance(max_ticks, int) and max_ticks >= 0):
+        raise ValueError(f"max_ticks must be an integer >= 0 (got {max_ticks!r})")
+    if not max_lag_s > 0.0:
+        raise ValueError(f"max_lag_s must be > 0 (got {max_lag_s!r})")
+    if th.size < 10 * (max_ticks + 1):
+        raise ValueError(f"the record is too short ({th.size} ticks) for {max_ticks} ticks")
+    y = th - th[0]
+    tt = np.linspace(-1.0, 1.0, y.size)
+    Q, _ = np.linalg.qr(np.vstack([np.ones_like(tt), tt, tt * tt]).T)
+
+    def fit(nk: int, p0: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        def res(p: NDArray[np.float64]) -> NDArray[np.float64]:
+            e = _lagged_response(p, nk, ua, Ts) - y
+            return np.asarray(e - Q @ (Q.T @ e), dtype=float)
+
+        lo, hi = [-1e4, 0.2, 0.05, 1e-4], [1e4, 200.0, 5.0, max_lag_s]
+        sol = least_squares(
+            res, np.clip(p0, lo, hi), bounds=(lo, hi), x_scale=[10.0, 1.0, 0.1, 0.01]
+        )
+        return sol.x, float(np.sqrt(np.mean(sol.fun**2)))
+
+    p = np.array([25.0, 6.0, 0.7, 0.002])
+    resid: list[float] = [math.nan] * (max_ticks + 1)
+    params: list[NDArray[np.float64]] = [p] * (max_ticks + 1)
+    for nk in range(max_ticks, -1, -1):
+        # less delay leaves more to the lag: start one tick's worth longer
+        x, r = fit(nk, p + np.array([0.0, 0.0, 0.0, Ts]))
+        resid[nk], params[nk] = r, x
+        p = x
+    nk = int(np.nanargmin(resid))
+    K, wn, zeta, tau = (float(v) for v in params[nk])
+    return {
+        "delay_ticks": nk,
+        "delay_ms": nk * Ts * 1e3,
+        "lag_ms": tau * 1e3,
+        "K_deg_per_v": K,
+        "wn_rad_s": wn,
+        "zeta": zeta,
+        "fit_rms_deg": resid[nk],
+        "residual_deg": resid,
     }
 
 

@@ -10,10 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
-from scipy.signal import lfilter
+from scipy.signal import lfilter, lsim
 
 from pam_control.commissioning.estimators import (
     dead_time_figures,
+    delay_lag_figures,
     identify_delayed,
     link_figures,
     pulse_figures,
@@ -169,6 +170,60 @@ def test_identification_with_the_dead_time_as_the_input_delay() -> None:
     assert fit.extra["nk"] == 7 and fit.extra["dead_time_ms"] == 35.0
 
 
+def _lagged_plant_response(
+    u: np.ndarray, delay_s: float, tau_s: float, sub: int = 20
+) -> np.ndarray:
+    """theta[k] (deg) read before u[k]: the joint behind a first-order lag tau_s and a delay
+    delay_s, simulated on a grid ``sub`` times finer than the tick (the command held over each
+    tick and delayed on that grid; the continuous system by :func:`scipy.signal.lsim`)."""
+    h = TS / sub
+    nd = round(delay_s / h)
+    uf = np.concatenate((np.zeros(nd), np.repeat(u, sub)))[: u.size * sub]
+    den = np.polymul([1.0, 2.0 * ZETA_TRUE * WN_TRUE, WN_TRUE**2], [tau_s, 1.0])
+    _, y, _ = lsim(([K_TRUE * WN_TRUE**2], den), uf, np.arange(uf.size) * h, interp=False)
+    return np.asarray(y[::sub], dtype=float)
+
+
+@pytest.mark.parametrize(("nk", "tau_s"), [(4, 0.04), (0, 0.025), (7, 0.0)])
+def test_the_delay_and_the_lag_are_told_apart(nk: int, tau_s: float) -> None:
+    u = design_excitation("prbs", 4000, 0.3, seed=2)
+    rng = np.random.default_rng(10 + nk)
+    theta = _lagged_plant_response(u, nk * TS, tau_s) + rng.normal(0.0, 0.08, u.size)
+    # a slow drift on top (a muscle's creep): projected out, it must not move the figures
+    theta += 0.1 * np.arange(u.size) * TS
+    f = delay_lag_figures(theta, u, TS, max_ticks=nk + 6)
+    assert abs(f["delay_ticks"] - nk) <= 1 and f["delay_ms"] == f["delay_ticks"] * 5.0
+    # a tick of delay and a 5 ms lag differ at the noise's level (the 7-tick case reads 6 ticks
+    # and 5.1 ms): their sum, the response's mean delay, is what is pinned to half a tick
+    assert abs(f["delay_ms"] + f["lag_ms"] - (nk * 5.0 + tau_s * 1e3)) <= 2.5
+    if tau_s >= 0.02:
+        assert_allclose(f["lag_ms"], tau_s * 1e3, rtol=0.05)
+    assert_allclose(f["K_deg_per_v"], K_TRUE, rtol=0.03)
+    assert_allclose([f["wn_rad_s"], f["zeta"]], [WN_TRUE, ZETA_TRUE], rtol=0.05)
+    assert f["fit_rms_deg"] < 0.1
+    assert len(f["residual_deg"]) == nk + 7
+
+
+def test_the_lagged_reference_response_is_the_zoh_model_without_a_lag() -> None:
+    """The tests' independent simulation against the ARX difference equation (tau = 0)."""
+    u = design_excitation("prbs", 1000, 0.3, seed=2)
+    assert_allclose(_lagged_plant_response(u, 4 * TS, 0.0), _plant_response(u, 4), atol=1e-9)
+
+
+def test_a_pure_delay_model_takes_up_the_lag_as_delay() -> None:
+    """Why the fit with the lag apart: a pure delay alone reads the lag as more delay."""
+    u = _pulses()
+    rng = np.random.default_rng(5)
+    theta = _lagged_plant_response(u, 0.02, 0.04) + rng.normal(0.0, 0.02, u.size)
+    pure = dead_time_figures(theta, u, TS, max_ticks=20)
+    assert pure["dead_ticks"] >= 8  # 20 ms of delay + 40 ms of lag read as >= 40 ms
+    up = design_excitation("prbs", 4000, 0.3, seed=2)
+    th2 = _lagged_plant_response(up, 0.02, 0.04) + rng.normal(0.0, 0.02, up.size)
+    f = delay_lag_figures(th2, up, TS, max_ticks=pure["dead_ticks"] + 1)
+    assert f["delay_ticks"] == 4
+    assert f["lag_ms"] == pytest.approx(40.0, rel=0.1)
+
+
 def test_estimators_reject_bad_input() -> None:
     with pytest.raises(ValueError, match="same length"):
         link_figures([0.0, 1.0], [0], TS)
@@ -182,6 +237,12 @@ def test_estimators_reject_bad_input() -> None:
         identify_delayed(np.zeros(50), np.zeros(50), TS, -1)
     with pytest.raises(ValueError, match="no step"):
         dead_time_figures(np.zeros(500), np.zeros(500), TS)
+    with pytest.raises(ValueError, match="max_ticks must be"):
+        delay_lag_figures(np.zeros(500), np.zeros(500), TS, max_ticks=-1)
+    with pytest.raises(ValueError, match="too short"):
+        delay_lag_figures(np.zeros(50), np.zeros(50), TS, max_ticks=10)
+    with pytest.raises(ValueError, match="max_lag_s must be"):
+        delay_lag_figures(np.zeros(500), np.zeros(500), TS, max_ticks=1, max_lag_s=0.0)
 
 
 # -- the stage drivers and the window guard --------------------------------------------------
