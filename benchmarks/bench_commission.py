@@ -7,10 +7,14 @@ the built-in ``hardware`` preset run on the same plant and reference.
 
 The truth: the twin is calibrated (``pam_control.calibration``) so that identifying it with a
 0.3 V PRBS around P0 gives Table I's K = 27.8 deg/V, wn = 6.06 rad/s, zeta = 0.714; an input
-gain g multiplies K by g; the dead time is the twin's ``dead_time_s`` (twin-itv: 20 ms plus its
-regulators' 25-58 ms pressure lag, which a second-order model with a pure delay can only take up
-as more delay). twin-itv's (K, wn, zeta) truth is what the same 0.3 V, 60 s identification gives
-on it without noise, with its dead time as the input delay (printed as measured here). The twin
+gain g multiplies K by g; the dead time is the twin's ``dead_time_s`` (twin-itv: 20 ms, the
+transport delay). twin-itv's regulators add a first-order pressure lag, ``prop_band / rate`` at
+P0: 25 ms for the muscle that fills and 58 ms for the one that exhausts, the pair's force lags
+their mean, 41.6 ms (the ``lag`` truth; the twin has none). A second-order model with a pure
+delay takes the lag up as more delay: ``nk`` is that model's (the design's) input delay, the
+dead time reported the transport delay of the fit with the lag apart. twin-itv's (K, wn,
+zeta) truth is what the same 0.3 V, 60 s identification gives on it without noise, with its
+transport delay as the input delay (printed as measured here). The twin
 is a nonlinear plant (hysteresis, friction): its small-signal gain falls with the excitation's
 amplitude (24.8 deg/V at 0.15 V, 27.0 at 0.3 V on this twin), and commissioning identifies
 inside the window, at the amplitude the window allows. ``K`` is the design model's gain (the
@@ -39,9 +43,16 @@ from pam_control.identify import design_excitation, run_excitation
 from pam_control.loop import tick
 from pam_control.plants.base import Plant
 from pam_control.plants.rigfaults import InvertInput, InvertTheta, StuckSensor
-from pam_control.plants.twin import DEFAULT_PARAMS, ITV2030_PARAMS, TwinPlant
+from pam_control.plants.twin import (
+    DEFAULT_PARAMS,
+    ITV2030_PARAMS,
+    TwinParams,
+    TwinPlant,
+    valve_flow_rate_mpa_s,
+)
 from pam_control.plants.wrappers import InputGain
 from pam_control.references import RampIn, Reference
+from pam_control.valves import P0_MPA
 
 LOAD_KG = 1.0
 
@@ -55,6 +66,13 @@ def _itv_truth() -> tuple[float, float, float]:
     return fit.K, fit.wn, fit.zeta
 
 
+def _lag_truth_ms(p: TwinParams) -> float:
+    """The pair's pressure lag at P0 (ms): the mean of the filling and the exhausting one's."""
+    fill = p.prop_band_mpa / valve_flow_rate_mpa_s(p, P0_MPA, True)
+    exhaust = p.prop_band_mpa / valve_flow_rate_mpa_s(p, P0_MPA, False)
+    return 0.5 * (fill + exhaust) * 1e3
+
+
 def _cases() -> dict[str, tuple[Callable[[], Plant], dict[str, Any]]]:
     table1 = (27.8, 6.06, 0.714)
     d35 = replace(DEFAULT_PARAMS, dead_time_s=0.035)
@@ -62,10 +80,25 @@ def _cases() -> dict[str, tuple[Callable[[], Plant], dict[str, Any]]]:
     def twin(params: Any = DEFAULT_PARAMS) -> TwinPlant:
         return TwinPlant(seed=0, load_kg=LOAD_KG, params=params)
 
-    def truth(sign: str, dead_ms: float, kwz: tuple[float, float, float]) -> dict[str, Any]:
-        return {"sign": sign, "dead_time_ms": dead_ms, "K": kwz[0], "wn": kwz[1], "zeta": kwz[2]}
+    def truth(
+        sign: str, dead_ms: float, kwz: tuple[float, float, float], lag_ms: float = 0.0
+    ) -> dict[str, Any]:
+        return {
+            "sign": sign,
+            "dead_time_ms": dead_ms,
+            "lag_ms": lag_ms,
+            "K": kwz[0],
+            "wn": kwz[1],
+            "zeta": kwz[2],
+        }
+
+    def itv(params: Any = ITV2030_PARAMS) -> TwinPlant:
+        return TwinPlant(seed=0, load_kg=LOAD_KG, params=params, name="twin-itv")
 
     g = 0.65
+    itv_kwz = _itv_truth()
+    itv_lag = _lag_truth_ms(ITV2030_PARAMS)
+    itv55 = replace(ITV2030_PARAMS, dead_time_s=0.055)
     return {
         "twin": (twin, truth("normal", 0.0, table1)),
         "twin 35 ms": (lambda: twin(d35), truth("normal", 35.0, table1)),
@@ -84,15 +117,17 @@ def _cases() -> dict[str, tuple[Callable[[], Plant], dict[str, Any]]]:
             lambda: InvertTheta(InvertTheta(twin())),
             truth("normal", 0.0, table1),
         ),
-        "twin-itv": (
-            lambda: TwinPlant(seed=0, load_kg=LOAD_KG, params=ITV2030_PARAMS, name="twin-itv"),
-            truth("normal", 20.0, _itv_truth()),
+        "twin-itv": (itv, truth("normal", 20.0, itv_kwz, itv_lag)),
+        "twin-itv 35 ms": (lambda: itv(itv55), truth("normal", 55.0, itv_kwz, itv_lag)),
+        "twin-itv gain -35%": (
+            lambda: InputGain(itv(), g),
+            truth("normal", 20.0, (itv_kwz[0] * g, itv_kwz[1], itv_kwz[2]), itv_lag),
         ),
         "twin-itv theta inverted": (
             lambda: InvertTheta(
                 TwinPlant(seed=0, load_kg=LOAD_KG, params=ITV2030_PARAMS, name="twin-itv")
             ),
-            truth("inverted", 20.0, (math.nan,) * 3),
+            truth("inverted", 20.0, (math.nan,) * 3, itv_lag),
         ),
     }
 
@@ -144,7 +179,7 @@ def main() -> None:
         # the small-amplitude verification), in the measured sense
         exc = 0.0
         for st, tr in traces.items():
-            if st in ("verification", "preset_hardware"):
+            if st in ("verification", "preset_hardware") or st.startswith("verification_smoothed"):
                 continue
             exc = max(exc, float(np.max(np.abs(tr.theta - center))))
         print(f"\n== {name}  ({wall:.1f} s wall)  ok={r['ok']}  failed={r['failed_stage']}")
@@ -154,7 +189,8 @@ def main() -> None:
         print(
             f"   sign {r['sign']} (truth {truth['sign']}); dead time "
             f"{_fmt(r['dead_time_ms'])} ms "
-            f"(truth {truth['dead_time_ms']:g})"
+            f"(truth {truth['dead_time_ms']:g}); lag {_fmt(m.get('lag_ms'), '.1f')} ms "
+            f"(truth {truth['lag_ms']:.1f}); design model's delay {_fmt(m.get('nk'))} ticks"
         )
         for key in ("K", "K_arx", "wn", "zeta"):
             got, tv = m.get(key), truth["K" if key == "K_arx" else key]
@@ -169,13 +205,19 @@ def main() -> None:
         if v:
             p = v.get("preset", {})
             print(
-                f"   verification 0.5 Hz +/-20 deg: designed RMSE {v['rmse_deg']:.3f} deg, "
+                f"   verification 0.5 Hz +/-20 deg: {v.get('controller_used', 'designed')} RMSE "
+                f"{v['rmse_deg']:.3f} deg, "
                 f"sat {v['saturated_fraction']:.1%}, |du| {v['mean_abs_du_v']:.4f} V | "
                 f"preset RMSE {p.get('rmse_deg', math.nan):.3f}, sat "
                 f"{p.get('saturated_fraction', math.nan):.1%}, |du| "
                 f"{p.get('mean_abs_du_v', math.nan):.4f} | predicted "
                 f"{v['predicted']['rmse_deg']:.3f}"
             )
+            for sm in v.get("smoothed", []):
+                print(
+                    f"   smoother (noise x{sm['noise_factor']:g}): RMSE {sm['rmse_deg']:.3f}, sat "
+                    f"{sm['saturated_fraction']:.1%}, |du| {sm['mean_abs_du_v']:.4f} V"
+                )
             s = v["small"]
             print(
                 f"   small amplitude: RMSE {s['rmse_deg']:.3f}, "

@@ -47,6 +47,7 @@ from ..simulate import Trace
 from .drivers import Window
 from .estimators import (
     dead_time_figures,
+    delay_lag_figures,
     identify_delayed,
     link_figures,
     pulse_figures,
@@ -192,6 +193,32 @@ def _predict(
     for k in range(n):
         out.append(tick(k, plant, controller, ref))
     return Trace.from_samples(out, model.Ts)
+
+
+def _noisy_figures(
+    conf: Any,
+    model: ArxModel,
+    nk: int,
+    reference: Trajectory,
+    n: int,
+    noise_deg: float,
+    seed: int,
+) -> dict[str, float]:
+    """RMSE (deg), saturated fraction and mean |du| per tick (V) of ``conf`` predicted on the
+    identified model with its dead time and the measured sensor noise (seeded), from 2 s on."""
+    tr = _predict(make_controller(conf, model), model, nk, reference, n, 0.0, noise_deg, seed)
+    m = tr.metrics(2.0, float(conf.u_max))
+    return {
+        "rmse_deg": m["rmse_deg"],
+        "saturated_fraction": m["saturated_fraction"],
+        "mean_abs_du_v": m["chattering_v"],
+    }
+
+
+#: The design stage's smoother designs, tried in order when the designed controller's command
+#: health is worse than the preset's: the observer designed for this many times the measured
+#: noise (a lower-gain observer, a smoother command).
+SMOOTHER_NOISE_FACTORS: tuple[float, ...] = (1.5, 2.0, 3.0, 4.0)
 
 
 def _loop_figures(
@@ -456,12 +483,21 @@ def commissioning_steps(
             f"{arx.is_stable()})",
         )
     assert fit.K is not None and fit.wn is not None and fit.zeta is not None
+    # The transport delay and the lag apart: the pure-delay model above holds both in nk_id
+    # (a regulator's pressure lag shows as delay); the same run fitted with a first-order lag
+    # before the joint gives each. The design keeps the pure-delay model and its nk_id.
+    dl = delay_lag_figures(
+        d.theta[lead:], d.u[lead:], Ts, max_ticks=min(nk_id + 1, 30), bias_v=bias_v
+    )
+    idf["delay_lag"] = dl
     # The design model: the identification's dynamics (wn, zeta) with the pulses' static gain.
     # Inside the window the PRBS is small and its bits short, so a muscle's hysteresis and
     # friction show as a lower small-signal gain (the twin: 24.8 deg/V at 0.15 V, 27.0 at
     # 0.3 V); the pulses settle, so their gain is the static one the operator's larger
-    # reference sees.
-    K_design = K4 if math.isfinite(K4) and K4 > 0.0 else fit.K
+    # reference sees. Designed on the ARX gain instead, the 0.5 Hz +/- 20 deg verification's
+    # RMSE rose from 0.08 to 0.19 deg on the twin and from 0.14 to 0.54 deg on twin-itv
+    # (above the preset's 0.30). The identified small-signal gain is ``K_arx``.
+    K_design = K4 if math.isfinite(K4) and K4 > 0.0 else float(fit.K)
     model = zoh(K_design, fit.wn, fit.zeta, Ts)
     result["model"] = {
         "a": list(model.a),
@@ -472,9 +508,12 @@ def commissioning_steps(
         "nk": nk_id,
         "Ts": Ts,
         "K_arx": fit.K,
+        "lag_ms": dl["lag_ms"],
+        "transport_delay_ms": dl["delay_ms"],
         "arx": {"a": list(fit.a), "b": list(fit.b)},
     }
-    result["dead_time_ms"] = nk_id * Ts * 1e3
+    # the dead time is the transport delay; the design model's input delay is model.nk
+    result["dead_time_ms"] = dl["delay_ms"]
     stages.append(
         _stage(
             "identification",
@@ -483,14 +522,15 @@ def commissioning_steps(
             f"ARX(2,2) with {nk_id} ticks of input "
             f"delay: K {fit.K:.1f} deg/V, wn {fit.wn:.2f} rad/s, zeta "
             f"{fit.zeta:.3f}, b1 {fit.b[0]:+.4f}, fit "
-            f"{fit.fit_percent:.0f} %",
+            f"{fit.fit_percent:.0f} %; apart: transport delay {dl['delay_ms']:.0f} ms and "
+            f"a lag of {dl['lag_ms']:.0f} ms",
         )
     )
     nk = nk_id
 
     # -- 6. design -------------------------------------------------------------------------------
     noise = max(0.01, float(sf["noise_sigma_deg"]))
-    hw = HardwareConfig(delay_ticks=nk, noise_deg=noise)
+    hw: Any = HardwareConfig(delay_ticks=nk, noise_deg=noise)
     # small enough that the command stays well inside the window's limit
     a_small = min(
         cfg.small_amplitude_deg, 0.5 * cfg.half_width_deg, 0.5 * cfg.du_limit_v * K_design
@@ -507,8 +547,47 @@ def commissioning_steps(
             "saturated_fraction": m["saturated_fraction"],
             "mean_abs_du_v": m["chattering_v"],
         }
-    tuned_msg = ""
-    if cfg.tune_budget > 0:
+    # Command health, honestly: on the identified model with the measured noise (the noiseless
+    # prediction's command is smooth for any design), the designed controller against the
+    # preset. Kept if no worse than the preset in saturation and mean |du|; else the first
+    # smoother design (its observer designed for more noise) no worse in those and in RMSE;
+    # else the preset.
+    preset_conf = preset("hardware").config
+    health: dict[str, Any] = {
+        "designed": _noisy_figures(hw, model, nk, op_ref, n_pred, noise, cfg.seed),
+        "preset": _noisy_figures(preset_conf, model, nk, op_ref, n_pred, noise, cfg.seed),
+    }
+    pf_ = health["preset"]
+
+    def no_worse(f: dict[str, float], keys: tuple[str, ...] = tuple(pf_)) -> bool:
+        return all(f[key] <= pf_[key] for key in keys)
+
+    chosen = "designed"
+    # the command's health decides (at the noise's level the RMSE of a slow reference is the
+    # noise's, either way); a replacement must be no worse in every figure
+    if not no_worse(health["designed"], ("saturated_fraction", "mean_abs_du_v")):
+        chosen = "preset"
+        for factor in SMOOTHER_NOISE_FACTORS:
+            cand = hw.with_changes(noise_deg=noise * factor)
+            label = f"noise x{factor:g}"
+            health[label] = _noisy_figures(cand, model, nk, op_ref, n_pred, noise, cfg.seed)
+            if no_worse(health[label]):
+                chosen, hw = f"smoothed ({label})", cand
+                break
+        else:
+            hw = preset_conf
+    health["chosen"] = chosen
+    design_fig["health"] = health
+    if chosen != "designed":
+        tr = _predict(make_controller(hw, model), model, nk, op_ref, n_pred, 0.0)
+        m = tr.metrics(2.0)
+        design_fig["chosen"] = {
+            "rmse_deg": m["rmse_deg"],
+            "saturated_fraction": m["saturated_fraction"],
+            "mean_abs_du_v": m["chattering_v"],
+        }
+    tuned_msg = "" if chosen == "designed" else f"; {chosen} kept (command health)"
+    if cfg.tune_budget > 0 and isinstance(hw, HardwareConfig) and chosen != "preset":
         # The designed gains as the robust tuner's start, scored on variants of the identified
         # model (gain, dynamics, dead time, noise, load): kept unless a candidate does better.
         run_tuner = tuner if tuner is not None else robust_design
@@ -573,16 +652,18 @@ def commissioning_steps(
                 "mean_abs_du_v": m["chattering_v"],
             }
             hw = best
-            tuned_msg = (
+            tuned_msg += (
                 f"; tuned on {len(tfig['variants'])} variants: cost {tfig['start_cost']:.3f} ->"
                 f" {tfig['cost']:.3f}"
             )
         elif tfig["chosen"] == "tuned":
-            tuned_msg = f"; the tuner's gains not kept (worse on the model with noise: {why_not})"
+            tuned_msg += f"; the tuner's gains not kept (worse on the model with noise: {why_not})"
         else:
-            tuned_msg = f"; the tuner kept the design ({tfig['n_evaluations']} candidates)"
+            tuned_msg += f"; the tuner kept the design ({tfig['n_evaluations']} candidates)"
     else:
-        design_fig["tuner"] = "off (tune_budget 0)"
+        design_fig["tuner"] = (
+            "off (tune_budget 0)" if cfg.tune_budget == 0 else "not run (the preset kept)"
+        )
     result["controller"] = hw.to_dict()
     design_fig["controller"] = hw.to_dict()
     stages.append(
@@ -645,8 +726,13 @@ def commissioning_steps(
     )
     samples = d_op.samples
     vf = _loop_figures(samples, hw.u_max, n(2.0))
-    pred = design_fig.get("tuned", design_fig["designed"])
-    verification: dict[str, Any] = {**vf, "small": vf_small, "predicted": pred}
+    pred = design_fig.get("tuned", design_fig.get("chosen", design_fig["designed"]))
+    verification: dict[str, Any] = {
+        **vf,
+        "small": vf_small,
+        "predicted": pred,
+        "controller_used": "tuned" if "tuned" in design_fig else chosen,
+    }
     if d_op.aborted is not None:
         result["verification"] = verification
         return fail("verification", verification, d_op.aborted)
@@ -664,7 +750,44 @@ def commissioning_steps(
         sp = d_p.samples
         pv: dict[str, Any] = {**_loop_figures(sp, 2.0, n(2.0)), "tripped": d_p.aborted}
         verification["preset"] = pv
+        keys = ("rmse_deg", "saturated_fraction", "mean_abs_du_v")
+        health_ok = all(vf[key] <= pv[key] for key in ("saturated_fraction", "mean_abs_du_v"))
+        if not health_ok and d_p.aborted is None and isinstance(hw, HardwareConfig):
+            # Measured on the rig, the designed command is busier than the preset's (or
+            # saturates more): smoother designs (the observer designed for more noise), each
+            # verified on the operator's reference, the first no worse than the preset in every
+            # figure replaces it; none: the design stays and the verification says so.
+            tried: list[dict[str, Any]] = []
+            last = sp[-1]
+            for i, factor in enumerate(SMOOTHER_NOISE_FACTORS[:2]):
+                cand = hw.with_changes(noise_deg=hw.noise_deg * factor)
+                d_s = yield StageSpec(
+                    f"verification_smoothed_{i + 1}",
+                    "closed_loop",
+                    StageReference(center, op_ref, last.theta, 1.0),
+                    None,
+                    bias_v,
+                    controller=cand,
+                    model=model,
+                    u_prev_v=last.u,
+                    n_ticks=n(cfg.verify_s),
+                    u_max_v=cand.u_max,
+                )
+                fs = _loop_figures(d_s.samples, cand.u_max, n(2.0))
+                tried.append({**fs, "noise_factor": factor, "tripped": d_s.aborted})
+                if d_s.aborted is not None or not d_s.samples:
+                    break
+                last = d_s.samples[-1]
+                if all(fs[key] <= pv[key] for key in keys):
+                    hw, health_ok = cand, True
+                    verification.update(fs)
+                    verification["controller_used"] = f"smoothed (noise x{factor:g})"
+                    result["controller"] = hw.to_dict()
+                    break
+            verification["smoothed"] = tried
+        verification["health_no_worse_than_preset"] = health_ok
     result["verification"] = verification
+    vf = {key: verification[key] for key in vf}  # the figures of the controller used
     ok = vf["saturated_fraction"] <= cfg.max_sat_fraction and (
         vf["mean_abs_du_v"] <= cfg.max_mean_abs_du_v
     )
@@ -672,6 +795,15 @@ def commissioning_steps(
         f"RMSE {vf['rmse_deg']:.2f} deg (predicted {pred['rmse_deg']:.2f}), saturated "
         f"{vf['saturated_fraction']:.1%}, mean |du| {vf['mean_abs_du_v']:.3f} V"
     )
+    if verification["controller_used"] != "designed":
+        msg += f"; controller: {verification['controller_used']}"
+    if verification.get("health_no_worse_than_preset") is False:
+        pv_ = verification["preset"]
+        msg += (
+            f"; command health worse than the preset's (saturated "
+            f"{pv_['saturated_fraction']:.1%}, mean |du| {pv_['mean_abs_du_v']:.4f} V) and no "
+            "smoother design was no worse"
+        )
     stages.append(_stage("verification", ok, verification, msg))
     if not ok:
         result["failed_stage"] = "verification"

@@ -61,12 +61,15 @@ TRACE_POINTS = 400
 
 State = Literal["running", "done", "failed", "cancelled"]
 
-#: The result's stage a driver belongs to (the verification runs three drivers).
+#: The result's stage a driver belongs to (the verification runs three drivers, and
+#: ``verification_smoothed_N`` when the designed command is busier than the preset's).
 _STAGE_OF = {"verification_small": "verification", "preset_hardware": "verification"}
 
 
 def stage_of(driver_name: str) -> str:
     """The result's stage (:data:`~pam_control.commissioning.sequence.STAGES`) of a driver."""
+    if driver_name.startswith("verification_smoothed_"):
+        return "verification"
     return _STAGE_OF.get(driver_name, driver_name)
 
 

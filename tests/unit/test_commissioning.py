@@ -440,6 +440,96 @@ def test_dead_time_is_measured_and_designed_for() -> None:
     assert r["controller"]["delay_ticks"] == r["model"]["nk"]
 
 
+def test_twin_itv_reads_its_transport_delay_and_its_pressure_lag_apart() -> None:
+    """twin-itv: 20 ms transport delay, regulators lagging 25 ms (filling) and 58 ms
+    (exhausting) at P0 (``prop_band / rate``); the pair's force lags their mean, 41.6 ms."""
+    from pam_control.plants.twin import ITV2030_PARAMS, valve_flow_rate_mpa_s
+    from pam_control.valves import P0_MPA
+
+    p = ITV2030_PARAMS
+    lag_truth = 0.5 * sum(
+        p.prop_band_mpa / valve_flow_rate_mpa_s(p, P0_MPA, filling) for filling in (True, False)
+    )
+    r = run_commissioning(make_plant("twin-itv", seed=0, load_kg=1.0), FAST, compare_preset=False)
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    m = r["model"]
+    assert abs(r["dead_time_ms"] - 20.0) <= 5.0 and m["transport_delay_ms"] == r["dead_time_ms"]
+    assert m["lag_ms"] == pytest.approx(lag_truth * 1e3, rel=0.1)
+    # the design model keeps the pure delay that holds both, and designs for it
+    assert m["nk"] * 5.0 >= r["dead_time_ms"] + 0.5 * m["lag_ms"]
+    assert r["controller"]["delay_ticks"] == m["nk"]
+
+
+def test_the_design_stage_keeps_a_smoother_design_when_the_designed_command_is_busier(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On the identified model with noise, the designed command busier than the preset's: the
+    first smoother design (the observer for more noise) no worse in every figure is kept."""
+    import pam_control.commissioning.sequence as seq
+
+    calls: list[float] = []
+
+    def fake(conf: Any, *args: Any) -> dict[str, float]:
+        nd = float(conf.noise_deg)
+        calls.append(nd)
+        if conf == seq.preset("hardware").config:
+            return {"rmse_deg": 0.2, "saturated_fraction": 0.0, "mean_abs_du_v": 0.010}
+        # the designed one (the first call) and x1.5 are busier than the preset, x2 is not
+        du = 0.012 if len(calls) <= 3 else 0.009
+        return {"rmse_deg": 0.1, "saturated_fraction": 0.0, "mean_abs_du_v": du}
+
+    monkeypatch.setattr(seq, "_noisy_figures", fake)
+    r = run_commissioning(make_plant("twin", seed=0, load_kg=1.0), FAST, compare_preset=False)
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    design = next(s for s in r["stages"] if s["name"] == "design")
+    noise = calls[0]
+    assert calls[2:] == pytest.approx([1.5 * noise, 2.0 * noise])
+    assert design["figures"]["health"]["chosen"] == "smoothed (noise x2)"
+    assert "smoothed (noise x2) kept" in design["message"]
+    assert r["controller"]["noise_deg"] == pytest.approx(2.0 * noise)
+    assert r["verification"]["controller_used"] == "smoothed (noise x2)"
+
+    calls.clear()
+    monkeypatch.setattr(
+        seq,
+        "_noisy_figures",
+        lambda conf, *a: (
+            {"rmse_deg": 0.2, "saturated_fraction": 0.0, "mean_abs_du_v": 0.010}
+            if conf == seq.preset("hardware").config
+            else {"rmse_deg": 0.1, "saturated_fraction": 0.02, "mean_abs_du_v": 0.009}
+        ),
+    )
+    r = run_commissioning(make_plant("twin", seed=0, load_kg=1.0), FAST, compare_preset=False)
+    assert r["controller"] == seq.preset("hardware").config.to_dict()
+    assert r["verification"]["controller_used"] == "preset"
+
+
+def test_a_busier_designed_command_on_the_rig_is_verified_again_smoother() -> None:
+    """twin 35 ms, valves 35 % weaker: measured on the plant the designed command is busier than
+    the preset's (0.0151 against 0.0148 V per tick); a smoother design is verified and kept."""
+    from dataclasses import replace
+
+    from pam_control.plants.twin import DEFAULT_PARAMS, TwinPlant
+
+    plant = InputGain(
+        TwinPlant(seed=0, load_kg=1.0, params=replace(DEFAULT_PARAMS, dead_time_s=0.035)), 0.65
+    )
+    r = run_commissioning(plant, CommissionSettings(tune_budget=0))
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    v = r["verification"]
+    tried = v["smoothed"]
+    assert tried and "verification_smoothed_1" in r["traces"]
+    assert v["controller_used"] == f"smoothed (noise x{tried[-1]['noise_factor']:g})"
+    assert v["health_no_worse_than_preset"]
+    for key in ("rmse_deg", "saturated_fraction", "mean_abs_du_v"):
+        assert v[key] == tried[-1][key] <= v["preset"][key]
+    assert r["profile_data"]["controller"] == r["controller"]
+    design_noise = next(s for s in r["stages"] if s["name"] == "design")["figures"]["controller"]
+    assert r["controller"]["noise_deg"] == pytest.approx(
+        design_noise["noise_deg"] * tried[-1]["noise_factor"]
+    )
+
+
 def test_an_inverted_sign_stops_at_polarity_with_the_fix_inside_the_window() -> None:
     plant = InvertTheta(make_plant("twin", seed=0, load_kg=1.0))
     r = run_commissioning(plant, FAST)
