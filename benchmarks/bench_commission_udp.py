@@ -164,10 +164,11 @@ def main() -> None:
         m = r.get("model") or {}
         print(
             f"   sign {r.get('sign')} (truth {truth['sign']}); dead time "
-            f"{_fmt(r.get('dead_time_ms'))} ms (truth {truth['dead_time_ms']:g})"
+            f"{_fmt(r.get('dead_time_ms'))} ms (truth {truth['dead_time_ms']:g}); lag "
+            f"{_fmt(m.get('lag_ms'), '.1f')} ms; design model's delay {_fmt(m.get('nk'))} ticks"
         )
-        for key in ("K", "wn", "zeta"):
-            got, tv = m.get(key), truth[key]
+        for key in ("K", "K_arx", "wn", "zeta"):
+            got, tv = m.get(key), truth["K" if key == "K_arx" else key]
             err = (got / tv - 1.0) * 100.0 if got is not None and not math.isnan(tv) else math.nan
             print(
                 f"   {key:5s} {_fmt(got, '.3f'):>8s}  truth {_fmt(tv, '.3f'):>8s}  "
@@ -177,7 +178,8 @@ def main() -> None:
         if v and "rmse_deg" in v:
             p = v.get("preset", {})
             print(
-                f"   verification: designed RMSE {v['rmse_deg']:.3f} deg, "
+                f"   verification: {v.get('controller_used', 'designed')} RMSE "
+                f"{v['rmse_deg']:.3f} deg, "
                 f"sat {v['saturated_fraction']:.1%}, |du| {v['mean_abs_du_v']:.4f} V | "
                 f"preset RMSE {p.get('rmse_deg', math.nan):.3f}, sat "
                 f"{p.get('saturated_fraction', math.nan):.1%}, |du| "

@@ -61,6 +61,12 @@ from .stages import StageRecord, StageReference, StageSpec
 #: like :func:`~pam_control.commissioning.robust.robust_design`.
 Tuner = Callable[..., tuple[Any, dict[str, Any]]]
 
+#: What runs the sequence's batch numerics between stages (the delay and lag fit, the design
+#: stage's command-health predictions; pure functions of their arguments): called as
+#: ``offload(fn, *args) -> fn(*args)``. None: here; the live job passes one that runs it in a
+#: worker process.
+Offload = Callable[..., Any]
+
 __all__ = ["STAGES", "CommissionSettings", "commissioning_steps", "run_commissioning"]
 
 #: The stages, in order.
@@ -221,6 +227,55 @@ def _noisy_figures(
 SMOOTHER_NOISE_FACTORS: tuple[float, ...] = (1.5, 2.0, 3.0, 4.0)
 
 
+def command_health(
+    hw: Any,
+    model: ArxModel,
+    nk: int,
+    reference: Trajectory,
+    n: int,
+    noise_deg: float,
+    seed: int,
+) -> tuple[Any, dict[str, Any]]:
+    """The design stage's choice by command health, on the identified model with noise.
+
+    The designed controller ``hw`` and the built-in ``hardware`` preset predicted on ``model``
+    with ``nk`` ticks of delay and the measured sensor noise (:func:`_noisy_figures`). The
+    design is kept if no worse than the preset in saturation and mean |du| (the RMSE of a slow
+    reference is the noise's, either way); else the first smoother design (the observer
+    designed for :data:`SMOOTHER_NOISE_FACTORS` times the noise) no worse in those and in RMSE;
+    else the preset.
+
+    Returns
+    -------
+    (config, dict)
+        The controller chosen and the figures: ``designed``, ``preset``, one per smoother
+        design tried (``noise xF``), and ``chosen`` (``"designed"``, ``"smoothed (noise xF)"``
+        or ``"preset"``).
+    """
+    preset_conf = preset("hardware").config
+    health: dict[str, Any] = {
+        "designed": _noisy_figures(hw, model, nk, reference, n, noise_deg, seed),
+        "preset": _noisy_figures(preset_conf, model, nk, reference, n, noise_deg, seed),
+    }
+    pf = health["preset"]
+
+    def no_worse(f: dict[str, float], keys: tuple[str, ...] = tuple(pf)) -> bool:
+        return all(f[key] <= pf[key] for key in keys)
+
+    chosen, out = "designed", hw
+    if not no_worse(health["designed"], ("saturated_fraction", "mean_abs_du_v")):
+        chosen, out = "preset", preset_conf
+        for factor in SMOOTHER_NOISE_FACTORS:
+            cand = hw.with_changes(noise_deg=noise_deg * factor)
+            label = f"noise x{factor:g}"
+            health[label] = _noisy_figures(cand, model, nk, reference, n, noise_deg, seed)
+            if no_worse(health[label]):
+                chosen, out = f"smoothed ({label})", cand
+                break
+    health["chosen"] = chosen
+    return out, health
+
+
 def _loop_figures(
     samples: list[Sample], u_max: float, start: int, r_log: list[float] | None = None
 ) -> dict[str, float]:
@@ -242,6 +297,7 @@ def commissioning_steps(
     confirm: Callable[[str, str], bool] | None = None,
     into: dict[str, Any] | None = None,
     tuner: Tuner | None = None,
+    offload: Offload | None = None,
 ) -> Generator[StageSpec, StageRecord, dict[str, Any]]:
     """The sequence, step by step: yields each stage to run, receives its record, returns the
     result.
@@ -255,8 +311,10 @@ def commissioning_steps(
     stages finish (a live job shows ``stages`` and ``window`` from it while the sequence runs).
     ``tuner``: what runs the design stage's robust tuner, called like
     :func:`~pam_control.commissioning.robust.robust_design` (default: that, here; the live job
-    passes one that runs it in a worker process).
+    passes one that runs it in a worker process). ``offload``: what runs the batch numerics
+    between stages (:data:`Offload`; default: here).
     """
+    run: Offload = offload if offload is not None else (lambda fn, *args: fn(*args))
     cfg = settings if settings is not None else CommissionSettings()
     stages: list[dict[str, Any]] = []
     result: dict[str, Any] = into if into is not None else {}
@@ -486,9 +544,7 @@ def commissioning_steps(
     # The transport delay and the lag apart: the pure-delay model above holds both in nk_id
     # (a regulator's pressure lag shows as delay); the same run fitted with a first-order lag
     # before the joint gives each. The design keeps the pure-delay model and its nk_id.
-    dl = delay_lag_figures(
-        d.theta[lead:], d.u[lead:], Ts, max_ticks=min(nk_id + 1, 30), bias_v=bias_v
-    )
+    dl = run(delay_lag_figures, d.theta[lead:], d.u[lead:], Ts, min(nk_id + 1, 30), bias_v)
     idf["delay_lag"] = dl
     # The design model: the identification's dynamics (wn, zeta) with the pulses' static gain.
     # Inside the window the PRBS is small and its bits short, so a muscle's hysteresis and
@@ -549,34 +605,9 @@ def commissioning_steps(
         }
     # Command health, honestly: on the identified model with the measured noise (the noiseless
     # prediction's command is smooth for any design), the designed controller against the
-    # preset. Kept if no worse than the preset in saturation and mean |du|; else the first
-    # smoother design (its observer designed for more noise) no worse in those and in RMSE;
-    # else the preset.
-    preset_conf = preset("hardware").config
-    health: dict[str, Any] = {
-        "designed": _noisy_figures(hw, model, nk, op_ref, n_pred, noise, cfg.seed),
-        "preset": _noisy_figures(preset_conf, model, nk, op_ref, n_pred, noise, cfg.seed),
-    }
-    pf_ = health["preset"]
-
-    def no_worse(f: dict[str, float], keys: tuple[str, ...] = tuple(pf_)) -> bool:
-        return all(f[key] <= pf_[key] for key in keys)
-
-    chosen = "designed"
-    # the command's health decides (at the noise's level the RMSE of a slow reference is the
-    # noise's, either way); a replacement must be no worse in every figure
-    if not no_worse(health["designed"], ("saturated_fraction", "mean_abs_du_v")):
-        chosen = "preset"
-        for factor in SMOOTHER_NOISE_FACTORS:
-            cand = hw.with_changes(noise_deg=noise * factor)
-            label = f"noise x{factor:g}"
-            health[label] = _noisy_figures(cand, model, nk, op_ref, n_pred, noise, cfg.seed)
-            if no_worse(health[label]):
-                chosen, hw = f"smoothed ({label})", cand
-                break
-        else:
-            hw = preset_conf
-    health["chosen"] = chosen
+    # preset (:func:`command_health`).
+    hw, health = run(command_health, hw, model, nk, op_ref, n_pred, noise, cfg.seed)
+    chosen = health["chosen"]
     design_fig["health"] = health
     if chosen != "designed":
         tr = _predict(make_controller(hw, model), model, nk, op_ref, n_pred, 0.0)

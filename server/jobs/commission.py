@@ -31,7 +31,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from pam_control.commissioning.robust import robust_design
 from pam_control.commissioning.sequence import STAGES, CommissionSettings, commissioning_steps
@@ -261,9 +261,17 @@ def tune_in_a_process(*args: Any) -> tuple[Any, dict[str, Any]]:
     against the stream, the requests and the e-stop listener; the sequence's thread only waits
     here. Same arguments, same result (the tuner is a pure function of them).
     """
+    return cast(tuple[Any, dict[str, Any]], in_a_process(robust_design, *args))
+
+
+def in_a_process(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a worker process of its own at nice 10: the sequence's batch numerics
+    between stages (the tuner, the delay and lag fit, the design's command-health predictions;
+    :data:`~pam_control.commissioning.sequence.Offload`), off the web process's interpreter
+    lock. ``fn`` and its arguments must pickle (module-level functions, plain data)."""
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx, initializer=_nice) as pool:
-        return pool.submit(robust_design, *args).result()
+        return pool.submit(fn, *args).result()
 
 
 def _nice() -> None:
@@ -309,7 +317,13 @@ async def run_commission(
     port.add_listener(collector)
     live: dict[str, Any] = {}
     steps = commissioning_steps(
-        Ts, settings, bias_v, compare_preset=True, into=live, tuner=tune_in_a_process
+        Ts,
+        settings,
+        bias_v,
+        compare_preset=True,
+        into=live,
+        tuner=tune_in_a_process,
+        offload=in_a_process,
     )
     reported = 0
 
