@@ -81,6 +81,8 @@ export const KEY_FIGURES = {
     { path: "zeta", label: "ζ", std: "zeta_std" },
     { path: "fit_percent", label: "fit" },
     { path: "sigma_deg", label: "residual σ" },
+    { path: "delay_lag.delay_ms", label: "transport delay" },
+    { path: "delay_lag.lag_ms", label: "lag" },
   ],
   design: [
     // the law's own fields are listed under "all figures" with their kind's units (no field
@@ -92,6 +94,7 @@ export const KEY_FIGURES = {
     { path: "rmse_deg", label: "RMSE", beside: "preset.rmse_deg" },
     { path: "saturated_fraction", label: "saturated", beside: "preset.saturated_fraction" },
     { path: "mean_abs_du_v", label: "mean |Δu|", beside: "preset.mean_abs_du_v" },
+    { path: "controller_used", label: "controller" },
   ],
 };
 
