@@ -10,10 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
-from scipy.signal import lfilter
+from scipy.signal import lfilter, lsim
 
 from pam_control.commissioning.estimators import (
     dead_time_figures,
+    delay_lag_figures,
     identify_delayed,
     link_figures,
     pulse_figures,
@@ -169,6 +170,60 @@ def test_identification_with_the_dead_time_as_the_input_delay() -> None:
     assert fit.extra["nk"] == 7 and fit.extra["dead_time_ms"] == 35.0
 
 
+def _lagged_plant_response(
+    u: np.ndarray, delay_s: float, tau_s: float, sub: int = 20
+) -> np.ndarray:
+    """theta[k] (deg) read before u[k]: the joint behind a first-order lag tau_s and a delay
+    delay_s, simulated on a grid ``sub`` times finer than the tick (the command held over each
+    tick and delayed on that grid; the continuous system by :func:`scipy.signal.lsim`)."""
+    h = TS / sub
+    nd = round(delay_s / h)
+    uf = np.concatenate((np.zeros(nd), np.repeat(u, sub)))[: u.size * sub]
+    den = np.polymul([1.0, 2.0 * ZETA_TRUE * WN_TRUE, WN_TRUE**2], [tau_s, 1.0])
+    _, y, _ = lsim(([K_TRUE * WN_TRUE**2], den), uf, np.arange(uf.size) * h, interp=False)
+    return np.asarray(y[::sub], dtype=float)
+
+
+@pytest.mark.parametrize(("nk", "tau_s"), [(4, 0.04), (0, 0.025), (7, 0.0)])
+def test_the_delay_and_the_lag_are_told_apart(nk: int, tau_s: float) -> None:
+    u = design_excitation("prbs", 4000, 0.3, seed=2)
+    rng = np.random.default_rng(10 + nk)
+    theta = _lagged_plant_response(u, nk * TS, tau_s) + rng.normal(0.0, 0.08, u.size)
+    # a slow drift on top (a muscle's creep): projected out, it must not move the figures
+    theta += 0.1 * np.arange(u.size) * TS
+    f = delay_lag_figures(theta, u, TS, max_ticks=nk + 6)
+    assert abs(f["delay_ticks"] - nk) <= 1 and f["delay_ms"] == f["delay_ticks"] * 5.0
+    # a tick of delay and a 5 ms lag differ at the noise's level (the 7-tick case reads 6 ticks
+    # and 5.1 ms): their sum, the response's mean delay, is what is pinned to half a tick
+    assert abs(f["delay_ms"] + f["lag_ms"] - (nk * 5.0 + tau_s * 1e3)) <= 2.5
+    if tau_s >= 0.02:
+        assert_allclose(f["lag_ms"], tau_s * 1e3, rtol=0.05)
+    assert_allclose(f["K_deg_per_v"], K_TRUE, rtol=0.03)
+    assert_allclose([f["wn_rad_s"], f["zeta"]], [WN_TRUE, ZETA_TRUE], rtol=0.05)
+    assert f["fit_rms_deg"] < 0.1
+    assert len(f["residual_deg"]) == nk + 7
+
+
+def test_the_lagged_reference_response_is_the_zoh_model_without_a_lag() -> None:
+    """The tests' independent simulation against the ARX difference equation (tau = 0)."""
+    u = design_excitation("prbs", 1000, 0.3, seed=2)
+    assert_allclose(_lagged_plant_response(u, 4 * TS, 0.0), _plant_response(u, 4), atol=1e-9)
+
+
+def test_a_pure_delay_model_takes_up_the_lag_as_delay() -> None:
+    """Why the fit with the lag apart: a pure delay alone reads the lag as more delay."""
+    u = _pulses()
+    rng = np.random.default_rng(5)
+    theta = _lagged_plant_response(u, 0.02, 0.04) + rng.normal(0.0, 0.02, u.size)
+    pure = dead_time_figures(theta, u, TS, max_ticks=20)
+    assert pure["dead_ticks"] >= 8  # 20 ms of delay + 40 ms of lag read as >= 40 ms
+    up = design_excitation("prbs", 4000, 0.3, seed=2)
+    th2 = _lagged_plant_response(up, 0.02, 0.04) + rng.normal(0.0, 0.02, up.size)
+    f = delay_lag_figures(th2, up, TS, max_ticks=pure["dead_ticks"] + 1)
+    assert f["delay_ticks"] == 4
+    assert f["lag_ms"] == pytest.approx(40.0, rel=0.1)
+
+
 def test_estimators_reject_bad_input() -> None:
     with pytest.raises(ValueError, match="same length"):
         link_figures([0.0, 1.0], [0], TS)
@@ -182,6 +237,12 @@ def test_estimators_reject_bad_input() -> None:
         identify_delayed(np.zeros(50), np.zeros(50), TS, -1)
     with pytest.raises(ValueError, match="no step"):
         dead_time_figures(np.zeros(500), np.zeros(500), TS)
+    with pytest.raises(ValueError, match="max_ticks must be"):
+        delay_lag_figures(np.zeros(500), np.zeros(500), TS, max_ticks=-1)
+    with pytest.raises(ValueError, match="too short"):
+        delay_lag_figures(np.zeros(50), np.zeros(50), TS, max_ticks=10)
+    with pytest.raises(ValueError, match="max_lag_s must be"):
+        delay_lag_figures(np.zeros(500), np.zeros(500), TS, max_ticks=1, max_lag_s=0.0)
 
 
 # -- the stage drivers and the window guard --------------------------------------------------
@@ -377,6 +438,96 @@ def test_dead_time_is_measured_and_designed_for() -> None:
     assert abs(r["dead_time_ms"] - 35.0) <= 5.0
     assert r["model"]["b"][0] > 0.0  # the delay is nk, not folded into b1
     assert r["controller"]["delay_ticks"] == r["model"]["nk"]
+
+
+def test_twin_itv_reads_its_transport_delay_and_its_pressure_lag_apart() -> None:
+    """twin-itv: 20 ms transport delay, regulators lagging 25 ms (filling) and 58 ms
+    (exhausting) at P0 (``prop_band / rate``); the pair's force lags their mean, 41.6 ms."""
+    from pam_control.plants.twin import ITV2030_PARAMS, valve_flow_rate_mpa_s
+    from pam_control.valves import P0_MPA
+
+    p = ITV2030_PARAMS
+    lag_truth = 0.5 * sum(
+        p.prop_band_mpa / valve_flow_rate_mpa_s(p, P0_MPA, filling) for filling in (True, False)
+    )
+    r = run_commissioning(make_plant("twin-itv", seed=0, load_kg=1.0), FAST, compare_preset=False)
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    m = r["model"]
+    assert abs(r["dead_time_ms"] - 20.0) <= 5.0 and m["transport_delay_ms"] == r["dead_time_ms"]
+    assert m["lag_ms"] == pytest.approx(lag_truth * 1e3, rel=0.1)
+    # the design model keeps the pure delay that holds both, and designs for it
+    assert m["nk"] * 5.0 >= r["dead_time_ms"] + 0.5 * m["lag_ms"]
+    assert r["controller"]["delay_ticks"] == m["nk"]
+
+
+def test_the_design_stage_keeps_a_smoother_design_when_the_designed_command_is_busier(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On the identified model with noise, the designed command busier than the preset's: the
+    first smoother design (the observer for more noise) no worse in every figure is kept."""
+    import pam_control.commissioning.sequence as seq
+
+    calls: list[float] = []
+
+    def fake(conf: Any, *args: Any) -> dict[str, float]:
+        nd = float(conf.noise_deg)
+        calls.append(nd)
+        if conf == seq.preset("hardware").config:
+            return {"rmse_deg": 0.2, "saturated_fraction": 0.0, "mean_abs_du_v": 0.010}
+        # the designed one (the first call) and x1.5 are busier than the preset, x2 is not
+        du = 0.012 if len(calls) <= 3 else 0.009
+        return {"rmse_deg": 0.1, "saturated_fraction": 0.0, "mean_abs_du_v": du}
+
+    monkeypatch.setattr(seq, "_noisy_figures", fake)
+    r = run_commissioning(make_plant("twin", seed=0, load_kg=1.0), FAST, compare_preset=False)
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    design = next(s for s in r["stages"] if s["name"] == "design")
+    noise = calls[0]
+    assert calls[2:] == pytest.approx([1.5 * noise, 2.0 * noise])
+    assert design["figures"]["health"]["chosen"] == "smoothed (noise x2)"
+    assert "smoothed (noise x2) kept" in design["message"]
+    assert r["controller"]["noise_deg"] == pytest.approx(2.0 * noise)
+    assert r["verification"]["controller_used"] == "smoothed (noise x2)"
+
+    calls.clear()
+    monkeypatch.setattr(
+        seq,
+        "_noisy_figures",
+        lambda conf, *a: (
+            {"rmse_deg": 0.2, "saturated_fraction": 0.0, "mean_abs_du_v": 0.010}
+            if conf == seq.preset("hardware").config
+            else {"rmse_deg": 0.1, "saturated_fraction": 0.02, "mean_abs_du_v": 0.009}
+        ),
+    )
+    r = run_commissioning(make_plant("twin", seed=0, load_kg=1.0), FAST, compare_preset=False)
+    assert r["controller"] == seq.preset("hardware").config.to_dict()
+    assert r["verification"]["controller_used"] == "preset"
+
+
+def test_a_busier_designed_command_on_the_rig_is_verified_again_smoother() -> None:
+    """twin 35 ms, valves 35 % weaker: measured on the plant the designed command is busier than
+    the preset's (0.0151 against 0.0148 V per tick); a smoother design is verified and kept."""
+    from dataclasses import replace
+
+    from pam_control.plants.twin import DEFAULT_PARAMS, TwinPlant
+
+    plant = InputGain(
+        TwinPlant(seed=0, load_kg=1.0, params=replace(DEFAULT_PARAMS, dead_time_s=0.035)), 0.65
+    )
+    r = run_commissioning(plant, CommissionSettings(tune_budget=0))
+    assert r["ok"], [s["message"] for s in r["stages"]]
+    v = r["verification"]
+    tried = v["smoothed"]
+    assert tried and "verification_smoothed_1" in r["traces"]
+    assert v["controller_used"] == f"smoothed (noise x{tried[-1]['noise_factor']:g})"
+    assert v["health_no_worse_than_preset"]
+    for key in ("rmse_deg", "saturated_fraction", "mean_abs_du_v"):
+        assert v[key] == tried[-1][key] <= v["preset"][key]
+    assert r["profile_data"]["controller"] == r["controller"]
+    design_noise = next(s for s in r["stages"] if s["name"] == "design")["figures"]["controller"]
+    assert r["controller"]["noise_deg"] == pytest.approx(
+        design_noise["noise_deg"] * tried[-1]["noise_factor"]
+    )
 
 
 def test_an_inverted_sign_stops_at_polarity_with_the_fix_inside_the_window() -> None:
