@@ -16,7 +16,7 @@ trace columns (``t`` ... ``p_true``) of ``n`` ticks with consecutive k from ``k0
   ends, or k jumps).
 
 The first byte of ``data`` says which (:data:`RAW`, :data:`PACKED`). The readers
-(:mod:`pam_control.rundata`) decode both with :func:`decode`; the writer is
+(:mod:`pam_control.runs.data`) decode both with :func:`decode`; the writer is
 ``server/runs/storage.py``.
 
 Examples

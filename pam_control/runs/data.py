@@ -7,7 +7,7 @@ offline side: :func:`load_run_trace` gives a :class:`~pam_control.simulate.Trace
 :func:`iter_csv_chunks` streams a run as trace CSV text, chunk by chunk, never holding the run in
 memory. Nothing here writes: connections are opened with SQLite's ``mode=ro``, and refuse a file
 whose schema version is not this code's (the schema, its version and its migrations are in
-:mod:`pam_control.runschema`).
+:mod:`pam_control.runs.schema`).
 
 It also owns where the database lives by default (:func:`default_db_path`), so the server and the
 command line agree on it.
@@ -113,9 +113,9 @@ def connect_ro(db_path: str | os.PathLike[str] | None) -> sqlite3.Connection:
     ------
     FileNotFoundError
         If there is no database at the path (a read never creates one).
-    pam_control.runschema.SchemaVersionError
+    pam_control.runs.schema.SchemaVersionError
         The file's schema version is not the one this code reads
-        (:func:`.runschema.check_readable`).
+        (:func:`.schema.check_readable`).
     """
     path = resolve_db_path(db_path)
     if not path.is_file():
@@ -222,7 +222,7 @@ def iter_sample_chunks(
     """A run's stored ticks, chunk by chunk in k order: ``(k0, values)``.
 
     ``values`` is ``n`` x 12 float64 (the trace columns after ``k``, in order) for the ticks
-    ``k0 .. k0 + n - 1`` (:mod:`pam_control.samplechunks`; NaN as stored). Only the chunks
+    ``k0 .. k0 + n - 1`` (:mod:`pam_control.runs.chunks`; NaN as stored). Only the chunks
     holding a tick in ``k_from <= k < k_to`` are read (None: no bound); they are not trimmed.
     """
     q, params = "SELECT k0, n, data FROM sample_chunks WHERE run_id=?", [run_id]

@@ -140,7 +140,7 @@ def run_metadata(trace: Trace, schema_version: int | None = None) -> dict[str, A
     Parameters
     ----------
     trace : Trace
-        From :func:`pam_control.rundata.load_run_trace` (its ``params``).
+        From :func:`pam_control.runs.data.load_run_trace` (its ``params``).
     schema_version : int, optional
         The run database's schema version.
 
@@ -349,7 +349,7 @@ def export_trace(
     Parameters
     ----------
     trace : Trace
-        The run (:func:`pam_control.rundata.load_run_trace`); its ``params`` give the metadata.
+        The run (:func:`pam_control.runs.data.load_run_trace`); its ``params`` give the metadata.
     fmt : {"csv", "parquet", "mat", "mcap"}
         The format (:data:`FORMATS`).
     path : path-like
@@ -387,7 +387,7 @@ def export_run(
 ) -> ExportResult:
     """Export recorded run ``run_id`` of the database in ``fmt`` to ``path``.
 
-    The CSV is streamed from the database chunk by chunk (:func:`.rundata.iter_csv_chunks`);
+    The CSV is streamed from the database chunk by chunk (:func:`.data.iter_csv_chunks`);
     the other formats read the run into memory (about 110 bytes a tick: 80 MB for an hour).
 
     Parameters
@@ -409,7 +409,7 @@ def export_run(
     ------
     ValueError
         An unknown format.
-    FileNotFoundError, pam_control.rundata.RunNotFoundError
+    FileNotFoundError, pam_control.runs.data.RunNotFoundError
         No database, no such run.
     ExportUnavailableError
         The format's optional package is missing.

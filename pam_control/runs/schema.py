@@ -1,11 +1,12 @@
 """The run database's schema: its tables, its version, and the migrations between versions.
 
-The live server writes the run database (``server/runs/storage.py``) and :mod:`pam_control.rundata`
-reads it; both take the SQL from here. A run's samples are ``sample_chunks`` rows since version 3:
-each holds the trace columns of up to :data:`~pam_control.samplechunks.CHUNK_TICKS` consecutive
-ticks, packed by :mod:`pam_control.samplechunks` (bit-exact, about a fifth of version 2's
-bytes). ``samples`` is a view of ``(run_id, k)``, one row per stored tick, for SQL tools that
-count or list a run's ticks; the values are read through :mod:`pam_control.rundata`.
+The live server writes the run database (``server/runs/storage.py``) and
+:mod:`pam_control.runs.data` reads it; both take the SQL from here. A run's samples are
+``sample_chunks`` rows since version 3: each holds the trace columns of up to
+:data:`~pam_control.runs.chunks.CHUNK_TICKS` consecutive ticks, packed by
+:mod:`pam_control.runs.chunks` (bit-exact, about a fifth of version 2's bytes). ``samples`` is a
+view of ``(run_id, k)``, one row per stored tick, for SQL tools that count or list a run's ticks;
+the values are read through :mod:`pam_control.runs.data`.
 
 Every database records the version of its schema in ``meta.schema_version``. Opening one for
 writing (:func:`ensure_schema`) reads it first:
@@ -102,7 +103,7 @@ def samples_table_sql(columns: Sequence[str] = SAMPLE_VALUE_COLUMNS) -> str:
 
 # Version 3's sample tables: the chunks and the view's offsets.
 _CHUNK_STATEMENTS: tuple[str, ...] = (
-    # v3: n ticks with consecutive k from k0; data is samplechunks' (a packed chunk or a raw
+    # v3: n ticks with consecutive k from k0; data is chunks.py's (a packed chunk or a raw
     # piece). A rowid table: its rows are a few KB, too large to be the key of a WITHOUT ROWID one.
     """CREATE TABLE IF NOT EXISTS sample_chunks (
     id      INTEGER PRIMARY KEY,
@@ -117,7 +118,7 @@ _CHUNK_STATEMENTS: tuple[str, ...] = (
     "WITH RECURSIVE x(i) AS (SELECT 0 UNION ALL SELECT i + 1 FROM x WHERE i + 1 < "
     f"{CHUNK_TICKS}) INSERT OR IGNORE INTO sample_offsets (i) SELECT i FROM x",
 )
-# one row per stored tick, (run_id, k): what SQL tools count and list (values: rundata)
+# one row per stored tick, (run_id, k): what SQL tools count and list (values: data.py)
 _SAMPLES_VIEW = (
     "CREATE VIEW IF NOT EXISTS samples AS SELECT c.run_id AS run_id, c.k0 + o.i AS k"
     " FROM sample_chunks AS c JOIN sample_offsets AS o ON o.i < c.n"
@@ -214,7 +215,7 @@ def _v1_to_v2(con: sqlite3.Connection) -> None:
 def _v2_to_v3(con: sqlite3.Connection) -> None:
     """Version 3: every run's ``samples`` rows packed into ``sample_chunks``, bit for bit.
 
-    Streamed run by run, :data:`~pam_control.samplechunks.CHUNK_TICKS` rows at a time (an hour
+    Streamed run by run, :data:`~pam_control.runs.chunks.CHUNK_TICKS` rows at a time (an hour
     of a run is never in memory at once); a chunk ends where k jumps. NULL (version 2's NaN) is
     packed as NaN. The ``samples`` table then becomes the view of ``(run_id, k)``.
     """
