@@ -330,9 +330,6 @@ FOLDER_MARKERS: dict[str, tuple[str, ...]] = {
     "lint": ("lint", "slow"),
 }
 
-#: The markers of tests that run on the wall clock (one xdist worker runs them all, in turn).
-REALTIME_MARKERS = frozenset({"e2e", "browser", "firmware"})
-
 #: Fixtures that mean a real server or a real browser, wherever the test lives.
 FIXTURE_MARKERS: dict[str, tuple[str, ...]] = {
     "live_server": ("e2e", "slow"),
@@ -392,9 +389,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(name)
         if item.get_closest_marker("xdist_group") is not None:
             continue
-        if names & REALTIME_MARKERS:
-            # Real servers, browsers and the emulated MCU keep time on the wall clock: they run
-            # one after the other on one worker (as in a serial run), never two loops at once.
-            item.add_marker(pytest.mark.xdist_group("realtime"))
-        elif _shares_a_module_fixture(item):
+        if _shares_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
