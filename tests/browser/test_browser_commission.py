@@ -538,10 +538,16 @@ def test_commission_reopen_shows_the_current_job(browser: Any, server: LiveServe
         assert job_view(dash)["state"] == "running"
         assert dash.js("() => document.getElementById('cm-apply').disabled") is True
         assert dash.js("() => document.getElementById('cm-result').hidden") is True
-        # only this job's charts (the stages it has finished on the server)
-        charts = dash.js("() => Array.from(__pam.commission.charts.keys())")
-        traced = [x["name"] for x in job_view(dash)["stages"] if (x.get("trace") or {}).get("t")]
-        assert sorted(charts) == sorted(traced)
+        # only this job's charts (the stages it has finished on the server): the view and the
+        # charts read together, once the page has drawn the view it holds (a stage may end
+        # between two reads)
+        dash.wait(
+            "(id) => { const v = __pam.commission.view; if (v?.id !== id) return false;"
+            " const traced = v.stages.filter(x => x.trace?.t?.length).map(x => x.name).sort();"
+            " const charts = Array.from(__pam.commission.charts.keys()).sort();"
+            " return JSON.stringify(traced) === JSON.stringify(charts); }",
+            b["id"],
+        )
         assert (
             dash.page.locator("#cm-status")
             .inner_text()
