@@ -508,8 +508,25 @@ def commissioning_steps(
         return fail("identification", {}, "declined by the operator")
     d = yield _seq("identification", [0.0] * n(0.5) + u_id.tolist(), win, bias_v, at_center)
     stop = _window_message(d)
+    first_try: dict[str, Any] | None = None
+    if stop is not None and d.aborted is None:
+        # The window stopped the PRBS (a long dead time or lag lets the joint drift further
+        # than the pulses' gain predicts): once more at half the amplitude, after the joint
+        # has settled at the bias again. An e-stop or a cancel ends the stage as it is.
+        first_try = {"amplitude_v": a_id, "stopped": stop}
+        a_id *= 0.5
+        if declined("identification", f"again, a {a_id:.3f} V PRBS for {cfg.ident_s:g} s"):
+            return fail("identification", {"first_try": first_try}, "declined by the operator")
+        u_id = design_excitation("prbs", n(cfg.ident_s), a_id, cfg.seed, Ts)
+        d = yield _seq(
+            "identification_smaller", [0.0] * n(0.5) + u_id.tolist(), win, bias_v, at_center
+        )
+        stop = _window_message(d)
     if stop is not None:
-        return fail("identification", {"amplitude_v": a_id}, stop)
+        figs: dict[str, Any] = {"amplitude_v": a_id}
+        if first_try is not None:
+            figs["first_try"] = first_try
+        return fail("identification", figs, stop)
     lead = n(0.5)
     # the measured dead time is the model's input delay; a regulator's pressure lag on top of
     # it shows as a b1 of the wrong sign, which one or two more ticks of delay take up
@@ -522,6 +539,8 @@ def commissioning_steps(
         fit = identify_delayed(d.theta[lead:], d.u[lead:], Ts, nk_id)
     idf = fit.to_dict()
     idf.update({"amplitude_v": a_id, "max_excursion_deg": d.max_excursion_deg, "nk": nk_id})
+    if first_try is not None:
+        idf["first_try"] = first_try
     arx = fit.model
     good = (
         fit.K is not None

@@ -62,8 +62,13 @@ TRACE_POINTS = 400
 State = Literal["running", "done", "failed", "cancelled"]
 
 #: The result's stage a driver belongs to (the verification runs three drivers, and
-#: ``verification_smoothed_N`` when the designed command is busier than the preset's).
-_STAGE_OF = {"verification_small": "verification", "preset_hardware": "verification"}
+#: ``verification_smoothed_N`` when the designed command is busier than the preset's; the
+#: identification a second, ``identification_smaller``, when the window stopped the first).
+_STAGE_OF = {
+    "verification_small": "verification",
+    "preset_hardware": "verification",
+    "identification_smaller": "identification",
+}
 
 
 def stage_of(driver_name: str) -> str:
@@ -165,7 +170,10 @@ class CommissionJob:
         """A stage entry with its run id and trace (the verification's: the operator's
         reference run, else the small-amplitude one)."""
         name = entry["name"]
-        drivers = [name] if name != "verification" else ["verification", "verification_small"]
+        drivers = {
+            "verification": ["verification", "verification_small"],
+            "identification": ["identification_smaller", "identification"],
+        }.get(name, [name])
         out = dict(entry)
         out["run_id"] = None
         out["trace"] = {"t": [], "theta": [], "u": []}

@@ -614,3 +614,34 @@ def test_the_command_asks_before_a_stage_that_moves_the_joint(
     monkeypatch.setattr("builtins.input", lambda prompt: "n")
     assert _commission_cli(["commission", "--plant", "twin"]) == 1
     assert "stopped at stage sensor: declined by the operator" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_prbs_the_window_stops_is_run_again_at_half_the_amplitude() -> None:
+    """twin-itv with 35 ms more dead time: the pulses' gain lets the first PRBS drift to the
+    window's edge; the guard stops it, the joint settles, and the second at half the amplitude
+    identifies the rig, which then commissions through, never outside the window."""
+    from dataclasses import replace
+
+    from pam_control.plants.twin import ITV2030_PARAMS, TwinPlant
+
+    plant = TwinPlant(
+        seed=0, load_kg=1.0, params=replace(ITV2030_PARAMS, dead_time_s=0.055), name="twin-itv"
+    )
+    plant.start()
+    plant.arm(True)
+    res = run_commissioning(plant, CommissionSettings(seed=0), confirm=None)
+    assert res["ok"] is True, res["message"] if "message" in res else res
+    ident = next(s for s in res["stages"] if s["name"] == "identification")
+    first = ident["figures"]["first_try"]
+    assert first["stopped"].startswith("stopped before the window")
+    assert ident["figures"]["amplitude_v"] == pytest.approx(0.5 * first["amplitude_v"])
+    traces = res["traces"]
+    assert "identification" in traces and "identification_smaller" in traces
+    w = res["window"]
+    lo, hi = w["center_deg"] - w["half_width_deg"], w["center_deg"] + w["half_width_deg"]
+    for name in ("identification", "identification_smaller"):
+        theta = np.asarray(traces[name]["theta"], dtype=float)
+        assert lo <= theta.min() and theta.max() <= hi, name
+    # the identified delay and lag beside the truth (55 ms of transport delay)
+    assert abs(res["dead_time_ms"] - 55.0) <= 5.0
