@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 __all__ = [
     "COMMAND_METRICS",
     "DB_ENV",
+    "ENVELOPE_MAX_BUCKETS",
     "CommandColumns",
     "RunNotFoundError",
     "connect_ro",
@@ -52,6 +53,7 @@ __all__ = [
     "load_run_trace",
     "read_columns",
     "read_command_columns",
+    "read_envelope",
     "read_samples",
     "resolve_db_path",
     "run_command_metrics",
@@ -650,4 +652,76 @@ def read_samples(
     for j, c in enumerate(cols[1:]):
         out[c] = [v if math.isfinite(v) else None for v in (r[j] for r in rows)]
     out["next_offset"] = (ks[-1] - k0 + step) if more and ks else None
+    return out
+
+
+#: Most buckets :func:`read_envelope` returns (a chart is at most a few thousand pixels wide).
+ENVELOPE_MAX_BUCKETS = 10_000
+
+
+def read_envelope(
+    con: sqlite3.Connection,
+    run_id: int,
+    columns: tuple[str, ...],
+    buckets: int = 1000,
+    k_from: int | None = None,
+    k_to: int | None = None,
+) -> dict[str, Any]:
+    """A run's samples decimated to the min and max of equal buckets of ticks (for long windows).
+
+    Parameters
+    ----------
+    columns : tuple of str
+        Trace columns after ``k`` (values in their trace units: deg, V, kg).
+    buckets : int
+        How many equal buckets of ticks span ``[k_from, k_to)``, 1 ..
+        :data:`ENVELOPE_MAX_BUCKETS` (cut to the number of ticks).
+    k_from, k_to : int, optional
+        The loop ticks covered, ``k_from <= k < k_to``; default: the run's first stored tick
+        and one past its last (the run being recorded: its newest stored tick).
+
+    Returns
+    -------
+    dict
+        ``{"k_from", "k_to", "buckets", "bucket_ticks", "k": [...], <column>: {"min": [...],
+        "max": [...]}}``: one entry per bucket holding a stored tick, ``k`` its first tick; a
+        signal without a finite value in a bucket is None there. No stored tick: empty lists.
+    """
+    from .decimate import MinMaxBuckets
+
+    bad = [c for c in columns if c not in _VALUE_INDEX]
+    if bad or not columns:
+        raise ValueError(
+            f"columns: {bad[0] if bad else '(none)'!r} is not a trace column "
+            f"(one or more of {', '.join(VALUE_COLUMNS)})"
+        )
+    if not 1 <= buckets <= ENVELOPE_MAX_BUCKETS:
+        raise ValueError(f"buckets: must be 1 .. {ENVELOPE_MAX_BUCKETS} (got {buckets})")
+    if con.execute("SELECT 1 FROM runs WHERE id=?", (run_id,)).fetchone() is None:
+        raise RunNotFoundError(run_id, "the database")
+    if k_from is None or k_to is None:
+        lo, hi = con.execute(
+            "SELECT min(k0), max(k0 + n) FROM sample_chunks WHERE run_id=?", (run_id,)
+        ).fetchone()
+        k_from = int(lo) if k_from is None and lo is not None else k_from
+        k_to = int(hi) if k_to is None and hi is not None else k_to
+    out: dict[str, Any] = {"k_from": k_from, "k_to": k_to, "buckets": 0, "bucket_ticks": None}
+    empty = {"k": [], **{c: {"min": [], "max": []} for c in columns}}
+    if k_from is None or k_to is None or k_to <= k_from:
+        return {**out, **empty}
+    idx = [_VALUE_INDEX[c] for c in columns]
+    acc = MinMaxBuckets(k_from, k_to, buckets, len(idx))
+    import numpy as np
+
+    for c0, v in iter_sample_chunks(con, run_id, k_from, k_to):
+        acc.add(np.arange(c0, c0 + len(v), dtype=np.int64), v[:, idx])
+    first, lo_v, hi_v = acc.result()
+
+    def _list(a: np.ndarray) -> list[float | None]:
+        return [x if math.isfinite(x) else None for x in a.tolist()]
+
+    out.update(buckets=acc.buckets, bucket_ticks=(k_to - k_from) / acc.buckets)
+    out["k"] = first.tolist()
+    for j, c in enumerate(columns):
+        out[c] = {"min": _list(lo_v[:, j]), "max": _list(hi_v[:, j])}
     return out

@@ -120,6 +120,8 @@ def is_change(method: str, path: str) -> bool:
         return False
     if not path.startswith("/api/"):
         return False
+    if path == "/api/layouts" or path.startswith("/api/layouts/"):
+        return False  # a layout changes what a page draws, not the rig or its record
     return path != "/api/estop" and path not in _CONTROL_PATHS
 
 

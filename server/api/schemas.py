@@ -14,6 +14,7 @@ OpenAPI document lists every kind.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
@@ -24,6 +25,7 @@ from pydantic import (
     Discriminator,
     Field,
     Tag,
+    ValidationError,
     create_model,
     field_validator,
     model_validator,
@@ -31,7 +33,7 @@ from pydantic import (
 from pydantic_core import PydanticUndefined
 
 from pam_control.controllers import KINDS, PRESETS, KindSpec, Param
-from pam_control.loop import SAFE_MODES
+from pam_control.loop import SAFE_MODES, TRACE_COLUMNS
 from pam_control.plants.base import LOAD_MAX_KG
 from pam_control.references import FREQ_MAX_HZ, FREQ_MIN_HZ, TABLE_MAX_POINTS
 from pam_control.references import KINDS as REF_KINDS
@@ -539,3 +541,99 @@ class ResetOut(CommandOut):
 
     keeps: list[str] = Field(description="what a reset leaves as it was")
     clears: list[str] = Field(description="what a reset puts back to rest or clears")
+
+
+# ---------------------------------------------------------------- dashboard layouts
+#: The trace columns a layout's chart may draw (every trace column after k and t).
+LAYOUT_SIGNALS: tuple[str, ...] = tuple(c for c in TRACE_COLUMNS if c not in ("k", "t"))
+LAYOUT_MAX_CHARTS = 12
+LAYOUT_MAX_SIGNALS = 8
+LAYOUT_NAME_MAX_CHARS = 64
+#: A layout's name: 1 to 64 letters, digits, blanks and ``_ . -``, not starting with a blank.
+LAYOUT_NAME_PATTERN = r"^[A-Za-z0-9_.-][A-Za-z0-9 _.-]{0,63}$"
+#: The longest numeric window (s): a day; ``"run"`` is the whole run.
+LAYOUT_WINDOW_MAX_S = 86_400.0
+#: A fixed y range's bound (any unit: deg, V, kg).
+LAYOUT_Y_MAX = 1e6
+
+LayoutSignal = Literal[LAYOUT_SIGNALS]  # type: ignore[valid-type]
+
+
+class LayoutYRange(BaseModel):
+    """A chart's fixed y range (the unit of its signals)."""
+
+    model_config = _IN
+
+    min: float = Field(ge=-LAYOUT_Y_MAX, le=LAYOUT_Y_MAX, description="lower bound")
+    max: float = Field(ge=-LAYOUT_Y_MAX, le=LAYOUT_Y_MAX, description="upper bound")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> LayoutYRange:
+        if not self.max > self.min:
+            raise ValueError(f"max ({self.max:g}) must exceed min ({self.min:g})")
+        return self
+
+
+class LayoutChartIn(BaseModel):
+    """One chart of a layout: the trace columns it draws and its y range."""
+
+    model_config = _IN
+
+    signals: list[LayoutSignal] = Field(
+        min_length=1,
+        max_length=LAYOUT_MAX_SIGNALS,
+        description=f"1 to {LAYOUT_MAX_SIGNALS} trace columns ({', '.join(LAYOUT_SIGNALS)})",
+    )
+    y: Any = Field("auto", description='"auto" (autoscale) or {"min", "max"} (fixed)')
+
+    @field_validator("y", mode="before")
+    @classmethod
+    def _y(cls, v: Any) -> Any:
+        # One error at "y" (a union would name its branches instead of the field).
+        if v == "auto":
+            return "auto"
+        if not isinstance(v, dict):
+            raise ValueError('"auto" or {"min": number, "max": number} (min < max)')
+        try:
+            return LayoutYRange.model_validate(v).model_dump()
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(x) for x in first["loc"])
+            raise ValueError(
+                f"{where + ': ' if where else ''}{first['msg']} "
+                f"(min < max, each within ±{LAYOUT_Y_MAX:g})"
+            ) from None
+
+    @field_validator("signals")
+    @classmethod
+    def _distinct(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError("a signal is listed twice")
+        return v
+
+
+class LayoutIn(BaseModel):
+    """A dashboard layout (PUT /api/layouts/{name}); the name is the path's."""
+
+    model_config = _IN
+
+    window_s: Any = Field(
+        10.0, description=f'seconds shown, 1 to {LAYOUT_WINDOW_MAX_S:g}, or "run" (whole run)'
+    )
+    charts: list[LayoutChartIn] = Field(
+        min_length=1,
+        max_length=LAYOUT_MAX_CHARTS,
+        description=f"1 to {LAYOUT_MAX_CHARTS} charts, top to bottom",
+    )
+    readouts: bool = Field(False, description="show the latest value of every series")
+
+    @field_validator("window_s", mode="before")
+    @classmethod
+    def _window(cls, v: Any) -> Any:
+        # One error at "window_s" (a union would name its branches instead of the field).
+        if v == "run":
+            return "run"
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or not 1.0 <= v <= LAYOUT_WINDOW_MAX_S:
+            raise ValueError(f'seconds in [1, {LAYOUT_WINDOW_MAX_S:g}] or "run" (the whole run)')
+        return float(v)

@@ -312,6 +312,56 @@ def get_run_samples(
     return {"run_id": run_id, "offset": offset, "step": step, **data}
 
 
+@router.get("/runs/{run_id}/envelope")
+def get_run_envelope(
+    ctx: RunsDep,
+    run_id: RunId,
+    columns: Annotated[
+        str, Query(max_length=200, description="comma-separated trace columns after k")
+    ] = "ref,theta,e,u",
+    buckets: Annotated[
+        int,
+        Query(
+            ge=1,
+            le=rundata.ENVELOPE_MAX_BUCKETS,
+            description=f"equal buckets of ticks [1, {rundata.ENVELOPE_MAX_BUCKETS}]",
+        ),
+    ] = 1000,
+    k_from: Annotated[
+        int | None, Query(ge=0, le=2**62, description="first loop tick (default: the run's)")
+    ] = None,
+    k_to: Annotated[
+        int | None, Query(ge=1, le=2**62, description="one past the last tick (default: run's)")
+    ] = None,
+) -> dict[str, Any]:
+    """A run's samples as the min and max of each of ``buckets`` equal buckets of ticks.
+
+    For drawing a long window (the dashboard's 10 min and whole run) smoothly: an hour is
+    720,000 ticks, a chart a thousand pixels; each bucket keeps its extremes, so peaks survive
+    (``every n-th tick`` would drop them). Computed with numpy over the stored chunks, read-only.
+    """
+    cols = tuple(c.strip() for c in columns.split(",") if c.strip())
+    bad = [c for c in cols if c not in TRACE_COLUMNS or c == "k"]
+    if bad or not cols:
+        raise FieldError(
+            "columns",
+            f"{bad[0] if bad else '(none)'!r} is not a trace column "
+            f"(one or more of {', '.join(TRACE_COLUMNS[1:])})",
+            "query",
+        )
+    if k_from is not None and k_to is not None and k_to <= k_from:
+        raise FieldError("k_to", f"must exceed k_from ({k_from}); got {k_to}", "query")
+    con = _open(ctx)
+    try:
+        try:
+            data = rundata.read_envelope(con, run_id, cols, buckets, k_from, k_to)
+        except rundata.RunNotFoundError:
+            raise HTTPException(404, f"run {run_id} not found") from None
+    finally:
+        con.close()
+    return {"run_id": run_id, **data}
+
+
 @router.delete("/runs/{run_id}", status_code=204)
 def delete_run(ctx: RunsDep, run_id: RunId) -> Response:
     """Delete a run with its samples and events (not the one being recorded: 409)."""
