@@ -201,6 +201,10 @@ LAYERS: dict[str, Layer] = {
     "name question": button_layer(
         "#btn-op-name", "() => document.getElementById('dlg-name')?.open", "#btn-name-cancel"
     ),
+    # Layouts of your own (issue 23): the Layout panel
+    "layout": button_layer(
+        "#btn-layout", "() => document.getElementById('dlg-layout')?.open", "#layout-close"
+    ),
     "commission": button_layer(
         "#btn-commission",
         "() => document.getElementById('dlg-commission')?.open"

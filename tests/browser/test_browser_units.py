@@ -427,3 +427,49 @@ def test_no_controller_field_is_written_into_the_page() -> None:
                     continue
                 hits.append(f"{f.name}:{i}: {n}: {line.strip()}")
     assert hits == []
+
+
+def test_min_max_decimation_keeps_each_buckets_extremes_in_order(page: Any) -> None:
+    # An hour-like trace, uneven x, NaN gaps and a one-sample spike: each bucket's two values are
+    # its min and max (in the order they occur), checked bucket by bucket with numpy.
+    rng = np.random.default_rng(23)
+    n = 5000
+    x = np.cumsum(rng.uniform(0.001, 0.01, size=n))
+    y = np.sin(x) + 0.1 * rng.normal(size=n)
+    y[rng.integers(0, n, size=300)] = np.nan
+    y[1234] = 50.0
+    y[2000:2600] = np.nan  # whole buckets without a value
+    x0, x1, nb = float(x[10]), float(x[-10]), 97
+    got = run(
+        page,
+        "layout.js",
+        """
+        const [xs, ys, x0, x1, nb] = arg;
+        const out = new Float64Array(2 * nb);
+        m.decimateMinMax(xs, ys.map(v => v === null ? NaN : v), 0, xs.length, x0, x1, nb, out);
+        const gx = new Float64Array(2 * nb);
+        m.gridX(x0, x1, nb, gx);
+        return {v: Array.from(out, v => v === v ? v : null), x: Array.from(gx)};
+        """,
+        [x.tolist(), [None if math.isnan(v) else v for v in y], x0, x1, nb],
+    )
+    w = (x1 - x0) / nb
+    assert got["x"] == pytest.approx([x0 + (b + h) * w for b in range(nb) for h in (0, 0.5)])
+    seen_empty = False
+    for b in range(nb):
+        inside = (
+            (x >= x0 + b * w) & (x < x0 + (b + 1) * w)
+            if b < nb - 1
+            else (x >= x0 + b * w) & (x < x1)
+        )
+        vals = y[inside]
+        idx = np.flatnonzero(inside)[~np.isnan(vals)]
+        pair = got["v"][2 * b : 2 * b + 2]
+        if idx.size == 0:
+            assert pair == [None, None]
+            seen_empty = True
+            continue
+        lo_i, hi_i = idx[np.argmin(y[idx])], idx[np.argmax(y[idx])]
+        first, second = (lo_i, hi_i) if lo_i <= hi_i else (hi_i, lo_i)
+        assert pair == [y[first], y[second]], b
+    assert seen_empty and 50.0 in got["v"]

@@ -264,22 +264,104 @@ export class ChartGroup {
     this.charts = [];
     this.specs = CHART_SPECS;
     this.simulated = true;
+    this.readouts = false;
     this._nan = new Float64Array(0);
     // y range per chart id: {mode: "auto" | "fixed", range: [lo, hi] | null} (localStorage)
     this.yChoice = loadYRanges();
     this.yFixed = {};
-    for (const spec of CHART_SPECS) {
-      const c = this.yChoice[spec.id];
-      if (c && c.mode === "fixed" && Array.isArray(c.range) && c.range.every(isNum) && c.range[0] < c.range[1]) {
-        this.yFixed[spec.id] = c.range;
-      }
-    }
     this.idleShown = {}; // chart id -> the hatched stretches drawn last (x in s), for tests
-    for (const spec of CHART_SPECS) this.charts.push(this._make(spec));
-    for (const u of this.charts) this._yButton(u);
+    this._build(CHART_SPECS);
     this._resizeObserver = new ResizeObserver(() => this.resize());
     this._resizeObserver.observe(document.getElementById("charts"));
     this.resize();
+  }
+
+  /** Make the charts of `specs`: each one's element (made in #charts when missing) and uPlot. */
+  _build(specs) {
+    this.specs = specs;
+    const box = document.getElementById("charts");
+    for (const spec of specs) {
+      let el = document.getElementById(spec.id);
+      if (!el) {
+        el = document.createElement("div");
+        el.className = "chart";
+        el.id = spec.id;
+        el.setAttribute("role", "img");
+        el.setAttribute("aria-label", `Chart: ${spec.series.map((x) => x.label).join(", ")}`);
+      }
+      box.append(el); // in the layout's order
+      // A layout's own range wins; else the choice kept from the chart's y button.
+      const c = spec.y ? { mode: spec.y === "auto" ? "auto" : "fixed", range: spec.y === "auto" ? null : spec.y } : this.yChoice[spec.id];
+      if (spec.y) this.yChoice[spec.id] = c;
+      if (c && c.mode === "fixed" && Array.isArray(c.range) && c.range.every(isNum) && c.range[0] < c.range[1]) {
+        this.yFixed[spec.id] = c.range;
+      } else {
+        delete this.yFixed[spec.id];
+      }
+    }
+    for (const spec of specs) this.charts.push(this._make(spec));
+    for (const u of this.charts) {
+      this._yButton(u);
+      const r = document.createElement("div");
+      r.className = "readout";
+      r.hidden = !this.readouts;
+      r.setAttribute("aria-live", "off");
+      u.root.parentElement.append(r);
+      u._readout = r;
+    }
+  }
+
+  /**
+   * Replace the charts with those of `specs` (a layout, layout.js). The charts' elements not in
+   * the new layout are removed, the default's fixed ones (chart-theta ... chart-u) included; any
+   * overlay or compared run is taken off (the caller shows it again).
+   * @param {Array<Object>} specs chart specs like CHART_SPECS (a custom chart's `y`: "auto" or [lo, hi])
+   * @param {boolean} readouts show the latest value of each series beside the legend
+   */
+  setLayout(specs, readouts) {
+    for (const u of this.charts) {
+      const el = u.root.parentElement;
+      u.destroy();
+      if (!specs.some((s) => s.id === el.id)) el.remove();
+      else el.replaceChildren();
+    }
+    this.charts = [];
+    this._ov = null;
+    this.readouts = !!readouts;
+    this._build(specs);
+    const sig = this._signals;
+    this._signalsKey = undefined;
+    if (sig) this.setSignals(sig);
+    const sim = this.simulated;
+    this.simulated = true;
+    this.setSimulated(sim);
+    this.resize();
+  }
+
+  /**
+   * The latest finite value of every series, beside each chart's legend (when readouts are on).
+   * @param {Object<string, ArrayLike<number>>} cols the columns drawn
+   */
+  showReadouts(cols) {
+    if (!this.readouts) return;
+    for (const u of this.charts) {
+      const parts = [];
+      for (const s of u._spec.series) {
+        const d = cols[s.col];
+        let v = NaN;
+        if (d) {
+          for (let i = d.length - 1; i >= 0 && i >= d.length - 400; i--) {
+            if (d[i] != null && d[i] === d[i]) {
+              v = d[i];
+              break;
+            }
+          }
+        }
+        parts.push(`${s.short || s.col} ${v === v ? v.toFixed(3) : "–"}`);
+      }
+      const text = parts.join("  ");
+      if (u._readout.textContent !== text) u._readout.textContent = text;
+    }
   }
 
   /**
@@ -359,7 +441,7 @@ export class ChartGroup {
       draw: [(u) => this._drawOver(u, spec)],
       setSelect: [(u) => this._selected(u)],
     };
-    if (spec === CHART_SPECS[CHART_SPECS.length - 1]) hooks.draw.push(() => ctx.onDraw());
+    if (spec === this.specs[this.specs.length - 1]) hooks.draw.push(() => ctx.onDraw());
     const opts = {
       width: Math.max(200, el.clientWidth),
       height: Math.max(60, el.clientHeight - 20),
@@ -419,6 +501,7 @@ export class ChartGroup {
     if (!signals || typeof signals !== "object") return false;
     const key = JSON.stringify(signals);
     if (key === this._signalsKey) return false;
+    this._signals = signals;
     this._signalsKey = key;
     for (const u of this.charts) {
       const spec = u._spec;
@@ -721,7 +804,7 @@ export class ChartGroup {
       const p0 = u.valToPos(x0, "x", true);
       const p1 = u.valToPos(x1, "x", true);
       c.fillRect(p0, top, p1 - p0, height);
-      if (spec === CHART_SPECS[0] && p1 - p0 > 90 * uPlot.pxRatio) {
+      if (spec === this.specs[0] && p1 - p0 > 90 * uPlot.pxRatio) {
         c.fillStyle = "rgba(91, 100, 112, 0.9)";
         c.font = `${Math.round(10 * uPlot.pxRatio)}px system-ui, sans-serif`;
         c.textBaseline = "top";

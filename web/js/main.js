@@ -4,7 +4,7 @@
 
 import { initAnalysis } from "./analysis.js";
 import { askInPage } from "./ask.js";
-import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
+import { AuthError, api, request, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
 import { initAnnotate } from "./annotate.js";
 import { initControl } from "./control.js";
@@ -13,6 +13,7 @@ import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
 import { initExperiment } from "./experiment.js";
+import { decimateMinMax, gridX, initLayout } from "./layout.js";
 import { download, traceCsv } from "./csv.js";
 import { initAlarms, initSafety, showCommandHealth, showLink } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
@@ -27,6 +28,11 @@ const MAX_WINDOW_S = 60;
 const RING_CAPACITY = MAX_WINDOW_S * RATE_HZ; // 12,000 samples per column
 const STATUS_POLL_MS = 500; // the header's loop and command health, ~2 Hz
 const METRICS_EVERY_MS = 250;
+// Long windows (over the ring's 60 s): LONG_BUCKETS min/max buckets across the window; the part
+// older than the ring comes from the run's record (GET /api/runs/{id}/envelope), fetched again
+// every HISTORY_EVERY_MS (the ring covers 60 s, so the two always meet).
+const LONG_BUCKETS = 1600;
+const HISTORY_EVERY_MS = 5000;
 
 const $ = (id) => document.getElementById(id);
 
@@ -40,6 +46,7 @@ let spansDrawn = -1;
 const state = {
   ts: 1 / RATE_HZ, // s per tick; replaced by the model Ts in /api/status
   windowS: 10,
+  windowRun: false, // the window is the whole run in progress (windowS then follows it)
   live: true,
   frozen: null, // {cols, end, zoom} while paused
   dataDirty: false,
@@ -105,7 +112,7 @@ headerRows();
 
 // ---------------------------------------------------------------- charts
 const charts = new ChartGroup({
-  windowS: () => state.windowS,
+  windowS: () => windowS(),
   live: () => state.live,
   frozenRange: () => (state.frozen ? frozenRange() : null),
   // A recorded run on the charts (runs.js) brings its own events.
@@ -179,7 +186,7 @@ const scope = initScope({ ring, state });
 
 function frozenRange() {
   const f = state.frozen;
-  return f.zoom || [f.end - state.windowS, f.end];
+  return f.zoom || [f.end - windowS(), f.end];
 }
 
 // ---------------------------------------------------------------- ingest
@@ -362,9 +369,159 @@ let lastMetrics = 0;
 function viewCols() {
   // A past run's overlay columns (runs.js) join whatever is drawn.
   if (!state.live) return runs.withOverlay(state.frozen.cols);
+  if (windowS() > MAX_WINDOW_S) return longCols();
   // Hand uPlot only the window (plus a margin), not the whole 60 s ring.
-  const n = Math.ceil(state.windowS / state.ts) + 2;
+  const n = Math.ceil(windowS() / state.ts) + 2;
   return runs.withOverlay(ring.views(n));
+}
+
+/** The samples held for the window (the ring's, never decimated): metrics, CSV, readouts. */
+function heldCols() {
+  if (!state.live) return runs.withOverlay(state.frozen.cols);
+  const n = Math.ceil(Math.min(windowS(), MAX_WINDOW_S) / state.ts) + 2;
+  return runs.withOverlay(ring.views(n));
+}
+
+// ---------------------------------------------------------------- long windows
+/** The run tick the whole-run window starts at: the run in progress, else the ring's oldest. */
+function runStartK() {
+  if (history.source) return history.source.k_first + history.source.k_shift;
+  if (state.run.from !== null && state.run.to === null) return state.run.from;
+  return ring.length ? ring.views(ring.length).k[0] : 0;
+}
+
+/** The window now (s): the chosen one, or the whole run so far (at least 10 s). */
+function windowS() {
+  if (!state.windowRun) return state.windowS;
+  const end = ring.length ? ring.lastK : 0;
+  return Math.max(10, (end - runStartK() + 1) * state.ts);
+}
+
+// The older part of a long window, as the server's min/max buckets: x (s) and k, two points
+// per bucket (min, max), and each column's values there. `source` (benchmarks only, through
+// window.__pam.layout.historySource): draw a recorded run there instead, shifted by k_shift.
+const history = { x: new Float64Array(0), k: new Float64Array(0), cols: {}, n: 0, kTo: -Infinity, at: -Infinity, busy: false, source: null, runId: null, error: "" };
+const longBuf = { x: new Float64Array(0), k: new Float64Array(0), cols: {}, tmp: new Float64Array(0) };
+
+/** The columns the charts draw (and k, x). */
+function drawnColumns() {
+  const out = new Set(["ref", "e"]);
+  for (const spec of charts.specs) for (const s of spec.series) out.add(s.col);
+  return [...out].filter((c) => ring.columns.includes(c));
+}
+
+async function currentRunId() {
+  if (history.source) return history.source.run_id;
+  const r = await request("GET", "/api/runs?limit=1");
+  const run = r.ok && r.data && r.data.runs && r.data.runs[0];
+  return run && run.recording ? run.id : null;
+}
+
+/** Fetch the window's part older than the ring, at the window's bucket width. */
+async function fetchHistory() {
+  if (history.busy || !ring.length) return;
+  history.busy = true;
+  history.at = performance.now();
+  try {
+    const W = windowS();
+    const oldest = ring.views(ring.length).k[0];
+    const kFrom = Math.max(runStartK(), Math.floor(ring.lastK - W / state.ts));
+    if (!(oldest > kFrom)) {
+      history.n = 0;
+      return;
+    }
+    const runId = await currentRunId();
+    history.runId = runId;
+    if (runId === null) {
+      history.n = 0;
+      history.error = "no run being recorded: the window shows the page's last 60 s";
+      return;
+    }
+    const shift = history.source ? history.source.k_shift : 0;
+    const bw = W / LONG_BUCKETS;
+    const buckets = Math.max(1, Math.min(10000, Math.ceil(((oldest - kFrom) * state.ts) / bw)));
+    const cols = drawnColumns();
+    const q = `columns=${cols.join(",")}&buckets=${buckets}&k_from=${kFrom - shift}&k_to=${oldest - shift}`;
+    history.query = `/api/runs/${runId}/envelope?${q}`; // the last asked (for tests)
+    const r = await request("GET", history.query);
+    if (!r.ok) {
+      history.error = r.message;
+      return;
+    }
+    const d = r.data;
+    const m = d.k.length;
+    const half = ((d.bucket_ticks || 1) * state.ts) / 2;
+    const x = new Float64Array(2 * m);
+    const k = new Float64Array(2 * m);
+    for (let i = 0; i < m; i++) {
+      const kk = d.k[i] + shift;
+      k[2 * i] = k[2 * i + 1] = kk;
+      x[2 * i] = kk * state.ts;
+      x[2 * i + 1] = kk * state.ts + half;
+    }
+    const out = {};
+    for (const c of cols) {
+      const v = new Float64Array(2 * m);
+      const lo = d[c].min;
+      const hi = d[c].max;
+      for (let i = 0; i < m; i++) {
+        v[2 * i] = lo[i] === null ? NaN : lo[i];
+        v[2 * i + 1] = hi[i] === null ? NaN : hi[i];
+      }
+      out[c] = v;
+    }
+    Object.assign(history, { x, k, cols: out, n: 2 * m, kTo: oldest, error: "" });
+    state.viewDirty = true;
+  } catch (err) {
+    history.error = String(err && err.message ? err.message : err);
+  } finally {
+    history.busy = false;
+  }
+}
+
+const grow = (a, n) => (a.length >= n ? a : new Float64Array(Math.max(n, 2 * a.length)));
+
+/**
+ * A long window's columns: the server's buckets older than the ring, then the ring decimated
+ * to the same bucket width (decimateMinMax, two points per bucket): about 2 x LONG_BUCKETS
+ * points per series however long the window, into reused buffers.
+ */
+function longCols() {
+  const W = windowS();
+  const v = ring.views(ring.length);
+  const n = v.k.length;
+  if (!n) return v;
+  const xEnd = v.x[n - 1] + state.ts;
+  const x0 = xEnd - W;
+  const bw = W / LONG_BUCKETS;
+  const xr0 = Math.max(x0, v.x[0]);
+  const nr = Math.max(1, Math.ceil((xEnd - xr0) / bw));
+  // history strictly before the ring's first sample (and inside the window)
+  let h0 = 0;
+  while (h0 < history.n && history.x[h0] < x0) h0++;
+  let h1 = h0;
+  while (h1 < history.n && history.x[h1] < v.x[0]) h1++;
+  const nh = h1 - h0;
+  const total = nh + 2 * nr;
+  longBuf.x = grow(longBuf.x, total);
+  longBuf.k = grow(longBuf.k, total);
+  longBuf.tmp = grow(longBuf.tmp, 2 * nr);
+  longBuf.x.set(history.x.subarray(h0, h1), 0);
+  longBuf.k.set(history.k.subarray(h0, h1), 0);
+  const gx = longBuf.x.subarray(nh, total);
+  gridX(xr0, xr0 + nr * bw, nr, gx);
+  for (let i = 0; i < 2 * nr; i++) longBuf.k[nh + i] = Math.round(gx[i] / state.ts);
+  const out = { x: longBuf.x.subarray(0, total), k: longBuf.k.subarray(0, total) };
+  for (const c of drawnColumns()) {
+    const buf = (longBuf.cols[c] = grow(longBuf.cols[c] || new Float64Array(0), total));
+    const h = history.cols[c];
+    if (h) buf.set(h.subarray(h0, h1), 0);
+    else buf.fill(NaN, 0, nh);
+    decimateMinMax(v.x, v[c], 0, n, xr0, xr0 + nr * bw, nr, longBuf.tmp);
+    buf.set(longBuf.tmp.subarray(0, 2 * nr), nh);
+    out[c] = buf.subarray(0, total);
+  }
+  return out;
 }
 
 /**
@@ -388,6 +545,7 @@ function frame(ts) {
     spansDrawn = spans.version;
     state.viewDirty = true;
   }
+  if (state.live && windowS() > MAX_WINDOW_S && ts - history.at > HISTORY_EVERY_MS) fetchHistory();
   const redraw = state.redrawEveryFrame || state.viewDirty || (state.live && state.dataDirty);
   if (redraw) {
     const t0 = performance.now();
@@ -400,6 +558,7 @@ function frame(ts) {
   if (ts - lastMetrics > METRICS_EVERY_MS) {
     lastMetrics = ts;
     showMetrics();
+    if (charts.readouts) charts.showReadouts(state.live ? ring.views(400) : heldCols());
   }
   analysis.frame(ts);
   scope.frame(ts);
@@ -409,7 +568,7 @@ function frame(ts) {
 const fmt = (v, d = 3) => (v === null || v === undefined || v !== v ? "–" : Number(v).toFixed(d));
 
 function visibleSlice() {
-  const cols = viewCols();
+  const cols = heldCols();
   const [xmin, xmax] = charts.xRange();
   const x = cols.x || cols.t;
   const i0 = lowerBound(x, xmin);
@@ -463,11 +622,21 @@ function resume() {
 }
 
 $("btn-pause").addEventListener("click", () => (state.live ? pause() : resume()));
-$("sel-window").addEventListener("change", (e) => {
-  state.windowS = Number(e.target.value);
+/** Show `w` seconds, or the whole run ("run"). */
+function setWindow(w) {
+  state.windowRun = w === "run";
+  if (!state.windowRun) state.windowS = Number(w);
+  history.at = -Infinity; // a long window fetches its older part at the next frame
+  history.n = 0;
+  const sel = $("sel-window");
+  if (![...sel.options].some((o) => o.value === String(w))) {
+    sel.append(Object.assign(document.createElement("option"), { value: String(w), textContent: `${w} s` }));
+  }
+  sel.value = String(w);
   if (state.frozen) state.frozen.zoom = null;
   state.viewDirty = true;
-});
+}
+$("sel-window").addEventListener("change", (e) => setWindow(e.target.value === "run" ? "run" : Number(e.target.value)));
 $("btn-csv").addEventListener("click", () => {
   const { cols, i0, i1 } = visibleSlice();
   const text = traceCsv(cols, i0, i1, ring.columns);
@@ -744,6 +913,27 @@ const runs = initRuns({
 
 const annotate = initAnnotate({ state, charts, onAuth: () => askToken() });
 
+// Layouts of your own (layout.js): the charts, their signals and y ranges, the window, readouts.
+const layout = initLayout({
+  api: async (path, opts = {}) => {
+    const r = await request(opts.method || "GET", path, opts.body);
+    if (!r.ok) throw new Error(r.message);
+    return r.data;
+  },
+  apply: (lay, specs) => {
+    charts.setLayout(specs, lay.readouts);
+    runs.viewChanged();
+    setWindow(lay.window_s);
+    state.viewDirty = true;
+  },
+});
+layout.history = history;
+/** Benchmarks only: draw recorded run `run_id` (its ticks shifted by k_shift) as a long window's older part. */
+layout.historySource = (src) => {
+  history.source = src;
+  history.at = -Infinity;
+};
+
 // ---------------------------------------------------------------- start
 async function start() {
   takeTokenFromUrl();
@@ -765,5 +955,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission, control, annotate };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission, control, annotate, layout };
 start();
