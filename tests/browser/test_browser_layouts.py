@@ -189,36 +189,41 @@ def test_a_long_window_draws_the_records_min_and_max(browser: Any, server: LiveS
         rid = runs[0]["id"]
         dash.wait("() => __pam.ring.length > 1000")
         first_k = dash.js("() => __pam.ring.views(__pam.ring.length).k[0]")
-        # the recorded run's ticks [k_first, first_k) drawn as if 100 s before the ring began
+        # the run recorded so far, drawn as if it had ended where the page's samples begin
         env = get(
             f"{server.base_url}/api/runs/{rid}/envelope?columns=theta&buckets=5"
             f"&k_from={runs[0]['k_first'] if runs[0].get('k_first') is not None else 0}"
         )
         k_first, k_to = env["k_from"], env["k_to"]
         assert k_to > k_first
-        shift = first_k - k_to - 1
+        # every tick the page asks for ([.., kJoin - shift), kJoin <= first_k + 75 at 75 ticks a
+        # bucket) is stored already: the run is still being recorded
+        shift = first_k + 75 - k_to
         dash.js(
             "(src) => { __pam.layout.historySource(src); }",
             {"run_id": rid, "k_shift": shift, "k_first": k_first},
         )
         dash.js("() => __pam.layout.use({name: '', window_s: 600, readouts: false,"
                 " charts: [{signals: ['theta'], y: 'auto'}]}, false)")  # fmt: skip
-        dash.wait("() => __pam.layout.history.n > 0", None)
-        h = dash.js(
-            "() => { const h = __pam.layout.history; return {q: h.query,"
-            " x: Array.from(h.x.subarray(0, h.n)), k: Array.from(h.k.subarray(0, h.n)),"
-            " v: Array.from(h.cols.theta.subarray(0, h.n), v => v === v ? v : null)}; }"
-        )
-        assert f"/api/runs/{rid}/envelope?" in h["q"] and "theta" in h["q"]
-        same = get(server.base_url + h["q"])  # the server's buckets, asked again
+        dash.wait("() => __pam.layout.history.n > 0")
+        q = dash.js("() => __pam.layout.history.query")
+        assert f"/api/runs/{rid}/envelope?" in q and "theta" in q
+        same = get(server.base_url + q)  # the server's buckets, asked again
         assert len(same["k"]) > 10
-        # two points per bucket, (min, max), at the bucket's first tick, shifted
-        assert h["k"] == [k + shift for k in same["k"] for _ in (0, 1)]
-        assert h["v"] == [v for lo, hi in zip(same["theta"]["min"], same["theta"]["max"],
-                                              strict=True) for v in (lo, hi)]  # fmt: skip
-        assert len(h["v"]) == 2 * len(same["k"])
-        # and the chart holds them before the ring's samples
-        dash.wait("() => __pam.charts.charts[0].data[0][0] < __pam.ring.views(1).x[0] - 50")
+        pairs = [v for lo, hi in zip(same["theta"]["min"], same["theta"]["max"], strict=True)
+                 for v in (lo, hi)]  # fmt: skip
+        # on the chart: the record's buckets (min, max) before the live ones, the newest last
+        dash.wait("() => __pam.charts.charts[0].data[0].length > 20")
+        drawn = dash.js(
+            "() => { const u = __pam.charts.charts[0], ts = __pam.state.ts, out = [];"
+            " const kJoin = __pam.layout.long.kJoin;"
+            " for (let i = 0; i < u.data[0].length; i++) if (u.data[0][i] < kJoin * ts - 1e-9)"
+            " out.push(u.data[1][i] === u.data[1][i] ? u.data[1][i] : null); return out; }"
+        )
+        assert len(drawn) >= 20 and drawn == pairs[len(pairs) - len(drawn) :]
+        # and they lie before the page's own samples (the record is seconds long)
+        x_first = dash.js("() => __pam.ring.views(__pam.ring.length).x[0]")
+        assert dash.js("() => __pam.charts.charts[0].data[0][0]") < x_first - 2.0
         assert dash.problems == []
     finally:
         ctx.close()

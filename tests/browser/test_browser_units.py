@@ -473,3 +473,57 @@ def test_min_max_decimation_keeps_each_buckets_extremes_in_order(page: Any) -> N
         first, second = (lo_i, hi_i) if lo_i <= hi_i else (hi_i, lo_i)
         assert pair == [y[first], y[second]], b
     assert seen_empty and 50.0 in got["v"]
+
+
+def test_long_trace_folds_live_samples_into_the_records_grid(page: Any) -> None:
+    # The record's buckets first (an envelope reply), then live samples folded in uneven frames
+    # from a ring that moves on: every bucket is the min and max of its ticks (numpy), on the
+    # grid of B ticks, and points left of the window are dropped.
+    rng = np.random.default_rng(7)
+    B, ts, k_join, n_live = 50, 0.005, 1000, 4321
+    k = np.arange(k_join - 30, k_join + n_live)  # the ring starts inside a bucket
+    y = rng.normal(size=k.size)
+    y[rng.integers(0, k.size, size=200)] = np.nan
+    frames = rng.integers(1, 90, size=400).tolist()
+    env = {"k": [0, 500, 950], "y": {"min": [-1.0, -2.0, None], "max": [1.0, 2.0, None]}}
+    got = run(
+        page,
+        "longtrace.js",
+        """
+        const [B, ts, kJoin, ks, ys, frames, env] = arg;
+        const t = new m.LongTrace();
+        t.setup(B, ts, ["y"], kJoin);
+        const Y = ys.map(v => v === null ? NaN : v);
+        let end = 0, fi = 0, x0 = -1;
+        while (end < ks.length) {
+          end = Math.min(ks.length, end + frames[fi++ % frames.length]);
+          const a = Math.max(0, end - 600); // a ring of 600 samples
+          t.fold({k: ks.slice(a, end), y: Y.slice(a, end)});
+          if (fi === 5) t.setHistory(env, 0); // the record arrives after a few frames
+        }
+        const all = t.view(-1);
+        const whole = {x: Array.from(all.x), k: Array.from(all.k),
+                       y: Array.from(all.y, v => v === v ? v : null)};
+        const cut = t.view(20.0);
+        return {whole, cutX0: cut.x[0], cutN: cut.x.length};
+        """,
+        [B, ts, k_join, k.tolist(), [None if math.isnan(v) else v for v in y], frames, env],
+    )
+    w = got["whole"]
+    # the record's buckets before kJoin: (min, max) at the bucket's start and middle
+    assert w["k"][:6] == [0, 0, 500, 500, 950, 950]
+    assert w["y"][:6] == [-1.0, 1.0, -2.0, 2.0, None, None]
+    assert w["x"][:2] == pytest.approx([0.0, 25 * ts])
+    # then one bucket per B live ticks from kJoin on (the last one still open)
+    ids = sorted({int(kk) // B for kk in k if kk >= k_join})
+    assert w["k"][6:] == [i * B for i in ids for _ in (0, 1)]
+    for j, b in enumerate(ids):
+        inside = (k >= b * B) & (k < (b + 1) * B) & ~np.isnan(y)
+        vals, pos = y[inside], np.flatnonzero(inside)
+        pair = w["y"][6 + 2 * j : 8 + 2 * j]
+        if vals.size == 0:
+            assert pair == [None, None]
+            continue
+        lo, hi = pos[np.argmin(vals)], pos[np.argmax(vals)]
+        assert pair == [y[min(lo, hi)], y[max(lo, hi)]], b
+    assert got["cutX0"] >= 20.0 - B * ts and got["cutN"] < len(w["x"])

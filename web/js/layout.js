@@ -129,27 +129,33 @@ export function decimateMinMax(xs, ys, i0, i1, x0, x1, n, out) {
   for (let i = i0; i < i1; i++) {
     const x = xs[i];
     if (!(x >= x0 && x < x1)) continue;
-    const y = ys[i];
-    if (y == null || y !== y) continue;
-    const b = Math.min(n - 1, Math.floor((x - x0) / w));
-    const j = 2 * b;
-    const p = out[j];
-    const q = out[j + 1];
-    if (p !== p) {
-      out[j] = y; // the first value: both ends until a second one comes
-      out[j + 1] = y;
-      continue;
-    }
-    // out[j] came first; a new extreme goes second, and the other end stays first.
-    const lo = Math.min(p, q);
-    const hi = Math.max(p, q);
-    if (y < lo) {
-      out[j] = hi;
-      out[j + 1] = y;
-    } else if (y > hi) {
-      out[j] = lo;
-      out[j + 1] = y;
-    }
+    foldPair(out, 2 * Math.min(n - 1, Math.floor((x - x0) / w)), ys[i]);
+  }
+}
+
+/**
+ * Fold value `y` into the bucket whose two values are pair[j], pair[j + 1] (NaN, NaN: empty):
+ * afterwards they are the bucket's min and max in the order they occurred. NaN and null are
+ * skipped. The one rule of the page's decimation (decimateMinMax, longtrace.js).
+ */
+export function foldPair(pair, j, y) {
+  if (y == null || y !== y) return;
+  const p = pair[j];
+  if (p !== p) {
+    pair[j] = y; // the first value: both ends until another one comes
+    pair[j + 1] = y;
+    return;
+  }
+  const q = pair[j + 1];
+  const lo = p < q ? p : q;
+  const hi = p < q ? q : p;
+  // A new extreme comes last; the other end (which occurred before it) goes first.
+  if (y < lo) {
+    pair[j] = hi;
+    pair[j + 1] = y;
+  } else if (y > hi) {
+    pair[j] = lo;
+    pair[j + 1] = y;
   }
 }
 

@@ -13,7 +13,8 @@ import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
 import { initExperiment } from "./experiment.js";
-import { decimateMinMax, gridX, initLayout } from "./layout.js";
+import { initLayout } from "./layout.js";
+import { LongTrace } from "./longtrace.js";
 import { download, traceCsv } from "./csv.js";
 import { initAlarms, initSafety, showCommandHealth, showLink } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
@@ -28,11 +29,9 @@ const MAX_WINDOW_S = 60;
 const RING_CAPACITY = MAX_WINDOW_S * RATE_HZ; // 12,000 samples per column
 const STATUS_POLL_MS = 500; // the header's loop and command health, ~2 Hz
 const METRICS_EVERY_MS = 250;
-// Long windows (over the ring's 60 s): LONG_BUCKETS min/max buckets across the window; the part
-// older than the ring comes from the run's record (GET /api/runs/{id}/envelope), fetched again
-// every HISTORY_EVERY_MS (the ring covers 60 s, so the two always meet).
+// Long windows (over the ring's 60 s): LONG_BUCKETS min/max buckets across the window
+// (longtrace.js); the part older than the ring comes from the run's record.
 const LONG_BUCKETS = 1600;
-const HISTORY_EVERY_MS = 5000;
 
 const $ = (id) => document.getElementById(id);
 
@@ -397,13 +396,14 @@ function windowS() {
   return Math.max(10, (end - runStartK() + 1) * state.ts);
 }
 
-// The older part of a long window, as the server's min/max buckets: x (s) and k, two points
-// per bucket (min, max), and each column's values there. `source` (benchmarks only, through
-// window.__pam.layout.historySource): draw a recorded run there instead, shifted by k_shift.
-const history = { x: new Float64Array(0), k: new Float64Array(0), cols: {}, n: 0, kTo: -Infinity, at: -Infinity, busy: false, source: null, runId: null, error: "" };
-const longBuf = { x: new Float64Array(0), k: new Float64Array(0), cols: {}, tmp: new Float64Array(0) };
+// A long window's buckets (longtrace.js): the record's older part fetched once per set-up, every
+// live sample folded in as it comes. `history` says what was asked and got (tests, benchmarks);
+// `source` (benchmarks only, window.__pam.layout.historySource): take the older part from
+// recorded run `run_id` instead, its ticks shifted by `k_shift`.
+const long = new LongTrace();
+const history = { n: 0, busy: false, source: null, runId: null, error: "", query: "", key: "" };
 
-/** The columns the charts draw (and k, x). */
+/** The columns the charts draw, as the ring holds them. */
 function drawnColumns() {
   const out = new Set(["ref", "e"]);
   for (const spec of charts.specs) for (const s of spec.series) out.add(s.col);
@@ -417,60 +417,40 @@ async function currentRunId() {
   return run && run.recording ? run.id : null;
 }
 
-/** Fetch the window's part older than the ring, at the window's bucket width. */
-async function fetchHistory() {
-  if (history.busy || !ring.length) return;
+/** Fetch the record's buckets for ticks [kFrom, long.kJoin) on the long trace's grid. */
+async function fetchHistory(kFrom) {
+  const gen = long.gen;
+  const B = long.B;
+  const kTo = long.kJoin;
+  history.n = 0;
+  if (!(kTo > kFrom)) return;
   history.busy = true;
-  history.at = performance.now();
   try {
-    const W = windowS();
-    const oldest = ring.views(ring.length).k[0];
-    const kFrom = Math.max(runStartK(), Math.floor(ring.lastK - W / state.ts));
-    if (!(oldest > kFrom)) {
-      history.n = 0;
-      return;
-    }
     const runId = await currentRunId();
     history.runId = runId;
     if (runId === null) {
-      history.n = 0;
-      history.error = "no run being recorded: the window shows the page's last 60 s";
+      history.error = "no run being recorded: the window holds what this page has seen";
       return;
     }
     const shift = history.source ? history.source.k_shift : 0;
-    const bw = W / LONG_BUCKETS;
-    const buckets = Math.max(1, Math.min(10000, Math.ceil(((oldest - kFrom) * state.ts) / bw)));
-    const cols = drawnColumns();
-    const q = `columns=${cols.join(",")}&buckets=${buckets}&k_from=${kFrom - shift}&k_to=${oldest - shift}`;
-    history.query = `/api/runs/${runId}/envelope?${q}`; // the last asked (for tests)
+    // whole buckets on the grid (kTo is a multiple of B), none before kFrom
+    const buckets = Math.min(10000, Math.floor((kTo - kFrom) / B));
+    if (buckets < 1) return;
+    const from = kTo - buckets * B;
+    const cols = long.columns.join(",");
+    history.query = `/api/runs/${runId}/envelope?columns=${cols}&buckets=${buckets}&k_from=${from - shift}&k_to=${kTo - shift}`;
+    const t0 = performance.now();
     const r = await request("GET", history.query);
+    if (history.fetchMs) history.fetchMs.push(performance.now() - t0); // benchmarks
     if (!r.ok) {
       history.error = r.message;
       return;
     }
-    const d = r.data;
-    const m = d.k.length;
-    const half = ((d.bucket_ticks || 1) * state.ts) / 2;
-    const x = new Float64Array(2 * m);
-    const k = new Float64Array(2 * m);
-    for (let i = 0; i < m; i++) {
-      const kk = d.k[i] + shift;
-      k[2 * i] = k[2 * i + 1] = kk;
-      x[2 * i] = kk * state.ts;
-      x[2 * i + 1] = kk * state.ts + half;
-    }
-    const out = {};
-    for (const c of cols) {
-      const v = new Float64Array(2 * m);
-      const lo = d[c].min;
-      const hi = d[c].max;
-      for (let i = 0; i < m; i++) {
-        v[2 * i] = lo[i] === null ? NaN : lo[i];
-        v[2 * i + 1] = hi[i] === null ? NaN : hi[i];
-      }
-      out[c] = v;
-    }
-    Object.assign(history, { x, k, cols: out, n: 2 * m, kTo: oldest, error: "" });
+    if (gen !== long.gen) return; // set up again meanwhile: this reply is for another grid
+    long.setHistory(r.data, shift);
+    history.n = 2 * r.data.k.length;
+    history.env = r.data; // the last reply (tests)
+    history.error = "";
     state.viewDirty = true;
   } catch (err) {
     history.error = String(err && err.message ? err.message : err);
@@ -479,49 +459,28 @@ async function fetchHistory() {
   }
 }
 
-const grow = (a, n) => (a.length >= n ? a : new Float64Array(Math.max(n, 2 * a.length)));
-
 /**
- * A long window's columns: the server's buckets older than the ring, then the ring decimated
- * to the same bucket width (decimateMinMax, two points per bucket): about 2 x LONG_BUCKETS
- * points per series however long the window, into reused buffers.
+ * A long window's columns: LONG_BUCKETS min/max buckets across it (two points each), the part
+ * before the ring from the record, the rest folded from the live samples; set up again when the
+ * columns drawn change or the bucket width the window wants is off by more than 2x (a whole
+ * run that has grown).
  */
 function longCols() {
-  const W = windowS();
   const v = ring.views(ring.length);
   const n = v.k.length;
   if (!n) return v;
-  const xEnd = v.x[n - 1] + state.ts;
-  const x0 = xEnd - W;
-  const bw = W / LONG_BUCKETS;
-  const xr0 = Math.max(x0, v.x[0]);
-  const nr = Math.max(1, Math.ceil((xEnd - xr0) / bw));
-  // history strictly before the ring's first sample (and inside the window)
-  let h0 = 0;
-  while (h0 < history.n && history.x[h0] < x0) h0++;
-  let h1 = h0;
-  while (h1 < history.n && history.x[h1] < v.x[0]) h1++;
-  const nh = h1 - h0;
-  const total = nh + 2 * nr;
-  longBuf.x = grow(longBuf.x, total);
-  longBuf.k = grow(longBuf.k, total);
-  longBuf.tmp = grow(longBuf.tmp, 2 * nr);
-  longBuf.x.set(history.x.subarray(h0, h1), 0);
-  longBuf.k.set(history.k.subarray(h0, h1), 0);
-  const gx = longBuf.x.subarray(nh, total);
-  gridX(xr0, xr0 + nr * bw, nr, gx);
-  for (let i = 0; i < 2 * nr; i++) longBuf.k[nh + i] = Math.round(gx[i] / state.ts);
-  const out = { x: longBuf.x.subarray(0, total), k: longBuf.k.subarray(0, total) };
-  for (const c of drawnColumns()) {
-    const buf = (longBuf.cols[c] = grow(longBuf.cols[c] || new Float64Array(0), total));
-    const h = history.cols[c];
-    if (h) buf.set(h.subarray(h0, h1), 0);
-    else buf.fill(NaN, 0, nh);
-    decimateMinMax(v.x, v[c], 0, n, xr0, xr0 + nr * bw, nr, longBuf.tmp);
-    buf.set(longBuf.tmp.subarray(0, 2 * nr), nh);
-    out[c] = buf.subarray(0, total);
+  const W = windowS();
+  const B = Math.max(1, Math.round(W / state.ts / LONG_BUCKETS));
+  const cols = drawnColumns();
+  const key = `${cols.join(",")}|${history.source ? history.source.run_id + ":" + history.source.k_shift : ""}`;
+  if (!long.B || key !== history.key || B > 2 * long.B || 2 * B < long.B) {
+    history.key = key;
+    const kJoin = (Math.floor(v.k[0] / B) + 1) * B; // the first whole bucket in the ring
+    long.setup(B, state.ts, cols, kJoin);
+    fetchHistory(Math.max(runStartK(), Math.floor(ring.lastK - W / state.ts)));
   }
-  return out;
+  long.fold(v);
+  return long.view((ring.lastK + 1) * state.ts - W);
 }
 
 /**
@@ -545,7 +504,6 @@ function frame(ts) {
     spansDrawn = spans.version;
     state.viewDirty = true;
   }
-  if (state.live && windowS() > MAX_WINDOW_S && ts - history.at > HISTORY_EVERY_MS) fetchHistory();
   const redraw = state.redrawEveryFrame || state.viewDirty || (state.live && state.dataDirty);
   if (redraw) {
     const t0 = performance.now();
@@ -626,8 +584,7 @@ $("btn-pause").addEventListener("click", () => (state.live ? pause() : resume())
 function setWindow(w) {
   state.windowRun = w === "run";
   if (!state.windowRun) state.windowS = Number(w);
-  history.at = -Infinity; // a long window fetches its older part at the next frame
-  history.n = 0;
+  long.B = 0; // a long window sets up (and fetches its older part) at the next frame
   const sel = $("sel-window");
   if (![...sel.options].some((o) => o.value === String(w))) {
     sel.append(Object.assign(document.createElement("option"), { value: String(w), textContent: `${w} s` }));
@@ -928,10 +885,11 @@ const layout = initLayout({
   },
 });
 layout.history = history;
+layout.long = long;
 /** Benchmarks only: draw recorded run `run_id` (its ticks shifted by k_shift) as a long window's older part. */
 layout.historySource = (src) => {
   history.source = src;
-  history.at = -Infinity;
+  long.B = 0;
 };
 
 // ---------------------------------------------------------------- start
