@@ -187,7 +187,7 @@ def test_a_long_window_draws_the_records_min_and_max(browser: Any, server: LiveS
     try:
         runs = get(server.base_url + "/api/runs")["runs"]
         rid = runs[0]["id"]
-        dash.wait("() => __pam.ring.length > 1000")
+        dash.wait("() => __pam.ring.length > 2000")
         first_k = dash.js("() => __pam.ring.views(__pam.ring.length).k[0]")
         # the run recorded so far, drawn as if it had ended where the page's samples begin
         env = get(
@@ -196,9 +196,9 @@ def test_a_long_window_draws_the_records_min_and_max(browser: Any, server: LiveS
         )
         k_first, k_to = env["k_from"], env["k_to"]
         assert k_to > k_first
-        # every tick the page asks for ([.., kJoin - shift), kJoin <= first_k + 75 at 75 ticks a
-        # bucket) is stored already: the run is still being recorded
-        shift = first_k + 75 - k_to
+        # every tick the page asks for ([.., kJoin - shift), kJoin <= first_k + B, B ~ 140 ticks
+        # a bucket at 1280 px) is stored already: the run is still being recorded
+        shift = first_k + 600 - k_to
         dash.js(
             "(src) => { __pam.layout.historySource(src); }",
             {"run_id": rid, "k_shift": shift, "k_first": k_first},
@@ -210,6 +210,7 @@ def test_a_long_window_draws_the_records_min_and_max(browser: Any, server: LiveS
         assert f"/api/runs/{rid}/envelope?" in q and "theta" in q
         same = get(server.base_url + q)  # the server's buckets, asked again
         assert len(same["k"]) > 10
+        assert dash.js("() => __pam.layout.long.B") <= 600
         pairs = [v for lo, hi in zip(same["theta"]["min"], same["theta"]["max"], strict=True)
                  for v in (lo, hi)]  # fmt: skip
         # on the chart: the record's buckets (min, max) before the live ones, the newest last

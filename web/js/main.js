@@ -29,9 +29,10 @@ const MAX_WINDOW_S = 60;
 const RING_CAPACITY = MAX_WINDOW_S * RATE_HZ; // 12,000 samples per column
 const STATUS_POLL_MS = 500; // the header's loop and command health, ~2 Hz
 const METRICS_EVERY_MS = 250;
-// Long windows (over the ring's 60 s): LONG_BUCKETS min/max buckets across the window
-// (longtrace.js); the part older than the ring comes from the run's record.
-const LONG_BUCKETS = 1600;
+// Long windows (over the ring's 60 s): one min/max bucket per pixel column of the plotting area
+// across the window (longtrace.js; LONG_BUCKETS until the charts have a size); the part older
+// than the ring comes from the run's record.
+const LONG_BUCKETS = 1000;
 
 const $ = (id) => document.getElementById(id);
 
@@ -460,7 +461,7 @@ async function fetchHistory(kFrom) {
 }
 
 /**
- * A long window's columns: LONG_BUCKETS min/max buckets across it (two points each), the part
+ * A long window's columns: a min/max bucket per pixel column across it (two points each), the part
  * before the ring from the record, the rest folded from the live samples; set up again when the
  * columns drawn change or the bucket width the window wants is off by more than 2x (a whole
  * run that has grown).
@@ -470,7 +471,9 @@ function longCols() {
   const n = v.k.length;
   if (!n) return v;
   const W = windowS();
-  const B = Math.max(1, Math.round(W / state.ts / LONG_BUCKETS));
+  // one bucket per pixel column of the plotting area (LONG_BUCKETS before the charts are sized)
+  const px = charts.charts.length ? charts.charts[0].over.clientWidth : 0;
+  const B = Math.max(1, Math.round(W / state.ts / (px > 100 ? px : LONG_BUCKETS)));
   const cols = drawnColumns();
   const key = `${cols.join(",")}|${history.source ? history.source.run_id + ":" + history.source.k_shift : ""}`;
   if (!long.B || key !== history.key || B > 2 * long.B || 2 * B < long.B) {
