@@ -386,33 +386,39 @@ export function initLayout(ctx) {
     btn.setAttribute("aria-expanded", "true");
   });
 
-  // The signals the server knows, then the layout kept from the last visit.
-  const start = (async () => {
-    try {
-      const s = await ctx.api("/api/layouts/signals");
-      allowed = {
-        signals: s.signals.map((x) => x.name),
-        units: Object.fromEntries(s.signals.map((x) => [x.name, x.unit])),
-        maxCharts: s.max_charts,
-        maxSignals: s.max_signals,
-      };
-    } catch {
-      // an older server without layouts: the default's columns only
-    }
-    const kept = readJson(LAYOUT_KEY, null);
-    if (kept) {
+  // The signals the server knows, then the layout kept from the last visit (once the page has
+  // its token: main.js calls this after the first status).
+  let ready = null;
+  const load = () =>
+    (ready ||= (async () => {
       try {
-        use(kept, false);
+        const s = await ctx.api("/api/layouts/signals");
+        allowed = {
+          signals: s.signals.map((x) => x.name),
+          units: Object.fromEntries(s.signals.map((x) => [x.name, x.unit])),
+          maxCharts: s.max_charts,
+          maxSignals: s.max_signals,
+        };
       } catch {
-        // a kept layout this server cannot draw: the default
+        // an older server without layouts: the default's columns only
       }
-    }
-  })();
+      const kept = readJson(LAYOUT_KEY, null);
+      if (kept) {
+        try {
+          use(kept, false);
+        } catch {
+          // a kept layout this server cannot draw: the default
+        }
+      }
+    })());
 
   return {
     /** The layout in force. */
     current: () => current,
     use,
-    ready: start,
+    load,
+    get ready() {
+      return load();
+    },
   };
 }

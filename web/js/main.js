@@ -472,7 +472,8 @@ function longCols() {
   if (!n) return v;
   const W = windowS();
   // one bucket per pixel column of the plotting area (LONG_BUCKETS before the charts are sized)
-  const px = charts.charts.length ? charts.charts[0].over.clientWidth : 0;
+  // (uPlot's own plotting box, in canvas pixels: reading it forces no layout)
+  const px = charts.charts.length ? charts.charts[0].bbox.width / (window.devicePixelRatio || 1) : 0;
   const B = Math.max(1, Math.round(W / state.ts / (px > 100 ? px : LONG_BUCKETS)));
   const cols = drawnColumns();
   const key = `${cols.join(",")}|${history.source ? history.source.run_id + ":" + history.source.k_shift : ""}`;
@@ -905,6 +906,7 @@ async function start() {
     if (r.ok) showStatus(r.data);
     await refreshLoop();
     control.refresh(); // who drives (the header's lock pill), not awaited
+    layout.load(); // the signals the server lists, then the layout kept (not awaited)
   } catch (err) {
     if (err instanceof AuthError) {
       askToken();
