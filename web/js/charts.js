@@ -177,7 +177,11 @@ function hatch(c) {
  */
 function envelopePaths(u, sidx, idx0, idx1) {
   const { left, top, width, height } = u.bbox;
-  if (idx1 - idx0 + 1 < 2 * width) return linearPaths(u, sidx, idx0, idx1);
+  // A long window's min/max buckets (one per pixel column, two points each) are as dense as
+  // that already: drawn as bars from one sample per column on (a zig-zag of strokes would cost
+  // the raster what the buckets saved).
+  const dense = u._bucketed ? width : 2 * width;
+  if (idx1 - idx0 + 1 < dense) return linearPaths(u, sidx, idx0, idx1);
   const s = u.series[sidx];
   const sx = u.scales.x;
   const sy = u.scales[s.scale];
@@ -698,6 +702,7 @@ export class ChartGroup {
    */
   draw(cols, range) {
     for (const u of this.charts) {
+      u._bucketed = !!cols.bucketed; // min/max buckets (a long window, main.js)
       // x: the loop's clock k·Ts (the ring's derived column), monotonic across runs; t is run time
       const x = cols.x || cols.t;
       const data = [x];

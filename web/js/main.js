@@ -484,7 +484,9 @@ function longCols() {
     fetchHistory(Math.max(runStartK(), Math.floor(ring.lastK - W / state.ts)));
   }
   long.fold(v);
-  return long.view((ring.lastK + 1) * state.ts - W);
+  const out = long.view((ring.lastK + 1) * state.ts - W);
+  out.bucketed = true; // drawn as the buckets they are (charts.js envelopePaths)
+  return out;
 }
 
 /**
