@@ -31,6 +31,9 @@ OURS = (
     "/api/reference",
     "/api/load",
     "/api/samples",
+    "/api/layouts",
+    "/api/layouts/signals",
+    "/api/layouts/{name}",
     "/metrics",
     "/healthz",
 )
