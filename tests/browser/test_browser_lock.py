@@ -199,3 +199,25 @@ def test_the_name_is_kept_and_the_session_is_per_tab(browser: Any, server: LiveS
         assert dash.js("() => __pam.control.info.you.session") == st["you"]["session"]
     finally:
         ctx.close()
+
+
+def test_the_lock_state_is_asked_again_without_an_event(browser: Any, server: LiveServer) -> None:
+    """Between control events the page asks GET /api/control again (every 5 s with a lock): the
+    holder's idle time it shows grows while nobody changes anything."""
+    ctx, dash = open_as(browser, server, VIEWER, None)
+    try:
+        req = urllib.request.Request(server.base_url + "/api/control/take", method="POST")
+        req.add_header("Authorization", f"Bearer {TOKEN}")
+        req.add_header("X-PAM-Session", "script-idle")
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            assert resp.status == 200
+        wait_pill(dash, "driven by")
+        first = dash.js("() => __pam.control.info.holder.idle_s")
+        asked: list[str] = []
+        dash.page.on("request", lambda r: asked.append(r.url) if "/api/control" in r.url else None)
+        # no event in between: only the page's own polling can bring a newer idle time
+        dash.wait("(t) => __pam.control.info.holder.idle_s > t + 3", first)
+        assert any(u.endswith("/api/control") for u in asked)
+        assert dash.js("() => __pam.control.info.holder.session") == "script-idle"
+    finally:
+        ctx.close()

@@ -1,8 +1,8 @@
 // The control lock on the page (server/api/access.py): who drives the rig, shown in the header,
 // and Take over. One operator session drives at a time; colleagues watch. The header's lock
 // pill reads "you drive", "driven by NAME since HH:MM:SS" or "free", from GET /api/control,
-// refreshed at start, on every `control` event of the stream and when a change of ours is
-// refused for the lock (api.js onLockRefused). While another session holds the lock the control
+// refreshed at start, on every `control` event of the stream, every 5 s while the server has a
+// lock, and when a change of ours is refused for the lock (api.js onLockRefused). While another session holds the lock the control
 // panel says a change will be refused, and Take over (asked in the page, ask.js) calls
 // POST /api/control/take, which the server records as a `control` event. A viewer (the viewer
 // token) sees the controls read only and no Take over; E-STOP stays theirs (viewer_estop).
@@ -13,6 +13,9 @@ import { askInPage } from "./ask.js";
 import { AuthError, api, onLockRefused, operatorName, setOperatorName, storedName } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
+
+/** How often the lock's state is asked again without an event (ms). */
+const LOCK_POLL_MS = 5000;
 
 /** Buttons of the panel that only read (a viewer keeps them). */
 const READS = new Set(["btn-runs"]);
@@ -220,6 +223,11 @@ export function initControl(hooks) {
 
   onLockRefused(() => refresh());
   showName();
+  // Between events the holder's idle time grows (the tooltip's "last change N s ago", and when
+  // it lapses): asked again every LOCK_POLL_MS while the server has a lock and the page is seen.
+  setInterval(() => {
+    if (st.info && st.info.enabled && !document.hidden) refresh();
+  }, LOCK_POLL_MS);
 
   return {
     refresh,
