@@ -527,3 +527,32 @@ def test_long_trace_folds_live_samples_into_the_records_grid(page: Any) -> None:
         lo, hi = pos[np.argmin(vals)], pos[np.argmax(vals)]
         assert pair == [y[min(lo, hi)], y[max(lo, hi)]], b
     assert got["cutX0"] >= 20.0 - B * ts and got["cutN"] < len(w["x"])
+
+
+def test_rig_link_loss_is_over_the_last_10_s(page: Any) -> None:
+    # Polls every 0.5 s of counters since start: 1000 sent per poll, 3 lost per poll from t = 20 s
+    # on; the pill shows the window's loss (3 / 1000 = 0.3 %), not since start's.
+    polls = [(500 * i, 1000 * i, 3 * max(0, i - 40)) for i in range(61)]
+    got = run(
+        page,
+        "header.js",
+        """
+        const w = new m.LinkLoss(10000);
+        for (const [t, s, l] of arg) w.add(t, s, l);
+        const r = w.recent();
+        const st = {simulated: false, link: {sent: arg.at(-1)[1], lost: arg.at(-1)[2],
+                    rtt_p50_ms: 1.5, rtt_p99_ms: 4.2}};
+        const v = m.linkView(st, r);
+        const since = m.linkView(st);
+        w.add(31000, 10, 0); // a restarted server: its counters start again
+        return {r, figs: v.figs, title: v.title, since: since.figs, after: w.recent()};
+        """,
+        polls,
+    )
+    # the window: from the last poll at least 10 s old (t = 20 s) to the newest (t = 30 s)
+    t0, s0, l0 = next(p for p in reversed(polls) if p[0] <= 30_000 - 10_000)
+    assert got["r"] == {"sent": 60_000 - s0, "lost": 60 - l0, "span_s": (30_000 - t0) / 1000}
+    assert got["figs"] == "loss 0.3 % · rtt 1.50/4.20 ms"
+    assert "over the last 10 s (60 of 20000)" in got["title"]
+    assert got["since"] == "loss 0.1 % · rtt 1.50/4.20 ms"  # 60 of 60000 since start
+    assert got["after"] is None

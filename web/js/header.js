@@ -143,7 +143,7 @@ export function initSafety(hooks) {
  * @param {object} st a status body
  * @returns {{cls: string, text: string, figs: string, title: string}}
  */
-export function linkView(st) {
+export function linkView(st, recent = null) {
   const link = st && st.link && typeof st.link === "object" ? st.link : null;
   const simulated = st && (st.simulated === true || (st.simulated === undefined && !link));
   if (simulated || !link) {
@@ -159,11 +159,17 @@ export function linkView(st) {
   const fault = link.fault || st.plant_fault || null;
   const sent = num(link.sent) ? link.sent : 0;
   const lost = num(link.lost) ? link.lost : 0;
-  const loss = sent > 0 ? `${((100 * lost) / sent).toFixed(lost && lost / sent < 0.001 ? 3 : 1)} %` : "–";
+  const pc = (l, n) => (n > 0 ? `${((100 * l) / n).toFixed(l && l / n < 0.001 ? 3 : 1)} %` : "–");
+  // The pill's loss is the recent window's (LinkLoss) once there is one; since start otherwise.
+  const windowed = recent && num(recent.sent) && recent.sent > 0;
+  const loss = windowed ? pc(recent.lost, recent.sent) : pc(lost, sent);
+  const lossText = windowed
+    ? `loss ${loss} over the last ${recent.span_s.toFixed(0)} s (${recent.lost} of ${recent.sent}), ${pc(lost, sent)} since the server started`
+    : `loss ${loss} since the server started`;
   const ms = (v) => (num(v) ? v.toFixed(v < 10 ? 2 : 1) : "–");
   const figs = `loss ${loss} · rtt ${ms(link.rtt_p50_ms)}/${ms(link.rtt_p99_ms)} ms`;
   const counts =
-    `sent ${sent}, lost ${lost}` +
+    `${lossText}; sent ${sent}, lost ${lost}` +
     (num(link.late) ? `, late ${link.late}` : "") +
     (num(link.stale_reads) ? `, stale reads ${link.stale_reads}` : "") +
     (num(link.outages) ? `, outages ${link.outages}` : "");
@@ -182,9 +188,42 @@ export function linkView(st) {
   return { cls: "rig-ok", text: "ok", figs, title: `Rig link${where} healthy${armed}: ${counts}; ${rtt}.` };
 }
 
+/**
+ * The rig link's loss over a recent window (default 10 s) from the status polls' counters (sent,
+ * lost since the server started): the difference between the newest poll and the last one at
+ * least the window old. Counters that go back (a restarted server) start it over.
+ */
+export class LinkLoss {
+  constructor(windowMs = 10000) {
+    this.windowMs = windowMs;
+    this.pts = [];
+  }
+
+  /** One poll's counters at time tMs (ms). */
+  add(tMs, sent, lost) {
+    if (!num(sent) || !num(lost)) return;
+    const last = this.pts[this.pts.length - 1];
+    if (last && (sent < last.sent || lost < last.lost)) this.pts = [];
+    this.pts.push({ t: tMs, sent, lost });
+    while (this.pts.length > 2 && this.pts[1].t <= tMs - this.windowMs) this.pts.shift();
+  }
+
+  /** {sent, lost, span_s} over the window, or null before two polls. */
+  recent() {
+    if (this.pts.length < 2) return null;
+    const a = this.pts[0];
+    const b = this.pts[this.pts.length - 1];
+    return { sent: b.sent - a.sent, lost: b.lost - a.lost, span_s: (b.t - a.t) / 1000 };
+  }
+}
+
+const linkLoss = new LinkLoss();
+
 /** Show the rig link of a status in the header's Rig group. */
 export function showLink(st) {
-  const v = linkView(st);
+  const link = st && st.link && typeof st.link === "object" ? st.link : null;
+  if (link) linkLoss.add(performance.now(), link.sent, link.lost);
+  const v = linkView(st, linkLoss.recent());
   const pill = $("rig-state");
   const box = $("rig-link");
   if (!pill || !box) return;
