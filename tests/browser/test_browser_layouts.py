@@ -225,6 +225,13 @@ def test_a_long_window_draws_the_records_min_and_max(browser: Any, server: LiveS
         # and they lie before the page's own samples (the record is seconds long)
         x_first = dash.js("() => __pam.ring.views(__pam.ring.length).x[0]")
         assert dash.js("() => __pam.charts.charts[0].data[0][0]") < x_first - 2.0
+        # Pause freezes the buckets as drawn: the record's part stays on the chart
+        dash.js("() => __pam.pause()")
+        dash.wait("() => __pam.stats.draws > 0 && !__pam.state.live")
+        dash.wait("(x) => __pam.charts.charts[0].data[0][0] < x - 2.0", x_first)
+        frozen_n = dash.js("() => __pam.state.frozen.drawCols.x.length")
+        assert frozen_n == dash.js("() => __pam.charts.charts[0].data[0].length") > 20
+        dash.js("() => __pam.resume()")
         assert dash.problems == []
     finally:
         ctx.close()

@@ -368,7 +368,7 @@ let lastMetrics = 0;
 
 function viewCols() {
   // A past run's overlay columns (runs.js) join whatever is drawn.
-  if (!state.live) return runs.withOverlay(state.frozen.cols);
+  if (!state.live) return runs.withOverlay(state.frozen.drawCols || state.frozen.cols);
   if (windowS() > MAX_WINDOW_S) return longCols();
   // Hand uPlot only the window (plus a margin), not the whole 60 s ring.
   const n = Math.ceil(windowS() / state.ts) + 2;
@@ -557,6 +557,13 @@ function showMetrics() {
 function pause() {
   state.live = false;
   state.frozen = { cols: ring.snapshot(), end: ring.lastX, zoom: null };
+  if (windowS() > MAX_WINDOW_S && ring.length) {
+    // A long window freezes its buckets as drawn (the samples held stay for CSV and metrics).
+    const v = longCols();
+    const copy = { bucketed: true };
+    for (const [c, a] of Object.entries(v)) if (a instanceof Float64Array) copy[c] = a.slice();
+    state.frozen.drawCols = copy;
+  }
   if (!(state.frozen.end === state.frozen.end)) state.frozen.end = state.windowS;
   stats.pendingSent.length = 0;
   state.viewDirty = true;
