@@ -427,3 +427,132 @@ def test_no_controller_field_is_written_into_the_page() -> None:
                     continue
                 hits.append(f"{f.name}:{i}: {n}: {line.strip()}")
     assert hits == []
+
+
+def test_min_max_decimation_keeps_each_buckets_extremes_in_order(page: Any) -> None:
+    # An hour-like trace, uneven x, NaN gaps and a one-sample spike: each bucket's two values are
+    # its min and max (in the order they occur), checked bucket by bucket with numpy.
+    rng = np.random.default_rng(23)
+    n = 5000
+    x = np.cumsum(rng.uniform(0.001, 0.01, size=n))
+    y = np.sin(x) + 0.1 * rng.normal(size=n)
+    y[rng.integers(0, n, size=300)] = np.nan
+    y[1234] = 50.0
+    y[2000:2600] = np.nan  # whole buckets without a value
+    x0, x1, nb = float(x[10]), float(x[-10]), 97
+    got = run(
+        page,
+        "layout.js",
+        """
+        const [xs, ys, x0, x1, nb] = arg;
+        const out = new Float64Array(2 * nb);
+        m.decimateMinMax(xs, ys.map(v => v === null ? NaN : v), 0, xs.length, x0, x1, nb, out);
+        const gx = new Float64Array(2 * nb);
+        m.gridX(x0, x1, nb, gx);
+        return {v: Array.from(out, v => v === v ? v : null), x: Array.from(gx)};
+        """,
+        [x.tolist(), [None if math.isnan(v) else v for v in y], x0, x1, nb],
+    )
+    w = (x1 - x0) / nb
+    assert got["x"] == pytest.approx([x0 + (b + h) * w for b in range(nb) for h in (0, 0.5)])
+    seen_empty = False
+    for b in range(nb):
+        inside = (
+            (x >= x0 + b * w) & (x < x0 + (b + 1) * w)
+            if b < nb - 1
+            else (x >= x0 + b * w) & (x < x1)
+        )
+        vals = y[inside]
+        idx = np.flatnonzero(inside)[~np.isnan(vals)]
+        pair = got["v"][2 * b : 2 * b + 2]
+        if idx.size == 0:
+            assert pair == [None, None]
+            seen_empty = True
+            continue
+        lo_i, hi_i = idx[np.argmin(y[idx])], idx[np.argmax(y[idx])]
+        first, second = (lo_i, hi_i) if lo_i <= hi_i else (hi_i, lo_i)
+        assert pair == [y[first], y[second]], b
+    assert seen_empty and 50.0 in got["v"]
+
+
+def test_long_trace_folds_live_samples_into_the_records_grid(page: Any) -> None:
+    # The record's buckets first (an envelope reply), then live samples folded in uneven frames
+    # from a ring that moves on: every bucket is the min and max of its ticks (numpy), on the
+    # grid of B ticks, and points left of the window are dropped.
+    rng = np.random.default_rng(7)
+    B, ts, k_join, n_live = 50, 0.005, 1000, 4321
+    k = np.arange(k_join - 30, k_join + n_live)  # the ring starts inside a bucket
+    y = rng.normal(size=k.size)
+    y[rng.integers(0, k.size, size=200)] = np.nan
+    frames = rng.integers(1, 90, size=400).tolist()
+    env = {"k": [0, 500, 950], "y": {"min": [-1.0, -2.0, None], "max": [1.0, 2.0, None]}}
+    got = run(
+        page,
+        "longtrace.js",
+        """
+        const [B, ts, kJoin, ks, ys, frames, env] = arg;
+        const t = new m.LongTrace();
+        t.setup(B, ts, ["y"], kJoin);
+        const Y = ys.map(v => v === null ? NaN : v);
+        let end = 0, fi = 0, x0 = -1;
+        while (end < ks.length) {
+          end = Math.min(ks.length, end + frames[fi++ % frames.length]);
+          const a = Math.max(0, end - 600); // a ring of 600 samples
+          t.fold({k: ks.slice(a, end), y: Y.slice(a, end)});
+          if (fi === 5) t.setHistory(env, 0); // the record arrives after a few frames
+        }
+        const all = t.view(-1);
+        const whole = {x: Array.from(all.x), k: Array.from(all.k),
+                       y: Array.from(all.y, v => v === v ? v : null)};
+        const cut = t.view(20.0);
+        return {whole, cutX0: cut.x[0], cutN: cut.x.length};
+        """,
+        [B, ts, k_join, k.tolist(), [None if math.isnan(v) else v for v in y], frames, env],
+    )
+    w = got["whole"]
+    # the record's buckets before kJoin: (min, max) at the bucket's start and middle
+    assert w["k"][:6] == [0, 0, 500, 500, 950, 950]
+    assert w["y"][:6] == [-1.0, 1.0, -2.0, 2.0, None, None]
+    assert w["x"][:2] == pytest.approx([0.0, 25 * ts])
+    # then one bucket per B live ticks from kJoin on (the last one still open)
+    ids = sorted({int(kk) // B for kk in k if kk >= k_join})
+    assert w["k"][6:] == [i * B for i in ids for _ in (0, 1)]
+    for j, b in enumerate(ids):
+        inside = (k >= b * B) & (k < (b + 1) * B) & ~np.isnan(y)
+        vals, pos = y[inside], np.flatnonzero(inside)
+        pair = w["y"][6 + 2 * j : 8 + 2 * j]
+        if vals.size == 0:
+            assert pair == [None, None]
+            continue
+        lo, hi = pos[np.argmin(vals)], pos[np.argmax(vals)]
+        assert pair == [y[min(lo, hi)], y[max(lo, hi)]], b
+    assert got["cutX0"] >= 20.0 - B * ts and got["cutN"] < len(w["x"])
+
+
+def test_rig_link_loss_is_over_the_last_10_s(page: Any) -> None:
+    # Polls every 0.5 s of counters since start: 1000 sent per poll, 3 lost per poll from t = 20 s
+    # on; the pill shows the window's loss (3 / 1000 = 0.3 %), not since start's.
+    polls = [(500 * i, 1000 * i, 3 * max(0, i - 40)) for i in range(61)]
+    got = run(
+        page,
+        "header.js",
+        """
+        const w = new m.LinkLoss(10000);
+        for (const [t, s, l] of arg) w.add(t, s, l);
+        const r = w.recent();
+        const st = {simulated: false, link: {sent: arg.at(-1)[1], lost: arg.at(-1)[2],
+                    rtt_p50_ms: 1.5, rtt_p99_ms: 4.2}};
+        const v = m.linkView(st, r);
+        const since = m.linkView(st);
+        w.add(31000, 10, 0); // a restarted server: its counters start again
+        return {r, figs: v.figs, title: v.title, since: since.figs, after: w.recent()};
+        """,
+        polls,
+    )
+    # the window: from the last poll at least 10 s old (t = 20 s) to the newest (t = 30 s)
+    t0, s0, l0 = next(p for p in reversed(polls) if p[0] <= 30_000 - 10_000)
+    assert got["r"] == {"sent": 60_000 - s0, "lost": 60 - l0, "span_s": (30_000 - t0) / 1000}
+    assert got["figs"] == "loss 0.3 % · rtt 1.50/4.20 ms"
+    assert "over the last 10 s (60 of 20000)" in got["title"]
+    assert got["since"] == "loss 0.1 % · rtt 1.50/4.20 ms"  # 60 of 60000 since start
+    assert got["after"] is None

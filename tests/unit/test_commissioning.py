@@ -631,7 +631,7 @@ def test_a_prbs_the_window_stops_is_run_again_at_half_the_amplitude() -> None:
     plant.start()
     plant.arm(True)
     res = run_commissioning(plant, CommissionSettings(seed=0), confirm=None)
-    assert res["ok"] is True, res["message"] if "message" in res else res
+    assert res["ok"] is True, res.get("message", res)
     ident = next(s for s in res["stages"] if s["name"] == "identification")
     first = ident["figures"]["first_try"]
     assert first["stopped"].startswith("stopped before the window")

@@ -4,7 +4,7 @@
 
 import { initAnalysis } from "./analysis.js";
 import { askInPage } from "./ask.js";
-import { AuthError, api, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
+import { AuthError, api, request, setEstopPort, setToken, takeTokenFromUrl, wsUrl } from "./api.js";
 import { ChartGroup } from "./charts.js";
 import { initAnnotate } from "./annotate.js";
 import { initControl } from "./control.js";
@@ -13,6 +13,8 @@ import { initControls } from "./controls.js";
 import { initControllerPanel, isPaper } from "./ctlpanel.js";
 import { initEstopKey } from "./estop.js";
 import { initExperiment } from "./experiment.js";
+import { initLayout } from "./layout.js";
+import { LongTrace } from "./longtrace.js";
 import { download, traceCsv } from "./csv.js";
 import { initAlarms, initSafety, showCommandHealth, showLink } from "./header.js";
 import { SinceStats, errorStats, runSpan } from "./metrics.js";
@@ -27,6 +29,10 @@ const MAX_WINDOW_S = 60;
 const RING_CAPACITY = MAX_WINDOW_S * RATE_HZ; // 12,000 samples per column
 const STATUS_POLL_MS = 500; // the header's loop and command health, ~2 Hz
 const METRICS_EVERY_MS = 250;
+// Long windows (over the ring's 60 s): one min/max bucket per pixel column of the plotting area
+// across the window (longtrace.js; LONG_BUCKETS until the charts have a size); the part older
+// than the ring comes from the run's record.
+const LONG_BUCKETS = 1000;
 
 const $ = (id) => document.getElementById(id);
 
@@ -40,6 +46,7 @@ let spansDrawn = -1;
 const state = {
   ts: 1 / RATE_HZ, // s per tick; replaced by the model Ts in /api/status
   windowS: 10,
+  windowRun: false, // the window is the whole run in progress (windowS then follows it)
   live: true,
   frozen: null, // {cols, end, zoom} while paused
   dataDirty: false,
@@ -105,7 +112,7 @@ headerRows();
 
 // ---------------------------------------------------------------- charts
 const charts = new ChartGroup({
-  windowS: () => state.windowS,
+  windowS: () => windowS(),
   live: () => state.live,
   frozenRange: () => (state.frozen ? frozenRange() : null),
   // A recorded run on the charts (runs.js) brings its own events.
@@ -179,7 +186,7 @@ const scope = initScope({ ring, state });
 
 function frozenRange() {
   const f = state.frozen;
-  return f.zoom || [f.end - state.windowS, f.end];
+  return f.zoom || [f.end - windowS(), f.end];
 }
 
 // ---------------------------------------------------------------- ingest
@@ -361,10 +368,125 @@ let lastMetrics = 0;
 
 function viewCols() {
   // A past run's overlay columns (runs.js) join whatever is drawn.
-  if (!state.live) return runs.withOverlay(state.frozen.cols);
+  if (!state.live) return runs.withOverlay(state.frozen.drawCols || state.frozen.cols);
+  if (windowS() > MAX_WINDOW_S) return longCols();
   // Hand uPlot only the window (plus a margin), not the whole 60 s ring.
-  const n = Math.ceil(state.windowS / state.ts) + 2;
+  const n = Math.ceil(windowS() / state.ts) + 2;
   return runs.withOverlay(ring.views(n));
+}
+
+/** The samples held for the window (the ring's, never decimated): metrics, CSV, readouts. */
+function heldCols() {
+  if (!state.live) return runs.withOverlay(state.frozen.cols);
+  const n = Math.ceil(Math.min(windowS(), MAX_WINDOW_S) / state.ts) + 2;
+  return runs.withOverlay(ring.views(n));
+}
+
+// ---------------------------------------------------------------- long windows
+/** The run tick the whole-run window starts at: the run in progress, else the ring's oldest. */
+function runStartK() {
+  if (history.source) return history.source.k_first + history.source.k_shift;
+  if (state.run.from !== null && state.run.to === null) return state.run.from;
+  return ring.length ? ring.views(ring.length).k[0] : 0;
+}
+
+/** The window now (s): the chosen one, or the whole run so far (at least 10 s). */
+function windowS() {
+  if (!state.windowRun) return state.windowS;
+  const end = ring.length ? ring.lastK : 0;
+  return Math.max(10, (end - runStartK() + 1) * state.ts);
+}
+
+// A long window's buckets (longtrace.js): the record's older part fetched once per set-up, every
+// live sample folded in as it comes. `history` says what was asked and got (tests, benchmarks);
+// `source` (benchmarks only, window.__pam.layout.historySource): take the older part from
+// recorded run `run_id` instead, its ticks shifted by `k_shift`.
+const long = new LongTrace();
+const history = { n: 0, busy: false, source: null, runId: null, error: "", query: "", key: "" };
+
+/** The columns the charts draw, as the ring holds them. */
+function drawnColumns() {
+  const out = new Set(["ref", "e"]);
+  for (const spec of charts.specs) for (const s of spec.series) out.add(s.col);
+  return [...out].filter((c) => ring.columns.includes(c));
+}
+
+async function currentRunId() {
+  if (history.source) return history.source.run_id;
+  const r = await request("GET", "/api/runs?limit=1");
+  const run = r.ok && r.data && r.data.runs && r.data.runs[0];
+  return run && run.recording ? run.id : null;
+}
+
+/** Fetch the record's buckets for ticks [kFrom, long.kJoin) on the long trace's grid. */
+async function fetchHistory(kFrom) {
+  const gen = long.gen;
+  const B = long.B;
+  const kTo = long.kJoin;
+  history.n = 0;
+  if (!(kTo > kFrom)) return;
+  history.busy = true;
+  try {
+    const runId = await currentRunId();
+    history.runId = runId;
+    if (runId === null) {
+      history.error = "no run being recorded: the window holds what this page has seen";
+      return;
+    }
+    const shift = history.source ? history.source.k_shift : 0;
+    // whole buckets on the grid (kTo is a multiple of B), none before kFrom
+    const buckets = Math.min(10000, Math.floor((kTo - kFrom) / B));
+    if (buckets < 1) return;
+    const from = kTo - buckets * B;
+    const cols = long.columns.join(",");
+    history.query = `/api/runs/${runId}/envelope?columns=${cols}&buckets=${buckets}&k_from=${from - shift}&k_to=${kTo - shift}`;
+    const t0 = performance.now();
+    const r = await request("GET", history.query);
+    if (history.fetchMs) history.fetchMs.push(performance.now() - t0); // benchmarks
+    if (!r.ok) {
+      history.error = r.message;
+      return;
+    }
+    if (gen !== long.gen) return; // set up again meanwhile: this reply is for another grid
+    long.setHistory(r.data, shift);
+    history.n = 2 * r.data.k.length;
+    history.env = r.data; // the last reply (tests)
+    history.error = "";
+    state.viewDirty = true;
+  } catch (err) {
+    history.error = String(err && err.message ? err.message : err);
+  } finally {
+    history.busy = false;
+  }
+}
+
+/**
+ * A long window's columns: a min/max bucket per pixel column across it (two points each), the part
+ * before the ring from the record, the rest folded from the live samples; set up again when the
+ * columns drawn change or the bucket width the window wants is off by more than 2x (a whole
+ * run that has grown).
+ */
+function longCols() {
+  const v = ring.views(ring.length);
+  const n = v.k.length;
+  if (!n) return v;
+  const W = windowS();
+  // one bucket per pixel column of the plotting area (LONG_BUCKETS before the charts are sized)
+  // (uPlot's own plotting box, in canvas pixels: reading it forces no layout)
+  const px = charts.charts.length ? charts.charts[0].bbox.width / (window.devicePixelRatio || 1) : 0;
+  const B = Math.max(1, Math.round(W / state.ts / (px > 100 ? px : LONG_BUCKETS)));
+  const cols = drawnColumns();
+  const key = `${cols.join(",")}|${history.source ? history.source.run_id + ":" + history.source.k_shift : ""}`;
+  if (!long.B || key !== history.key || B > 2 * long.B || 2 * B < long.B) {
+    history.key = key;
+    const kJoin = (Math.floor(v.k[0] / B) + 1) * B; // the first whole bucket in the ring
+    long.setup(B, state.ts, cols, kJoin);
+    fetchHistory(Math.max(runStartK(), Math.floor(ring.lastK - W / state.ts)));
+  }
+  long.fold(v);
+  const out = long.view((ring.lastK + 1) * state.ts - W);
+  out.bucketed = true; // drawn as the buckets they are (charts.js envelopePaths)
+  return out;
 }
 
 /**
@@ -400,6 +522,7 @@ function frame(ts) {
   if (ts - lastMetrics > METRICS_EVERY_MS) {
     lastMetrics = ts;
     showMetrics();
+    if (charts.readouts) charts.showReadouts(state.live ? ring.views(400) : heldCols());
   }
   analysis.frame(ts);
   scope.frame(ts);
@@ -409,7 +532,7 @@ function frame(ts) {
 const fmt = (v, d = 3) => (v === null || v === undefined || v !== v ? "–" : Number(v).toFixed(d));
 
 function visibleSlice() {
-  const cols = viewCols();
+  const cols = heldCols();
   const [xmin, xmax] = charts.xRange();
   const x = cols.x || cols.t;
   const i0 = lowerBound(x, xmin);
@@ -434,6 +557,13 @@ function showMetrics() {
 function pause() {
   state.live = false;
   state.frozen = { cols: ring.snapshot(), end: ring.lastX, zoom: null };
+  if (windowS() > MAX_WINDOW_S && ring.length) {
+    // A long window freezes its buckets as drawn (the samples held stay for CSV and metrics).
+    const v = longCols();
+    const copy = { bucketed: true };
+    for (const [c, a] of Object.entries(v)) if (a instanceof Float64Array) copy[c] = a.slice();
+    state.frozen.drawCols = copy;
+  }
   if (!(state.frozen.end === state.frozen.end)) state.frozen.end = state.windowS;
   stats.pendingSent.length = 0;
   state.viewDirty = true;
@@ -463,11 +593,20 @@ function resume() {
 }
 
 $("btn-pause").addEventListener("click", () => (state.live ? pause() : resume()));
-$("sel-window").addEventListener("change", (e) => {
-  state.windowS = Number(e.target.value);
+/** Show `w` seconds, or the whole run ("run"). */
+function setWindow(w) {
+  state.windowRun = w === "run";
+  if (!state.windowRun) state.windowS = Number(w);
+  long.B = 0; // a long window sets up (and fetches its older part) at the next frame
+  const sel = $("sel-window");
+  if (![...sel.options].some((o) => o.value === String(w))) {
+    sel.append(Object.assign(document.createElement("option"), { value: String(w), textContent: `${w} s` }));
+  }
+  sel.value = String(w);
   if (state.frozen) state.frozen.zoom = null;
   state.viewDirty = true;
-});
+}
+$("sel-window").addEventListener("change", (e) => setWindow(e.target.value === "run" ? "run" : Number(e.target.value)));
 $("btn-csv").addEventListener("click", () => {
   const { cols, i0, i1 } = visibleSlice();
   const text = traceCsv(cols, i0, i1, ring.columns);
@@ -744,6 +883,28 @@ const runs = initRuns({
 
 const annotate = initAnnotate({ state, charts, onAuth: () => askToken() });
 
+// Layouts of your own (layout.js): the charts, their signals and y ranges, the window, readouts.
+const layout = initLayout({
+  api: async (path, opts = {}) => {
+    const r = await request(opts.method || "GET", path, opts.body);
+    if (!r.ok) throw new Error(r.message);
+    return r.data;
+  },
+  apply: (lay, specs) => {
+    charts.setLayout(specs, lay.readouts);
+    runs.viewChanged();
+    setWindow(lay.window_s);
+    state.viewDirty = true;
+  },
+});
+layout.history = history;
+layout.long = long;
+/** Benchmarks only: draw recorded run `run_id` (its ticks shifted by k_shift) as a long window's older part. */
+layout.historySource = (src) => {
+  history.source = src;
+  long.B = 0;
+};
+
 // ---------------------------------------------------------------- start
 async function start() {
   takeTokenFromUrl();
@@ -754,6 +915,7 @@ async function start() {
     if (r.ok) showStatus(r.data);
     await refreshLoop();
     control.refresh(); // who drives (the header's lock pill), not awaited
+    layout.load(); // the signals the server lists, then the layout kept (not awaited)
   } catch (err) {
     if (err instanceof AuthError) {
       askToken();
@@ -765,5 +927,5 @@ async function start() {
   requestAnimationFrame(frame);
 }
 
-window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission, control, annotate };
+window.__pam = { ring, stats, state, charts, stream, since, spans, pause, resume, runs, ctl, safety, analysis, scope, experiment, commission, control, annotate, layout };
 start();
