@@ -687,7 +687,7 @@ def read_envelope(
         "max": [...]}}``: one entry per bucket holding a stored tick, ``k`` its first tick; a
         signal without a finite value in a bucket is None there. No stored tick: empty lists.
     """
-    from .decimate import MinMaxBuckets
+    from ..decimate import MinMaxBuckets
 
     bad = [c for c in columns if c not in _VALUE_INDEX]
     if bad or not columns:
