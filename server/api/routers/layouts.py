@@ -31,7 +31,7 @@ from server.api.schemas import (
     LAYOUT_WINDOW_MAX_S,
     LayoutIn,
 )
-from server.user_layouts import MAX_LAYOUTS, LayoutsFileError, UserLayouts, layouts_path
+from server.runs.layouts import MAX_LAYOUTS, LayoutsFileError, UserLayouts, layouts_path
 
 router = APIRouter(prefix="/api/layouts", tags=["layouts"])
 
