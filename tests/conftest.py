@@ -345,6 +345,10 @@ ROOT_NAME_MARKERS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: The markers of tests that run on the wall clock (one xdist worker runs them all, in turn).
+REALTIME_MARKERS = frozenset({"e2e", "browser", "firmware"})
+
+
 def _markers_of(item: pytest.Item) -> set[str]:
     """The markers ``item`` gets from its folder, its fixtures and (at the root) its name."""
     path = Path(str(item.path)).resolve()
@@ -389,5 +393,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(name)
         if item.get_closest_marker("xdist_group") is not None:
             continue
-        if _shares_a_module_fixture(item):
+        if names & REALTIME_MARKERS:
+            # Real servers, browsers and the emulated MCU keep time on the wall clock: they run
+            # one after the other on one worker (as in a serial run), never two loops at once.
+            # (Handed out to both workers they took 1059 s instead of about 1200, and two of
+            # them failed on the load: docs/testing.md.)
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+        elif _shares_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))

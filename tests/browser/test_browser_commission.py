@@ -320,7 +320,11 @@ def test_commission_walks_every_stage_and_applies(browser: Any, server: LiveServ
             if i + 1 < len(STAGES) and view["state"] == "running":
                 # the next stage is running, the later ones pending; Apply stays off meanwhile
                 assert stage_state(dash, STAGES[i + 1]) in ("running", "pass")
-                assert dash.js("() => document.getElementById('cm-apply').disabled") is True
+                # (read with the page's own view: the short job may have ended meanwhile)
+                assert dash.js(
+                    "() => __pam.commission.view.state !== 'running'"
+                    " || document.getElementById('cm-apply').disabled"
+                )
             if name == "design":
                 # the law's fields with their kind's units (GET /api/controller/kinds)
                 c = stage["figures"]["controller"]

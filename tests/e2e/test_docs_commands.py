@@ -275,8 +275,7 @@ def _needs_live(cmd: str) -> bool:
 
 def _ids(kind: str) -> list[pytest.param]:  # type: ignore[valid-type]
     # A command that runs offline (no server, no emulator on the wall clock) is its own xdist
-    # group, handed to any worker: only those that need this file's live server (a module
-    # fixture) stay on the worker that has it.
+    # group, handed to any worker: only those that keep time join the one "realtime" worker.
     return [
         pytest.param(
             c,
