@@ -396,7 +396,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if names & REALTIME_MARKERS:
             # Real servers, browsers and the emulated MCU keep time on the wall clock: they run
             # one after the other on one worker (as in a serial run), never two loops at once.
-            # (Handed out to both workers they took 1059 s instead of about 1200, and two of
+            # (Handed out to both workers they took 1059 s instead of 1401, and two of
             # them failed on the load: docs/testing.md.)
             item.add_marker(pytest.mark.xdist_group("realtime"))
         elif _shares_a_module_fixture(item):
