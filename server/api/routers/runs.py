@@ -281,6 +281,21 @@ def export_run(
     )
 
 
+def _columns_query(columns: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    """The ``columns`` query (comma-separated) as a tuple; 422 naming the first that is not in
+    ``allowed``, or an empty list."""
+    cols = tuple(c.strip() for c in columns.split(",") if c.strip())
+    bad = [c for c in cols if c not in allowed]
+    if bad or not cols:
+        raise FieldError(
+            "columns",
+            f"{bad[0] if bad else '(none)'!r} is not a trace column "
+            f"(one or more of {', '.join(allowed)})",
+            "query",
+        )
+    return cols
+
+
 @router.get("/runs/{run_id}/samples")
 def get_run_samples(
     ctx: RunsDep,
@@ -293,15 +308,7 @@ def get_run_samples(
     ] = "t,ref,theta,e,u",
 ) -> dict[str, Any]:
     """Part of a run's samples, column-wise like the stream (for overlaying a past run)."""
-    cols = tuple(c.strip() for c in columns.split(",") if c.strip())
-    bad = [c for c in cols if c not in TRACE_COLUMNS]
-    if bad or not cols:
-        raise FieldError(
-            "columns",
-            f"{bad[0] if bad else '(none)'!r} is not a trace column "
-            f"(one or more of {', '.join(TRACE_COLUMNS)})",
-            "query",
-        )
+    cols = _columns_query(columns, TRACE_COLUMNS)
     con = _open(ctx)
     try:
         try:
@@ -341,15 +348,7 @@ def get_run_envelope(
     720,000 ticks, a chart a thousand pixels; each bucket keeps its extremes, so peaks survive
     (``every n-th tick`` would drop them). Computed with numpy over the stored chunks, read-only.
     """
-    cols = tuple(c.strip() for c in columns.split(",") if c.strip())
-    bad = [c for c in cols if c not in TRACE_COLUMNS or c == "k"]
-    if bad or not cols:
-        raise FieldError(
-            "columns",
-            f"{bad[0] if bad else '(none)'!r} is not a trace column "
-            f"(one or more of {', '.join(TRACE_COLUMNS[1:])})",
-            "query",
-        )
+    cols = _columns_query(columns, TRACE_COLUMNS[1:])  # k is each bucket's, not a column
     if k_from is not None and k_to is not None and k_to <= k_from:
         raise FieldError("k_to", f"must exceed k_from ({k_from}); got {k_to}", "query")
     con = _open(ctx)
